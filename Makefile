@@ -1,0 +1,52 @@
+# probebake: the two commands a newcomer needs are `make serve` and `make test`.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+HOST    ?= 127.0.0.1
+PORT    ?= 8000
+export PROBEBAKE_SCENES ?= $(abspath ../shared/scenes)
+
+.PHONY: setup system-deps serve test lint bench bench-quick clean
+
+# Mesa's EGL + llvmpipe (software OpenGL 4.5): installed when missing and we are root.
+system-deps:
+	@if ! ldconfig -p | grep -q 'libEGL_mesa.so' ; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing Mesa EGL (llvmpipe)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglvnd0 >/dev/null; \
+	  else \
+	    echo "Mesa EGL missing: run 'sudo apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri'"; exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-deps
+	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+serve: $(STAMP)
+	$(BIN)/probebake serve --host $(HOST) --port $(PORT)
+
+lint: $(STAMP)
+	$(BIN)/ruff check renderer service tests bench
+
+test: $(STAMP) lint
+	$(BIN)/python -m pytest -q
+
+bench-deps: $(STAMP)
+	$(BIN)/pip install -q -e '.[bench]'
+
+bench-quick: bench-deps
+	$(BIN)/python -m bench.run --quick
+
+bench: bench-deps
+	$(BIN)/python -m bench.run
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache
