@@ -108,18 +108,21 @@ def mitsuba_available() -> bool:
 
 # --------------------------------------------------------------------------- materials
 
-def _texture_mean_per_triangle(tex, uv: np.ndarray, samples: int = 4) -> np.ndarray:
-    """Mean RGB of `tex` over each triangle (nearest texel at samples^2 barycentric points).
+def _triangle_points(samples: int = 4) -> np.ndarray:
+    """(samples^2, 3) barycentrics spread uniformly over a triangle (folded square grid)."""
+    s = (np.arange(samples) + 0.5) / samples
+    a, b = (g.ravel() for g in np.meshgrid(s, s, indexing="ij"))
+    fold = a + b > 1.0
+    a, b = np.where(fold, 1.0 - a, a), np.where(fold, 1.0 - b, b)
+    return np.stack([1.0 - a - b, a, b], axis=1)
 
-    tex : scene_types.Texture; uv : (T, 3, 2) UVs of the set the texture reads -> (T, 3)."""
+
+def _texture_mean_per_triangle(tex, uv: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Fallback texture average (nearest texel) when renderer.materials is unavailable.
+
+    tex : scene_types.Texture; uv : (T, 3, 2); bary : (S, 3) -> (T, 3) mean RGB."""
     img = np.asarray(tex.image, dtype=np.float64)[..., :3]
     h, w = img.shape[:2]
-    s = (np.arange(samples) + 0.5) / samples
-    a, b = np.meshgrid(s, s, indexing="ij")
-    a, b = a.ravel(), b.ravel()
-    fold = a + b > 1.0  # fold the square onto the triangle (uniform over its area)
-    a, b = np.where(fold, 1.0 - a, a), np.where(fold, 1.0 - b, b)
-    bary = np.stack([1.0 - a - b, a, b], axis=1)  # (S, 3)
     pts = np.einsum("sk,tkd->tsd", bary, np.asarray(uv, np.float64))  # (T, S, 2)
     m = np.asarray(tex.uv_transform, np.float64)
     pts = pts @ m[:2, :2].T + m[:2, 2]
@@ -137,40 +140,44 @@ def _texture_mean_per_triangle(tex, uv: np.ndarray, samples: int = 4) -> np.ndar
     return img[row, col].mean(axis=1)
 
 
-def _per_triangle(scene, factor_attr: str, texture_attr: str) -> np.ndarray:
-    """(T, 3) factor x per-triangle texture mean of one material channel."""
+def _per_triangle(scene, factor_attr: str, texture_attr: str, evaluate_name: str) -> np.ndarray:
+    """(T, 3) factor x per-triangle texture mean (16 points per triangle) of one channel.
+
+    Textured materials are averaged with `renderer.materials.<evaluate_name>(scene, tri,
+    bary)` when it exists (the baker's own texture filtering), else nearest-texel here."""
+    try:
+        from renderer import materials as rmat
+
+        evaluate = getattr(rmat, evaluate_name)
+    except (ImportError, AttributeError):
+        evaluate = None
+    bary = _triangle_points(4)
     out = np.zeros((scene.triangle_count, 3))
     for i, mat in enumerate(scene.materials):
-        sel = scene.material_index == i
-        if not sel.any():
+        sel = np.flatnonzero(scene.material_index == i)
+        if not len(sel):
             continue
-        value = np.broadcast_to(np.asarray(getattr(mat, factor_attr), np.float64), 3)
-        out[sel] = value
+        out[sel] = np.broadcast_to(np.asarray(getattr(mat, factor_attr), np.float64), 3)
         tex = getattr(mat, texture_attr)
-        if tex is not None and tex.texcoord < len(scene.uv_sets):
-            out[sel] *= _texture_mean_per_triangle(tex, scene.uv_sets[tex.texcoord][sel])
+        if tex is None:
+            continue
+        if evaluate is not None:
+            tri = np.repeat(sel, len(bary))
+            vals = evaluate(scene, tri, np.tile(bary, (len(sel), 1)))
+            out[sel] = np.asarray(vals, np.float64).reshape(len(sel), len(bary), 3).mean(axis=1)
+        elif tex.texcoord < len(scene.uv_sets):
+            out[sel] *= _texture_mean_per_triangle(tex, scene.uv_sets[tex.texcoord][sel], bary)
     return out
 
 
 def triangle_albedo(scene) -> np.ndarray:
-    """(T, 3) float64 linear albedo per triangle: baseColor factor x texture mean.
-
-    Prefers `renderer.materials.surface_albedo(scene)` when it exists (so both sides use
-    the same texture average), else samples the texture here."""
-    try:
-        from renderer.materials import surface_albedo  # type: ignore[import-not-found]
-
-        alb = np.asarray(surface_albedo(scene), dtype=np.float64)
-        if alb.shape == (scene.triangle_count, 3):
-            return alb
-    except Exception:  # noqa: BLE001 - missing or different API: fall back
-        pass
-    return _per_triangle(scene, "base_color", "base_color_texture")
+    """(T, 3) float64 linear albedo per triangle: baseColor factor x texture mean, in [0, 1]."""
+    return np.clip(_per_triangle(scene, "base_color", "base_color_texture", "surface_albedo"), 0.0, 1.0)
 
 
 def triangle_emission(scene) -> np.ndarray:
     """(T, 3) float64 emitted radiance per triangle: emissive factor x texture mean."""
-    return _per_triangle(scene, "emissive", "emissive_texture")
+    return np.maximum(_per_triangle(scene, "emissive", "emissive_texture", "surface_emission"), 0.0)
 
 
 # --------------------------------------------------------------------------- scene build
@@ -230,8 +237,8 @@ def build_reference_scene(scene) -> ReferenceScene:
     keep = area > 1e-14 * diag * diag
     if (~keep).any():
         notes.append(f"dropped {int((~keep).sum())} zero-area triangles")
-    albedo = np.clip(triangle_albedo(scene), 0.0, 1.0)
-    emission = np.maximum(triangle_emission(scene), 0.0)
+    albedo = triangle_albedo(scene)
+    emission = triangle_emission(scene)
     normals = scene.face_normals
     desc: dict = {"type": "scene"}
     for mat_i, mat in enumerate(scene.materials):
@@ -498,22 +505,70 @@ def _cached(key: str, compute, cache_dir: Path | None):
     return value, False
 
 
-def cached_incident_radiance_sh(scene, positions, rays_per_probe: int, seed: int = 0, max_depth: int = -1,
-                                cache_dir: Path | None = None) -> tuple[np.ndarray, bool]:
-    """`incident_radiance_sh` through the disk cache: returns (sh (P, 9, 3), was_cached)."""
-    key = _cache_key("sh", scene, [positions], rays=int(rays_per_probe), seed=int(seed),
-                     max_depth=int(max_depth))
-    return _cached(key, lambda: incident_radiance_sh(scene, positions, rays_per_probe, seed, max_depth),
-                   cache_dir)
+@dataclass
+class GroundTruth:
+    """Reference SH at many rays per probe, with its own noise estimate.
+
+    sh : (P, 9, 3) mean of two independent halves; halves : (P, 2, 9, 3);
+    noise : (P,) relative standard error of `sh` per probe, ||a - b|| / (2 ||sh||);
+    rays : rays per probe in all; traced : how many probes were traced now (not cached)."""
+
+    sh: np.ndarray
+    halves: np.ndarray
+    noise: np.ndarray
+    rays: int
+    traced: int
+
+    @property
+    def rel_noise(self) -> float:
+        """Relative standard error of the whole set, in the metric of `sh_rel_err`."""
+        return float(np.linalg.norm(self.halves[:, 0] - self.halves[:, 1]) / (2 * np.linalg.norm(self.sh)))
 
 
-def cached_irradiance_reference(scene, positions, normals, rays: int, seed: int = 0, max_depth: int = -1,
-                                cache_dir: Path | None = None) -> tuple[np.ndarray, bool]:
-    """`irradiance_reference` through the disk cache: returns (E (P, K, 3), was_cached)."""
-    key = _cache_key("irr", scene, [positions, normals], rays=int(rays), seed=int(seed),
-                     max_depth=int(max_depth))
-    return _cached(key, lambda: irradiance_reference(scene, positions, normals, rays, seed, max_depth),
-                   cache_dir)
+def _probe_seed(kind: str, scene_hash: str, p: np.ndarray, extra: int) -> int:
+    h = hashlib.sha256(f"{kind}|{scene_hash}|{extra}".encode() + np.asarray(p, np.float64).tobytes())
+    return int.from_bytes(h.digest()[:4], "little")
+
+
+def ground_truth_sh(scene, positions: np.ndarray, rays_per_probe: int = 1 << 20, max_depth: int = -1,
+                    cache_dir: Path | None = None) -> GroundTruth:
+    """`incident_radiance_sh` at `rays_per_probe` for every probe, as two independent halves,
+    cached on disk one probe at a time (key: scene content hash, the probe's position bytes,
+    rays, max_depth, REFERENCE_VERSION), so that new positions trace only what is new.
+
+    positions : (P, 3). Seeds derive from the position: the result does not depend on order."""
+    pos = np.asarray(positions, np.float64).reshape(-1, 3)
+    h = scene.content_hash()
+    halves = np.zeros((len(pos), 2, 9, 3))
+    traced = 0
+    for i, p in enumerate(pos):
+        def compute(p=p):
+            return np.stack([incident_radiance_sh(scene, p[None], rays_per_probe // 2,
+                                                  seed=_probe_seed("sh", h, p, k), max_depth=max_depth)[0]
+                             for k in range(2)])
+        key = _cache_key("gt_sh", scene, [p], rays=int(rays_per_probe), max_depth=int(max_depth))
+        halves[i], hit = _cached(key, compute, cache_dir)
+        traced += not hit
+    sh = halves.mean(axis=1)
+    num = np.linalg.norm((halves[:, 0] - halves[:, 1]).reshape(len(pos), -1), axis=1)
+    den = np.linalg.norm(sh.reshape(len(pos), -1), axis=1)
+    noise = num / (2 * np.maximum(den, 1e-300))
+    return GroundTruth(sh, halves, noise, int(rays_per_probe), traced)
+
+
+def ground_truth_irradiance(scene, positions: np.ndarray, normals: np.ndarray, rays: int = 1 << 14,
+                            max_depth: int = -1, cache_dir: Path | None = None) -> np.ndarray:
+    """`irradiance_reference` (rays per normal) cached one probe at a time like
+    `ground_truth_sh`. positions : (P, 3); normals : (K, 3) shared. Returns (P, K, 3)."""
+    pos = np.asarray(positions, np.float64).reshape(-1, 3)
+    nrm = np.asarray(normals, np.float64).reshape(-1, 3)
+    h = scene.content_hash()
+    out = np.zeros((len(pos), len(nrm), 3))
+    for i, p in enumerate(pos):
+        key = _cache_key("gt_irr", scene, [p, nrm], rays=int(rays), max_depth=int(max_depth))
+        out[i], _ = _cached(key, lambda p=p: irradiance_reference(
+            scene, p[None], nrm, rays, seed=_probe_seed("irr", h, p, 0), max_depth=max_depth)[0], cache_dir)
+    return out
 
 
 def trace_stats() -> dict:

@@ -156,11 +156,12 @@ def test_punctual_direct_term():
     assert np.abs(sh[1]).max() == 0
 
 
-def test_cache_round_trip(tmp_path):
-    scene = furnace_box(albedo=0.0)
-    pos = np.zeros((1, 3))
-    a, hit_a = R.cached_incident_radiance_sh(scene, pos, 256, cache_dir=tmp_path)
-    b, hit_b = R.cached_incident_radiance_sh(scene, pos, 256, cache_dir=tmp_path)
-    c, hit_c = R.cached_incident_radiance_sh(scene, pos + 0.1, 256, cache_dir=tmp_path)
-    assert (hit_a, hit_b, hit_c) == (False, True, False)
-    assert np.array_equal(a, b)
+def test_ground_truth_cache_is_per_probe(tmp_path):
+    scene = furnace_box(albedo=0.5)
+    pos = np.array([[0.0, 0.0, 0.0], [0.2, 0.1, 0.0]])
+    a = R.ground_truth_sh(scene, pos, 1 << 10, cache_dir=tmp_path)
+    b = R.ground_truth_sh(scene, pos[::-1], 1 << 10, cache_dir=tmp_path)
+    c = R.ground_truth_sh(scene, np.vstack([pos, [[0.3, 0.0, 0.0]]]), 1 << 10, cache_dir=tmp_path)
+    assert (a.traced, b.traced, c.traced) == (2, 0, 1)
+    assert np.array_equal(a.sh, b.sh[::-1]) and np.array_equal(a.sh, c.sh[:2])
+    assert 0 < a.rel_noise < 0.05 and a.noise.shape == (2,)
