@@ -1,0 +1,237 @@
+"""The bake: scene + volumes in, probe files out (DESIGN.md data flow steps 2-6).
+
+`bake_scene` is the one entry point the CLI and the service's worker call, with plain
+arguments. It owns one GpuContext for the whole bake and releases it at the end.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .capture import ProbeCapture
+from .emitters import probe_emitter_sh, probe_punctual_sh
+from .formats import CONVENTIONS, FORMAT_VERSION, write_json_atomic, write_probe_files
+from .gpu import GpuContext
+from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
+from .raycast import RayCaster
+from .scene_types import Scene, SceneError
+from .settings import BakeSettings
+from .transport import (build_surface_cache, direct_emitter_irradiance, gather_matrix, punctual_irradiance,
+                        select_emitters, solve_bounces)
+from .volumes import parse_volumes
+
+RENDERER_VERSION = f"{__version__}+transport1"
+
+ProgressFn = Callable[[float, str], None]
+
+
+class BakeCanceled(Exception):
+    """should_cancel() turned true; nothing was written."""
+
+
+class _Stages:
+    """Wall-clock seconds per stage and progress reporting."""
+
+    def __init__(self, progress: ProgressFn | None, should_cancel: Callable[[], bool] | None) -> None:
+        self.seconds: dict[str, float] = {}
+        self.progress = progress
+        self.should_cancel = should_cancel
+        self._stage = None
+        self._start = time.perf_counter()
+
+    def begin(self, stage: str, fraction: float) -> None:
+        self.end()
+        self._stage, self._start = stage, time.perf_counter()
+        self.report(fraction, stage)
+
+    def end(self) -> None:
+        if self._stage is not None:
+            self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + time.perf_counter() - self._start
+            self._stage = None
+
+    def report(self, fraction: float, stage: str) -> None:
+        if self.should_cancel is not None and self.should_cancel():
+            raise BakeCanceled("bake canceled")
+        if self.progress is not None:
+            self.progress(float(min(max(fraction, 0.0), 1.0)), stage)
+
+
+def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
+    """(N, D, D, C) interior texels [row, column] -> (N, D + 2, D + 2, C) with the octahedral
+    wrap border (each border texel copies its mirrored neighbour across the fold)."""
+    n, d = interior.shape[:2]
+    out = np.zeros((n, d + 2, d + 2) + interior.shape[3:], interior.dtype)
+    out[:, 1:-1, 1:-1] = interior
+    out[:, 0, 1:-1] = interior[:, 0, ::-1]        # top row: first interior row, mirrored
+    out[:, -1, 1:-1] = interior[:, -1, ::-1]      # bottom row
+    out[:, 1:-1, 0] = interior[:, ::-1, 0]        # left column: first interior column, mirrored
+    out[:, 1:-1, -1] = interior[:, ::-1, -1]      # right column
+    out[:, 0, 0] = interior[:, -1, -1]
+    out[:, 0, -1] = interior[:, -1, 0]
+    out[:, -1, 0] = interior[:, 0, -1]
+    out[:, -1, -1] = interior[:, 0, 0]
+    return out
+
+
+def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
+               settings: dict | None = None, cameras: list[dict] | None = None,
+               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None) -> dict:
+    """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
+    preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
+    ValueError (bad settings) or BakeCanceled."""
+    out_dir = Path(out_dir)
+    stages = _Stages(progress, should_cancel)
+    stages.begin("plan", 0.0)
+    s = BakeSettings.from_preset(preset, settings)
+    if scene.triangle_count == 0:
+        raise SceneError("the scene has no triangles to bake")
+    bounds = scene.bounds
+    diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
+    if not diagonal > 0:
+        raise SceneError("the scene has no extent (all vertices coincide)")
+    vols = parse_volumes(volumes, bounds, s.auto_probes_per_axis)
+    if cameras:
+        from .preview import validate_camera
+        for cam in cameras:
+            validate_camera(cam)
+    origin = (bounds[0] + bounds[1]) / 2
+    tris_local = scene.triangles - origin
+    eps = 2e-5 * diagonal
+    rng = np.random.default_rng(s.seed)
+    stats: dict = {"renderer_version": RENDERER_VERSION, "preset": preset, "triangles": scene.triangle_count}
+
+    with GpuContext() as gpu:
+        stats["gl_renderer"] = gpu.renderer
+        caster = RayCaster(gpu, tris_local)
+        plans: list[ProbePlan] = []
+        for vol in vols:
+            plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
+                                         s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
+                                         s.capture_empty_probes, eps, rng))
+        stages.begin("cache", 0.05)
+        cache = build_surface_cache(scene, tris_local, s, diagonal)
+        emitters = select_emitters(scene, tris_local, s.analytic_emitters_max)
+        stages.begin("direct", 0.10)
+        e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, rng, eps)
+        e_punct = punctual_irradiance(cache.position, cache.normal, scene.lights, origin, caster, eps)
+        lights_unused = []
+        for k, light in enumerate(scene.lights):
+            e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps) \
+                if len(scene.lights) > 1 else e_punct
+            if not (e > 0).any():
+                lights_unused.append(light.name or f"light{k}")
+        stages.begin("transport", 0.20)
+        transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng, eps)
+        gathered = emitters.gathered[cache.triangle][:, None]
+        source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
+                  + cache.albedo * miss[:, None] * scene.environment[None, :])
+        radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance, s.max_bounces)
+        cache.radiance = radiance
+        # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact)
+        analytic_index = np.full(scene.triangle_count, -1)
+        analytic_index[emitters.ids] = np.arange(emitters.count)
+        ai = analytic_index[cache.triangle]
+        texel = radiance.copy()
+        has = ai >= 0
+        texel[has] += cache.emission[has] - emitters.radiance[ai[has]]
+
+        stages.begin("capture", 0.30)
+        probe_far = max(float(np.abs(p.positions - origin).max()) for p in plans)
+        depth_far = 4.0 * (diagonal + probe_far)
+        capture = ProbeCapture(gpu, tris_local, cache, s.cube_resolution, s.batch_probes, s.depth_resolution,
+                               depth_far, scene.environment)
+        capture.set_cache_radiance(texel)
+        total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
+        done = 0
+        results = []
+        for plan in plans:
+            rows = np.nonzero(plan.captured)[0]
+            n = len(plan.grid_positions)
+            sh = np.zeros((n, 9, 3))
+            dist_sh = np.zeros((n, 9, 2))
+            moments = np.zeros((n, s.depth_resolution, s.depth_resolution, 2))
+            for start in range(0, len(rows), s.batch_probes):
+                batch = rows[start:start + s.batch_probes]
+                local = plan.positions[batch] - origin
+                b_sh, b_dsh, b_mom = capture.capture(local)
+                b_sh += probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, rng, eps)
+                if s.include_punctual_direct:
+                    b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
+                sh[batch], dist_sh[batch], moments[batch] = b_sh, b_dsh, b_mom
+                done += len(batch)
+                stages.report(0.30 + 0.65 * done / total_captured, "capture")
+            results.append((plan, sh, dist_sh, moments))
+        stats["rays_traced"] = int(caster.rays_traced)
+
+    stages.begin("write", 0.95)
+    arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64)}
+    volume_meta = []
+    for i, (plan, sh, dist_sh, moments) in enumerate(results):
+        captured = plan.captured
+        res = plan.volume.resolution
+        sh = dilate_from_captured(sh, captured, res)
+        dist_sh = dilate_from_captured(dist_sh, captured, res)
+        moments = dilate_from_captured(moments, captured, res)
+        if not captured.any():
+            moments[..., 0] = depth_far
+            moments[..., 1] = depth_far**2
+        arrays[f"v{i}_resolution"] = res.astype(np.int64)
+        arrays[f"v{i}_grid_positions"] = plan.grid_positions.astype(np.float32)
+        arrays[f"v{i}_positions"] = plan.positions.astype(np.float32)
+        arrays[f"v{i}_sh"] = sh.astype(np.float32)
+        arrays[f"v{i}_state"] = plan.state.astype(np.uint8)
+        arrays[f"v{i}_depth"] = octahedral_with_border(moments).astype(np.float32)
+        if s.depth == "sh":
+            arrays[f"v{i}_depth_sh"] = dist_sh.astype(np.float32)
+        arrays[f"v{i}_center"] = plan.volume.center.astype(np.float32)
+        arrays[f"v{i}_half_extents"] = plan.volume.half_extents.astype(np.float32)
+        arrays[f"v{i}_rotation"] = np.asarray(plan.volume.quaternion, np.float32)
+        arrays[f"v{i}_priority"] = np.array(plan.volume.priority, np.float32)
+        arrays[f"v{i}_blend_distance"] = np.array(plan.volume.blend_distance, np.float32)
+        volume_meta.append({**plan.volume.spec(), "probe_count": int(len(plan.state)),
+                            "states": plan.counts(), "skipped": plan.skipped_reason})
+
+    stats.update({
+        "volumes": volume_meta,
+        "probe_states": {name: sum(v["states"][name] for v in volume_meta) for name in STATE_NAMES.values()},
+        "skipped_volumes": [{"name": v["name"], "reason": v["skipped"]} for v in volume_meta if v["skipped"]],
+        "surface_cache": {"points": cache.size, "spacing": cache.spacing,
+                          "triangles_by_level": {str(int(k)): int(c) for k, c in
+                                                 zip(*np.unique(cache.tri_level, return_counts=True), strict=True)}},
+        "emitters": {"analytic_triangles": emitters.count,
+                     "gathered_triangles": int(emitters.gathered.sum()), **emit_stats},
+        "lights": {"count": len(scene.lights), "reach_nothing": lights_unused},
+        "transport": {**convergence, "gather_rays_per_point": s.gather_rays, "gather_rays": int(gather_rays),
+                      "tolerance": s.bounce_tolerance},
+        "include_punctual_direct": s.include_punctual_direct,
+    })
+    manifest = {
+        "asset": {"generator": f"probebake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
+        "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct},
+        "settings": s.as_dict(), "preset": preset, "volumes": volume_meta,
+        "depth_map_size": s.depth_resolution + 2, "depth_far": depth_far,
+        "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash
+                  or scene.content_hash()},
+    }
+    write_probe_files(out_dir, arrays, manifest)
+    if cameras:
+        from .preview import render_preview
+        stages.begin("preview", 0.97)
+        previews = []
+        for k, cam in enumerate(cameras):
+            previews.append(render_preview(out_dir, cam, out_png=out_dir / f"preview-{k}.png", scene=scene))
+        stats["previews"] = previews
+    stages.end()
+    stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
+    stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)
+    manifest["timings"] = stats["timings"]
+    write_json_atomic(out_dir / "manifest.json", {**__import__("json").loads((out_dir / "manifest.json")
+                                                                               .read_text()), "timings": stats["timings"]})
+    write_json_atomic(out_dir / "stats.json", stats)
+    stages.report(1.0, "done")
+    return stats

@@ -1,0 +1,192 @@
+"""Cube G-buffer capture of many probes per draw, and its projection (DESIGN steps 3 and 5).
+
+Design note: moderngl makes no depth texture arrays, so instead of layered rendering each
+(probe, face) is an instance drawn into its own R x R tile of one 2D atlas; four clip
+distances keep a face inside its tile, so one instanced draw renders a whole batch
+(batch_probes x 6 faces). The fragment shader shades each texel from the surface cache
+and writes radiance (rgb) and radial distance (a); depth is the linear radial distance.
+`shaders/project_sh.comp` then projects every tile to L2 SH with precomputed float64
+weights, and `shaders/depth_octahedral.comp` builds the distance moments.
+"""
+
+from __future__ import annotations
+
+import math
+
+import moderngl
+import numpy as np
+
+from .gpu import GpuContext
+from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
+from .transport import SurfaceCache
+
+
+def atlas_layout(batch: int, resolution: int) -> tuple[int, int]:
+    """(tiles per row, rows) for batch x 6 tiles, as square as possible."""
+    tiles = batch * 6
+    tx = int(math.ceil(math.sqrt(tiles)))
+    ty = int(math.ceil(tiles / tx))
+    return tx, ty
+
+
+def projection_weights(resolution: int) -> np.ndarray:
+    """(6, R, R, 9) float64: Y_lm(texel direction) * exact texel solid angle."""
+    return sh_basis(cube_directions(resolution)) * texel_solid_angles(resolution)[None, :, :, None]
+
+
+class CubeAtlas:
+    """The atlas texture (RGBA32F) and its framebuffer for `batch` probes at face size R."""
+
+    def __init__(self, gpu: GpuContext, batch: int, resolution: int) -> None:
+        self.gpu = gpu
+        self.batch = batch
+        self.resolution = resolution
+        self.tiles = atlas_layout(batch, resolution)
+        size = (self.tiles[0] * resolution, self.tiles[1] * resolution)
+        self.color = gpu.track(gpu.ctx.texture(size, 4, dtype="f4"))
+        self.color.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.depth = gpu.track(gpu.ctx.depth_texture(size))
+        self.fbo = gpu.track(gpu.ctx.framebuffer(color_attachments=[self.color], depth_attachment=self.depth))
+        self.size = size
+
+    def write_cubes(self, cubes: np.ndarray) -> None:
+        """cubes : (B, 6, R, R, 4) float32 [probe, face, row, column] -> atlas (for tests)."""
+        r = self.resolution
+        tx, ty = self.tiles
+        image = np.zeros((ty * r, tx * r, 4), np.float32)
+        for tile in range(min(len(cubes) * 6, tx * ty)):
+            p, f = divmod(tile, 6)
+            x, y = (tile % tx) * r, (tile // tx) * r
+            image[y:y + r, x:x + r] = cubes[p, f]
+        self.color.write(image.tobytes())
+
+    def read_cubes(self, count: int) -> np.ndarray:
+        """The atlas as (count, 6, R, R, 4) float32 cube maps [probe, face, row, column]."""
+        r = self.resolution
+        tx, _ = self.tiles
+        image = np.frombuffer(self.color.read(), np.float32).reshape(self.size[1], self.size[0], 4)
+        out = np.empty((count, 6, r, r, 4), np.float32)
+        for tile in range(count * 6):
+            p, f = divmod(tile, 6)
+            x, y = (tile % tx) * r, (tile // tx) * r
+            out[p, f] = image[y:y + r, x:x + r]
+        return out
+
+
+class CubeProjector:
+    """Runs project_sh.comp and depth_octahedral.comp over an atlas."""
+
+    def __init__(self, gpu: GpuContext, atlas: CubeAtlas, depth_size: int) -> None:
+        self.gpu = gpu
+        self.atlas = atlas
+        self.depth_size = depth_size
+        w = projection_weights(atlas.resolution).astype(np.float32)
+        self.weights = gpu.buffer(np.ascontiguousarray(w))
+        self.sh_out = gpu.buffer(reserve=atlas.batch * 9 * 2 * 16)
+        self.depth_out = gpu.buffer(reserve=atlas.batch * depth_size * depth_size * 8)
+
+    def project(self, count: int, miss_distance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> radiance SH (count, 9, 3), distance SH (count, 9, 2) [d, d^2], octahedral
+        moments (count, D, D, 2) interior texels."""
+        a = self.atlas
+        prog = self.gpu.compute("project_sh.comp")
+        a.color.use(0)
+        self.weights.bind_to_storage_buffer(1)
+        self.sh_out.bind_to_storage_buffer(2)
+        prog["atlas"] = 0
+        prog["resolution"] = a.resolution
+        prog["tiles"] = a.tiles
+        prog["probe_offset"] = 0
+        prog["miss_distance"] = miss_distance
+        prog.run(group_x=count)
+        raw = np.frombuffer(self.sh_out.read(size=count * 9 * 2 * 16), np.float32).reshape(count, 9, 2, 4)
+        sh = raw[:, :, 0, :3].astype(np.float64)
+        dist_sh = np.stack([raw[:, :, 0, 3], raw[:, :, 1, 0]], axis=-1).astype(np.float64)
+
+        d = self.depth_size
+        prog = self.gpu.compute("depth_octahedral.comp")
+        a.color.use(0)
+        self.depth_out.bind_to_storage_buffer(1)
+        prog["atlas"] = 0
+        prog["resolution"] = a.resolution
+        prog["tiles"] = a.tiles
+        prog["depth_size"] = d
+        prog["probe_offset"] = 0
+        prog["miss_distance"] = miss_distance
+        prog.run(group_x=(d + 7) // 8, group_y=(d + 7) // 8, group_z=count)
+        moments = np.frombuffer(self.depth_out.read(size=count * d * d * 8), np.float32).reshape(count, d, d, 2)
+        return sh, dist_sh, moments.astype(np.float64)
+
+
+class ProbeCapture:
+    """Rasterises the scene into cube atlases, shaded from the surface cache."""
+
+    def __init__(self, gpu: GpuContext, triangles_local: np.ndarray, cache: SurfaceCache,
+                 resolution: int, batch: int, depth_size: int, depth_far: float,
+                 environment: np.ndarray) -> None:
+        self.gpu = gpu
+        self.batch = batch
+        self.depth_far = float(depth_far)
+        self.environment = np.asarray(environment, float)
+        self.atlas = CubeAtlas(gpu, batch, resolution)
+        self.projector = CubeProjector(gpu, self.atlas, depth_size)
+        tris = np.asarray(triangles_local, np.float32)
+        self.vertex_count = len(tris) * 3
+        self.vbo = gpu.buffer(np.ascontiguousarray(tris.reshape(-1, 3)))
+        tri_data = np.zeros((len(tris), 3, 4), np.float32)
+        tri_data[:, 0, :3] = tris[:, 0]
+        tri_data[:, 1, :3] = tris[:, 1] - tris[:, 0]
+        tri_data[:, 2, :3] = tris[:, 2] - tris[:, 0]
+        self.tri_data = gpu.buffer(np.ascontiguousarray(tri_data) if len(tris) else np.zeros(12, np.float32))
+        info = np.zeros((max(len(tris), 1), 4), np.int32)
+        info[:len(tris), 0:2] = cache.tri_base
+        info[:len(tris), 2] = cache.tri_level
+        self.surface_tris = gpu.buffer(np.ascontiguousarray(info))
+        self.surface_cache = gpu.buffer(reserve=max(cache.size, 1) * 16)
+        self.probes = gpu.buffer(reserve=batch * 16)
+        self.program = gpu.program("capture.vert", "capture.frag")
+        self.vao = gpu.track(gpu.ctx.vertex_array(self.program, [(self.vbo, "3f", "in_position")])) \
+            if len(tris) else None
+        self.program["face_matrix"].write(np.ascontiguousarray(
+            face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
+        self.program["tiles"] = self.atlas.tiles
+        self.near = 1e-6 * self.depth_far
+        self.program["near_plane"] = self.near
+        self.program["depth_far"] = self.depth_far
+
+    def set_cache_radiance(self, texel_radiance: np.ndarray) -> None:
+        """(M, 3) radiance the capture shows for each cache point."""
+        data = np.zeros((max(len(texel_radiance), 1), 4), np.float32)
+        data[:len(texel_radiance), :3] = texel_radiance
+        self.surface_cache.write(data.tobytes())
+
+    def render(self, positions: np.ndarray) -> None:
+        """positions : (B, 3) local frame, B <= batch -> atlas filled."""
+        count = len(positions)
+        data = np.zeros((self.batch, 4), np.float32)
+        data[:count, :3] = positions
+        self.probes.write(data.tobytes())
+        ctx = self.gpu.ctx
+        self.atlas.fbo.use()
+        self.atlas.fbo.clear(*self.environment.astype(np.float32), -1.0, depth=1.0)
+        if self.vao is None or count == 0:
+            return
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE)
+        ctx.depth_func = "<"
+        for i in range(4):
+            ctx.enable_direct(0x3000 + i)  # GL_CLIP_DISTANCE0..3
+        self.surface_tris.bind_to_storage_buffer(0)
+        self.surface_cache.bind_to_storage_buffer(1)
+        self.tri_data.bind_to_storage_buffer(2)
+        self.probes.bind_to_storage_buffer(4)
+        self.program["probe_base"] = 0
+        self.vao.render(moderngl.TRIANGLES, vertices=self.vertex_count, instances=count * 6)
+        for i in range(4):
+            ctx.disable_direct(0x3000 + i)
+        ctx.disable(moderngl.DEPTH_TEST)
+
+    def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
+        self.render(positions)
+        return self.projector.project(len(positions), miss_distance=self.depth_far)

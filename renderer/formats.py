@@ -1,0 +1,103 @@
+"""Bake outputs (DESIGN step 6): manifest.json + probes.bin laid out like glTF
+buffers / bufferViews / accessors, probes.npz for Python users, stats.json."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_VERSION = "1.0"
+
+CONVENTIONS = {
+    "world": "glTF: right-handed, +Y up, metres",
+    "sh_basis": "real orthonormal L2 spherical harmonics over the sphere, evaluated on the world direction",
+    "sh_order": ["(0,0)", "(1,-1)", "(1,0)", "(1,1)", "(2,-2)", "(2,-1)", "(2,0)", "(2,1)", "(2,2)"],
+    "sh_axes": "Y1-1 ~ y, Y10 ~ z, Y11 ~ x",
+    "sh_constants": [0.282095, 0.488603, 0.488603, 0.488603, 1.092548, 1.092548, 0.315392, 1.092548, 0.546274],
+    "sh_quantity": "radiance L_lm, linear, not pre-convolved; irradiance E(n) = sum A_l L_lm Y_lm(n) "
+                   "with A_0 = pi, A_1 = 2pi/3, A_2 = pi/4",
+    "sh_windowing": None,
+    "units": "glTF light units used as given (point/spot candela, directional lux; a point light of "
+             "intensity I gives irradiance I cos / r^2); emissive radiance = emissiveFactor x texture x "
+             "KHR_materials_emissive_strength",
+    "probe_order": "x fastest, then y, then z, in the volume's local axes",
+    "probe_states": {"0": "valid", "1": "relocated", "2": "inactive (no geometry near, not captured)",
+                     "3": "invalid (inside geometry, not captured)"},
+    "filled_states": "SH and depth of states 2 and 3 are filled from captured neighbours",
+    "distance": "radial distance from the probe's capture point, metres",
+    "octahedral": "standard octahedral encoding (as DDGI) on (x, y, z) with z as the pole axis, "
+                  "texel (column, row) centre at p = ((c - 1 + 0.5) / D, (r - 1 + 0.5) / D) * 2 - 1 "
+                  "for an interior of D texels, a one-texel border (octahedral wrap) around it",
+    "cube_faces": "OpenGL order +X -X +Y -Y +Z -Z, 90 degree faces",
+}
+
+_COMPONENT = {np.dtype(np.float32): 5126, np.dtype(np.uint8): 5121, np.dtype(np.int32): 5125,
+              np.dtype(np.uint32): 5125}
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: dict) -> None:
+    """Write probes.npz, probes.bin and manifest.json (with the glTF-style layout) into out_dir.
+    Every float array must be finite (checked)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for key, value in arrays.items():
+        if value.dtype.kind == "f" and not np.isfinite(value).all():
+            raise ValueError(f"refusing to write non-finite values in {key}")
+    tmp_npz = out_dir / "probes.tmp.npz"
+    np.savez(tmp_npz, **arrays)
+    os.replace(tmp_npz, out_dir / "probes.npz")
+
+    views, accessors, chunks = [], [], []
+    offset = 0
+    for key, value in arrays.items():
+        if value.ndim == 0:
+            continue
+        data = np.ascontiguousarray(value.astype(np.uint32) if value.dtype.kind in "iu" and value.dtype
+                                    != np.uint8 else value)
+        if data.dtype == np.float64:
+            data = data.astype(np.float32)
+        raw = data.tobytes()
+        pad = (-offset) % 4
+        if pad:
+            chunks.append(b"\0" * pad)
+            offset += pad
+        views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(raw), "name": key})
+        acc = {"bufferView": len(views) - 1, "componentType": _COMPONENT[data.dtype],
+               "count": int(data.shape[0]), "type": "SCALAR", "name": key,
+               "shape": list(data.shape)}
+        if data.dtype.kind == "f" and data.size:
+            acc["min"] = [float(data.min())]
+            acc["max"] = [float(data.max())]
+        accessors.append(acc)
+        chunks.append(raw)
+        offset += len(raw)
+    blob = b"".join(chunks)
+    tmp_bin = out_dir / "probes.bin.tmp"
+    tmp_bin.write_bytes(blob)
+    os.replace(tmp_bin, out_dir / "probes.bin")
+    manifest = dict(manifest)
+    manifest["buffers"] = [{"uri": "probes.bin", "byteLength": len(blob)}]
+    manifest["bufferViews"] = views
+    manifest["accessors"] = accessors
+    manifest["layout_note"] = ("accessors follow glTF (componentType 5126 float32, 5121 uint8, 5125 uint32), "
+                               "type SCALAR with the full array shape in 'shape', row-major")
+    write_json_atomic(out_dir / "manifest.json", manifest)
+
+
+def read_accessor(out_dir: Path, manifest: dict, name: str) -> np.ndarray:
+    """Read one accessor back from probes.bin (for importers and tests)."""
+    acc = next(a for a in manifest["accessors"] if a["name"] == name)
+    view = manifest["bufferViews"][acc["bufferView"]]
+    dtype = {5126: np.float32, 5121: np.uint8, 5125: np.uint32}[acc["componentType"]]
+    with open(out_dir / "probes.bin", "rb") as f:
+        f.seek(view["byteOffset"])
+        raw = f.read(view["byteLength"])
+    return np.frombuffer(raw, dtype).reshape(acc["shape"])

@@ -1,0 +1,168 @@
+"""The one owner of the OpenGL context (EGL, moderngl) and of every GPU resource.
+
+Design note: `GpuContext` creates a headless EGL context (Mesa llvmpipe on the CPU
+by default, any EGL driver such as NVIDIA's with the same code), compiles programs
+from `shaders/` with a real `#include` (errors name the file and line), caches them
+by (name, defines), and tracks every buffer/texture/framebuffer it hands out so that
+`release()` frees them in reverse order. It is a context manager. It must be created
+and used on one thread (moderngl#623); the service's worker process owns one.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from importlib import resources
+from pathlib import Path
+
+import moderngl
+
+SHADER_ROOT = Path(str(resources.files("shaders")))
+_INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')
+_MAX_INCLUDE_DEPTH = 8
+
+
+class ShaderError(RuntimeError):
+    """A shader failed to preprocess, compile or link; the message names file and line."""
+
+
+def preprocess(name: str, defines: dict[str, object] | None = None) -> tuple[str, list[str]]:
+    """Expand `#include "file"` (relative to shaders/) and insert `#define`s after `#version`.
+
+    Returns (source, files): `#line L F` directives number each file by its index in
+    `files`, so a compiler message "F:L" maps back to files[F], line L.
+    """
+    files: list[str] = []
+
+    def expand(rel: str, stack: tuple[str, ...]) -> list[str]:
+        if rel in stack:
+            raise ShaderError(f"circular #include: {' -> '.join(stack + (rel,))}")
+        if len(stack) >= _MAX_INCLUDE_DEPTH:
+            raise ShaderError(f"#include nested deeper than {_MAX_INCLUDE_DEPTH}: {rel}")
+        path = SHADER_ROOT / rel
+        if not path.is_file():
+            where = f" (included from {stack[-1]})" if stack else ""
+            raise ShaderError(f"shader file not found: {rel}{where}")
+        index = len(files)
+        files.append(rel)
+        out: list[str] = []
+        for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+            m = _INCLUDE.match(line)
+            if m:
+                out.extend(expand(m.group(1), stack + (rel,)))
+                out.append(f"#line {lineno + 1} {index}")
+            elif line.startswith("#version"):
+                out.append(line)
+                for key, value in (defines or {}).items():
+                    if not re.fullmatch(r"[A-Z_][A-Z0-9_]*", key):
+                        raise ShaderError(f"bad define name {key!r}")
+                    out.append(f"#define {key} {value}")
+                out.append(f"#line {lineno + 1} {index}")
+            else:
+                out.append(line)
+        if index > 0 or not out or not out[0].startswith("#version"):
+            out.insert(0, f"#line 1 {index}")
+        return out
+
+    lines = expand(name, ())
+    # #version must be the first line of the whole source
+    version = [i for i, line in enumerate(lines) if line.startswith("#version")]
+    if version and version[0] != 0:
+        lines.insert(0, lines.pop(version[0]))
+    return "\n".join(lines) + "\n", files
+
+
+def _rename_error(message: str, files: list[str]) -> str:
+    """Turn Mesa's 'F:L(C): error' into 'file.glsl:L(C): error'."""
+    def sub(m: re.Match) -> str:
+        f = int(m.group(1))
+        return f"{files[f] if f < len(files) else f}:{m.group(2)}"
+    return re.sub(r"\b(\d+):(\d+)\(", lambda m: sub(m) + "(", message)
+
+
+class GpuContext:
+    """Headless GL 4.5 context; every GPU object of a bake is made and released here."""
+
+    def __init__(self, backend: str | None = None) -> None:
+        backend = backend or os.environ.get("PROBEBAKE_GL_BACKEND", "egl")
+        try:
+            self.ctx = moderngl.create_context(standalone=True, backend=backend, require=450)
+        except Exception as exc:  # no EGL / no GL 4.5: say what to install
+            raise RuntimeError(
+                f"could not create a headless OpenGL 4.5 context through {backend}: {exc}. "
+                "Install Mesa's EGL (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri)."
+            ) from exc
+        self.ctx.gc_mode = None
+        self._programs: dict[tuple, moderngl.Program | moderngl.ComputeShader] = {}
+        self._resources: list = []
+        self.renderer = self.ctx.info.get("GL_RENDERER", "unknown")
+
+    # -- programs ---------------------------------------------------------------------------
+    def compute(self, name: str, **defines: object) -> moderngl.ComputeShader:
+        """A compute program from shaders/NAME, cached by (name, defines)."""
+        key = ("compute", name, tuple(sorted(defines.items())))
+        if key not in self._programs:
+            source, files = preprocess(name, defines)
+            try:
+                self._programs[key] = self.ctx.compute_shader(source)
+            except moderngl.Error as exc:
+                raise ShaderError(f"{name}: {_rename_error(str(exc), files)}") from None
+        return self._programs[key]
+
+    def program(self, vertex: str, fragment: str, **defines: object) -> moderngl.Program:
+        """A render program from two files under shaders/, cached by (names, defines)."""
+        key = ("render", vertex, fragment, tuple(sorted(defines.items())))
+        if key not in self._programs:
+            vs, vfiles = preprocess(vertex, defines)
+            fs, ffiles = preprocess(fragment, defines)
+            try:
+                self._programs[key] = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
+            except moderngl.Error as exc:
+                msg = str(exc)
+                files = ffiles if "fragment" in msg.lower() else vfiles
+                raise ShaderError(f"{vertex}+{fragment}: {_rename_error(msg, files)}") from None
+        return self._programs[key]
+
+    # -- resources ----------------------------------------------------------------------------
+    def track(self, obj):
+        """Register a GPU object for release (returns it)."""
+        self._resources.append(obj)
+        return obj
+
+    def buffer(self, data=None, reserve: int = 0) -> moderngl.Buffer:
+        if data is not None:
+            return self.track(self.ctx.buffer(memoryview(data).cast("B") if not isinstance(data, bytes)
+                                              else data))
+        return self.track(self.ctx.buffer(reserve=max(int(reserve), 4)))
+
+    def free(self, *objs) -> None:
+        """Release objects before the context ends (e.g. per batch)."""
+        for obj in objs:
+            if obj is None:
+                continue
+            obj.release()
+            try:
+                self._resources.remove(obj)
+            except ValueError:
+                pass
+
+    def check_error(self) -> None:
+        err = self.ctx.error
+        if err != "GL_NO_ERROR":
+            raise RuntimeError(f"OpenGL error: {err}")
+
+    def release(self) -> None:
+        """Free every tracked object in reverse order, the program cache, then the context."""
+        for obj in reversed(self._resources):
+            obj.release()
+        self._resources.clear()
+        for prog in self._programs.values():
+            prog.release()
+        self._programs.clear()
+        self.ctx.release()
+
+    def __enter__(self) -> GpuContext:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()

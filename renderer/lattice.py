@@ -1,0 +1,57 @@
+"""Barycentric lattices on triangles: where the surface cache stores radiance.
+
+A triangle with level k >= 1 holds (k + 1)(k + 2) / 2 lattice vertices (i, j), i + j <= k, at
+barycentrics (u, v) = (i / k, j / k) (u weighs vertex 1, v vertex 2); values in between are
+interpolated linearly over the sub-triangle that holds the point. Level 0 is one value for
+the whole triangle (at its centroid). `shaders/include/surface_cache.glsl` is the GLSL twin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def lattice_size(level: np.ndarray) -> np.ndarray:
+    """Vertices per triangle for each level (level 0: 1)."""
+    level = np.asarray(level)
+    return np.where(level == 0, 1, (level + 1) * (level + 2) // 2)
+
+
+def lattice_index(level, i, j):
+    """Local index of vertex (i, j) in a triangle of `level`: row j starts at j(k+1) - j(j-1)/2."""
+    return j * (level + 1) - (j * (j - 1)) // 2 + i
+
+
+def lattice_barycentrics(level: int) -> np.ndarray:
+    """(n, 2) float64 (u, v) of a level's vertices in local-index order."""
+    if level == 0:
+        return np.array([[1.0 / 3.0, 1.0 / 3.0]])
+    return np.array([(i / level, j / level) for j in range(level + 1) for i in range(level + 1 - j)])
+
+
+def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation at barycentrics (u, v) : (N,) on triangles of `level` : (N,) ->
+    local vertex indices (N, 3) int64 and weights (N, 3) float64 (sum 1, non-negative)."""
+    k = np.asarray(level, dtype=np.int64)
+    kf = np.maximum(k, 1).astype(np.float64)
+    s = np.clip(np.asarray(u, np.float64), 0.0, 1.0) * kf
+    t = np.clip(np.asarray(v, np.float64), 0.0, 1.0) * kf
+    j = np.clip(np.floor(t).astype(np.int64), 0, np.maximum(k - 1, 0))
+    i = np.clip(np.floor(s).astype(np.int64), 0, np.maximum(k - 1 - j, 0))
+    fs, ft = s - i, t - j
+    upper = (fs + ft > 1.0) & (i + j <= k - 2)
+    idx = np.empty((len(k), 3), dtype=np.int64)
+    w = np.empty((len(k), 3), dtype=np.float64)
+    lower = ~upper
+    idx[lower] = np.stack([lattice_index(k, i, j), lattice_index(k, i + 1, j),
+                           lattice_index(k, i, j + 1)], axis=1)[lower]
+    w[lower] = np.stack([1.0 - fs - ft, fs, ft], axis=1)[lower]
+    idx[upper] = np.stack([lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1),
+                           lattice_index(k, i + 1, j)], axis=1)[upper]
+    w[upper] = np.stack([fs + ft - 1.0, 1.0 - fs, 1.0 - ft], axis=1)[upper]
+    w = np.clip(w, 0.0, None)
+    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    flat = k == 0
+    idx[flat] = 0
+    w[flat] = np.array([1.0, 0.0, 0.0])
+    return idx, w

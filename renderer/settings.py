@@ -1,0 +1,96 @@
+"""Bake settings and the three presets (what each sets is documented in README's table)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+PRESETS = ("draft", "default", "high")
+
+
+@dataclass
+class BakeSettings:
+    """Everything that changes a bake's result (part of the cache key)."""
+
+    cube_resolution: int = 32            # capture face size R (texels)
+    cache_density: float = 48.0          # surface-cache lattice points per scene diagonal
+    cache_max_points: int = 200_000      # cap on surface-cache points (density lowered to fit)
+    gather_rays: int = 128               # cosine rays per cache point per gather
+    emitter_shadow_samples: int = 16     # shadow rays per (cache point, emitter triangle)
+    probe_emitter_samples: int = 32      # shadow rays per (probe, emitter triangle)
+    analytic_emitters_max: int = 256     # brightest emissive triangles treated as area lights
+    bounce_tolerance: float = 1e-4       # stop when the largest relative change is below this
+    max_bounces: int = 200
+    classify_rays: int = 64              # rays per lattice point for inside/empty tests
+    backface_threshold: float = 0.25     # fraction of back-face hits that marks "inside"
+    relocation_max_fraction: float = 0.5  # of the smallest cell size
+    reach_cells: float = 2.0             # "no geometry within reach": nothing within this many cells
+    include_punctual_direct: bool = False
+    capture_empty_probes: bool = False
+    depth: str = "octahedral"            # or "sh" (the seed's SH depth, for comparison)
+    depth_resolution: int = 16           # octahedral interior texels per side (+1 border each side)
+    auto_probes_per_axis: int = 8
+    batch_probes: int = 128
+    seed: int = 0
+
+    @classmethod
+    def from_preset(cls, preset: str = "default", overrides: dict | None = None) -> BakeSettings:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
+        base = cls(**_PRESET_VALUES[preset])
+        if overrides:
+            known = {f.name: f for f in fields(cls)}
+            for key, value in overrides.items():
+                if key not in known:
+                    raise ValueError(f"unknown setting {key!r}")
+                default = getattr(base, key)
+                try:
+                    if isinstance(default, bool):
+                        if not isinstance(value, bool):
+                            raise TypeError
+                    elif isinstance(default, int):
+                        if isinstance(value, bool) or int(value) != value:
+                            raise TypeError
+                        value = int(value)
+                    elif isinstance(default, float):
+                        value = float(value)
+                    elif isinstance(default, str):
+                        value = str(value)
+                except (TypeError, ValueError):
+                    raise ValueError(f"setting {key!r} must be a {type(default).__name__}") from None
+                setattr(base, key, value)
+        base.validate()
+        return base
+
+    def validate(self) -> None:
+        checks = [
+            (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
+            (self.cache_density > 0, "cache_density must be positive"),
+            (self.gather_rays >= 4, "gather_rays must be >= 4"),
+            (self.emitter_shadow_samples >= 1 and self.probe_emitter_samples >= 1,
+             "shadow sample counts must be >= 1"),
+            (0 < self.bounce_tolerance < 1, "bounce_tolerance must be within (0, 1)"),
+            (0 <= self.max_bounces <= 10_000, "max_bounces must be within 0..10000"),
+            (self.classify_rays >= 8, "classify_rays must be >= 8"),
+            (0 < self.backface_threshold <= 1, "backface_threshold must be within (0, 1]"),
+            (self.depth in ("octahedral", "sh"), "depth must be 'octahedral' or 'sh'"),
+            (4 <= self.depth_resolution <= 64, "depth_resolution must be within 4..64"),
+            (2 <= self.auto_probes_per_axis <= 64, "auto_probes_per_axis must be within 2..64"),
+            (1 <= self.batch_probes <= 1024, "batch_probes must be within 1..1024"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise ValueError(message)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+_PRESET_VALUES = {
+    "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
+                  probe_emitter_samples=16, bounce_tolerance=1e-3, max_bounces=100, classify_rays=32,
+                  auto_probes_per_axis=4),
+    "default": {},
+    "high": dict(cube_resolution=64, cache_density=96.0, gather_rays=256, emitter_shadow_samples=32,
+                 probe_emitter_samples=64, bounce_tolerance=1e-5, max_bounces=400, classify_rays=128,
+                 auto_probes_per_axis=12),
+}

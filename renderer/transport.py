@@ -1,0 +1,369 @@
+"""Light transport in a world-space surface radiance cache (DESIGN.md step 4).
+
+Design note: every triangle side that reflects light carries a barycentric lattice of
+cache points (renderer/lattice.py) spaced by `scene diagonal / cache_density`, so the
+accuracy does not depend on the user's probe spacing. Per cache point:
+
+    X = Le_gathered + rho/pi (E_emitters + E_punctual) + rho * f_miss * L_env + rho/N sum_rays X(hit)
+
+where E_emitters is the exact unoccluded irradiance of each analytic emitter triangle
+(Lambert polygon formula, clipped to the horizon) times its visibility from shadow rays,
+E_punctual the lights' cos/r^2 term with one shadow ray, and the last sum a gather over N
+cosine-distributed rays whose hits are stored once as a sparse matrix; bounces are
+Jacobi iterations of that matrix until the largest relative change is under tolerance,
+then the geometric tail is added. X excludes the emission of analytic emitters, which
+the probes add exactly (renderer/emitters.py); dimmer emitters beyond the budget are
+"gathered": their emission is part of X and is found by rays and rasterisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .lattice import lattice_barycentrics, lattice_size, lattice_weights
+from .materials import surface_albedo, surface_emission
+from .raycast import RayCaster
+from .scene_types import Scene
+from .settings import BakeSettings
+
+_SHRINK = 0.005 # cache points sit this fraction inside their triangle (away from edges)
+
+
+def orthonormal_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) unit normals -> tangents, bitangents (N, 3) (Duff et al. 2017)."""
+    n = normals
+    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
+    bt = np.stack([b, sign + n[:, 1] ** 2 * a, -n[:, 1]], axis=1)
+    return t, bt
+
+
+def cosine_directions(count: int) -> np.ndarray:
+    """(count, 3) stratified cosine-distributed directions about +Z (spiral points)."""
+    i = np.arange(count) + 0.5
+    r = np.sqrt(i / count)
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - r * r))], axis=1)
+
+
+def triangle_samples(count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) stratified barycentric points (uniform in area)."""
+    side = int(np.ceil(np.sqrt(count)))
+    grid = (np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2) + 0.5) / side
+    grid = grid[rng.permutation(len(grid))[:count]]
+    grid = (grid + rng.uniform(-0.5, 0.5, grid.shape) / side) % 1.0
+    su = np.sqrt(grid[:, 0])
+    return np.stack([1.0 - su, su * (1.0 - grid[:, 1]), su * grid[:, 1]], axis=1)
+
+
+@dataclass
+class SurfaceCache:
+    """tri_base : (T, 2) int64 first cache point of the front / back side (-1: none, black).
+    tri_level : (T,) int64 lattice level. Per cache point (M of them): position (M, 3) local
+    frame, normal (M, 3) of its side, triangle (M,), albedo, emission (M, 3).
+    radiance : (M, 3) X after the solve (see module docstring)."""
+
+    tri_base: np.ndarray
+    tri_level: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+    triangle: np.ndarray
+    albedo: np.ndarray
+    emission: np.ndarray
+    spacing: float
+    radiance: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def size(self) -> int:
+        return int(len(self.position))
+
+    def lookup(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray):
+        """Cache point indices (N, 3) and weights (N, 3) for hits; weights 0 on black sides."""
+        base = self.tri_base[tri, back.astype(np.int64)]
+        local, w = lattice_weights(self.tri_level[tri], u, v)
+        idx = np.where(base[:, None] >= 0, base[:, None] + local, 0)
+        w = np.where(base[:, None] >= 0, w, 0.0)
+        return idx, w
+
+
+def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: BakeSettings,
+                        diagonal: float) -> SurfaceCache:
+    """Lay out the lattice on every reflecting or emitting triangle side."""
+    tris = triangles_local
+    t_count = len(tris)
+    areas = scene.triangle_areas
+    double = scene.triangle_double_sided()
+    edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1) if t_count else np.zeros(0)
+    spacing = diagonal / settings.cache_density
+    while True:
+        level = np.where(edge < 0.5 * spacing, 0, np.ceil(edge / spacing)).astype(np.int64)
+        level = np.minimum(level, 64)
+        level[areas <= 0] = 0
+        sides = 1 + double.astype(np.int64)
+        total = int((lattice_size(level) * sides).sum())
+        if total <= settings.cache_max_points or spacing > diagonal:
+            break
+        spacing *= 1.25
+    counts = lattice_size(level)
+    tri_base = np.full((t_count, 2), -1, dtype=np.int64)
+    side_counts = np.stack([counts, np.where(double, counts, 0)], axis=1).ravel()
+    starts = np.concatenate([[0], np.cumsum(side_counts)[:-1]]).reshape(t_count, 2)
+    tri_base[:, 0] = starts[:, 0]
+    tri_base[double, 1] = starts[double, 1]
+
+    # positions: per level, the lattice barycentrics shrunk towards the centroid
+    tri_ids, bary_u, bary_v = [], [], []
+    for lv in np.unique(level):
+        rows = np.nonzero(level == lv)[0]
+        uv = lattice_barycentrics(int(lv))
+        tri_ids.append(np.repeat(rows, len(uv)))
+        bary_u.append(np.tile(uv[:, 0], len(rows)))
+        bary_v.append(np.tile(uv[:, 1], len(rows)))
+    # reorder into the tri_base layout (front side of triangle t, then its back side)
+    tri_ids = np.concatenate(tri_ids) if tri_ids else np.zeros(0, np.int64)
+    bary_u = np.concatenate(bary_u) if bary_u else np.zeros(0)
+    bary_v = np.concatenate(bary_v) if bary_v else np.zeros(0)
+    order = np.argsort(tri_ids, kind="stable")
+    tri_ids, bary_u, bary_v = tri_ids[order], bary_u[order], bary_v[order]
+    front_local = np.arange(len(tri_ids)) - np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    u_s = (bary_u - 1 / 3) * (1 - _SHRINK) + 1 / 3
+    v_s = (bary_v - 1 / 3) * (1 - _SHRINK) + 1 / 3
+    bary = np.stack([1 - u_s - v_s, u_s, v_s], axis=1)
+    pos_front = np.einsum("nk,nkj->nj", bary, tris[tri_ids])
+    normals = scene.face_normals
+    albedo_front = surface_albedo(scene, tri_ids, bary)
+    emission_front = surface_emission(scene, tri_ids, bary)
+
+    total = int(side_counts.sum())
+    position = np.zeros((total, 3))
+    normal = np.zeros((total, 3))
+    triangle = np.zeros(total, np.int64)
+    albedo = np.zeros((total, 3))
+    emission = np.zeros((total, 3))
+    for side in (0, 1):
+        keep = tri_base[tri_ids, side] >= 0
+        dst = tri_base[tri_ids[keep], side] + front_local[keep]
+        position[dst] = pos_front[keep]
+        normal[dst] = normals[tri_ids[keep]] * (1.0 if side == 0 else -1.0)
+        triangle[dst] = tri_ids[keep]
+        albedo[dst] = albedo_front[keep]
+        emission[dst] = emission_front[keep]
+    return SurfaceCache(tri_base, level, position, normal, triangle, np.clip(albedo, 0.0, 1.0),
+                        np.maximum(emission, 0.0), spacing)
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class EmitterSet:
+    """Analytic emitters: triangles (J, 3, 3) local frame, their ids (J,), mean radiance (J, 3),
+    double-sided flags (J,); `gathered` (T,) bool marks emissive triangles left to the gather."""
+
+    ids: np.ndarray
+    triangles: np.ndarray
+    radiance: np.ndarray
+    double_sided: np.ndarray
+    gathered: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return int(len(self.ids))
+
+
+def select_emitters(scene: Scene, triangles_local: np.ndarray, max_analytic: int) -> EmitterSet:
+    """Mean emitted radiance per triangle (degree-5 rule over the triangle); the brightest
+    `max_analytic` by power are analytic, the rest gathered."""
+    t_count = len(triangles_local)
+    emissive_mats = [i for i, m in enumerate(scene.materials) if np.max(m.emissive) > 0]
+    candidates = np.nonzero(np.isin(scene.material_index, emissive_mats) & (scene.triangle_areas > 0))[0]
+    gathered = np.zeros(t_count, bool)
+    if not len(candidates):
+        return EmitterSet(candidates, np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, bool), gathered)
+    from .sh import _RULE_BARY, _RULE_W
+    tri = np.repeat(candidates, len(_RULE_W))
+    bary = np.tile(_RULE_BARY, (len(candidates), 1))
+    le = surface_emission(scene, tri, bary).reshape(len(candidates), len(_RULE_W), 3)
+    mean = np.einsum("q,nqc->nc", _RULE_W, le)
+    power = mean.max(axis=1) * scene.triangle_areas[candidates]
+    keep = power > 0
+    candidates, mean, power = candidates[keep], mean[keep], power[keep]
+    order = np.argsort(-power, kind="stable")
+    analytic = order[:max_analytic]
+    gathered[candidates[order[max_analytic:]]] = True
+    ids = candidates[analytic]
+    return EmitterSet(ids, triangles_local[ids], mean[analytic], scene.triangle_double_sided()[ids], gathered)
+
+
+def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np.ndarray | None,
+                       emitters: EmitterSet, pair_point: np.ndarray, pair_emitter: np.ndarray,
+                       samples: int, rng: np.random.Generator, eps: float) -> np.ndarray:
+    """Visible fraction (pairs,) of emitter triangles from points, by `samples` shadow rays to
+    stratified points on the triangle, weighted by their contribution (ratio estimator)."""
+    if not len(pair_point):
+        return np.zeros(0)
+    bary = triangle_samples(samples, rng)                                  # (S, 3)
+    tri = emitters.triangles[pair_emitter]                                  # (n, 3, 3)
+    # rotate the sample set per pair (cyclic shift of barycentrics + random offset) to decorrelate
+    shift = rng.integers(0, 3, len(pair_point))
+    targets = np.einsum("sk,nkj->nsj", bary, tri)
+    targets = np.where((shift == 1)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [1, 2, 0]], tri), targets)
+    targets = np.where((shift == 2)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [2, 0, 1]], tri), targets)
+    origin = points[pair_point]                                             # (n, 3)
+    delta = targets - origin[:, None, :]
+    dist = np.linalg.norm(delta, axis=2)
+    dirs = delta / np.maximum(dist[..., None], 1e-30)
+    n_e = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n_e /= np.maximum(np.linalg.norm(n_e, axis=1, keepdims=True), 1e-300)
+    w = np.abs(np.einsum("nsj,nj->ns", dirs, n_e)) / np.maximum(dist, 1e-30) ** 2
+    if weights_normal is not None:
+        w *= np.maximum(np.einsum("nsj,nj->ns", dirs, weights_normal[pair_point]), 0.0)
+    hits = caster.trace(np.repeat(origin, samples, axis=0), dirs.reshape(-1, 3), t_min=eps,
+                        t_max=(dist * (1.0 - 1e-4) - eps).reshape(-1), any_hit=True)
+    visible = (~hits.hit).reshape(-1, samples)
+    total = w.sum(axis=1)
+    frac = np.divide((w * visible).sum(axis=1), total, out=visible.mean(axis=1).astype(float),
+                     where=total > 0)
+    return frac
+
+
+def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster: RayCaster,
+                              samples: int, rng: np.random.Generator, eps: float,
+                              budget_rays: int = 8_000_000) -> tuple[np.ndarray, dict]:
+    """(M, 3) irradiance at cache points from analytic emitters, shadowed."""
+    from .sh import lambert_polygon_irradiance
+    m = cache.size
+    irradiance = np.zeros((m, 3))
+    pairs = 0
+    if not emitters.count or not m:
+        return irradiance, {"emitter_pairs": 0}
+    origins = cache.position + cache.normal * eps
+    chunk = max(1, budget_rays // max(samples, 1) // 4)
+    for j in range(emitters.count):
+        tri = emitters.triangles[j]
+        n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+        front = (cache.position - tri[0]) @ n_e > 0
+        facing = front if not emitters.double_sided[j] else np.ones(m, bool)
+        facing &= cache.triangle != emitters.ids[j]
+        rows = np.nonzero(facing)[0]
+        if not len(rows):
+            continue
+        e_geo = lambert_polygon_irradiance(tri[None] - cache.position[rows, None, :], cache.normal[rows])
+        lit = e_geo > 0
+        rows, e_geo = rows[lit], e_geo[lit]
+        for start in range(0, len(rows), chunk):
+            r = rows[start:start + chunk]
+            vis = emitter_visibility(caster, origins, cache.normal, emitters, r, np.full(len(r), j),
+                                     samples, rng, eps)
+            irradiance[r] += (e_geo[start:start + chunk] * vis)[:, None] * emitters.radiance[j]
+        pairs += len(rows)
+    return irradiance, {"emitter_pairs": int(pairs)}
+
+
+def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, origin: np.ndarray,
+                        caster: RayCaster, eps: float) -> np.ndarray:
+    """(N, 3) irradiance from KHR_lights_punctual lights (glTF units, no conversion), shadowed.
+    normals None: the light arriving at a point from each light's direction (cosine = 1)."""
+    total = np.zeros((len(points), 3))
+    for light in lights:
+        color = np.asarray(light.color, float) * float(light.intensity)
+        if light.kind == "directional":
+            to_light = np.broadcast_to(-np.asarray(light.direction, float), points.shape)
+            dist = np.full(len(points), np.inf)
+            falloff = np.ones(len(points))
+        else:
+            delta = (np.asarray(light.position, float) - origin) - points
+            dist = np.linalg.norm(delta, axis=1)
+            to_light = delta / np.maximum(dist[:, None], 1e-30)
+            falloff = 1.0 / np.maximum(dist, 1e-30) ** 2
+            if np.isfinite(light.range) and light.range > 0:
+                falloff *= np.clip(1.0 - (dist / light.range) ** 4, 0.0, 1.0) ** 2
+            if light.kind == "spot":
+                cos_outer, cos_inner = np.cos(light.outer_cone), np.cos(light.inner_cone)
+                cd = -to_light @ np.asarray(light.direction, float)
+                scale = 1.0 / max(cos_inner - cos_outer, 1e-4)
+                falloff *= np.clip((cd - cos_outer) * scale, 0.0, 1.0) ** 2
+        cos = np.ones(len(points)) if normals is None else np.maximum((to_light * normals).sum(axis=1), 0.0)
+        weight = cos * falloff
+        rows = np.nonzero(weight > 0)[0]
+        if not len(rows):
+            continue
+        offset = 0.0 if normals is None else eps
+        start = points[rows] + (normals[rows] * offset if normals is not None else 0.0)
+        t_max = np.where(np.isfinite(dist[rows]), dist[rows] * (1 - 1e-6) - eps, 3e38)
+        hits = caster.trace(start, to_light[rows], t_min=eps, t_max=t_max, any_hit=True)
+        total[rows] += (weight[rows] * ~hits.hit)[:, None] * color
+    return total
+
+
+def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
+                  eps: float) -> tuple[sp.csr_matrix, np.ndarray, int]:
+    """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
+    the miss fraction (M,) and the number of rays traced."""
+    m = cache.size
+    local = cosine_directions(rays)
+    tangent, bitangent = orthonormal_frames(cache.normal)
+    rows_all, cols_all, vals_all = [], [], []
+    miss = np.zeros(m)
+    chunk = max(1, (1 << 21) // rays)
+    for start in range(0, m, chunk):
+        stop = min(m, start + chunk)
+        phi = rng.uniform(0, 2 * np.pi, stop - start)
+        c, s = np.cos(phi), np.sin(phi)
+        lx = local[None, :, 0] * c[:, None] - local[None, :, 1] * s[:, None]
+        ly = local[None, :, 0] * s[:, None] + local[None, :, 1] * c[:, None]
+        lz = np.broadcast_to(local[None, :, 2], lx.shape)
+        dirs = (lx[..., None] * tangent[start:stop, None] + ly[..., None] * bitangent[start:stop, None]
+                + lz[..., None] * cache.normal[start:stop, None])
+        origin = cache.position[start:stop] + cache.normal[start:stop] * eps
+        hits = caster.trace(np.repeat(origin, rays, axis=0), dirs.reshape(-1, 3), t_min=eps)
+        point = np.repeat(np.arange(start, stop), rays)
+        hit = hits.hit
+        miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
+        idx, w = cache.lookup(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit])
+        rows_all.append(np.repeat(point[hit], 3))
+        cols_all.append(idx.ravel())
+        vals_all.append((w / rays).ravel())
+    rows = np.concatenate(rows_all) if rows_all else np.zeros(0, np.int64)
+    cols = np.concatenate(cols_all) if cols_all else np.zeros(0, np.int64)
+    vals = np.concatenate(vals_all) if vals_all else np.zeros(0)
+    keep = vals > 0
+    matrix = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(m, m))
+    return matrix, miss, m * rays
+
+
+def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matrix, tolerance: float,
+                  max_bounces: int) -> tuple[np.ndarray, dict]:
+    """Iterate X = source + albedo * (T X) from X0 = source until the largest relative change
+    is under `tolerance`; then add the geometric tail. Returns X (M, 3) and convergence stats."""
+    x = source.copy()
+    history: list[float] = []
+    delta = source.copy()
+    prev_norm = None
+    ratio = 0.0
+    bounces = 0
+    scale_floor = 1e-3 * max(float(np.abs(source).mean()), 1e-300)
+    while bounces < max_bounces:
+        delta = albedo * (transfer @ delta)
+        x = x + delta
+        bounces += 1
+        norm = float(np.abs(delta).max())
+        rel = float((np.abs(delta) / np.maximum(np.abs(x), scale_floor)).max()) if len(x) else 0.0
+        history.append(rel)
+        if prev_norm and prev_norm > 0:
+            ratio = norm / prev_norm
+        prev_norm = norm
+        if rel < tolerance or norm == 0.0:
+            break
+    tail_added = False
+    if 0.0 < ratio < 0.999 and bounces > 2:
+        x = x + delta * (ratio / (1.0 - ratio))
+        tail_added = True
+    stats = {"bounces": bounces, "last_relative_change": history[-1] if history else 0.0,
+             "convergence_ratio": ratio, "tail_added": tail_added,
+             "converged": bool(history and history[-1] < tolerance) or not history or bounces == 0}
+    return x, stats

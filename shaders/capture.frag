@@ -1,0 +1,27 @@
+#version 450
+// Shade each cube texel from the surface radiance cache; write radiance and radial distance.
+#define SURFACE_TRIS_BINDING 0
+#define SURFACE_CACHE_BINDING 1
+#include "include/surface_cache.glsl"
+
+layout(std430, binding = 2) readonly buffer Triangles { vec4 triangle_data[]; };  // v0, e1, e2 per triangle
+layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
+
+uniform float depth_far;       // radial distance mapped to depth 1
+
+in vec3 v_position;
+in vec2 v_bary;
+flat in int v_probe;
+out vec4 out_radiance_distance;
+
+void main() {
+    int tri = gl_PrimitiveID;
+    vec3 probe = probe_positions[v_probe].xyz;
+    vec3 v0 = triangle_data[3 * tri].xyz;
+    vec3 n = cross(triangle_data[3 * tri + 1].xyz, triangle_data[3 * tri + 2].xyz);
+    bool back = dot(n, probe - v0) < 0.0;
+    float dist = length(v_position - probe);
+    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y);
+    out_radiance_distance = vec4(radiance, dist);
+    gl_FragDepth = clamp(dist / depth_far, 0.0, 1.0);
+}
