@@ -1,0 +1,428 @@
+"""The `probebake` console script: bake, sample, preview, serve (and worker), as in CONTRACT.md.
+
+Bad input (a scene the loader rejects, a bad volume spec, unreadable JSON, a missing file) exits
+with status 2 and one line `probebake: error: ...` on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+class InputError(Exception):
+    """Bad command-line input: reported in one line, exit status 2."""
+
+
+# ---- reading inputs ----------------------------------------------------------------------------
+
+
+def read_json(path: str, what: str) -> Any:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{what} file not found: {path}")
+    try:
+        return json.loads(p.read_text(encoding="utf-8-sig"))
+    except UnicodeDecodeError:
+        raise InputError(f"{what} file {path} is not UTF-8 text") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{what} file {path} is not valid JSON: {exc}") from None
+
+
+def _validation_line(exc: ValidationError, where: str) -> str:
+    from service.errors import validation_message
+
+    return f"{where}: {validation_message(exc.errors())}"
+
+
+def read_volumes(arg: str) -> list[dict[str, Any]] | str:
+    """`auto`, or a JSON file with a list of volume specs, {"volumes": [...]}, or one spec."""
+    from service.models import VolumeSpec
+
+    if arg == "auto":
+        return "auto"
+    doc = read_json(arg, "volumes")
+    if isinstance(doc, dict) and "volumes" in doc:
+        doc = doc["volumes"]
+    if doc == "auto":
+        return "auto"
+    if isinstance(doc, dict):
+        doc = [doc]
+    if not isinstance(doc, list) or not doc:
+        raise InputError(
+            f'volumes file {arg} must hold a list of volume specs, {{"volumes": [...]}} or "auto"'
+        )
+    specs = []
+    for i, item in enumerate(doc):
+        try:
+            specs.append(VolumeSpec.model_validate(item).to_spec())
+        except ValidationError as exc:
+            raise InputError(_validation_line(exc, f"{arg}: volume {i}")) from None
+    return specs
+
+
+def read_camera(path: str) -> dict[str, Any]:
+    from service.models import CameraSpec
+
+    try:
+        return CameraSpec.model_validate(read_json(path, "camera")).to_spec()
+    except ValidationError as exc:
+        raise InputError(_validation_line(exc, f"camera {path}")) from None
+
+
+def read_settings(path: str | None) -> dict[str, Any] | None:
+    if path is None:
+        return None
+    doc = read_json(path, "settings")
+    if not isinstance(doc, dict):
+        raise InputError(f"settings file {path} must hold a JSON object")
+    return doc
+
+
+def parse_size(text: str, limit: int = 8192) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--size must look like 512x512 (got {text!r})") from None
+    if not (0 < w <= limit and 0 < h <= limit):
+        raise InputError(f"--size {text}: width and height must be between 1 and {limit}")
+    return w, h
+
+
+def load_points(path: str, what: str):
+    import numpy as np
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{what} file not found: {path}")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise InputError(f"{what} file {path} is not a .npy array: {exc}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"{what} must have shape (N, 3); {path} has shape {arr.shape}")
+    arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise InputError(f"{what} in {path} hold NaN or Inf")
+    return arr
+
+
+# ---- progress ------------------------------------------------------------------------------------
+
+
+class Progress:
+    """A tqdm bar on a terminal; plain `stage` lines (one per stage change) otherwise."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.bar = None
+        self.stage: str | None = None
+        self.t0 = time.monotonic()
+        if self.tty:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=1000, file=self.stream, unit="", bar_format="{l_bar}{bar}| {elapsed}<{remaining}"
+            )
+
+    def __call__(self, fraction: float, stage: str | None = None) -> None:
+        try:
+            fraction = min(1.0, max(0.0, float(fraction)))
+        except (TypeError, ValueError):
+            fraction = 0.0
+        if not math.isfinite(fraction):
+            fraction = 0.0
+        if self.bar is not None:
+            if stage is not None and stage != self.stage:
+                self.bar.set_description_str(str(stage)[:40])
+            self.bar.n = int(round(fraction * 1000))
+            self.bar.refresh()
+        elif stage != self.stage:
+            print(
+                f"[{time.monotonic() - self.t0:7.1f}s] {fraction * 100:5.1f}% {stage}",
+                file=self.stream,
+                flush=True,
+            )
+        self.stage = stage
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ---- commands ------------------------------------------------------------------------------------
+
+
+def cmd_bake(args: argparse.Namespace) -> int:
+    volumes = read_volumes(args.volumes)
+    settings = read_settings(args.settings)
+    cameras = [read_camera(c) for c in args.camera or []]
+    scene_path = Path(args.scene)
+    if not scene_path.is_file():
+        raise InputError(f"scene file not found: {args.scene}")
+    if scene_path.suffix.lower() not in (".glb", ".gltf"):
+        raise InputError(f"scene must be a .glb or .gltf file (got {scene_path.name})")
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {args.out} exists and is not a directory")
+
+    from renderer.scene import load_scene
+
+    interrupted = {"flag": False}
+
+    def on_sigint(_signum, _frame) -> None:
+        if interrupted["flag"]:
+            raise KeyboardInterrupt
+        interrupted["flag"] = True
+        print("\nprobebake: stopping after the current batch (Ctrl-C again to abort now)", file=sys.stderr)
+
+    t0 = time.monotonic()
+    scene = load_scene(scene_path)
+    from renderer.bake import bake_scene
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    progress = Progress()
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        stats = bake_scene(
+            scene,
+            volumes,
+            out_dir,
+            preset=args.preset,
+            settings=settings,
+            cameras=cameras or None,
+            progress=progress,
+            should_cancel=lambda: interrupted["flag"],
+        )
+    except Exception as exc:
+        if type(exc).__name__ == "BakeCanceled":
+            progress.close()
+            print("probebake: bake canceled", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        raise
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        progress.close()
+    print(summary_line(stats, scene, out_dir, time.monotonic() - t0, len(cameras)))
+    return 0
+
+
+def summary_line(stats: Any, scene: Any, out_dir: Path, seconds: float, previews: int) -> str:
+    """One human line about a finished bake, from whatever stats.json holds."""
+    parts = [f"baked {getattr(scene, 'triangle_count', '?')} triangles"]
+    if isinstance(stats, dict):
+        counts = stats.get("probe_counts") or stats.get("probes")
+        if isinstance(counts, dict):
+            total = sum(v for v in counts.values() if isinstance(v, (int, float)))
+            detail = ", ".join(f"{k} {v}" for k, v in counts.items() if isinstance(v, (int, float)))
+            parts.append(f"{int(total)} probes ({detail})")
+        elif isinstance(counts, (int, float)):
+            parts.append(f"{int(counts)} probes")
+        if "bounces" in stats:
+            parts.append(f"{stats['bounces']} bounces")
+    if previews:
+        parts.append(f"{previews} preview(s)")
+    return f"{', '.join(parts)} in {seconds:.1f} s -> {out_dir}"
+
+
+def _bake_dir(path: str) -> Path:
+    d = Path(path)
+    if not (d / "manifest.json").is_file():
+        raise InputError(f"{path} is not a bake output folder (no manifest.json)")
+    return d
+
+
+def cmd_sample(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    bake_dir = _bake_dir(args.dir)
+    points = load_points(args.points, "points")
+    normals = load_points(args.normals, "normals")
+    if len(points) != len(normals):
+        raise InputError(f"points ({len(points)}) and normals ({len(normals)}) differ in length")
+    lengths = np.linalg.norm(normals, axis=1, keepdims=True)
+    if (lengths < 1e-12).any():
+        raise InputError("normals hold zero vectors")
+    from renderer.sampling import sample_irradiance
+
+    irradiance = np.asarray(sample_irradiance(bake_dir, points, normals / lengths), dtype=np.float32)
+    np.save(args.out, irradiance)
+    print(f"sampled irradiance at {len(points)} points -> {args.out}")
+    return 0
+
+
+def cmd_preview(args: argparse.Namespace) -> int:
+    bake_dir = _bake_dir(args.dir)
+    camera = read_camera(args.camera)
+    size = parse_size(args.size)
+    from renderer.preview import render_preview
+
+    render_preview(
+        bake_dir,
+        camera,
+        size=size,
+        out_png=Path(args.out),
+        stats_path=Path(args.stats) if args.stats else None,
+    )
+    print(f"preview {size[0]}x{size[1]} -> {args.out}")
+    return 0
+
+
+def _settings_from(args: argparse.Namespace):
+    from service.settings import Settings
+
+    overrides: dict[str, Any] = {}
+    if getattr(args, "data", None):
+        overrides["data"] = Path(args.data)
+    if getattr(args, "host", None):
+        overrides["host"] = args.host
+    if getattr(args, "port", None) is not None:
+        overrides["port"] = args.port
+    if getattr(args, "workers", None) is not None:
+        overrides["workers"] = args.workers
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        raise InputError(_validation_line(exc, "settings")) from None
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    import uvicorn
+
+    from service.app import create_app
+
+    settings = _settings_from(args)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not settings.api_keys and settings.host not in ("127.0.0.1", "localhost", "::1"):
+        print(
+            f"probebake: warning: serving on {settings.host} with no API keys (set PROBEBAKE_API_KEYS)",
+            file=sys.stderr,
+        )
+    app = create_app(settings)
+    print(
+        f"probebake: serving on http://{settings.host}:{settings.port}/ (data: {settings.data_dir})",
+        file=sys.stderr,
+        flush=True,
+    )
+    uvicorn.run(
+        app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_graceful_shutdown=15
+    )
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    import logging
+
+    from service.store import JobStore
+    from service.worker import Worker
+
+    settings = _settings_from(args)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    JobStore(settings.database_url).create_tables()
+    worker = Worker(settings)
+    signal.signal(signal.SIGTERM, lambda *_: worker.stopping.set())
+    signal.signal(signal.SIGINT, lambda *_: worker.stopping.set())
+    worker.run_forever()
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="probebake", description="Bake light probes for glTF scenes.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("bake", help="bake probe volumes of a scene into a folder")
+    p.add_argument("scene", metavar="SCENE", help=".glb or .gltf file")
+    p.add_argument(
+        "--volumes",
+        required=True,
+        metavar="VOLUMES.json|auto",
+        help='JSON list of volume specs (or {"volumes": [...]}), or "auto"',
+    )
+    p.add_argument("--preset", choices=("draft", "default", "high"), default="default")
+    p.add_argument("--settings", metavar="SETTINGS.json", help="renderer settings overrides (JSON object)")
+    p.add_argument("--camera", action="append", metavar="CAMERA.json", help="a preview camera (repeatable)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("sample", help="irradiance at points with normals, from a bake")
+    p.add_argument("dir", metavar="DIR", help="a bake output folder")
+    p.add_argument("--points", required=True, metavar="POINTS.npy", help="(N, 3) world positions")
+    p.add_argument("--normals", required=True, metavar="NORMALS.npy", help="(N, 3) normals")
+    p.add_argument("--out", required=True, metavar="E.npy", help="(N, 3) float32 irradiance")
+    p.set_defaults(func=cmd_sample)
+
+    p = sub.add_parser("preview", help="render a preview image lit by a bake's probes")
+    p.add_argument("dir", metavar="DIR", help="a bake output folder")
+    p.add_argument("--camera", required=True, metavar="CAMERA.json")
+    p.add_argument("--size", default="512x512", metavar="WxH")
+    p.add_argument("--out", required=True, metavar="IMAGE.png")
+    p.add_argument("--stats", metavar="STATS.json", help="write render timings here")
+    p.set_defaults(func=cmd_preview)
+
+    for name, helptext, func in (
+        ("serve", "run the HTTP service (and its worker)", cmd_serve),
+        ("worker", "run one bake worker against a data dir (no HTTP)", cmd_worker),
+    ):
+        p = sub.add_parser(name, help=helptext)
+        if name == "serve":
+            p.add_argument("--host", default=None, help="bind address (default 127.0.0.1, PROBEBAKE_HOST)")
+            p.add_argument("--port", type=int, default=None, help="port (default 8000, PROBEBAKE_PORT)")
+            p.add_argument(
+                "--log-level", default="info", choices=("critical", "error", "warning", "info", "debug")
+            )
+        p.add_argument(
+            "--data",
+            default=None,
+            metavar="DIR",
+            help="scenes, job database and outputs (default ./data, PROBEBAKE_DATA)",
+        )
+        p.add_argument(
+            "--workers", type=int, default=None, help="worker processes (default 1, PROBEBAKE_WORKERS)"
+        )
+        p.set_defaults(func=func)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        return _fail(str(exc))
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError) as exc:
+        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc))
+    except KeyboardInterrupt:
+        print("probebake: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as exc:
+        # the renderer's own bad-input errors (SceneError, VolumeError) are one line too
+        if type(exc).__name__ in ("SceneError", "VolumeError"):
+            return _fail(str(exc) or type(exc).__name__)
+        if isinstance(exc, ModuleNotFoundError) and (exc.name or "").startswith("renderer"):
+            return _fail(f"the renderer is not installed completely ({exc})", status=1)
+        raise
+
+
+def _fail(message: str, status: int = EXIT_BAD_INPUT) -> int:
+    line = " ".join(message.split()) or "bad input"
+    print(f"probebake: error: {line}", file=sys.stderr)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""One error shape everywhere: `{"detail": {"code": "...", "message": "..."}}`.
+
+Routes raise `ApiError`; the handlers installed by `install_error_handlers` turn it, FastAPI's
+HTTPException, request validation errors (422) and any unexpected exception (500, which is a bug)
+into that body.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("probebake.service")
+
+_DEFAULT_CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "too_large",
+    415: "unsupported_media_type",
+    422: "validation_error",
+    429: "queue_full",
+    501: "not_implemented",
+    503: "unavailable",
+}
+
+
+class ApiError(Exception):
+    def __init__(self, status_code: int, code: str, message: str, headers: dict[str, str] | None = None):
+        super().__init__(message)
+        self.status_code = status_code
+        self.code = code
+        self.message = message
+        self.headers = headers or {}
+
+
+def error_body(code: str, message: str) -> dict:
+    return {"detail": {"code": code, "message": message}}
+
+
+def not_found(what: str, ident: str) -> ApiError:
+    return ApiError(404, "not_found", f"no {what} with id {ident!r}")
+
+
+def _is_type_tag(part: object) -> bool:
+    """pydantic's names of union members in error locations, e.g. `list[VolumeSpec]`, `literal['auto']`."""
+    return isinstance(part, str) and ("[" in part or part.startswith("function-"))
+
+
+def _location(loc: tuple | list) -> str:
+    out = ""
+    for p in loc:
+        if p == "body" or _is_type_tag(p):
+            continue
+        p = str(p)
+        out += f"[{p}]" if p.isdigit() else (f".{p}" if out else p)
+    return out or "body"
+
+
+def clean_errors(errors: list[dict]) -> list[dict]:
+    """Drop the 'should be auto' branch of a failed `"auto" | [VolumeSpec]` union when the list branch
+    has a more useful error, and give every error a readable location."""
+    has_detail = {_location(e.get("loc", ())) for e in errors if e.get("type") != "literal_error"}
+    out = []
+    for e in errors:
+        where = _location(e.get("loc", ()))
+        tagged = any(_is_type_tag(p) for p in e.get("loc", ()))
+        if (
+            e.get("type") == "literal_error"
+            and tagged
+            and any(h.startswith(where) for h in has_detail - {where})
+        ):
+            continue
+        msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+        out.append({"loc": where, "msg": msg, "type": str(e.get("type", ""))})
+    return out or [{"loc": "body", "msg": "invalid request", "type": "value_error"}]
+
+
+def validation_message(errors: list[dict]) -> str:
+    """A one-paragraph summary of pydantic errors, e.g. `volumes[0]: resolution must be >= 2 ...`."""
+    cleaned = clean_errors(errors)
+    lines = [f"{e['loc']}: {e['msg']}" for e in cleaned[:5]]
+    if len(cleaned) > 5:
+        lines.append(f"... and {len(cleaned) - 5} more")
+    return "; ".join(lines)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
+        return JSONResponse(
+            error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail
+        if isinstance(detail, dict) and "code" in detail and "message" in detail:
+            body = {"detail": {"code": str(detail["code"]), "message": str(detail["message"])}}
+        else:
+            body = error_body(_DEFAULT_CODES.get(exc.status_code, f"http_{exc.status_code}"), str(detail))
+        return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = list(exc.errors())
+        body = error_body("validation_error", validation_message(errors))
+        body["detail"]["errors"] = clean_errors(errors)[:50]
+        return JSONResponse(body, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error (a bug): %s", exc)
+        return JSONResponse(
+            error_body("internal_error", f"internal error: {type(exc).__name__}"), status_code=500
+        )

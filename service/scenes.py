@@ -1,0 +1,411 @@
+"""Content-addressed scene storage: uploads streamed to disk with a cap, zips extracted safely.
+
+Layout under the data dir:
+
+    scenes/<sha256>/upload.bin      the bytes as uploaded (their SHA-256 is the scene id)
+    scenes/<sha256>/scene.glb       a GLB upload, or
+    scenes/<sha256>/files/...       a zip's extracted files (one .gltf and what it refers to)
+    tmp/                            staging; a scene folder appears only complete (rename)
+
+A zip is extracted entry by entry with caps on entry count, total size and per-entry compression
+ratio; names that are absolute, contain `..`, or are links are refused. Every URI in the glTF is
+checked to name a file inside the upload before the loader runs (the loader checks again).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import os
+import shutil
+import stat
+import struct
+import uuid
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+from urllib.parse import unquote, urlparse
+
+from service.errors import ApiError
+from service.settings import Settings
+
+log = logging.getLogger("probebake.service")
+
+GLB_MAGIC = b"glTF"
+ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")
+CHUNK = 1 << 20
+
+
+@dataclass
+class Upload:
+    path: Path
+    sha256: str
+    size: int
+    head: bytes
+
+
+class UploadWriter:
+    """Receives the body chunk by chunk: hashes it, writes it, and stops at the size cap (413)."""
+
+    def __init__(self, tmp_dir: Path, max_bytes: int):
+        tmp_dir.mkdir(parents=True, exist_ok=True)
+        self.path = tmp_dir / f"upload-{uuid.uuid4().hex}.bin"
+        self.max_bytes = max_bytes
+        self._hash = hashlib.sha256()
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in finish()/discard()
+        self.size = 0
+        self.head = b""
+
+    def write(self, chunk: bytes) -> None:
+        if not chunk:
+            return
+        self.size += len(chunk)
+        if self.size > self.max_bytes:
+            self.discard()
+            raise too_large(self.max_bytes)
+        if len(self.head) < 64:
+            self.head += chunk[: 64 - len(self.head)]
+        self._hash.update(chunk)
+        self._file.write(chunk)
+
+    def finish(self) -> Upload:
+        self._file.close()
+        if self.size == 0:
+            self.discard()
+            raise ApiError(
+                400, "empty_upload", "the request body is empty: send the .glb or .zip file as the body"
+            )
+        return Upload(self.path, self._hash.hexdigest(), self.size, self.head)
+
+    def discard(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+        self.path.unlink(missing_ok=True)
+
+
+def too_large(max_bytes: int) -> ApiError:
+    return ApiError(
+        413,
+        "upload_too_large",
+        f"the upload is larger than the limit of {max_bytes} bytes (setting PROBEBAKE_MAX_UPLOAD_BYTES)",
+    )
+
+
+def detect_format(head: bytes) -> str:
+    """'glb', 'zip' or 'gltf' (a bare glTF JSON) from the first bytes."""
+    if head.startswith(GLB_MAGIC):
+        return "glb"
+    if head.startswith(ZIP_MAGICS):
+        return "zip"
+    if head.lstrip(b" \t\r\n\xef\xbb\xbf").startswith(b"{"):
+        return "gltf"
+    raise ApiError(
+        415,
+        "unsupported_format",
+        "the upload is neither a GLB (starts with 'glTF'), a zip holding one .gltf, nor glTF JSON "
+        f"(first bytes: {head[:8]!r})",
+    )
+
+
+def scene_invalid(message: str) -> ApiError:
+    return ApiError(422, "scene_invalid", message)
+
+
+# ---- zip extraction ----------------------------------------------------------------------------
+
+
+def _safe_member_path(name: str) -> PurePosixPath | None:
+    """The relative path an entry may be extracted to, or None for a directory entry."""
+    if "\x00" in name:
+        raise ApiError(400, "zip_unsafe", f"zip entry name holds a NUL byte: {name!r}")
+    norm = name.replace("\\", "/")
+    if norm.endswith("/"):
+        return None
+    if norm.startswith("/") or (len(norm) > 1 and norm[1] == ":"):
+        raise ApiError(400, "zip_unsafe", f"zip entry {name!r} has an absolute path")
+    parts = [p for p in norm.split("/") if p not in ("", ".")]
+    if any(p == ".." for p in parts):
+        raise ApiError(400, "zip_unsafe", f"zip entry {name!r} points outside the archive ('..')")
+    if not parts:
+        return None
+    return PurePosixPath(*parts)
+
+
+def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosixPath]:
+    """Extract a zip upload into `dest` under the caps of `settings`; returns the files written."""
+    try:
+        zf = zipfile.ZipFile(zip_path)
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise ApiError(400, "zip_invalid", f"the upload is not a readable zip: {exc}") from None
+    written: list[PurePosixPath] = []
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > settings.max_zip_entries:
+            raise ApiError(
+                413,
+                "zip_too_many_entries",
+                f"the zip holds {len(infos)} entries; the limit is {settings.max_zip_entries}",
+            )
+        declared = sum(i.file_size for i in infos)
+        if declared > settings.max_zip_total_bytes:
+            raise ApiError(
+                413,
+                "zip_too_large",
+                f"the zip expands to {declared} bytes; the limit is {settings.max_zip_total_bytes}",
+            )
+        seen: set[str] = set()
+        total = 0
+        dest.mkdir(parents=True, exist_ok=True)
+        for info in infos:
+            rel = _safe_member_path(info.filename)
+            if rel is None:
+                continue
+            mode = info.external_attr >> 16
+            if stat.S_ISLNK(mode):
+                raise ApiError(400, "zip_unsafe", f"zip entry {info.filename!r} is a symbolic link")
+            if mode and not (stat.S_ISREG(mode) or stat.S_IFMT(mode) == 0):
+                raise ApiError(400, "zip_unsafe", f"zip entry {info.filename!r} is not a regular file")
+            if info.flag_bits & 0x1:
+                raise ApiError(400, "zip_unsafe", f"zip entry {info.filename!r} is encrypted")
+            key = str(rel).lower()
+            if key in seen:
+                raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice")
+            seen.add(key)
+            if info.file_size > 1024 * 1024 and info.file_size > settings.max_zip_ratio * max(
+                info.compress_size, 1
+            ):
+                raise ApiError(
+                    413,
+                    "zip_ratio",
+                    f"zip entry {info.filename!r} expands {info.file_size / max(info.compress_size, 1):.0f}"
+                    f" times; the limit is {settings.max_zip_ratio:g} (a zip bomb?)",
+                )
+            target = dest.joinpath(*rel.parts)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            limit = info.file_size
+            try:
+                with zf.open(info) as src, open(target, "xb") as out:
+                    got = 0
+                    while True:
+                        buf = src.read(CHUNK)
+                        if not buf:
+                            break
+                        got += len(buf)
+                        total += len(buf)
+                        if got > limit or total > settings.max_zip_total_bytes:
+                            raise ApiError(
+                                413,
+                                "zip_too_large",
+                                f"zip entry {info.filename!r} expands past its declared size or the "
+                                f"total limit of {settings.max_zip_total_bytes} bytes",
+                            )
+                        out.write(buf)
+            except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, OSError) as exc:
+                if isinstance(exc, FileExistsError):
+                    raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice") from None
+                raise ApiError(400, "zip_invalid", f"cannot extract {info.filename!r}: {exc}") from None
+            written.append(rel)
+    return written
+
+
+def _pick_entry(files: list[PurePosixPath]) -> PurePosixPath:
+    candidates = [f for f in files if "__MACOSX" not in f.parts and not f.name.startswith("._")]
+    gltf = [f for f in candidates if f.suffix.lower() == ".gltf"]
+    if len(gltf) == 1:
+        return gltf[0]
+    if len(gltf) > 1:
+        names = ", ".join(str(f) for f in gltf[:5])
+        raise ApiError(
+            400, "zip_ambiguous", f"the zip holds {len(gltf)} .gltf files ({names}); it must hold one"
+        )
+    glb = [f for f in candidates if f.suffix.lower() == ".glb"]
+    if len(glb) == 1:
+        return glb[0]
+    raise ApiError(400, "zip_no_gltf", "the zip holds no .gltf file (it must hold one .gltf and its files)")
+
+
+# ---- glTF URI checks -----------------------------------------------------------------------------
+
+
+def read_glb_json(path: Path) -> dict[str, Any]:
+    with open(path, "rb") as f:
+        header = f.read(20)
+        if len(header) < 20:
+            raise scene_invalid("the GLB is truncated: shorter than its 20-byte header")
+        magic, version, _length, chunk_len, chunk_type = struct.unpack("<4sIIII", header)
+        if magic != GLB_MAGIC:
+            raise scene_invalid("not a GLB file")
+        if version != 2:
+            raise scene_invalid(f"GLB version {version}; only glTF 2.0 is supported")
+        if chunk_type != 0x4E4F534A:
+            raise scene_invalid("the GLB's first chunk is not its JSON chunk")
+        if chunk_len > 64 * 1024 * 1024:
+            raise scene_invalid(f"the GLB's JSON chunk claims {chunk_len} bytes")
+        raw = f.read(chunk_len)
+    if len(raw) < chunk_len:
+        raise scene_invalid("the GLB is truncated inside its JSON chunk")
+    return _parse_json(raw, "the GLB's JSON chunk")
+
+
+def _parse_json(raw: bytes, what: str) -> dict[str, Any]:
+    try:
+        doc = json.loads(raw.decode("utf-8-sig"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise scene_invalid(f"{what} is not valid JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise scene_invalid(f"{what} is not a JSON object")
+    return doc
+
+
+def check_uris(doc: dict[str, Any], base: Path, root: Path, kind: str) -> None:
+    """Every buffer and image URI must be a data: URI or a relative path to a file in the upload."""
+    for section in ("buffers", "images"):
+        items = doc.get(section)
+        if not isinstance(items, list):
+            continue
+        for i, item in enumerate(items):
+            if not isinstance(item, dict) or not isinstance(item.get("uri"), str):
+                continue
+            uri = item["uri"]
+            if uri.startswith("data:"):
+                continue
+            label = f"{section[:-1]} {i} ({uri!r})"
+            parsed = urlparse(uri)
+            if parsed.scheme or parsed.netloc:
+                raise scene_invalid(f"{label} is a URL; only files inside the upload are read")
+            rel = unquote(parsed.path).replace("\\", "/")
+            if rel.startswith("/") or any(p == ".." for p in rel.split("/")):
+                raise scene_invalid(f"{label} points outside the upload")
+            if kind != "zip":
+                raise scene_invalid(
+                    f"{label} refers to an external file; upload a zip holding the .gltf and its files"
+                )
+            target = (base / rel).resolve()
+            if not target.is_relative_to(root.resolve()):
+                raise scene_invalid(f"{label} points outside the upload")
+            if not target.is_file():
+                raise scene_invalid(f"{label} is missing from the upload")
+
+
+# ---- the whole ingest ------------------------------------------------------------------------------
+
+
+@dataclass
+class PreparedScene:
+    staging: Path  # folder that becomes scenes/<id>/
+    format: str  # glb | gltf
+    entry: str  # path of the .glb/.gltf relative to the folder
+
+
+def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> PreparedScene:
+    """Turn an upload into a staged scene folder (validated layout, URIs checked). Blocking."""
+    kind = detect_format(upload.head)
+    staging = tmp_dir / f"scene-{uuid.uuid4().hex}"
+    staging.mkdir(parents=True)
+    try:
+        if kind == "zip":
+            files = extract_zip(upload.path, staging / "files", settings)
+            rel = _pick_entry(files)
+            entry_path = staging / "files" / Path(*rel.parts)
+            entry = str(Path("files", *rel.parts))
+        else:
+            entry = "scene.glb" if kind == "glb" else "scene.gltf"
+            entry_path = staging / entry
+            shutil.copyfile(upload.path, entry_path)
+        fmt = "glb" if entry_path.suffix.lower() == ".glb" else "gltf"
+        if fmt == "glb":
+            doc = read_glb_json(entry_path)
+        else:
+            doc = _parse_json(entry_path.read_bytes(), f"{entry_path.name}")
+        check_uris(doc, entry_path.parent, staging / "files" if kind == "zip" else staging, kind)
+        os.replace(upload.path, staging / "upload.bin")
+        return PreparedScene(staging, fmt, entry)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+
+
+def _floats(v: Any) -> list[float]:
+    out = []
+    for x in list(v):
+        f = float(x)
+        out.append(f if math.isfinite(f) else 0.0)
+    return out
+
+
+def summarize_scene(scene: Any, scene_id: str, fmt: str, size: int) -> dict[str, Any]:
+    """The SceneSummary dict of a loaded `renderer.scene_types.Scene`."""
+    lights = [
+        {
+            "kind": str(light.kind),
+            "color": _floats(light.color),
+            "intensity": float(light.intensity),
+            "position": _floats(light.position),
+            "name": str(getattr(light, "name", "") or ""),
+        }
+        for light in scene.lights
+    ]
+    materials = [
+        {
+            "name": str(m.name),
+            "base_color": _floats(m.base_color),
+            "emissive": _floats(m.emissive),
+            "double_sided": bool(m.double_sided),
+        }
+        for m in scene.materials
+    ]
+    bounds = [_floats(row) for row in scene.bounds]
+    return {
+        "id": scene_id,
+        "triangles": int(scene.triangle_count),
+        "bounds": bounds,
+        "lights": lights,
+        "materials": materials,
+        "warnings": [str(w) for w in scene.warnings],
+        "format": fmt,
+        "size_bytes": int(size),
+    }
+
+
+def load_and_summarize(
+    prepared: PreparedScene, scene_id: str, size: int, settings: Settings
+) -> dict[str, Any]:
+    """Run the renderer's loader on a staged scene; SceneError (or any loader failure) -> 422."""
+    from service.worker import resolve_callable
+
+    load_scene = resolve_callable(settings.scene_loader)
+    path = prepared.staging / prepared.entry
+    try:
+        scene = load_scene(path, max_triangles=settings.max_triangles)
+    except MemoryError:
+        raise ApiError(413, "scene_too_large", "the scene does not fit in memory") from None
+    except RecursionError:
+        raise scene_invalid("the scene's node hierarchy is too deep or cyclic") from None
+    except Exception as exc:  # SceneError, or a loader bug: either way the user gets a 4xx, not a crash
+        message = str(exc) or type(exc).__name__
+        if type(exc).__name__ == "SceneError":
+            if "limit max_triangles" in message:
+                raise ApiError(
+                    413, "too_many_triangles", f"{message} (PROBEBAKE_MAX_TRIANGLES={settings.max_triangles})"
+                ) from None
+            raise scene_invalid(message) from None
+        log.exception("scene loader failed on %s", scene_id)
+        raise ApiError(
+            422, "scene_unreadable", f"the scene could not be read ({type(exc).__name__}: {exc})"
+        ) from None
+    if scene.triangle_count == 0:
+        why = (
+            "; ".join(str(w) for w in scene.warnings)
+            or "no mesh with triangle primitives in the default scene"
+        )
+        raise scene_invalid(f"the scene has no triangles to bake ({why})")
+    if scene.triangle_count > settings.max_triangles:
+        raise ApiError(
+            413,
+            "too_many_triangles",
+            f"the scene has {scene.triangle_count} triangles; the limit is {settings.max_triangles}",
+        )
+    return summarize_scene(scene, scene_id, prepared.format, size)

@@ -1,0 +1,421 @@
+"""The bake worker: a process of its own that owns the GL work, and the pool that supervises it.
+
+Design note. The API process never renders: it writes job records (service.store) and a `WorkerPool`
+thread keeps `settings.workers` worker processes alive (multiprocessing "spawn": a fresh interpreter,
+so the GL context is created after any fork, on the worker's main thread, and kept for its life).
+
+A worker loops: requeue bakes whose worker died, claim the oldest queued bake, load its scene, run
+the renderer with a progress callback (writes progress + stage, throttled) and a cancel check
+(read from the job record, throttled), write outputs into `bakes/.tmp/<id>-<token>/` and rename that
+folder to `bakes/<id>/` before marking the bake succeeded. A heartbeat thread stamps the worker and
+its bake every `heartbeat_interval_s`. A worker is killed with its parent (PR_SET_PDEATHSIG), so a
+`kill -9` of the service leaves no orphan rendering; the restarted service sees the dead worker's
+bake (its process is gone) and queues it again.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib
+import json
+import logging
+import math
+import multiprocessing
+import os
+import shutil
+import signal
+import socket
+import threading
+import time
+import traceback
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from service.settings import Settings
+from service.store import Claim, JobStore
+
+log = logging.getLogger("probebake.worker")
+
+
+def resolve_callable(dotted: str) -> Callable[..., Any]:
+    """'package.module:function' (or 'package.module.function') -> the function."""
+    module_name, _, attr = dotted.partition(":") if ":" in dotted else dotted.rpartition(".")
+    module = importlib.import_module(module_name)
+    return getattr(module, attr)
+
+
+def renderer_version(settings: Settings) -> str:
+    """RENDERER_VERSION of the module holding the bake function (part of every cache key)."""
+    module_name = (
+        settings.bake_callable.partition(":")[0]
+        if ":" in settings.bake_callable
+        else settings.bake_callable.rpartition(".")[0]
+    )
+    try:
+        module = importlib.import_module(module_name)
+    except Exception:  # renderer not importable: bakes will fail with a clear error
+        return "unavailable"
+    return str(getattr(module, "RENDERER_VERSION", "unversioned"))
+
+
+def json_safe(value: Any) -> Any:
+    """A copy of `value` that json.dumps accepts without NaN/Inf (numpy scalars and arrays included)."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist"):
+        return json_safe(value.tolist())
+    if isinstance(value, bool) or value is None or isinstance(value, (int, str)):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, Path):
+        return str(value)
+    return str(value)
+
+
+class _Stop(Exception):
+    """Raised inside the bake when it must stop (canceled, claim lost, worker stopping)."""
+
+
+class Worker:
+    """One worker: claims bakes from the store and runs them, one at a time."""
+
+    def __init__(self, settings: Settings, worker_id: str | None = None, store: JobStore | None = None):
+        self.settings = settings
+        self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self.store = store or JobStore(settings.database_url)
+        self.data_dir = settings.data_dir
+        self.stopping = threading.Event()
+        self.claim: Claim | None = None
+        self._heartbeat_thread: threading.Thread | None = None
+        self._parent_pid: int | None = None
+
+    # ---- lifecycle --------------------------------------------------------------------------
+
+    def start_heartbeat(self) -> None:
+        self.store.register_worker(self.id)
+        self._heartbeat_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
+        self._heartbeat_thread.start()
+
+    def _heartbeat_loop(self) -> None:
+        while not self.stopping.wait(self.settings.heartbeat_interval_s):
+            if self._parent_pid is not None and os.getppid() != self._parent_pid:
+                log.warning("worker %s: the service is gone; stopping", self.id)
+                self.stopping.set()
+                break
+            try:
+                self.store.heartbeat(self.id, self.claim)
+            except Exception:  # a locked database must not kill the heartbeat
+                log.exception("heartbeat failed")
+
+    def run_forever(self) -> None:
+        self.start_heartbeat()
+        log.info("worker %s started (pid %d)", self.id, os.getpid())
+        try:
+            while not self.stopping.is_set():
+                try:
+                    worked = self.run_once()
+                except Exception:
+                    log.exception("worker loop error")
+                    worked = False
+                if not worked:
+                    self.stopping.wait(self.settings.poll_interval_s)
+        finally:
+            self.store.stop_worker(self.id)
+            log.info("worker %s stopped", self.id)
+
+    def run_once(self) -> bool:
+        """Requeue orphans, then claim and run one bake. False when there was nothing to do."""
+        self.store.requeue_orphans(self.settings.heartbeat_timeout_s, self.settings.max_attempts)
+        claim = self.store.claim_next(self.id)
+        if claim is None:
+            return False
+        self.run_claim(claim)
+        return True
+
+    # ---- one bake -----------------------------------------------------------------------------
+
+    def run_claim(self, claim: Claim) -> None:
+        self.claim = claim
+        bakes_dir = self.data_dir / "bakes"
+        tmp_root = bakes_dir / ".tmp"
+        tmp_root.mkdir(parents=True, exist_ok=True)
+        for stale in tmp_root.glob(f"{claim.bake_id}-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        out_tmp = tmp_root / f"{claim.bake_id}-{claim.token}"
+        out_tmp.mkdir()
+        stop_reason: list[str] = []
+        try:
+            stats = self._bake(claim, out_tmp, stop_reason)
+            final = bakes_dir / claim.bake_id
+            if not self.store.still_claimed(claim):
+                log.warning("bake %s: claim lost before it could be stored", claim.bake_id)
+                return
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(out_tmp, final)
+            if (final / "stats.json").is_file() and not stats:
+                stats = json.loads((final / "stats.json").read_text())
+            self.store.finish(claim, "succeeded", stats=json_safe(stats or {}), stage="done")
+            log.info("bake %s succeeded", claim.bake_id)
+        except BaseException as exc:  # noqa: BLE001 - every outcome must be recorded
+            self._record_failure(claim, exc, stop_reason)
+            if isinstance(exc, (KeyboardInterrupt, SystemExit)):
+                raise
+        finally:
+            shutil.rmtree(out_tmp, ignore_errors=True)
+            self.claim = None
+
+    def _bake(self, claim: Claim, out_dir: Path, stop_reason: list[str]) -> dict[str, Any]:
+        scene_rec = self.store.get_scene(claim.scene_id)
+        if scene_rec is None:
+            raise _Failure("scene_missing", f"scene {claim.scene_id} is no longer stored")
+        scene_path = self.data_dir / "scenes" / claim.scene_id / scene_rec.entry
+        if not scene_path.exists():
+            raise _Failure(
+                "scene_missing", f"the files of scene {claim.scene_id} are missing from the data dir"
+            )
+
+        progress_cb, should_cancel = self._callbacks(claim, stop_reason)
+        progress_cb(0.0, "loading scene")
+        try:
+            load_scene = resolve_callable(self.settings.scene_loader)
+            bake = resolve_callable(self.settings.bake_callable)
+        except Exception as exc:
+            raise _Failure(
+                "renderer_unavailable", f"the renderer cannot be imported: {type(exc).__name__}: {exc}"
+            ) from None
+        scene = load_scene(scene_path)
+        if should_cancel():
+            raise _Stop()
+        request = claim.request
+        stats = bake(
+            scene,
+            request["volumes"],
+            out_dir,
+            preset=request.get("preset", "default"),
+            settings=request.get("settings") or None,
+            cameras=request.get("cameras") or None,
+            progress=progress_cb,
+            should_cancel=should_cancel,
+        )
+        if should_cancel():
+            raise _Stop()
+        return stats if isinstance(stats, dict) else {}
+
+    def _callbacks(self, claim: Claim, stop_reason: list[str]):
+        interval = self.settings.progress_interval_s
+        state = {"last_write": 0.0, "stage": None, "last_check": 0.0, "stop": False}
+
+        def progress(fraction: float, stage: str | None = None) -> None:
+            now = time.monotonic()
+            try:
+                fraction = float(fraction)
+            except (TypeError, ValueError):
+                fraction = 0.0
+            if not math.isfinite(fraction):
+                fraction = 0.0
+            if stage == state["stage"] and now - state["last_write"] < interval and fraction < 1.0:
+                return
+            state["last_write"], state["stage"] = now, stage
+            try:
+                if not self.store.report_progress(
+                    claim, fraction, None if stage is None else str(stage)[:200]
+                ):
+                    state["stop"] = True
+                    stop_reason.append("lost")
+            except Exception:
+                log.exception("progress write failed")
+
+        def should_cancel() -> bool:
+            if state["stop"]:
+                return True
+            if self.stopping.is_set():
+                state["stop"] = True
+                stop_reason.append("stopping")
+                return True
+            now = time.monotonic()
+            if now - state["last_check"] < min(interval, 0.25):
+                return False
+            state["last_check"] = now
+            try:
+                if self.store.should_stop(claim):
+                    state["stop"] = True
+                    stop_reason.append("canceled")
+            except Exception:
+                log.exception("cancel check failed")
+            return bool(state["stop"])
+
+        return progress, should_cancel
+
+    def _record_failure(self, claim: Claim, exc: BaseException, stop_reason: list[str]) -> None:
+        canceled_by_renderer = type(exc).__name__ == "BakeCanceled"
+        if isinstance(exc, _Stop) or canceled_by_renderer or stop_reason:
+            if "stopping" in stop_reason or (self.stopping.is_set() and not stop_reason):
+                self._release(claim)
+                return
+            if "lost" in stop_reason or not self.store.still_claimed(claim):
+                log.warning("bake %s: claim lost; leaving it to its new owner", claim.bake_id)
+                return
+            if canceled_by_renderer or isinstance(exc, _Stop) or "canceled" in stop_reason:
+                self.store.finish(
+                    claim,
+                    "canceled",
+                    error_code="canceled",
+                    error_message="canceled by request",
+                    stage="canceled",
+                )
+                log.info("bake %s canceled", claim.bake_id)
+                return
+        if isinstance(exc, _Failure):
+            code, message = exc.code, exc.message
+        elif type(exc).__name__ == "SceneError":
+            code, message = "scene_invalid", str(exc)
+        elif type(exc).__name__ == "VolumeError":
+            code, message = "volume_invalid", str(exc)
+        elif isinstance(exc, MemoryError):
+            code, message = (
+                "out_of_memory",
+                "the bake ran out of memory; use fewer probes or a smaller preset",
+            )
+        elif isinstance(exc, ValueError):
+            code, message = "bake_invalid", f"{exc}"
+        else:
+            code, message = "bake_error", f"{type(exc).__name__}: {exc}"
+            log.error("bake %s failed:\n%s", claim.bake_id, "".join(traceback.format_exception(exc)))
+        self.store.finish(claim, "failed", error_code=code, error_message=message or code, stage="failed")
+        log.info("bake %s failed: %s: %s", claim.bake_id, code, message)
+
+    def _release(self, claim: Claim) -> None:
+        """Give a bake back to the queue without using up an attempt (graceful shutdown)."""
+        self.store.release(claim)
+        log.info("bake %s released back to the queue", claim.bake_id)
+
+
+class _Failure(Exception):
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+# ---- the worker process ------------------------------------------------------------------------------
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: SIGKILL this process when the thread that spawned it ends (the service died)."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
+def worker_process_main(settings_data: dict[str, Any], worker_id: str, parent_pid: int) -> None:
+    """Entry point of a spawned worker process."""
+    _die_with_parent(parent_pid)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    settings = Settings.model_validate(settings_data)
+    worker = Worker(settings, worker_id)
+    worker._parent_pid = parent_pid
+
+    def _terminate(_signum, _frame) -> None:
+        worker.stopping.set()
+
+    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the service stops us
+    worker.run_forever()
+
+
+class WorkerPool:
+    """Keeps `settings.workers` worker processes running; respawns dead ones; requeues their bakes."""
+
+    def __init__(self, settings: Settings, store: JobStore):
+        self.settings = settings
+        self.store = store
+        self.ctx = multiprocessing.get_context("spawn")
+        self.slots: list[dict[str, Any]] = []
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._started = threading.Event()
+        self._grace_s = 10.0
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._supervise, name="worker-pool", daemon=True)
+        self._thread.start()
+        self._started.wait(30)
+
+    def _spawn(self, index: int) -> None:
+        worker_id = f"{socket.gethostname()}-w{index}-{uuid.uuid4().hex[:8]}"
+        proc = self.ctx.Process(
+            target=worker_process_main,
+            name=f"probebake-worker-{index}",
+            args=(self.settings.model_dump(mode="json"), worker_id, os.getpid()),
+            daemon=False,
+        )
+        proc.start()
+        slot = {"index": index, "id": worker_id, "proc": proc, "started": time.time(), "restarts": 0}
+        if index < len(self.slots):
+            slot["restarts"] = self.slots[index]["restarts"] + 1
+            self.slots[index] = slot
+        else:
+            self.slots.append(slot)
+        log.info("started worker %s (pid %s)", worker_id, proc.pid)
+
+    def _supervise(self) -> None:
+        # Spawned from this long-lived thread: PR_SET_PDEATHSIG ties the workers to it, so this
+        # thread also stops them (gracefully) before it ends.
+        try:
+            for i in range(self.settings.workers):
+                self._spawn(i)
+        finally:
+            self._started.set()
+        while not self._stop.wait(self.settings.heartbeat_interval_s):
+            try:
+                for slot in list(self.slots):
+                    proc = slot["proc"]
+                    if proc.is_alive():
+                        continue
+                    log.error("worker %s exited with code %s; restarting it", slot["id"], proc.exitcode)
+                    proc.join(0)
+                    self.store.stop_worker(slot["id"])
+                    # a worker that dies at once every time must not spin
+                    if time.time() - slot["started"] < 5 and slot["restarts"] >= 3:
+                        if self._stop.wait(min(60.0, 2.0 ** slot["restarts"])):
+                            break
+                    self._spawn(slot["index"])
+                self.store.requeue_orphans(self.settings.heartbeat_timeout_s, self.settings.max_attempts)
+            except Exception:
+                log.exception("worker supervision failed")
+        self._stop_workers(self._grace_s)
+
+    def _stop_workers(self, grace_s: float) -> None:
+        for slot in self.slots:
+            if slot["proc"].is_alive():
+                slot["proc"].terminate()  # SIGTERM: the worker gives its bake back at the next batch
+        deadline = time.monotonic() + grace_s
+        for slot in self.slots:
+            proc = slot["proc"]
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+                proc.join(2)
+            try:
+                self.store.stop_worker(slot["id"])
+            except Exception:
+                log.exception("could not mark worker %s stopped", slot["id"])
+
+    def stop(self, grace_s: float = 10.0) -> None:
+        self._grace_s = grace_s
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(grace_s + 5)
+
+    def processes_alive(self) -> dict[str, bool]:
+        return {slot["id"]: slot["proc"].is_alive() for slot in self.slots}
