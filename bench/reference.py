@@ -83,6 +83,10 @@ def import_mitsuba():
         return _MI
     if "DRJIT_LIBLLVM_PATH" not in os.environ:
         lib = find_libllvm()
+        if lib is None and sys.platform.startswith("linux"):
+            # drjit would fall back to an older LLVM and abort the process on the first kernel
+            raise ImportError("no libLLVM >= 16 found for drjit: run bench/install_deps.sh "
+                              "(apt-get install libllvm19) or set DRJIT_LIBLLVM_PATH")
         if lib is not None:
             if "drjit" in sys.modules:
                 warnings.warn("drjit was imported before bench.reference could set DRJIT_LIBLLVM_PATH",

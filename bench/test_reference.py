@@ -15,8 +15,10 @@ from bench.sh import sh_basis
 from renderer.scene_types import Light, Material
 from tests.scenes import furnace_box, make_scene, quad_triangles
 
-if not R.mitsuba_available():
-    pytest.skip("mitsuba is not installed (make bench-deps)", allow_module_level=True)
+try:
+    R.import_mitsuba()
+except ImportError as _exc:
+    pytest.skip(f"reference renderer unavailable: {_exc}", allow_module_level=True)
 
 C0 = 0.5 / np.sqrt(np.pi)
 C1 = np.sqrt(3.0 / (4.0 * np.pi))
