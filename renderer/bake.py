@@ -6,6 +6,7 @@ arguments. It owns one GpuContext for the whole bake and releases it at the end.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -21,8 +22,14 @@ from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_capt
 from .raycast import RayCaster
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
-from .transport import (build_surface_cache, direct_emitter_irradiance, gather_matrix, punctual_irradiance,
-                        select_emitters, solve_bounces)
+from .transport import (
+    build_surface_cache,
+    direct_emitter_irradiance,
+    gather_matrix,
+    punctual_irradiance,
+    select_emitters,
+    solve_bounces,
+)
 from .volumes import parse_volumes
 
 RENDERER_VERSION = f"{__version__}+transport1"
@@ -229,9 +236,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)
-    manifest["timings"] = stats["timings"]
-    write_json_atomic(out_dir / "manifest.json", {**__import__("json").loads((out_dir / "manifest.json")
-                                                                               .read_text()), "timings": stats["timings"]})
+    written = json.loads((out_dir / "manifest.json").read_text())
+    write_json_atomic(out_dir / "manifest.json", {**written, "timings": stats["timings"]})
     write_json_atomic(out_dir / "stats.json", stats)
     stages.report(1.0, "done")
     return stats

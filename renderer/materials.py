@@ -59,10 +59,12 @@ def sample_texture(tex: Texture, uv: np.ndarray) -> np.ndarray:
     Non-finite UVs read the texel at (0, 0)."""
     img = _as_rgba(tex.image)
     height, width = img.shape[:2]
-    uv = transform_uv(tex, uv)
+    uv = np.nan_to_num(np.asarray(uv, dtype=np.float64).reshape(-1, 2), nan=0.0, posinf=0.0, neginf=0.0)
     if height == 0 or width == 0 or not len(uv):
         return np.zeros((len(uv), 4), np.float32)
-    uv = np.nan_to_num(uv, nan=0.0, posinf=0.0, neginf=0.0)
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd transforms are sanitised below
+        uv = np.nan_to_num(transform_uv(tex, uv), nan=0.0, posinf=0.0, neginf=0.0)
+    uv = np.clip(uv, -1e12, 1e12)  # beyond this float64 has no sub-texel precision anyway
     x = uv[:, 0] * width - 0.5
     y = uv[:, 1] * height - 0.5
     x0, y0 = np.floor(x), np.floor(y)

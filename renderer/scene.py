@@ -228,9 +228,8 @@ class _GltfLoader:
         self.buffers: list[memoryview] = []
         self.image_bytes: list[bytes | None] = []
         self._accessor_cache: dict[int, np.ndarray] = {}
-        self._image_cache: dict[int, np.ndarray | None] = {}
+        self._image_cache: dict[int, np.ndarray] = {}
         self._primitive_cache: dict[tuple[int, int, str], dict | None] = {}
-        self._missing_image_messages: dict[int, str] = {}
         self._skipped_modes: dict[str, int] = {}
         self._triangle_total = 0
 
@@ -329,8 +328,9 @@ class _GltfLoader:
 
     # ----- files, buffers, images
 
-    def _read_uri(self, uri: Any, where: str) -> bytes:
-        """Bytes of a data: URI or of a relative file inside the scene's folder."""
+    def _read_uri(self, uri: Any, where: str, missing_ok: bool = False) -> bytes | None:
+        """Bytes of a data: URI or of a relative file inside the scene's folder
+        (None for a missing file when missing_ok)."""
         uri = _as_str(uri, f"{where}.uri")
         if uri.startswith("data:"):
             return _decode_data_uri(uri, where)
@@ -346,6 +346,8 @@ class _GltfLoader:
         if not target.is_relative_to(folder):
             raise SceneError(f"{where}.uri {uri!r} points outside the scene's folder")
         if not target.is_file():
+            if missing_ok:
+                return None
             raise SceneError(f"{where}: file {name!r} is missing (it must sit beside {self.path.name})")
         size = target.stat().st_size
         if size > MAX_BUFFER_BYTES:
@@ -382,13 +384,7 @@ class _GltfLoader:
             where = f"images[{i}]"
             image = _as_dict(raw, where)
             if "uri" in image:
-                try:
-                    self.image_bytes.append(self._read_uri(image["uri"], where))
-                except SceneError as exc:
-                    if "is missing" not in str(exc):
-                        raise
-                    self.image_bytes.append(None)
-                    self._missing_image_messages[i] = str(exc)
+                self.image_bytes.append(self._read_uri(image["uri"], where, missing_ok=True))
             elif "bufferView" in image:
                 self.image_bytes.append(self._buffer_view_bytes(image["bufferView"], f"{where}.bufferView"))
             else:
@@ -592,7 +588,8 @@ class _GltfLoader:
             return self._image_cache[index]
         data = self.image_bytes[index]
         if data is None:
-            raise SceneError(self._missing_image_messages[index])
+            self._read_uri(self._section("images")[index]["uri"], f"images[{index}]")  # names the file
+            raise SceneError(f"images[{index}] is missing")
         image = _decode_image(data, f"images[{index}]")
         image[..., :3] = srgb_to_linear(image[..., :3])
         self._image_cache[index] = image
@@ -674,7 +671,8 @@ class _GltfLoader:
                 raise SceneError(f"the node tree instantiates more than {MAX_NODE_VISITS} nodes")
             where = f"nodes[{index}]"
             node = _as_dict(nodes[index], where)
-            world = parent @ self._local_matrix(node, where)
+            with np.errstate(over="ignore", invalid="ignore"):  # checked where it is used
+                world = parent @ self._local_matrix(node, where)
             extensions = _as_dict(node.get("extensions", {}), f"{where}.extensions")
             if "mesh" in node:
                 if "skin" in node:
@@ -741,9 +739,13 @@ class _GltfLoader:
             spot = _as_dict(light.get("spot", {}), f"{lwhere}.spot")
             inner = _as_float(spot.get("innerConeAngle", 0.0), f"{lwhere}.spot.innerConeAngle")
             outer = _as_float(spot.get("outerConeAngle", math.pi / 4), f"{lwhere}.spot.outerConeAngle")
-            if not (0.0 <= inner < outer <= math.pi / 2 + 1e-9):
+            if not (0.0 <= inner <= outer <= math.pi / 2 + 1e-9) or outer <= 0:
                 raise SceneError(f"{lwhere}.spot needs 0 <= innerConeAngle < outerConeAngle <= pi/2, "
                                  f"got {inner} and {outer}")
+            if inner == outer:  # Blender exports this for a hard-edged spot; keep the falloff finite
+                inner = outer * (1 - 1e-4)
+                self.warnings.append(f"{lwhere}: innerConeAngle equals outerConeAngle; inner set to "
+                                     "outer x (1 - 1e-4) (a hard edge)")
         direction = world[:3, :3] @ np.array([0.0, 0.0, -1.0])
         length = np.linalg.norm(direction)
         if length == 0 or not np.isfinite(length):
@@ -781,7 +783,8 @@ class _GltfLoader:
         mwhere = f"meshes[{mesh_index}]"
         mesh_name = _as_str(mesh.get("name", ""), f"{mwhere}.name") or f"#{mesh_index}"
         weights = node.get("weights", mesh.get("weights"))
-        matrices = world[None] if instances is None else world[None] @ instances  # (K, 4, 4)
+        with np.errstate(over="ignore", invalid="ignore"):
+            matrices = world[None] if instances is None else world[None] @ instances  # (K, 4, 4)
         parts = []
         for p, raw in enumerate(_as_list(mesh.get("primitives"), f"{mwhere}.primitives")):
             prim = self._primitive(mesh_index, p, raw, weights, mesh_name)
@@ -795,9 +798,10 @@ class _GltfLoader:
             if not len(tri_idx):
                 continue
             pos = prim["positions"]  # (V, 3)
-            world_pos = np.einsum("kij,vj->kvi", matrices[:, :3, :3], pos) + matrices[:, None, :3, 3]
-            if not np.isfinite(world_pos).all():
-                raise SceneError(f"mesh {mesh_name!r}: node transform makes positions non-finite")
+            with np.errstate(over="ignore", invalid="ignore"):
+                world_pos = np.einsum("kij,vj->kvi", matrices[:, :3, :3], pos) + matrices[:, None, :3, 3]
+            if not np.isfinite(world_pos).all() or not np.isfinite(matrices).all():
+                raise SceneError(f"mesh {mesh_name!r}: its node transform makes positions non-finite")
             flip = np.linalg.det(matrices[:, :3, :3]) < 0  # (K,)
             # Per instance, a mirrored transform swaps corners 1 and 2 to keep CCW = front.
             order = np.where(flip[:, None], [0, 2, 1], [0, 1, 2])  # (K, 3)
@@ -851,6 +855,9 @@ class _GltfLoader:
                                      f"(largest {int(indices.max())}, vertex count {n_vertices})")
             else:
                 indices = np.arange(n_vertices, dtype=np.int64)
+            estimate = len(indices) // 3 if mode == 4 else max(len(indices) - 2, 0)
+            if self._triangle_total + estimate > self.max_triangles:
+                raise SceneError(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
             if mode == 4 and len(indices) % 3:
                 self.warnings.append(f"{label}: {len(indices)} indices is not a multiple of 3; "
                                      "the trailing ones are ignored")
@@ -949,11 +956,12 @@ class _GltfLoader:
             uv_sets = [np.zeros((0, 3, 2), np.float32)]
             self.warnings.append("the scene has no triangles")
         if len(triangles):
-            e1 = triangles[:, 1] - triangles[:, 0]
-            e2 = triangles[:, 2] - triangles[:, 0]
-            e3 = triangles[:, 2] - triangles[:, 1]
-            longest = np.max([np.einsum("ij,ij->i", e, e) for e in (e1, e2, e3)], axis=0)
-            degenerate = int((np.linalg.norm(np.cross(e1, e2), axis=1) <= 1e-12 * longest).sum())
+            with np.errstate(over="ignore", invalid="ignore"):
+                e1 = triangles[:, 1] - triangles[:, 0]
+                e2 = triangles[:, 2] - triangles[:, 0]
+                e3 = triangles[:, 2] - triangles[:, 1]
+                longest = np.max([np.einsum("ij,ij->i", e, e) for e in (e1, e2, e3)], axis=0)
+                degenerate = int((np.linalg.norm(np.cross(e1, e2), axis=1) <= 1e-12 * longest).sum())
             if degenerate:
                 self.warnings.append(f"{degenerate} degenerate (zero-area) triangle(s) kept")
         return Scene(triangles=triangles, material_index=material_index, materials=materials,

@@ -194,53 +194,50 @@ _RULE_BARY = np.array([
 _RULE_W = np.array([0.225] + [0.1323941527] * 3 + [0.1259391805] * 3)
 
 
-def _subdivided_rule(level: int) -> tuple[np.ndarray, np.ndarray]:
-    """Barycentric points (Q, 3) and weights (Q,) of the 7-point rule on 4^level sub-triangles."""
-    tris = np.array([np.eye(3)])
-    for _ in range(level):
-        a, b, c = tris[:, 0], tris[:, 1], tris[:, 2]
-        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
-        tris = np.concatenate([np.stack(s, axis=1) for s in
-                               ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
-    pts = np.einsum("qk,skj->sqj", _RULE_BARY, tris).reshape(-1, 3)
-    w = np.tile(_RULE_W, len(tris)) / len(tris)
-    return pts, w
+def polygon_second_moment(vertices: np.ndarray) -> np.ndarray:
+    """vertices : (..., V, 3) relative to the eye -> (..., 3, 3) T_ij = integral of w_i w_j dw
+    over the spherical polygon, exact: T = (Omega I - sigma sum_e sym(n_e m_e^T)) / 3 with n_e
+    the unit normal of edge e's plane, m_e the integral of w along the edge's great arc and
+    sigma the winding's sign (Arvo 1995's recurrence for axial moments, polarised)."""
+    u = vertices / np.maximum(np.linalg.norm(vertices, axis=-1, keepdims=True), 1e-300)
+    nxt = np.roll(u, -1, axis=-2)
+    cross = np.cross(u, nxt)
+    sin = np.linalg.norm(cross, axis=-1)
+    cos = np.einsum("...i,...i->...", u, nxt)
+    theta = np.arctan2(sin, cos)
+    normal = np.divide(cross, sin[..., None], out=np.zeros_like(cross), where=sin[..., None] > 1e-15)
+    perp = nxt - cos[..., None] * u
+    perp = np.divide(perp, np.linalg.norm(perp, axis=-1, keepdims=True), out=np.zeros_like(perp),
+                     where=sin[..., None] > 1e-15)
+    arc = u * np.sin(theta)[..., None] + perp * (1.0 - np.cos(theta))[..., None]
+    first = -0.5 * np.einsum("...v,...vi->...i", theta, normal)
+    sigma = np.where(np.einsum("...i,...i->...", first, vertices.mean(axis=-2)) < 0, -1.0, 1.0)
+    outer = np.einsum("...vi,...vj->...ij", normal, arc)
+    outer = outer + np.swapaxes(outer, -1, -2)
+    if vertices.shape[-2] == 3:
+        omega = triangle_solid_angle(vertices[..., 0, :], vertices[..., 1, :], vertices[..., 2, :])
+    else:
+        omega = sum(triangle_solid_angle(vertices[..., 0, :], vertices[..., k, :], vertices[..., k + 1, :])
+                    for k in range(1, vertices.shape[-2] - 1))
+    eye = np.eye(3)
+    return (omega[..., None, None] * eye - 0.5 * sigma[..., None, None] * outer) / 3.0
 
 
-def triangle_sh(tri: np.ndarray, max_level: int = 6) -> np.ndarray:
+def triangle_sh(tri: np.ndarray) -> np.ndarray:
     """tri : (N, 3, 3) triangles relative to the eye -> (N, 9) integral of Y_lm over the
-    solid angle each subtends. Band 0 and band 1 are exact (solid angle, vector moment);
-    band 2 is a subdivided degree-5 quadrature, finer where the triangle is close."""
+    solid angle each subtends, exact in every band (solid angle, first and second moments)."""
     tri = np.asarray(tri, dtype=np.float64)
     out = np.zeros((len(tri), SH_COUNT))
     if not len(tri):
         return out
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    omega = triangle_solid_angle(a, b, c)
+    omega = triangle_solid_angle(tri[:, 0], tri[:, 1], tri[:, 2])
     moment = polygon_vector_moment(tri)
+    t = polygon_second_moment(tri)
     out[:, 0] = _C0 * omega
     out[:, 1], out[:, 2], out[:, 3] = _C1 * moment[:, 1], _C1 * moment[:, 2], _C1 * moment[:, 0]
-
-    edge = np.max(np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2), axis=1)
-    normal = np.cross(b - a, c - a)
-    area2 = np.linalg.norm(normal, axis=1)
-    plane_dist = np.abs(np.einsum("ni,ni->n", normal, a)) / np.maximum(area2, 1e-300)
-    probes = np.concatenate([tri, (tri + np.roll(tri, 1, axis=1)) / 2, tri.mean(axis=1, keepdims=True)], 1)
-    nearest = np.maximum(np.linalg.norm(probes, axis=2).min(axis=1), plane_dist)
-    ratio = edge / np.maximum(nearest, 1e-300)
-    level = np.clip(np.ceil(np.log2(np.maximum(ratio / 0.25, 1.0))), 0, max_level).astype(int)
-    for lv in np.unique(level):
-        rows = np.nonzero((level == lv) & (omega > 0))[0]
-        if not len(rows):
-            continue
-        bary, w = _subdivided_rule(int(lv))
-        pts = np.einsum("qk,nkj->nqj", bary, tri[rows])          # (n, Q, 3)
-        r = np.linalg.norm(pts, axis=2)
-        jac = plane_dist[rows, None] / r**3 * (area2[rows, None] / 2)  # d omega = h / r^3 dA
-        basis = sh_basis(pts / r[..., None])                      # (n, Q, 9)
-        weight = w[None, :] * jac
-        quad = np.einsum("nq,nqk->nk", weight, basis)
-        omega_q = quad[:, 0] / _C0
-        scale = np.divide(omega[rows], omega_q, out=np.ones_like(omega_q), where=omega_q > 0)
-        out[rows, 4:] = quad[:, 4:] * scale[:, None]
+    out[:, 4] = _C2 * t[:, 0, 1]
+    out[:, 5] = _C2 * t[:, 1, 2]
+    out[:, 6] = _C20 * (3.0 * t[:, 2, 2] - omega)
+    out[:, 7] = _C2 * t[:, 0, 2]
+    out[:, 8] = _C22 * (t[:, 0, 0] - t[:, 1, 1])
     return out

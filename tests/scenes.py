@@ -64,9 +64,9 @@ def furnace_box(size: float = 2.0, emission: float = 1.0, albedo=0.5, double_sid
 def emissive_quad(center=(0, 1, 0), size: float = 1.0, radiance: float = 1.0, facing_down: bool = True) -> Scene:
     """One square emitter in the XZ plane at `center`, facing -Y (down) by default. Nothing else."""
     c, s = np.asarray(center, float), size / 2
-    quad = np.array([[-s, 0, -s], [s, 0, -s], [s, 0, s], [-s, 0, s]]) + c  # CCW seen from +Y
+    quad = np.array([[-s, 0, -s], [s, 0, -s], [s, 0, s], [-s, 0, s]]) + c  # CCW seen from -Y
     tris = quad_triangles(quad)
-    if facing_down:
+    if not facing_down:
         tris = tris[:, ::-1]
     mat = Material("panel", base_color=np.zeros(3), emissive=np.full(3, radiance))
     return make_scene([(tris, mat)])
@@ -89,7 +89,7 @@ def cornell_room(point_light: bool = True, panel_radiance: float = 10.0) -> Scen
         (box_triangles([0.15, 0, 0.1], [0.65, 0.6, 0.6]), white),
     ]
     s = 0.3
-    panel = quad_triangles(np.array([[-s, 1.999, -s], [s, 1.999, -s], [s, 1.999, s], [-s, 1.999, s]]))[:, ::-1]
+    panel = quad_triangles(np.array([[-s, 1.999, -s], [s, 1.999, -s], [s, 1.999, s], [-s, 1.999, s]]))  # faces -Y
     parts.append((panel, light))
     lights = []
     if point_light:
@@ -117,7 +117,7 @@ def two_rooms(wall_thickness: float = 0.02, lit: str = "left") -> Scene:
     cx = -1 - t if lit == "left" else 1 + t
     s = 0.3
     panel = quad_triangles(np.array([[cx - s, 1.999, -s], [cx + s, 1.999, -s], [cx + s, 1.999, s],
-                                     [cx - s, 1.999, s]]))[:, ::-1]
+                                     [cx - s, 1.999, s]]))  # faces -Y
     parts.append((panel, light))
     return make_scene(parts)
 

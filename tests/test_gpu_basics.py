@@ -1,0 +1,151 @@
+"""GPU pieces against their numpy references, on fresh random inputs."""
+
+import numpy as np
+import pytest
+
+from renderer.bvh import build_bvh
+from renderer.capture import CubeAtlas, CubeProjector
+from renderer.gpu import ShaderError, preprocess
+from renderer.lattice import lattice_barycentrics, lattice_index, lattice_size, lattice_weights
+from renderer.raycast import RayCaster
+from renderer.sh import cube_directions, project_cube_numpy
+
+
+def test_gpu_projection_equals_numpy_on_random_cubes(gpu, rng):
+    for res in (8, 16, 32):
+        batch = 7
+        atlas = CubeAtlas(gpu, batch, res)
+        projector = CubeProjector(gpu, atlas, 8)
+        cubes = rng.uniform(0.0, 3.0, (batch, 6, res, res, 4)).astype(np.float32)
+        atlas.write_cubes(cubes)
+        sh, dist_sh, _ = projector.project(batch, miss_distance=10.0)
+        ref = project_cube_numpy(cubes[..., :3].astype(np.float64))
+        err = np.linalg.norm(sh - ref) / np.linalg.norm(ref)
+        assert err <= 1e-5, (res, err)
+        ref_d = project_cube_numpy(cubes[..., 3:4].astype(np.float64))[..., 0]
+        np.testing.assert_allclose(dist_sh[..., 0], ref_d, rtol=1e-4, atol=1e-5)
+        gpu.free(atlas.fbo, atlas.color, atlas.depth, projector.weights, projector.sh_out, projector.depth_out)
+
+
+def test_gpu_projection_of_linear_radiance_gives_exact_band1(gpu):
+    res = 32
+    atlas = CubeAtlas(gpu, 1, res)
+    projector = CubeProjector(gpu, atlas, 8)
+    a = np.array([0.4, -0.25, 0.9])
+    cubes = np.zeros((1, 6, res, res, 4), np.float32)
+    cubes[0, ..., 0] = cube_directions(res) @ a + 1.0
+    atlas.write_cubes(cubes)
+    sh, _, _ = projector.project(1, miss_distance=1.0)
+    c1 = np.sqrt(3 / (4 * np.pi))
+    np.testing.assert_allclose(sh[0, 1:4, 0], np.array([a[1], a[2], a[0]]) * c1 * 4 * np.pi / 3, rtol=2e-5)
+    assert sh[0, 0, 0] == pytest.approx(2 * np.sqrt(np.pi), rel=1e-5)
+    assert np.abs(sh[0, 4:, 0]).max() < 1e-4
+
+
+def test_octahedral_depth_of_sphere_is_its_radius(gpu):
+    res, depth = 16, 8
+    atlas = CubeAtlas(gpu, 2, res)
+    projector = CubeProjector(gpu, atlas, depth)
+    cubes = np.zeros((2, 6, res, res, 4), np.float32)
+    cubes[0, ..., 3] = 2.5
+    cubes[1, ..., 3] = -1.0          # saw nothing: the miss distance
+    atlas.write_cubes(cubes)
+    _, _, moments = projector.project(2, miss_distance=40.0)
+    np.testing.assert_allclose(moments[0, ..., 0], 2.5, rtol=1e-6)
+    np.testing.assert_allclose(moments[0, ..., 1], 6.25, rtol=1e-6)
+    np.testing.assert_allclose(moments[1, ..., 0], 40.0, rtol=1e-6)
+
+
+def _brute_closest_hits(tris, origins, dirs):
+    best_t = np.full(len(origins), np.inf)
+    best = np.full(len(origins), -1)
+    for j, (v0, v1, v2) in enumerate(tris):
+        e1, e2 = v1 - v0, v2 - v0
+        p = np.cross(dirs, e2)
+        det = p @ e1
+        ok = np.abs(det) > 1e-12
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        s = origins - v0
+        u = np.einsum("ij,ij->i", s, p) * inv
+        q = np.cross(s, e1)
+        v = np.einsum("ij,ij->i", dirs, q) * inv
+        t = (q @ e2) * inv
+        hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6) & (t < best_t)
+        best_t[hit] = t[hit]
+        best[hit] = j
+    return best, best_t
+
+
+def test_ray_queries_match_brute_force(gpu, rng):
+    tris = rng.uniform(-1, 1, (300, 3, 3))
+    tris = tris[:, 0:1] + 0.3 * (tris - tris[:, 0:1])
+    caster = RayCaster(gpu, tris)
+    origins = rng.uniform(-1.2, 1.2, (4000, 3))
+    dirs = rng.normal(size=(4000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    hits = caster.trace(origins, dirs, t_min=1e-6)
+    ref, ref_t = _brute_closest_hits(tris, origins, dirs)
+    agree = (hits.triangle == ref).mean()
+    assert agree > 0.999, agree
+    both = (hits.triangle == ref) & (ref >= 0)
+    np.testing.assert_allclose(hits.t[both], ref_t[both], rtol=1e-4, atol=1e-5)
+    # back faces by winding
+    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    expect_back = np.einsum("ij,ij->i", dirs[both], n[ref[both]]) > 0
+    assert (hits.back[both] == expect_back).all()
+    # any-hit agrees on hit / miss
+    shadow = caster.trace(origins, dirs, t_min=1e-6, any_hit=True)
+    assert (shadow.hit == (ref >= 0)).mean() > 0.999
+
+
+def test_bvh_bounds_contain_their_triangles(rng):
+    tris = rng.normal(size=(1000, 3, 3))
+    bvh = build_bvh(tris)
+    first_leaf = bvh.leaf_count - 1
+    for leaf in range(bvh.leaf_count):
+        slots = bvh.leaf_triangles[leaf * 4:(leaf + 1) * 4]
+        real = slots[slots[:, 0, 3] >= 0]
+        if not len(real):
+            continue
+        pts = np.concatenate([real[:, 0, :3], real[:, 0, :3] + real[:, 1, :3], real[:, 0, :3] + real[:, 2, :3]])
+        lo, hi = bvh.node_bounds[first_leaf + leaf, 0, :3], bvh.node_bounds[first_leaf + leaf, 1, :3]
+        assert (pts >= lo - 1e-5).all() and (pts <= hi + 1e-5).all()
+
+
+def test_lattice_interpolation_is_exact_for_linear_functions(rng):
+    for level in (0, 1, 2, 5):
+        bary = lattice_barycentrics(level)
+        assert len(bary) == lattice_size(np.array([level]))[0]
+        # local index order matches lattice_index
+        for n, (u, v) in enumerate(bary):
+            if level:
+                assert lattice_index(level, round(u * level), round(v * level)) == n
+        values = 2.0 + 3.0 * bary[:, 0] - 1.5 * bary[:, 1]
+        u = rng.uniform(0, 1, 500)
+        v = rng.uniform(0, 1, 500) * (1 - u)
+        idx, w = lattice_weights(np.full(500, level), u, v)
+        got = (values[idx] * w).sum(axis=1)
+        expect = 2.0 + 3.0 * u - 1.5 * v if level else np.full(500, values[0])
+        np.testing.assert_allclose(got, expect, atol=1e-12)
+
+
+def test_shader_includes_expand_and_errors_name_the_file():
+    source, files = preprocess("capture.frag")
+    assert "surface_radiance" in source and files[:2] == ["capture.frag", "include/surface_cache.glsl"]
+    assert source.startswith("#version 450")
+    with pytest.raises(ShaderError, match="not found"):
+        preprocess("no_such_shader.comp")
+
+
+def test_compile_error_names_file_and_line(gpu, tmp_path, monkeypatch):
+    import renderer.gpu as gpu_module
+    (tmp_path / "include").mkdir()
+    (tmp_path / "include" / "bad.glsl").write_text("float f() {\n  return undefined_thing;\n}\n")
+    (tmp_path / "broken.comp").write_text('#version 450\nlayout(local_size_x = 1) in;\n'
+                                          '#include "include/bad.glsl"\nvoid main() { f(); }\n')
+    monkeypatch.setattr(gpu_module, "SHADER_ROOT", tmp_path)
+    with pytest.raises(ShaderError, match=r"include/bad\.glsl:2"):
+        gpu.compute("broken.comp")
+    (tmp_path / "loop.glsl").write_text('#include "loop.glsl"\n')
+    with pytest.raises(ShaderError, match="circular"):
+        preprocess("loop.glsl")
