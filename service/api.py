@@ -112,11 +112,7 @@ def bake_public(rec: BakeRecord, cached: bool | None = None) -> BakePublic:
     request = rec.request or {}
     base = f"/v1/bakes/{rec.id}"
     cameras = request.get("cameras") or []
-    error = (
-        ErrorInfo(code=rec.error_code, message=rec.error_message or rec.error_code)
-        if rec.error_code
-        else None
-    )
+    error = ErrorInfo(code=rec.error_code, message=rec.error_message or rec.error_code) if rec.error_code else None
     return BakePublic(
         id=rec.id,
         scene_id=rec.scene_id,
@@ -162,9 +158,7 @@ def cache_key(scene_id: str, request: dict[str, Any], version: str) -> str:
 def _scene_for(ctx: ServiceContext, scene_id: str, owner: str) -> SceneRecord:
     rec = ctx.store.get_scene(scene_id)
     if rec is None or not ctx.store.scene_owned(scene_id, owner):
-        raise ApiError(
-            404, "scene_not_found", f"no scene with id {scene_id!r} (upload it with POST /v1/scenes)"
-        )
+        raise ApiError(404, "scene_not_found", f"no scene with id {scene_id!r} (upload it with POST /v1/scenes)")
     return rec
 
 
@@ -222,9 +216,7 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
             writer.write(chunk)
     except ClientDisconnect:
         writer.discard()
-        raise ApiError(
-            400, "upload_incomplete", "the client disconnected before the upload was complete"
-        ) from None
+        raise ApiError(400, "upload_incomplete", "the client disconnected before the upload was complete") from None
     except BaseException:
         writer.discard()
         raise
@@ -242,9 +234,7 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
             prepared = await run_in_threadpool(prepare_upload, upload, tmp_dir, settings)
             try:
                 loop = asyncio.get_running_loop()
-                fut = loop.run_in_executor(
-                    None, load_and_summarize, prepared, scene_id, upload.size, settings
-                )
+                fut = loop.run_in_executor(None, load_and_summarize, prepared, scene_id, upload.size, settings)
                 try:
                     summary = await asyncio.wait_for(fut, settings.scene_load_timeout_s)
                 except TimeoutError:
@@ -320,9 +310,7 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
             f"{len(body.volumes)} volumes; the limit is {settings.max_volumes_per_bake}",
         )
     if len(body.cameras) > settings.max_cameras:
-        raise ApiError(
-            422, "too_many_cameras", f"{len(body.cameras)} cameras; the limit is {settings.max_cameras}"
-        )
+        raise ApiError(422, "too_many_cameras", f"{len(body.cameras)} cameras; the limit is {settings.max_cameras}")
     request = {
         "volumes": body.volume_specs(),
         "preset": body.preset,
@@ -332,9 +320,9 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
     key = cache_key(scene.id, plan, ctx.renderer_version())
 
-    for hit in ctx.store.find_succeeded(key):
-        if not (_output_dir(ctx, hit) / "manifest.json").is_file():
-            continue
+    hits = [h for h in ctx.store.find_succeeded(key) if (_output_dir(ctx, h) / "manifest.json").is_file()]
+    hits.sort(key=lambda h: h.owner != owner)  # the caller's own record first; another owner's is copied
+    for hit in hits[:1]:
         if hit.owner == owner:
             response.status_code = 200
             return bake_public(hit, cached=True)
@@ -422,9 +410,7 @@ def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str
     except ValueError as exc:
         raise ApiError(422, "settings_invalid", f"settings: {exc}") from None
     try:
-        parsed = parse_volumes(
-            volumes, np.asarray(bounds, dtype=np.float64), resolved.auto_probes_per_axis, max_probes
-        )
+        parsed = parse_volumes(volumes, np.asarray(bounds, dtype=np.float64), resolved.auto_probes_per_axis, max_probes)
     except VolumeError as exc:
         message = str(exc)
         code = "too_many_probes" if ("limit" in message or "too many probes" in message) else "volume_invalid"
@@ -471,9 +457,7 @@ def get_bake(bake_id: BakeId, ctx: Ctx, owner: Owner) -> BakePublic:
 def cancel_bake(bake_id: BakeId, response: Response, ctx: Ctx, owner: Owner) -> BakePublic:
     rec = _bake_for(ctx, bake_id, owner)
     if rec.status in ("succeeded", "failed"):
-        raise ApiError(
-            409, "already_finished", f"bake {bake_id} already {rec.status}; there is nothing to cancel"
-        )
+        raise ApiError(409, "already_finished", f"bake {bake_id} already {rec.status}; there is nothing to cancel")
     if rec.status == "canceled":
         return bake_public(rec)
     status = ctx.store.request_cancel(bake_id)
@@ -481,9 +465,7 @@ def cancel_bake(bake_id: BakeId, response: Response, ctx: Ctx, owner: Owner) -> 
     if status == "running":
         response.status_code = 202
     elif status in ("succeeded", "failed"):
-        raise ApiError(
-            409, "already_finished", f"bake {bake_id} already {status}; there is nothing to cancel"
-        )
+        raise ApiError(409, "already_finished", f"bake {bake_id} already {status}; there is nothing to cancel")
     return bake_public(rec)
 
 
@@ -541,9 +523,7 @@ async def _event_stream(ctx: ServiceContext, bake_id: str, request: Request) -> 
 def _finished_output(ctx: ServiceContext, bake_id: str, owner: str, name: str) -> Path:
     rec = _bake_for(ctx, bake_id, owner)
     if rec.status != "succeeded":
-        raise ApiError(
-            409, "not_ready", f"bake {bake_id} is {rec.status}; its outputs exist once it succeeded"
-        )
+        raise ApiError(409, "not_ready", f"bake {bake_id} is {rec.status}; its outputs exist once it succeeded")
     path = _output_dir(ctx, rec) / name
     if not path.is_file():
         raise ApiError(404, "output_missing", f"bake {bake_id} has no {name}")
@@ -612,9 +592,7 @@ def get_stats(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
     response_class=FileResponse,
     responses={200: {"content": {"image/png": {}}}, **_FILE_RESPONSES},
 )
-def get_preview(
-    bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], ctx: Ctx, owner: Owner
-) -> FileResponse:
+def get_preview(bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], ctx: Ctx, owner: Owner) -> FileResponse:
     return FileResponse(_finished_output(ctx, bake_id, owner, f"preview-{k}.png"), media_type="image/png")
 
 
@@ -650,7 +628,5 @@ def sample_bake(bake_id: BakeId, body: SampleRequest, ctx: Ctx, owner: Owner) ->
         irradiance = sample_irradiance(_output_dir(ctx, rec), points, normals)
     except (ValueError, FileNotFoundError) as exc:
         raise ApiError(422, "sample_invalid", str(exc)) from None
-    values = np.nan_to_num(
-        np.asarray(irradiance, dtype=np.float64).reshape(-1, 3), nan=0.0, posinf=0.0, neginf=0.0
-    )
+    values = np.nan_to_num(np.asarray(irradiance, dtype=np.float64).reshape(-1, 3), nan=0.0, posinf=0.0, neginf=0.0)
     return SampleResponse(irradiance=values.tolist())

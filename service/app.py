@@ -44,9 +44,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI):
         # uploads that were in flight when a previous run died
         for leftover in (data_dir / "tmp").iterdir():
-            shutil.rmtree(leftover, ignore_errors=True) if leftover.is_dir() else leftover.unlink(
-                missing_ok=True
-            )
+            shutil.rmtree(leftover, ignore_errors=True) if leftover.is_dir() else leftover.unlink(missing_ok=True)
         store.prune_workers(older_than_s=24 * 3600)
         if settings.workers > 0:
             ctx.pool = WorkerPool(settings, store)
@@ -116,9 +114,7 @@ def _health(ctx: ServiceContext) -> HealthPublic:
             )
     counts = store.count_by_status()
     if not any(w.alive for w in workers):
-        detail = (
-            ", ".join(f"{w.id}: heartbeat {w.heartbeat_age_s} s ago" for w in workers) or "none registered"
-        )
+        detail = ", ".join(f"{w.id}: heartbeat {w.heartbeat_age_s} s ago" for w in workers) or "none registered"
         raise ApiError(503, "worker_down", f"no live bake worker ({detail})")
     status = "ok" if all(w.alive for w in workers) else "degraded"
     return HealthPublic(
@@ -136,16 +132,9 @@ def _limit_json_bodies(app: FastAPI, settings: Settings) -> None:
     @app.middleware("http")
     async def _cap(request: Request, call_next):
         length = request.headers.get("content-length")
-        if (
-            length
-            and length.isdigit()
-            and request.url.path != "/v1/scenes"
-            and int(length) > settings.max_json_bytes
-        ):
+        if length and length.isdigit() and request.url.path != "/v1/scenes" and int(length) > settings.max_json_bytes:
             return JSONResponse(
-                error_body(
-                    "body_too_large", f"the request body is over the limit of {settings.max_json_bytes} bytes"
-                ),
+                error_body("body_too_large", f"the request body is over the limit of {settings.max_json_bytes} bytes"),
                 status_code=413,
             )
         return await call_next(request)

@@ -60,9 +60,7 @@ def read_volumes(arg: str) -> list[dict[str, Any]] | str:
     if isinstance(doc, dict):
         doc = [doc]
     if not isinstance(doc, list) or not doc:
-        raise InputError(
-            f'volumes file {arg} must hold a list of volume specs, {{"volumes": [...]}} or "auto"'
-        )
+        raise InputError(f'volumes file {arg} must hold a list of volume specs, {{"volumes": [...]}} or "auto"')
     specs = []
     for i, item in enumerate(doc):
         try:
@@ -133,9 +131,7 @@ class Progress:
         if self.tty:
             from tqdm import tqdm
 
-            self.bar = tqdm(
-                total=1000, file=self.stream, unit="", bar_format="{l_bar}{bar}| {elapsed}<{remaining}"
-            )
+            self.bar = tqdm(total=1000, file=self.stream, unit="", bar_format="{l_bar}{bar}| {elapsed}<{remaining}")
 
     def __call__(self, fraction: float, stage: str | None = None) -> None:
         try:
@@ -221,20 +217,27 @@ def cmd_bake(args: argparse.Namespace) -> int:
 
 def summary_line(stats: Any, scene: Any, out_dir: Path, seconds: float, previews: int) -> str:
     """One human line about a finished bake, from whatever stats.json holds."""
-    parts = [f"baked {getattr(scene, 'triangle_count', '?')} triangles"]
+    parts = [f"{getattr(scene, 'triangle_count', '?')} triangles"]
     if isinstance(stats, dict):
-        counts = stats.get("probe_counts") or stats.get("probes")
+        counts = stats.get("probe_states") or stats.get("probe_counts")
         if isinstance(counts, dict):
-            total = sum(v for v in counts.values() if isinstance(v, (int, float)))
-            detail = ", ".join(f"{k} {v}" for k, v in counts.items() if isinstance(v, (int, float)))
+            total = sum(v for v in counts.values() if isinstance(v, int | float))
+            detail = ", ".join(f"{k} {v}" for k, v in counts.items() if isinstance(v, int | float))
             parts.append(f"{int(total)} probes ({detail})")
-        elif isinstance(counts, (int, float)):
-            parts.append(f"{int(counts)} probes")
-        if "bounces" in stats:
-            parts.append(f"{stats['bounces']} bounces")
+        volumes = stats.get("volumes")
+        if isinstance(volumes, list):
+            parts.append(f"{len(volumes)} volume(s)")
+        transport = stats.get("transport")
+        if isinstance(transport, dict) and "bounces" in transport:
+            change = transport.get("last_relative_change")
+            tail = f", last change {change:.2g}" if isinstance(change, float) else ""
+            parts.append(f"{transport['bounces']} bounces{tail}")
+        skipped = stats.get("skipped_volumes")
+        if skipped:
+            parts.append(f"{len(skipped)} volume(s) skipped")
     if previews:
         parts.append(f"{previews} preview(s)")
-    return f"{', '.join(parts)} in {seconds:.1f} s -> {out_dir}"
+    return f"baked {', '.join(parts)} in {seconds:.1f} s -> {out_dir}"
 
 
 def _bake_dir(path: str) -> Path:
@@ -318,9 +321,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    uvicorn.run(
-        app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_graceful_shutdown=15
-    )
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, timeout_graceful_shutdown=15)
     return 0
 
 
@@ -381,18 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "serve":
             p.add_argument("--host", default=None, help="bind address (default 127.0.0.1, PROBEBAKE_HOST)")
             p.add_argument("--port", type=int, default=None, help="port (default 8000, PROBEBAKE_PORT)")
-            p.add_argument(
-                "--log-level", default="info", choices=("critical", "error", "warning", "info", "debug")
-            )
+            p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
         p.add_argument(
             "--data",
             default=None,
             metavar="DIR",
             help="scenes, job database and outputs (default ./data, PROBEBAKE_DATA)",
         )
-        p.add_argument(
-            "--workers", type=int, default=None, help="worker processes (default 1, PROBEBAKE_WORKERS)"
-        )
+        p.add_argument("--workers", type=int, default=None, help="worker processes (default 1, PROBEBAKE_WORKERS)")
         p.set_defaults(func=func)
     return parser
 

@@ -72,11 +72,7 @@ def clean_errors(errors: list[dict]) -> list[dict]:
     for e in errors:
         where = _location(e.get("loc", ()))
         tagged = any(_is_type_tag(p) for p in e.get("loc", ()))
-        if (
-            e.get("type") == "literal_error"
-            and tagged
-            and any(h.startswith(where) for h in has_detail - {where})
-        ):
+        if e.get("type") == "literal_error" and tagged and any(h.startswith(where) for h in has_detail - {where}):
             continue
         msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
         out.append({"loc": where, "msg": msg, "type": str(e.get("type", ""))})
@@ -95,9 +91,7 @@ def validation_message(errors: list[dict]) -> str:
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
-        return JSONResponse(
-            error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers
-        )
+        return JSONResponse(error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -118,6 +112,4 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error (a bug): %s", exc)
-        return JSONResponse(
-            error_body("internal_error", f"internal error: {type(exc).__name__}"), status_code=500
-        )
+        return JSONResponse(error_body("internal_error", f"internal error: {type(exc).__name__}"), status_code=500)

@@ -66,9 +66,7 @@ class VolumeSpec(BaseModel):
             if self.min is None or self.max is None:
                 raise ValueError("an AABB needs both min and max")
             if not all(lo < hi for lo, hi in zip(self.min, self.max, strict=True)):
-                raise ValueError(
-                    f"min must be < max on every axis (min {list(self.min)}, max {list(self.max)})"
-                )
+                raise ValueError(f"min must be < max on every axis (min {list(self.min)}, max {list(self.max)})")
         elif obb:
             if self.center is None or self.half_extents is None:
                 raise ValueError("an oriented box needs both center and half_extents")
@@ -265,9 +263,7 @@ class SampleRequest(BaseModel):
     @model_validator(mode="after")
     def _same_length(self) -> SampleRequest:
         if len(self.points) != len(self.normals):
-            raise ValueError(
-                f"points ({len(self.points)}) and normals ({len(self.normals)}) differ in length"
-            )
+            raise ValueError(f"points ({len(self.points)}) and normals ({len(self.normals)}) differ in length")
         for i, n in enumerate(self.normals):
             if sum(c * c for c in n) < 1e-24:
                 raise ValueError(f"normals[{i}] is zero")

@@ -75,9 +75,7 @@ class UploadWriter:
         self._file.close()
         if self.size == 0:
             self.discard()
-            raise ApiError(
-                400, "empty_upload", "the request body is empty: send the .glb or .zip file as the body"
-            )
+            raise ApiError(400, "empty_upload", "the request body is empty: send the .glb or .zip file as the body")
         return Upload(self.path, self._hash.hexdigest(), self.size, self.head)
 
     def discard(self) -> None:
@@ -174,9 +172,7 @@ def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosi
             if key in seen:
                 raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice")
             seen.add(key)
-            if info.file_size > 1024 * 1024 and info.file_size > settings.max_zip_ratio * max(
-                info.compress_size, 1
-            ):
+            if info.file_size > 1024 * 1024 and info.file_size > settings.max_zip_ratio * max(info.compress_size, 1):
                 raise ApiError(
                     413,
                     "zip_ratio",
@@ -218,9 +214,7 @@ def _pick_entry(files: list[PurePosixPath]) -> PurePosixPath:
         return gltf[0]
     if len(gltf) > 1:
         names = ", ".join(str(f) for f in gltf[:5])
-        raise ApiError(
-            400, "zip_ambiguous", f"the zip holds {len(gltf)} .gltf files ({names}); it must hold one"
-        )
+        raise ApiError(400, "zip_ambiguous", f"the zip holds {len(gltf)} .gltf files ({names}); it must hold one")
     glb = [f for f in candidates if f.suffix.lower() == ".glb"]
     if len(glb) == 1:
         return glb[0]
@@ -280,9 +274,7 @@ def check_uris(doc: dict[str, Any], base: Path, root: Path, kind: str) -> None:
             if rel.startswith("/") or any(p == ".." for p in rel.split("/")):
                 raise scene_invalid(f"{label} points outside the upload")
             if kind != "zip":
-                raise scene_invalid(
-                    f"{label} refers to an external file; upload a zip holding the .gltf and its files"
-                )
+                raise scene_invalid(f"{label} refers to an external file; upload a zip holding the .gltf and its files")
             target = (base / rel).resolve()
             if not target.is_relative_to(root.resolve()):
                 raise scene_invalid(f"{label} points outside the upload")
@@ -370,9 +362,7 @@ def summarize_scene(scene: Any, scene_id: str, fmt: str, size: int) -> dict[str,
     }
 
 
-def load_and_summarize(
-    prepared: PreparedScene, scene_id: str, size: int, settings: Settings
-) -> dict[str, Any]:
+def load_and_summarize(prepared: PreparedScene, scene_id: str, size: int, settings: Settings) -> dict[str, Any]:
     """Run the renderer's loader on a staged scene; SceneError (or any loader failure) -> 422."""
     from service.worker import resolve_callable
 
@@ -393,14 +383,9 @@ def load_and_summarize(
                 ) from None
             raise scene_invalid(message) from None
         log.exception("scene loader failed on %s", scene_id)
-        raise ApiError(
-            422, "scene_unreadable", f"the scene could not be read ({type(exc).__name__}: {exc})"
-        ) from None
+        raise ApiError(422, "scene_unreadable", f"the scene could not be read ({type(exc).__name__}: {exc})") from None
     if scene.triangle_count == 0:
-        why = (
-            "; ".join(str(w) for w in scene.warnings)
-            or "no mesh with triangle primitives in the default scene"
-        )
+        why = "; ".join(str(w) for w in scene.warnings) or "no mesh with triangle primitives in the default scene"
         raise scene_invalid(f"the scene has no triangles to bake ({why})")
     if scene.triangle_count > settings.max_triangles:
         raise ApiError(

@@ -34,9 +34,7 @@ class Settings(BaseSettings):
     )
     scene_loader: str = Field("renderer.scene:load_scene", description="module:function that reads a scene")
     heartbeat_interval_s: float = Field(1.0, gt=0)
-    heartbeat_timeout_s: float = Field(
-        20.0, gt=0, description="a running job whose heartbeat is older is requeued"
-    )
+    heartbeat_timeout_s: float = Field(20.0, gt=0, description="a running job whose heartbeat is older is requeued")
     max_attempts: int = Field(3, ge=1, description="claims of one bake before it fails for good")
     poll_interval_s: float = Field(0.2, gt=0, description="how often an idle worker looks for work")
     progress_interval_s: float = Field(0.2, ge=0, description="at most one progress write per interval")

@@ -467,9 +467,7 @@ class JobStore:
 
     def stop_worker(self, worker_id: str) -> None:
         with self.session() as s:
-            s.execute(
-                update(WorkerRecord).where(WorkerRecord.id == worker_id).values(stopped=True, job_id=None)
-            )
+            s.execute(update(WorkerRecord).where(WorkerRecord.id == worker_id).values(stopped=True, job_id=None))
 
     def list_workers(self, include_stopped: bool = False) -> list[WorkerRecord]:
         with self.session() as s:

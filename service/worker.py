@@ -176,9 +176,7 @@ class Worker:
             raise _Failure("scene_missing", f"scene {claim.scene_id} is no longer stored")
         scene_path = self.data_dir / "scenes" / claim.scene_id / scene_rec.entry
         if not scene_path.exists():
-            raise _Failure(
-                "scene_missing", f"the files of scene {claim.scene_id} are missing from the data dir"
-            )
+            raise _Failure("scene_missing", f"the files of scene {claim.scene_id} are missing from the data dir")
 
         progress_cb, should_cancel = self._callbacks(claim, stop_reason)
         progress_cb(0.0, "loading scene")
@@ -223,9 +221,7 @@ class Worker:
                 return
             state["last_write"], state["stage"] = now, stage
             try:
-                if not self.store.report_progress(
-                    claim, fraction, None if stage is None else str(stage)[:200]
-                ):
+                if not self.store.report_progress(claim, fraction, None if stage is None else str(stage)[:200]):
                     state["stop"] = True
                     stop_reason.append("lost")
             except Exception:

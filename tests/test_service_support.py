@@ -33,9 +33,9 @@ class BakeCanceled(Exception):
     """Same name as renderer.bake.BakeCanceled: the worker recognises it by name."""
 
 
-def glb_bytes(parts: list[tuple[np.ndarray, dict]], lights: list[dict] | None = None) -> bytes:
+def glb_bytes(parts: list[tuple[np.ndarray, dict]], lights: list[dict] | None = None, mode: int = 4) -> bytes:
     """A GLB from (triangles (T, 3, 3), glTF material dict) parts: one mesh, one primitive per part,
-    non-indexed float32 positions. `lights` are KHR_lights_punctual dicts (placed at their 'position')."""
+    non-indexed float32 positions, primitive `mode` (4: triangles, 0: points). `lights` are KHR_lights_punctual dicts (placed at their 'position')."""
     blob = bytearray()
     accessors, views, primitives, materials = [], [], [], []
     for i, (tris, material) in enumerate(parts):
@@ -46,7 +46,7 @@ def glb_bytes(parts: list[tuple[np.ndarray, dict]], lights: list[dict] | None = 
             blob += b"\0"
         accessors.append({"bufferView": i, "componentType": 5126, "count": len(pos), "type": "VEC3",
                           "min": pos.min(axis=0).tolist(), "max": pos.max(axis=0).tolist()})
-        primitives.append({"attributes": {"POSITION": i}, "material": i, "mode": 4})
+        primitives.append({"attributes": {"POSITION": i}, "material": i, "mode": mode})
         materials.append(material)
     doc: dict = {
         "asset": {"version": "2.0", "generator": "probebake tests"},
