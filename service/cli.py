@@ -174,6 +174,15 @@ def cmd_bake(args: argparse.Namespace) -> int:
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {args.out} exists and is not a directory")
 
+    try:
+        from renderer.settings import BakeSettings
+    except ImportError:
+        pass
+    else:
+        try:
+            BakeSettings.from_preset(args.preset, settings)
+        except ValueError as exc:
+            raise InputError(f"settings{' ' + args.settings if args.settings else ''}: {exc}") from None
     from renderer.scene import load_scene
 
     interrupted = {"flag": False}
