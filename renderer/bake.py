@@ -19,7 +19,7 @@ from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
-from .raycast import RayCaster
+from .raycast import make_ray_caster
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .transport import (
@@ -114,7 +114,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
 
     with GpuContext() as gpu:
         stats["gl_renderer"] = gpu.renderer
-        caster = RayCaster(gpu, tris_local)
+        caster = make_ray_caster(gpu, tris_local, s.ray_backend)
+        stats["ray_backend"] = type(caster).__name__
         plans: list[ProbePlan] = []
         for vol in vols:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
@@ -122,7 +123,11 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                                          s.capture_empty_probes, eps, rng))
         stages.begin("cache", 0.05)
         cache = build_surface_cache(scene, tris_local, s, diagonal)
-        emitters = select_emitters(scene, tris_local, s.analytic_emitters_max)
+        # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
+        n_probes = sum(int(p.captured.sum()) for p in plans)
+        per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
+        max_analytic = int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
+        emitters = select_emitters(scene, tris_local, max_analytic)
         stages.begin("direct", 0.10)
         e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, rng, eps)
         e_punct = punctual_irradiance(cache.position, cache.normal, scene.lights, origin, caster, eps)

@@ -1,7 +1,10 @@
-"""GPU ray queries (compute shader over the BVH of renderer/bvh.py).
+"""Ray queries: a compute shader over the BVH of renderer/bvh.py, or Embree on the CPU.
 
 `RayCaster.trace` is the one place rays meet geometry: probe classification, the
-surface cache's gather and its shadow rays all call it.
+surface cache's gather and its shadow rays all call it. On a software rasteriser
+(llvmpipe) the compute shader runs ~0.2 M incoherent rays/s on a 60k-triangle scene while
+Embree (embreex, the binding trimesh uses) runs ~2 M/s on the same 2 cores, so `make_ray_caster`
+picks Embree there and the GL path on a real GPU (bench/ measures both).
 """
 
 from __future__ import annotations
@@ -9,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+import os
 
 from .bvh import build_bvh
 from .gpu import GpuContext
@@ -77,3 +82,74 @@ class RayCaster:
         back = code <= -2
         triangle = np.where(back, -2 - code, code)
         return RayHits(triangle, back, out[:, 1], out[:, 2], out[:, 3])
+
+
+class EmbreeRayCaster:
+    """The same queries through Embree on the CPU (closest hit and occlusion)."""
+
+    def __init__(self, triangles: np.ndarray) -> None:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        tris = np.ascontiguousarray(np.asarray(triangles, np.float32).reshape(-1, 3, 3))
+        self.scene = rtcore_scene.EmbreeScene()
+        self.mesh = TriangleMesh(self.scene, tris) if len(tris) else None
+        n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]).astype(np.float64)
+        self.normals = n
+        self.rays_traced = 0
+
+    def trace(self, origins: np.ndarray, directions: np.ndarray, t_min: float | np.ndarray = 0.0,
+              t_max: float | np.ndarray = 3e38, any_hit: bool = False) -> RayHits:
+        directions = np.asarray(directions, np.float64).reshape(-1, 3)
+        n = len(directions)
+        t_min = np.broadcast_to(np.asarray(t_min, np.float64), (n,))
+        t_max = np.broadcast_to(np.asarray(t_max, np.float64), (n,))
+        # Embree has no t_min here: start the rays t_min further along instead
+        start = (np.asarray(origins, np.float64).reshape(-1, 3) + directions * t_min[:, None]).astype(np.float32)
+        span = np.maximum(t_max - t_min, 0.0).astype(np.float32)
+        dirs32 = directions.astype(np.float32)
+        triangle = np.full(n, -1, np.int64)
+        t = span.astype(np.float32) + t_min.astype(np.float32)
+        u = np.zeros(n, np.float32)
+        v = np.zeros(n, np.float32)
+        self.rays_traced += n
+        if self.mesh is None or n == 0:
+            return RayHits(triangle, np.zeros(n, bool), t, u, v)
+        for lo in range(0, n, _CHUNK * 4):
+            hi = min(n, lo + _CHUNK * 4)
+            if any_hit:
+                occluded = self.scene.run(start[lo:hi], dirs32[lo:hi], dists=span[lo:hi].copy(), query="OCCLUDED")
+                triangle[lo:hi] = np.where(np.asarray(occluded) >= 0, 0, -1)
+                continue
+            res = self.scene.run(start[lo:hi], dirs32[lo:hi], dists=span[lo:hi].copy(), output=1)
+            prim = np.asarray(res["primID"], np.int64)
+            hit = (np.asarray(res["geomID"]) >= 0) & (prim >= 0)
+            triangle[lo:hi] = np.where(hit, prim, -1)
+            t[lo:hi] = np.where(hit, res["tfar"] + t_min[lo:hi], t[lo:hi])
+            u[lo:hi], v[lo:hi] = res["u"], res["v"]
+        hit = triangle >= 0
+        back = np.zeros(n, bool)
+        if not any_hit:
+            back[hit] = np.einsum("ij,ij->i", directions[hit], self.normals[triangle[hit]]) > 0
+        return RayHits(triangle, back, t, u, v)
+
+
+def make_ray_caster(gpu: GpuContext, triangles: np.ndarray, backend: str = "auto"):
+    """'gl' (compute shader), 'embree' (CPU), or 'auto': Embree on a software rasteriser when
+    embreex is installed, else the GL path. PROBEBAKE_RAY_BACKEND overrides 'auto'."""
+    if backend == "auto":
+        backend = os.environ.get("PROBEBAKE_RAY_BACKEND", "auto")
+    if backend == "auto":
+        software = any(name in gpu.renderer.lower() for name in ("llvmpipe", "softpipe", "swrast"))
+        backend = "gl"
+        if software:
+            try:
+                import embreex  # noqa: F401
+                backend = "embree"
+            except ImportError:
+                backend = "gl"
+    if backend == "embree":
+        return EmbreeRayCaster(triangles)
+    if backend == "gl":
+        return RayCaster(gpu, triangles)
+    raise ValueError(f"unknown ray backend {backend!r}: choose auto, gl or embree")

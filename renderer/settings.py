@@ -18,6 +18,7 @@ class BakeSettings:
     emitter_shadow_samples: int = 16     # shadow rays per (cache point, emitter triangle)
     probe_emitter_samples: int = 32      # shadow rays per (probe, emitter triangle)
     analytic_emitters_max: int = 256     # brightest emissive triangles treated as area lights
+    shadow_ray_budget: int = 4_000_000   # caps analytic emitters x (cache points + probes) x samples
     bounce_tolerance: float = 1e-4       # stop when the largest relative change is below this
     max_bounces: int = 200
     classify_rays: int = 64              # rays per lattice point for inside/empty tests
@@ -30,6 +31,7 @@ class BakeSettings:
     depth_resolution: int = 16           # octahedral interior texels per side (+1 border each side)
     auto_probes_per_axis: int = 8
     batch_probes: int = 128
+    ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
     seed: int = 0
 
     @classmethod
@@ -76,6 +78,7 @@ class BakeSettings:
             (4 <= self.depth_resolution <= 64, "depth_resolution must be within 4..64"),
             (2 <= self.auto_probes_per_axis <= 64, "auto_probes_per_axis must be within 2..64"),
             (1 <= self.batch_probes <= 1024, "batch_probes must be within 1..1024"),
+            (self.ray_backend in ("auto", "gl", "embree"), "ray_backend must be auto, gl or embree"),
         ]
         for ok, message in checks:
             if not ok:
@@ -87,10 +90,10 @@ class BakeSettings:
 
 _PRESET_VALUES = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, bounce_tolerance=1e-3, max_bounces=100, classify_rays=32,
+                  probe_emitter_samples=16, shadow_ray_budget=1_000_000, bounce_tolerance=1e-3, max_bounces=100, classify_rays=32,
                   auto_probes_per_axis=4),
     "default": {},
     "high": dict(cube_resolution=64, cache_density=96.0, gather_rays=256, emitter_shadow_samples=32,
-                 probe_emitter_samples=64, bounce_tolerance=1e-5, max_bounces=400, classify_rays=128,
+                 probe_emitter_samples=64, shadow_ray_budget=16_000_000, bounce_tolerance=1e-5, max_bounces=400, classify_rays=128,
                  auto_probes_per_axis=12),
 }

@@ -177,7 +177,8 @@ class EmitterSet:
 
 def select_emitters(scene: Scene, triangles_local: np.ndarray, max_analytic: int) -> EmitterSet:
     """Mean emitted radiance per triangle (degree-5 rule over the triangle); the brightest
-    `max_analytic` by power are analytic, the rest gathered."""
+    `max_analytic` by power are analytic, the rest gathered (their light reaches the cache
+    through the gather rays, and the probes through the rasterised capture)."""
     t_count = len(triangles_local)
     emissive_mats = [i for i, m in enumerate(scene.materials) if np.max(m.emissive) > 0]
     candidates = np.nonzero(np.isin(scene.material_index, emissive_mats) & (scene.triangle_areas > 0))[0]

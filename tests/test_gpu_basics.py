@@ -149,3 +149,26 @@ def test_compile_error_names_file_and_line(gpu, tmp_path, monkeypatch):
     (tmp_path / "loop.glsl").write_text('#include "loop.glsl"\n')
     with pytest.raises(ShaderError, match="circular"):
         preprocess("loop.glsl")
+
+
+def test_embree_and_gl_ray_queries_agree(gpu, rng):
+    pytest.importorskip("embreex")
+    from renderer.raycast import EmbreeRayCaster
+    tris = rng.uniform(-1, 1, (300, 3, 3))
+    tris = tris[:, 0:1] + 0.3 * (tris - tris[:, 0:1])
+    gl, cpu = RayCaster(gpu, tris), EmbreeRayCaster(tris)
+    origins = rng.uniform(-1.2, 1.2, (4000, 3))
+    dirs = rng.normal(size=(4000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    a, b = gl.trace(origins, dirs, t_min=1e-3), cpu.trace(origins, dirs, t_min=1e-3)
+    same = a.triangle == b.triangle
+    assert same.mean() > 0.999
+    both = same & a.hit
+    np.testing.assert_allclose(a.t[both], b.t[both], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(a.u[both], b.u[both], atol=1e-4)
+    assert (a.back[both] == b.back[both]).all()
+    ref, _ = _brute_closest_hits(tris, origins + dirs * 1e-3, dirs)
+    assert (b.triangle == ref).mean() > 0.999
+    # bounded and any-hit queries
+    a, b = gl.trace(origins, dirs, 1e-3, 0.5, any_hit=True), cpu.trace(origins, dirs, 1e-3, 0.5, any_hit=True)
+    assert (a.hit == b.hit).mean() > 0.999
