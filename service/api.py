@@ -71,14 +71,14 @@ class ServiceContext:
         return self._renderer_version  # type: ignore[return-value]
 
 
-def get_ctx(request: Request) -> ServiceContext:
+async def get_ctx(request: Request) -> ServiceContext:
     return request.app.state.ctx
 
 
 Ctx = Annotated[ServiceContext, Depends(get_ctx)]
 
 
-def get_owner(request: Request, ctx: Ctx) -> str:
+async def get_owner(request: Request, ctx: Ctx) -> str:
     """The caller's owner tag: '' without keys; a hash of the bearer key when keys are configured."""
     keys = ctx.settings.api_keys
     if not keys:

@@ -9,7 +9,7 @@ import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
@@ -60,7 +60,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="probebake", version="1", description=DESCRIPTION, lifespan=lifespan)
     app.state.ctx = ctx
     install_error_handlers(app)
-    _limit_json_bodies(app, settings)
+    app.add_middleware(JsonBodyCap, limit=settings.max_json_bytes)
     app.include_router(api.router)
 
     @app.get(
@@ -126,15 +126,24 @@ def _health(ctx: ServiceContext) -> HealthPublic:
     )
 
 
-def _limit_json_bodies(app: FastAPI, settings: Settings) -> None:
-    """413 for a declared body over the JSON cap (uploads have their own, larger cap)."""
+class JsonBodyCap:
+    """Pure ASGI middleware: 413 for a declared body over the JSON cap (uploads have their own cap)."""
 
-    @app.middleware("http")
-    async def _cap(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length and length.isdigit() and request.url.path != "/v1/scenes" and int(length) > settings.max_json_bytes:
-            return JSONResponse(
-                error_body("body_too_large", f"the request body is over the limit of {settings.max_json_bytes} bytes"),
-                status_code=413,
-            )
-        return await call_next(request)
+    def __init__(self, app, limit: int, exempt: tuple[str, ...] = ("/v1/scenes",)):
+        self.app = app
+        self.limit = limit
+        self.exempt = exempt
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope.get("path") not in self.exempt:
+            for name, value in scope.get("headers", ()):
+                if name == b"content-length":
+                    if value.isdigit() and int(value) > self.limit:
+                        response = JSONResponse(
+                            error_body("body_too_large", f"the request body is over the limit of {self.limit} bytes"),
+                            status_code=413,
+                        )
+                        await response(scope, receive, send)
+                        return
+                    break
+        await self.app(scope, receive, send)

@@ -6,6 +6,7 @@ Every wait is bounded; no test asserts a time (durations are printed for the clo
 
 from __future__ import annotations
 
+import asyncio
 import io
 import json
 import os
@@ -24,6 +25,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
+from service.loadcheck import cache_hit_latency, poll_latency
 from service.settings import Settings
 from tests.test_service_support import FAKE_CALLABLE, room_glb
 
@@ -199,10 +201,15 @@ def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tm
     assert manifest
     assert httpx.get(f"{base}/v1/bakes/{bid}/probes.bin", timeout=30).content
 
-    t0 = time.perf_counter()
     hit = httpx.post(f"{base}/v1/bakes", json=request, timeout=30)
-    print(f"cache hit over loopback: {1000 * (time.perf_counter() - t0):.1f} ms")
     assert hit.status_code == 200 and hit.json()["cached"] is True and hit.json()["id"] == bid
+
+    # a short bounded load run: 50 concurrent clients polling the status, 20 cache hits (printed, not asserted)
+    polls = asyncio.run(poll_latency(base, f"/v1/bakes/{bid}", clients=50, requests_per_client=10, time_cap_s=60))
+    hits = cache_hit_latency(base, request, n=20)
+    print(f"\nstatus poll, 50 clients: {json.dumps(polls)}\ncache hit: {json.dumps(hits)}")
+    assert polls["errors"] == 0 and polls["requests"] > 0
+    assert hits["errors"] == 0
 
     # ---- kill -9 the service while a bake runs; the restarted service finishes it
     slow = {"scene_id": sid, "volumes": [SLOW_VOLUME], "preset": "default"}
