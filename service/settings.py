@@ -54,6 +54,12 @@ class Settings(BaseSettings):
     max_sample_points: int = Field(100_000, gt=0)
     scene_load_timeout_s: float = Field(120.0, gt=0)
 
+    @field_validator("data")
+    @classmethod
+    def _absolute_data(cls, value: Path) -> Path:
+        # worker processes and later chdirs must see the same folder
+        return Path(value).expanduser().resolve()
+
     @field_validator("api_keys", mode="before")
     @classmethod
     def _split_keys(cls, value):

@@ -41,6 +41,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 FINISHED = ("succeeded", "failed", "canceled")
+ALIVE_GRACE = 10  # a running bake of a live local worker process is requeued after this many heartbeat timeouts
 
 
 class Base(DeclarativeBase):
@@ -503,10 +504,20 @@ class JobStore:
         with self.session() as s:
             running = s.scalars(select(BakeRecord).where(BakeRecord.status == "running")).all()
             workers = {w.id: w for w in s.scalars(select(WorkerRecord)).all()}
+            host = socket.gethostname()
             for bake in running:
                 worker = workers.get(bake.worker_id or "")
-                stale = bake.heartbeat_at is None or now - bake.heartbeat_at > timeout_s
-                if not stale and self.worker_alive(worker, timeout_s, now):
+                if worker is None or worker.stopped:
+                    dead, limit = True, timeout_s
+                elif worker.hostname == host:
+                    # its process is visible: trust it over a late heartbeat (a long GL call may hold the
+                    # GIL), up to ALIVE_GRACE timeouts; a process that is gone is dead at once
+                    dead = not process_alive(worker.pid, worker.proc_start)
+                    limit = timeout_s * ALIVE_GRACE
+                else:
+                    dead, limit = now - worker.heartbeat_at > timeout_s, timeout_s
+                stale = bake.heartbeat_at is None or now - bake.heartbeat_at > limit
+                if not (dead or stale):
                     continue
                 values: dict[str, Any]
                 if bake.cancel_requested:

@@ -294,3 +294,26 @@ def test_worker_pool_respawns_a_killed_worker_and_requeues_its_bake(tmp_path, mo
         assert final["attempts"] == 2
     # the lifespan's shutdown stopped the worker process
     assert not pid_alive(new_pid)
+
+
+def test_a_graceful_stop_gives_the_running_bake_back(tmp_path, monkeypatch):
+    """Stopping the service (lifespan shutdown: SIGTERM to the workers) puts a running bake back in the
+    queue without using up an attempt; the next start finishes it."""
+    monkeypatch.setenv("PROBEBAKE_FAKE_STEPS", "200")
+    monkeypatch.setenv("PROBEBAKE_FAKE_STEP_S", "0.05")
+    monkeypatch.setenv("PYTHONPATH", str(REPO))
+    settings = Settings(data=tmp_path / "data", workers=1, bake_callable=FAKE_CALLABLE, heartbeat_interval_s=0.2,
+                        poll_interval_s=0.05, progress_interval_s=0.0)
+    with TestClient(create_app(settings)) as client:
+        wait_for(lambda: client.get("/healthz").status_code == 200, "the worker process", START_TIMEOUT_S)
+        sid = client.post("/v1/scenes", content=room_glb(), headers={"Content-Type": "model/gltf-binary"}).json()["id"]
+        bid = client.post("/v1/bakes", json={"scene_id": sid, "volumes": [TINY_VOLUME]}).json()["id"]
+        wait_for(lambda: client.get(f"/v1/bakes/{bid}").json()["progress"] > 0, "the bake to start", 60)
+    with TestClient(create_app(settings.model_copy(update={"workers": 0}))) as client:
+        body = client.get(f"/v1/bakes/{bid}").json()
+        assert body["status"] == "queued" and body["attempts"] == 0 and body["stage"] == "requeued", body
+    monkeypatch.setenv("PROBEBAKE_FAKE_STEP_S", "0")
+    with TestClient(create_app(settings)) as client:
+        final = wait_for(lambda: (b := client.get(f"/v1/bakes/{bid}").json())["status"] in
+                         ("succeeded", "failed", "canceled") and b, "the bake after the restart", BAKE_TIMEOUT_S)
+        assert final["status"] == "succeeded" and final["attempts"] == 1, final
