@@ -138,11 +138,19 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")
         stages.begin("transport", 0.20)
-        transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng, eps)
         gathered = emitters.gathered[cache.triangle][:, None]
-        source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
-                  + cache.albedo * miss[:, None] * scene.environment[None, :])
-        radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance, s.max_bounces)
+        lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or (scene.environment > 0).any())
+        if lit:
+            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng, eps)
+            source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
+                      + cache.albedo * miss[:, None] * scene.environment[None, :])
+            radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
+                                                  s.max_bounces)
+        else:  # nothing emits: every probe is black, skip the gather and the bounces
+            gather_rays, radiance = 0, np.zeros((cache.size, 3))
+            convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,
+                           "tail_added": False, "converged": True,
+                           "skipped": "no light: no emissive material, punctual light or environment"}
         cache.radiance = radiance
         # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact)
         analytic_index = np.full(scene.triangle_count, -1)

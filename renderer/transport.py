@@ -306,20 +306,21 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
     the miss fraction (M,) and the number of rays traced."""
     m = cache.size
-    local = cosine_directions(rays)
+    local = cosine_directions(rays).astype(np.float32)
     tangent, bitangent = orthonormal_frames(cache.normal)
+    frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
     rows_all, cols_all, vals_all = [], [], []
     miss = np.zeros(m)
     chunk = max(1, (1 << 21) // rays)
     for start in range(0, m, chunk):
         stop = min(m, start + chunk)
         phi = rng.uniform(0, 2 * np.pi, stop - start)
-        c, s = np.cos(phi), np.sin(phi)
-        lx = local[None, :, 0] * c[:, None] - local[None, :, 1] * s[:, None]
-        ly = local[None, :, 0] * s[:, None] + local[None, :, 1] * c[:, None]
-        lz = np.broadcast_to(local[None, :, 2], lx.shape)
-        dirs = (lx[..., None] * tangent[start:stop, None] + ly[..., None] * bitangent[start:stop, None]
-                + lz[..., None] * cache.normal[start:stop, None])
+        c, s = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
+        # rotate each point's frame about its normal by phi, then map the shared local set
+        spin = frames[start:stop].copy()
+        spin[:, 0] = c[:, None] * frames[start:stop, 0] + s[:, None] * frames[start:stop, 1]
+        spin[:, 1] = -s[:, None] * frames[start:stop, 0] + c[:, None] * frames[start:stop, 1]
+        dirs = np.einsum("rk,mkj->mrj", local, spin)
         origin = cache.position[start:stop] + cache.normal[start:stop] * eps
         hits = caster.trace(np.repeat(origin, rays, axis=0), dirs.reshape(-1, 3), t_min=eps)
         point = np.repeat(np.arange(start, stop), rays)
