@@ -41,33 +41,50 @@ def _summary(latencies_s: list[float], errors: int, wall_s: float) -> dict[str, 
             "mean_ms": round(statistics.fmean(ms), 2)}
 
 
+async def _raw_get_loop(host: str, port: int, request: bytes, count: int, deadline: float,
+                        latencies: list[float]) -> int:
+    """One keep-alive connection sending `count` GETs in a row; returns the number of non-200 answers.
+    A minimal HTTP/1.1 client (Content-Length bodies only), so that the client's own CPU cost stays
+    small next to the server's on a shared machine."""
+    errors = 0
+    reader, writer = await asyncio.wait_for(asyncio.open_connection(host, port), 10)
+    try:
+        for _ in range(count):
+            if time.monotonic() > deadline:
+                break
+            t0 = time.perf_counter()
+            writer.write(request)
+            await writer.drain()
+            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10)
+            lines = head.split(b"\r\n")
+            length = 0
+            for line in lines[1:]:
+                if line.lower().startswith(b"content-length:"):
+                    length = int(line.split(b":", 1)[1])
+            await asyncio.wait_for(reader.readexactly(length), 10)
+            latencies.append(time.perf_counter() - t0)
+            errors += lines[0].split()[1] != b"200"
+    finally:
+        writer.close()
+    return errors
+
+
 async def poll_latency(base: str, path: str, clients: int = 50, requests_per_client: int = 20,
                        headers: dict[str, str] | None = None, time_cap_s: float = 60.0) -> dict[str, Any]:
-    """`clients` concurrent connections, each sending `requests_per_client` GETs of `path` in a row."""
+    """`clients` concurrent keep-alive connections, each sending `requests_per_client` GETs of `path`."""
     _check_loopback(base)
+    url = urlparse(base)
+    host, port = url.hostname or "127.0.0.1", url.port or 80
+    extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
+    request = f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\n{extra}\r\n".encode()
     latencies: list[float] = []
-    errors = 0
     deadline = time.monotonic() + time_cap_s
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-
-    async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=10.0) as client:
-        async def one_client() -> None:
-            nonlocal errors
-            for _ in range(requests_per_client):
-                if time.monotonic() > deadline:
-                    return
-                t0 = time.perf_counter()
-                try:
-                    r = await client.get(path)
-                    ok = r.status_code == 200
-                except httpx.HTTPError:
-                    ok = False
-                latencies.append(time.perf_counter() - t0)
-                errors += not ok
-
-        t0 = time.perf_counter()
-        await asyncio.gather(*(one_client() for _ in range(clients)))
-        wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    results = await asyncio.gather(
+        *(_raw_get_loop(host, port, request, requests_per_client, deadline, latencies) for _ in range(clients)),
+        return_exceptions=True)
+    wall = time.perf_counter() - t0
+    errors = sum(r if isinstance(r, int) else requests_per_client for r in results)
     out = _summary(latencies, errors, wall)
     out.update(clients=clients, path=path)
     return out
