@@ -24,15 +24,18 @@ def sh_rel_err(sh: np.ndarray, sh_ref: np.ndarray) -> float:
     return float(np.linalg.norm(sh - sh_ref) / np.linalg.norm(sh_ref))
 
 
+PROBE_NORM_FLOOR = 0.01
+
+
 def per_probe_err(sh: np.ndarray, sh_ref: np.ndarray) -> np.ndarray:
-    """(P,) relative SH error of each probe: ||L_p - L_ref,p|| / ||L_ref,p|| (inf where the
-    reference probe is black and ours is not, 0 where both are black)."""
+    """(P,) relative SH error of each probe: ||L_p - L_ref,p|| / max(||L_ref,p||, f * mean_p
+    ||L_ref,p||), f = PROBE_NORM_FLOOR (1%): a probe that is black in the reference (inside
+    geometry) but lit in ours gives a large finite number instead of inf; 0 if all are black."""
     sh, sh_ref = _as64(sh), _as64(sh_ref)
     num = np.linalg.norm((sh - sh_ref).reshape(len(sh), -1), axis=1)
     den = np.linalg.norm(sh_ref.reshape(len(sh_ref), -1), axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.where(num > 0, np.inf, 0.0))
-    return err
+    den = np.maximum(den, PROBE_NORM_FLOOR * den.mean())
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 0)
 
 
 def max_probe_err(sh: np.ndarray, sh_ref: np.ndarray) -> float:

@@ -44,7 +44,7 @@ import numpy as np
 from bench.sh import sh_basis, sh_basis_rows
 
 CACHE_DIR = Path(__file__).resolve().parent / "results" / "cache"
-REFERENCE_VERSION = "1"  # bump when the reference's results change, to invalidate caches
+REFERENCE_VERSION = "2"  # bump when the reference's results change, to invalidate caches
 BATCH_RAYS = 1 << 20
 MIN_LLVM = 16
 
@@ -206,21 +206,50 @@ def _rgb(v) -> dict:
     return {"type": "rgb", "value": [float(x) for x in np.broadcast_to(np.asarray(v, float), 3)]}
 
 
-def _mesh(mi, name: str, tris: np.ndarray, bsdf, emitter=None, face_attrs=None):
-    """A Mitsuba mesh with flat face normals. tris : (n, 3, 3) float64."""
+def _mesh(mi, name: str, tris: np.ndarray, bsdf, emitter=None, face_attrs=None, uv=None):
+    """A Mitsuba mesh with flat face normals. tris : (n, 3, 3) float64; uv : (n, 3, 2) or None."""
     props = mi.Properties()
     props["bsdf"] = bsdf
     if emitter is not None:
         props["emitter"] = emitter
     n = len(tris)
-    mesh = mi.Mesh(name, 3 * n, n, props=props, has_vertex_normals=False, has_vertex_texcoords=False)
+    mesh = mi.Mesh(name, 3 * n, n, props=props, has_vertex_normals=False, has_vertex_texcoords=uv is not None)
     for key, values in (face_attrs or {}).items():
         mesh.add_attribute(key, 3, np.ascontiguousarray(values, np.float32).ravel())
     params = mi.traverse(mesh)
     params["vertex_positions"] = np.ascontiguousarray(tris, np.float32).ravel()
     params["faces"] = np.arange(3 * n, dtype=np.uint32)
+    if uv is not None:
+        params["vertex_texcoords"] = np.ascontiguousarray(uv, np.float32).ravel()
     params.update()
     return mesh
+
+
+_WRAP = {10497: "repeat", 33071: "clamp", 33648: "mirror"}
+
+
+def _usable_texture(scene, tex) -> bool:
+    return tex is not None and tex.texcoord < len(scene.uv_sets) and np.asarray(tex.image).size > 0
+
+
+def _transformed_uv(tex, uv: np.ndarray) -> np.ndarray:
+    """(n, 3, 2) UVs after the texture's KHR_texture_transform matrix."""
+    m = np.asarray(tex.uv_transform, np.float64)
+    return np.asarray(uv, np.float64) @ m[:2, :2].T + m[:2, 2]
+
+
+def _bitmap(mi, tex, factor, notes: list[str], what: str) -> dict:
+    """Mitsuba bitmap texture of factor x image RGB (linear, bilinear, glTF UV: (0,0) = top-left,
+    the same convention as Mitsuba's)."""
+    img = np.asarray(tex.image, np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    rgb = img[..., :3] if img.shape[2] >= 3 else np.repeat(img[..., :1], 3, axis=2)
+    rgb = np.ascontiguousarray(rgb * np.asarray(factor, np.float32).reshape(1, 1, 3))
+    if tex.wrap_s != tex.wrap_t:
+        notes.append(f"{what}: wrap modes differ per axis; Mitsuba uses the s mode for both")
+    return {"type": "bitmap", "bitmap": mi.Bitmap(rgb), "raw": True, "filter_type": "bilinear",
+            "wrap_mode": _WRAP.get(tex.wrap_s, "repeat")}
 
 
 def _spectrum_or_attr(values: np.ndarray, attr: str) -> dict:
@@ -251,21 +280,39 @@ def build_reference_scene(scene) -> ReferenceScene:
             continue
         t, alb, em = tris[sel], albedo[sel], emission[sel]
         two = bool(mat.double_sided)
-        diffuse = {"type": "diffuse", "reflectance": _spectrum_or_attr(alb, "face_albedo")}
+        # Textures are mapped for real (per-vertex UVs, one UV set per mesh: the base colour's,
+        # else the emissive's); an emissive texture on another UV set falls back to its
+        # per-triangle mean.
+        tex_b = mat.base_color_texture if _usable_texture(scene, mat.base_color_texture) else None
+        tex_e = mat.emissive_texture if _usable_texture(scene, mat.emissive_texture) else None
+        uv_tex = tex_b or tex_e
+        uv = None if uv_tex is None else _transformed_uv(uv_tex, scene.uv_sets[uv_tex.texcoord][sel])
+        if tex_e is not None and uv_tex is not tex_e and not (
+                tex_e.texcoord == uv_tex.texcoord and np.allclose(tex_e.uv_transform, uv_tex.uv_transform)):
+            notes.append(f"material {mat.name!r}: emissive texture on another UV mapping: per-triangle mean")
+            tex_e = None
+        if tex_b is not None:
+            reflectance = _bitmap(mi, tex_b, np.clip(mat.base_color, 0, 1), notes, f"material {mat.name!r}")
+        else:
+            reflectance = _spectrum_or_attr(alb, "face_albedo")
+        diffuse = {"type": "diffuse", "reflectance": reflectance}
         bsdf_desc = {"type": "twosided", "material": diffuse} if two else diffuse
         attrs = {"face_albedo": alb}
         emits = bool((em > 0).any())
         emitter_desc = None
         if emits:
-            emitter_desc = {"type": "area", "radiance": _spectrum_or_attr(em, "face_emission")}
+            radiance = (_bitmap(mi, tex_e, np.maximum(mat.emissive, 0), notes, f"material {mat.name!r}")
+                        if tex_e is not None else _spectrum_or_attr(em, "face_emission"))
+            emitter_desc = {"type": "area", "radiance": radiance}
             attrs["face_emission"] = em
         desc[f"mesh_{mat_i}"] = _mesh(mi, f"mesh_{mat_i}", t, mi.load_dict(bsdf_desc),
-                                      mi.load_dict(emitter_desc) if emits else None, attrs)
+                                      mi.load_dict(emitter_desc) if emits else None, attrs, uv)
         if emits and two:
             # Back-side emission: a flipped copy just behind the original (front = away from it).
             back = t[:, ::-1] - 1e-5 * diag * normals[sel][:, None, :]
             desc[f"mesh_{mat_i}_back"] = _mesh(mi, f"mesh_{mat_i}_back", back, mi.load_dict(bsdf_desc),
-                                               mi.load_dict(emitter_desc), attrs)
+                                               mi.load_dict(emitter_desc), attrs,
+                                               None if uv is None else uv[:, ::-1])
     for li, light in enumerate(scene.lights):
         power = np.asarray(light.color, float) * float(light.intensity)
         if not np.any(power > 0):

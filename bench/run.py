@@ -33,6 +33,7 @@ from bench.sh import fibonacci_sphere
 
 RESULTS = Path(__file__).resolve().parent / "results"
 INSET = 0.15  # probe lattice spans the bounds minus this fraction at each side
+BIG_TRIANGLES = 20_000
 
 
 @dataclass
@@ -53,6 +54,7 @@ class Mode:
     irr_rays: int             # rays per normal for irr_true_rms
     sweep: tuple[int, ...]    # reference rays per probe
     variations: tuple[tuple[str, dict], ...]
+    big_variations: tuple[tuple[str, dict], ...]  # for scenes of over BIG_TRIANGLES triangles
 
     @property
     def label(self) -> str:
@@ -60,12 +62,14 @@ class Mode:
 
 
 QUICK = Mode(True, 3, 1 << 19, 1 << 11, (1 << 12, 1 << 14, 1 << 16),
-             (("draft", {}), ("default", {}), ("high", {})))
+             (("draft", {}), ("default", {})),  # "high" alone takes ~30 s on the Cornell room
+             (("default", {}),))  # ~70 s for godot_occlusion_room (63k triangles) at 3^3 probes
 FULL = Mode(False, 4, 1 << 21, 1 << 14, (1 << 12, 1 << 14, 1 << 16, 1 << 18),
             (("draft", {}), ("default", {}), ("high", {}),
              ("default", {"cube_resolution": 16}), ("default", {"cube_resolution": 64}),
              ("default", {"bounce_tolerance": 1e-3}), ("default", {"bounce_tolerance": 1e-5}),
-             ("default", {"gather_rays": 64}), ("default", {"gather_rays": 256})))
+             ("default", {"gather_rays": 64}), ("default", {"gather_rays": 256})),
+            (("draft", {}), ("default", {}), ("high", {})))
 
 
 # --------------------------------------------------------------------------- scenes
@@ -192,6 +196,12 @@ def score(sh: np.ndarray, gt: np.ndarray, e_true: np.ndarray, normals: np.ndarra
             "irr_true_rms": metrics.irr_true_rms(sh, e_true, normals)}
 
 
+def black_reference_probes(sh_ref: np.ndarray) -> np.ndarray:
+    """Indices of probes whose reference SH is (almost) zero while others are lit."""
+    norms = np.linalg.norm(sh_ref.reshape(len(sh_ref), -1), axis=1)
+    return np.flatnonzero(norms <= 1e-6 * max(norms.mean(), 1e-300))
+
+
 def emitters_facing_surfaces(case: Case) -> float:
     """Fraction of emitter area whose front face meets geometry within 1% of the scene
     diagonal (an emitter pointing into a wall: usually a winding mistake)."""
@@ -233,7 +243,8 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
 
     bakes = []
     if bake_scene is not None:
-        for preset, settings in mode.variations:
+        big = case.scene.triangle_count > BIG_TRIANGLES
+        for preset, settings in (mode.big_variations if big else mode.variations):
             label = setting_label(preset, settings)
             try:
                 bakes.append((label, settings, run_bake(bake_scene, case, preset, settings)))
@@ -270,22 +281,33 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
           f"({gt.traced} probes traced, {summary['gt_seconds']:.1f} s); "
           f"L2 floor irr_true_rms {summary['l2_floor_irr_true_rms']:.3f}", flush=True)
 
-    direct = None
+    direct_cache: dict[bytes, np.ndarray] = {}
     for label, settings, bake in bakes:
-        same = bake["positions"].shape == positions.shape and np.allclose(bake["positions"], positions)
-        if not same or not np.array_equal(bake["valid"], valid):
-            print(f"   {label}: probe positions differ from the default bake's: skipped", flush=True)
-            summary.setdefault("bake_failures", {})[label] = "positions differ"
-            continue
-        ref_sh = gt.sh
+        bpos = bake["positions"][bake["valid"]]
+        if len(bpos) != len(pos) or not np.array_equal(bpos, pos):
+            # another preset relocated or classified probes differently: score it on its own
+            # positions (the per-probe cache traces only the probes that are new)
+            bgt = R.ground_truth_sh(case.scene, bpos, mode.gt_rays)
+            be_true = R.ground_truth_irradiance(case.scene, bpos, normals, mode.irr_rays)
+            ref_sh = bgt.sh
+        else:
+            ref_sh, be_true = gt.sh, e_true
         if _includes_punctual_direct(bake, settings):
-            direct = R.punctual_direct_sh(case.scene, pos) if direct is None else direct
-            ref_sh = gt.sh + direct
+            key = bpos.tobytes()
+            if key not in direct_cache:
+                direct_cache[key] = R.punctual_direct_sh(case.scene, bpos)
+            ref_sh = ref_sh + direct_cache[key]
         row = {"scene": case.name, "method": "probebake", "setting": label, "seconds": bake["seconds"],
-               **score(bake["sh"][valid], ref_sh, e_true, normals), "probes": int(valid.sum())}
-        for key in ("bounces", "last_relative_change", "transport"):
-            if key in bake["stats"]:
-                row[key] = bake["stats"][key]
+               **score(bake["sh"][bake["valid"]], ref_sh, be_true, normals), "probes": len(bpos)}
+        black = black_reference_probes(ref_sh)
+        if len(black):
+            row["black_reference_probes"] = bpos[black].tolist()
+            print(f"   {label}: {len(black)} valid probe(s) see no light in the reference (inside "
+                  f"geometry?): {np.round(bpos[black], 3).tolist()}", flush=True)
+        transport = bake["stats"].get("transport", {})
+        for key in ("bounces", "last_relative_change", "converged"):
+            if key in transport:
+                row[f"transport_{key}"] = transport[key]
         rows.append(row)
 
     if do_mitsuba:

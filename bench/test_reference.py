@@ -12,7 +12,7 @@ import pytest
 from bench import reference as R
 from bench.analytic import polygon_solid_angle, polygon_vector_irradiance
 from bench.sh import sh_basis
-from renderer.scene_types import Light, Material
+from renderer.scene_types import Light, Material, Texture
 from tests.scenes import furnace_box, make_scene, quad_triangles
 
 try:
@@ -141,6 +141,29 @@ def test_directional_light_is_not_seen_but_bounces():
     expect = C0 * 0.6 * 2.0 / np.pi * polygon_solid_angle(p, q)
     err = abs(sh[0] / expect - 1)
     print(f"directional bounce: band-0 error {err:.2e}")
+    assert err < 5e-3
+
+
+def test_base_color_texture_is_mapped():
+    """A floor whose texture is dark (0.2) where x < 0 and bright (0.8) where x > 0, lit by a
+    sun straight down (E0): c0 = C0 E0 / pi (0.2 Omega_left + 0.8 Omega_right). A
+    per-triangle mean albedo would get this wrong (both triangles straddle x = 0)."""
+    q, _ = _floor(1.0)
+    img = np.ones((64, 64, 4), np.float32)
+    img[:, :32, :3], img[:, 32:, :3] = 0.2, 0.8
+    mat = Material("checker", base_color=np.ones(3), base_color_texture=Texture(img))
+    tris = quad_triangles(q)
+    uv = np.stack([(tris[..., 0] + 1) / 2, (tris[..., 2] + 1) / 2], axis=-1).astype(np.float32)
+    sun = Light("directional", color=np.ones(3), intensity=2.0, direction=np.array([0.0, -1.0, 0.0]))
+    scene = make_scene([(tris, mat)], lights=[sun])
+    scene.uv_sets = [uv]
+    p = np.array([0.3, 0.6, -0.2])
+    sh = R.incident_radiance_sh(scene, p[None], 1 << 16, seed=6)[0, :, 0]
+    left = np.array([[-1, 0, -1], [-1, 0, 1], [0, 0, 1], [0, 0, -1]], float)
+    right = left + np.array([1.0, 0, 0])
+    expect = C0 * 2.0 / np.pi * (0.2 * polygon_solid_angle(p, left) + 0.8 * polygon_solid_angle(p, right))
+    err = abs(sh[0] / expect - 1)
+    print(f"textured floor: band-0 error {err:.2e}")
     assert err < 5e-3
 
 

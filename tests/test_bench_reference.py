@@ -61,6 +61,9 @@ def test_metrics():
     bumped[2] *= 1.1
     per = metrics.per_probe_err(bumped, ref)
     assert np.isclose(metrics.max_probe_err(bumped, ref), 0.1) and np.isclose(per[[0, 1, 3, 4]], 0).all()
+    dark = ref.copy()
+    dark[1] = 0.0  # a probe inside geometry: black in the reference
+    assert np.isfinite(metrics.max_probe_err(ref, dark)) and metrics.max_probe_err(ref, dark) > 10
     const = np.zeros((4, 9, 3))
     const[:, 0] = 1.0
     assert np.isclose(metrics.irr_rel_rms(1.03 * const, const), 0.03)
