@@ -256,13 +256,14 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
 def _store_scene(ctx: ServiceContext, prepared, scene_id: str, summary: dict, size: int) -> None:
     scene_dir = ctx.data_dir / "scenes" / scene_id
     scene_dir.parent.mkdir(parents=True, exist_ok=True)
-    if scene_dir.exists():
-        shutil.rmtree(scene_dir, ignore_errors=True)
-    try:
-        os.replace(prepared.staging, scene_dir)
-    except OSError:
-        if not (scene_dir / prepared.entry).exists():  # a concurrent identical upload won the rename
-            raise
+    if not (scene_dir / prepared.entry).exists():  # else a concurrent identical upload stored it first: keep that
+        if scene_dir.exists():  # a folder left incomplete (files removed by hand): replace it
+            shutil.rmtree(scene_dir, ignore_errors=True)
+        try:
+            os.replace(prepared.staging, scene_dir)
+        except OSError:
+            if not (scene_dir / prepared.entry).exists():
+                raise
     ctx.store.add_scene(
         SceneRecord(
             id=scene_id,

@@ -180,8 +180,15 @@ def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosi
                     f" times; the limit is {settings.max_zip_ratio:g} (a zip bomb?)",
                 )
             target = dest.joinpath(*rel.parts)
-            target.parent.mkdir(parents=True, exist_ok=True)
             limit = info.file_size
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+            except OSError:
+                raise ApiError(
+                    400,
+                    "zip_invalid",
+                    f"cannot extract {info.filename!r}: a file in the zip has the name of its folder",
+                ) from None
             try:
                 with zf.open(info) as src, open(target, "xb") as out:
                     got = 0

@@ -444,12 +444,12 @@ def test_bad_volume_specs_are_422(client, volume, words):
 
 def test_non_finite_numbers_are_422(client):
     sid = scene_id(client)
-    raw = ('{"scene_id": "%s", "volumes": [{"min": [0, 0, NaN], "max": [1, 1, 1], "resolution": [2, 2, 2]}]}'
-           % sid)
+    volume = {"min": [0, 0, "NAN"], "max": [1, 1, 1], "resolution": [2, 2, 2]}
+    raw = json.dumps({"scene_id": sid, "volumes": [volume]}).replace('"NAN"', "NaN")
     detail = assert_error(client.post("/v1/bakes", content=raw, headers={"Content-Type": "application/json"}),
                           422, "validation_error")
     assert "volumes[0].min" in detail["message"]
-    raw = '{"scene_id": "%s", "settings": {"bounce_tolerance": Infinity}}' % sid
+    raw = json.dumps({"scene_id": sid, "settings": {"bounce_tolerance": "INF"}}).replace('"INF"', "Infinity")
     assert_error(client.post("/v1/bakes", content=raw, headers={"Content-Type": "application/json"}), 422)
 
 
@@ -731,3 +731,25 @@ def test_api_keys_isolate_owners(make_client):
     assert c.get(f"/v1/bakes/{bid}", headers=a).json()["status"] == "succeeded"
     # b's second ask returns b's cached record
     assert c.post("/v1/bakes", json=bake_request(sid), headers=b).json()["id"] == hid
+
+
+def test_zip_with_a_file_where_a_folder_must_go(client):
+    detail = assert_error(upload(client, zip_bytes({"a": b"x", "a/b.gltf": b"{}"}), ZIP), 400, "zip_invalid")
+    assert "a/b.gltf" in detail["message"]
+
+
+def test_concurrent_identical_uploads(client):
+    data = room_glb(tag=0.01)
+    results = []
+
+    def go():
+        results.append(upload(client, data).status_code)
+
+    threads = [threading.Thread(target=go) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(WAIT_S)
+    assert sorted(results)[0] in (200, 201) and all(code in (200, 201) for code in results), results
+    sid = client.get("/v1/scenes/" + upload(client, data).json()["id"]).json()["id"]
+    assert (ctx_of(client).data_dir / "scenes" / sid / "scene.glb").is_file()
