@@ -1,0 +1,511 @@
+"""Probe sampling: irradiance at world points from a bake (CONTRACT.md `probebake sample`).
+
+Design note: `shaders/include/probe_sampling.glsl` is the one sampling function (the 8
+lattice probes around the point, trilinear x backface x Chebyshev visibility, crush,
+renormalisation, fallback; then the blend of up to 3 volumes by distance, occlusion and
+priority); its header states every formula. This module holds
+
+- `BakeData` / `VolumeData`: a bake as plain numpy (`load_bake` reads probes.npz and
+  manifest.json; tests build one directly), no GPU state;
+- the numpy twin of every GLSL function (`chebyshev_visibility`, `octahedral_encode`,
+  `depth_moments_octahedral`, `depth_moments_sh`, `sample_volume_irradiance`,
+  `volume_weight`, `sample_irradiance_blended`), float64, the reference for tests;
+- `ProbeVolumesGpu`: uploads a BakeData into the SSBOs the GLSL reads, through a GpuContext,
+  and binds them (the preview and `sample_irradiance` use it);
+- `sample_irradiance`: `probebake sample` and `POST /v1/bakes/{id}/sample`.
+
+`depth` selects the visibility test: "octahedral" (moments maps), "sh" (the seed's SH depth,
+present when the bake ran with settings `depth: "sh"`), "none" (no visibility test, for the
+leak comparison) or None (the bake's own setting).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .sh import LAMBERT, sh_basis
+from .volumes import quaternion_matrix
+
+DEPTH_MODES = {"none": 0, "octahedral": 1, "sh": 2}
+WEIGHT_EPS = 1e-9            # PROBE_WEIGHT_EPS
+CRUSH_THRESHOLD = 0.2        # PROBE_CRUSH_THRESHOLD
+BACKFACE_FLOOR = 0.2         # PROBE_BACKFACE_FLOOR
+HEADER_VEC4S = 8             # vec4s per ProbeVolume in the GLSL struct
+_CHUNK = 1 << 18             # points per compute dispatch
+
+
+@dataclass
+class SamplingParams:
+    """Per-volume constants of the sampling function. Biases are fractions of the volume's
+    smallest cell size (DDGI's self-shadow bias is of that order); the variance floor keeps the
+    Chebyshev test defined where the depth map holds no variance (a flat wall seen head-on)."""
+
+    normal_bias: float = 0.1          # x min cell: along the surface normal
+    view_bias: float = 0.1            # x min cell: towards the viewer (`sample` uses the normal)
+    variance_floor: float = 1e-3      # (x min cell)^2
+    chebyshev_min: float = 0.05       # lower clamp of the cubed Chebyshev weight (DDGI: 0.05)
+
+
+@dataclass
+class VolumeData:
+    """One baked volume. center, half_extents : (3,); rotation : (3, 3) local -> world;
+    quaternion : (4,) x y z w; resolution : (3,) int; grid_positions, positions : (N, 3)
+    world (positions = capture points after relocation); sh : (N, 9, 3) radiance SH;
+    state : (N,) uint8; depth : (N, S, S, 2) octahedral (mean, mean^2) radial distance with
+    a one-texel border, or None; depth_sh : (N, 9, 2) SH of distance and distance^2, or None."""
+
+    name: str
+    center: np.ndarray
+    half_extents: np.ndarray
+    rotation: np.ndarray
+    resolution: np.ndarray
+    grid_positions: np.ndarray
+    positions: np.ndarray
+    sh: np.ndarray
+    state: np.ndarray
+    depth: np.ndarray | None = None
+    depth_sh: np.ndarray | None = None
+    priority: float = 0.0
+    blend_distance: float = 0.0
+    quaternion: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
+
+    @property
+    def probe_count(self) -> int:
+        return int(np.prod(self.resolution))
+
+    @property
+    def cell_size(self) -> np.ndarray:
+        return 2.0 * np.asarray(self.half_extents, float) / np.maximum(np.asarray(self.resolution) - 1, 1)
+
+    def to_local(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, float) - self.center) @ self.rotation
+
+
+@dataclass
+class BakeData:
+    """A whole bake as plain numpy: volumes, the bake's depth mode and far distance."""
+
+    volumes: list[VolumeData]
+    depth_mode: str = "octahedral"
+    depth_far: float = 1e4
+    manifest: dict = field(default_factory=dict)
+
+
+def load_bake(bake_dir: Path | str) -> BakeData:
+    """probes.npz + manifest.json of a bake folder -> BakeData (float64 arrays)."""
+    bake_dir = Path(bake_dir)
+    manifest = json.loads((bake_dir / "manifest.json").read_text())
+    with np.load(bake_dir / "probes.npz") as npz:
+        data = {k: npz[k] for k in npz.files}
+    volumes = []
+    meta = manifest.get("volumes", [])
+    for i in range(int(data["volume_count"])):
+        def get(key, default=None, i=i):
+            return data.get(f"v{i}_{key}", default)
+        res = np.asarray(get("resolution"), np.int64)
+        grid = np.asarray(get("grid_positions"), np.float64)
+        if get("center") is not None:
+            center = np.asarray(get("center"), np.float64)
+            half = np.asarray(get("half_extents"), np.float64)
+            quat = np.asarray(get("rotation"), np.float64)
+        else:  # an axis-aligned lattice without the box keys
+            center = (grid.min(axis=0) + grid.max(axis=0)) / 2
+            half = (grid.max(axis=0) - grid.min(axis=0)) / 2
+            quat = np.array([0.0, 0.0, 0.0, 1.0])
+        quat = quat / np.linalg.norm(quat)
+        depth = get("depth")
+        depth_sh = get("depth_sh")
+        volumes.append(VolumeData(
+            name=str(meta[i].get("name", f"volume{i}")) if i < len(meta) else f"volume{i}",
+            center=center, half_extents=half, rotation=quaternion_matrix(quat), resolution=res,
+            grid_positions=grid, positions=np.asarray(get("positions"), np.float64),
+            sh=np.asarray(get("sh"), np.float64), state=np.asarray(get("state"), np.uint8),
+            depth=None if depth is None else np.asarray(depth, np.float64),
+            depth_sh=None if depth_sh is None else np.asarray(depth_sh, np.float64),
+            priority=float(get("priority", 0.0)), blend_distance=float(get("blend_distance", 0.0)),
+            quaternion=quat))
+    depth_mode = str(manifest.get("settings", {}).get("depth", "octahedral"))
+    return BakeData(volumes, depth_mode, float(manifest.get("depth_far", 1e4)), manifest)
+
+
+def _resolve_depth(bake: BakeData, depth: str | None) -> str:
+    mode = bake.depth_mode if depth is None else depth
+    if mode not in DEPTH_MODES:
+        raise ValueError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {mode!r}")
+    for i, vol in enumerate(bake.volumes):
+        if mode == "sh" and vol.depth_sh is None:
+            raise ValueError(f"volume {i} has no SH depth (bake with settings depth: \"sh\")")
+        if mode == "octahedral" and vol.depth is None:
+            raise ValueError(f"volume {i} has no octahedral depth maps")
+    return mode
+
+
+def volume_constants(vol: VolumeData, params: SamplingParams) -> dict[str, float]:
+    """The per-volume numbers of the GLSL header derived from SamplingParams (metres)."""
+    cell = float(vol.cell_size.min())
+    return {"normal_bias": params.normal_bias * cell, "view_bias": params.view_bias * cell,
+            "variance_floor": (params.variance_floor * cell) ** 2, "chebyshev_min": params.chebyshev_min}
+
+
+# ------------------------------------------------------------------------------ numpy twin
+
+def chebyshev_visibility(mean: np.ndarray, mean2: np.ndarray, dist: np.ndarray,
+                         variance_floor: float = 0.0, min_weight: float = 0.0) -> np.ndarray:
+    """Chebyshev's one-sided bound: 1 where dist <= mean, else (s / (s + (dist - mean)^2))^3
+    clamped below at min_weight, s = max(mean2 - mean^2, variance_floor). Never NaN."""
+    mean, mean2, dist = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in (mean, mean2, dist)))
+    variance = np.maximum(mean2 - mean * mean, variance_floor)
+    excess = dist - mean
+    w = variance / np.maximum(variance + excess * excess, 1e-30)
+    return np.where(dist <= mean, 1.0, np.maximum(w * w * w, min_weight))
+
+
+def octahedral_encode(d: np.ndarray) -> np.ndarray:
+    """(..., 3) directions -> (..., 2) in [-1, 1]^2 (include/octahedral.glsl; z is the pole)."""
+    d = np.asarray(d, np.float64)
+    p = d[..., :2] / np.sum(np.abs(d), axis=-1, keepdims=True)
+    sign = np.where(p >= 0.0, 1.0, -1.0)
+    folded = (1.0 - np.abs(p[..., ::-1])) * sign
+    return np.where(d[..., 2:3] < 0.0, folded, p)
+
+
+def octahedral_decode(p: np.ndarray) -> np.ndarray:
+    """(..., 2) in [-1, 1]^2 -> (..., 3) unit directions."""
+    p = np.asarray(p, np.float64)
+    z = 1.0 - np.abs(p[..., 0]) - np.abs(p[..., 1])
+    sign = np.where(p >= 0.0, 1.0, -1.0)
+    xy = np.where((z < 0.0)[..., None], (1.0 - np.abs(p[..., ::-1])) * sign, p)
+    d = np.concatenate([xy, z[..., None]], axis=-1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def depth_moments_octahedral(depth: np.ndarray, probes: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """depth : (N, S, S, 2) bordered maps; probes : (M,) rows of depth; dirs : (M, 3)
+    -> (M, 2) bilinear (mean, mean^2) in each direction."""
+    side = depth.shape[1]
+    p = octahedral_encode(dirs)
+    x = (p * 0.5 + 0.5) * (side - 2) + 0.5
+    x0 = np.clip(np.floor(x), 0, side - 2)
+    f = np.clip(x - x0, 0.0, 1.0)
+    c, r = x0[:, 0].astype(np.int64), x0[:, 1].astype(np.int64)
+    fx, fy = f[:, :1], f[:, 1:]
+    m00, m10 = depth[probes, r, c], depth[probes, r, c + 1]
+    m01, m11 = depth[probes, r + 1, c], depth[probes, r + 1, c + 1]
+    return (m00 * (1 - fx) + m10 * fx) * (1 - fy) + (m01 * (1 - fx) + m11 * fx) * fy
+
+
+def depth_moments_sh(depth_sh: np.ndarray, probes: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """depth_sh : (N, 9, 2); -> (M, 2) (mean, mean^2) evaluated in each direction."""
+    return np.einsum("mk,mkc->mc", sh_basis(dirs), depth_sh[probes])
+
+
+def _normalize(v: np.ndarray, fallback: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    length = np.linalg.norm(v, axis=-1)
+    safe = np.where(length > 0, length, 1.0)
+    return np.where((length > 0)[:, None], v / safe[:, None], fallback), length
+
+
+def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, normals: np.ndarray,
+                             view_dirs: np.ndarray | None = None, depth: str | None = None,
+                             params: SamplingParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The GLSL function of the same name for (N, 3) points, unit normals and unit view
+    directions (towards the viewer; None: the normals). Returns irradiance (N, 3) float64 and
+    the weight sum before renormalisation (N,)."""
+    params = params or SamplingParams()
+    mode = DEPTH_MODES[_resolve_depth(bake, depth)]
+    vol = bake.volumes[volume]
+    k = volume_constants(vol, params)
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    view = n if view_dirs is None else np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    res = np.asarray(vol.resolution, np.int64)
+    g = np.clip((vol.to_local(pos) + vol.half_extents) / vol.cell_size, 0, res - 1)
+    base = np.clip(np.floor(g).astype(np.int64), 0, res - 2)
+    alpha = g - base
+    biased = pos + n * k["normal_bias"] + view * k["view_bias"]
+    y_n = sh_basis(n) * LAMBERT
+
+    total = np.zeros((len(pos), 3))
+    wsum = np.zeros(len(pos))
+    cap_total = np.zeros((len(pos), 3))
+    cap_w = np.zeros(len(pos))
+    all_total = np.zeros((len(pos), 3))
+    all_w = np.zeros(len(pos))
+    for i in range(8):
+        off = np.array([i & 1, (i >> 1) & 1, (i >> 2) & 1])
+        idx = base + off
+        tri = np.prod(np.where(off == 1, alpha, 1.0 - alpha), axis=1)
+        probe = idx[:, 0] + res[0] * (idx[:, 1] + res[1] * idx[:, 2])
+        e = np.einsum("nk,nkc->nc", y_n, vol.sh[probe])
+        all_total += tri[:, None] * e
+        all_w += tri
+        captured = vol.state[probe] <= 1
+        ct = np.where(captured, tri, 0.0)
+        cap_total += ct[:, None] * e
+        cap_w += ct
+
+        x = vol.positions[probe]
+        dir_to_probe, _ = _normalize(x - pos, n)
+        wrap = (np.einsum("ij,ij->i", dir_to_probe, n) + 1.0) * 0.5
+        w = wrap * wrap + BACKFACE_FLOOR
+        if mode:
+            u, dist = _normalize(biased - x, n)
+            m = (depth_moments_sh(vol.depth_sh, probe, u) if mode == DEPTH_MODES["sh"]
+                 else depth_moments_octahedral(vol.depth, probe, u))
+            w = w * chebyshev_visibility(m[:, 0], m[:, 1], dist, k["variance_floor"], k["chebyshev_min"])
+        w = np.where(w < CRUSH_THRESHOLD, w * w * w / CRUSH_THRESHOLD**2, w)
+        w = np.where(captured, w * tri, 0.0)
+        total += w[:, None] * e
+        wsum += w
+    out = np.where((wsum > WEIGHT_EPS)[:, None], total / np.maximum(wsum, WEIGHT_EPS)[:, None],
+                   np.where((cap_w > WEIGHT_EPS)[:, None], cap_total / np.maximum(cap_w, WEIGHT_EPS)[:, None],
+                            all_total / np.maximum(all_w, WEIGHT_EPS)[:, None]))
+    return out, wsum
+
+
+def volume_outside(vol: VolumeData, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) distance from the box (0 inside) and (N, 3) world direction from the box's
+    closest point to the point (zero inside)."""
+    local = vol.to_local(points)
+    o = local - np.clip(local, -vol.half_extents, vol.half_extents)
+    e = np.linalg.norm(o, axis=1)
+    o = np.where((e > 0)[:, None], o / np.where(e > 0, e, 1.0)[:, None], 0.0)
+    return e, o @ vol.rotation.T
+
+
+def volume_weight(bake: BakeData, volume: int, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """The GLSL function: 1 inside the box; outside, fade x mix(occlusion, 1, fade) with
+    fade = clamp(1 - e / blend_distance) and occlusion = clamp((1 - n . u) / 2), u the direction
+    from the box's closest point. (N,) float64."""
+    vol = bake.volumes[volume]
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    e, u = volume_outside(vol, pos)
+    fade = np.clip(1.0 - e / vol.blend_distance, 0.0, 1.0) if vol.blend_distance > 0 else np.zeros(len(pos))
+    occlusion = np.clip(0.5 - 0.5 * np.einsum("ij,ij->i", n, u), 0.0, 1.0)
+    return np.where(e <= 0, 1.0, fade * (occlusion + (1.0 - occlusion) * fade))
+
+
+def select_candidates(bake: BakeData, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(N, 3) int32 the 3 volumes that matter most at each point (-1 pads): volumes with weight
+    first, by priority, then weight, then distance from the box (the fallback's choice)."""
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    count = len(bake.volumes)
+    out = np.full((len(pos), 3), -1, np.int32)
+    if count <= 3:
+        out[:, :count] = np.arange(count)
+        return out
+    w = np.stack([volume_weight(bake, v, pos, normals) for v in range(count)], axis=1)
+    e = np.stack([volume_outside(bake.volumes[v], pos)[0] for v in range(count)], axis=1)
+    pr = np.broadcast_to(np.array([v.priority for v in bake.volumes]), w.shape)
+    order = np.lexsort((e, -w, -pr, -(w > 0)), axis=1)  # last key is primary
+    out[:] = order[:, :3]
+    return out
+
+
+def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.ndarray,
+                              view_dirs: np.ndarray | None = None, candidates: np.ndarray | None = None,
+                              depth: str | None = None, params: SamplingParams | None = None) -> np.ndarray:
+    """The GLSL function: irradiance (N, 3) float64 blended over up to 3 candidate volumes per
+    point ((N, 3) int, -1 = none; None: `select_candidates`)."""
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    cand = select_candidates(bake, pos, n) if candidates is None else np.asarray(candidates, np.int64).reshape(-1, 3)
+    count = len(bake.volumes)
+    ok = (cand >= 0) & (cand < count)
+    w = np.zeros(cand.shape)
+    pr = np.zeros(cand.shape)
+    dist = np.full(cand.shape, np.inf)
+    for v in range(count):
+        rows, cols = np.nonzero(ok & (cand == v))
+        if len(rows):
+            w[rows, cols] = volume_weight(bake, v, pos[rows], n[rows])
+            pr[rows, cols] = bake.volumes[v].priority
+            dist[rows, cols] = volume_outside(bake.volumes[v], pos[rows])[0]
+    eff = w.copy()
+    for k in range(3):
+        for j in range(3):
+            if j != k:
+                suppress = ok[:, j] & ok[:, k] & (pr[:, j] > pr[:, k])
+                eff[:, k] = np.where(suppress, eff[:, k] * (1.0 - w[:, j]), eff[:, k])
+    eff = np.where(ok, eff, 0.0)
+    total = eff.sum(axis=1)
+    out = np.zeros((len(pos), 3))
+    blended = total > WEIGHT_EPS
+    # the fallback: the nearest candidate box alone (first on ties)
+    nearest = np.argmin(np.where(ok, dist, np.inf), axis=1)
+    any_ok = ok.any(axis=1)
+    for v in range(count):
+        for k in range(3):
+            rows = np.nonzero(blended & (cand[:, k] == v) & (eff[:, k] > 0))[0]
+            if len(rows):
+                e, _ = sample_volume_irradiance(bake, v, pos[rows], n[rows],
+                                                None if view_dirs is None else np.asarray(view_dirs)[rows],
+                                                depth, params)
+                out[rows] += eff[rows, k, None] * e
+        rows = np.nonzero(~blended & any_ok & (cand[np.arange(len(pos)), nearest] == v))[0]
+        if len(rows):
+            out[rows], _ = sample_volume_irradiance(bake, v, pos[rows], n[rows],
+                                                    None if view_dirs is None else np.asarray(view_dirs)[rows],
+                                                    depth, params)
+    out[blended] /= total[blended, None]
+    return out
+
+
+# ------------------------------------------------------------------------------ GPU upload
+
+def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingParams | None = None) -> np.ndarray:
+    """The ProbeVolumes SSBO contents: one ivec4 (volume count) then 8 vec4 per volume,
+    as (1 + 8 V, 4) float32 (int fields stored bit-for-bit)."""
+    params = params or SamplingParams()
+    mode = DEPTH_MODES[_resolve_depth(bake, depth)]
+    out = np.zeros((1 + HEADER_VEC4S * len(bake.volumes), 4), np.float32)
+    ints = out.view(np.int32)
+    ints[0, 0] = len(bake.volumes)
+    first = 0
+    first_texel = 0
+    for i, vol in enumerate(bake.volumes):
+        k = volume_constants(vol, params)
+        h = 1 + HEADER_VEC4S * i
+        side = vol.depth.shape[1] if vol.depth is not None else 2
+        out[h + 0] = [*vol.center, vol.blend_distance]
+        out[h + 1] = [*vol.half_extents, vol.priority]
+        out[h + 2] = [*vol.rotation[:, 0], k["normal_bias"]]
+        out[h + 3] = [*vol.rotation[:, 1], k["view_bias"]]
+        out[h + 4] = [*vol.rotation[:, 2], k["variance_floor"]]
+        ints[h + 5] = [*vol.resolution, first]
+        ints[h + 6] = [side, mode, vol.probe_count, first_texel]
+        out[h + 7] = [*vol.cell_size, k["chebyshev_min"]]
+        first += vol.probe_count
+        if vol.depth is not None:
+            first_texel += vol.probe_count * side * side
+    return out
+
+
+class ProbeVolumesGpu:
+    """A BakeData in the SSBOs of include/probe_sampling.glsl, made through a GpuContext.
+
+    `bind()` binds them to the GLSL's default bindings (10..14) or to the given ones;
+    `release()` frees them (the GpuContext frees them anyway when it ends)."""
+
+    BINDINGS = {"volumes": 10, "positions": 11, "sh": 12, "depth": 13, "depth_sh": 14}
+
+    def __init__(self, gpu, bake: BakeData, depth: str | None = None, params: SamplingParams | None = None) -> None:
+        self.gpu = gpu
+        self.bake = bake
+        self.depth = _resolve_depth(bake, depth)
+        self.params = params or SamplingParams()
+        vols = bake.volumes
+        pos = np.zeros((max(sum(v.probe_count for v in vols), 1), 4), np.float32)
+        sh = np.zeros((len(pos), 9, 4), np.float32)
+        depth_sh = np.zeros((len(pos), 9, 2), np.float32)
+        maps = []
+        row = 0
+        for v in vols:
+            n = v.probe_count
+            pos[row:row + n, :3] = v.positions
+            pos[row:row + n, 3] = v.state
+            sh[row:row + n, :, :3] = v.sh
+            if v.depth_sh is not None:
+                depth_sh[row:row + n] = v.depth_sh
+            if v.depth is not None:
+                maps.append(np.asarray(v.depth, np.float32).reshape(-1, 2))
+            row += n
+        depth_maps = np.concatenate(maps) if maps else np.zeros((1, 2), np.float32)
+        self.buffers = {
+            "volumes": gpu.buffer(np.ascontiguousarray(volume_headers(bake, self.depth, self.params))),
+            "positions": gpu.buffer(np.ascontiguousarray(pos)),
+            "sh": gpu.buffer(np.ascontiguousarray(sh)),
+            "depth": gpu.buffer(np.ascontiguousarray(depth_maps)),
+            "depth_sh": gpu.buffer(np.ascontiguousarray(depth_sh)),
+        }
+
+    def bind(self, bindings: dict[str, int] | None = None) -> None:
+        where = {**self.BINDINGS, **(bindings or {})}
+        for key, buf in self.buffers.items():
+            buf.bind_to_storage_buffer(where[key])
+
+    def release(self) -> None:
+        self.gpu.free(*self.buffers.values())
+        self.buffers = {}
+
+
+def run_sampling_shader(gpu, volumes: ProbeVolumesGpu, points: np.ndarray, normals: np.ndarray,
+                        view_dirs: np.ndarray | None = None, candidates: np.ndarray | None = None,
+                        mode: int = 0) -> np.ndarray:
+    """shaders/sample_irradiance.comp over (N, 3) points -> (N, 4) float32: MODE 0 blended
+    irradiance, 1 sample_volume_irradiance of candidates[:, 0] (w = weight sum),
+    2 volume_weight of candidates[:, 0] (in x)."""
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    view = n if view_dirs is None else np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    cand = (select_candidates(volumes.bake, pos, n) if candidates is None
+            else np.asarray(candidates, np.int32).reshape(len(pos), -1))
+    prog = gpu.compute("sample_irradiance.comp", MODE=int(mode))
+    volumes.bind()
+    out = np.zeros((len(pos), 4), np.float32)
+    size = min(max(len(pos), 1), _CHUNK)
+    inputs_buf = gpu.buffer(reserve=size * 48)
+    cand_buf = gpu.buffer(reserve=size * 16)
+    result_buf = gpu.buffer(reserve=size * 16)
+    try:
+        for start in range(0, len(pos), _CHUNK):
+            stop = min(len(pos), start + _CHUNK)
+            m = stop - start
+            packed = np.zeros((m, 3, 4), np.float32)
+            packed[:, 0, :3], packed[:, 1, :3], packed[:, 2, :3] = pos[start:stop], n[start:stop], view[start:stop]
+            c = np.full((m, 4), -1, np.int32)
+            c[:, :cand.shape[1]] = cand[start:stop, :4]
+            inputs_buf.write(packed.tobytes())
+            cand_buf.write(c.tobytes())
+            inputs_buf.bind_to_storage_buffer(0)
+            cand_buf.bind_to_storage_buffer(1)
+            result_buf.bind_to_storage_buffer(2)
+            prog["point_count"] = m
+            prog.run(group_x=(m + 63) // 64)
+            out[start:stop] = np.frombuffer(result_buf.read(size=m * 16), np.float32).reshape(m, 4)
+    finally:
+        gpu.free(inputs_buf, cand_buf, result_buf)
+    return out
+
+
+def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, normals: np.ndarray,
+                      use_gpu: bool = True, depth: str | None = None, view_dirs: np.ndarray | None = None,
+                      params: SamplingParams | None = None, gpu=None) -> np.ndarray:
+    """Irradiance E (N, 3) float64 at world points (N, 3) with unit normals (N, 3), through the
+    three-volume blend and the probe sampling function (CONTRACT.md `probebake sample`).
+
+    use_gpu runs shaders/sample_irradiance.comp (on `gpu`, or a GpuContext made and released
+    here); without a GL context it falls back to the numpy twin. depth: see the module note."""
+    bake = bake_dir if isinstance(bake_dir, BakeData) else load_bake(bake_dir)
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    if pos.shape != n.shape:
+        raise ValueError(f"points {pos.shape} and normals {n.shape} differ in shape")
+    _resolve_depth(bake, depth)
+    if len(pos) == 0 or not bake.volumes:
+        return np.zeros((len(pos), 3))
+    if use_gpu:
+        if gpu is not None:
+            return _sample_on(gpu, bake, pos, n, view_dirs, depth, params)
+        from .gpu import GpuContext
+        try:
+            ctx = GpuContext()
+        except RuntimeError:
+            ctx = None
+        if ctx is not None:
+            with ctx:
+                return _sample_on(ctx, bake, pos, n, view_dirs, depth, params)
+    return sample_irradiance_blended(bake, pos, n, view_dirs, None, depth, params)
+
+
+def _sample_on(gpu, bake, pos, n, view_dirs, depth, params) -> np.ndarray:
+    volumes = ProbeVolumesGpu(gpu, bake, depth, params)
+    try:
+        return run_sampling_shader(gpu, volumes, pos, n, view_dirs)[:, :3].astype(np.float64)
+    finally:
+        volumes.release()

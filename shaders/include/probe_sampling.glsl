@@ -1,0 +1,295 @@
+// Probe sampling: the ONE function that turns baked probe volumes into irradiance at a
+// surface point. Used by the preview's lighting pass, `probebake sample` (through
+// shaders/sample_irradiance.comp) and the bake. renderer/sampling.py holds the numpy twin of
+// every function here (the reference the tests compare against) and `ProbeVolumesGpu`, which
+// uploads a bake into the buffers below and binds them.
+//
+// Includes include/octahedral.glsl: do not include that file a second time.
+// Bindings default to 10..14; define PROBE_*_BINDING before the #include to move them.
+//
+// ---------------------------------------------------------------------------------------------
+// Formulas (p = world point, n = unit surface normal, v = unit direction towards the viewer;
+// `probebake sample` passes v = n). Per volume: centre c, rotation R (local -> world, columns
+// axis_x/y/z), half extents h, resolution r (probes per axis), cell = 2h / (r - 1).
+//
+// sample_volume_irradiance(volume, p, n, v, out W):
+//   local q = R^T (p - c); lattice coordinate g = clamp((q + h) / cell, 0, r - 1) (points
+//   outside the box use the nearest face's probes); base = min(floor(g), r - 2), a = g - base.
+//   Biased point  b = p + n * normal_bias + v * view_bias            (metres, per volume)
+//   For each of the 8 lattice probes i around g (capture position x_i, after relocation):
+//     trilinear   t_i = prod_k (off_k ? a_k : 1 - a_k)
+//     backface    w_i = ((dot(normalize(x_i - p), n) + 1) / 2)^2 + 0.2         (DDGI)
+//     visibility  d = |b - x_i|, u = (b - x_i) / d, moments (m1, m2) of the probe's radial
+//                 distance in direction u: octahedral map (bilinear over the bordered
+//                 S x S map; bordered texel (col, row) has its centre at octahedral
+//                 ((col - 0.5) / D, (row - 0.5) / D) * 2 - 1, D = S - 2 interior texels)
+//                 or the seed's SH depth (m_k = sum_j Y_j(u) c_kj);
+//                 chebyshev = 1 if d <= m1, else (s / (s + (d - m1)^2))^3 clamped below at
+//                 chebyshev_min, with s = max(m2 - m1^2, variance_floor)       (DDGI)
+//                 w_i *= chebyshev (skipped when the volume's depth mode is 0, "none")
+//     crush       w_i < 0.2  ->  w_i *= w_i^2 / 0.2^2                           (DDGI)
+//     weight      W_i = w_i * t_i; probes in state 2 (inactive) or 3 (invalid) get W_i = 0.
+//   E = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l L_lm,i Y_lm(n) (A = pi, 2pi/3,
+//   pi/4: the probe's radiance SH convolved to irradiance on use).
+//   Fallback when W <= PROBE_WEIGHT_EPS: trilinear over the captured (state 0/1) probes only,
+//   and when none of the 8 was captured, plain trilinear over all 8 (their SH is dilated from
+//   captured neighbours at bake time, so this is never black where the bake has light).
+//   W (before renormalisation) is returned in weight_sum.
+//
+// volume_weight(volume, p, n):
+//   1 inside the box. Outside, with o = the point's offset from the box's closest point
+//   (distance e = |o|, world direction u = R o / e):
+//     fade = clamp(1 - e / blend_distance, 0, 1)   (0 when blend_distance = 0)
+//     occlusion = clamp((1 - dot(n, u)) / 2, 0, 1)   (1 for a surface facing the volume,
+//                                                    0 for one facing straight away)
+//     weight = fade * mix(occlusion, 1, fade)      (occlusion enters as the point leaves the
+//                                                   box, so the weight is continuous there)
+//   The fade is OUTSIDE the box: a volume covers its whole box at full weight.
+//
+// sample_irradiance_blended(p, n, v, candidates):
+//   Up to 3 volume indices (-1 = none). w_k = volume_weight; a higher priority suppresses lower
+//   ones: w'_k = w_k * prod_{j: priority_j > priority_k} (1 - w_j) (equal priorities blend by
+//   weight); E = sum w'_k E_k / sum w'_k with E_k = sample_volume_irradiance. When every w'_k
+//   vanishes (the point lies outside every candidate's reach), the candidate whose box is
+//   nearest (the first on ties) is sampled alone, clamped to its box. No candidate: black.
+// ---------------------------------------------------------------------------------------------
+#ifndef PROBE_SAMPLING_GLSL
+#define PROBE_SAMPLING_GLSL
+
+#include "include/octahedral.glsl"
+
+#ifndef PROBE_VOLUMES_BINDING
+#define PROBE_VOLUMES_BINDING 10
+#endif
+#ifndef PROBE_POSITIONS_BINDING
+#define PROBE_POSITIONS_BINDING 11
+#endif
+#ifndef PROBE_SH_BINDING
+#define PROBE_SH_BINDING 12
+#endif
+#ifndef PROBE_DEPTH_BINDING
+#define PROBE_DEPTH_BINDING 13
+#endif
+#ifndef PROBE_DEPTH_SH_BINDING
+#define PROBE_DEPTH_SH_BINDING 14
+#endif
+
+const float PROBE_WEIGHT_EPS = 1e-9;
+const float PROBE_CRUSH_THRESHOLD = 0.2;
+const float PROBE_BACKFACE_FLOOR = 0.2;
+const int PROBE_DEPTH_NONE = 0;
+const int PROBE_DEPTH_OCTAHEDRAL = 1;
+const int PROBE_DEPTH_SH = 2;
+
+// One volume's header: 8 x vec4 (128 bytes, std430). renderer/sampling.py `volume_headers`
+// writes the same layout.
+struct ProbeVolume {
+    vec4 center_blend;       // xyz centre (world), w blend_distance (m)
+    vec4 half_priority;      // xyz half extents (local), w priority
+    vec4 axis_x;             // xyz world direction of local x (R column 0), w normal bias (m)
+    vec4 axis_y;             // xyz R column 1, w view bias (m)
+    vec4 axis_z;             // xyz R column 2, w variance floor (m^2)
+    ivec4 resolution_first;  // xyz probes per axis, w global index of the volume's first probe
+    ivec4 depth_info;        // x S = depth map side with border, y depth mode, z probe count,
+                             // w index of the volume's first texel in probe_depth
+    vec4 cell_params;        // xyz cell size (local), w chebyshev_min
+};
+
+layout(std430, binding = PROBE_VOLUMES_BINDING) readonly buffer ProbeVolumes {
+    ivec4 probe_volume_info;          // x volume count
+    ProbeVolume probe_volumes[];
+};
+// per probe: xyz capture position (world), w state (0 valid, 1 relocated, 2 inactive, 3 invalid)
+layout(std430, binding = PROBE_POSITIONS_BINDING) readonly buffer ProbePositions { vec4 probe_position_state[]; };
+// per probe 9 x vec4: rgb radiance SH (DESIGN.md basis and order), w unused
+layout(std430, binding = PROBE_SH_BINDING) readonly buffer ProbeSH { vec4 probe_sh[]; };
+// per probe S x S texels [row][col]: (mean, mean^2) radial distance, octahedral with border
+layout(std430, binding = PROBE_DEPTH_BINDING) readonly buffer ProbeDepth { vec2 probe_depth[]; };
+// per probe 9 x vec2: SH of distance and distance^2 (the seed's SH depth; may be a dummy)
+layout(std430, binding = PROBE_DEPTH_SH_BINDING) readonly buffer ProbeDepthSH { vec2 probe_depth_sh[]; };
+
+int probe_volume_count() { return probe_volume_info.x; }
+
+void probe_sh_basis(vec3 d, out float y[9]) {
+    y[0] = 0.28209479177387814;
+    y[1] = 0.4886025119029199 * d.y;
+    y[2] = 0.4886025119029199 * d.z;
+    y[3] = 0.4886025119029199 * d.x;
+    y[4] = 1.0925484305920792 * d.x * d.y;
+    y[5] = 1.0925484305920792 * d.y * d.z;
+    y[6] = 0.31539156525252005 * (3.0 * d.z * d.z - 1.0);
+    y[7] = 1.0925484305920792 * d.x * d.z;
+    y[8] = 0.5462742152960396 * (d.x * d.x - d.y * d.y);
+}
+
+// irradiance of one probe for the normal whose basis values are y_n
+vec3 probe_irradiance(int probe, float y_n[9]) {
+    const float A0 = 3.141592653589793;
+    const float A1 = 2.0943951023931953;
+    const float A2 = 0.7853981633974483;
+    int base = probe * 9;
+    vec3 e = A0 * y_n[0] * probe_sh[base].rgb;
+    for (int k = 1; k < 4; ++k) e += A1 * y_n[k] * probe_sh[base + k].rgb;
+    for (int k = 4; k < 9; ++k) e += A2 * y_n[k] * probe_sh[base + k].rgb;
+    return e;
+}
+
+// Chebyshev's one-sided bound: the chance that the probe sees as far as `dist`
+float chebyshev_visibility(vec2 moments, float dist, float variance_floor, float min_weight) {
+    float mean = moments.x;
+    if (dist <= mean) return 1.0;
+    float variance = max(moments.y - mean * mean, variance_floor);
+    float excess = dist - mean;
+    float w = variance / max(variance + excess * excess, 1e-30);
+    return max(w * w * w, min_weight);
+}
+
+// bilinear (mean, mean^2) of one probe's bordered octahedral map in direction dir
+vec2 probe_depth_octahedral(int first_texel, int side, vec3 dir) {
+    vec2 p = octahedral_encode(dir);
+    float interior = float(side - 2);
+    vec2 x = (p * 0.5 + 0.5) * interior + 0.5;        // bordered texel coords, integers at centres
+    vec2 x0 = clamp(floor(x), vec2(0.0), vec2(float(side - 2)));
+    vec2 f = clamp(x - x0, vec2(0.0), vec2(1.0));
+    int i = first_texel + int(x0.y) * side + int(x0.x);
+    vec2 m00 = probe_depth[i];
+    vec2 m10 = probe_depth[i + 1];
+    vec2 m01 = probe_depth[i + side];
+    vec2 m11 = probe_depth[i + side + 1];
+    return mix(mix(m00, m10, f.x), mix(m01, m11, f.x), f.y);
+}
+
+// (mean, mean^2) from the seed's SH depth in direction dir
+vec2 probe_depth_sh_moments(int probe, vec3 dir) {
+    float y[9];
+    probe_sh_basis(dir, y);
+    vec2 m = vec2(0.0);
+    for (int k = 0; k < 9; ++k) m += y[k] * probe_depth_sh[probe * 9 + k];
+    return m;
+}
+
+vec3 probe_volume_to_local(ProbeVolume v, vec3 world_pos) {
+    vec3 rel = world_pos - v.center_blend.xyz;
+    return vec3(dot(rel, v.axis_x.xyz), dot(rel, v.axis_y.xyz), dot(rel, v.axis_z.xyz));
+}
+
+vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view_dir, out float weight_sum) {
+    ProbeVolume v = probe_volumes[volume];
+    ivec3 res = v.resolution_first.xyz;
+    int first = v.resolution_first.w;
+    int side = v.depth_info.x;
+    int mode = v.depth_info.y;
+    vec3 g = clamp((probe_volume_to_local(v, world_pos) + v.half_priority.xyz) / v.cell_params.xyz,
+                   vec3(0.0), vec3(res - 1));
+    ivec3 base = clamp(ivec3(floor(g)), ivec3(0), res - 2);
+    vec3 alpha = g - vec3(base);
+    vec3 biased = world_pos + normal * v.axis_x.w + view_dir * v.axis_y.w;
+    float y_n[9];
+    probe_sh_basis(normal, y_n);
+
+    vec3 sum = vec3(0.0);
+    float wsum = 0.0;
+    vec3 captured_sum = vec3(0.0);
+    float captured_w = 0.0;
+    vec3 all_sum = vec3(0.0);
+    float all_w = 0.0;
+    for (int i = 0; i < 8; ++i) {
+        ivec3 off = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1);
+        ivec3 idx = base + off;
+        vec3 t3 = mix(1.0 - alpha, alpha, vec3(off));
+        float tri = t3.x * t3.y * t3.z;
+        int local_probe = idx.x + res.x * (idx.y + res.y * idx.z);
+        int probe = first + local_probe;
+        vec4 ps = probe_position_state[probe];
+        vec3 e = probe_irradiance(probe, y_n);
+        all_sum += tri * e;
+        all_w += tri;
+        if (ps.w > 1.5) continue;                    // inactive (2) or invalid (3)
+        captured_sum += tri * e;
+        captured_w += tri;
+
+        vec3 to_probe = ps.xyz - world_pos;
+        float len = length(to_probe);
+        vec3 dir_to_probe = len > 0.0 ? to_probe / len : normal;
+        float wrap = (dot(dir_to_probe, normal) + 1.0) * 0.5;
+        float w = wrap * wrap + PROBE_BACKFACE_FLOOR;
+        if (mode != PROBE_DEPTH_NONE) {
+            vec3 probe_to_point = biased - ps.xyz;
+            float dist = length(probe_to_point);
+            vec3 dir = dist > 0.0 ? probe_to_point / dist : normal;
+            vec2 m = mode == PROBE_DEPTH_SH
+                ? probe_depth_sh_moments(probe, dir)
+                : probe_depth_octahedral(v.depth_info.w + local_probe * side * side, side, dir);
+            w *= chebyshev_visibility(m, dist, v.axis_z.w, v.cell_params.w);
+        }
+        if (w < PROBE_CRUSH_THRESHOLD) w *= w * w / (PROBE_CRUSH_THRESHOLD * PROBE_CRUSH_THRESHOLD);
+        w *= tri;
+        sum += w * e;
+        wsum += w;
+    }
+    weight_sum = wsum;
+    if (wsum > PROBE_WEIGHT_EPS) return sum / wsum;
+    if (captured_w > PROBE_WEIGHT_EPS) return captured_sum / captured_w;
+    return all_sum / max(all_w, PROBE_WEIGHT_EPS);
+}
+
+// distance from the box (0 inside) and the world direction from its closest point to the point
+float probe_volume_outside(ProbeVolume v, vec3 world_pos, out vec3 direction) {
+    vec3 local = probe_volume_to_local(v, world_pos);
+    vec3 o = local - clamp(local, -v.half_priority.xyz, v.half_priority.xyz);
+    float e = length(o);
+    o = e > 0.0 ? o / e : vec3(0.0);
+    direction = v.axis_x.xyz * o.x + v.axis_y.xyz * o.y + v.axis_z.xyz * o.z;
+    return e;
+}
+
+float volume_weight(int volume, vec3 world_pos, vec3 normal) {
+    ProbeVolume v = probe_volumes[volume];
+    vec3 u;
+    float e = probe_volume_outside(v, world_pos, u);
+    if (e <= 0.0) return 1.0;
+    float blend = v.center_blend.w;
+    float fade = blend > 0.0 ? clamp(1.0 - e / blend, 0.0, 1.0) : 0.0;
+    float occlusion = clamp(0.5 - 0.5 * dot(normal, u), 0.0, 1.0);
+    return fade * mix(occlusion, 1.0, fade);
+}
+
+vec3 sample_irradiance_blended(vec3 world_pos, vec3 normal, vec3 view_dir, ivec3 candidates) {
+    int count = probe_volume_count();
+    float w[3];
+    float priority[3];
+    bool ok[3];
+    for (int k = 0; k < 3; ++k) {
+        ok[k] = candidates[k] >= 0 && candidates[k] < count;
+        w[k] = ok[k] ? volume_weight(candidates[k], world_pos, normal) : 0.0;
+        priority[k] = ok[k] ? probe_volumes[candidates[k]].half_priority.w : 0.0;
+    }
+    vec3 sum = vec3(0.0);
+    float total = 0.0;
+    for (int k = 0; k < 3; ++k) {
+        if (!ok[k]) continue;
+        float wk = w[k];
+        for (int j = 0; j < 3; ++j) {
+            if (ok[j] && j != k && priority[j] > priority[k]) wk *= 1.0 - w[j];
+        }
+        if (wk > 0.0) {
+            float ws;
+            sum += wk * sample_volume_irradiance(candidates[k], world_pos, normal, view_dir, ws);
+            total += wk;
+        }
+    }
+    if (total > PROBE_WEIGHT_EPS) return sum / total;
+    int nearest = -1;
+    float best = 3.4e38;
+    for (int k = 0; k < 3; ++k) {
+        if (!ok[k]) continue;
+        vec3 u;
+        float e = probe_volume_outside(probe_volumes[candidates[k]], world_pos, u);
+        if (e < best) { best = e; nearest = candidates[k]; }
+    }
+    if (nearest < 0) return vec3(0.0);
+    float ws;
+    return sample_volume_irradiance(nearest, world_pos, normal, view_dir, ws);
+}
+
+#endif
