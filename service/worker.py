@@ -273,6 +273,8 @@ class Worker:
             code, message = "scene_invalid", str(exc)
         elif type(exc).__name__ == "VolumeError":
             code, message = "volume_invalid", str(exc)
+        elif isinstance(exc, ImportError):
+            code, message = "renderer_unavailable", f"the renderer is incomplete in this build: {exc}"
         elif isinstance(exc, MemoryError):
             code, message = (
                 "out_of_memory",

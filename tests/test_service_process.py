@@ -317,3 +317,30 @@ def test_a_graceful_stop_gives_the_running_bake_back(tmp_path, monkeypatch):
         final = wait_for(lambda: (b := client.get(f"/v1/bakes/{bid}").json())["status"] in
                          ("succeeded", "failed", "canceled") and b, "the bake after the restart", BAKE_TIMEOUT_S)
         assert final["status"] == "succeeded" and final["attempts"] == 1, final
+
+
+def test_an_external_probebake_worker_runs_the_queue(tmp_path):
+    """`probebake worker --data DIR` (no HTTP) claims the bakes of a service started with workers=0."""
+    data = tmp_path / "data"
+    settings = Settings(data=data, workers=0, bake_callable=FAKE_CALLABLE)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "PROBEBAKE_BAKE_CALLABLE": FAKE_CALLABLE,
+           "PROBEBAKE_HEARTBEAT_INTERVAL_S": "0.2", "PROBEBAKE_POLL_INTERVAL_S": "0.05"}
+    with TestClient(create_app(settings)) as client:
+        sid = client.post("/v1/scenes", content=room_glb(), headers={"Content-Type": "model/gltf-binary"}).json()["id"]
+        bid = client.post("/v1/bakes", json={"scene_id": sid, "volumes": [TINY_VOLUME]}).json()["id"]
+        assert client.get("/healthz").status_code == 503
+        log = open(tmp_path / "worker.log", "wb")  # noqa: SIM115
+        proc = subprocess.Popen(probebake_command() + ["worker", "--data", str(data)], cwd=REPO, env=env,
+                                stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        try:
+            final = wait_for(lambda: (b := client.get(f"/v1/bakes/{bid}").json())["status"] in
+                             ("succeeded", "failed", "canceled") and b, "the external worker", START_TIMEOUT_S)
+            assert final["status"] == "succeeded", (final, (tmp_path / "worker.log").read_text())
+            health = client.get("/healthz")
+            assert health.status_code == 200 and health.json()["workers"][0]["pid"] == proc.pid
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(30)
+        assert proc.returncode == 0
+        wait_for(lambda: client.get("/healthz").status_code == 503, "the stopped worker to drop out", 10)
