@@ -109,7 +109,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     origin = (bounds[0] + bounds[1]) / 2
     tris_local = scene.triangles - origin
     eps = 2e-5 * diagonal
-    rng = np.random.default_rng(s.seed)
+    # one generator per stage, so that no stage's random numbers depend on another's count
+    rng_classify, rng_gather = (np.random.default_rng(c) for c in np.random.SeedSequence(s.seed).spawn(2))
     stats: dict = {"renderer_version": RENDERER_VERSION, "preset": preset, "triangles": scene.triangle_count}
 
     with GpuContext() as gpu:
@@ -120,7 +121,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         for vol in vols:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
-                                         s.capture_empty_probes, eps, rng))
+                                         s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
         cache = build_surface_cache(scene, tris_local, s, diagonal)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
@@ -129,7 +130,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         max_analytic = int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
         emitters = select_emitters(scene, tris_local, max_analytic)
         stages.begin("direct", 0.10)
-        e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, rng, eps)
+        e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
+                                                       eps)
         e_punct = punctual_irradiance(cache.position, cache.normal, scene.lights, origin, caster, eps)
         lights_unused = []
         for k, light in enumerate(scene.lights):
@@ -141,7 +143,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         gathered = emitters.gathered[cache.triangle][:, None]
         lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or (scene.environment > 0).any())
         if lit:
-            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng, eps)
+            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
                       + cache.albedo * miss[:, None] * scene.environment[None, :])
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
@@ -179,7 +181,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                 batch = rows[start:start + s.batch_probes]
                 local = plan.positions[batch] - origin
                 b_sh, b_dsh, b_mom = capture.capture(local)
-                b_sh += probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, rng, eps)
+                b_sh += probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
                 sh[batch], dist_sh[batch], moments[batch] = b_sh, b_dsh, b_mom

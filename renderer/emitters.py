@@ -18,7 +18,7 @@ from .transport import EmitterSet, emitter_visibility, punctual_irradiance
 
 
 def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCaster, samples: int,
-                     rng: np.random.Generator, eps: float) -> np.ndarray:
+                     seed: int, eps: float) -> np.ndarray:
     """positions : (P, 3) local frame -> (P, 9, 3) radiance SH of the analytic emitters."""
     out = np.zeros((len(positions), 9, 3))
     for j in range(emitters.count):
@@ -30,7 +30,7 @@ def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCas
         if not len(rows):
             continue
         vis = emitter_visibility(caster, positions, None, emitters, rows, np.full(len(rows), j),
-                                 samples, rng, eps)
+                                 samples, seed, eps)
         lit = vis > 0
         rows, vis = rows[lit], vis[lit]
         coeffs = triangle_sh(tri[None] - positions[rows, None, :])          # (n, 9)

@@ -9,11 +9,10 @@ picks Embree there and the GL path on a real GPU (bench/ measures both).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
-
-import os
 
 from .bvh import build_bvh
 from .gpu import GpuContext

@@ -90,10 +90,10 @@ class BakeSettings:
 
 _PRESET_VALUES = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, shadow_ray_budget=1_000_000, bounce_tolerance=1e-3, max_bounces=100, classify_rays=32,
-                  auto_probes_per_axis=4),
+                  probe_emitter_samples=16, shadow_ray_budget=1_000_000, bounce_tolerance=1e-3,
+                  max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
     "default": {},
     "high": dict(cube_resolution=64, cache_density=96.0, gather_rays=256, emitter_shadow_samples=32,
-                 probe_emitter_samples=64, shadow_ray_budget=16_000_000, bounce_tolerance=1e-5, max_bounces=400, classify_rays=128,
-                 auto_probes_per_axis=12),
+                 probe_emitter_samples=64, shadow_ray_budget=16_000_000, bounce_tolerance=1e-5,
+                 max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
 }

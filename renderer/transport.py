@@ -58,7 +58,9 @@ def triangle_samples(count: int, rng: np.random.Generator) -> np.ndarray:
     grid = grid[rng.permutation(len(grid))[:count]]
     grid = (grid + rng.uniform(-0.5, 0.5, grid.shape) / side) % 1.0
     su = np.sqrt(grid[:, 0])
-    return np.stack([1.0 - su, su * (1.0 - grid[:, 1]), su * grid[:, 1]], axis=1)
+    bary = np.stack([1.0 - su, su * (1.0 - grid[:, 1]), su * grid[:, 1]], axis=1)
+    # keep shadow-ray targets off the edges, where a grazing ray's outcome depends on rounding
+    return (bary - 1.0 / 3.0) * (1.0 - 2.0 * _SHRINK) + 1.0 / 3.0
 
 
 @dataclass
@@ -193,7 +195,8 @@ def select_emitters(scene: Scene, triangles_local: np.ndarray, max_analytic: int
     power = mean.max(axis=1) * scene.triangle_areas[candidates]
     keep = power > 0
     candidates, mean, power = candidates[keep], mean[keep], power[keep]
-    order = np.argsort(-power, kind="stable")
+    # by power, ties by triangle index (relative rounding keeps the order the same at any scale)
+    order = np.lexsort((candidates, -np.round(power / power.max(), 9)))
     analytic = order[:max_analytic]
     gathered[candidates[order[max_analytic:]]] = True
     ids = candidates[analytic]
@@ -202,15 +205,17 @@ def select_emitters(scene: Scene, triangles_local: np.ndarray, max_analytic: int
 
 def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np.ndarray | None,
                        emitters: EmitterSet, pair_point: np.ndarray, pair_emitter: np.ndarray,
-                       samples: int, rng: np.random.Generator, eps: float) -> np.ndarray:
+                       samples: int, seed: int, eps: float) -> np.ndarray:
     """Visible fraction (pairs,) of emitter triangles from points, by `samples` shadow rays to
     stratified points on the triangle, weighted by their contribution (ratio estimator)."""
     if not len(pair_point):
         return np.zeros(0)
-    bary = triangle_samples(samples, rng)                                  # (S, 3)
-    tri = emitters.triangles[pair_emitter]                                  # (n, 3, 3)
-    # rotate the sample set per pair (cyclic shift of barycentrics + random offset) to decorrelate
-    shift = rng.integers(0, 3, len(pair_point))
+    # The random choices depend only on (seed, samples) and on each pair's own indices, never on
+    # how many pairs came before, so a bake does not change when rounding moves one pair in or out.
+    bary = triangle_samples(samples, np.random.default_rng([seed, samples]))   # (S, 3)
+    tri = emitters.triangles[pair_emitter]                                      # (n, 3, 3)
+    # rotate the sample set per pair (cyclic shift of barycentrics) to decorrelate neighbours
+    shift = (pair_point.astype(np.int64) * 2654435761 + pair_emitter.astype(np.int64) * 40503 + seed) % 3
     targets = np.einsum("sk,nkj->nsj", bary, tri)
     targets = np.where((shift == 1)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [1, 2, 0]], tri), targets)
     targets = np.where((shift == 2)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [2, 0, 1]], tri), targets)
@@ -233,7 +238,7 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
 
 
 def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster: RayCaster,
-                              samples: int, rng: np.random.Generator, eps: float,
+                              samples: int, seed: int, eps: float,
                               budget_rays: int = 8_000_000) -> tuple[np.ndarray, dict]:
     """(M, 3) irradiance at cache points from analytic emitters, shadowed."""
     from .sh import lambert_polygon_irradiance
@@ -259,7 +264,7 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         for start in range(0, len(rows), chunk):
             r = rows[start:start + chunk]
             vis = emitter_visibility(caster, origins, cache.normal, emitters, r, np.full(len(r), j),
-                                     samples, rng, eps)
+                                     samples, seed, eps)
             irradiance[r] += (e_geo[start:start + chunk] * vis)[:, None] * emitters.radiance[j]
         pairs += len(rows)
     return irradiance, {"emitter_pairs": int(pairs)}
