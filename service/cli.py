@@ -38,6 +38,8 @@ def read_json(path: str, what: str) -> Any:
         raise InputError(f"{what} file {path} is not UTF-8 text") from None
     except json.JSONDecodeError as exc:
         raise InputError(f"{what} file {path} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise InputError(f"{what} file {path} is nested too deeply") from None
 
 
 def _validation_line(exc: ValidationError, where: str) -> str:

@@ -256,6 +256,8 @@ def _parse_json(raw: bytes, what: str) -> dict[str, Any]:
         doc = json.loads(raw.decode("utf-8-sig"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise scene_invalid(f"{what} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise scene_invalid(f"{what} is nested too deeply to be a glTF document") from None
     if not isinstance(doc, dict):
         raise scene_invalid(f"{what} is not a JSON object")
     return doc

@@ -753,3 +753,16 @@ def test_concurrent_identical_uploads(client):
     assert sorted(results)[0] in (200, 201) and all(code in (200, 201) for code in results), results
     sid = client.get("/v1/scenes/" + upload(client, data).json()["id"]).json()["id"]
     assert (ctx_of(client).data_dir / "scenes" / sid / "scene.glb").is_file()
+
+
+def test_deeply_nested_json_is_4xx_not_500(client):
+    """Regression: a RecursionError in the glTF JSON parser was a 500."""
+    deep = b'{"asset":' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    detail = assert_error(upload(client, deep, {"Content-Type": "model/gltf+json"}), 422, "scene_invalid")
+    assert "nested too deeply" in detail["message"]
+    raw = deep + b" " * (-len(deep) % 4)
+    glb = b"glTF" + (2).to_bytes(4, "little") + (20 + len(raw)).to_bytes(4, "little") + \
+        len(raw).to_bytes(4, "little") + b"JSON" + raw
+    assert_error(upload(client, glb), 422, "scene_invalid")
+    body = b"[" * 100_000 + b"]" * 100_000
+    assert_error(client.post("/v1/bakes", content=body, headers={"Content-Type": "application/json"}), 400)
