@@ -74,6 +74,8 @@ class VolumeSpec(BaseModel):
                 raise ValueError(f"half_extents must be > 0 on every axis (got {list(self.half_extents)})")
         else:
             raise ValueError("a volume needs min/max or center/half_extents")
+        if not all(math.isfinite(e) for e in self.extent):
+            raise ValueError("the box is too large: its size overflows (use metres, within about 1e300)")
         if self.resolution is not None and self.spacing is not None:
             raise ValueError("give either resolution or spacing, not both")
         if self.resolution is None and self.spacing is None:
