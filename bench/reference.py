@@ -406,7 +406,7 @@ def _batch_seed(seed: int, batch: int) -> tuple[int, np.random.Generator]:
 _STATS = {"rays": 0, "nonfinite": 0}
 
 
-def _ray(mi, origins: np.ndarray, dirs: np.ndarray):
+def rays_from_numpy(mi, origins: np.ndarray, dirs: np.ndarray):
     """mi.Ray3f from (3, B) origins and directions (float32 on the Mitsuba side)."""
     o = np.ascontiguousarray(origins, np.float32)
     d = np.ascontiguousarray(dirs, np.float32)
@@ -421,7 +421,7 @@ def trace_radiance(ref: ReferenceScene, origins: np.ndarray, dirs: np.ndarray, s
     b = origins.shape[1]
     sampler = mi.load_dict({"type": "independent"})
     sampler.seed(int(seed) & 0xFFFFFFFF, b)
-    spec, _, _ = ref.integrator(max_depth).sample(ref.mi_scene, sampler, _ray(mi, origins, dirs))
+    spec, _, _ = ref.integrator(max_depth).sample(ref.mi_scene, sampler, rays_from_numpy(mi, origins, dirs))
     out = np.array(spec, dtype=np.float64).reshape(3, b)
     bad = ~np.isfinite(out)
     if bad.any():
@@ -522,7 +522,7 @@ def punctual_direct_sh(scene, positions: np.ndarray) -> np.ndarray:
                 s = 1.0 / max(1e-3, cos_inner - cos_outer)
                 scale *= np.clip(cd * s - cos_outer * s, 0.0, 1.0) ** 2
         tmax = np.where(np.isfinite(dist), dist * (1.0 - 1e-4), np.finfo(np.float32).max).astype(np.float32)
-        ray = _ray(mi, pos.T, np.asarray(w).T)
+        ray = rays_from_numpy(mi, pos.T, np.asarray(w).T)
         ray.maxt = mi.Float(tmax)
         blocked = np.array(ref.mi_scene.ray_test(ray), dtype=bool).reshape(-1)
         e = np.where(blocked, 0.0, scale)

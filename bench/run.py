@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +64,7 @@ class Mode:
 QUICK = Mode(True, 3, 1 << 19, 1 << 11, (1 << 12, 1 << 14, 1 << 16),
              (("draft", {}), ("default", {})),  # "high" alone takes ~30 s on the Cornell room
              (("default", {}),))  # ~70 s for godot_occlusion_room (63k triangles) at 3^3 probes
-FULL = Mode(False, 4, 1 << 21, 1 << 14, (1 << 12, 1 << 14, 1 << 16, 1 << 18),
+FULL = Mode(False, 4, 1 << 21, 1 << 12, (1 << 12, 1 << 14, 1 << 16, 1 << 18),
             (("draft", {}), ("default", {}), ("high", {}),
              ("default", {"cube_resolution": 16}), ("default", {"cube_resolution": 64}),
              ("default", {"bounce_tolerance": 1e-3}), ("default", {"bounce_tolerance": 1e-5}),
@@ -215,7 +215,7 @@ def emitters_facing_surfaces(case: Case) -> float:
     diag = float(np.linalg.norm(s.bounds[1] - s.bounds[0]))
     c = s.triangles[em].mean(axis=1)
     n = s.face_normals[em]
-    ray = R._ray(mi, (c + 1e-4 * diag * n).T, n.T)
+    ray = R.rays_from_numpy(mi, (c + 1e-4 * diag * n).T, n.T)
     ray.maxt = mi.Float(np.full(len(c), 0.01 * diag, np.float32))
     blocked = np.array(R.reference_scene(s).mi_scene.ray_test(ray), dtype=bool).reshape(-1)
     area = s.triangle_areas[em]
@@ -322,7 +322,34 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
                          "rays_per_probe": rays, "mrays_per_s": rays * len(pos) / seconds / 1e6})
     for row in rows:
         print("   " + format_row(row), flush=True)
+    summary.update(time_at_target(rows))
+    if "time_ratio_at_1pct" in summary:
+        print(f"   at sh_rel_err 1%: probebake {summary['probebake_seconds_at_1pct']:.2f} s, "
+              f"mitsuba {summary['mitsuba_seconds_at_1pct']:.2f} s (interpolated): "
+              f"ratio {summary['time_ratio_at_1pct']:.2f}", flush=True)
     return rows, summary
+
+
+def time_at_target(rows: list[dict], target: float = 0.01) -> dict:
+    """Seconds each method needs to reach sh_rel_err <= target: probebake's fastest setting that
+    does, the reference's by log-log interpolation between the sweep points around it."""
+    out: dict = {}
+    pb = [r for r in rows if r["method"] == "probebake" and r["sh_rel_err"] <= target]
+    if pb:
+        best = min(pb, key=lambda r: r["seconds"])
+        out["probebake_seconds_at_1pct"], out["probebake_setting_at_1pct"] = best["seconds"], best["setting"]
+    mt = sorted((r["seconds"], r["sh_rel_err"]) for r in rows if r["method"] == "mitsuba")
+    for (t0, e0), (t1, e1) in zip(mt[:-1], mt[1:], strict=True):
+        if e0 > target >= e1 and e0 > 0 and e1 > 0:
+            f = np.log(target / e0) / np.log(e1 / e0)
+            out["mitsuba_seconds_at_1pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
+            break
+    else:
+        if mt and mt[0][1] <= target:
+            out["mitsuba_seconds_at_1pct"] = mt[0][0]  # an upper bound: its cheapest point already does
+    if "probebake_seconds_at_1pct" in out and "mitsuba_seconds_at_1pct" in out:
+        out["time_ratio_at_1pct"] = out["probebake_seconds_at_1pct"] / out["mitsuba_seconds_at_1pct"]
+    return out
 
 
 # --------------------------------------------------------------------------- output
@@ -407,8 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenes", default="", help="comma-separated subset of scene names")
     parser.add_argument("--no-probebake", action="store_true")
     parser.add_argument("--no-mitsuba", action="store_true", help="skip the reference's rays sweep")
+    parser.add_argument("--gt-rays", type=int, default=0, help="ground-truth rays per probe (override)")
+    parser.add_argument("--probes", type=int, default=0, help="probes per axis (override)")
     args = parser.parse_args(argv)
     mode = QUICK if args.quick else FULL
+    if args.gt_rays or args.probes:
+        mode = replace(mode, gt_rays=args.gt_rays or mode.gt_rays, resolution=args.probes or mode.resolution)
     only = set(filter(None, args.scenes.split(","))) or None
 
     from bench import reference as R
@@ -436,6 +467,13 @@ def main(argv: list[str] | None = None) -> int:
     }
     path = RESULTS / f"{mode.label}.json"
     path.write_text(json.dumps(out, indent=1, default=_json_default))
+    print("\nscene: default sh_rel_err, time ratio probebake / mitsuba at 1%, reference Mrays/s")
+    for name, summ in summaries.items():
+        default = next((r for r in rows if r["scene"] == name and r["setting"] == "default"), None)
+        speeds = [r["mrays_per_s"] for r in rows if r["scene"] == name and r["method"] == "mitsuba"]
+        print(f"  {name}: {default['sh_rel_err']:.2e}" if default else f"  {name}: -", end="")
+        print(f", ratio {summ['time_ratio_at_1pct']:.2f}" if "time_ratio_at_1pct" in summ else ", ratio -", end="")
+        print(f", {max(speeds):.2f} Mrays/s" if speeds else "")
     print(f"\nwrote {path} and {len(charts)} charts in {total:.0f} s")
     if bake_scene is None and not args.no_probebake:
         print("note: no probebake rows (renderer.bake not importable yet)")

@@ -50,11 +50,12 @@ def test_closed_emitting_box_is_uniform():
     assert rest < 2e-3
 
 
-@pytest.mark.parametrize("albedo", [0.5, 0.8])
-def test_furnace_matches_geometric_series(albedo):
-    """Closed box, emission 1, albedo a: radiance 1 / (1 - a) everywhere (unbounded depth)."""
+@pytest.mark.parametrize("albedo, rays", [(0.5, 1 << 16), (0.8, 1 << 16), (0.95, 1 << 18)])
+def test_furnace_matches_geometric_series(albedo, rays):
+    """Closed box, emission 1, albedo a: radiance 1 / (1 - a) everywhere. Needs unbounded path
+    length (max_depth -1, Russian roulette): a cap of 64 bounces loses a^64 (3.8% at 0.95)."""
     scene = furnace_box(emission=1.0, albedo=albedo)
-    sh = R.incident_radiance_sh(scene, np.array([[0.1, 0.2, -0.3], [0.0, -0.5, 0.5]]), 1 << 16, seed=3)
+    sh = R.incident_radiance_sh(scene, np.array([[0.1, 0.2, -0.3], [0.0, -0.5, 0.5]]), rays, seed=3)
     radiance = sh[:, 0] / (2 * np.sqrt(np.pi))
     err = np.abs(radiance * (1 - albedo) - 1).max()
     print(f"furnace a={albedo}: max relative error {err:.2e}")
@@ -141,6 +142,20 @@ def test_directional_light_is_not_seen_but_bounces():
     expect = C0 * 0.6 * 2.0 / np.pi * polygon_solid_angle(p, q)
     err = abs(sh[0] / expect - 1)
     print(f"directional bounce: band-0 error {err:.2e}")
+    assert err < 5e-3
+
+
+def test_constant_environment():
+    """Sky of radiance Le over a floor of albedo a (which sees only sky): the floor shines a Le;
+    c0 = C0 Le (4 pi - Omega_floor + a Omega_floor)."""
+    q, mat = _floor(0.4)
+    scene = make_scene([(quad_triangles(q), mat)], environment=(1.5, 1.5, 1.5))
+    p = np.array([0.2, 0.5, 0.1])
+    sh = R.incident_radiance_sh(scene, p[None], 1 << 16, seed=7)[0, :, 0]
+    omega = polygon_solid_angle(p, q)
+    expect = C0 * 1.5 * (4 * np.pi - omega + 0.4 * omega)
+    err = abs(sh[0] / expect - 1)
+    print(f"constant environment: band-0 error {err:.2e}")
     assert err < 5e-3
 
 

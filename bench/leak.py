@@ -1,0 +1,173 @@
+"""Light-leak benchmark (DESIGN.md `leak_ratio`): two sealed rooms, only the left one lit.
+
+    python -m bench.leak [--preset default] [--no-mitsuba] [--out bench/results/leak.json]
+
+Scenes: tests/scenes.two_rooms with a 2 cm wall and with a zero-thickness double-sided wall.
+One volume covers both rooms at two probe spacings (0.5 m and 1 m) and two layouts:
+`centred` (the lattice inset by half a cell from the rooms' bounds, as "auto" volumes are;
+the wall lies between two probe planes) and `wall` (a probe plane lies in the wall, so
+those probes must be relocated). Every bake writes both depth kinds (settings depth "sh"
+keeps the seed's SH depth beside the octahedral maps), and each is sampled three ways:
+no visibility test, the SH depth, octahedral moments.
+
+leak_ratio = mean irradiance (probebake's sampling, normal up) on an 8 x 8 grid of points
+1 cm above the dark room's floor / the same on the lit room's floor (exact answer 0).
+lit_err = RMS over the lit floor's points of (E - E_ref) / mean(E_ref), against Mitsuba's
+path-traced irradiance at the same points when bench/reference.py can run (cached), else
+against a dense-probe baseline (probes captured at the sample points themselves).
+Targets: leak <= 0.1% (2 cm wall), <= 1% (zero-thickness), lit_err not worse than "none".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from renderer.bake import bake_scene
+from renderer.gpu import GpuContext
+from renderer.sampling import load_bake, sample_irradiance
+from tests import scenes
+
+RESULTS = Path(__file__).resolve().parent / "results"
+WALLS = (("2cm", 0.02), ("zero", 0.0))
+SPACINGS = (0.5, 1.0)
+LAYOUTS = ("centred", "wall")
+VARIANTS = ("none", "sh", "octahedral")
+TARGETS = {"2cm": 1e-3, "zero": 1e-2}
+GRID = 8
+FLOOR_HEIGHT = 0.01
+
+
+def floor_points(thickness: float, side: str) -> np.ndarray:
+    """(GRID^2, 3) points FLOOR_HEIGHT above one room's floor, cell-centred."""
+    t = thickness / 2
+    x0 = -2 - t if side == "left" else t
+    c = (np.arange(GRID) + 0.5) / GRID * 2.0
+    x, z = np.meshgrid(x0 + c, -1 + c, indexing="ij")
+    return np.stack([x.ravel(), np.full(x.size, FLOOR_HEIGHT), z.ravel()], axis=1)
+
+
+def leak_volume(thickness: float, spacing: float, layout: str) -> dict:
+    """One volume over both rooms (x in [-2 - t, 2 + t], y in [0, 2], z in [-1, 1])."""
+    t = thickness / 2
+    half_yz = [1 - spacing / 2, 1 - spacing / 2]
+    if layout == "centred":
+        hx = 2 + t - spacing / 2
+    else:  # a probe plane at x = 0, inside the wall
+        hx = spacing * np.floor((2 + t - spacing / 2) / spacing + 1e-9)
+    return {"name": f"{layout}-{spacing}", "center": [0.0, 1.0, 0.0], "half_extents": [float(hx), *half_yz],
+            "spacing": spacing}
+
+
+def dense_baseline(scene, points: np.ndarray, preset: str, work: Path) -> np.ndarray:
+    """Irradiance (normal up) from probes captured at the points themselves (rows of a
+    volume of 2 probe layers, FLOOR_HEIGHT and FLOOR_HEIGHT + 1 mm)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    spec = {"name": "dense", "min": [lo[0], FLOOR_HEIGHT, lo[2]], "max": [hi[0], FLOOR_HEIGHT + 1e-3, hi[2]],
+            "resolution": [GRID, 2, GRID]}
+    bake_scene(scene, [spec], work, preset=preset)
+    bake = load_bake(work)
+    vol = bake.volumes[0]
+    from renderer.sh import sh_irradiance
+    e = sh_irradiance(vol.sh, np.array([[0.0, 1.0, 0.0]]))[:, 0]
+    rows = np.arange(len(e)).reshape(GRID, 2, GRID)[:, 0, :]  # z, y, x -> the lower layer
+    lower = e[rows.ravel()].reshape(GRID, GRID, 3)  # [z, x]
+    return lower.transpose(1, 0, 2).reshape(-1, 3)  # points are x-major: [x, z]
+
+
+def reference_irradiance(scene, points: np.ndarray, use_mitsuba: bool, preset: str,
+                         work: Path) -> tuple[np.ndarray, str]:
+    if use_mitsuba:
+        try:
+            from bench.reference import ground_truth_irradiance, mitsuba_available
+            if mitsuba_available():
+                e = ground_truth_irradiance(scene, points, np.array([[0.0, 1.0, 0.0]]), rays=1 << 14)
+                return e[:, 0], "mitsuba"
+        except Exception as exc:  # the reference is optional: say why and use the baseline
+            print(f"mitsuba reference unavailable ({exc}); using the dense-probe baseline")
+    return dense_baseline(scene, points, preset, work), "dense-probes"
+
+
+def run(preset: str, use_mitsuba: bool) -> dict:
+    rows = []
+    refs = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for wall, thickness in WALLS:
+            scene = scenes.two_rooms(thickness)
+            lit_pts, dark_pts = floor_points(thickness, "left"), floor_points(thickness, "right")
+            up = np.tile([0.0, 1.0, 0.0], (len(lit_pts), 1))
+            e_ref, ref_kind = reference_irradiance(scene, lit_pts, use_mitsuba, preset, tmp / f"dense-{wall}")
+            refs[wall] = {"kind": ref_kind, "mean_lit_irradiance": float(e_ref.mean())}
+            for spacing in SPACINGS:
+                for layout in LAYOUTS:
+                    spec = leak_volume(thickness, spacing, layout)
+                    out = tmp / f"{wall}-{spacing}-{layout}"
+                    t0 = time.perf_counter()
+                    stats = bake_scene(scene, [spec], out, preset=preset, settings={"depth": "sh"})
+                    bake_s = time.perf_counter() - t0
+                    bake = load_bake(out)
+                    for variant in VARIANTS:
+                        with GpuContext() as gpu:
+                            t0 = time.perf_counter()
+                            e_lit = sample_irradiance(bake, lit_pts, up, depth=variant, gpu=gpu)
+                            e_dark = sample_irradiance(bake, dark_pts, up, depth=variant, gpu=gpu)
+                            sample_s = time.perf_counter() - t0
+                        leak = float(e_dark.mean() / e_lit.mean())
+                        lit_err = float(np.sqrt(np.mean((e_lit - e_ref) ** 2)) / e_ref.mean())
+                        rows.append({
+                            "wall": wall, "spacing": spacing, "layout": layout, "variant": variant,
+                            "leak_ratio": leak, "lit_err": lit_err, "lit_bias": float(e_lit.mean() / e_ref.mean() - 1),
+                            "target": TARGETS[wall], "meets_target": leak <= TARGETS[wall],
+                            "probes": int(np.prod(bake.volumes[0].resolution)),
+                            "probe_states": stats["probe_states"], "bake_seconds": round(bake_s, 3),
+                            "sample_seconds": round(sample_s, 4),
+                        })
+    for row in rows:  # lit side not worse than without the visibility test
+        base = next(r for r in rows if r["wall"] == row["wall"] and r["spacing"] == row["spacing"]
+                    and r["layout"] == row["layout"] and r["variant"] == "none")
+        row["lit_err_vs_none"] = row["lit_err"] - base["lit_err"]
+    return {"preset": preset, "reference": refs, "floor_grid": GRID, "floor_height": FLOOR_HEIGHT, "rows": rows}
+
+
+def format_table(result: dict) -> str:
+    lines = [f"leak benchmark (preset {result['preset']}; lit_err against "
+             + ", ".join(f"{w}: {r['kind']}" for w, r in result["reference"].items()) + ")",
+             f"{'wall':5} {'spacing':>7} {'layout':8} {'probes':>6} {'relocated':>9} "
+             + " ".join(f"{'leak ' + v:>15}" for v in VARIANTS) + " "
+             + " ".join(f"{'lit_err ' + v:>18}" for v in VARIANTS)]
+    keys = sorted({(r["wall"], r["spacing"], r["layout"]) for r in result["rows"]},
+                  key=lambda k: ([w for w, _ in WALLS].index(k[0]), k[1], LAYOUTS.index(k[2])))
+    for key in keys:
+        group = {r["variant"]: r for r in result["rows"] if (r["wall"], r["spacing"], r["layout"]) == key}
+        first = group[VARIANTS[0]]
+        lines.append(f"{key[0]:5} {key[1]:7.2f} {key[2]:8} {first['probes']:6d} "
+                     f"{first['probe_states']['relocated']:9d} "
+                     + " ".join(f"{100 * group[v]['leak_ratio']:14.4f}%" for v in VARIANTS) + " "
+                     + " ".join(f"{100 * group[v]['lit_err']:17.2f}%" for v in VARIANTS))
+    lines.append("targets: leak <= 0.1% (2cm wall), <= 1% (zero-thickness wall)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="default")
+    parser.add_argument("--no-mitsuba", action="store_true", help="use the dense-probe baseline as reference")
+    parser.add_argument("--out", default=str(RESULTS / "leak.json"))
+    args = parser.parse_args(argv)
+    result = run(args.preset, not args.no_mitsuba)
+    table = format_table(result)
+    print(table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({**result, "table": table.splitlines()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
