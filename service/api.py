@@ -626,7 +626,8 @@ def sample_bake(bake_id: BakeId, body: SampleRequest, ctx: Ctx, owner: Owner) ->
     normals = np.asarray(body.normals, dtype=np.float64).reshape(-1, 3)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     try:
-        irradiance = sample_irradiance(_output_dir(ctx, rec), points, normals)
+        # the numpy twin of the sampling shader: requests never touch GL (the worker owns the context)
+        irradiance = sample_irradiance(_output_dir(ctx, rec), points, normals, use_gpu=False)
     except (ValueError, FileNotFoundError) as exc:
         raise ApiError(422, "sample_invalid", str(exc)) from None
     values = np.nan_to_num(np.asarray(irradiance, dtype=np.float64).reshape(-1, 3), nan=0.0, posinf=0.0, neginf=0.0)

@@ -271,7 +271,10 @@ def cmd_sample(args: argparse.Namespace) -> int:
         raise InputError("normals hold zero vectors")
     from renderer.sampling import sample_irradiance
 
-    irradiance = np.asarray(sample_irradiance(bake_dir, points, normals / lengths), dtype=np.float32)
+    try:
+        irradiance = np.asarray(sample_irradiance(bake_dir, points, normals / lengths), dtype=np.float32)
+    except ValueError as exc:  # the bake folder cannot be sampled (documented bad input)
+        raise InputError(f"{args.dir}: {exc}") from None
     np.save(args.out, irradiance)
     print(f"sampled irradiance at {len(points)} points -> {args.out}")
     return 0
@@ -283,13 +286,16 @@ def cmd_preview(args: argparse.Namespace) -> int:
     size = parse_size(args.size)
     from renderer.preview import render_preview
 
-    render_preview(
-        bake_dir,
-        camera,
-        size=size,
-        out_png=Path(args.out),
-        stats_path=Path(args.stats) if args.stats else None,
-    )
+    try:
+        render_preview(
+            bake_dir,
+            camera,
+            size=size,
+            out_png=Path(args.out),
+            stats_path=Path(args.stats) if args.stats else None,
+        )
+    except ValueError as exc:  # a bake folder without what the preview needs, a bad camera
+        raise InputError(f"{args.dir}: {exc}") from None
     print(f"preview {size[0]}x{size[1]} -> {args.out}")
     return 0
 

@@ -665,7 +665,8 @@ def test_a_worker_that_lost_its_claim_does_not_overwrite(client):
 def fake_sampling(monkeypatch):
     calls = []
 
-    def sample_irradiance(bake_dir, points, normals):
+    def sample_irradiance(bake_dir, points, normals, use_gpu=True):
+        assert use_gpu is False, "requests must not touch GL"
         calls.append((Path(bake_dir), points.shape, normals.shape))
         assert np.allclose(np.linalg.norm(normals, axis=1), 1)
         return np.tile([[1.0, 2.0, 3.0]], (len(points), 1))

@@ -177,7 +177,8 @@ def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tm
     sid = r.json()["id"]
     assert r.json()["triangles"] == 14
 
-    request = {"scene_id": sid, "volumes": [TINY_VOLUME], "preset": "draft"}
+    camera = {"eye": [0, 1, 0.8], "target": [0, 1, -1], "up": [0, 1, 0], "fov_y": 60}
+    request = {"scene_id": sid, "volumes": [TINY_VOLUME], "preset": "draft", "cameras": [camera]}
     r = httpx.post(f"{base}/v1/bakes", json=request, timeout=30)
     assert r.status_code == 202, r.text
     bid = r.json()["id"]
@@ -197,6 +198,13 @@ def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tm
     assert data["v0_state"].shape == (8,) and data["v0_resolution"].tolist() == [2, 2, 2]
     # the room is lit by its ceiling panel: every valid probe sees light
     assert (data["v0_sh"][:, 0, :] > 0).all()
+    png = httpx.get(f"{base}/v1/bakes/{bid}/previews/0.png", timeout=30)
+    assert png.status_code == 200 and png.content.startswith(b"\x89PNG")
+    sample = httpx.post(f"{base}/v1/bakes/{bid}/sample", timeout=60,
+                        json={"points": [[0, 0.05, 0], [0, 1, 0], [0.5, 1.5, -0.5]], "normals": [[0, 1, 0]] * 3})
+    assert sample.status_code == 200, sample.text
+    e = np.asarray(sample.json()["irradiance"])
+    assert e.shape == (3, 3) and np.isfinite(e).all() and (e > 0).all()
     manifest = httpx.get(f"{base}/v1/bakes/{bid}/manifest.json", timeout=30).json()
     assert manifest
     assert httpx.get(f"{base}/v1/bakes/{bid}/probes.bin", timeout=30).content
