@@ -68,12 +68,24 @@ $("upload").addEventListener("click", async () => {
   }
 });
 
+function frameCamera(bounds, fovY = 50) {
+  // the whole scene from the front-right, above (renderer.preview.default_camera's framing)
+  const [lo, hi] = bounds;
+  const c = [0, 1, 2].map((i) => (lo[i] + hi[i]) / 2);
+  const radius = Math.max(Math.hypot(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]) / 2, 1e-6);
+  const dir = [0.55, 0.45, 1.0];
+  const len = Math.hypot(...dir);
+  const dist = (radius / Math.sin((fovY * Math.PI) / 360)) * 1.02;
+  return { eye: c.map((v, i) => v + (dir[i] / len) * dist), target: c, up: [0, 1, 0], fov_y: fovY };
+}
+
 function insideCamera(bounds) {
-  // eye inside the bounds, near the +Z side, looking at the -Z side: works for rooms seen from inside
+  // from inside the bounds near the +Z side, looking at the -Z side: rooms seen from inside
   const [lo, hi] = bounds;
   const c = [0, 1, 2].map((i) => (lo[i] + hi[i]) / 2);
   const d = [0, 1, 2].map((i) => hi[i] - lo[i]);
-  return { eye: [c[0], c[1], c[2] + 0.4 * d[2]], target: [c[0], c[1], lo[2]], up: [0, 1, 0], fov_y: 60 };
+  return { eye: [c[0], lo[1] + 0.6 * d[1], c[2] + 0.45 * d[2]], target: [c[0], lo[1] + 0.4 * d[1], lo[2]],
+           up: [0, 1, 0], fov_y: 70 };
 }
 
 $("bake").addEventListener("click", async () => {
@@ -83,7 +95,7 @@ $("bake").addEventListener("click", async () => {
   $("previews").innerHTML = "";
   $("stats").hidden = true;
   const request = { scene_id: sceneSummary.id, volumes: "auto", preset: $("preset").value, cameras: [] };
-  if ($("with-preview").checked) request.cameras.push(insideCamera(sceneSummary.bounds));
+  if ($("with-preview").checked) request.cameras.push(frameCamera(sceneSummary.bounds), insideCamera(sceneSummary.bounds));
   try {
     const { body } = await api("/v1/bakes", {
       method: "POST", body: JSON.stringify(request), headers: { "Content-Type": "application/json" },
