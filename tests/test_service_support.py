@@ -35,7 +35,8 @@ class BakeCanceled(Exception):
 
 def glb_bytes(parts: list[tuple[np.ndarray, dict]], lights: list[dict] | None = None, mode: int = 4) -> bytes:
     """A GLB from (triangles (T, 3, 3), glTF material dict) parts: one mesh, one primitive per part,
-    non-indexed float32 positions, primitive `mode` (4: triangles, 0: points). `lights` are KHR_lights_punctual dicts (placed at their 'position')."""
+    non-indexed float32 positions, primitive `mode` (4: triangles, 0: points).
+    `lights` are KHR_lights_punctual dicts (placed at their 'position')."""
     blob = bytearray()
     accessors, views, primitives, materials = [], [], [], []
     for i, (tris, material) in enumerate(parts):
