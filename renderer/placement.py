@@ -5,14 +5,21 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   geometry: relocate the capture point through the nearest back face (virtual offset, at
   most `relocation_max_fraction` of the smallest cell size) and test again; still inside
   -> invalid (state 3);
+- back-face hits on double-sided triangles (when the caller passes `double_sided`) count
+  only towards the higher `closed_threshold`: inside a closed double-sided box every ray
+  sees a back face, in front of the back of an open double-sided wall at most about half do;
+- a probe (almost) on a surface (a triangle crosses one of three short axis segments around
+  it: rays from it miss the surface it sits on, and its capture would see both sides) is
+  pushed off the surface by a small margin, to the front side if that passes the inside
+  test, else to the back; neither -> invalid;
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
-- else valid (0) or relocated (1).
+- else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,11 +29,14 @@ from .volumes import ProbeVolume
 
 VALID, RELOCATED, INACTIVE, INVALID = 0, 1, 2, 3
 STATE_NAMES = {VALID: "valid", RELOCATED: "relocated", INACTIVE: "inactive", INVALID: "invalid"}
+CLOSED_THRESHOLD = 0.75  # back-face ratio (any material) that marks a probe inside a closed object
 
 
 @dataclass
 class ProbePlan:
-    """grid_positions, positions : (N, 3) world; state : (N,) uint8; backface_ratio : (N,)."""
+    """grid_positions, positions : (N, 3) world; state : (N,) uint8; backface_ratio : (N,);
+    reasons : probe counts per cause (inside_relocated, on_surface_relocated,
+    inside_not_relocatable, on_surface_not_relocatable, no_geometry_within_reach)."""
 
     volume: ProbeVolume
     grid_positions: np.ndarray
@@ -34,6 +44,7 @@ class ProbePlan:
     state: np.ndarray
     backface_ratio: np.ndarray
     skipped_reason: str | None = None
+    reasons: dict[str, int] = field(default_factory=dict)
 
     def counts(self) -> dict[str, int]:
         return {name: int((self.state == s).sum()) for s, name in STATE_NAMES.items()}
@@ -74,8 +85,16 @@ def volume_has_geometry(volume: ProbeVolume, triangles_world: np.ndarray, reach:
 def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np.ndarray,
                     caster: RayCaster, rays: int, backface_threshold: float, relocation_fraction: float,
                     reach_cells: float, capture_empty: bool, eps: float,
-                    rng: np.random.Generator) -> ProbePlan:
-    """Classify one volume's lattice points (world) using the caster (local frame = world - origin)."""
+                    rng: np.random.Generator, double_sided: np.ndarray | None = None,
+                    closed_threshold: float = CLOSED_THRESHOLD) -> ProbePlan:
+    """Classify one volume's lattice points (world) using the caster (local frame = world - origin).
+
+    double_sided : (T,) bool per triangle (its material's doubleSided), or None (all single-sided).
+    Back-face hits on single-sided triangles mark "inside" above `backface_threshold`; back-face
+    hits on double-sided ones only count towards `closed_threshold` (of all rays, with every
+    other back-face hit): a probe inside a closed double-sided box sees back faces all round
+    (ratio ~1) while one in front of the back of an open double-sided wall sees at most half
+    the sphere's worth, and that wall is lit on both sides, so the probe is fine."""
     grid = volume.grid_positions()
     n = len(grid)
     cell = volume.cell_size
@@ -83,44 +102,113 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     state = np.full(n, INACTIVE, np.uint8)
     ratio = np.zeros(n)
     positions = grid.copy()
+    reasons = {"inside_relocated": 0, "on_surface_relocated": 0, "inside_not_relocatable": 0,
+               "on_surface_not_relocatable": 0, "no_geometry_within_reach": 0}
     if not volume_has_geometry(volume, triangles_world, reach):
         if capture_empty and len(triangles_world):
             state[:] = VALID
-            return ProbePlan(volume, grid, positions, state, ratio, None)
-        return ProbePlan(volume, grid, positions, state, ratio, "no geometry within reach of the volume")
+            return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
+        reasons["no_geometry_within_reach"] = n
+        return ProbePlan(volume, grid, positions, state, ratio, "no geometry within reach of the volume", reasons)
+    two_sided = (np.zeros(len(triangles_world), bool) if double_sided is None
+                 else np.asarray(double_sided, bool).reshape(-1))
+    tris_local = np.asarray(triangles_world, np.float64) - origin
+    closed = max(float(closed_threshold), float(backface_threshold))
 
     def test(points_local: np.ndarray):
+        """-> inside (P,), back-face ratio (P,), anything within reach (P,), t of back-face
+        hits (P, rays) (inf elsewhere), ray directions (P, rays, 3)."""
         o, d = probe_rays(points_local, rays, rng)
         hits = caster.trace(o, d, t_min=eps)
+        hit_tri = np.where(hits.hit, hits.triangle, 0)
         back = (hits.hit & hits.back).reshape(-1, rays)
+        back_single = (hits.hit & hits.back & ~two_sided[hit_tri]).reshape(-1, rays)
         near = (hits.hit & (hits.t <= reach)).reshape(-1, rays)
         t_back = np.where(back, hits.t.reshape(-1, rays), np.inf)
-        return back.mean(axis=1), near.any(axis=1), t_back, d.reshape(-1, rays, 3)
+        r_all = back.mean(axis=1)
+        inside = (back_single.mean(axis=1) > backface_threshold) | (r_all > closed)
+        return inside, r_all, near.any(axis=1), t_back, d.reshape(-1, rays, 3)
 
     local = grid - origin
-    ratio, near, t_back, dirs = test(local)
-    inside = ratio > backface_threshold
+    inside, ratio, near, t_back, dirs = test(local)
     state[~inside & near] = VALID
     if capture_empty:
         state[~inside & ~near] = VALID
     state[inside] = INVALID
+    reasons["no_geometry_within_reach"] = int((~inside & ~near).sum()) if not capture_empty else 0
+    max_offset = relocation_fraction * float(cell.min())
+    margin = min(0.05 * float(cell.min()), 0.5 * max_offset)
     # relocation: step through the nearest back face, if close enough
     rows = np.nonzero(inside)[0]
     if len(rows):
-        max_offset = relocation_fraction * float(cell.min())
         k = np.argmin(t_back[rows], axis=1)
         t_near = t_back[rows, k]
-        step = t_near + np.minimum(0.05 * float(cell.min()), 0.5 * max_offset)
+        step = t_near + margin
         movable = np.isfinite(t_near) & (step <= max_offset)
         cand = rows[movable]
         if len(cand):
             moved = local[cand] + dirs[cand, k[movable]] * step[movable, None]
-            ratio2, near2, _, _ = test(moved)
-            ok = (ratio2 <= backface_threshold) & (near2 | capture_empty)
+            inside2, ratio2, near2, _, _ = test(moved)
+            ok = ~inside2 & (near2 | capture_empty)
             positions[cand[ok]] = moved[ok] + origin
             state[cand[ok]] = RELOCATED
             ratio[cand[ok]] = ratio2[ok]
-    return ProbePlan(volume, grid, positions, state, ratio, None)
+        reasons["inside_relocated"] = int((state[rows] == RELOCATED).sum())
+        reasons["inside_not_relocatable"] = int((state[rows] == INVALID).sum())
+    # probes (almost) on a surface: rays from them miss the surface they sit on, and a capture
+    # from there sees both of its sides (a zero-thickness wall). Push them off it by `margin`,
+    # to the side that passes the inside test (the front side when both do).
+    if margin > 0 and len(tris_local):
+        for _ in range(2):
+            rows = np.nonzero(state <= RELOCATED)[0]
+            if not len(rows):
+                break
+            p = positions[rows] - origin
+            tri, dist = _surface_within(caster, p, 0.5 * margin, len(tris_local))
+            hit = np.nonzero(tri >= 0)[0]
+            if not len(hit):
+                break
+            rows, p, tri = rows[hit], p[hit], tri[hit]
+            v = tris_local[tri]
+            normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+            signed = np.einsum("ij,ij->i", p - v[:, 0], normal)
+            best = np.full(len(rows), -1)
+            best_ratio = np.zeros(len(rows))
+            cands = []
+            for side in (1.0, -1.0):  # the front side first
+                q = p + normal * (side * margin - signed)[:, None]
+                inside2, ratio2, near2, _, _ = test(q)
+                ok = ~inside2 & (near2 | capture_empty) & (best < 0)
+                best = np.where(ok, len(cands), best)
+                best_ratio = np.where(ok, ratio2, best_ratio)
+                cands.append(q)
+            moved = best >= 0
+            for c, q in enumerate(cands):
+                sel = best == c
+                positions[rows[sel]] = q[sel] + origin
+                ratio[rows[sel]] = best_ratio[sel]
+            reasons["on_surface_relocated"] += int((moved & (state[rows] == VALID)).sum())
+            state[rows[moved]] = RELOCATED
+            reasons["on_surface_not_relocatable"] += int((~moved).sum())
+            state[rows[~moved]] = INVALID
+    return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
+
+
+def _surface_within(caster: RayCaster, points_local: np.ndarray, radius: float,
+                    triangle_count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 3) points -> the index of a triangle crossing one of the three axis-aligned segments
+    of half-length `radius` centred on each point (-1: none) and the hit's distance from the
+    point along that segment (inf: none)."""
+    axes = np.eye(3)
+    o = (points_local[:, None, :] - radius * axes[None]).reshape(-1, 3)
+    d = np.broadcast_to(axes[None], (len(points_local), 3, 3)).reshape(-1, 3)
+    hits = caster.trace(o, d, t_min=0.0, t_max=2.0 * radius)
+    dist = np.where(hits.hit & (hits.triangle < triangle_count), np.abs(hits.t - radius), np.inf).reshape(-1, 3)
+    k = np.argmin(dist, axis=1)
+    best = dist[np.arange(len(dist)), k]
+    tri = np.where(np.isfinite(best), hits.triangle.reshape(-1, 3)[np.arange(len(dist)), k], -1)
+    return tri, best
 
 
 def dilate_from_captured(values: np.ndarray, captured: np.ndarray, resolution: np.ndarray) -> np.ndarray:

@@ -47,7 +47,7 @@ class SamplingParams:
     normal_bias: float = 0.1          # x min cell: along the surface normal
     view_bias: float = 0.1            # x min cell: towards the viewer (`sample` uses the normal)
     variance_floor: float = 1e-3      # (x min cell)^2
-    chebyshev_min: float = 0.05       # lower clamp of the cubed Chebyshev weight (DDGI: 0.05)
+    chebyshev_min: float = 0.01       # lower clamp of the cubed Chebyshev weight (DDGI: 0.05, see below)
 
 
 @dataclass

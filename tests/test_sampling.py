@@ -1,0 +1,426 @@
+"""Probe sampling (shaders/include/probe_sampling.glsl and its numpy twin in renderer/sampling.py)
+and probe placement (renderer/placement.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from renderer import sampling
+from renderer.bake import bake_scene
+from renderer.placement import INVALID, RELOCATED, VALID, classify_probes, dilate_from_captured
+from renderer.raycast import RayCaster
+from renderer.sampling import BakeData, SamplingParams, VolumeData
+from renderer.scene_types import Material
+from renderer.sh import LAMBERT, sh_basis, sh_rotation
+from renderer.volumes import parse_volume, quaternion_matrix
+from tests import scenes
+
+DEPTHS = ("none", "octahedral", "sh")
+
+
+def _random_volume(rng, center, half, resolution, quat=(0, 0, 0, 1), priority=0.0, blend=0.0, side=10,
+                   states=True) -> VolumeData:
+    spec = {"center": list(center), "half_extents": list(half), "rotation": list(quat),
+            "resolution": list(resolution), "priority": priority, "blend_distance": blend}
+    vol = parse_volume(spec)
+    grid = vol.grid_positions()
+    n = len(grid)
+    cell = vol.cell_size.min()
+    positions = grid + rng.normal(scale=0.1 * cell, size=grid.shape)
+    sh = rng.normal(scale=0.3, size=(n, 9, 3))
+    sh[:, 0] = rng.uniform(1.0, 3.0, size=(n, 3))
+    state = rng.choice([0, 1, 2, 3], p=[0.6, 0.2, 0.1, 0.1], size=n).astype(np.uint8) if states \
+        else np.zeros(n, np.uint8)
+    mean = rng.uniform(0.2, 2.5, size=(n, side, side)) * cell
+    var = (rng.uniform(0.0, 0.3, size=(n, side, side)) * mean) ** 2
+    depth = np.stack([mean, mean * mean + var], axis=-1)
+    depth_sh = np.zeros((n, 9, 2))
+    m0 = rng.uniform(0.3, 2.0, size=n) * cell
+    depth_sh[:, 0, 0] = m0 * 2 * np.sqrt(np.pi)
+    depth_sh[:, 0, 1] = (m0 * m0 * 1.05) * 2 * np.sqrt(np.pi)
+    depth_sh[:, 1:, 0] = rng.normal(scale=0.1 * cell, size=(n, 8))
+    return VolumeData("v", vol.center, vol.half_extents, vol.rotation, vol.resolution, grid, positions, sh,
+                      state, depth, depth_sh, priority, blend, np.asarray(vol.quaternion))
+
+
+def _random_bake(rng) -> BakeData:
+    q = Rotation.from_euler("xyz", [25, -40, 70], degrees=True).as_quat()
+    return BakeData([
+        _random_volume(rng, [0, 0, 0], [1.0, 0.8, 1.2], [4, 3, 5], blend=0.5),
+        _random_volume(rng, [0.6, 0.3, -0.2], [0.7, 0.6, 0.5], [3, 4, 3], quat=q, priority=1.0, blend=0.3),
+        _random_volume(rng, [-0.9, 0.2, 0.4], [0.5, 0.5, 0.5], [2, 2, 2], priority=-1.0, blend=0.0),
+    ], depth_mode="octahedral")
+
+
+def _random_points(rng, n, lo=-1.6, hi=1.6):
+    pts = rng.uniform(lo, hi, size=(n, 3))
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    views = rng.normal(size=(n, 3))
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    return pts, normals, views
+
+
+def _scale(a):
+    return float(np.abs(a).max())
+
+
+def _assert_close_f32(got, expect, typical=1e-5, worst=3e-4):
+    """GLSL runs in float32: the 99th percentile of the error within `typical`, every point
+    within `worst` (both relative to the largest value; the cubed Chebyshev term magnifies
+    float32 rounding of mean^2 - mean * mean at a few points)."""
+    err = np.abs(np.asarray(got, np.float64) - expect) / max(_scale(expect), 1e-30)
+    assert np.isfinite(err).all()
+    assert np.percentile(err, 99) <= typical, np.percentile(err, 99)
+    assert err.max() <= worst, err.max()
+
+
+@pytest.mark.parametrize("depth", DEPTHS)
+def test_glsl_equals_numpy_twin_on_random_probes(gpu, rng, depth):
+    bake = _random_bake(rng)
+    pts, normals, views = _random_points(rng, 3000)
+    vols = sampling.ProbeVolumesGpu(gpu, bake, depth)
+    try:
+        for v in range(len(bake.volumes)):
+            cand = np.full((len(pts), 3), -1)
+            cand[:, 0] = v
+            got = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=1)
+            e, wsum = sampling.sample_volume_irradiance(bake, v, pts, normals, views, depth)
+            assert np.isfinite(got).all()
+            _assert_close_f32(got[:, :3], e)
+            _assert_close_f32(got[:, 3], wsum)
+            w = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=2)[:, 0]
+            np.testing.assert_allclose(w, sampling.volume_weight(bake, v, pts, normals), atol=1e-5)
+        # the blend, with candidates in every order and with gaps
+        cand = np.stack([rng.permutation([0, 1, 2]) for _ in range(len(pts))])
+        cand[rng.random(len(pts)) < 0.2, 2] = -1
+        got = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=0)[:, :3]
+        expect = sampling.sample_irradiance_blended(bake, pts, normals, views, cand, depth)
+        _assert_close_f32(got, expect)
+    finally:
+        vols.release()
+    # the public entry point: GPU and numpy paths agree
+    e_gpu = sampling.sample_irradiance(bake, pts, normals, depth=depth, gpu=gpu)
+    e_np = sampling.sample_irradiance(bake, pts, normals, depth=depth, use_gpu=False)
+    _assert_close_f32(e_gpu, e_np)
+
+
+def test_visibility_and_blend_change_the_answer(rng):
+    """Guards against a twin that ignores its inputs: each stage moves the result."""
+    bake = _random_bake(rng)
+    pts, normals, views = _random_points(rng, 500, -0.8, 0.8)
+    e = {d: sampling.sample_volume_irradiance(bake, 0, pts, normals, views, d)[0] for d in DEPTHS}
+    assert np.abs(e["octahedral"] - e["none"]).max() > 1e-2 * _scale(e["none"])
+    assert np.abs(e["sh"] - e["none"]).max() > 1e-2 * _scale(e["none"])
+    w = sampling.volume_weight(bake, 1, pts, normals)
+    assert (w == 1).any() and (w < 1).any()
+
+
+def test_chebyshev_weight():
+    mean, mean2 = 2.0, 2.0**2 + 0.01
+    d = np.linspace(0.0, 4.0, 81)
+    w = sampling.chebyshev_visibility(mean, mean2, d)
+    assert (w[d <= mean] == 1.0).all()
+    behind = w[d > mean]
+    assert (np.diff(behind) < 0).all() and behind[-1] < 1e-6
+    assert sampling.chebyshev_visibility(mean, mean2, mean + 1e-4) > 0.99  # continuous at the mean
+    # zero variance: a step, never NaN (also with a zero floor and a distance a hair behind)
+    for dist in (2.0, 2.0 + 1e-30, 2.0 + 1e-12, 3.0, np.inf):
+        v = sampling.chebyshev_visibility(2.0, 4.0, dist, variance_floor=0.0)
+        assert np.isfinite(v) and 0.0 <= v <= 1.0
+    assert sampling.chebyshev_visibility(2.0, 4.0, 2.0) == 1.0
+    assert sampling.chebyshev_visibility(2.0, 4.0, 2.5) == 0.0
+    assert sampling.chebyshev_visibility(2.0, 4.0, 2.5, min_weight=0.01) == 0.01
+    # mean^2 below mean^2 (float noise): variance clamped at the floor
+    assert sampling.chebyshev_visibility(2.0, 3.99, 2.5, variance_floor=1e-4) < 1e-3
+
+
+def test_zero_variance_depth_is_finite_on_the_gpu(gpu, rng):
+    bake = _random_bake(rng)
+    for vol in bake.volumes:
+        vol.depth[..., 1] = vol.depth[..., 0] ** 2
+        vol.depth_sh[:, :, 1] = 0.0
+    params = SamplingParams(variance_floor=0.0, chebyshev_min=0.0)
+    pts, normals, _ = _random_points(rng, 2000)
+    for depth in ("octahedral", "sh"):
+        e = sampling.sample_irradiance(bake, pts, normals, depth=depth, params=params, gpu=gpu)
+        assert np.isfinite(e).all()
+        _assert_close_f32(e, sampling.sample_irradiance(bake, pts, normals, use_gpu=False, depth=depth,
+                                                        params=params), worst=1e-2)
+
+
+def _one_volume(rng, state=None):
+    vol = _random_volume(rng, [0, 0, 0], [1, 1, 1], [3, 3, 3], states=False)
+    if state is not None:
+        vol.state[:] = state
+    return BakeData([vol])
+
+
+def test_inactive_and_invalid_probes_do_not_contribute(gpu, rng):
+    bake = _one_volume(rng)
+    vol = bake.volumes[0]
+    pts = rng.uniform(-0.9, -0.1, size=(200, 3))  # the cell of probes (0..1)^3 in lattice units
+    normals = np.tile([0.0, 1.0, 0.0], (len(pts), 1))
+    corner = [0, 1, 3, 4, 9, 10, 12, 13]  # the 8 probes of that cell (x fastest)
+    for depth in DEPTHS:
+        for dead_state in (2, 3):
+            vol.state[:] = 0
+            vol.state[[corner[0], corner[5]]] = dead_state
+            before, w_before = sampling.sample_volume_irradiance(bake, 0, pts, normals, depth=depth)
+            old = vol.sh[[corner[0], corner[5]]].copy()
+            vol.sh[[corner[0], corner[5]]] = 1e6   # an engine's dilated value: must not show
+            after, w_after = sampling.sample_volume_irradiance(bake, 0, pts, normals, depth=depth)
+            gpu_after = sampling.sample_irradiance(bake, pts, normals, depth=depth, gpu=gpu)
+            vol.sh[[corner[0], corner[5]]] = old
+            np.testing.assert_allclose(after, before, rtol=1e-12)
+            np.testing.assert_allclose(w_after, w_before, rtol=1e-12)
+            np.testing.assert_allclose(gpu_after, before, rtol=1e-4)
+            assert (after < 1e3).all()
+    # and the weight is the sum over the live probes only: all dead -> zero weight
+    vol.state[corner] = 3
+    _, w = sampling.sample_volume_irradiance(bake, 0, pts, normals)
+    assert (w == 0).all()
+
+
+def _trilinear(vol, pts, normals, use):
+    """Reference: plain trilinear over the probes where `use` (per probe) holds."""
+    e_probe = np.einsum("nk,pkc->npc", sh_basis(normals) * LAMBERT, vol.sh)
+    g = (vol.to_local(pts) + vol.half_extents) / vol.cell_size
+    base = np.clip(np.floor(g).astype(int), 0, vol.resolution - 2)
+    a = g - base
+    out = np.zeros((len(pts), 3))
+    wsum = np.zeros(len(pts))
+    for i in range(8):
+        off = np.array([i & 1, (i >> 1) & 1, (i >> 2) & 1])
+        idx = base + off
+        t = np.prod(np.where(off == 1, a, 1 - a), axis=1)
+        p = idx[:, 0] + vol.resolution[0] * (idx[:, 1] + vol.resolution[1] * idx[:, 2])
+        t = np.where(use[p], t, 0.0)
+        out += t[:, None] * e_probe[np.arange(len(pts)), p]
+        wsum += t
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return out / wsum[:, None]
+
+
+def test_fallbacks(gpu, rng):
+    bake = _one_volume(rng)
+    vol = bake.volumes[0]
+    pts = rng.uniform(-0.9, 0.9, size=(300, 3))
+    normals = rng.normal(size=pts.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    # 1. every visibility weight vanishes (probes see a wall at 1 mm; no floor, no min clamp):
+    #    trilinear over the captured probes only
+    vol.state[rng.random(len(vol.state)) < 0.3] = 3
+    vol.state[0] = 0
+    vol.depth[..., 0] = 1e-3
+    vol.depth[..., 1] = 1e-6
+    params = SamplingParams(normal_bias=0.0, view_bias=0.0, variance_floor=0.0, chebyshev_min=0.0)
+    e, w = sampling.sample_volume_irradiance(bake, 0, pts, normals, depth="octahedral", params=params)
+    captured = vol.state <= 1
+    has = _trilinear(vol, pts, normals, captured)
+    ok = np.isfinite(has).all(axis=1)
+    assert (w < sampling.WEIGHT_EPS).all() and ok.any()
+    np.testing.assert_allclose(e[ok], has[ok], rtol=1e-9)
+    g = sampling.sample_irradiance(bake, pts, normals, depth="octahedral", params=params, gpu=gpu)
+    np.testing.assert_allclose(g, e, atol=1e-4 * _scale(e))
+    # 2. none of the 8 probes captured: plain trilinear over the (dilated) SH of all 8
+    vol.state[:] = 3
+    e, w = sampling.sample_volume_irradiance(bake, 0, pts, normals)
+    np.testing.assert_allclose(e, _trilinear(vol, pts, normals, np.ones(len(vol.state), bool)), rtol=1e-9)
+    g = sampling.sample_irradiance(bake, pts, normals, gpu=gpu)
+    np.testing.assert_allclose(g, e, atol=1e-4 * _scale(e))
+    # 3. a point outside every volume's reach: the nearest volume alone, clamped to its box
+    far = np.array([[5.0, 0.2, 0.1], [0.0, -4.0, 0.0]])
+    up = np.tile([0.0, 1.0, 0.0], (2, 1))
+    assert (sampling.volume_weight(bake, 0, far, up) == 0).all()
+    expect, _ = sampling.sample_volume_irradiance(bake, 0, far, up)
+    np.testing.assert_allclose(sampling.sample_irradiance(bake, far, up, use_gpu=False), expect)
+    np.testing.assert_allclose(sampling.sample_irradiance(bake, far, up, gpu=gpu), expect, rtol=1e-5)
+
+
+def test_volume_weight_and_priority(rng):
+    big = _random_volume(rng, [0, 0, 0], [2, 2, 2], [3, 3, 3], states=False)
+    small = _random_volume(rng, [0, 0, 0], [0.5, 0.5, 0.5], [2, 2, 2], priority=1.0, blend=0.5, states=False)
+    small.sh[:] = 0.0
+    small.sh[:, 0, :] = 1.0
+    big.sh[:] = 0.0
+    big.sh[:, 0, :] = 3.0
+    bake = BakeData([big, small])
+    up = np.array([[0.0, 1.0, 0.0]])
+    # inside the high-priority volume: it alone
+    e = sampling.sample_irradiance(bake, np.zeros((1, 3)), up, use_gpu=False, depth="none")
+    np.testing.assert_allclose(e, np.pi * 1.0 * sh_basis(up)[0, 0] * 1.0, rtol=1e-9)
+    # past its blend distance: the low-priority one alone; in between: a mix, continuous
+    xs = np.linspace(0.0, 1.2, 61)
+    pts = np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], axis=1)
+    n = np.tile([-1.0, 0.0, 0.0], (len(xs), 1))   # facing the small volume
+    e = sampling.sample_irradiance(bake, pts, n, use_gpu=False, depth="none")[:, 0]
+    lo, hi = np.pi * sh_basis(up)[0, 0], 3 * np.pi * sh_basis(up)[0, 0]
+    assert np.allclose(e[xs <= 0.5], lo) and np.allclose(e[xs >= 1.0], hi)
+    assert (np.diff(e) >= -1e-12).all() and np.abs(np.diff(e)).max() < 0.2 * (hi - lo)
+    # occlusion: a surface facing away from the small volume gets less of it
+    w_toward = sampling.volume_weight(bake, 1, pts[40:41], n[40:41])
+    w_away = sampling.volume_weight(bake, 1, pts[40:41], -n[40:41])
+    assert 0 < w_away[0] < w_toward[0] < 1
+
+
+def test_rotated_volume_samples_exactly_like_the_unrotated_one(gpu, rng):
+    """Rotating the probes' data with the volume (SH by the exact L2 rotation, SH depth too)
+    rotates the sampled field: E'(R p, R n) = E(p, n)."""
+    rot = Rotation.from_euler("xyz", [30, -20, 50], degrees=True)
+    r = rot.as_matrix()
+    a = _random_volume(rng, [0.2, 0.5, -0.1], [1.0, 0.7, 0.8], [4, 3, 3], blend=0.4)
+    m = sh_rotation(r)
+    b = VolumeData("b", r @ a.center, a.half_extents, r @ a.rotation, a.resolution, a.grid_positions @ r.T,
+                   a.positions @ r.T, np.einsum("ij,pjc->pic", m, a.sh), a.state, None,
+                   np.einsum("ij,pjc->pic", m, a.depth_sh), a.priority, a.blend_distance, rot.as_quat())
+    bake_a, bake_b = BakeData([a], "sh"), BakeData([b], "sh")
+    np.testing.assert_allclose(quaternion_matrix(rot.as_quat()), r, atol=1e-12)
+    pts, normals, _ = _random_points(rng, 1000, -1.5, 1.5)
+    for depth in ("none", "sh"):
+        ea = sampling.sample_irradiance(bake_a, pts, normals, use_gpu=False, depth=depth)
+        eb = sampling.sample_irradiance(bake_b, pts @ r.T, normals @ r.T, use_gpu=False, depth=depth)
+        np.testing.assert_allclose(eb, ea, atol=1e-9 * _scale(ea))
+        eg = sampling.sample_irradiance(bake_b, pts @ r.T, normals @ r.T, depth=depth, gpu=gpu)
+        np.testing.assert_allclose(eg, ea, atol=3e-5 * _scale(ea))
+
+
+def _room_points(rng, n):
+    """Points in the free space of tests/scenes.cornell_room (away from the blocks)."""
+    pts = rng.uniform([-0.8, 0.2, -0.8], [0.8, 1.8, 0.8], size=(4 * n, 3))
+    blocks = [([-0.7, -0.1, -0.6], [0.0, 1.3, 0.1]), ([0.05, -0.1, 0.0], [0.75, 0.7, 0.7])]
+    free = np.ones(len(pts), bool)
+    for lo, hi in blocks:
+        free &= ~((pts > lo) & (pts < hi)).all(axis=1)
+    return pts[free][:n]
+
+
+def test_oriented_volume_rotated_with_its_scene_samples_the_same(tmp_path, rng):
+    rot = Rotation.from_euler("xyz", [20, 35, -10], degrees=True)
+    r = rot.as_matrix()
+    base = scenes.cornell_room()
+    vol = {"center": [0, 1, 0], "half_extents": [0.8, 0.8, 0.8], "resolution": [4, 4, 4]}
+    vol_rot = {**vol, "center": (r @ np.array([0, 1.0, 0])).tolist(), "rotation": rot.as_quat().tolist()}
+    bake_scene(base, [vol], tmp_path / "a", preset="draft")
+    bake_scene(scenes.transform_scene(base, r), [vol_rot], tmp_path / "b", preset="draft")
+    a, b = sampling.load_bake(tmp_path / "a"), sampling.load_bake(tmp_path / "b")
+    np.testing.assert_allclose(b.volumes[0].rotation, r, atol=1e-6)
+    pts = _room_points(rng, 400)
+    normals = rng.normal(size=pts.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    for depth in ("none", "octahedral"):
+        ea = sampling.sample_irradiance(a, pts, normals, depth=depth)
+        eb = sampling.sample_irradiance(b, pts @ r.T, normals @ r.T, depth=depth)
+        err = np.linalg.norm(eb - ea) / np.linalg.norm(ea)
+        print(f"rotated scene, depth {depth}: relative difference {err:.4f}")
+        assert err < 0.03, (depth, err)
+    # and the GPU path of a real bake equals its numpy twin
+    e_np = sampling.sample_irradiance(b, pts @ r.T, normals @ r.T, use_gpu=False)
+    e_gl = sampling.sample_irradiance(b, pts @ r.T, normals @ r.T)
+    _assert_close_f32(e_gl, e_np)
+
+
+def test_real_bake_glsl_equals_numpy(tmp_path, rng):
+    scene = scenes.two_rooms(0.02)
+    bake_scene(scene, [{"center": [0, 1, 0], "half_extents": [1.5, 0.75, 0.75], "spacing": 0.5}],
+               tmp_path / "b", preset="draft", settings={"depth": "sh"})
+    bake = sampling.load_bake(tmp_path / "b")
+    assert bake.depth_mode == "sh" and bake.volumes[0].depth_sh is not None
+    assert (bake.volumes[0].state == RELOCATED).sum() > 0  # the probe plane inside the wall
+    pts = rng.uniform([-2, 0, -1], [2, 2, 1], size=(1000, 3))
+    normals = rng.normal(size=pts.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    for depth in DEPTHS:
+        e_np = sampling.sample_irradiance(bake, pts, normals, use_gpu=False, depth=depth)
+        e_gl = sampling.sample_irradiance(bake, pts, normals, depth=depth)
+        _assert_close_f32(e_gl, e_np)
+    # the bake's own setting is the default
+    np.testing.assert_allclose(sampling.sample_irradiance(bake, pts, normals, use_gpu=False),
+                               sampling.sample_irradiance(bake, pts, normals, use_gpu=False, depth="sh"))
+    with pytest.raises(ValueError):
+        sampling.sample_irradiance(bake, pts, normals, depth="bogus")
+
+
+def _double_sided_blocks():
+    """A closed room with two closed double-sided blocks standing on its floor."""
+    white = Material("white", base_color=np.full(3, 0.7))
+    two = Material("block", base_color=np.full(3, 0.7), double_sided=True)
+    light = Material("light", base_color=np.zeros(3), emissive=np.full(3, 5.0))
+    s = 0.3
+    panel = scenes.quad_triangles(np.array([[-s, 1.999, -s], [s, 1.999, -s], [s, 1.999, s], [-s, 1.999, s]]))
+    return scenes.make_scene([
+        (scenes.box_triangles([-1.5, 0, -1.5], [1.5, 2, 1.5], inward=True), white),
+        (scenes.box_triangles([0.9, 0, 0.9], [1.3, 0.6, 1.3]), two),      # holds (1, 0.5, 1) 0.1 deep
+        (scenes.box_triangles([-1.4, 0, -1.4], [-0.6, 1.4, -0.6]), two),  # holds (-1, {0.5, 1}, -1) 0.4 deep
+        (panel, light),
+    ])
+
+
+def _inside(points, lo, hi):
+    return ((points > np.asarray(lo)) & (points < np.asarray(hi))).all(axis=1)
+
+
+def test_probe_inside_double_sided_box_relocated_or_invalid_and_dilated(tmp_path):
+    scene = _double_sided_blocks()
+    vol = {"min": [-1, 0.5, -1], "max": [1, 1.5, 1], "resolution": [3, 3, 3]}
+    stats = bake_scene(scene, [vol], tmp_path / "b", preset="draft")
+    data = np.load(tmp_path / "b" / "probes.npz")
+    grid, pos, state = data["v0_grid_positions"], data["v0_positions"], data["v0_state"]
+    sh = data["v0_sh"].astype(np.float64)
+    small, big = ([0.9, 0, 0.9], [1.3, 0.6, 1.3]), ([-1.4, 0, -1.4], [-0.6, 1.4, -0.6])
+    in_small, in_big = _inside(grid, *small), _inside(grid, *big)
+    assert in_small.sum() == 1 and in_big.sum() == 2
+    assert (state[in_small] == RELOCATED).all()
+    assert not _inside(pos[in_small], *small).any()
+    assert np.linalg.norm(pos[in_small] - grid[in_small]) <= 0.5 * 0.5 + 1e-6  # within the allowed offset
+    assert (state[in_big] == INVALID).all()
+    assert (state[~(in_small | in_big)] == VALID).all()
+    captured = state <= RELOCATED
+    for lo, hi in (small, big):
+        assert not _inside(pos[captured], lo, hi).any()  # no valid probe is captured inside geometry
+    # the invalid probes' SH: filled from captured neighbours (never black)
+    expect = dilate_from_captured(sh * captured[:, None, None], captured, data["v0_resolution"])
+    np.testing.assert_allclose(sh[in_big], expect[in_big], rtol=1e-5, atol=1e-6)
+    assert (sh[in_big][:, 0] > 0.1 * sh[captured][:, 0].mean(axis=0)).all()
+    assert stats["probe_states"] == {"valid": 24, "relocated": 1, "inactive": 0, "invalid": 2}
+
+
+def test_classification_double_sided_wall_and_probes_on_surfaces(gpu, rng):
+    """Direct calls: the back of an open double-sided wall is not 'inside'; a closed
+    double-sided box still is; a probe on a zero-thickness wall is pushed off it."""
+    white = Material("white", base_color=np.full(3, 0.7))
+    two = Material("wall", base_color=np.full(3, 0.7), double_sided=True)
+    wall = scenes.quad_triangles(np.array([[0, 0, -1], [0, 2, -1], [0, 2, 1], [0, 0, 1]], float))  # faces +X
+    scene = scenes.make_scene([
+        (scenes.box_triangles([-2, 0, -1], [2, 2, 1], inward=True), white),
+        (wall, two),
+        (scenes.box_triangles([1.2, 0.2, -0.8], [1.9, 0.8, 0.8]), two),  # holds (1.5, 0.5, +-0.5) 0.3 deep
+    ])
+    ds = np.array([scene.materials[m].double_sided for m in scene.material_index])
+    origin = np.zeros(3)
+    caster = RayCaster(gpu, scene.triangles)
+    # x = -0.2 (0.2 m behind the wall's back face), 0.225, 0.65, 1.075 (free), 1.5 (in the box at y = 0.5)
+    vol = parse_volume({"min": [-0.2, 0.5, -0.5], "max": [1.5, 1.5, 0.5], "resolution": [5, 2, 2]})
+    args = (vol, scene.triangles, origin, caster, 64, 0.25, 0.5, 2.0, False, 1e-5)
+    with_ds = classify_probes(*args, np.random.default_rng(1), double_sided=ds)
+    without = classify_probes(*args, np.random.default_rng(1))
+    x = with_ds.grid_positions[:, 0]
+    behind = np.isclose(x, -0.2)  # 0.2 m behind the wall's back face
+    assert (with_ds.state[behind] == VALID).all()
+    assert (without.state[behind] != VALID).all()  # winding only: looks "inside"
+    in_box = np.isclose(x, 1.5) & (with_ds.grid_positions[:, 1] < 0.8)
+    assert in_box.sum() == 2
+    assert (with_ds.state[in_box] == INVALID).all() and (without.state[in_box] == INVALID).all()
+    assert (with_ds.state[~behind & ~in_box] == VALID).all()
+    # a lattice with a probe plane on the zero-thickness wall (x = 0)
+    on_wall = parse_volume({"min": [0.0, 0.5, -0.5], "max": [1.0, 1.5, 0.5], "resolution": [3, 2, 2]})
+    plan = classify_probes(on_wall, scene.triangles, origin, caster, 64, 0.25, 0.5, 2.0, False, 1e-5,
+                           np.random.default_rng(2), double_sided=ds)
+    at_wall = np.isclose(plan.grid_positions[:, 0], 0.0)
+    assert at_wall.sum() == 4
+    assert (plan.state[at_wall] == RELOCATED).all()
+    moved = plan.positions[at_wall, 0]
+    assert (moved > 1e-3).all() and (moved < 0.5 * 0.5).all()  # to the front (+X) side, within the cell
+    assert plan.reasons["on_surface_relocated"] == 4
