@@ -41,15 +41,16 @@ VARIANTS = ("none", "sh", "octahedral")
 TARGETS = {"2cm": 1e-3, "zero": 1e-2}
 GRID = 8
 FLOOR_HEIGHT = 0.01
+MID_HEIGHT = 1.0   # a second lit grid inside the lattice (interpolation, not extrapolation)
 
 
-def floor_points(thickness: float, side: str) -> np.ndarray:
-    """(GRID^2, 3) points FLOOR_HEIGHT above one room's floor, cell-centred."""
+def floor_points(thickness: float, side: str, height: float = FLOOR_HEIGHT) -> np.ndarray:
+    """(GRID^2, 3) points `height` above one room's floor, cell-centred, x-major."""
     t = thickness / 2
     x0 = -2 - t if side == "left" else t
     c = (np.arange(GRID) + 0.5) / GRID * 2.0
     x, z = np.meshgrid(x0 + c, -1 + c, indexing="ij")
-    return np.stack([x.ravel(), np.full(x.size, FLOOR_HEIGHT), z.ravel()], axis=1)
+    return np.stack([x.ravel(), np.full(x.size, height), z.ravel()], axis=1)
 
 
 def leak_volume(thickness: float, spacing: float, layout: str) -> dict:
@@ -65,10 +66,10 @@ def leak_volume(thickness: float, spacing: float, layout: str) -> dict:
 
 
 def dense_baseline(scene, points: np.ndarray, preset: str, work: Path) -> np.ndarray:
-    """Irradiance (normal up) from probes captured at the points themselves (rows of a
-    volume of 2 probe layers, FLOOR_HEIGHT and FLOOR_HEIGHT + 1 mm)."""
+    """Irradiance (normal up) from probes captured at the points themselves (a GRID x GRID
+    grid at one height: the lower layer of a volume of 2 probe layers 1 mm apart)."""
     lo, hi = points.min(axis=0), points.max(axis=0)
-    spec = {"name": "dense", "min": [lo[0], FLOOR_HEIGHT, lo[2]], "max": [hi[0], FLOOR_HEIGHT + 1e-3, hi[2]],
+    spec = {"name": "dense", "min": [lo[0], lo[1], lo[2]], "max": [hi[0], lo[1] + 1e-3, hi[2]],
             "resolution": [GRID, 2, GRID]}
     bake_scene(scene, [spec], work, preset=preset)
     bake = load_bake(work)
@@ -101,9 +102,12 @@ def run(preset: str, use_mitsuba: bool) -> dict:
         for wall, thickness in WALLS:
             scene = scenes.two_rooms(thickness)
             lit_pts, dark_pts = floor_points(thickness, "left"), floor_points(thickness, "right")
+            mid_pts = floor_points(thickness, "left", MID_HEIGHT)
             up = np.tile([0.0, 1.0, 0.0], (len(lit_pts), 1))
             e_ref, ref_kind = reference_irradiance(scene, lit_pts, use_mitsuba, preset, tmp / f"dense-{wall}")
-            refs[wall] = {"kind": ref_kind, "mean_lit_irradiance": float(e_ref.mean())}
+            e_mid_ref, _ = reference_irradiance(scene, mid_pts, use_mitsuba, preset, tmp / f"dense-mid-{wall}")
+            refs[wall] = {"kind": ref_kind, "mean_lit_irradiance": float(e_ref.mean()),
+                          "mean_mid_irradiance": float(e_mid_ref.mean())}
             for spacing in SPACINGS:
                 for layout in LAYOUTS:
                     spec = leak_volume(thickness, spacing, layout)
@@ -118,11 +122,14 @@ def run(preset: str, use_mitsuba: bool) -> dict:
                             e_lit = sample_irradiance(bake, lit_pts, up, depth=variant, gpu=gpu)
                             e_dark = sample_irradiance(bake, dark_pts, up, depth=variant, gpu=gpu)
                             sample_s = time.perf_counter() - t0
+                            e_mid = sample_irradiance(bake, mid_pts, up, depth=variant, gpu=gpu)
                         leak = float(e_dark.mean() / e_lit.mean())
                         lit_err = float(np.sqrt(np.mean((e_lit - e_ref) ** 2)) / e_ref.mean())
+                        mid_err = float(np.sqrt(np.mean((e_mid - e_mid_ref) ** 2)) / e_mid_ref.mean())
                         rows.append({
                             "wall": wall, "spacing": spacing, "layout": layout, "variant": variant,
                             "leak_ratio": leak, "lit_err": lit_err, "lit_bias": float(e_lit.mean() / e_ref.mean() - 1),
+                            "mid_err": mid_err,
                             "target": TARGETS[wall], "meets_target": leak <= TARGETS[wall],
                             "probes": int(np.prod(bake.volumes[0].resolution)),
                             "probe_states": stats["probe_states"], "bake_seconds": round(bake_s, 3),
@@ -132,7 +139,52 @@ def run(preset: str, use_mitsuba: bool) -> dict:
         base = next(r for r in rows if r["wall"] == row["wall"] and r["spacing"] == row["spacing"]
                     and r["layout"] == row["layout"] and r["variant"] == "none")
         row["lit_err_vs_none"] = row["lit_err"] - base["lit_err"]
-    return {"preset": preset, "reference": refs, "floor_grid": GRID, "floor_height": FLOOR_HEIGHT, "rows": rows}
+        row["mid_err_vs_none"] = row["mid_err"] - base["mid_err"]
+    return {"preset": preset, "reference": refs, "floor_grid": GRID, "floor_height": FLOOR_HEIGHT,
+            "mid_height": MID_HEIGHT, "rows": rows, "inside_probes": inside_probe_counts(preset)}
+
+
+def _blocks_room(double_sided: bool):
+    """tests/scenes.cornell_room's closed blocks standing on the floor, optionally double-sided."""
+    scene = scenes.cornell_room()
+    if double_sided:
+        for m in scene.materials:
+            m.double_sided = True
+    return scene
+
+
+BLOCKS = (([-0.6, 0.0, -0.5], [-0.1, 1.2, 0.0]), ([0.15, 0.0, 0.1], [0.65, 0.6, 0.6]))
+
+
+def inside_probe_counts(preset: str, spacing: float = 0.2) -> list[dict]:
+    """A 2 m room with two closed blocks on its floor, a lattice at `spacing` over the room:
+    how many lattice points lie inside a block, how many of those were relocated out or
+    marked invalid, and how many captured probes lie inside a block (must be 0)."""
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, ds in (("single-sided blocks", False), ("double-sided blocks", True)):
+            h = 1 - spacing / 2
+            spec = {"name": "room", "center": [0, 1, 0], "half_extents": [h, h, h], "spacing": spacing}
+            t0 = time.perf_counter()
+            stats = bake_scene(_blocks_room(ds), [spec], Path(tmp) / label, preset=preset)
+            seconds = time.perf_counter() - t0
+            data = np.load(Path(tmp) / label / "probes.npz")
+            grid, pos, state = data["v0_grid_positions"], data["v0_positions"], data["v0_state"]
+
+            def inside(p):
+                return np.any([((p > lo) & (p < hi)).all(axis=1) for lo, hi in BLOCKS], axis=0)
+
+            in_block = inside(grid)
+            captured = state <= 1
+            out.append({
+                "scene": label, "spacing": spacing, "probes": int(len(grid)),
+                "lattice_points_inside_blocks": int(in_block.sum()),
+                "relocated_out": int((in_block & (state == 1) & ~inside(pos)).sum()),
+                "invalid": int((in_block & (state == 3)).sum()),
+                "captured_inside_geometry": int((captured & inside(pos)).sum()),
+                "probe_states": stats["probe_states"], "bake_seconds": round(seconds, 3),
+            })
+    return out
 
 
 def format_table(result: dict) -> str:
@@ -150,7 +202,18 @@ def format_table(result: dict) -> str:
                      f"{first['probe_states']['relocated']:9d} "
                      + " ".join(f"{100 * group[v]['leak_ratio']:14.4f}%" for v in VARIANTS) + " "
                      + " ".join(f"{100 * group[v]['lit_err']:17.2f}%" for v in VARIANTS))
+    lines.append(f"mid_err (points {MID_HEIGHT} m above the lit floor, inside the lattice):")
+    for key in keys:
+        group = {r["variant"]: r for r in result["rows"] if (r["wall"], r["spacing"], r["layout"]) == key}
+        lines.append(f"  {key[0]:5} {key[1]:4.2f} {key[2]:8} "
+                     + " ".join(f"{v} {100 * group[v]['mid_err']:.2f}%" for v in VARIANTS))
     lines.append("targets: leak <= 0.1% (2cm wall), <= 1% (zero-thickness wall)")
+    lines.append("inside-probe counts (2 m room, two closed blocks on the floor):")
+    for r in result.get("inside_probes", []):
+        lines.append(f"  {r['scene']:20} spacing {r['spacing']} m: {r['probes']} probes, "
+                     f"{r['lattice_points_inside_blocks']} lattice points inside blocks -> "
+                     f"{r['relocated_out']} relocated out, {r['invalid']} invalid; "
+                     f"captured inside geometry: {r['captured_inside_geometry']}")
     return "\n".join(lines)
 
 

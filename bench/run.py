@@ -347,6 +347,12 @@ def time_at_target(rows: list[dict], target: float = 0.01) -> dict:
     else:
         if mt and mt[0][1] <= target:
             out["mitsuba_seconds_at_1pct"] = mt[0][0]  # an upper bound: its cheapest point already does
+        elif len(mt) >= 2 and mt[-1][1] < mt[-2][1]:
+            # beyond the sweep: extend the last segment's power law (marked as extrapolated)
+            (t0, e0), (t1, e1) = mt[-2], mt[-1]
+            f = np.log(target / e0) / np.log(e1 / e0)
+            out["mitsuba_seconds_at_1pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
+            out["mitsuba_at_1pct_extrapolated"] = True
     if "probebake_seconds_at_1pct" in out and "mitsuba_seconds_at_1pct" in out:
         out["time_ratio_at_1pct"] = out["probebake_seconds_at_1pct"] / out["mitsuba_seconds_at_1pct"]
     return out

@@ -102,3 +102,17 @@ def test_reference_closed_emitting_box():
     sh = R.incident_radiance_sh(furnace_box(emission=1.0, albedo=0.0), np.zeros((1, 3)), 1 << 12)
     assert np.isclose(sh[0, 0, 0], 2 * np.sqrt(np.pi), rtol=1e-6)
     assert np.abs(sh[0, 1:]).max() < 0.01
+
+
+def test_time_at_target_interpolates_the_reference_sweep():
+    from bench.run import time_at_target
+
+    rows = [{"method": "mitsuba", "seconds": 1.0, "sh_rel_err": 0.04},
+            {"method": "mitsuba", "seconds": 4.0, "sh_rel_err": 0.02},
+            {"method": "probebake", "seconds": 3.0, "sh_rel_err": 0.008, "setting": "default"},
+            {"method": "probebake", "seconds": 1.0, "sh_rel_err": 0.02, "setting": "draft"}]
+    out = time_at_target(rows)  # error ~ t^-1/2: 1% needs 16 s, beyond the sweep
+    assert np.isclose(out["mitsuba_seconds_at_1pct"], 16.0) and out["mitsuba_at_1pct_extrapolated"]
+    assert out["probebake_setting_at_1pct"] == "default" and np.isclose(out["time_ratio_at_1pct"], 3 / 16)
+    rows[1]["sh_rel_err"] = 0.005
+    assert np.isclose(time_at_target(rows)["mitsuba_seconds_at_1pct"], 4.0 ** (2 / 3))
