@@ -12,11 +12,11 @@ class BakeSettings:
     """Everything that changes a bake's result (part of the cache key)."""
 
     cube_resolution: int = 32            # capture face size R (texels)
-    cache_density: float = 48.0          # surface-cache lattice points per scene diagonal
+    cache_density: float = 64.0          # surface-cache lattice points per scene diagonal
     cache_max_points: int = 200_000      # cap on surface-cache points (density lowered to fit)
-    gather_rays: int = 128               # cosine rays per cache point per gather
-    emitter_shadow_samples: int = 16     # shadow rays per (cache point, emitter triangle)
-    probe_emitter_samples: int = 32      # shadow rays per (probe, emitter triangle)
+    gather_rays: int = 64                # cosine rays per cache point per gather
+    emitter_shadow_samples: int = 32     # shadow rays per (cache point, emitter triangle)
+    probe_emitter_samples: int = 64      # shadow rays per (probe, emitter triangle)
     analytic_emitters_max: int = 256     # brightest emissive triangles treated as area lights
     shadow_ray_budget: int = 4_000_000   # caps analytic emitters x (cache points + probes) x samples
     bounce_tolerance: float = 1e-4       # stop when the largest relative change is below this
@@ -93,7 +93,7 @@ _PRESET_VALUES = {
                   probe_emitter_samples=16, shadow_ray_budget=1_000_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
     "default": {},
-    "high": dict(cube_resolution=64, cache_density=96.0, gather_rays=256, emitter_shadow_samples=32,
-                 probe_emitter_samples=64, shadow_ray_budget=16_000_000, bounce_tolerance=1e-5,
+    "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
+                 probe_emitter_samples=128, shadow_ray_budget=16_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
 }
