@@ -6,6 +6,8 @@ A `renderer.scene_types.Scene` becomes a Mitsuba scene: one mesh per material (f
 normals, flat shading: every triangle owns its 3 vertices), a `diffuse` BSDF with the
 material's albedo (`twosided` where the material is double-sided; a one-sided diffuse is
 black from the back, as DESIGN.md wants), an `area` emitter where the material emits.
+Base-colour and emissive textures are mapped for real: the mesh carries the UVs (after
+KHR_texture_transform) and the BSDF / emitter a bilinear `bitmap` of factor x image.
 Mitsuba's area lights emit from the front face only, so a double-sided emitter gets a
 flipped copy, pushed a hair (1e-5 of the scene's diagonal) behind the original so that
 rays from either side meet the copy that faces them first. Punctual lights become
