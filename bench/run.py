@@ -450,7 +450,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from bench import reference as R
 
-    R.import_mitsuba()
+    try:
+        R.import_mitsuba()
+    except ImportError as exc:
+        print(f"bench: {exc}", file=sys.stderr)
+        return 2
     t_start = time.perf_counter()
     bake_scene = None if args.no_probebake else load_bake_api()
     cases = build_cases(mode, only)
