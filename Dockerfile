@@ -1,0 +1,22 @@
+# probebake service image: the same install steps as the README, plus Mesa's EGL (llvmpipe).
+# For an NVIDIA GPU run with the NVIDIA container toolkit (--gpus all); EGL then picks the
+# NVIDIA vendor library and the same code runs on the GPU.
+FROM python:3.11-slim-bookworm
+
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
+      libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglvnd0 make \
+ && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY renderer renderer
+COPY shaders shaders
+COPY service service
+RUN pip install --no-cache-dir .
+
+ENV PROBEBAKE_DATA=/data
+VOLUME /data
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"
+CMD ["probebake", "serve", "--host", "0.0.0.0", "--port", "8000", "--data", "/data"]
