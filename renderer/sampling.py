@@ -302,7 +302,7 @@ def select_candidates(bake: BakeData, points: np.ndarray, normals: np.ndarray) -
     w = np.stack([volume_weight(bake, v, pos, normals) for v in range(count)], axis=1)
     e = np.stack([volume_outside(bake.volumes[v], pos)[0] for v in range(count)], axis=1)
     pr = np.broadcast_to(np.array([v.priority for v in bake.volumes]), w.shape)
-    order = np.lexsort((e, -w, -pr, -(w > 0)), axis=1)  # last key is primary
+    order = np.lexsort((e, -w, -pr, -(w > 0).astype(np.int64)), axis=1)  # the last key is the primary one
     out[:] = order[:, :3]
     return out
 
@@ -476,8 +476,10 @@ def run_sampling_shader(gpu, volumes: ProbeVolumesGpu, points: np.ndarray, norma
 def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, normals: np.ndarray,
                       use_gpu: bool = True, depth: str | None = None, view_dirs: np.ndarray | None = None,
                       params: SamplingParams | None = None, gpu=None) -> np.ndarray:
-    """Irradiance E (N, 3) float64 at world points (N, 3) with unit normals (N, 3), through the
-    three-volume blend and the probe sampling function (CONTRACT.md `probebake sample`).
+    """Irradiance E (N, 3) float64 at world points (N, 3) with normals (N, 3) (normalised here),
+    through the three-volume blend and the probe sampling function (CONTRACT.md `probebake
+    sample`). Raises ValueError for mismatched shapes, non-finite input, zero normals or an
+    unknown / missing depth kind.
 
     use_gpu runs shaders/sample_irradiance.comp (on `gpu`, or a GpuContext made and released
     here); without a GL context it falls back to the numpy twin. depth: see the module note."""
@@ -486,6 +488,15 @@ def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, norma
     n = np.asarray(normals, np.float64).reshape(-1, 3)
     if pos.shape != n.shape:
         raise ValueError(f"points {pos.shape} and normals {n.shape} differ in shape")
+    if not (np.isfinite(pos).all() and np.isfinite(n).all()):
+        raise ValueError("points and normals must be finite numbers")
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    if (length < 1e-12).any():
+        raise ValueError("normals hold zero-length vectors")
+    n = n / length
+    if view_dirs is not None:
+        view_dirs = np.asarray(view_dirs, np.float64).reshape(-1, 3)
+        view_dirs = view_dirs / np.maximum(np.linalg.norm(view_dirs, axis=1, keepdims=True), 1e-300)
     _resolve_depth(bake, depth)
     if len(pos) == 0 or not bake.volumes:
         return np.zeros((len(pos), 3))

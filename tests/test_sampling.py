@@ -107,6 +107,41 @@ def test_glsl_equals_numpy_twin_on_random_probes(gpu, rng, depth):
     _assert_close_f32(e_gpu, e_np)
 
 
+def test_many_volumes_pick_three_candidates(gpu, rng):
+    bake = _random_bake(rng)
+    q = Rotation.from_euler("y", 33, degrees=True).as_quat()
+    bake.volumes += [_random_volume(rng, [0.3, -0.4, 0.6], [0.6, 0.4, 0.7], [3, 2, 3], quat=q, priority=1.0,
+                                    blend=0.4),
+                     _random_volume(rng, [-0.2, 0.1, 0.0], [0.4, 0.4, 0.4], [2, 3, 2], priority=2.0, blend=0.2)]
+    pts, normals, _ = _random_points(rng, 2000)
+    cand = sampling.select_candidates(bake, pts, normals)
+    assert cand.shape == (len(pts), 3) and (cand >= 0).all() and (cand < 5).all()
+    assert (cand[:, 0] != cand[:, 1]).all() and (cand[:, 1] != cand[:, 2]).all()
+    # the top candidate is never a zero-weight volume while another has weight
+    w = np.stack([sampling.volume_weight(bake, v, pts, normals) for v in range(5)], axis=1)
+    top = w[np.arange(len(pts)), cand[:, 0]]
+    assert ((top > 0) | (w.max(axis=1) == 0)).all()
+    e_gpu = sampling.sample_irradiance(bake, pts, normals, gpu=gpu)
+    e_np = sampling.sample_irradiance(bake, pts, normals, use_gpu=False)
+    _assert_close_f32(e_gpu, e_np)
+
+
+def test_bad_input_raises_value_error(rng):
+    bake = _random_bake(rng)
+    pts, normals, _ = _random_points(rng, 4)
+    for p, n in ((pts, normals[:3]), (pts, normals * 0), (pts * np.nan, normals)):
+        with pytest.raises(ValueError):
+            sampling.sample_irradiance(bake, p, n, use_gpu=False)
+    with pytest.raises(ValueError):
+        sampling.sample_irradiance(BakeData(bake.volumes[:1]), pts, normals, use_gpu=False, depth="bogus")
+    bake.volumes[0].depth_sh = None
+    with pytest.raises(ValueError, match="SH depth"):
+        sampling.sample_irradiance(bake, pts, normals, use_gpu=False, depth="sh")
+    # normals need not be unit length
+    np.testing.assert_allclose(sampling.sample_irradiance(bake, pts, 3 * normals, use_gpu=False),
+                               sampling.sample_irradiance(bake, pts, normals, use_gpu=False))
+
+
 def test_visibility_and_blend_change_the_answer(rng):
     """Guards against a twin that ignores its inputs: each stage moves the result."""
     bake = _random_bake(rng)
