@@ -287,21 +287,22 @@ class VolumeGrid:
 
 
 def _volume_reach(v: VolumeData) -> np.ndarray:
-    """(3,) half extents of the box within which a volume can matter for a point: its weight is
-    non-zero up to blend_distance outside the box; one probe spacing more keeps the nearest box
-    listed for the fallback (surfaces just outside every volume, as with "auto" volumes)."""
-    return np.asarray(v.half_extents, float) + v.blend_distance + float(v.cell_size.min())
+    """(3,) half extents of the box within which a volume's weight can be non-zero: its box grown
+    by blend_distance (renderer/sampling.py volume_weight fades outside the box)."""
+    return np.asarray(v.half_extents, float) + v.blend_distance
 
 
 def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDIDATES,
                       max_cells: int = MAX_GRID_CELLS) -> VolumeGrid:
     """The per-bake acceleration structure: a world grid over the union of the volumes' reach
-    (box grown by blend_distance and one probe spacing), cells about half the median volume's
-    smallest extent (at most `max_cells` cells). Each cell lists the volumes whose reach
-    overlaps it (separating-axis test on the 3 world and 3 box axes, conservative), best
-    `max_candidates` by priority, then coverage (the fraction of 27 points in the cell inside
-    the box itself), then index. Cells no volume reaches copy the list of the nearest cell
-    that has one, so every pixel finds its nearest volume."""
+    (box grown by blend_distance), cells about half the median volume's smallest extent (at most
+    `max_cells` cells). Each cell lists the volumes whose reach overlaps its interior
+    (separating-axis test on the 3 world and 3 box axes: conservative; boxes that only touch the
+    cell are left out), the best `max_candidates` by priority, then coverage (the fraction of 27
+    points spread over the cell that lie within the reach), then index. Cells that no volume
+    reaches copy the list of the nearest cell that has one, and points outside the grid use the
+    nearest border cell: where every weight vanishes the sampler falls back to the nearest
+    listed box."""
     if not volumes:
         raise ValueError("a bake with no volumes has nothing to preview")
     from scipy.ndimage import distance_transform_edt
@@ -332,14 +333,15 @@ def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDI
         ijk = np.stack([ix.ravel(), iy.ravel(), iz.ravel()], 1)
         cc = lo + (ijk + 0.5) * cell_size
         d = cc - v.center
-        box_axes_ok = (np.abs(d @ v.rotation) <= reach[vi] + half_cell @ np.abs(v.rotation) + 1e-9).all(1)
-        world_ok = (np.abs(d) <= world_half[vi] + half_cell + 1e-9).all(1)
+        touch = 1e-7 * float(extent.max())   # boxes that only touch a cell face do not overlap it
+        box_axes_ok = (np.abs(d @ v.rotation) < reach[vi] + half_cell @ np.abs(v.rotation) - touch).all(1)
+        world_ok = (np.abs(d) < world_half[vi] + half_cell - touch).all(1)
         keep = box_axes_ok & world_ok
         ijk, cc = ijk[keep], cc[keep]
         if not len(ijk):
             continue
         local = ((cc[:, None, :] + sub[None]) - v.center) @ v.rotation
-        coverage = (np.abs(local) <= v.half_extents * (1 + 1e-9)).all(2).mean(1)
+        coverage = (np.abs(local) <= reach[vi] * (1 + 1e-9)).all(2).mean(1)
         rows_cell.append((ijk[:, 2] * dims[1] + ijk[:, 1]) * dims[0] + ijk[:, 0])
         rows_vol.append(np.full(len(ijk), vi))
         rows_prio.append(np.full(len(ijk), v.priority))
@@ -372,6 +374,36 @@ def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDI
              "max_listed": int(listed.max()), "truncated_cells": int((per_cell > max_candidates).sum()),
              "cells_filled_from_nearest": filled_from_neighbours}
     return VolumeGrid(lo, cell_size, dims, cells.reshape(dims[2], dims[1], dims[0], max_candidates), stats)
+
+
+def select_candidates_from_grid(grid: VolumeGrid, bake: BakeData, points: np.ndarray,
+                                normals: np.ndarray) -> np.ndarray:
+    """numpy twin of the lighting pass's `select_candidates`: (N, 3) int32 volume indices (-1 pads)
+    chosen from each point's cell list only, in renderer/sampling.py select_candidates' order
+    (volumes with weight first, then priority, weight, distance from the box, index)."""
+    from .sampling import volume_outside, volume_weight
+
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    cell = grid.cell_of(pos)
+    lists = grid.cells[cell[:, 2], cell[:, 1], cell[:, 0]]                       # (N, K)
+    count = len(bake.volumes)
+    w = np.stack([volume_weight(bake, v, pos, n) for v in range(count)], axis=1)  # (N, V)
+    e = np.stack([volume_outside(bake.volumes[v], pos)[0] for v in range(count)], axis=1)
+    rows = np.arange(len(pos))[:, None]
+    listed = lists >= 0
+    safe = np.where(listed, lists, 0)
+    lw, le = w[rows, safe], e[rows, safe]
+    lp = np.array([v.priority for v in bake.volumes])[safe]
+    big = 1e30
+    keys = (np.where(listed, lists, count + 1),                  # index (last resort)
+            np.where(listed, le, big), np.where(listed, -lw, big), np.where(listed, -lp, big),
+            np.where(listed, -(lw > 0).astype(float), big))
+    order = np.lexsort(keys, axis=1)[:, :3]
+    out = np.take_along_axis(np.where(listed, lists, -1), order, axis=1).astype(np.int32)
+    if out.shape[1] < 3:
+        out = np.concatenate([out, np.full((len(pos), 3 - out.shape[1]), -1, np.int32)], axis=1)
+    return out
 
 
 # ---- tonemap ----------------------------------------------------------------------------------------------
@@ -425,6 +457,12 @@ def _is_software_gl(renderer: str) -> bool:
     return "llvmpipe" in name or "softpipe" in name or "swrast" in name
 
 
+def _make_current(gpu: GpuContext) -> None:
+    """Make gpu's context current again: creating and releasing another GpuContext in the same
+    thread (bake_scene does) leaves no context current, and moderngl does not switch back."""
+    gpu.ctx.mglo.__enter__()
+
+
 class _PassTimer:
     """Times one GPU pass: a GL timer query, and the wall clock between two glFinish calls."""
 
@@ -470,7 +508,8 @@ class PreviewFrame:
     """One rendered frame. radiance (H, W, 3) float32 linear, row 0 at the top; overlay (H, W, 4)
     (debug colours composited after the tonemap where alpha > 0); mask (H, W) bool surface pixels;
     gbuffer_ms, lighting_ms; timing: the source of those numbers; auto_exposure: `auto_exposure`
-    of the lit image before any debug spheres were drawn."""
+    of the lit image before any debug spheres were drawn; position, normal (H, W, 3) float32:
+    the G-buffer's world position and shading normal (zeros where mask is False)."""
 
     radiance: np.ndarray
     overlay: np.ndarray
@@ -479,6 +518,8 @@ class PreviewFrame:
     lighting_ms: float
     timing: str
     auto_exposure: float = 1.0
+    position: np.ndarray | None = None
+    normal: np.ndarray | None = None
 
 
 class PreviewRenderer:
@@ -489,6 +530,7 @@ class PreviewRenderer:
 
     def __init__(self, gpu: GpuContext, scene: Scene, bake: BakeData) -> None:
         self.gpu = gpu
+        _make_current(gpu)
         self.scene = scene
         self.bake = bake
         self.volumes = bake.volumes
@@ -613,6 +655,7 @@ class PreviewRenderer:
         """Draw one frame. `lighting_repeats` > 1 runs the lighting pass that many times and reports
         the median (benchmarks)."""
         camera = validate_camera(camera)
+        _make_current(self.gpu)
         if debug not in (None, "none", *DEBUG_VIEWS):
             raise ValueError(f"debug must be one of {', '.join(DEBUG_VIEWS)} (or None), got {debug!r}")
         width, height = int(size[0]), int(size[1])
@@ -696,7 +739,9 @@ class PreviewRenderer:
                     vao.render(moderngl.TRIANGLES, vertices=3)
                 times.append(timer.milliseconds(self.software))
                 lighting_ms = float(np.median(times))
-            mask = np.frombuffer(gtex[0].read(), np.float32).reshape(height, width, 4)[::-1, :, 3] > 0.5
+            position = np.frombuffer(gtex[0].read(), np.float32).reshape(height, width, 4)[::-1]
+            normal = np.frombuffer(gtex[1].read(), np.float32).reshape(height, width, 4)[::-1, :, :3]
+            mask = position[..., 3] > 0.5
             lit = np.frombuffer(radiance.read(), np.float32).reshape(height, width, 4)[::-1, :, :3]
             exposure = auto_exposure(lit, mask)
 
@@ -712,7 +757,8 @@ class PreviewRenderer:
             self._default_fbo.use()
             self.gpu.free(*reversed(created))
         return PreviewFrame(np.ascontiguousarray(rad[..., :3]), np.ascontiguousarray(over), mask, gbuffer_ms,
-                            lighting_ms, "wall_clock_finish" if self.software else "gl_timer_query", exposure)
+                            lighting_ms, "wall_clock_finish" if self.software else "gl_timer_query", exposure,
+                            np.ascontiguousarray(position[..., :3]), np.ascontiguousarray(normal))
 
     def _draw_probe_spheres(self, fbo, vp_bytes: bytes, eye: np.ndarray, target: np.ndarray, by_state: bool,
                             make) -> None:
