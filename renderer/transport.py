@@ -139,8 +139,7 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     bary = np.stack([1 - u_s - v_s, u_s, v_s], axis=1)
     pos_front = np.einsum("nk,nkj->nj", bary, tris[tri_ids])
     normals = scene.face_normals
-    albedo_front = surface_albedo(scene, tri_ids, bary)
-    emission_front = surface_emission(scene, tri_ids, bary)
+    albedo_front, emission_front = _prefiltered_materials(scene, tri_ids, bary, level[tri_ids])
 
     total = int(side_counts.sum())
     position = np.zeros((total, 3))
@@ -158,6 +157,32 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
         emission[dst] = emission_front[keep]
     return SurfaceCache(tri_base, level, position, normal, triangle, np.clip(albedo, 0.0, 1.0),
                         np.maximum(emission, 0.0), spacing)
+
+
+def _prefiltered_materials(scene: Scene, tri: np.ndarray, bary: np.ndarray, level: np.ndarray,
+                           taps: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo and emission (N, 3) at cache points, averaged over each point's lattice cell
+    (a stratified set of `taps` barycentric offsets of up to half a lattice step, kept inside
+    the triangle) so that texture detail finer than the cache spacing is averaged, not aliased."""
+    has_texture = any(m.base_color_texture is not None or m.emissive_texture is not None for m in scene.materials)
+    if not has_texture or not len(tri):
+        return surface_albedo(scene, tri, bary), surface_emission(scene, tri, bary)
+    side = int(np.ceil(np.sqrt(taps)))
+    g = (np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2) + 0.5) / side - 0.5
+    step = 1.0 / np.maximum(level, 1).astype(np.float64)          # one lattice step in barycentrics
+    step = np.where(level == 0, 2.0 / 3.0, step)                   # one value per triangle: its whole area
+    albedo = np.zeros((len(tri), 3))
+    emission = np.zeros((len(tri), 3))
+    for du, dv in g:
+        b = bary.copy()
+        b[:, 1] += du * step
+        b[:, 2] += dv * step
+        b = np.clip(b, 0.0, None)
+        b[:, 0] = np.clip(1.0 - b[:, 1] - b[:, 2], 0.0, None)
+        b /= b.sum(axis=1, keepdims=True)
+        albedo += surface_albedo(scene, tri, b)
+        emission += surface_emission(scene, tri, b)
+    return albedo / len(g), emission / len(g)
 
 
 # ---------------------------------------------------------------------------------------------

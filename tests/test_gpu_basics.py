@@ -172,3 +172,24 @@ def test_embree_and_gl_ray_queries_agree(gpu, rng):
     # bounded and any-hit queries
     a, b = gl.trace(origins, dirs, 1e-3, 0.5, any_hit=True), cpu.trace(origins, dirs, 1e-3, 0.5, any_hit=True)
     assert (a.hit == b.hit).mean() > 0.999
+
+
+def test_context_owner_releases_every_resource_kind():
+    import moderngl
+
+    from renderer.gpu import GpuContext
+    with GpuContext() as gpu:
+        buf = gpu.buffer(np.zeros(16, np.float32))
+        tex = gpu.track(gpu.ctx.texture((4, 4), 4, dtype="f4"))
+        depth = gpu.track(gpu.ctx.depth_texture((4, 4)))
+        fbo = gpu.track(gpu.ctx.framebuffer([tex], depth))
+        prog = gpu.compute("project_sh.comp")
+        assert gpu.compute("project_sh.comp") is prog          # cached by (name, defines)
+        assert gpu.compute("raycast.comp", ANY_HIT=1) is not gpu.compute("raycast.comp", ANY_HIT=0)
+        gpu.free(buf)
+        assert buf not in gpu._resources and fbo in gpu._resources
+        assert gpu.ctx.error == "GL_NO_ERROR"
+    assert gpu._resources == [] and gpu._programs == {}
+    assert isinstance(tex, moderngl.Texture)
+    with pytest.raises(Exception):
+        GpuContext(backend="no-such-backend")
