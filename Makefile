@@ -7,7 +7,7 @@ HOST    ?= 127.0.0.1
 PORT    ?= 8000
 export PROBEBAKE_SCENES ?= $(abspath ../shared/scenes)
 
-.PHONY: setup system-deps serve test lint bench bench-quick clean
+.PHONY: setup system-deps serve test lint bench bench-quick bench-deps clean
 
 # Mesa's EGL + llvmpipe (software OpenGL 4.5): installed when missing and we are root.
 system-deps:
@@ -41,12 +41,18 @@ test: $(STAMP) lint
 
 bench-deps: $(STAMP)
 	$(BIN)/pip install -q -e '.[bench]'
+	sh bench/install_deps.sh
 
+# under 5 minutes: reduced sweeps, bench/results/quick.json
 bench-quick: bench-deps
 	$(BIN)/python -m bench.run --quick
 
+# everything: time-vs-error sweeps and charts, the 512-probe scaling run, leaks, preview volumes
 bench: bench-deps
 	$(BIN)/python -m bench.run
+	$(BIN)/python -m bench.scaling
+	@if [ -f bench/leak.py ]; then $(BIN)/python -m bench.leak; fi
+	@if [ -f bench/preview_volumes.py ]; then $(BIN)/python -m bench.preview_volumes; fi
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
