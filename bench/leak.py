@@ -156,31 +156,39 @@ def _blocks_room(double_sided: bool):
 BLOCKS = (([-0.6, 0.0, -0.5], [-0.1, 1.2, 0.0]), ([0.15, 0.0, 0.1], [0.65, 0.6, 0.6]))
 
 
-def inside_probe_counts(preset: str, spacing: float = 0.2) -> list[dict]:
-    """A 2 m room with two closed blocks on its floor, a lattice at `spacing` over the room:
-    how many lattice points lie inside a block, how many of those were relocated out or
-    marked invalid, and how many captured probes lie inside a block (must be 0)."""
+def inside_probe_counts(preset: str, spacings=(0.25, 0.15)) -> list[dict]:
+    """A 2 m room with two closed blocks on its floor, a lattice at each spacing over the room:
+    how many lattice points lie inside a block (or on a block's face), how many of those were
+    relocated out or marked invalid, and how many captured probes lie inside a block (must be 0)."""
     out = []
+    cases = [(label, ds, spacing) for spacing in spacings
+             for label, ds in (("single-sided blocks", False), ("double-sided blocks", True))]
     with tempfile.TemporaryDirectory() as tmp:
-        for label, ds in (("single-sided blocks", False), ("double-sided blocks", True)):
+        for label, ds, spacing in cases:
             h = 1 - spacing / 2
             spec = {"name": "room", "center": [0, 1, 0], "half_extents": [h, h, h], "spacing": spacing}
             t0 = time.perf_counter()
-            stats = bake_scene(_blocks_room(ds), [spec], Path(tmp) / label, preset=preset)
+            work = Path(tmp) / f"{label}-{spacing}"
+            stats = bake_scene(_blocks_room(ds), [spec], work, preset=preset)
             seconds = time.perf_counter() - t0
-            data = np.load(Path(tmp) / label / "probes.npz")
+            data = np.load(work / "probes.npz")
             grid, pos, state = data["v0_grid_positions"], data["v0_positions"], data["v0_state"]
 
-            def inside(p):
-                return np.any([((p > lo) & (p < hi)).all(axis=1) for lo, hi in BLOCKS], axis=0)
+            def inside(p, grow=0.0):
+                return np.any([((p > np.add(lo, -grow)) & (p < np.add(hi, grow))).all(axis=1)
+                               for lo, hi in BLOCKS], axis=0)
 
             in_block = inside(grid)
+            on_face = inside(grid, 1e-6) & ~inside(grid, -1e-6)
             captured = state <= 1
             out.append({
                 "scene": label, "spacing": spacing, "probes": int(len(grid)),
                 "lattice_points_inside_blocks": int(in_block.sum()),
                 "relocated_out": int((in_block & (state == 1) & ~inside(pos)).sum()),
                 "invalid": int((in_block & (state == 3)).sum()),
+                "lattice_points_on_block_faces": int(on_face.sum()),
+                "on_face_relocated": int((on_face & (state == 1)).sum()),
+                "on_face_invalid": int((on_face & (state == 3)).sum()),
                 "captured_inside_geometry": int((captured & inside(pos)).sum()),
                 "probe_states": stats["probe_states"], "bake_seconds": round(seconds, 3),
             })
@@ -213,7 +221,8 @@ def format_table(result: dict) -> str:
         lines.append(f"  {r['scene']:20} spacing {r['spacing']} m: {r['probes']} probes, "
                      f"{r['lattice_points_inside_blocks']} lattice points inside blocks -> "
                      f"{r['relocated_out']} relocated out, {r['invalid']} invalid; "
-                     f"captured inside geometry: {r['captured_inside_geometry']}")
+                     f"{r['lattice_points_on_block_faces']} on block faces -> {r['on_face_relocated']} relocated, "
+                     f"{r['on_face_invalid']} invalid; captured inside geometry: {r['captured_inside_geometry']}")
     return "\n".join(lines)
 
 

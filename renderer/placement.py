@@ -9,9 +9,9 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   only towards the higher `closed_threshold`: inside a closed double-sided box every ray
   sees a back face, in front of the back of an open double-sided wall at most about half do;
 - a probe (almost) on a surface (a triangle crosses one of three short axis segments around
-  it: rays from it miss the surface it sits on, and its capture would see both sides) is
-  pushed off the surface by a small margin, to the front side if that passes the inside
-  test, else to the back; neither -> invalid;
+  it: rays from it miss the surface it sits on, and its capture would see both sides; one
+  on a block's face even looks "inside") is pushed off the surface by a small margin, to
+  the front side if that passes the inside test, else to the back; neither -> invalid;
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
@@ -160,7 +160,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # to the side that passes the inside test (the front side when both do).
     if margin > 0 and len(tris_local):
         for _ in range(2):
-            rows = np.nonzero(state <= RELOCATED)[0]
+            rows = np.nonzero(state != INACTIVE)[0]   # also "inside" ones: a probe on a face looks inside
             if not len(rows):
                 break
             p = positions[rows] - origin
@@ -188,9 +188,11 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
                 sel = best == c
                 positions[rows[sel]] = q[sel] + origin
                 ratio[rows[sel]] = best_ratio[sel]
-            reasons["on_surface_relocated"] += int((moved & (state[rows] == VALID)).sum())
+            was = state[rows]
+            reasons["on_surface_relocated"] += int((moved & (was != RELOCATED)).sum())
+            reasons["inside_not_relocatable"] -= int((moved & (was == INVALID)).sum())
+            reasons["on_surface_not_relocatable"] += int((~moved & (was != INVALID)).sum())
             state[rows[moved]] = RELOCATED
-            reasons["on_surface_not_relocatable"] += int((~moved).sum())
             state[rows[~moved]] = INVALID
     return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
 
