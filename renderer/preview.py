@@ -651,9 +651,10 @@ class PreviewRenderer:
 
     # -- frames ----------------------------------------------------------------------------------------------
     def render(self, camera: dict, size: tuple[int, int] = (512, 512), debug: str | None = None,
-               lighting_repeats: int = 1) -> PreviewFrame:
+               lighting_repeats: int = 1, scan_all_volumes: bool = False) -> PreviewFrame:
         """Draw one frame. `lighting_repeats` > 1 runs the lighting pass that many times and reports
-        the median (benchmarks)."""
+        the median; `scan_all_volumes` chooses the candidates by scanning every volume instead of
+        the grid cell's list (the seed's way): both are for benchmarks."""
         camera = validate_camera(camera)
         _make_current(self.gpu)
         if debug not in (None, "none", *DEBUG_VIEWS):
@@ -705,7 +706,7 @@ class PreviewRenderer:
             # lighting
             weights = debug == "weights"
             lprog = self.gpu.program("preview_fullscreen.vert", "preview_lighting.frag", MAX_CANDIDATES=MAX_CANDIDATES,
-                                     DEBUG_WEIGHTS=int(weights))
+                                     DEBUG_WEIGHTS=int(weights), ALL_VOLUMES=int(scan_all_volumes))
             for unit, t in enumerate(gtex):
                 t.use(location=unit)
             for unit, name in enumerate(("g_position", "g_normal", "g_albedo", "g_emission")):

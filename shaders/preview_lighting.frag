@@ -44,14 +44,20 @@ bool candidate_before(Candidate a, Candidate b) {
 }
 
 // The BLEND_VOLUMES volumes that matter most at p, from the pixel's cell list only.
+// ALL_VOLUMES=1 scans every volume instead (the seed's way; a baseline for bench/ only).
 ivec3 select_candidates(vec3 p, vec3 n) {
     ivec3 cell = clamp(ivec3(floor((p - grid_min) / grid_cell_size)), ivec3(0), grid_dims - 1);
     int base = ((cell.z * grid_dims.y + cell.y) * grid_dims.x + cell.x) * MAX_CANDIDATES;
     Candidate best[BLEND_VOLUMES];
     for (int j = 0; j < BLEND_VOLUMES; ++j) best[j] = Candidate(-1, 0.0, 0.0, 0.0);
+#if ALL_VOLUMES
+    for (int k = 0; k < probe_volume_count(); ++k) {
+        int vi = k;
+#else
     for (int k = 0; k < MAX_CANDIDATES; ++k) {
         int vi = cell_volumes[base + k];
         if (vi < 0) break;
+#endif
         vec3 u;
         Candidate c = Candidate(vi, volume_weight(vi, p, n), probe_volumes[vi].half_priority.w,
                                 probe_volume_outside(probe_volumes[vi], p, u));

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from bench.preview_volumes import split_bake
 from renderer.bake import bake_scene
 from renderer.preview import (
     PREVIEW_SCENE_FILE,
@@ -83,51 +84,12 @@ SPLIT_RES = 9     # probes per axis of the one volume
 SPLIT_TILES = 4   # per axis: 64 volumes of 3 x 3 x 3 probes sharing their border probes
 
 
-def write_split_bake(src: Path, dst: Path, tiles: int = SPLIT_TILES) -> None:
-    """The probes of `src`'s one volume written as tiles^3 volumes (neighbours share their
-    border probes, so each lattice cell lies in exactly one tile)."""
-    dst.mkdir(parents=True)
-    with np.load(src / "probes.npz") as npz:
-        d = {k: npz[k] for k in npz.files}
-    res = d["v0_resolution"]
-    step = (res - 1) // tiles
-    assert ((res - 1) % tiles == 0).all()
-    arrays = {"volume_count": np.array(tiles**3, np.int64)}
-    grid = d["v0_grid_positions"].reshape(res[2], res[1], res[0], 3)
-    k = 0
-    for tz in range(tiles):
-        for ty in range(tiles):
-            for tx in range(tiles):
-                sl = tuple(slice(t * s, t * s + s + 1) for t, s in zip((tz, ty, tx), step[::-1], strict=True))
-
-                def take(key, sl=sl):
-                    a = d[key]
-                    return a.reshape(res[2], res[1], res[0], *a.shape[1:])[sl].reshape(-1, *a.shape[1:])
-
-                g = grid[sl].reshape(-1, 3)
-                arrays[f"v{k}_resolution"] = (step + 1).astype(np.int64)
-                arrays[f"v{k}_grid_positions"] = g
-                for key in ("positions", "sh", "state", "depth"):
-                    arrays[f"v{k}_{key}"] = take(f"v0_{key}")
-                arrays[f"v{k}_center"] = ((g.min(0) + g.max(0)) / 2).astype(np.float32)
-                arrays[f"v{k}_half_extents"] = ((g.max(0) - g.min(0)) / 2).astype(np.float32)
-                arrays[f"v{k}_rotation"] = np.array([0, 0, 0, 1], np.float32)
-                arrays[f"v{k}_priority"] = np.array(0.0, np.float32)
-                arrays[f"v{k}_blend_distance"] = np.array(0.0, np.float32)
-                k += 1
-    np.savez(dst / "probes.npz", **arrays)
-    manifest = json.loads((src / "manifest.json").read_text())
-    manifest["volumes"] = [{"name": f"tile{i}"} for i in range(tiles**3)]
-    (dst / "manifest.json").write_text(json.dumps(manifest))
-    shutil.copy(src / PREVIEW_SCENE_FILE, dst / PREVIEW_SCENE_FILE)
-
-
 def test_64_volumes_give_the_image_of_one(gpu, tmp_path):
     scene = scenes.cornell_room()
     one = _bake(scene, [{"min": SPLIT_BOX[0].tolist(), "max": SPLIT_BOX[1].tolist(),
                          "resolution": [SPLIT_RES] * 3}], tmp_path / "one")
     split = tmp_path / "split"
-    write_split_bake(one, split)
+    split_bake(one, split, (SPLIT_TILES,) * 3)
     assert len(load_bake(split).volumes) == 64
     camera = {"eye": [0.3, 1.2, 0.95], "target": [-0.3, 0.6, -1.0], "fov_y": 75}
     a = _frame(gpu, one, camera, size=(96, 96), scene=scene)
