@@ -78,6 +78,11 @@ class VolumeData:
         return int(np.prod(self.resolution))
 
     @property
+    def captured_count(self) -> int:
+        """Probes in state 0 or 1; 0 for a volume the bake skipped (it takes no part in blends)."""
+        return int((np.asarray(self.state) <= 1).sum())
+
+    @property
     def cell_size(self) -> np.ndarray:
         return 2.0 * np.asarray(self.half_extents, float) / np.maximum(np.asarray(self.resolution) - 1, 1)
 
@@ -284,6 +289,8 @@ def volume_weight(bake: BakeData, volume: int, points: np.ndarray, normals: np.n
     vol = bake.volumes[volume]
     pos = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.asarray(normals, np.float64).reshape(-1, 3)
+    if vol.captured_count == 0:
+        return np.zeros(len(pos))
     e, u = volume_outside(vol, pos)
     fade = np.clip(1.0 - e / vol.blend_distance, 0.0, 1.0) if vol.blend_distance > 0 else np.zeros(len(pos))
     occlusion = np.clip(0.5 - 0.5 * np.einsum("ij,ij->i", n, u), 0.0, 1.0)
@@ -300,7 +307,8 @@ def select_candidates(bake: BakeData, points: np.ndarray, normals: np.ndarray) -
         out[:, :count] = np.arange(count)
         return out
     w = np.stack([volume_weight(bake, v, pos, normals) for v in range(count)], axis=1)
-    e = np.stack([volume_outside(bake.volumes[v], pos)[0] for v in range(count)], axis=1)
+    e = np.stack([volume_outside(bake.volumes[v], pos)[0] if bake.volumes[v].captured_count
+                  else np.full(len(pos), np.inf) for v in range(count)], axis=1)
     pr = np.broadcast_to(np.array([v.priority for v in bake.volumes]), w.shape)
     order = np.lexsort((e, -w, -pr, -(w > 0).astype(np.int64)), axis=1)  # the last key is the primary one
     out[:] = order[:, :3]
@@ -325,7 +333,8 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
         if len(rows):
             w[rows, cols] = volume_weight(bake, v, pos[rows], n[rows])
             pr[rows, cols] = bake.volumes[v].priority
-            dist[rows, cols] = volume_outside(bake.volumes[v], pos[rows])[0]
+            if bake.volumes[v].captured_count:
+                dist[rows, cols] = volume_outside(bake.volumes[v], pos[rows])[0]
     eff = w.copy()
     for k in range(3):
         for j in range(3):
@@ -338,7 +347,7 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
     blended = total > WEIGHT_EPS
     # the fallback: the nearest candidate box alone (first on ties)
     nearest = np.argmin(np.where(ok, dist, np.inf), axis=1)
-    any_ok = ok.any(axis=1)
+    any_ok = np.isfinite(np.where(ok, dist, np.inf)).any(axis=1)
     for v in range(count):
         for k in range(3):
             rows = np.nonzero(blended & (cand[:, k] == v) & (eff[:, k] > 0))[0]
@@ -378,7 +387,7 @@ def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingPar
         out[h + 3] = [*vol.rotation[:, 1], k["view_bias"]]
         out[h + 4] = [*vol.rotation[:, 2], k["variance_floor"]]
         ints[h + 5] = [*vol.resolution, first]
-        ints[h + 6] = [side, mode, vol.probe_count, first_texel]
+        ints[h + 6] = [side, mode, vol.captured_count, first_texel]
         out[h + 7] = [*vol.cell_size, k["chebyshev_min"]]
         first += vol.probe_count
         if vol.depth is not None:

@@ -261,8 +261,12 @@ def test_fallbacks(gpu, rng):
     g = sampling.sample_irradiance(bake, pts, normals, depth="octahedral", params=params, gpu=gpu)
     np.testing.assert_allclose(g, e, atol=1e-4 * _scale(e))
     # 2. none of the 8 probes captured: plain trilinear over the (dilated) SH of all 8
-    vol.state[:] = 3
+    vol.state[:] = 0
+    vol.state[[0, 1, 3, 4, 9, 10, 12, 13]] = 3   # the cell (0..1)^3 in lattice units
+    pts = rng.uniform(-0.95, -0.05, size=(300, 3))
+    normals = normals[:len(pts)]
     e, w = sampling.sample_volume_irradiance(bake, 0, pts, normals)
+    assert (w == 0).all()
     np.testing.assert_allclose(e, _trilinear(vol, pts, normals, np.ones(len(vol.state), bool)), rtol=1e-9)
     g = sampling.sample_irradiance(bake, pts, normals, gpu=gpu)
     np.testing.assert_allclose(g, e, atol=1e-4 * _scale(e))
@@ -299,6 +303,21 @@ def test_volume_weight_and_priority(rng):
     w_toward = sampling.volume_weight(bake, 1, pts[40:41], n[40:41])
     w_away = sampling.volume_weight(bake, 1, pts[40:41], -n[40:41])
     assert 0 < w_away[0] < w_toward[0] < 1
+
+
+def test_skipped_volume_takes_no_part(gpu, rng):
+    live = _random_volume(rng, [0, 0, 0], [1, 1, 1], [3, 3, 3], states=False)
+    skipped = _random_volume(rng, [0.5, 0, 0], [1, 1, 1], [2, 2, 2], priority=5.0, states=False)
+    skipped.state[:] = 2      # the bake skipped it: no geometry within reach
+    skipped.sh[:] = 0.0
+    pts, normals, _ = _random_points(rng, 500, -3, 3)
+    alone = sampling.sample_irradiance(BakeData([live]), pts, normals, use_gpu=False)
+    for vols in ([live, skipped], [skipped, live]):
+        bake = BakeData(vols)
+        assert (sampling.volume_weight(bake, 0 if vols[0] is skipped else 1, pts, normals) == 0).all()
+        np.testing.assert_allclose(sampling.sample_irradiance(bake, pts, normals, use_gpu=False), alone)
+        _assert_close_f32(sampling.sample_irradiance(bake, pts, normals, gpu=gpu), alone)
+    assert (sampling.sample_irradiance(BakeData([skipped]), pts, normals, use_gpu=False) == 0).all()
 
 
 def test_rotated_volume_samples_exactly_like_the_unrotated_one(gpu, rng):

@@ -52,6 +52,8 @@
 //   weight); E = sum w'_k E_k / sum w'_k with E_k = sample_volume_irradiance. When every w'_k
 //   vanishes (the point lies outside every candidate's reach), the candidate whose box is
 //   nearest (the first on ties) is sampled alone, clamped to its box. No candidate: black.
+//   A volume without captured probes (skipped by the bake: no geometry) has weight 0 and is
+//   never the fallback.
 // ---------------------------------------------------------------------------------------------
 #ifndef PROBE_SAMPLING_GLSL
 #define PROBE_SAMPLING_GLSL
@@ -90,7 +92,8 @@ struct ProbeVolume {
     vec4 axis_y;             // xyz R column 1, w view bias (m)
     vec4 axis_z;             // xyz R column 2, w variance floor (m^2)
     ivec4 resolution_first;  // xyz probes per axis, w global index of the volume's first probe
-    ivec4 depth_info;        // x S = depth map side with border, y depth mode, z probe count,
+    ivec4 depth_info;        // x S = depth map side with border, y depth mode, z captured probes
+                             // (0: the bake skipped the volume, it takes no part),
                              // w index of the volume's first texel in probe_depth
     vec4 cell_params;        // xyz cell size (local), w chebyshev_min
 };
@@ -245,6 +248,7 @@ float probe_volume_outside(ProbeVolume v, vec3 world_pos, out vec3 direction) {
 
 float volume_weight(int volume, vec3 world_pos, vec3 normal) {
     ProbeVolume v = probe_volumes[volume];
+    if (v.depth_info.z <= 0) return 0.0;
     vec3 u;
     float e = probe_volume_outside(v, world_pos, u);
     if (e <= 0.0) return 1.0;
@@ -282,7 +286,7 @@ vec3 sample_irradiance_blended(vec3 world_pos, vec3 normal, vec3 view_dir, ivec3
     int nearest = -1;
     float best = 3.4e38;
     for (int k = 0; k < 3; ++k) {
-        if (!ok[k]) continue;
+        if (!ok[k] || probe_volumes[candidates[k]].depth_info.z <= 0) continue;
         vec3 u;
         float e = probe_volume_outside(probe_volumes[candidates[k]], world_pos, u);
         if (e < best) { best = e; nearest = candidates[k]; }
