@@ -118,10 +118,11 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         caster = make_ray_caster(gpu, tris_local, s.ray_backend)
         stats["ray_backend"] = type(caster).__name__
         plans: list[ProbePlan] = []
+        double_sided = scene.triangle_double_sided()
         for vol in vols:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
-                                         s.capture_empty_probes, eps, rng_classify))
+                                         s.capture_empty_probes, eps, rng_classify, double_sided=double_sided))
         stages.begin("cache", 0.05)
         cache = build_surface_cache(scene, tris_local, s, diagonal)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
@@ -132,11 +133,11 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stages.begin("direct", 0.10)
         e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
                                                        eps)
-        e_punct = punctual_irradiance(cache.position, cache.normal, scene.lights, origin, caster, eps)
-        lights_unused = []
+        e_punct = np.zeros((cache.size, 3))
+        lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
         for k, light in enumerate(scene.lights):
-            e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps) \
-                if len(scene.lights) > 1 else e_punct
+            e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
+            e_punct += e
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")
         stages.begin("transport", 0.20)
@@ -216,7 +217,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         arrays[f"v{i}_priority"] = np.array(plan.volume.priority, np.float32)
         arrays[f"v{i}_blend_distance"] = np.array(plan.volume.blend_distance, np.float32)
         volume_meta.append({**plan.volume.spec(), "probe_count": int(len(plan.state)),
-                            "states": plan.counts(), "skipped": plan.skipped_reason})
+                            "states": plan.counts(), "reasons": dict(plan.reasons), "skipped": plan.skipped_reason})
 
     stats.update({
         "volumes": volume_meta,
