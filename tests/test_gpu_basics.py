@@ -191,5 +191,5 @@ def test_context_owner_releases_every_resource_kind():
         assert gpu.ctx.error == "GL_NO_ERROR"
     assert gpu._resources == [] and gpu._programs == {}
     assert isinstance(tex, moderngl.Texture)
-    with pytest.raises(Exception):
+    with pytest.raises(RuntimeError, match="could not create"):
         GpuContext(backend="no-such-backend")
