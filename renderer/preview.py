@@ -6,7 +6,8 @@ Design note. `render_preview` draws, at the requested size:
    winding (flipped towards the camera on the back of a double-sided material; single-sided
    materials are culled from behind, as glTF asks of renderers), albedo and emission from
    the material factors and textures (the same bilinear, wrap-mode, KHR_texture_transform
-   lookups as renderer/materials.py, done per pixel on the GPU from one texel SSBO);
+   lookups as renderer/materials.py, done per pixel on the GPU from one texel SSBO of half
+   floats; textures over 1024 x 1024 texels are box-filtered down first: no mipmaps);
 2. a **lighting** pass (shaders/preview_lighting.frag): emission, plus albedo / pi times the
    irradiance from the probes and from the punctual lights. The punctual lights' direct term
    (glTF units as given, range falloff, spot cones: renderer/transport.py's conventions) is
@@ -68,6 +69,8 @@ STATE_COLORS = np.array([[0.10, 0.80, 0.20], [0.95, 0.80, 0.10], [0.45, 0.45, 0.
                         np.float32)  # valid, relocated, inactive, invalid
 TONEMAP = "aces_fitted"   # Stephen Hill's fit of the ACES RRT + sRGB ODT
 KEY_VALUE = 0.18
+AUTO_EXPOSURE_RANGE = (1e-6, 1e4)   # auto exposure is clamped: a black scene is not amplified into noise
+MAX_TEXTURE_TEXELS = 1 << 20        # larger textures are box-filtered by 2 until they fit (1024 x 1024)
 _WRAP_CODE = {10497: 0, 33071: 1, 33648: 2}
 
 
@@ -419,7 +422,8 @@ def luminance(rgb: np.ndarray) -> np.ndarray:
 
 def auto_exposure(hdr: np.ndarray, mask: np.ndarray | None = None, key: float = KEY_VALUE) -> float:
     """key / log-average luminance (Reinhard et al. 2002) of (H, W, 3) linear radiance over `mask`
-    (the surface pixels; all pixels when the mask is empty). 1.0 for a black image."""
+    (the surface pixels; all pixels when the mask is empty), clamped to AUTO_EXPOSURE_RANGE.
+    1.0 for a black image."""
     lum = luminance(np.asarray(hdr, np.float64).reshape(-1, 3))
     if mask is not None and np.asarray(mask).any():
         lum = lum[np.asarray(mask).reshape(-1)]
@@ -428,7 +432,7 @@ def auto_exposure(hdr: np.ndarray, mask: np.ndarray | None = None, key: float = 
         return 1.0
     delta = 1e-6 * float(lum.max())
     average = float(np.exp(np.mean(np.log(delta + np.maximum(lum, 0.0)))))
-    return key / average
+    return float(np.clip(key / average, *AUTO_EXPOSURE_RANGE))
 
 
 def aces_fitted(rgb: np.ndarray) -> np.ndarray:
@@ -451,6 +455,16 @@ def tonemap(hdr: np.ndarray, exposure: float) -> np.ndarray:
 
 
 # ---- the renderer -----------------------------------------------------------------------------------------
+
+def _halve_texture(img: np.ndarray) -> np.ndarray:
+    """(H, W, C) -> (ceil(H / 2), ceil(W / 2), C): 2 x 2 box filter (odd edges replicated)."""
+    if img.shape[0] % 2:
+        img = np.concatenate([img, img[-1:]], axis=0)
+    if img.shape[1] % 2:
+        img = np.concatenate([img, img[:, -1:]], axis=1)
+    h, w = img.shape[0] // 2, img.shape[1] // 2
+    return img.reshape(h, 2, w, 2, -1).mean(axis=(1, 3))
+
 
 def _is_software_gl(renderer: str) -> bool:
     name = renderer.lower()
@@ -558,6 +572,7 @@ class PreviewRenderer:
         scene = self.scene
         t_count = scene.triangle_count
         texel_offset: dict[int, int] = {}   # id(texture) -> first texel
+        texel_size: dict[int, tuple[int, int]] = {}
         texel_chunks: list[np.ndarray] = []
         total = 0
 
@@ -581,9 +596,14 @@ class PreviewRenderer:
                         rgba[..., 3] = img[..., 1]
                 else:
                     rgba[..., :min(ch, 4)] = img[..., :min(ch, 4)]
+                while rgba.shape[0] * rgba.shape[1] > MAX_TEXTURE_TEXELS:
+                    rgba = _halve_texture(rgba)
+                h, w = rgba.shape[:2]
                 texel_offset[id(tex)] = total
+                texel_size[id(tex)] = (w, h)
                 texel_chunks.append(rgba.astype(np.float16).reshape(-1, 4))
                 total += h * w
+            w, h = texel_size[id(tex)]
             wrap = _WRAP_CODE.get(int(tex.wrap_s), 0) | (_WRAP_CODE.get(int(tex.wrap_t), 0) << 4)
             return [texel_offset[id(tex)], int(w), int(h), wrap]
 
