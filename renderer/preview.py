@@ -824,6 +824,29 @@ def compose_image(frame: PreviewFrame, exposure: float) -> np.ndarray:
     return image
 
 
+def _check_exposure(exposure) -> None:
+    if exposure is not None and not (isinstance(exposure, int | float) and not isinstance(exposure, bool)
+                                     and math.isfinite(exposure) and exposure > 0):
+        raise ValueError(f"exposure must be a positive number, got {exposure!r}")
+
+
+def _frame_stats(frame: PreviewFrame, renderer: PreviewRenderer, camera: dict, size: tuple[int, int],
+                 out_png: Path | None, debug: str | None, exposure: float | None) -> tuple[dict, np.ndarray]:
+    used = exposure if exposure is not None else frame.auto_exposure
+    image = compose_image(frame, used)
+    stats = {"file": out_png.name if out_png else None, "size": [int(size[0]), int(size[1])],
+             "gbuffer_ms": round(frame.gbuffer_ms, 3), "lighting_ms": round(frame.lighting_ms, 3),
+             "timing": frame.timing, "exposure": float(used), "exposure_mode": "auto" if exposure is None else "fixed",
+             "tonemap": TONEMAP, "debug": debug, "camera": camera, "volumes": len(renderer.volumes),
+             "grid": renderer.grid.stats}
+    if out_png is not None:
+        from PIL import Image
+
+        out_png.parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(image, "RGB").save(out_png)
+    return stats, image
+
+
 def render_preview(bake_dir: Path | str, camera=None, size: tuple[int, int] = (512, 512),
                    out_png: Path | str | None = None, stats_path: Path | str | None = None, scene: Scene | None = None,
                    debug: str | None = None, exposure: float | None = None, gpu: GpuContext | None = None) -> dict:
@@ -834,42 +857,53 @@ def render_preview(bake_dir: Path | str, camera=None, size: tuple[int, int] = (5
     Writes out_png (and stats_path, JSON) when given; returns the stats dict (gbuffer_ms,
     lighting_ms, total_ms, timing, size, file, exposure, tonemap, camera, volumes, grid)."""
     start = time.perf_counter()
-    bake_dir = Path(bake_dir)
-    if exposure is not None and not (isinstance(exposure, int | float) and math.isfinite(exposure) and exposure > 0):
-        raise ValueError(f"exposure must be a positive number, got {exposure!r}")
-    width, height = int(size[0]), int(size[1])
-    if scene is None:
-        scene = load_preview_scene(bake_dir)
-    if camera is None:
-        camera = scene_cameras(scene)[0] if scene.cameras else default_camera(scene.bounds, aspect=width / height)
-    camera = validate_camera(camera)
-    bake = load_bake(bake_dir)
-    owner = gpu is None
-    if owner:
-        gpu = GpuContext()
-    try:
-        renderer = PreviewRenderer(gpu, scene, bake)
-        try:
-            frame = renderer.render(camera, (width, height), debug)
-        finally:
-            renderer.release()
-        grid_stats = renderer.grid.stats
-    finally:
-        if owner:
-            gpu.release()
-    used = exposure if exposure is not None else frame.auto_exposure
-    image = compose_image(frame, used)
-    stats = {"file": Path(out_png).name if out_png else None, "size": [width, height],
-             "gbuffer_ms": round(frame.gbuffer_ms, 3), "lighting_ms": round(frame.lighting_ms, 3),
-             "timing": frame.timing, "exposure": float(used), "exposure_mode": "auto" if exposure is None else "fixed",
-             "tonemap": TONEMAP, "debug": debug, "camera": camera, "volumes": len(bake.volumes), "grid": grid_stats}
-    if out_png is not None:
-        from PIL import Image
-
-        out_png = Path(out_png)
-        out_png.parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(image, "RGB").save(out_png)
+    _check_exposure(exposure)
+    stats = render_previews(bake_dir, [camera], size, [out_png], scene, debug, exposure, gpu)[0]
     stats["total_ms"] = round((time.perf_counter() - start) * 1e3, 3)
     if stats_path is not None:
         Path(stats_path).write_text(json.dumps(stats, indent=2, allow_nan=False))
     return stats
+
+
+def render_previews(bake_dir: Path | str, cameras: list, size: tuple[int, int] = (512, 512),
+                    out_pngs: list[Path | str | None] | None = None, scene: Scene | None = None,
+                    debug: str | None = None, exposure: float | None = None,
+                    gpu: GpuContext | None = None) -> list[dict]:
+    """`render_preview` for several cameras with one context and one upload of the scene and the
+    probes (what a bake with K cameras wants). out_pngs: one path (or None) per camera. Returns
+    one stats dict per camera; total_ms of each counts the shared set-up once, in the first."""
+    start = time.perf_counter()
+    _check_exposure(exposure)
+    bake_dir = Path(bake_dir)
+    out_pngs = list(out_pngs) if out_pngs is not None else [None] * len(cameras)
+    if len(out_pngs) != len(cameras):
+        raise ValueError("give one output path (or None) per camera")
+    width, height = int(size[0]), int(size[1])
+    if scene is None:
+        scene = load_preview_scene(bake_dir)
+    chosen = []
+    for camera in cameras:
+        if camera is None:
+            camera = scene_cameras(scene)[0] if scene.cameras else default_camera(scene.bounds, aspect=width / height)
+        chosen.append(validate_camera(camera))
+    bake = load_bake(bake_dir)
+    owner = gpu is None
+    if owner:
+        gpu = GpuContext()
+    results = []
+    try:
+        renderer = PreviewRenderer(gpu, scene, bake)
+        try:
+            for camera, out_png in zip(chosen, out_pngs, strict=True):
+                frame = renderer.render(camera, (width, height), debug)
+                stats, _ = _frame_stats(frame, renderer, camera, (width, height),
+                                        None if out_png is None else Path(out_png), debug, exposure)
+                stats["total_ms"] = round((time.perf_counter() - start) * 1e3, 3)
+                start = time.perf_counter()
+                results.append(stats)
+        finally:
+            renderer.release()
+    finally:
+        if owner:
+            gpu.release()
+    return results

@@ -29,6 +29,7 @@ from renderer.preview import (
     linear_to_srgb,
     load_preview_scene,
     render_preview,
+    render_previews,
     save_preview_scene,
     select_candidates_from_grid,
     tonemap,
@@ -291,6 +292,11 @@ def test_default_and_gltf_cameras(gpu, tmp_path):
     scene.cameras = [Camera(np.array([0.0, 1.0, 0.9]), np.array([0.0, 1.0, 0.0]), name="inside")]
     save_preview_scene(out, scene)
     assert render_preview(out, None, size=(32, 32), gpu=gpu)["camera"]["name"] == "inside"
+    many = render_previews(out, [None, cam], (32, 24), [tmp_path / "a.png", None], gpu=gpu)
+    assert [m["camera"]["name"] for m in many] == ["inside", "default"]
+    assert many[0]["file"] == "a.png" and many[1]["file"] is None and (tmp_path / "a.png").is_file()
+    with pytest.raises(ValueError, match="exposure"):
+        render_preview(out, None, size=(8, 8), exposure=0.0, gpu=gpu)
 
 
 # ---- pure functions (no GL) ----------------------------------------------------------------------------
