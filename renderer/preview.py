@@ -15,12 +15,17 @@ Design note. `render_preview` draws, at the requested size:
    shaders/include/raycast.glsl): exact, with no shadow-map resolution or bias to tune, and
    the same visibility the bake used. It is skipped when the bake's manifest says the probes
    already hold it (`include_punctual_direct`). The probes' term goes through the **volume
-   acceleration grid** (`build_volume_grid`): a world grid of cells over the volumes' reach,
-   each cell listing at most 8 candidate volumes (highest priority first, then by how much of
-   the cell each covers), held in an SSBO. A pixel reads its own cell's list only, evaluates
-   those volumes' weights, keeps the 3 largest, renormalises and samples each; so the pass
-   costs the same with 1 or with hundreds of volumes over the same space
-   (bench/preview_volumes.py measures it);
+   acceleration grid** (`build_volume_grid`): a world grid of cells over the volumes' reach
+   (box + blend_distance), each cell listing at most 8 candidate volumes (highest priority
+   first, then by how much of the cell each reaches), held in an SSBO. A pixel reads its own
+   cell's list only, evaluates those volumes' weights and picks the 3 that matter most in
+   renderer/sampling.py `select_candidates`' order (weighted first, priority, weight, nearest
+   box; `select_candidates_from_grid` is the numpy twin), then hands them to
+   `sample_irradiance_blended` of shaders/include/probe_sampling.glsl, the one sampler
+   (8-probe trilinear, backface and Chebyshev weights, priority, renormalisation, fallback to
+   the nearest box). So the pass costs the same with 1 or with hundreds of volumes over the
+   same space (bench/preview_volumes.py measures it), and equals `probebake sample` at the
+   pixels' surface points (tests/test_preview.py);
 3. **tonemap** on the CPU: exposure (auto by default: key 0.18 over the log-average
    luminance of the surface pixels; or a given linear multiplier), then the ACES filmic curve
    as fitted by Stephen Hill (BakingLab's "ACES fitted": sRGB -> ACES input matrix, the RRT+ODT
@@ -29,7 +34,8 @@ Design note. `render_preview` draws, at the requested size:
 Debug views (`debug=`): "probes" draws a sphere per probe lit by that probe's own SH (a
 white Lambert ball: E(n) / pi), "state" draws the spheres in state colours (valid green,
 relocated yellow, inactive grey, invalid red), "weights" colours each pixel by the blend of its
-volumes (one hue per volume index, mixed by weight; dark where no volume contains the point).
+volumes (one hue per volume index, mixed by weight; dimmed where every weight vanishes and
+the nearest box lights the point alone).
 
 Timing: `gbuffer_ms` and `lighting_ms` come from GL timer queries around each pass. Mesa's
 llvmpipe answers GL_TIME_ELAPSED with the time it took to queue the commands, not to rasterise
