@@ -19,6 +19,7 @@ from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
+from .preview import render_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
@@ -103,7 +104,6 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         raise SceneError("the scene has no extent (all vertices coincide)")
     vols = parse_volumes(volumes, bounds, s.auto_probes_per_axis)
     if cameras:
-        from .preview import validate_camera
         for cam in cameras:
             validate_camera(cam)
     origin = (bounds[0] + bounds[1]) / 2
@@ -242,13 +242,11 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                   or scene.content_hash()},
     }
     write_probe_files(out_dir, arrays, manifest)
+    save_preview_scene(out_dir, scene)
     if cameras:
-        from .preview import render_preview
         stages.begin("preview", 0.97)
-        previews = []
-        for k, cam in enumerate(cameras):
-            previews.append(render_preview(out_dir, cam, out_png=out_dir / f"preview-{k}.png", scene=scene))
-        stats["previews"] = previews
+        stats["previews"] = render_previews(out_dir, cameras, scene=scene,
+                                            out_pngs=[out_dir / f"preview-{k}.png" for k in range(len(cameras))])
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)

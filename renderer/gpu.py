@@ -97,6 +97,11 @@ class GpuContext:
         self._resources: list = []
         self.renderer = self.ctx.info.get("GL_RENDERER", "unknown")
 
+    def make_current(self) -> None:
+        """Make this context current on the calling thread again (another GpuContext made and
+        released on the same thread, as a nested bake does, leaves none current)."""
+        self.ctx.__enter__()
+
     # -- programs ---------------------------------------------------------------------------
     def compute(self, name: str, **defines: object) -> moderngl.ComputeShader:
         """A compute program from shaders/NAME, cached by (name, defines)."""

@@ -33,6 +33,7 @@ def gpu_session():
 @pytest.fixture
 def gpu(gpu_session):
     """A GL context (shared by the session) that must hold no GL error before and after a test."""
+    gpu_session.make_current()   # a bake in an earlier test made and released its own context
     assert gpu_session.ctx.error == "GL_NO_ERROR"
     yield gpu_session
     assert gpu_session.ctx.error == "GL_NO_ERROR"
@@ -53,3 +54,7 @@ def scenes_dir() -> Path:
     if path is None:
         pytest.skip("PROBEBAKE_SCENES is unset or not a folder: shared glTF scenes not available")
     return path
+
+
+def pytest_addoption(parser):
+    parser.addoption("--regenerate-golden", action="store_true", help="rewrite tests/golden/*.png")
