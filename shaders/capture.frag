@@ -21,6 +21,8 @@ void main() {
     vec3 n = cross(triangle_data[3 * tri + 1].xyz, triangle_data[3 * tri + 2].xyz);
     bool back = dot(n, probe - v0) < 0.0;
     float dist = length(v_position - probe);
+    // a sliver triangle seen edge-on can interpolate to non-finite varyings on some rasterisers
+    if (isnan(dist) || isinf(dist) || any(isnan(v_bary)) || any(isinf(v_bary))) discard;
     vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y);
     out_radiance_distance = vec4(radiance, dist);
     gl_FragDepth = clamp(dist / depth_far, 0.0, 1.0);

@@ -73,3 +73,12 @@ def test_malformed_files_error_clearly_or_bake_finite(scenes_dir, tmp_path):
             continue
         bake_scene(scene, "auto", tmp_path / f"m{k}", preset="draft")
         _assert_finite(tmp_path / f"m{k}")
+
+
+def test_zdm2_fine_lattice_bakes_finite(scenes_dir, tmp_path):
+    """Regression: sliver triangles seen edge-on once wrote NaN distances into the capture."""
+    path = scenes_dir / "godot_zdm2" / "zdm2.glb"
+    if not path.exists():
+        pytest.skip("godot_zdm2 is not in the shared scenes")
+    bake_scene(load_scene(path), "auto", tmp_path, preset="draft", settings={"auto_probes_per_axis": 12})
+    _assert_finite(tmp_path)
