@@ -18,7 +18,7 @@ class BakeSettings:
     emitter_shadow_samples: int = 32     # shadow rays per (cache point, emitter triangle)
     probe_emitter_samples: int = 64      # shadow rays per (probe, emitter triangle)
     analytic_emitters_max: int = 256     # brightest emissive triangles treated as area lights
-    shadow_ray_budget: int = 4_000_000   # caps analytic emitters x (cache points + probes) x samples
+    shadow_ray_budget: int = 16_000_000  # caps analytic emitters x (cache points + probes) x samples
     bounce_tolerance: float = 1e-4       # stop when the largest relative change is below this
     max_bounces: int = 200
     classify_rays: int = 64              # rays per lattice point for inside/empty tests
@@ -90,10 +90,10 @@ class BakeSettings:
 
 _PRESET_VALUES = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, shadow_ray_budget=1_000_000, bounce_tolerance=1e-3,
+                  probe_emitter_samples=16, shadow_ray_budget=4_000_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
     "default": {},
     "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
-                 probe_emitter_samples=128, shadow_ray_budget=16_000_000, bounce_tolerance=1e-5,
+                 probe_emitter_samples=128, shadow_ray_budget=64_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
 }

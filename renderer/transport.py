@@ -253,9 +253,22 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
     w = np.abs(np.einsum("nsj,nj->ns", dirs, n_e)) / np.maximum(dist, 1e-30) ** 2
     if weights_normal is not None:
         w *= np.maximum(np.einsum("nsj,nj->ns", dirs, weights_normal[pair_point]), 0.0)
-    hits = caster.trace(np.repeat(origin, samples, axis=0), dirs.reshape(-1, 3), t_min=eps,
-                        t_max=(dist * (1.0 - 1e-4) - eps).reshape(-1), any_hit=True)
-    visible = (~hits.hit).reshape(-1, samples)
+    t_max = dist * (1.0 - 1e-4) - eps
+    # Adaptive: a first quarter of the (stratified, shuffled) samples; pairs on which they all
+    # agree (fully visible or fully blocked: most pairs) stop there, the rest trace them all.
+    first = samples if samples <= 8 else max(4, samples // 4)
+    n = len(pair_point)
+    hits = caster.trace(np.repeat(origin, first, axis=0), dirs[:, :first].reshape(-1, 3), t_min=eps,
+                        t_max=t_max[:, :first].reshape(-1), any_hit=True)
+    visible = np.zeros((n, samples), bool)
+    visible[:, :first] = (~hits.hit).reshape(n, first)
+    unanimous = visible[:, :first].all(axis=1) | ~visible[:, :first].any(axis=1)
+    rest = np.nonzero(~unanimous)[0]
+    visible[unanimous, first:] = visible[unanimous, :1]
+    if len(rest) and first < samples:
+        more = caster.trace(np.repeat(origin[rest], samples - first, axis=0), dirs[rest, first:].reshape(-1, 3),
+                            t_min=eps, t_max=t_max[rest, first:].reshape(-1), any_hit=True)
+        visible[rest, first:] = (~more.hit).reshape(len(rest), samples - first)
     total = w.sum(axis=1)
     frac = np.divide((w * visible).sum(axis=1), total, out=visible.mean(axis=1).astype(float),
                      where=total > 0)
