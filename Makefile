@@ -51,8 +51,9 @@ bench-quick: bench-deps
 bench: bench-deps
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.scaling
-	@if [ -f bench/leak.py ]; then $(BIN)/python -m bench.leak; fi
-	@if [ -f bench/preview_volumes.py ]; then $(BIN)/python -m bench.preview_volumes; fi
+	$(BIN)/python -m bench.leak
+	$(BIN)/python -m bench.preview_volumes
+	$(BIN)/python -m bench.preview_error
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -118,11 +118,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         caster = make_ray_caster(gpu, tris_local, s.ray_backend)
         stats["ray_backend"] = type(caster).__name__
         plans: list[ProbePlan] = []
-        double_sided = scene.triangle_double_sided()
+        # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
+        # inside a closed double-sided box is found; bench.leak measured the relaxed variant
+        # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
         for vol in vols:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
-                                         s.capture_empty_probes, eps, rng_classify, double_sided=double_sided))
+                                         s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
         cache = build_surface_cache(scene, tris_local, s, diagonal)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
