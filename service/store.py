@@ -38,6 +38,7 @@ from sqlalchemy import (
     update,
 )
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 FINISHED = ("succeeded", "failed", "canceled")
@@ -188,12 +189,24 @@ class JobStore:
             return s.get(SceneOwner, (scene_id, owner)) is not None
 
     def add_scene(self, record: SceneRecord) -> None:
-        with self.session() as s:
-            if s.get(SceneRecord, record.id) is None:
-                s.add(record)
+        """Store a scene record once; a concurrent upload of the same content that inserted
+        it first wins (the content address makes the two records identical)."""
+        try:
+            with self.session() as s:
+                if s.get(SceneRecord, record.id) is None:
+                    s.add(record)
+        except IntegrityError:
+            if self.get_scene(record.id) is None:
+                raise
 
     def add_scene_owner(self, scene_id: str, owner: str) -> bool:
         """Give `owner` access to a stored scene; False when it already had it."""
+        try:
+            return self._add_scene_owner(scene_id, owner)
+        except IntegrityError:   # a concurrent request gave the same access first
+            return False
+
+    def _add_scene_owner(self, scene_id: str, owner: str) -> bool:
         with self.session() as s:
             if s.get(SceneOwner, (scene_id, owner)) is not None:
                 return False

@@ -744,14 +744,17 @@ def test_concurrent_identical_uploads(client):
     results = []
 
     def go():
-        results.append(upload(client, data).status_code)
+        try:
+            results.append(upload(client, data).status_code)
+        except Exception as exc:  # noqa: BLE001 - an exception in a thread must fail the test
+            results.append(repr(exc))
 
     threads = [threading.Thread(target=go) for _ in range(4)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(WAIT_S)
-    assert sorted(results)[0] in (200, 201) and all(code in (200, 201) for code in results), results
+    assert len(results) == 4 and all(code in (200, 201) for code in results), results
     sid = client.get("/v1/scenes/" + upload(client, data).json()["id"]).json()["id"]
     assert (ctx_of(client).data_dir / "scenes" / sid / "scene.glb").is_file()
 
