@@ -130,17 +130,25 @@ def triangle_solid_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndar
     return 2.0 * np.arctan2(np.abs(triple), denom)
 
 
-def polygon_vector_moment(vertices: np.ndarray) -> np.ndarray:
-    """vertices : (..., V, 3) polygon relative to the eye (V >= 3, repeated vertices allowed)
-    -> (..., 3) the first moment integral of w dw over the spherical polygon (Arvo 1995),
-    pointing towards the polygon whichever its winding."""
+def _polygon_edges(vertices: np.ndarray):
+    """Great-arc edges of a spherical polygon (..., V, 3): unit vertices u, the next vertex,
+    cos and angle theta (..., V) of each edge, and the unit normal of its plane (zero for a
+    repeated vertex)."""
     u = vertices / np.maximum(np.linalg.norm(vertices, axis=-1, keepdims=True), 1e-300)
     nxt = np.roll(u, -1, axis=-2)
     cross = np.cross(u, nxt)
     sin = np.linalg.norm(cross, axis=-1)
     cos = np.einsum("...i,...i->...", u, nxt)
     theta = np.arctan2(sin, cos)
-    unit = np.divide(cross, sin[..., None], out=np.zeros_like(cross), where=sin[..., None] > 1e-15)
+    normal = np.divide(cross, sin[..., None], out=np.zeros_like(cross), where=sin[..., None] > 1e-15)
+    return u, nxt, cos, theta, normal
+
+
+def polygon_vector_moment(vertices: np.ndarray) -> np.ndarray:
+    """vertices : (..., V, 3) polygon relative to the eye (V >= 3, repeated vertices allowed)
+    -> (..., 3) the first moment integral of w dw over the spherical polygon (Arvo 1995),
+    pointing towards the polygon whichever its winding."""
+    _, _, _, theta, unit = _polygon_edges(vertices)
     moment = -0.5 * np.einsum("...v,...vi->...i", theta, unit)
     # orientation: flip so that the moment points at the polygon (towards its centroid)
     centroid = vertices.mean(axis=-2)
@@ -199,13 +207,8 @@ def polygon_second_moment(vertices: np.ndarray) -> np.ndarray:
     over the spherical polygon, exact: T = (Omega I - sigma sum_e sym(n_e m_e^T)) / 3 with n_e
     the unit normal of edge e's plane, m_e the integral of w along the edge's great arc and
     sigma the winding's sign (Arvo 1995's recurrence for axial moments, polarised)."""
-    u = vertices / np.maximum(np.linalg.norm(vertices, axis=-1, keepdims=True), 1e-300)
-    nxt = np.roll(u, -1, axis=-2)
-    cross = np.cross(u, nxt)
-    sin = np.linalg.norm(cross, axis=-1)
-    cos = np.einsum("...i,...i->...", u, nxt)
-    theta = np.arctan2(sin, cos)
-    normal = np.divide(cross, sin[..., None], out=np.zeros_like(cross), where=sin[..., None] > 1e-15)
+    u, nxt, cos, theta, normal = _polygon_edges(vertices)
+    sin = np.sin(theta)
     perp = nxt - cos[..., None] * u
     perp = np.divide(perp, np.linalg.norm(perp, axis=-1, keepdims=True), out=np.zeros_like(perp),
                      where=sin[..., None] > 1e-15)
