@@ -170,7 +170,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         depth_far = 4.0 * (diagonal + probe_far)
         capture = ProbeCapture(gpu, tris_local, cache, s.cube_resolution, s.batch_probes, s.depth_resolution,
                                depth_far, scene.environment)
-        capture.set_cache_radiance(texel)
+        capture.set_cache_radiance(texel, cache.valid)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -226,6 +226,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "probe_states": {name: sum(v["states"][name] for v in volume_meta) for name in STATE_NAMES.values()},
         "skipped_volumes": [{"name": v["name"], "reason": v["skipped"]} for v in volume_meta if v["skipped"]],
         "surface_cache": {"points": cache.size, "spacing": cache.spacing,
+                          "buried_points": int(cache.size - cache.valid.sum()) if cache.valid is not None else 0,
                           "triangles_by_level": {str(int(k)): int(c) for k, c in
                                                  zip(*np.unique(cache.tri_level, return_counts=True), strict=True)}},
         "emitters": {"analytic_triangles": emitters.count,

@@ -154,10 +154,11 @@ class ProbeCapture:
         self.program["near_plane"] = self.near
         self.program["depth_far"] = self.depth_far
 
-    def set_cache_radiance(self, texel_radiance: np.ndarray) -> None:
-        """(M, 3) radiance the capture shows for each cache point."""
+    def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
+        """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
         data = np.zeros((max(len(texel_radiance), 1), 4), np.float32)
         data[:len(texel_radiance), :3] = texel_radiance
+        data[:len(texel_radiance), 3] = 1.0 if valid is None else valid
         self.surface_cache.write(data.tobytes())
 
     def render(self, positions: np.ndarray) -> None:

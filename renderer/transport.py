@@ -79,6 +79,7 @@ class SurfaceCache:
     emission: np.ndarray
     spacing: float
     radiance: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    valid: np.ndarray | None = None      # (M,) float 1/0, set by gather_matrix
     stats: dict = field(default_factory=dict)
 
     @property
@@ -86,11 +87,18 @@ class SurfaceCache:
         return int(len(self.position))
 
     def lookup(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray):
-        """Cache point indices (N, 3) and weights (N, 3) for hits; weights 0 on black sides."""
+        """Cache point indices (N, 3) and weights (N, 3) for hits; weights 0 on black sides.
+        Points marked invalid (buried: most of their rays hit back faces) get weight 0 and the
+        others are renormalised, as lightmappers dilate over invalid texels; when all three are
+        invalid the plain weights stay."""
         base = self.tri_base[tri, back.astype(np.int64)]
         local, w = lattice_weights(self.tri_level[tri], u, v)
         idx = np.where(base[:, None] >= 0, base[:, None] + local, 0)
         w = np.where(base[:, None] >= 0, w, 0.0)
+        if self.valid is not None and len(idx):
+            wv = w * self.valid[idx]
+            total = wv.sum(axis=1, keepdims=True)
+            w = np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w.sum(axis=1, keepdims=True), w)
         return idx, w
 
 
@@ -345,15 +353,16 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
 
 
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
-                  eps: float) -> tuple[sp.csr_matrix, np.ndarray, int]:
+                  eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
-    the miss fraction (M,) and the number of rays traced."""
+    the miss fraction (M,) and the number of rays traced; marks `cache.valid`."""
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
-    rows_all, cols_all, vals_all = [], [], []
+    rows_all, cols_all, vals_all, records = [], [], [], []
     miss = np.zeros(m)
+    back_fraction = np.zeros(m)
     chunk = max(1, (1 << 21) // rays)
     for start in range(0, m, chunk):
         stop = min(m, start + chunk)
@@ -369,8 +378,14 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         point = np.repeat(np.arange(start, stop), rays)
         hit = hits.hit
         miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
-        idx, w = cache.lookup(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit])
-        rows_all.append(np.repeat(point[hit], 3))
+        back_fraction[start:stop] = (hit & hits.back).reshape(-1, rays).mean(axis=1)
+        records.append((point[hit], hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit]))
+    # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
+    # nothing sees it, and its value must not bleed into its neighbours' interpolation
+    cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
+    for point, tri, back, u, v in records:
+        idx, w = cache.lookup(tri, back, u, v)
+        rows_all.append(np.repeat(point, 3))
         cols_all.append(idx.ravel())
         vals_all.append((w / rays).ravel())
     rows = np.concatenate(rows_all) if rows_all else np.zeros(0, np.int64)

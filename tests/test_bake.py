@@ -155,3 +155,29 @@ def test_bad_volumes_and_settings_are_rejected(tmp_path):
     empty = scenes.make_scene([])
     with pytest.raises(SceneError):
         bake_scene(empty, "auto", tmp_path / "x")
+
+
+def test_buried_cache_points_are_left_out_of_interpolation(gpu):
+    """Floor points under a box (no bottom face) see only its inside, by winding: they are
+    marked invalid and lookups renormalise over the valid neighbours."""
+    from renderer.raycast import make_ray_caster
+    from renderer.settings import BakeSettings
+    from renderer.transport import build_surface_cache, gather_matrix
+
+    white = Material("white", base_color=np.full(3, 0.5))
+    floor = scenes.quad_triangles(np.array([[-2, 0, -2], [-2, 0, 2], [2, 0, 2], [2, 0, -2]], float))
+    box = scenes.box_triangles([-0.5, 0, -0.5], [0.5, 1, 0.5])
+    box = np.delete(box, [6, 7], axis=0)            # no bottom face (-Y quad)
+    scene = scenes.make_scene([(floor, white), (box, white)])
+    s = BakeSettings.from_preset("draft")
+    cache = build_surface_cache(scene, scene.triangles, s, diagonal=6.0)
+    caster = make_ray_caster(gpu, scene.triangles)
+    gather_matrix(cache, caster, 64, np.random.default_rng(0), eps=1e-4)
+    on_floor = cache.triangle < 2
+    under = on_floor & (np.abs(cache.position[:, 0]) < 0.45) & (np.abs(cache.position[:, 2]) < 0.45)
+    outside = on_floor & ((np.abs(cache.position[:, 0]) > 0.6) | (np.abs(cache.position[:, 2]) > 0.6))
+    assert under.any() and outside.any()
+    assert (cache.valid[under] == 0).all() and (cache.valid[outside] == 1).all()
+    # a lookup next to the box's edge gives no weight to buried points
+    idx, w = cache.lookup(np.array([0]), np.array([False]), np.array([0.3]), np.array([0.3]))
+    assert w.sum() == pytest.approx(1.0) and (w[cache.valid[idx] == 0] == 0).all()

@@ -32,6 +32,12 @@ vec3 surface_radiance(int tri, bool back, float u, float v) {
     }
     w = max(w, vec3(0.0));
     w /= max(w.x + w.y + w.z, 1e-30);
-    return w.x * surface_cache[base + idx.x].rgb + w.y * surface_cache[base + idx.y].rgb
-         + w.z * surface_cache[base + idx.z].rgb;
+    vec4 a = surface_cache[base + idx.x];
+    vec4 b = surface_cache[base + idx.y];
+    vec4 c = surface_cache[base + idx.z];
+    // alpha 0 marks a buried (invalid) point: leave it out and renormalise, unless all are
+    vec3 wv = w * vec3(a.a, b.a, c.a);
+    float total = wv.x + wv.y + wv.z;
+    if (total > 0.0) w = wv / total;
+    return w.x * a.rgb + w.y * b.rgb + w.z * c.rgb;
 }
