@@ -12,10 +12,11 @@ uniform float depth_far;       // radial distance mapped to depth 1
 in vec3 v_position;
 in vec2 v_bary;
 flat in int v_probe;
+flat in int v_triangle;
 out vec4 out_radiance_distance;
 
 void main() {
-    int tri = gl_PrimitiveID;
+    int tri = v_triangle;
     vec3 probe = probe_positions[v_probe].xyz;
     vec3 v0 = triangle_data[3 * tri].xyz;
     vec3 n = cross(triangle_data[3 * tri + 1].xyz, triangle_data[3 * tri + 2].xyz);

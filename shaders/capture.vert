@@ -13,6 +13,7 @@ uniform float near_plane;
 out vec3 v_position;
 out vec2 v_bary;
 flat out int v_probe;
+flat out int v_triangle;     // from gl_VertexID: gl_PrimitiveID is unreliable on some drivers
 out float gl_ClipDistance[4];
 
 void main() {
@@ -37,4 +38,5 @@ void main() {
     int corner = gl_VertexID % 3;
     v_bary = vec2(corner == 1 ? 1.0 : 0.0, corner == 2 ? 1.0 : 0.0);
     v_probe = probe;
+    v_triangle = gl_VertexID / 3;
 }

@@ -8,6 +8,7 @@ from renderer.capture import CubeAtlas, CubeProjector
 from renderer.gpu import ShaderError, preprocess
 from renderer.lattice import lattice_barycentrics, lattice_index, lattice_size, lattice_weights
 from renderer.raycast import RayCaster
+from renderer.settings import BakeSettings
 from renderer.sh import cube_directions, project_cube_numpy
 
 
@@ -193,3 +194,41 @@ def test_context_owner_releases_every_resource_kind():
     assert isinstance(tex, moderngl.Texture)
     with pytest.raises(RuntimeError, match="could not create"):
         GpuContext(backend="no-such-backend")
+
+
+def test_capture_texels_show_the_surface_a_ray_finds(gpu, rng):
+    """Rasterised cube texels against ray casting: each texel must show the cache value of the
+    triangle (and side) that a ray from the probe through the texel centre hits first."""
+    from renderer.capture import ProbeCapture
+    from renderer.sh import cube_directions
+    from renderer.transport import build_surface_cache
+    from tests import scenes
+
+    scene = scenes.cornell_room()
+    tris = scene.triangles - np.array([0.0, 1.0, 0.0])
+    s = BakeSettings.from_preset("draft")
+    cache = build_surface_cache(scene, tris, s, diagonal=3.5)
+    code = rng.uniform(1.0, 2.0, (len(tris), 2))           # one value per (triangle, side)
+    side = ((cache.normal * scene.face_normals[cache.triangle]).sum(axis=1) < 0).astype(int)
+    values = code[cache.triangle, side]
+    res = 16
+    capture = ProbeCapture(gpu, tris, cache, res, 4, 8, 20.0, np.zeros(3))
+    capture.set_cache_radiance(np.repeat(values[:, None], 3, axis=1))
+    probes = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, -0.5], [-0.8, -0.7, 0.8], [0.2, -0.9, 0.7]])
+    capture.render(probes)
+    cubes = capture.atlas.read_cubes(len(probes))
+    dirs = cube_directions(res).reshape(-1, 3)
+    caster = RayCaster(gpu, tris)
+    agree = []
+    for p, cube in zip(probes, cubes, strict=True):
+        hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
+        expect = np.where(hits.hit, code[hits.triangle, hits.back.astype(int)], 0.0)
+        got = cube[..., 0].reshape(-1)
+        same = np.abs(got - expect) < 1e-5
+        # texel centres whose ray lands near a triangle edge may fall on either neighbour
+        interior = hits.hit & (np.minimum(np.minimum(hits.u, hits.v), 1 - hits.u - hits.v) > 0.02)
+        agree.append(same[interior | ~hits.hit])
+        both = same & hits.hit      # distances where both saw the same surface (edges may differ)
+        np.testing.assert_allclose(cube[..., 3].reshape(-1)[both], hits.t[both], rtol=1e-3, atol=1e-4)
+    agree = np.concatenate(agree)
+    assert agree.mean() > 0.995, agree.mean()
