@@ -194,12 +194,13 @@ def lambert_polygon_irradiance(tri: np.ndarray, normal: np.ndarray) -> np.ndarra
 # Radon's 7-point degree-5 rule on the reference triangle (barycentrics, weights summing to 1).
 _A1, _B1 = 0.0597158717, 0.4701420641
 _A2, _B2 = 0.7974269853, 0.1012865073
-_RULE_BARY = np.array([
+TRIANGLE_RULE_BARY = np.array([
     [1 / 3, 1 / 3, 1 / 3],
     [_A1, _B1, _B1], [_B1, _A1, _B1], [_B1, _B1, _A1],
     [_A2, _B2, _B2], [_B2, _A2, _B2], [_B2, _B2, _A2],
 ])
-_RULE_W = np.array([0.225] + [0.1323941527] * 3 + [0.1259391805] * 3)
+TRIANGLE_RULE_WEIGHTS = np.array([0.225] + [0.1323941527] * 3 + [0.1259391805] * 3)
+TRIANGLE_RULE_WEIGHTS /= TRIANGLE_RULE_WEIGHTS.sum()   # the 10-digit weights sum to 1 - 4e-10
 
 
 def polygon_second_moment(vertices: np.ndarray) -> np.ndarray:

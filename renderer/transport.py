@@ -28,6 +28,7 @@ from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
 from .scene_types import Scene
 from .settings import BakeSettings
+from .sh import TRIANGLE_RULE_BARY, TRIANGLE_RULE_WEIGHTS, lambert_polygon_irradiance
 
 _SHRINK = 0.005 # cache points sit this fraction inside their triangle (away from edges)
 
@@ -220,11 +221,10 @@ def select_emitters(scene: Scene, triangles_local: np.ndarray, max_analytic: int
     gathered = np.zeros(t_count, bool)
     if not len(candidates):
         return EmitterSet(candidates, np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, bool), gathered)
-    from .sh import _RULE_BARY, _RULE_W
-    tri = np.repeat(candidates, len(_RULE_W))
-    bary = np.tile(_RULE_BARY, (len(candidates), 1))
-    le = surface_emission(scene, tri, bary).reshape(len(candidates), len(_RULE_W), 3)
-    mean = np.einsum("q,nqc->nc", _RULE_W, le)
+    tri = np.repeat(candidates, len(TRIANGLE_RULE_WEIGHTS))
+    bary = np.tile(TRIANGLE_RULE_BARY, (len(candidates), 1))
+    le = surface_emission(scene, tri, bary).reshape(len(candidates), len(TRIANGLE_RULE_WEIGHTS), 3)
+    mean = np.einsum("q,nqc->nc", TRIANGLE_RULE_WEIGHTS, le)
     power = mean.max(axis=1) * scene.triangle_areas[candidates]
     keep = power > 0
     candidates, mean, power = candidates[keep], mean[keep], power[keep]
@@ -287,7 +287,6 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
                               samples: int, seed: int, eps: float,
                               budget_rays: int = 8_000_000) -> tuple[np.ndarray, dict]:
     """(M, 3) irradiance at cache points from analytic emitters, shadowed."""
-    from .sh import lambert_polygon_irradiance
     m = cache.size
     irradiance = np.zeros((m, 3))
     pairs = 0
