@@ -39,6 +39,23 @@ def gpu(gpu_session):
     assert gpu_session.ctx.error == "GL_NO_ERROR"
 
 
+@pytest.fixture
+def new_gpu_context(gpu_session):
+    """A factory of fresh GpuContexts (for tests of the context owner itself); each must be
+    released by the test, and must hold no GL error when it is."""
+    made: list[GpuContext] = []
+
+    def make(**kwargs) -> GpuContext:
+        ctx = GpuContext(**kwargs)
+        made.append(ctx)
+        return ctx
+
+    yield make
+    for ctx in made:
+        assert ctx._resources == [] and ctx._programs == {}, "a test left a GpuContext unreleased"
+    gpu_session.make_current()
+
+
 def shared_scenes_dir() -> Path | None:
     value = os.environ.get("PROBEBAKE_SCENES")
     if not value:

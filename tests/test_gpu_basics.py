@@ -175,11 +175,10 @@ def test_embree_and_gl_ray_queries_agree(gpu, rng):
     assert (a.hit == b.hit).mean() > 0.999
 
 
-def test_context_owner_releases_every_resource_kind():
+def test_context_owner_releases_every_resource_kind(new_gpu_context):
     import moderngl
 
-    from renderer.gpu import GpuContext
-    with GpuContext() as gpu:
+    with new_gpu_context() as gpu:
         buf = gpu.buffer(np.zeros(16, np.float32))
         tex = gpu.track(gpu.ctx.texture((4, 4), 4, dtype="f4"))
         depth = gpu.track(gpu.ctx.depth_texture((4, 4)))
@@ -193,7 +192,7 @@ def test_context_owner_releases_every_resource_kind():
     assert gpu._resources == [] and gpu._programs == {}
     assert isinstance(tex, moderngl.Texture)
     with pytest.raises(RuntimeError, match="could not create"):
-        GpuContext(backend="no-such-backend")
+        new_gpu_context(backend="no-such-backend")
 
 
 def test_capture_texels_show_the_surface_a_ray_finds(gpu, rng):
