@@ -770,3 +770,7 @@ def test_deeply_nested_json_is_4xx_not_500(client):
     assert_error(upload(client, glb), 422, "scene_invalid")
     body = b"[" * 100_000 + b"]" * 100_000
     assert_error(client.post("/v1/bakes", content=body, headers={"Content-Type": "application/json"}), 400)
+
+
+def test_favicon_is_no_content_not_404(client):
+    assert client.get("/favicon.ico").status_code == 204
