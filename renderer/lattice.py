@@ -40,15 +40,13 @@ def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
     i = np.clip(np.floor(s).astype(np.int64), 0, np.maximum(k - 1 - j, 0))
     fs, ft = s - i, t - j
     upper = (fs + ft > 1.0) & (i + j <= k - 2)
-    idx = np.empty((len(k), 3), dtype=np.int64)
-    w = np.empty((len(k), 3), dtype=np.float64)
-    lower = ~upper
-    idx[lower] = np.stack([lattice_index(k, i, j), lattice_index(k, i + 1, j),
-                           lattice_index(k, i, j + 1)], axis=1)[lower]
-    w[lower] = np.stack([1.0 - fs - ft, fs, ft], axis=1)[lower]
-    idx[upper] = np.stack([lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1),
-                           lattice_index(k, i + 1, j)], axis=1)[upper]
-    w[upper] = np.stack([fs + ft - 1.0, 1.0 - fs, 1.0 - ft], axis=1)[upper]
+    # lower sub-triangle (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j)
+    a_i, a_j = np.where(upper, i + 1, i), np.where(upper, j + 1, j)
+    b_i, b_j = np.where(upper, i, i + 1), np.where(upper, j + 1, j)
+    c_i, c_j = np.where(upper, i + 1, i), np.where(upper, j, j + 1)
+    idx = np.stack([lattice_index(k, a_i, a_j), lattice_index(k, b_i, b_j), lattice_index(k, c_i, c_j)], axis=1)
+    w = np.where(upper[:, None], np.stack([fs + ft - 1.0, 1.0 - fs, 1.0 - ft], axis=1),
+                 np.stack([1.0 - fs - ft, fs, ft], axis=1))
     w = np.clip(w, 0.0, None)
     w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
     flat = k == 0
