@@ -532,58 +532,32 @@ def _finished_output(ctx: ServiceContext, bake_id: str, owner: str, name: str) -
 
 
 _FILE_RESPONSES = {404: {"model": ErrorBody}, 409: {"model": ErrorBody}}
+_MEDIA_TYPES = {".json": "application/json", ".png": "image/png"}
 
 
-@router.get(
-    "/bakes/{bake_id}/manifest.json",
-    tags=["outputs"],
-    summary="The bake's manifest",
-    response_class=FileResponse,
-    responses=_FILE_RESPONSES,
-)
-def get_manifest(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
-    return FileResponse(_finished_output(ctx, bake_id, owner, "manifest.json"), media_type="application/json")
+def _output_file(ctx: ServiceContext, bake_id: str, owner: str, name: str) -> FileResponse:
+    """A finished bake's output file; binary ones download under a name that keeps the bake id."""
+    path = _finished_output(ctx, bake_id, owner, name)
+    media = _MEDIA_TYPES.get(path.suffix)
+    if media is not None:
+        return FileResponse(path, media_type=media)
+    return FileResponse(path, media_type="application/octet-stream", filename=f"{bake_id}-{name}")
 
 
-@router.get(
-    "/bakes/{bake_id}/probes.bin",
-    tags=["outputs"],
-    summary="The probe data the manifest describes",
-    response_class=FileResponse,
-    responses=_FILE_RESPONSES,
-)
-def get_probes_bin(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
-    return FileResponse(
-        _finished_output(ctx, bake_id, owner, "probes.bin"),
-        media_type="application/octet-stream",
-        filename=f"{bake_id}-probes.bin",
-    )
+def _output_route(name: str, summary: str) -> None:
+    """GET /v1/bakes/{id}/NAME, one route (and one OpenAPI entry) per output file."""
+    def get_output(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
+        return _output_file(ctx, bake_id, owner, name)
+
+    get_output.__name__ = "get_" + name.replace(".", "_")
+    router.get(f"/bakes/{{bake_id}}/{name}", tags=["outputs"], summary=summary, response_class=FileResponse,
+               responses=_FILE_RESPONSES)(get_output)
 
 
-@router.get(
-    "/bakes/{bake_id}/probes.npz",
-    tags=["outputs"],
-    summary="The probe data for numpy",
-    response_class=FileResponse,
-    responses=_FILE_RESPONSES,
-)
-def get_probes_npz(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
-    return FileResponse(
-        _finished_output(ctx, bake_id, owner, "probes.npz"),
-        media_type="application/octet-stream",
-        filename=f"{bake_id}-probes.npz",
-    )
-
-
-@router.get(
-    "/bakes/{bake_id}/stats.json",
-    tags=["outputs"],
-    summary="The bake's stats.json",
-    response_class=FileResponse,
-    responses=_FILE_RESPONSES,
-)
-def get_stats(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
-    return FileResponse(_finished_output(ctx, bake_id, owner, "stats.json"), media_type="application/json")
+_output_route("manifest.json", "The bake's manifest")
+_output_route("probes.bin", "The probe data the manifest describes")
+_output_route("probes.npz", "The probe data for numpy")
+_output_route("stats.json", "The bake's stats.json")
 
 
 @router.get(
@@ -594,7 +568,7 @@ def get_stats(bake_id: BakeId, ctx: Ctx, owner: Owner) -> FileResponse:
     responses={200: {"content": {"image/png": {}}}, **_FILE_RESPONSES},
 )
 def get_preview(bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], ctx: Ctx, owner: Owner) -> FileResponse:
-    return FileResponse(_finished_output(ctx, bake_id, owner, f"preview-{k}.png"), media_type="image/png")
+    return _output_file(ctx, bake_id, owner, f"preview-{k}.png")
 
 
 @router.post(
