@@ -54,6 +54,7 @@ bench: bench-deps
 	$(BIN)/python -m bench.leak
 	$(BIN)/python -m bench.preview_volumes
 	$(BIN)/python -m bench.preview_error
+	$(BIN)/python -m bench.rays
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
