@@ -296,9 +296,11 @@ class VolumeGrid:
 
 
 def _volume_reach(v: VolumeData) -> np.ndarray:
-    """(3,) half extents of the box within which a volume's weight can be non-zero: its box grown
-    by blend_distance (renderer/sampling.py volume_weight fades outside the box)."""
-    return np.asarray(v.half_extents, float) + v.blend_distance
+    """(3,) half extents of the box within which a volume can light a point: its box grown by
+    renderer/sampling.py volume_reach_distance (blend fade or reach, whichever is larger)."""
+    from .sampling import volume_reach_distance
+
+    return np.asarray(v.half_extents, float) + volume_reach_distance(v)
 
 
 def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDIDATES,
@@ -307,16 +309,19 @@ def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDI
     (box grown by blend_distance), cells about half the median volume's smallest extent (at most
     `max_cells` cells). Each cell lists the volumes whose reach overlaps its interior
     (separating-axis test on the 3 world and 3 box axes: conservative; boxes that only touch the
-    cell are left out), the best `max_candidates` by priority, then coverage (the fraction of 27
-    points spread over the cell that lie within the reach), then index. Cells that no volume
-    reaches copy the list of the nearest cell that has one, and points outside the grid use the
-    nearest border cell: where every weight vanishes the sampler falls back to the nearest
-    listed box."""
+    cell are left out; reach = renderer/sampling.py volume_reach_distance), the best
+    `max_candidates`: first every volume whose blend region (box grown by blend_distance)
+    overlaps the cell, by priority, then coverage (the fraction of 27 points spread over the
+    cell that lie within the blend region); then volumes that only reach the cell, nearest box
+    first; then index. `truncated_cells` counts cells where blend-region volumes alone overflow
+    the list. Cells that no volume reaches copy the list of the nearest cell that has one (their
+    reach weights are 0: black), and points outside the grid use the nearest border cell."""
     if not volumes:
         raise ValueError("a bake with no volumes has nothing to preview")
     from scipy.ndimage import distance_transform_edt
 
     reach = np.stack([_volume_reach(v) for v in volumes])
+    blend_half = np.stack([np.asarray(v.half_extents, float) + v.blend_distance for v in volumes])
     rot = np.stack([v.rotation for v in volumes])
     centers = np.stack([v.center for v in volumes])
     world_half = np.einsum("vij,vj->vi", np.abs(rot), reach)
@@ -333,7 +338,7 @@ def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDI
     half_cell = cell_size / 2
     sub = (np.stack(np.meshgrid(*[np.array([-1 / 3, 0.0, 1 / 3])] * 3, indexing="ij"), -1).reshape(-1, 3)
            * cell_size)  # 27 points spread over the cell
-    rows_cell, rows_vol, rows_prio, rows_cov = [], [], [], []
+    rows_cell, rows_vol, rows_prio, rows_cov, rows_blend = [], [], [], [], []
     for vi, v in enumerate(volumes):
         first = np.clip(np.floor((centers[vi] - world_half[vi] - lo) / cell_size).astype(np.int64), 0, dims - 1)
         last = np.clip(np.floor((centers[vi] + world_half[vi] - lo) / cell_size).astype(np.int64), 0, dims - 1)
@@ -343,18 +348,26 @@ def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDI
         cc = lo + (ijk + 0.5) * cell_size
         d = cc - v.center
         touch = 1e-7 * float(extent.max())   # boxes that only touch a cell face do not overlap it
-        box_axes_ok = (np.abs(d @ v.rotation) < reach[vi] + half_cell @ np.abs(v.rotation) - touch).all(1)
-        world_ok = (np.abs(d) < world_half[vi] + half_cell - touch).all(1)
-        keep = box_axes_ok & world_ok
-        ijk, cc = ijk[keep], cc[keep]
+        cell_local = half_cell @ np.abs(v.rotation)
+
+        def overlaps(half_box: np.ndarray, d=d, v=v, cell_local=cell_local, touch=touch) -> np.ndarray:
+            world = np.abs(v.rotation) @ half_box
+            return ((np.abs(d @ v.rotation) < half_box + cell_local - touch).all(1)
+                    & (np.abs(d) < world + half_cell - touch).all(1))
+
+        keep = overlaps(reach[vi])
+        ijk, cc, d = ijk[keep], cc[keep], d[keep]
         if not len(ijk):
             continue
+        in_blend = overlaps(blend_half[vi], d=d)
         local = ((cc[:, None, :] + sub[None]) - v.center) @ v.rotation
-        coverage = (np.abs(local) <= reach[vi] * (1 + 1e-9)).all(2).mean(1)
+        coverage = (np.abs(local) <= blend_half[vi] * (1 + 1e-9)).all(2).mean(1)
+        gap = np.linalg.norm(np.maximum(np.abs(d @ v.rotation) - v.half_extents, 0.0), axis=1)
         rows_cell.append((ijk[:, 2] * dims[1] + ijk[:, 1]) * dims[0] + ijk[:, 0])
         rows_vol.append(np.full(len(ijk), vi))
-        rows_prio.append(np.full(len(ijk), v.priority))
-        rows_cov.append(coverage)
+        rows_prio.append(np.where(in_blend, v.priority, -np.inf))
+        rows_cov.append(np.where(in_blend, coverage, -gap))
+        rows_blend.append(in_blend)
     n_cells = int(np.prod(dims))
     cells = np.full((n_cells, max_candidates), -1, np.int32)
     if rows_cell:
@@ -362,11 +375,12 @@ def build_volume_grid(volumes: list[VolumeData], max_candidates: int = MAX_CANDI
         vol = np.concatenate(rows_vol)
         prio = np.concatenate(rows_prio)
         cov = np.concatenate(rows_cov)
-        order = np.lexsort((vol, -cov, -prio, c))
+        blend = np.concatenate(rows_blend)
+        order = np.lexsort((vol, -cov, -prio, -blend.astype(np.int64), c))
         c, vol = c[order], vol[order]
         starts = np.searchsorted(c, c, side="left")
         rank = np.arange(len(c)) - starts
-        per_cell = np.bincount(c, minlength=n_cells)
+        per_cell = np.bincount(c[blend[order]], minlength=n_cells)
         keep = rank < max_candidates
         cells[c[keep], rank[keep]] = vol[keep]
     else:

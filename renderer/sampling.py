@@ -1,9 +1,10 @@
 """Probe sampling: irradiance at world points from a bake (CONTRACT.md `probebake sample`).
 
 Design note: `shaders/include/probe_sampling.glsl` is the one sampling function (the 8
-lattice probes around the point, trilinear x backface x Chebyshev visibility, crush,
-renormalisation, fallback; then the blend of up to 3 volumes by distance, occlusion and
-priority); its header states every formula. This module holds
+lattice probes around the point, trilinear x backface x Chebyshev visibility, crush, a
+confidence that lets no light through where no probe sees the point; then the blend of up to 3
+volumes by distance, occlusion and priority, and each volume's reach just outside its box);
+its header states every formula. This module holds
 
 - `BakeData` / `VolumeData`: a bake as plain numpy (`load_bake` reads probes.npz and
   manifest.json; tests build one directly), no GPU state;
@@ -34,6 +35,10 @@ DEPTH_MODES = {"none": 0, "octahedral": 1, "sh": 2}
 WEIGHT_EPS = 1e-9            # PROBE_WEIGHT_EPS
 CRUSH_THRESHOLD = 0.2        # PROBE_CRUSH_THRESHOLD
 BACKFACE_FLOOR = 0.2         # PROBE_BACKFACE_FLOOR
+CONFIDENCE_FRACTION = 0.1    # PROBE_CONFIDENCE_FRACTION: visible share of a cell's say that counts as fully seen
+CONFIDENCE_FLOOR = 0.05      # PROBE_CONFIDENCE_FLOOR: say of a probe behind the surface (it sees none of it)
+REACH_CELLS = 1.0            # PROBE_REACH_CELLS: full reach beyond the box, in the volume's largest cell side
+TIE_FRACTION = 1e-5          # PROBE_TIE_FRACTION: box distances this close tie (the first candidate wins)
 HEADER_VEC4S = 8             # vec4s per ProbeVolume in the GLSL struct
 _CHUNK = 1 << 18             # points per compute dispatch
 
@@ -214,12 +219,19 @@ def _normalize(v: np.ndarray, fallback: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.where((length > 0)[:, None], v / safe[:, None], fallback), length
 
 
+def crush(w: np.ndarray) -> np.ndarray:
+    """DDGI's crush: weights under CRUSH_THRESHOLD fall as w^3 (continuous at the threshold)."""
+    return np.where(w < CRUSH_THRESHOLD, w * w * w / CRUSH_THRESHOLD**2, w)
+
+
 def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, normals: np.ndarray,
                              view_dirs: np.ndarray | None = None, depth: str | None = None,
-                             params: SamplingParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+                             params: SamplingParams | None = None,
+                             with_confidence: bool = False):
     """The GLSL function of the same name for (N, 3) points, unit normals and unit view
-    directions (towards the viewer; None: the normals). Returns irradiance (N, 3) float64 and
-    the weight sum before renormalisation (N,)."""
+    directions (towards the viewer; None: the normals). Returns irradiance c * Ê (N, 3) float64
+    and the visibility-weighted sum W (N,); with `with_confidence` also c (N,) (whether any
+    captured probe sees the point; see the GLSL header)."""
     params = params or SamplingParams()
     mode = DEPTH_MODES[_resolve_depth(bake, depth)]
     vol = bake.volumes[volume]
@@ -236,39 +248,40 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
 
     total = np.zeros((len(pos), 3))
     wsum = np.zeros(len(pos))
-    cap_total = np.zeros((len(pos), 3))
-    cap_w = np.zeros(len(pos))
-    all_total = np.zeros((len(pos), 3))
-    all_w = np.zeros(len(pos))
+    seen = np.zeros(len(pos))
+    open_say = np.zeros(len(pos))
     for i in range(8):
         off = np.array([i & 1, (i >> 1) & 1, (i >> 2) & 1])
         idx = base + off
         tri = np.prod(np.where(off == 1, alpha, 1.0 - alpha), axis=1)
         probe = idx[:, 0] + res[0] * (idx[:, 1] + res[1] * idx[:, 2])
         e = np.einsum("nk,nkc->nc", y_n, vol.sh[probe])
-        all_total += tri[:, None] * e
-        all_w += tri
         captured = vol.state[probe] <= 1
-        ct = np.where(captured, tri, 0.0)
-        cap_total += ct[:, None] * e
-        cap_w += ct
 
         x = vol.positions[probe]
         dir_to_probe, _ = _normalize(x - pos, n)
         wrap = (np.einsum("ij,ij->i", dir_to_probe, n) + 1.0) * 0.5
         w = wrap * wrap + BACKFACE_FLOOR
+        visible = np.ones(len(pos))
         if mode:
             u, dist = _normalize(biased - x, n)
             m = (depth_moments_sh(vol.depth_sh, probe, u) if mode == DEPTH_MODES["sh"]
                  else depth_moments_octahedral(vol.depth, probe, u))
-            w = w * chebyshev_visibility(m[:, 0], m[:, 1], dist, k["variance_floor"], k["chebyshev_min"])
-        w = np.where(w < CRUSH_THRESHOLD, w * w * w / CRUSH_THRESHOLD**2, w)
-        w = np.where(captured, w * tri, 0.0)
+            visible = chebyshev_visibility(m[:, 0], m[:, 1], dist, k["variance_floor"], 0.0)
+            w = w * np.maximum(visible, k["chebyshev_min"])
+        w = np.where(captured, crush(w) * tri, 0.0)
         total += w[:, None] * e
         wsum += w
-    out = np.where((wsum > WEIGHT_EPS)[:, None], total / np.maximum(wsum, WEIGHT_EPS)[:, None],
-                   np.where((cap_w > WEIGHT_EPS)[:, None], cap_total / np.maximum(cap_w, WEIGHT_EPS)[:, None],
-                            all_total / np.maximum(all_w, WEIGHT_EPS)[:, None]))
+        front = np.maximum(np.einsum("ij,ij->i", dir_to_probe, n), 0.0) ** 2
+        say = np.where(captured, np.sqrt(np.sqrt(tri)), 0.0)
+        seen += say * front * visible
+        open_say += say * (front + CONFIDENCE_FLOOR)
+    confidence = np.where(open_say > 0, np.clip(seen / (CONFIDENCE_FRACTION * np.where(open_say > 0, open_say, 1.0)),
+                                                0.0, 1.0), 0.0)
+    out = np.where((wsum > WEIGHT_EPS)[:, None],
+                   confidence[:, None] * total / np.maximum(wsum, WEIGHT_EPS)[:, None], 0.0)
+    if with_confidence:
+        return out, wsum, confidence
     return out, wsum
 
 
@@ -297,9 +310,26 @@ def volume_weight(bake: BakeData, volume: int, points: np.ndarray, normals: np.n
     return np.where(e <= 0, 1.0, fade * (occlusion + (1.0 - occlusion) * fade))
 
 
+def volume_reach_weight(bake: BakeData, volume: int, points: np.ndarray) -> np.ndarray:
+    """The GLSL function: (N,) 1 within REACH_CELLS of the box (in the volume's largest cell
+    side), falling linearly to 0 at one cell more; 0 for a volume without captured probes."""
+    vol = bake.volumes[volume]
+    pos = np.asarray(points, np.float64).reshape(-1, 3)
+    if vol.captured_count == 0:
+        return np.zeros(len(pos))
+    e, _ = volume_outside(vol, pos)
+    return np.clip(1.0 + REACH_CELLS - e / float(vol.cell_size.max()), 0.0, 1.0)
+
+
+def volume_reach_distance(vol: VolumeData) -> float:
+    """Metres beyond the box within which a volume can still light a point: its blend distance
+    or its reach (REACH_CELLS + 1 largest cells), whichever is larger."""
+    return max(float(vol.blend_distance), (REACH_CELLS + 1.0) * float(vol.cell_size.max()))
+
+
 def select_candidates(bake: BakeData, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(N, 3) int32 the 3 volumes that matter most at each point (-1 pads): volumes with weight
-    first, by priority, then weight, then distance from the box (the fallback's choice)."""
+    first, by priority, then weight, then distance from the box (the reach's choice)."""
     pos = np.asarray(points, np.float64).reshape(-1, 3)
     count = len(bake.volumes)
     out = np.full((len(pos), 3), -1, np.int32)
@@ -319,7 +349,9 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
                               view_dirs: np.ndarray | None = None, candidates: np.ndarray | None = None,
                               depth: str | None = None, params: SamplingParams | None = None) -> np.ndarray:
     """The GLSL function: irradiance (N, 3) float64 blended over up to 3 candidate volumes per
-    point ((N, 3) int, -1 = none; None: `select_candidates`)."""
+    point ((N, 3) int, -1 = none; None: `select_candidates`). See the GLSL header for the formula:
+    the blend normalised by max(1, seen weight), the nearest volume's reach where the blend fades
+    out, black beyond, clamped at 0."""
     pos = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.asarray(normals, np.float64).reshape(-1, 3)
     cand = select_candidates(bake, pos, n) if candidates is None else np.asarray(candidates, np.int64).reshape(-1, 3)
@@ -335,34 +367,42 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
             pr[rows, cols] = bake.volumes[v].priority
             if bake.volumes[v].captured_count:
                 dist[rows, cols] = volume_outside(bake.volumes[v], pos[rows])[0]
-    eff = w.copy()
+    a = w.copy()
     for k in range(3):
         for j in range(3):
             if j != k:
                 suppress = ok[:, j] & ok[:, k] & (pr[:, j] > pr[:, k])
-                eff[:, k] = np.where(suppress, eff[:, k] * (1.0 - w[:, j]), eff[:, k])
-    eff = np.where(ok, eff, 0.0)
-    total = eff.sum(axis=1)
-    out = np.zeros((len(pos), 3))
-    blended = total > WEIGHT_EPS
-    # the fallback: the nearest candidate box alone (first on ties)
-    nearest = np.argmin(np.where(ok, dist, np.inf), axis=1)
-    any_ok = np.isfinite(np.where(ok, dist, np.inf)).any(axis=1)
+                a[:, k] = np.where(suppress, a[:, k] * (1.0 - w[:, j]), a[:, k])
+    a = np.where(ok, a, 0.0)
+    inner = np.zeros((len(pos), 3))
+    blend_seen = np.zeros(len(pos))
+    views = None if view_dirs is None else np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    blend_total = a.sum(axis=1)
+    best = np.full(len(pos), np.inf)
+    nearest_vol = np.full(len(pos), -1, np.int64)
+    for k in range(3):   # the first candidate wins ties within TIE_FRACTION, as in the GLSL loop
+        closer = ok[:, k] & (dist[:, k] < best * (1.0 - TIE_FRACTION))
+        best = np.where(closer, dist[:, k], best)
+        nearest_vol = np.where(closer, cand[:, k], nearest_vol)
+    rest = np.zeros((len(pos), 3))
     for v in range(count):
         for k in range(3):
-            rows = np.nonzero(blended & (cand[:, k] == v) & (eff[:, k] > 0))[0]
+            rows = np.nonzero((cand[:, k] == v) & (a[:, k] > 0))[0]
+            if len(rows):
+                e, _, c = sample_volume_irradiance(bake, v, pos[rows], n[rows],
+                                                   None if views is None else views[rows], depth, params,
+                                                   with_confidence=True)
+                inner[rows] += a[rows, k, None] * e
+                blend_seen[rows] += a[rows, k] * c
+        rows = np.nonzero((blend_total < 1.0) & (nearest_vol == v))[0]
+        if len(rows):
+            f = volume_reach_weight(bake, v, pos[rows])
+            rows, f = rows[f > 0], f[f > 0]
             if len(rows):
                 e, _ = sample_volume_irradiance(bake, v, pos[rows], n[rows],
-                                                None if view_dirs is None else np.asarray(view_dirs)[rows],
-                                                depth, params)
-                out[rows] += eff[rows, k, None] * e
-        rows = np.nonzero(~blended & any_ok & (cand[np.arange(len(pos)), nearest] == v))[0]
-        if len(rows):
-            out[rows], _ = sample_volume_irradiance(bake, v, pos[rows], n[rows],
-                                                    None if view_dirs is None else np.asarray(view_dirs)[rows],
-                                                    depth, params)
-    out[blended] /= total[blended, None]
-    return out
+                                                None if views is None else views[rows], depth, params)
+                rest[rows] = ((1.0 - blend_total[rows]) * f)[:, None] * e
+    return np.maximum(inner / np.maximum(1.0, blend_seen)[:, None] + rest, 0.0)
 
 
 # ------------------------------------------------------------------------------ GPU upload

@@ -2,6 +2,7 @@
 // Irradiance at points through include/probe_sampling.glsl (renderer/sampling.py).
 // MODE 0: sample_irradiance_blended over the point's 3 candidate volumes -> rgb;
 // MODE 1: sample_volume_irradiance of candidate .x -> rgb, weight_sum in w;
+// MODE 3: sample_volume_irradiance of candidate .x -> confidence in x;
 // MODE 2: volume_weight of candidate .x -> x.
 layout(local_size_x = 64) in;
 #include "include/probe_sampling.glsl"
@@ -22,9 +23,13 @@ void main() {
 #if MODE == 0
     result[i] = vec4(sample_irradiance_blended(p, n, v, c), 0.0);
 #elif MODE == 1
-    float ws;
-    vec3 e = sample_volume_irradiance(c.x, p, n, v, ws);
+    float ws, conf;
+    vec3 e = sample_volume_irradiance(c.x, p, n, v, ws, conf);
     result[i] = vec4(e, ws);
+#elif MODE == 3
+    float ws, conf;
+    sample_volume_irradiance(c.x, p, n, v, ws, conf);
+    result[i] = vec4(conf, 0.0, 0.0, 0.0);
 #else
     result[i] = vec4(volume_weight(c.x, p, n), 0.0, 0.0, 0.0);
 #endif

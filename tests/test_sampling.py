@@ -239,44 +239,49 @@ def _trilinear(vol, pts, normals, use):
         return out / wsum[:, None]
 
 
-def test_fallbacks(gpu, rng):
+def test_no_light_where_no_probe_sees(gpu, rng):
+    """Sampling never invents light: no visible probe, no captured probe, or a point beyond
+    every volume's reach gives black (DESIGN.md step 7), in numpy and GLSL alike."""
     bake = _one_volume(rng)
     vol = bake.volumes[0]
     pts = rng.uniform(-0.9, 0.9, size=(300, 3))
     normals = rng.normal(size=pts.shape)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    # 1. every visibility weight vanishes (probes see a wall at 1 mm; no floor, no min clamp):
-    #    trilinear over the captured probes only
+    # 1. every visibility weight vanishes (probes see a wall at 1 mm; no floor, no min clamp)
     vol.state[rng.random(len(vol.state)) < 0.3] = 3
     vol.state[0] = 0
     vol.depth[..., 0] = 1e-3
     vol.depth[..., 1] = 1e-6
     params = SamplingParams(normal_bias=0.0, view_bias=0.0, variance_floor=0.0, chebyshev_min=0.0)
-    e, w = sampling.sample_volume_irradiance(bake, 0, pts, normals, depth="octahedral", params=params)
-    captured = vol.state <= 1
-    has = _trilinear(vol, pts, normals, captured)
-    ok = np.isfinite(has).all(axis=1)
-    assert (w < sampling.WEIGHT_EPS).all() and ok.any()
-    np.testing.assert_allclose(e[ok], has[ok], rtol=1e-9)
+    e, w, c = sampling.sample_volume_irradiance(bake, 0, pts, normals, depth="octahedral", params=params,
+                                                with_confidence=True)
+    assert (w < sampling.WEIGHT_EPS).all() and (c < 1e-6).all() and (e == 0).all()
     g = sampling.sample_irradiance(bake, pts, normals, depth="octahedral", params=params, gpu=gpu)
-    np.testing.assert_allclose(g, e, atol=1e-4 * _scale(e))
-    # 2. none of the 8 probes captured: plain trilinear over the (dilated) SH of all 8
+    assert (g == 0).all()
+    # the same points with visibility off are lit: the darkness above is visibility's doing
+    lit = sampling.sample_irradiance(bake, pts, normals, depth="none", use_gpu=False)
+    assert (lit.max(axis=1) > 0).mean() > 0.5
+    # 2. none of the 8 probes captured: black (their dilated SH is for engines that sample blindly)
     vol.state[:] = 0
     vol.state[[0, 1, 3, 4, 9, 10, 12, 13]] = 3   # the cell (0..1)^3 in lattice units
     pts = rng.uniform(-0.95, -0.05, size=(300, 3))
     normals = normals[:len(pts)]
     e, w = sampling.sample_volume_irradiance(bake, 0, pts, normals)
-    assert (w == 0).all()
-    np.testing.assert_allclose(e, _trilinear(vol, pts, normals, np.ones(len(vol.state), bool)), rtol=1e-9)
-    g = sampling.sample_irradiance(bake, pts, normals, gpu=gpu)
-    np.testing.assert_allclose(g, e, atol=1e-4 * _scale(e))
-    # 3. a point outside every volume's reach: the nearest volume alone, clamped to its box
-    far = np.array([[5.0, 0.2, 0.1], [0.0, -4.0, 0.0]])
-    up = np.tile([0.0, 1.0, 0.0], (2, 1))
-    assert (sampling.volume_weight(bake, 0, far, up) == 0).all()
-    expect, _ = sampling.sample_volume_irradiance(bake, 0, far, up)
-    np.testing.assert_allclose(sampling.sample_irradiance(bake, far, up, use_gpu=False), expect)
-    np.testing.assert_allclose(sampling.sample_irradiance(bake, far, up, gpu=gpu), expect, rtol=1e-5)
+    assert (w == 0).all() and (e == 0).all()
+    assert (sampling.sample_irradiance(bake, pts, normals, gpu=gpu) == 0).all()
+    # 3. outside the box: full reach within one cell, fading to black at two, continuous
+    vol.state[:] = 0
+    cell = float(vol.cell_size.max())
+    xs = float(vol.half_extents[0]) + np.linspace(0.0, 2.5, 51) * cell
+    line = np.stack([xs, np.full_like(xs, 0.1), np.full_like(xs, 0.05)], axis=1)
+    up = np.tile([0.0, 1.0, 0.0], (len(xs), 1))
+    got = sampling.sample_irradiance(bake, line, up, use_gpu=False, depth="none")[:, 0]
+    inside, _ = sampling.sample_volume_irradiance(bake, 0, line, up, depth="none")
+    near = xs <= vol.half_extents[0] + cell
+    np.testing.assert_allclose(got[near], np.maximum(inside[near, 0], 0), rtol=1e-12)
+    assert (got[xs >= vol.half_extents[0] + 2 * cell] == 0).all()
+    assert np.abs(np.diff(got)).max() < 0.1 * np.abs(got).max()
+    _assert_close_f32(sampling.sample_irradiance(bake, line, up, gpu=gpu, depth="none")[:, 0], got)
 
 
 def test_volume_weight_and_priority(rng):

@@ -29,12 +29,18 @@
 //                 w_i *= chebyshev (skipped when the volume's depth mode is 0, "none")
 //     crush       w_i < 0.2  ->  w_i *= w_i^2 / 0.2^2                           (DDGI)
 //     weight      W_i = w_i * t_i; probes in state 2 (inactive) or 3 (invalid) get W_i = 0.
-//   E = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l L_lm,i Y_lm(n) (A = pi, 2pi/3,
-//   pi/4: the probe's radiance SH convolved to irradiance on use).
-//   Fallback when W <= PROBE_WEIGHT_EPS: trilinear over the captured (state 0/1) probes only,
-//   and when none of the 8 was captured, plain trilinear over all 8 (their SH is dilated from
-//   captured neighbours at bake time, so this is never black where the bake has light).
-//   W (before renormalisation) is returned in weight_sum.
+//   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l L_lm,i Y_lm(n) (A = pi,
+//               2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use).
+//   Confidence  does a captured probe in front of the surface see the point? With
+//               f_i = max(dot(normalize(x_i - p), n), 0)^2 (probes behind the surface see none
+//               of it), s_i = t_i^(1/4) (a probe far across the cell still counts, and one
+//               leaving the cell fades out continuously) and v_i the Chebyshev weight WITHOUT
+//               its lower clamp (1 when the depth mode is "none"):
+//               c = clamp(sum s_i f_i v_i / (PROBE_CONFIDENCE_FRACTION * sum s_i (f_i + 0.05)), 0, 1)
+//               over captured probes (0 when none is captured).
+//   Result      c * Ê. A point that no captured probe sees gets no light from this volume:
+//               nothing is renormalised past what visibility allows. W is returned in
+//               weight_sum, c in confidence.
 //
 // volume_weight(volume, p, n):
 //   1 inside the box. Outside, with o = the point's offset from the box's closest point
@@ -46,14 +52,25 @@
 //                                                   box, so the weight is continuous there)
 //   The fade is OUTSIDE the box: a volume covers its whole box at full weight.
 //
+// volume_reach_weight(volume, p):
+//   1 within PROBE_REACH_CELLS (1) cells of the box (cell = the volume's largest cell side),
+//   falling linearly to 0 at 2 cells; 0 for a volume without captured probes. Surfaces just
+//   outside a lattice (the walls of a room whose lattice is inset by half a cell) are lit
+//   by its border probes through the same visibility test; farther points are not.
+//
 // sample_irradiance_blended(p, n, v, candidates):
 //   Up to 3 volume indices (-1 = none). w_k = volume_weight; a higher priority suppresses lower
-//   ones: w'_k = w_k * prod_{j: priority_j > priority_k} (1 - w_j) (equal priorities blend by
-//   weight); E = sum w'_k E_k / sum w'_k with E_k = sample_volume_irradiance. When every w'_k
-//   vanishes (the point lies outside every candidate's reach), the candidate whose box is
-//   nearest (the first on ties) is sampled alone, clamped to its box. No candidate: black.
-//   A volume without captured probes (skipped by the bake: no geometry) has weight 0 and is
-//   never the fallback.
+//   ones: a_k = w_k * prod_{j: priority_j > priority_k} (1 - w_j) (equal priorities blend by
+//   weight). With E_k = c_k Ê_k from sample_volume_irradiance:
+//     inner = sum a_k E_k / max(1, sum a_k c_k)
+//     E = max(inner + (1 - min(1, sum a_k)) * f_n E_n, 0)
+//   with n the candidate whose box is nearest (the first on ties within 1e-5 relative) and f_n its
+//   volume_reach_weight. Inside a box (sum a_k >= 1) only the blend counts; where the blend
+//   weights fade out, the nearest volume's reach takes over continuously (at its box face both
+//   give the same c Ê; tiles of one lattice share their border probes, so the switch between
+//   two tiles is continuous too); beyond every reach the point is black (the environment, when
+//   bakes have one). No candidate: black. The final clamp is a guarantee only: bakes dering
+//   their SH (sh_windowing).
 // ---------------------------------------------------------------------------------------------
 #ifndef PROBE_SAMPLING_GLSL
 #define PROBE_SAMPLING_GLSL
@@ -79,6 +96,10 @@
 const float PROBE_WEIGHT_EPS = 1e-9;
 const float PROBE_CRUSH_THRESHOLD = 0.2;
 const float PROBE_BACKFACE_FLOOR = 0.2;
+const float PROBE_CONFIDENCE_FRACTION = 0.1;
+const float PROBE_CONFIDENCE_FLOOR = 0.05;
+const float PROBE_REACH_CELLS = 1.0;
+const float PROBE_TIE_FRACTION = 1e-5;  // boxes this close in distance tie: the first candidate wins
 const int PROBE_DEPTH_NONE = 0;
 const int PROBE_DEPTH_OCTAHEDRAL = 1;
 const int PROBE_DEPTH_SH = 2;
@@ -147,6 +168,11 @@ float chebyshev_visibility(vec2 moments, float dist, float variance_floor, float
     return max(w * w * w, min_weight);
 }
 
+// DDGI's crush: weights under the threshold fall as w^3 (continuous at the threshold)
+float probe_crush(float w) {
+    return w < PROBE_CRUSH_THRESHOLD ? w * w * w / (PROBE_CRUSH_THRESHOLD * PROBE_CRUSH_THRESHOLD) : w;
+}
+
 // bilinear (mean, mean^2) of one probe's bordered octahedral map in direction dir
 vec2 probe_depth_octahedral(int first_texel, int side, vec3 dir) {
     vec2 p = octahedral_encode(dir);
@@ -176,7 +202,8 @@ vec3 probe_volume_to_local(ProbeVolume v, vec3 world_pos) {
     return vec3(dot(rel, v.axis_x.xyz), dot(rel, v.axis_y.xyz), dot(rel, v.axis_z.xyz));
 }
 
-vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view_dir, out float weight_sum) {
+vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view_dir, out float weight_sum,
+                              out float confidence) {
     ProbeVolume v = probe_volumes[volume];
     ivec3 res = v.resolution_first.xyz;
     int first = v.resolution_first.w;
@@ -192,10 +219,8 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
 
     vec3 sum = vec3(0.0);
     float wsum = 0.0;
-    vec3 captured_sum = vec3(0.0);
-    float captured_w = 0.0;
-    vec3 all_sum = vec3(0.0);
-    float all_w = 0.0;
+    float seen = 0.0;
+    float open = 0.0;
     for (int i = 0; i < 8; ++i) {
         ivec3 off = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1);
         ivec3 idx = base + off;
@@ -204,18 +229,14 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
         int local_probe = idx.x + res.x * (idx.y + res.y * idx.z);
         int probe = first + local_probe;
         vec4 ps = probe_position_state[probe];
-        vec3 e = probe_irradiance(probe, y_n);
-        all_sum += tri * e;
-        all_w += tri;
         if (ps.w > 1.5) continue;                    // inactive (2) or invalid (3)
-        captured_sum += tri * e;
-        captured_w += tri;
 
         vec3 to_probe = ps.xyz - world_pos;
         float len = length(to_probe);
         vec3 dir_to_probe = len > 0.0 ? to_probe / len : normal;
         float wrap = (dot(dir_to_probe, normal) + 1.0) * 0.5;
         float w = wrap * wrap + PROBE_BACKFACE_FLOOR;
+        float visible = 1.0;
         if (mode != PROBE_DEPTH_NONE) {
             vec3 probe_to_point = biased - ps.xyz;
             float dist = length(probe_to_point);
@@ -223,17 +244,20 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
             vec2 m = mode == PROBE_DEPTH_SH
                 ? probe_depth_sh_moments(probe, dir)
                 : probe_depth_octahedral(v.depth_info.w + local_probe * side * side, side, dir);
-            w *= chebyshev_visibility(m, dist, v.axis_z.w, v.cell_params.w);
+            visible = chebyshev_visibility(m, dist, v.axis_z.w, 0.0);
+            w *= max(visible, v.cell_params.w);
         }
-        if (w < PROBE_CRUSH_THRESHOLD) w *= w * w / (PROBE_CRUSH_THRESHOLD * PROBE_CRUSH_THRESHOLD);
-        w *= tri;
-        sum += w * e;
+        w = probe_crush(w) * tri;
+        sum += w * probe_irradiance(probe, y_n);
         wsum += w;
+        float front = max(dot(dir_to_probe, normal), 0.0);
+        float say = sqrt(sqrt(tri));
+        seen += say * front * front * visible;
+        open += say * (front * front + PROBE_CONFIDENCE_FLOOR);
     }
     weight_sum = wsum;
-    if (wsum > PROBE_WEIGHT_EPS) return sum / wsum;
-    if (captured_w > PROBE_WEIGHT_EPS) return captured_sum / captured_w;
-    return all_sum / max(all_w, PROBE_WEIGHT_EPS);
+    confidence = open > 0.0 ? clamp(seen / (PROBE_CONFIDENCE_FRACTION * open), 0.0, 1.0) : 0.0;
+    return wsum > PROBE_WEIGHT_EPS ? confidence * sum / wsum : vec3(0.0);
 }
 
 // distance from the box (0 inside) and the world direction from its closest point to the point
@@ -258,6 +282,15 @@ float volume_weight(int volume, vec3 world_pos, vec3 normal) {
     return fade * mix(occlusion, 1.0, fade);
 }
 
+float volume_reach_weight(int volume, vec3 world_pos) {
+    ProbeVolume v = probe_volumes[volume];
+    if (v.depth_info.z <= 0) return 0.0;
+    vec3 u;
+    float e = probe_volume_outside(v, world_pos, u);
+    float cell = max(v.cell_params.x, max(v.cell_params.y, v.cell_params.z));
+    return clamp(1.0 + PROBE_REACH_CELLS - e / cell, 0.0, 1.0);
+}
+
 vec3 sample_irradiance_blended(vec3 world_pos, vec3 normal, vec3 view_dir, ivec3 candidates) {
     int count = probe_volume_count();
     float w[3];
@@ -268,32 +301,38 @@ vec3 sample_irradiance_blended(vec3 world_pos, vec3 normal, vec3 view_dir, ivec3
         w[k] = ok[k] ? volume_weight(candidates[k], world_pos, normal) : 0.0;
         priority[k] = ok[k] ? probe_volumes[candidates[k]].half_priority.w : 0.0;
     }
-    vec3 sum = vec3(0.0);
-    float total = 0.0;
+    vec3 inner = vec3(0.0);
+    float blend_total = 0.0;
+    float blend_seen = 0.0;
     for (int k = 0; k < 3; ++k) {
         if (!ok[k]) continue;
-        float wk = w[k];
+        float ak = w[k];
         for (int j = 0; j < 3; ++j) {
-            if (ok[j] && j != k && priority[j] > priority[k]) wk *= 1.0 - w[j];
+            if (ok[j] && j != k && priority[j] > priority[k]) ak *= 1.0 - w[j];
         }
-        if (wk > 0.0) {
-            float ws;
-            sum += wk * sample_volume_irradiance(candidates[k], world_pos, normal, view_dir, ws);
-            total += wk;
+        if (ak <= 0.0) continue;
+        float ws, ck;
+        inner += ak * sample_volume_irradiance(candidates[k], world_pos, normal, view_dir, ws, ck);
+        blend_total += ak;
+        blend_seen += ak * ck;
+    }
+    vec3 e = inner / max(1.0, blend_seen);
+    if (blend_total < 1.0) {
+        int nearest = -1;
+        float best = 3.4e38;
+        for (int k = 0; k < 3; ++k) {
+            if (!ok[k] || probe_volumes[candidates[k]].depth_info.z <= 0) continue;
+            vec3 u;
+            float d = probe_volume_outside(probe_volumes[candidates[k]], world_pos, u);
+            if (d < best * (1.0 - PROBE_TIE_FRACTION)) { best = d; nearest = candidates[k]; }
+        }
+        float f = nearest >= 0 ? volume_reach_weight(nearest, world_pos) : 0.0;
+        if (f > 0.0) {
+            float ws, cn;
+            e += (1.0 - blend_total) * f * sample_volume_irradiance(nearest, world_pos, normal, view_dir, ws, cn);
         }
     }
-    if (total > PROBE_WEIGHT_EPS) return sum / total;
-    int nearest = -1;
-    float best = 3.4e38;
-    for (int k = 0; k < 3; ++k) {
-        if (!ok[k] || probe_volumes[candidates[k]].depth_info.z <= 0) continue;
-        vec3 u;
-        float e = probe_volume_outside(probe_volumes[candidates[k]], world_pos, u);
-        if (e < best) { best = e; nearest = candidates[k]; }
-    }
-    if (nearest < 0) return vec3(0.0);
-    float ws;
-    return sample_volume_irradiance(nearest, world_pos, normal, view_dir, ws);
+    return max(e, vec3(0.0));
 }
 
 #endif
