@@ -16,13 +16,14 @@ import numpy as np
 from . import __version__
 from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
-from .formats import CONVENTIONS, FORMAT_VERSION, write_json_atomic, write_probe_files
+from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
+from .sh import dering_irradiance
 from .transport import (
     build_surface_cache,
     direct_emitter_irradiance,
@@ -196,9 +197,14 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64)}
     volume_meta = []
+    windowed_probes = 0
     for i, (plan, sh, dist_sh, moments) in enumerate(results):
         captured = plan.captured
         res = plan.volume.resolution
+        window = np.zeros(len(sh))
+        if s.sh_windowing == "adaptive" and captured.any():
+            sh[captured], window[captured] = dering_irradiance(sh[captured])
+        windowed_probes += int((window > 0).sum())
         sh = dilate_from_captured(sh, captured, res)
         dist_sh = dilate_from_captured(dist_sh, captured, res)
         moments = dilate_from_captured(moments, captured, res)
@@ -209,6 +215,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         arrays[f"v{i}_grid_positions"] = plan.grid_positions.astype(np.float32)
         arrays[f"v{i}_positions"] = plan.positions.astype(np.float32)
         arrays[f"v{i}_sh"] = sh.astype(np.float32)
+        arrays[f"v{i}_sh_window"] = window.astype(np.float32)
         arrays[f"v{i}_state"] = plan.state.astype(np.uint8)
         arrays[f"v{i}_depth"] = octahedral_with_border(moments).astype(np.float32)
         if s.depth == "sh":
@@ -235,10 +242,12 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "transport": {**convergence, "gather_rays_per_point": s.gather_rays, "gather_rays": int(gather_rays),
                       "tolerance": s.bounce_tolerance},
         "include_punctual_direct": s.include_punctual_direct,
+        "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
     })
     manifest = {
         "asset": {"generator": f"probebake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
-        "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct},
+        "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct,
+                        "sh_windowing": sh_windowing_convention(s.sh_windowing)},
         "settings": s.as_dict(), "preset": preset, "volumes": volume_meta,
         "depth_map_size": s.depth_resolution + 2, "depth_far": depth_far,
         "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash

@@ -19,7 +19,7 @@ CONVENTIONS = {
     "sh_constants": [0.282095, 0.488603, 0.488603, 0.488603, 1.092548, 1.092548, 0.315392, 1.092548, 0.546274],
     "sh_quantity": "radiance L_lm, linear, not pre-convolved; irradiance E(n) = sum A_l L_lm Y_lm(n) "
                    "with A_0 = pi, A_1 = 2pi/3, A_2 = pi/4",
-    "sh_windowing": None,
+    "sh_windowing": None,   # replaced per bake by sh_windowing_convention
     "units": "glTF light units used as given (point/spot candela, directional lux; a point light of "
              "intensity I gives irradiance I cos / r^2); emissive radiance = emissiveFactor x texture x "
              "KHR_materials_emissive_strength",
@@ -101,3 +101,14 @@ def read_accessor(out_dir: Path, manifest: dict, name: str) -> np.ndarray:
         f.seek(view["byteOffset"])
         raw = f.read(view["byteLength"])
     return np.frombuffer(raw, dtype).reshape(acc["shape"])
+
+
+def sh_windowing_convention(mode: str) -> dict | None:
+    """The manifest's record of the deringing window applied to the stored SH (None: none)."""
+    if mode == "none":
+        return None
+    return {"method": "laplacian (Sloan 2017, Deringing Spherical Harmonics)",
+            "formula": "stored L_lm = raw L_lm / (1 + lambda l^2 (l+1)^2)",
+            "lambda": "per probe in probes.npz v{i}_sh_window (0: not windowed)",
+            "criterion": "per probe, the smallest lambda that makes irradiance >= 0 in every channel on "
+                         "1024 Fibonacci directions (renderer/sh.py dering_irradiance)"}

@@ -250,6 +250,7 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     wsum = np.zeros(len(pos))
     seen = np.zeros(len(pos))
     open_say = np.zeros(len(pos))
+    wsum_open = np.zeros(len(pos))
     for i in range(8):
         off = np.array([i & 1, (i >> 1) & 1, (i >> 2) & 1])
         idx = base + off
@@ -262,6 +263,7 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         dir_to_probe, _ = _normalize(x - pos, n)
         wrap = (np.einsum("ij,ij->i", dir_to_probe, n) + 1.0) * 0.5
         w = wrap * wrap + BACKFACE_FLOOR
+        wsum_open += np.where(captured, crush(w) * tri, 0.0)
         visible = np.ones(len(pos))
         if mode:
             u, dist = _normalize(biased - x, n)
@@ -276,8 +278,10 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         say = np.where(captured, np.sqrt(np.sqrt(tri)), 0.0)
         seen += say * front * visible
         open_say += say * (front + CONFIDENCE_FLOOR)
-    confidence = np.where(open_say > 0, np.clip(seen / (CONFIDENCE_FRACTION * np.where(open_say > 0, open_say, 1.0)),
-                                                0.0, 1.0), 0.0)
+    def share(part, whole):
+        return np.where(whole > 0, np.clip(part / (CONFIDENCE_FRACTION * np.where(whole > 0, whole, 1.0)), 0, 1), 0)
+
+    confidence = np.maximum(share(seen, open_say), share(wsum, wsum_open))
     out = np.where((wsum > WEIGHT_EPS)[:, None],
                    confidence[:, None] * total / np.maximum(wsum, WEIGHT_EPS)[:, None], 0.0)
     if with_confidence:

@@ -29,6 +29,7 @@ class BakeSettings:
     capture_empty_probes: bool = False
     depth: str = "octahedral"            # or "sh" (the seed's SH depth, for comparison)
     depth_resolution: int = 16           # octahedral interior texels per side (+1 border each side)
+    sh_windowing: str = "adaptive"       # "adaptive": per-probe Laplacian window so irradiance >= 0; "none"
     auto_probes_per_axis: int = 8
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
@@ -75,6 +76,7 @@ class BakeSettings:
             (self.classify_rays >= 8, "classify_rays must be >= 8"),
             (0 < self.backface_threshold <= 1, "backface_threshold must be within (0, 1]"),
             (self.depth in ("octahedral", "sh"), "depth must be 'octahedral' or 'sh'"),
+            (self.sh_windowing in ("adaptive", "none"), "sh_windowing must be 'adaptive' or 'none'"),
             (4 <= self.depth_resolution <= 64, "depth_resolution must be within 4..64"),
             (2 <= self.auto_probes_per_axis <= 64, "auto_probes_per_axis must be within 2..64"),
             (1 <= self.batch_probes <= 1024, "batch_probes must be within 1..1024"),

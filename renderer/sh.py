@@ -245,3 +245,45 @@ def triangle_sh(tri: np.ndarray) -> np.ndarray:
     out[:, 7] = _C2 * t[:, 0, 2]
     out[:, 8] = _C22 * (t[:, 0, 0] - t[:, 1, 1])
     return out
+
+
+# ---- deringing ---------------------------------------------------------------------------------------------
+
+WINDOW_DIRECTIONS = 1024   # directions on which windowed irradiance is checked for negative values
+
+
+def laplacian_window(lam: np.ndarray) -> np.ndarray:
+    """Sloan's deringing window ("Deringing Spherical Harmonics", 2017): the minimiser of
+    ||g - f||^2 + lam ||Laplacian g||^2 scales band l by 1 / (1 + lam l^2 (l+1)^2).
+    lam : (P,) >= 0 -> (P, 9) per-coefficient factors."""
+    l = BAND_OF.astype(np.float64)
+    return 1.0 / (1.0 + np.asarray(lam, np.float64)[:, None] * (l * (l + 1)) ** 2)
+
+
+def dering_irradiance(sh: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """Per probe, the smallest Laplacian-window lam (bisection on a log scale) that makes the
+    irradiance E(n) = sum A_l w_l L_lm Y_lm(n) of every channel >= 0 on WINDOW_DIRECTIONS
+    directions; probes whose irradiance is already >= 0 keep lam = 0 (unchanged).
+    sh : (P, 9, 3) radiance -> (windowed (P, 9, 3), lam (P,)). A probe whose band 0 is negative
+    in some channel cannot be made non-negative by a window: it gets the largest lam tried."""
+    sh = np.asarray(sh, np.float64)
+    y = sh_basis(fibonacci_sphere(WINDOW_DIRECTIONS)) * LAMBERT          # (D, 9)
+
+    def min_irradiance(coeffs: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        windowed = coeffs * laplacian_window(lam)[:, :, None]
+        return np.einsum("dk,pkc->pdc", y, windowed).min(axis=(1, 2))
+
+    lam = np.zeros(len(sh))
+    scale = np.abs(sh[:, 0]).max(axis=1)
+    need = np.nonzero(min_irradiance(sh, lam) < -1e-7 * scale)[0]
+    if len(need):
+        lo = np.full(len(need), -8.0)   # log10 lam
+        hi = np.full(len(need), 4.0)
+        sub = sh[need]
+        for _ in range(iterations):
+            mid = (lo + hi) / 2
+            ok = min_irradiance(sub, 10.0**mid) >= -1e-7 * scale[need]
+            hi = np.where(ok, mid, hi)
+            lo = np.where(ok, lo, mid)
+        lam[need] = 10.0**hi
+    return sh * laplacian_window(lam)[:, :, None], lam

@@ -134,3 +134,59 @@ def transform_scene(scene: Scene, rotation: np.ndarray | None = None, scale: flo
                             R @ light.direction, light.range * scale, light.inner_cone, light.outer_cone))
     return Scene(tris, scene.material_index.copy(), scene.materials, lights, list(scene.uv_sets),
                  scene.environment.copy())
+
+
+def _ceiling_panel(cx: float, cz: float, y: float, half: float) -> np.ndarray:
+    """(2, 3, 3) a square emitter at height y facing -Y (down)."""
+    return quad_triangles(np.array([[cx - half, y, cz - half], [cx + half, y, cz - half],
+                                    [cx + half, y, cz + half], [cx - half, y, cz + half]]))
+
+
+def furnished_house(yard: bool = True) -> Scene:
+    """A closed 6 x 3 x 5 m living room (inner faces x 0..6, y 0..3, z 0..5) with 0.2 m walls and
+    roof and a 1 m foundation (solid: the shell between the inner and outer boxes), furniture
+    against and near the walls (sofa, shelf, table, cabinet), two ceiling panels, and a 26 x 25 m
+    yard (ground at y = -0.1) around it. Nothing lights the yard: its exact irradiance is 0."""
+    wall = Material("plaster", base_color=np.array([0.75, 0.72, 0.68]))
+    floor = Material("wood", base_color=np.array([0.45, 0.30, 0.18]))
+    cloth = Material("sofa", base_color=np.array([0.20, 0.30, 0.55]))
+    wood = Material("furniture", base_color=np.array([0.55, 0.40, 0.25]))
+    grass = Material("grass", base_color=np.array([0.20, 0.35, 0.12]))
+    panel = Material("panel", base_color=np.full(3, 0.8), emissive=np.full(3, 8.0))
+    inner = box_triangles([0, 0, 0], [6, 3, 5], inward=True)
+    parts = [
+        (inner[[0, 1, 2, 3, 4, 5, 8, 9, 10, 11]], wall),     # walls and ceiling
+        (inner[[6, 7]], floor),
+        (box_triangles([-0.2, -1.0, -0.2], [6.2, 3.2, 5.2]), wall),   # the shell's outside
+        (box_triangles([1.0, 0.0, 0.05], [3.0, 0.8, 0.95]), cloth),   # sofa, 5 cm off the back wall
+        (box_triangles([5.6, 0.0, 1.0], [5.98, 2.0, 3.0]), wood),     # shelf, 2 cm off the side wall
+        (box_triangles([2.3, 0.70, 2.2], [3.7, 0.75, 3.0]), wood),    # table top
+        (box_triangles([2.95, 0.0, 2.55], [3.05, 0.70, 2.65]), wood),  # its pedestal
+        (box_triangles([0.0, 0.0, 4.2], [0.8, 1.0, 5.0]), wood),      # cabinet in a corner
+        (_ceiling_panel(1.8, 2.5, 2.999, 0.35), panel),
+        (_ceiling_panel(4.2, 2.5, 2.999, 0.35), panel),
+    ]
+    if yard:
+        g = quad_triangles(np.array([[-10, -0.1, -10], [-10, -0.1, 15], [16, -0.1, 15], [16, -0.1, -10]], float))
+        parts.append((g, grass))
+    return make_scene(parts)
+
+
+def sun_over_closed_room(sun: bool = True) -> Scene:
+    """cornell_room's 2 x 2 x 2 m room (panel only) under a 0.2 m roof slab, a mast rising to
+    y = 5 m beside it (so `auto` bounds reach far above the roof) and a ground plane; with `sun`
+    a 20 lux directional light from above. The room is closed: the sun adds exactly nothing
+    inside it."""
+    base = cornell_room(point_light=False)
+    white = Material("white", base_color=np.full(3, 0.7))
+    extra = [
+        (box_triangles([-1.05, 2.0, -1.05], [1.05, 2.2, 1.05]), white),   # roof slab on the ceiling
+        (box_triangles([1.5, -0.1, -0.1], [1.7, 5.0, 0.1]), white),       # mast
+        (quad_triangles(np.array([[-4, -0.01, -4], [-4, -0.01, 4], [4, -0.01, 4], [4, -0.01, -4]], float)), white),
+    ]
+    materials = list(base.materials) + [white]
+    tris = [base.triangles] + [t for t, _ in extra]
+    index = [base.material_index] + [np.full(len(t), len(materials) - 1, np.int32) for t, _ in extra]
+    down = np.array([0.3, -1.0, 0.2]) / np.linalg.norm([0.3, -1.0, 0.2])
+    lights = [Light("directional", np.ones(3), 20.0, direction=down)] if sun else []
+    return Scene(np.concatenate(tris), np.concatenate(index), materials, lights, environment=np.zeros(3))

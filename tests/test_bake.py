@@ -47,7 +47,8 @@ def _square_irradiance(half_side, height, radiance):
 def test_emissive_quad_matches_closed_form_irradiance(tmp_path):
     scene = scenes.emissive_quad(center=(0, 1, 0), size=1.0, radiance=3.0)
     data, _, _ = _bake(scene, [{"center": [0, 0, 0], "half_extents": [0.05, 0.05, 0.05],
-                                "resolution": [3, 2, 3]}], tmp_path, capture_empty_probes=True)
+                                "resolution": [3, 2, 3]}], tmp_path, capture_empty_probes=True,
+                      sh_windowing="none")
     sh = data["v0_sh"].astype(np.float64)
     pos = data["v0_positions"].astype(np.float64)
     centre = (np.abs(pos[:, 0]) < 1e-6) & (np.abs(pos[:, 2]) < 1e-6)

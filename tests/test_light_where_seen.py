@@ -74,3 +74,43 @@ def test_sampled_irradiance_is_never_negative(gpu, rng):
         for kw in ({"use_gpu": False}, {"gpu": gpu}):
             e = sample_irradiance(bake, pts, normals, view_dirs=views, **kw)
             assert np.isfinite(e).all() and (e >= 0).all() and (e > 0).any()
+
+
+def test_dering_window_makes_irradiance_non_negative(rng):
+    from renderer.sh import LAMBERT, dering_irradiance, fibonacci_sphere, laplacian_window, sh_basis
+
+    sh = rng.normal(size=(500, 9, 3))
+    sh[:, 0] = np.abs(sh[:, 0]) + 0.3
+    sh[:50, 1:] *= 0.01                      # barely directional: already non-negative, left alone
+    windowed, lam = dering_irradiance(sh)
+    y = sh_basis(fibonacci_sphere(8192)) * LAMBERT
+    before = np.einsum("dk,pkc->pdc", y, sh).min(axis=(1, 2))
+    after = np.einsum("dk,pkc->pdc", y, windowed).min(axis=(1, 2))
+    assert (before < 0).mean() > 0.5
+    scale = sh[:, 0].max(axis=1)
+    assert (after >= -5e-3 * scale).all()                 # between the 1024 checked directions
+    fine = before >= 0
+    assert fine[:50].all() and (lam[fine] == 0).all() and np.array_equal(windowed[fine], sh[fine])
+    np.testing.assert_allclose(windowed, sh * laplacian_window(lam)[:, :, None])
+    # the smallest window: 10% less lambda leaves some probe negative
+    ringing = lam > 0
+    less = np.einsum("dk,pkc->pdc", y[::8], sh[ringing] * laplacian_window(0.5 * lam[ringing])[:, :, None])
+    assert (less.min(axis=(1, 2)) < 0).mean() > 0.5
+    assert (windowed[:, 0] == sh[:, 0]).all()             # band 0 (the mean) is never changed
+
+
+def test_bake_records_its_windowing(tmp_path):
+    import json
+
+    from renderer.sampling import load_bake
+
+    bake_scene(scenes.cornell_room(), "auto", tmp_path / "a", preset="draft")
+    manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert manifest["conventions"]["sh_windowing"]["method"].startswith("laplacian")
+    with np.load(tmp_path / "a" / "probes.npz") as z:
+        assert z["v0_sh_window"].shape == z["v0_state"].shape and (z["v0_sh_window"] >= 0).all()
+    bake_scene(scenes.cornell_room(), "auto", tmp_path / "b", preset="draft", settings={"sh_windowing": "none"})
+    manifest = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert manifest["conventions"]["sh_windowing"] is None
+    a, b = load_bake(tmp_path / "a").volumes[0], load_bake(tmp_path / "b").volumes[0]
+    np.testing.assert_array_equal(a.sh[:, 0], b.sh[:, 0])

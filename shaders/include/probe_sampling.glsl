@@ -31,13 +31,16 @@
 //     weight      W_i = w_i * t_i; probes in state 2 (inactive) or 3 (invalid) get W_i = 0.
 //   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l L_lm,i Y_lm(n) (A = pi,
 //               2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use).
-//   Confidence  does a captured probe in front of the surface see the point? With
-//               f_i = max(dot(normalize(x_i - p), n), 0)^2 (probes behind the surface see none
-//               of it), s_i = t_i^(1/4) (a probe far across the cell still counts, and one
-//               leaving the cell fades out continuously) and v_i the Chebyshev weight WITHOUT
-//               its lower clamp (1 when the depth mode is "none"):
-//               c = clamp(sum s_i f_i v_i / (PROBE_CONFIDENCE_FRACTION * sum s_i (f_i + 0.05)), 0, 1)
-//               over captured probes (0 when none is captured).
+//   Confidence  c = max(c_cell, c_front), each in [0, 1], over captured probes (0 if none):
+//               c_cell = clamp(W / (PROBE_CONFIDENCE_FRACTION * W0)), W0 = sum crush(backface_i) t_i
+//                 (the share of the cell's DDGI weight that visibility lets through);
+//               c_front = clamp(sum s_i f_i v_i / (PROBE_CONFIDENCE_FRACTION * sum s_i (f_i + 0.05)))
+//                 with f_i = max(dot(normalize(x_i - p), n), 0)^2 (a probe in front of the
+//                 surface), s_i = t_i^(1/4) (a probe far across the cell still counts, one leaving
+//                 the cell fades out continuously) and v_i the Chebyshev weight WITHOUT its lower
+//                 clamp (1 when the depth mode is "none"): a receiver 2 mm from a lattice plane
+//                 whose probes all lie behind a wall is still lit by the visible probes a cell
+//                 away. Where no probe sees the point both vanish.
 //   Result      c * Ê. A point that no captured probe sees gets no light from this volume:
 //               nothing is renormalised past what visibility allows. W is returned in
 //               weight_sum, c in confidence.
@@ -221,6 +224,7 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
     float wsum = 0.0;
     float seen = 0.0;
     float open = 0.0;
+    float wsum_open = 0.0;
     for (int i = 0; i < 8; ++i) {
         ivec3 off = ivec3(i & 1, (i >> 1) & 1, (i >> 2) & 1);
         ivec3 idx = base + off;
@@ -236,6 +240,7 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
         vec3 dir_to_probe = len > 0.0 ? to_probe / len : normal;
         float wrap = (dot(dir_to_probe, normal) + 1.0) * 0.5;
         float w = wrap * wrap + PROBE_BACKFACE_FLOOR;
+        wsum_open += probe_crush(w) * tri;
         float visible = 1.0;
         if (mode != PROBE_DEPTH_NONE) {
             vec3 probe_to_point = biased - ps.xyz;
@@ -256,7 +261,9 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
         open += say * (front * front + PROBE_CONFIDENCE_FLOOR);
     }
     weight_sum = wsum;
-    confidence = open > 0.0 ? clamp(seen / (PROBE_CONFIDENCE_FRACTION * open), 0.0, 1.0) : 0.0;
+    float c_front = open > 0.0 ? clamp(seen / (PROBE_CONFIDENCE_FRACTION * open), 0.0, 1.0) : 0.0;
+    float c_cell = wsum_open > 0.0 ? clamp(wsum / (PROBE_CONFIDENCE_FRACTION * wsum_open), 0.0, 1.0) : 0.0;
+    confidence = max(c_front, c_cell);
     return wsum > PROBE_WEIGHT_EPS ? confidence * sum / wsum : vec3(0.0);
 }
 

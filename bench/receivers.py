@@ -1,0 +1,236 @@
+"""What a player sees: irradiance sampled at surface receivers against the path tracer.
+
+`python -m bench.receivers [--quick]` bakes procedural scenes (tests/scenes.py), samples
+irradiance at receivers 2 mm off their surfaces (`renderer.sampling.sample_irradiance`, the
+preview's function) and compares it with Mitsuba 3's path-traced irradiance at the same points
+and normals (cosine-weighted stratified rays; bench/reference.py). Beside it, the L2 floor: the
+reference's own L2 projection of the radiance AT each receiver, evaluated for its normal (no
+probe method can beat it). Reports, per case:
+
+- `rel_rms`: RMS over receivers and channels of (E - E_ref), over mean(E_ref); `bias`: the mean
+  difference over mean(E_ref); split by orientation (up / down / side) and by inside / outside
+  the lattice's box; `l2_floor` the same metric for the L2 projection;
+- `min_irradiance`: the smallest sampled value (never negative);
+- closed rooms: `outside_over_inside`, irradiance on the walls' outer faces over their inner
+  faces (exact: 0); the sun case: what a sun above a closed roof adds inside (exact: 0);
+- probe counts by state and bake seconds.
+
+Writes bench/results/receivers.json (with bench/provenance.py's header) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.provenance import provenance
+from renderer.bake import bake_scene
+from renderer.sampling import load_bake, sample_irradiance
+from tests import scenes
+
+RESULTS = Path(__file__).resolve().parent / "results"
+CACHE = RESULTS / "cache"
+OFFSET = 0.002
+
+
+def surface_receivers(scene, count: int, region: tuple, rng) -> tuple[np.ndarray, np.ndarray]:
+    """(count, 3) points OFFSET off the scene's non-emissive triangles (area-weighted, on their
+    front side) inside the box region = (lo, hi), with their (count, 3) front normals."""
+    tri = scene.triangles
+    emissive = np.array([np.any(m.emissive > 0) for m in scene.materials])[scene.material_index]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normal = cross / np.maximum(2 * area, 1e-30)[:, None]
+    lo, hi = (np.asarray(r, float) for r in region)
+    pts, nrm = [], []
+    while sum(len(p) for p in pts) < count:
+        k = rng.choice(len(tri), size=4 * count, p=np.where(emissive, 0.0, area) / area[~emissive].sum())
+        u, v = rng.random((2, len(k)))
+        flip = u + v > 1
+        u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+        p = tri[k, 0] + u[:, None] * (tri[k, 1] - tri[k, 0]) + v[:, None] * (tri[k, 2] - tri[k, 0])
+        p = p + OFFSET * normal[k]
+        keep = ((p > lo) & (p < hi)).all(axis=1)
+        pts.append(p[keep])
+        nrm.append(normal[k][keep])
+    return np.concatenate(pts)[:count], np.concatenate(nrm)[:count]
+
+
+def _cached(kind: str, scene, arrays, rays: int, compute):
+    h = hashlib.sha256(f"{kind}|{scene.content_hash()}|{rays}".encode())
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, np.float64).tobytes())
+    path = CACHE / f"receivers_{kind}_{h.hexdigest()[:24]}.npy"
+    if path.exists():
+        return np.load(path)
+    value = compute()
+    CACHE.mkdir(parents=True, exist_ok=True)
+    np.save(path, value)
+    return value
+
+
+def reference_at(scene, points, normals, rays: int) -> tuple[np.ndarray, np.ndarray]:
+    """Path-traced irradiance (P, 3) and the L2 floor (P, 3) at the receivers."""
+    from bench.reference import incident_radiance_sh, irradiance_reference
+    from renderer.sh import LAMBERT, sh_basis
+
+    e_ref = _cached("irr", scene, [points, normals], rays, lambda: irradiance_reference(
+        scene, points, normals[:, None, :], rays, seed=11)[:, 0])
+    sh = _cached("sh", scene, [points], rays, lambda: incident_radiance_sh(scene, points, rays, seed=12))
+    e_l2 = np.einsum("pk,pkc->pc", sh_basis(normals) * LAMBERT, sh)
+    return e_ref, e_l2
+
+
+def rel_rms(e, e_ref) -> float:
+    return float(np.sqrt(np.mean((e - e_ref) ** 2)) / max(float(np.mean(e_ref)), 1e-30))
+
+
+def errors(e, e_ref, e_l2, normals, inside_box) -> dict:
+    groups = {"all": np.ones(len(e), bool), "up": normals[:, 1] > 0.7, "down": normals[:, 1] < -0.7,
+              "side": np.abs(normals[:, 1]) <= 0.7, "inside_lattice": inside_box, "outside_lattice": ~inside_box}
+    out = {}
+    for name, m in groups.items():
+        if m.sum() < 4:
+            continue
+        scale = max(float(np.mean(e_ref[m])), 1e-30)
+        out[name] = {"receivers": int(m.sum()), "rel_rms": rel_rms(e[m], e_ref[m]),
+                     "bias": float(np.mean(e[m] - e_ref[m]) / scale), "l2_floor": rel_rms(e_l2[m], e_ref[m])}
+    return out
+
+
+def _bake(scene, volumes, preset: str, work: Path) -> tuple[Path, dict, float]:
+    out = Path(tempfile.mkdtemp(dir=work))
+    t = time.perf_counter()
+    stats = bake_scene(scene, volumes, out, preset=preset)
+    return out, stats, time.perf_counter() - t
+
+
+def _in_lattice(bake, points) -> np.ndarray:
+    inside = np.zeros(len(points), bool)
+    for v in bake.volumes:
+        inside |= (np.abs(v.to_local(points)) <= v.half_extents + 1e-9).all(axis=1)
+    return inside
+
+
+def receiver_case(name, scene, volumes, region, preset, rays, count, work, rng) -> dict:
+    pts, nrm = surface_receivers(scene, count, region, rng)
+    e_ref, e_l2 = reference_at(scene, pts, nrm, rays)
+    out, stats, seconds = _bake(scene, volumes, preset, work)
+    bake = load_bake(out)
+    e = sample_irradiance(bake, pts, nrm)
+    row = {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
+           "bake_seconds": round(seconds, 2), "probes": stats.get("probes"),
+           "captured": int(sum(v.captured_count for v in bake.volumes)),
+           "min_irradiance": float(e.min()), "errors": errors(e, e_ref, e_l2, nrm, _in_lattice(bake, pts))}
+    return row
+
+
+def shell_ratio(name, scene, volumes, lo, hi, preset, work, rng) -> dict:
+    """Mean irradiance on a closed box's outer faces over its inner faces (exact 0)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pts_o, nrm_o, pts_i, nrm_i = [], [], [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            p = rng.uniform(lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo), (60, 3))
+            p[:, axis] = hi[axis] if sign > 0 else lo[axis]
+            n = np.zeros((60, 3))
+            n[:, axis] = sign
+            pts_o.append(p + OFFSET * n)
+            nrm_o.append(n)
+            pts_i.append(p - OFFSET * n)
+            nrm_i.append(-n)
+    out, stats, seconds = _bake(scene, volumes, preset, work)
+    e_out = sample_irradiance(out, np.concatenate(pts_o), np.concatenate(nrm_o))
+    e_in = sample_irradiance(out, np.concatenate(pts_i), np.concatenate(nrm_i))
+    return {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
+            "outside_over_inside": float(e_out.mean() / e_in.mean()), "bake_seconds": round(seconds, 2)}
+
+
+def sun_case(preset, work, rng) -> dict:
+    """What a sun above a closed roof adds to the room's inside with `auto` (exact: 0)."""
+    lit, dark = scenes.sun_over_closed_room(sun=True), scenes.sun_over_closed_room(sun=False)
+    pts, nrm = surface_receivers(dark, 300, ([-0.999, 0.001, -0.999], [0.999, 1.999, 0.999]), rng)
+    e = {}
+    for label, scene in (("sun", lit), ("no_sun", dark)):
+        out, _, _ = _bake(scene, "auto", preset, work)
+        e[label] = sample_irradiance(out, pts, nrm)
+    added = float((e["sun"] - e["no_sun"]).mean() / e["no_sun"].mean())
+    roof = nrm[:, 1] < -0.7
+    return {"case": "sun_over_closed_roof", "preset": preset, "volumes": "auto", "sun_adds_inside": added,
+            "sun_adds_under_roof": float((e["sun"][roof] - e["no_sun"][roof]).mean() / e["no_sun"][roof].mean())}
+
+
+def run(quick: bool) -> dict:
+    rng = np.random.default_rng(7)
+    rays = 1 << 13 if quick else 1 << 15
+    count = 96 if quick else 256
+    presets = ("default",) if quick else ("draft", "default")
+    cornell = scenes.cornell_room(point_light=False)
+    room = ([-0.999, 0.0, -0.999], [0.999, 2.0, 0.999])
+    house = scenes.furnished_house()
+    house_room = ([0.0, 0.0, 0.0], [6.0, 3.0, 5.0])
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        for preset in presets:
+            for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12]):
+                vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": res}]
+                rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, room, preset,
+                                          rays, count, work, rng))
+            rows.append(receiver_case("cornell auto", cornell, "auto", room, preset, rays, count, work, rng))
+            rows.append(receiver_case("house, room volume 0.5 m", house,
+                                      [{"min": [0, 0, 0], "max": [6, 3, 5], "spacing": 0.5}],
+                                      house_room, preset, rays, count, work, rng))
+            rows.append(receiver_case("house auto", house, "auto", house_room, preset, rays, count, work, rng))
+            rows.append(shell_ratio("cornell closed, room volume", cornell,
+                                    [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [4, 4, 4]}],
+                                    [-1, 0, -1], [1, 2, 1], preset, work, rng))
+            rows.append(shell_ratio("cornell closed, auto", cornell, "auto", [-1, 0, -1], [1, 2, 1], preset, work, rng))
+            rows.append(sun_case(preset, work, rng))
+    return {"script": "bench/receivers.py", **provenance(), "quick": quick, "reference_rays_per_receiver": rays,
+            "receivers_per_case": count, "offset_m": OFFSET, "rows": rows}
+
+
+def format_table(result: dict) -> str:
+    lines = ["| case | preset | captured probes | bake s | rel_rms | bias | L2 floor | up | down | side |"
+             " inside / outside lattice | min E |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    extra = []
+    for r in result["rows"]:
+        if "errors" in r:
+            e = r["errors"]
+
+            def pct(key, field="rel_rms", e=e):
+                return f"{100 * e[key][field]:.1f}%" if key in e else "-"
+            lines.append(f"| {r['case']} | {r['preset']} | {r['captured']} | {r['bake_seconds']} | {pct('all')} | "
+                         f"{100 * e['all']['bias']:+.1f}% | {pct('all', 'l2_floor')} | {pct('up')} | {pct('down')} | "
+                         f"{pct('side')} | {pct('inside_lattice')} / {pct('outside_lattice')} | "
+                         f"{r['min_irradiance']:.3g} |")
+        elif "outside_over_inside" in r:
+            extra.append(f"- {r['case']} ({r['preset']}): outside / inside = {100 * r['outside_over_inside']:.3f}%")
+        else:
+            extra.append(f"- {r['case']} ({r['preset']}, auto): the sun adds {100 * r['sun_adds_inside']:+.3f}% "
+                         f"inside ({100 * r['sun_adds_under_roof']:+.3f}% under the roof)")
+    return "\n".join(lines + [""] + extra)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer receivers and rays, default preset only")
+    parser.add_argument("--out", default=str(RESULTS / "receivers.json"))
+    args = parser.parse_args(argv)
+    result = run(args.quick)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+    print(format_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
