@@ -95,6 +95,7 @@ class GpuContext:
         self.ctx.gc_mode = None
         self._programs: dict[tuple, moderngl.Program | moderngl.ComputeShader] = {}
         self._resources: list = []
+        self._timer_query: moderngl.Query | None = None
         self.renderer = self.ctx.info.get("GL_RENDERER", "unknown")
 
     def make_current(self) -> None:
@@ -140,6 +141,33 @@ class GpuContext:
                                               else data))
         return self.track(self.ctx.buffer(reserve=max(int(reserve), 4)))
 
+    def texture(self, size: tuple[int, int], components: int, dtype: str = "f1") -> moderngl.Texture:
+        """An uninitialised 2D texture (width, height) with 1..4 components of `dtype`."""
+        return self.track(self.ctx.texture(size, components, dtype=dtype))
+
+    def depth_texture(self, size: tuple[int, int]) -> moderngl.Texture:
+        return self.track(self.ctx.depth_texture(size))
+
+    def framebuffer(self, color_attachments=(), depth_attachment=None) -> moderngl.Framebuffer:
+        return self.track(self.ctx.framebuffer(color_attachments=list(color_attachments),
+                                               depth_attachment=depth_attachment))
+
+    def vertex_array(self, program, content=()) -> moderngl.VertexArray:
+        """A VAO of `program` over `content`: [(buffer, format, *attribute names)], may be empty."""
+        return self.track(self.ctx.vertex_array(program, list(content)))
+
+    def timer_query(self) -> moderngl.Query:
+        """The context's one GL_TIME_ELAPSED query, reused by every timed pass: moderngl 5.x
+        queries have no release(), so a query made per pass would live until the context ends;
+        this one is freed with the context."""
+        if self._timer_query is None:
+            self._timer_query = self.ctx.query(time=True)
+        return self._timer_query
+
+    def resources(self) -> GpuResources:
+        """A new group of GPU objects made through this context and released together."""
+        return GpuResources(self)
+
     def free(self, *objs) -> None:
         """Release objects before the context ends (e.g. per batch)."""
         for obj in objs:
@@ -164,9 +192,50 @@ class GpuContext:
         for prog in self._programs.values():
             prog.release()
         self._programs.clear()
+        self._timer_query = None
         self.ctx.release()
 
     def __enter__(self) -> GpuContext:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+class GpuResources:
+    """GPU objects of one owner (a renderer's uploads, one frame's targets), made through a
+    GpuContext, which tracks them too, and released together in reverse order of creation.
+    A context manager."""
+
+    def __init__(self, gpu: GpuContext) -> None:
+        self.gpu = gpu
+        self._objects: list = []
+
+    def adopt(self, *objs):
+        """Take over objects the context made for someone else (returns the last one)."""
+        self._objects.extend(objs)
+        return objs[-1] if objs else None
+
+    def buffer(self, data=None, reserve: int = 0) -> moderngl.Buffer:
+        return self.adopt(self.gpu.buffer(data, reserve))
+
+    def texture(self, size: tuple[int, int], components: int, dtype: str = "f1") -> moderngl.Texture:
+        return self.adopt(self.gpu.texture(size, components, dtype))
+
+    def depth_texture(self, size: tuple[int, int]) -> moderngl.Texture:
+        return self.adopt(self.gpu.depth_texture(size))
+
+    def framebuffer(self, color_attachments=(), depth_attachment=None) -> moderngl.Framebuffer:
+        return self.adopt(self.gpu.framebuffer(color_attachments, depth_attachment))
+
+    def vertex_array(self, program, content=()) -> moderngl.VertexArray:
+        return self.adopt(self.gpu.vertex_array(program, content))
+
+    def release(self) -> None:
+        self.gpu.free(*reversed(self._objects))
+        self._objects.clear()
+
+    def __enter__(self) -> GpuResources:
         return self
 
     def __exit__(self, *exc) -> None:
