@@ -9,6 +9,8 @@
 // E_punctual: KHR_lights_punctual lights in glTF units as given (renderer/transport.py),
 // shadowed by one any-hit ray query against the scene's BVH (exact, no shadow-map bias).
 // DEBUG_WEIGHTS=1 writes the per-volume weight heat map to the overlay output instead.
+// Outputs: 0 radiance (the lit image), 1 overlay (debug colours), 2 the probes' irradiance
+// E_probes alone, at every surface pixel (the preview's "irradiance" and "indirect" views).
 
 #define BVH_NODES_BINDING 0
 #define BVH_TRIS_BINDING 1
@@ -17,7 +19,7 @@
 
 // ---- volume acceleration grid -----------------------------------------------------------------
 // cell_volumes: MAX_CANDIDATES volume indices per cell (-1 padded), sorted by priority then
-// coverage (renderer/preview.py build_volume_grid): every volume whose weight can be non-zero
+// coverage (renderer/preview/volume_grid.py build_volume_grid): every volume whose weight can be non-zero
 // in the cell, and the nearest ones. Points outside the grid read the nearest border cell.
 layout(std430, binding = 3) readonly buffer VolumeCells { int cell_volumes[]; };
 uniform vec3 grid_min;
@@ -95,6 +97,7 @@ uniform vec3 environment;         // constant sky radiance, shown where no surfa
 
 layout(location = 0) out vec4 out_radiance;
 layout(location = 1) out vec4 out_overlay;
+layout(location = 2) out vec4 out_irradiance;
 
 const float PI = 3.14159265358979;
 
@@ -147,6 +150,7 @@ void main() {
     ivec2 pixel = ivec2(gl_FragCoord.xy);
     vec4 position = texelFetch(g_position, pixel, 0);
     out_overlay = vec4(0.0);
+    out_irradiance = vec4(0.0);
     if (position.w < 0.5) {
         out_radiance = vec4(environment, 0.0);
         return;
@@ -193,11 +197,13 @@ void main() {
     out_radiance = vec4(0.0, 0.0, 0.0, 1.0);
     return;
 #else
+    vec3 probe_irradiance = sample_irradiance_blended(p, n, v, candidates);
     vec3 irradiance = vec3(0.0);
     if (albedo != vec3(0.0)) {
-        irradiance = sample_irradiance_blended(p, n, v, candidates);
+        irradiance = probe_irradiance;
         if (add_punctual_direct != 0) irradiance += punctual_irradiance_shadowed(p, n);
     }
     out_radiance = vec4(emission + albedo / PI * irradiance, 1.0);
+    out_irradiance = vec4(probe_irradiance, 1.0);
 #endif
 }
