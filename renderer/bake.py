@@ -19,7 +19,7 @@ from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
-from .preview import render_previews, save_preview_scene, validate_camera
+from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
@@ -248,8 +248,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)
-        stats["previews"] = render_previews(out_dir, cameras, scene=scene,
-                                            out_pngs=[out_dir / f"preview-{k}.png" for k in range(len(cameras))])
+        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene)   # every view, PNG and EXR
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)

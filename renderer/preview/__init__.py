@@ -48,13 +48,16 @@ from .views import (
 from .volume_grid import MAX_CANDIDATES, VolumeGrid, build_volume_grid, select_candidates_from_grid
 
 __all__ = [
-    "DEBUG_VIEWS", "IMAGE_FORMATS", "MAX_CANDIDATES", "PREVIEW_SCENE_FILE", "PREVIEW_SCENE_VERSION", "TONEMAP",
+    "BAKE_HDR_VIEWS", "DEBUG_VIEWS", "IMAGE_FORMATS", "MAX_CANDIDATES", "PREVIEW_SCENE_FILE", "PREVIEW_SCENE_VERSION",
+    "TONEMAP",
     "VIEWS", "PreviewFrame", "PreviewRenderer", "VolumeGrid", "aces_fitted", "auto_exposure", "build_volume_grid",
     "check_view", "compose_image", "debug_mode", "default_camera", "linear_to_srgb", "load_preview_scene",
     "look_at", "luminance", "perspective", "preview_file_name", "read_exr", "render_bake_previews",
     "render_preview", "render_previews", "save_preview_scene", "scene_cameras", "select_candidates_from_grid",
     "tonemap", "validate_camera", "view_auto_exposure", "view_hdr", "write_exr", "write_png",
 ]
+
+BAKE_HDR_VIEWS = ("lit",)   # views a bake also writes as EXR (render_bake_previews)
 
 # one output of a camera: (view, PNG path or None, EXR path or None)
 _Output = tuple[str, Path | None, Path | None]
@@ -112,12 +115,11 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
         renderer = PreviewRenderer(gpu, scene, bake)
         try:
             for camera, outs in zip(chosen, outputs, strict=True):
-                frames: dict[str | None, PreviewFrame] = {}
+                frames = renderer.render_modes(camera, (width, height), sorted(
+                    {debug_mode(view) for view, _, _ in outs}, key=str))
                 written: dict[str, dict] = {}
                 for view, png, exr in outs:
                     mode = debug_mode(view)
-                    if mode not in frames:
-                        frames[mode] = renderer.render(camera, (width, height), mode)
                     used = _write_outputs(frames[mode], view, exposure, png, exr)
                     written[view] = {"png": png.name if png else None, "exr": exr.name if exr else None,
                                      "exposure": used}
@@ -190,13 +192,16 @@ def render_previews(bake_dir: Path | str, cameras: list, size: tuple[int, int] =
 
 def render_bake_previews(bake_dir: Path | str, cameras: list, size: tuple[int, int] = (512, 512),
                          scene: Scene | None = None, views: Sequence[str] = VIEWS,
-                         gpu: GpuContext | None = None) -> list[dict]:
-    """Write every one of `views` of every camera into the bake folder, as PNG and EXR named by
-    `preview_file_name` (preview-K.png / preview-K.exr for "lit", preview-K-VIEW.png / .exr for
-    the others), with auto exposure. The "lit" view comes first in each camera's stats (which
-    list the files under "views")."""
+                         hdr_views: Sequence[str] = BAKE_HDR_VIEWS, gpu: GpuContext | None = None) -> list[dict]:
+    """Write `views` of every camera into the bake folder as PNG, and those also in `hdr_views`
+    as EXR, named by `preview_file_name` (preview-K.png / .exr for "lit", preview-K-VIEW.png /
+    .exr for the others), with auto exposure. The "lit" view comes first in each camera's stats
+    (which list the files under "views"). By default only "lit" is written as EXR: a 512 x 512
+    float32 RGB EXR is ~3 MB (float noise barely compresses), six per camera would be ~18 MB."""
     bake_dir = Path(bake_dir)
     ordered = ["lit", *[check_view(v) for v in views if v != "lit"]]
-    outputs = [[(v, bake_dir / preview_file_name(k, v, "png"), bake_dir / preview_file_name(k, v, "exr"))
+    hdr = {check_view(v) for v in hdr_views}
+    outputs = [[(v, bake_dir / preview_file_name(k, v, "png"),
+                 bake_dir / preview_file_name(k, v, "exr") if v in hdr else None)
                 for v in ordered] for k in range(len(cameras))]
     return _render_cameras(bake_dir, cameras, size, outputs, scene, None, gpu)

@@ -180,10 +180,29 @@ class PreviewRenderer:
         runs the lighting pass that many times and reports the median; `scan_all_volumes`
         chooses the candidates by scanning every volume instead of the grid cell's list (the
         seed's way): both are for benchmarks."""
-        camera = validate_camera(camera)
-        self.gpu.make_current()
         if debug not in (None, "none", *DEBUG_VIEWS):
             raise ValueError(f"debug must be one of {', '.join(DEBUG_VIEWS)} (or None), got {debug!r}")
+        mode = None if debug == "none" else debug
+        return self.render_modes(camera, size, (mode,), lighting_repeats, scan_all_volumes)[mode]
+
+    def render_modes(self, camera: dict, size: tuple[int, int], modes, lighting_repeats: int = 1,
+                     scan_all_volumes: bool = False) -> dict[str | None, PreviewFrame]:
+        """Frames for several debug modes (None, "probes", "state"; "weights" alone) of one
+        camera from one G-buffer and lighting pass: the sphere passes are drawn one after the
+        other onto the lit image (state after probes, over the same spheres) and read back after
+        each. Returns {mode: PreviewFrame}."""
+        modes = [None if m == "none" else m for m in modes]
+        for m in modes:
+            if m not in (None, *DEBUG_VIEWS):
+                raise ValueError(f"debug must be one of {', '.join(DEBUG_VIEWS)} (or None), got {m!r}")
+        if "weights" in modes and len(set(modes)) > 1:
+            frames = self.render_modes(camera, size, [m for m in modes if m != "weights"], lighting_repeats,
+                                       scan_all_volumes)
+            frames.update(self.render_modes(camera, size, ["weights"], lighting_repeats, scan_all_volumes))
+            return frames
+        camera = validate_camera(camera)
+        self.gpu.make_current()
+        debug = modes[0] if modes else None
         width, height = int(size[0]), int(size[1])
         if not (0 < width <= MAX_IMAGE_SIZE and 0 < height <= MAX_IMAGE_SIZE):
             raise ValueError(f"size must be positive and at most {MAX_IMAGE_SIZE}, got {size!r}")
@@ -268,22 +287,31 @@ class PreviewRenderer:
             mask = position[..., 3] > 0.5
             lit = _read_rgba(radiance, width, height)[..., :3]
             exposure = auto_exposure(lit, mask)
+            timing = "wall_clock_finish" if self.software else "gl_timer_query"
 
-            if debug in ("probes", "state"):
-                self._draw_probe_spheres(dfbo, vp_bytes, eye, np.asarray(camera["target"], float), debug == "state",
-                                         frame_objects)
-            rad = _read_rgba(radiance, width, height)
-            over = _read_rgba(overlay, width, height)
+            def frame() -> PreviewFrame:
+                rad = _read_rgba(radiance, width, height)
+                over = _read_rgba(overlay, width, height)
+                return PreviewFrame(np.ascontiguousarray(rad[..., :3]), np.ascontiguousarray(over), mask, gbuffer_ms,
+                                    lighting_ms, timing, exposure, np.ascontiguousarray(position[..., :3]),
+                                    np.ascontiguousarray(normal), np.ascontiguousarray(albedo),
+                                    np.ascontiguousarray(irradiance))
+
+            frames: dict[str | None, PreviewFrame] = {}
+            for mode in (None, "weights", "probes", "state"):   # spheres: probes first, state on top
+                if mode not in modes:
+                    continue
+                if mode in ("probes", "state"):
+                    self._draw_probe_spheres(dfbo, vp_bytes, eye, np.asarray(camera["target"], float),
+                                             mode == "state", frame_objects)
+                frames[mode] = frame()
             self.gpu.check_error()
         finally:
             ctx.disable(moderngl.DEPTH_TEST)
             # moderngl rebinds "the current framebuffer" after creating one: never leave a freed one current
             self._default_fbo.use()
             frame_objects.release()
-        return PreviewFrame(np.ascontiguousarray(rad[..., :3]), np.ascontiguousarray(over), mask, gbuffer_ms,
-                            lighting_ms, "wall_clock_finish" if self.software else "gl_timer_query", exposure,
-                            np.ascontiguousarray(position[..., :3]), np.ascontiguousarray(normal),
-                            np.ascontiguousarray(albedo), np.ascontiguousarray(irradiance))
+        return frames
 
     def _draw_probe_spheres(self, fbo: moderngl.Framebuffer, vp_bytes: bytes, eye: np.ndarray, target: np.ndarray,
                             by_state: bool, frame_objects: GpuResources) -> None:
@@ -301,7 +329,9 @@ class PreviewRenderer:
         buf.bind_to_storage_buffer(0)
         fbo.use()
         ctx.enable(moderngl.DEPTH_TEST)
+        ctx.depth_func = "<="   # a second sphere pass draws over the first one's identical spheres
         vao.render(moderngl.TRIANGLES, vertices=len(mesh_data), instances=len(data))
+        ctx.depth_func = "<"
         ctx.disable(moderngl.DEPTH_TEST)
 
     def release(self) -> None:
