@@ -24,12 +24,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.requests import ClientDisconnect
 
+from renderer.preview.views import IMAGE_FORMATS, VIEWS, preview_file_name
 from service.errors import ApiError, not_found
 from service.models import (
     BakeCreate,
@@ -532,7 +533,7 @@ def _finished_output(ctx: ServiceContext, bake_id: str, owner: str, name: str) -
 
 
 _FILE_RESPONSES = {404: {"model": ErrorBody}, 409: {"model": ErrorBody}}
-_MEDIA_TYPES = {".json": "application/json", ".png": "image/png"}
+_MEDIA_TYPES = {".json": "application/json", ".png": "image/png", ".exr": "image/x-exr"}
 
 
 def _output_file(ctx: ServiceContext, bake_id: str, owner: str, name: str) -> FileResponse:
@@ -560,15 +561,29 @@ _output_route("probes.npz", "The probe data for numpy")
 _output_route("stats.json", "The bake's stats.json")
 
 
+PreviewView = Annotated[str, Query(description="what the image shows: lit (the final image), indirect (albedo x "
+                                               "probe irradiance / pi), irradiance (the probes'), probes, state, "
+                                               "weights (debug views)", json_schema_extra={"enum": list(VIEWS)})]
+PreviewFormat = Annotated[str, Query(description="png: tonemapped 8-bit sRGB; exr: linear float32 RGB OpenEXR "
+                                                 "(a bake writes it for the lit view)",
+                                     json_schema_extra={"enum": list(IMAGE_FORMATS)})]
+
+
 @router.get(
     "/bakes/{bake_id}/previews/{k}.png",
     tags=["outputs"],
-    summary="Preview image k (one per camera)",
+    summary="Preview image k (one per camera), of one view, PNG or EXR",
     response_class=FileResponse,
-    responses={200: {"content": {"image/png": {}}}, **_FILE_RESPONSES},
+    responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}, 422: {"model": ErrorBody},
+               **_FILE_RESPONSES},
 )
-def get_preview(bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], ctx: Ctx, owner: Owner) -> FileResponse:
-    return _output_file(ctx, bake_id, owner, f"preview-{k}.png")
+def get_preview(bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], ctx: Ctx, owner: Owner,
+                view: PreviewView = "lit", format: PreviewFormat = "png") -> FileResponse:
+    if view not in VIEWS:
+        raise ApiError(422, "bad_view", f"view {view!r} is not one of {', '.join(VIEWS)}")
+    if format not in IMAGE_FORMATS:
+        raise ApiError(422, "bad_format", f"format {format!r} is not one of {', '.join(IMAGE_FORMATS)}")
+    return _output_file(ctx, bake_id, owner, preview_file_name(k, view, format))
 
 
 @router.post(

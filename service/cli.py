@@ -281,22 +281,34 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
 
 def cmd_preview(args: argparse.Namespace) -> int:
+    from renderer.preview import check_view, render_preview
+
+    try:
+        view = check_view(args.view)
+    except ValueError as exc:
+        raise InputError(f"--view: {exc}") from None
+    if args.out is None and args.hdr is None:
+        raise InputError("give --out IMAGE.png, --hdr IMAGE.exr or both")
+    for flag, path, suffix in (("--out", args.out, ".png"), ("--hdr", args.hdr, ".exr")):
+        if path is not None and Path(path).suffix.lower() != suffix:
+            raise InputError(f"{flag} must name a {suffix} file, got {path}")
     bake_dir = _bake_dir(args.dir)
     camera = read_camera(args.camera)
     size = parse_size(args.size)
-    from renderer.preview import render_preview
-
     try:
         render_preview(
             bake_dir,
             camera,
             size=size,
-            out_png=Path(args.out),
+            out_png=Path(args.out) if args.out else None,
+            out_hdr=Path(args.hdr) if args.hdr else None,
             stats_path=Path(args.stats) if args.stats else None,
+            view=view,
         )
     except ValueError as exc:  # a bake folder without what the preview needs, a bad camera
         raise InputError(f"{args.dir}: {exc}") from None
-    print(f"preview {size[0]}x{size[1]} -> {args.out}")
+    written = " and ".join(str(p) for p in (args.out, args.hdr) if p)
+    print(f"preview {size[0]}x{size[1]} ({view}) -> {written}")
     return 0
 
 
@@ -387,7 +399,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR", help="a bake output folder")
     p.add_argument("--camera", required=True, metavar="CAMERA.json")
     p.add_argument("--size", default="512x512", metavar="WxH")
-    p.add_argument("--out", required=True, metavar="IMAGE.png")
+    p.add_argument("--out", metavar="IMAGE.png", help="tonemapped 8-bit sRGB image")
+    p.add_argument("--hdr", metavar="IMAGE.exr", help="linear radiance, float32 RGB OpenEXR (with or without --out)")
+    p.add_argument("--view", default="lit", metavar="VIEW",
+                   help="lit (default) | indirect (albedo x probe irradiance / pi) | irradiance (probes') | "
+                        "probes (spheres shaded by their SH) | state (spheres by probe state) | "
+                        "weights (per-volume blend weights)")
     p.add_argument("--stats", metavar="STATS.json", help="write render timings here")
     p.set_defaults(func=cmd_preview)
 

@@ -150,6 +150,12 @@ def test_sample_and_preview_bad_input(capsys, tmp_path):
     assert_one_line_error(code, err, "--size")
     code, _, err = run_main(capsys, "preview", tmp_path, "--camera", cam, "--out", tmp_path / "i.png")
     assert_one_line_error(code, err, "not a bake output folder")
+    code, _, err = run_main(capsys, "preview", bake, "--camera", cam, "--view", "sideways", "--out", tmp_path / "i.png")
+    assert_one_line_error(code, err, "--view", "'sideways'", "irradiance")
+    code, _, err = run_main(capsys, "preview", bake, "--camera", cam)
+    assert_one_line_error(code, err, "--out", "--hdr")
+    code, _, err = run_main(capsys, "preview", bake, "--camera", cam, "--hdr", tmp_path / "i.png")
+    assert_one_line_error(code, err, "--hdr", ".exr")
 
 
 def test_serve_bad_settings_exit_2(capsys, tmp_path):
@@ -226,3 +232,10 @@ def test_sample_and_preview_a_bake(inputs):
                   "--stats", tmp / "s.json")
     assert r.returncode == 0, r.stderr
     assert (tmp / "i.png").read_bytes().startswith(b"\x89PNG")
+    r = probebake("preview", out, "--camera", inputs["camera"], "--size", "32x24", "--view", "irradiance",
+                  "--hdr", tmp / "e.exr")
+    assert r.returncode == 0, r.stderr
+    from renderer.preview import read_exr
+
+    e = read_exr(tmp / "e.exr")
+    assert e.shape == (24, 32, 3) and np.isfinite(e).all() and e.max() > 0

@@ -177,6 +177,10 @@ def test_page_docs_openapi(client):
         assert path in schema["paths"], path
     assert "VolumeSpec" in schema["components"]["schemas"]
     assert "BakePublic" in schema["components"]["schemas"]
+    route = schema["paths"]["/v1/bakes/{bake_id}/previews/{k}.png"]["get"]
+    params = {p["name"]: p["schema"] for p in route["parameters"]}
+    assert params["view"]["enum"] == ["lit", "indirect", "irradiance", "probes", "state", "weights"]
+    assert params["format"]["enum"] == ["png", "exr"] and params["view"]["default"] == "lit"
 
 
 def test_unknown_route_and_method_have_the_error_shape(client):
@@ -388,6 +392,18 @@ def test_bake_lifecycle_outputs_and_cache_hit(client):
     assert png.content.startswith(b"\x89PNG")
     assert_error(client.get(f"/v1/bakes/{bid}/previews/1.png"), 404, "output_missing")
     assert_error(client.get(f"/v1/bakes/{bid}/previews/x.png"), 422)
+    probes = client.get(f"/v1/bakes/{bid}/previews/0.png", params={"view": "probes"})
+    assert probes.status_code == 200 and probes.content.startswith(b"\x89PNG")
+    exr = client.get(f"/v1/bakes/{bid}/previews/0.png", params={"format": "exr"})
+    assert exr.status_code == 200 and exr.headers["content-type"] == "image/x-exr"
+    assert exr.content.startswith(b"v/1\x01")
+    assert_error(client.get(f"/v1/bakes/{bid}/previews/0.png", params={"view": "probes", "format": "exr"}), 404,
+                 "output_missing")
+    for query, code, word in (({"view": "sideways"}, "bad_view", "'sideways'"),
+                              ({"format": "tiff"}, "bad_format", "'tiff'")):
+        bad = client.get(f"/v1/bakes/{bid}/previews/0.png", params=query)
+        assert_error(bad, 422, code)
+        assert word in bad.json()["detail"]["message"]
     assert client.get(f"/v1/bakes/{bid}/stats.json").json()["bounces"] == 3
     assert not list((ctx_of(client).data_dir / "bakes" / ".tmp").iterdir())
 

@@ -117,8 +117,12 @@ def fake_bake(scene, volumes, out_dir: Path, preset: str = "default", settings=N
     stats = {"probe_counts": {"valid": n, "relocated": 0, "inactive": 0, "invalid": 0},
              "timings": {"total": steps * step_s}, "bounces": 3}
     (out_dir / "stats.json").write_text(json.dumps(stats))
-    for k, _cam in enumerate(cameras or []):
-        (out_dir / f"preview-{k}.png").write_bytes(PNG_1X1)
+    from renderer.preview.views import VIEWS, preview_file_name
+
+    for k, _cam in enumerate(cameras or []):   # the files the real bake writes: every view's PNG, the lit EXR
+        for view in VIEWS:
+            (out_dir / preview_file_name(k, view, "png")).write_bytes(PNG_1X1)
+        (out_dir / preview_file_name(k, "lit", "exr")).write_bytes(b"v/1\x01fake exr")
     if progress is not None:
         progress(1.0, "done")
     return stats
