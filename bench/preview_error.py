@@ -4,10 +4,16 @@ For each scene: bake (default preset, auto volume), render the preview's linear 
 (renderer.preview.PreviewRenderer), and trace the same pixel-centre camera rays with the
 Mitsuba reference (many samples per pixel, diffuse only, everything the preview shows:
 emitters, punctual lights' direct light with shadows, all bounces). Both go through the
-same exposure (the preview's auto exposure) and tonemap (renderer.preview.tonemap); the
-metric is image_rel_mse = sum (ours - ref)^2 / sum ref^2 over the tonemapped [0, 1] RGB,
-reported beside the bake's own sh_rel_err-style numbers from stats. Writes
-bench/results/preview_error.json and the image pairs as PNG.
+same exposure (the preview's auto exposure) and tonemap (renderer.preview.tonemap). Metrics:
+
+- image_rel_mse = sum (ours - ref)^2 / sum ref^2 over the tonemapped [0, 1] RGB (DESIGN.md);
+- hdr_rel_err = sqrt(sum (ours - ref)^2 / sum ref^2) over the linear radiance (all pixels and
+  channels, before any exposure): the HDR relative error;
+- mean_flip: NVIDIA's FLIP (flip-evaluator, LDR mode, 67 pixels per degree) between the two
+  tonemapped sRGB images, mean over pixels (0 = indistinguishable, 1 = maximal).
+
+Writes bench/results/preview_error.json (rows, the commit and machine) and per scene
+bench/results/preview_vs_ref_<scene>.png: ours | path traced | FLIP error map (magma).
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.provenance import provenance
 from bench.reference import reference_scene, trace_radiance
 from renderer.bake import bake_scene
 from renderer.gpu import GpuContext
@@ -74,14 +81,31 @@ def run_case(name: str, scene, camera: dict, size=(128, 128), spp: int = 256) ->
     a, b = ours8.astype(np.float64) / 255, ref8.astype(np.float64) / 255
     rel_mse = float(((a - b) ** 2).sum() / max((b**2).sum(), 1e-300))
     lin_rel = float(np.abs(frame.radiance.mean() - ref.mean()) / max(ref.mean(), 1e-300))
+    flip_map, mean_flip = flip_ldr(ours8, ref8)
     from PIL import Image
 
     RESULTS.mkdir(exist_ok=True)
-    Image.fromarray(np.concatenate([ours8, ref8], axis=1), "RGB").save(RESULTS / f"preview_vs_ref_{name}.png")
+    side = np.concatenate([ours8, ref8, flip_map], axis=1)
+    Image.fromarray(side, "RGB").save(RESULTS / f"preview_vs_ref_{name}.png")
     return {"scene": name, "size": [width, height], "spp": spp, "image_rel_mse": rel_mse,
+            "hdr_rel_err": hdr_rel_err(frame.radiance, ref), "mean_flip": mean_flip,
             "mean_radiance_rel_diff": lin_rel, "exposure": exposure, "preview_seconds": preview_s,
             "reference_seconds": ref_s, "bake_seconds": stats["timings"]["total"],
             "bake_bounces": stats["transport"]["bounces"]}
+
+
+def hdr_rel_err(ours: np.ndarray, ref: np.ndarray) -> float:
+    """sqrt(sum (ours - ref)^2 / sum ref^2) of two (H, W, 3) linear radiance images."""
+    d = np.asarray(ours, np.float64) - np.asarray(ref, np.float64)
+    return float(np.sqrt((d**2).sum() / max(float((np.asarray(ref, np.float64) ** 2).sum()), 1e-300)))
+
+
+def flip_ldr(test8: np.ndarray, ref8: np.ndarray) -> tuple[np.ndarray, float]:
+    """FLIP of two (H, W, 3) uint8 sRGB images: ((H, W, 3) uint8 magma error map, mean FLIP)."""
+    import flip_evaluator
+
+    error_map, mean, _ = flip_evaluator.evaluate(ref8.astype(np.float32) / 255, test8.astype(np.float32) / 255, "LDR")
+    return np.round(np.clip(np.asarray(error_map), 0, 1) * 255).astype(np.uint8), float(mean)
 
 
 def main(argv=None) -> int:
@@ -97,11 +121,12 @@ def main(argv=None) -> int:
     for name, scene, camera in cases:
         rows.append(run_case(name, scene, camera))
         print(rows[-1], flush=True)
-    (RESULTS / "preview_error.json").write_text(json.dumps({"rows": rows}, indent=2))
-    print(f"\n{'scene':14s} {'image_rel_mse':>13s} {'mean_rel_diff':>13s} {'preview_s':>9s} {'reference_s':>11s}")
+    (RESULTS / "preview_error.json").write_text(json.dumps({"provenance": provenance(), "rows": rows}, indent=2))
+    print(f"\n{'scene':14s} {'image_rel_mse':>13s} {'hdr_rel_err':>11s} {'mean_flip':>9s} {'mean_rel_diff':>13s} "
+          f"{'preview_s':>9s} {'reference_s':>11s}")
     for r in rows:
-        print(f"{r['scene']:14s} {r['image_rel_mse']:13.2e} {r['mean_radiance_rel_diff']:13.4f} "
-              f"{r['preview_seconds']:9.3f} {r['reference_seconds']:11.1f}")
+        print(f"{r['scene']:14s} {r['image_rel_mse']:13.2e} {r['hdr_rel_err']:11.4f} {r['mean_flip']:9.4f} "
+              f"{r['mean_radiance_rel_diff']:13.4f} {r['preview_seconds']:9.3f} {r['reference_seconds']:11.1f}")
     return 0
 
 
