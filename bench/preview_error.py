@@ -117,11 +117,12 @@ def main(argv=None) -> int:
         ("two_rooms", procedural.two_rooms(),
          {"eye": [-1.0, 1.2, 0.9], "target": [-1.0, 0.8, -0.5], "up": [0, 1, 0], "fov_y": 70}),
     ]
+    source = provenance()   # before this run rewrites the tracked result files
     rows = []
     for name, scene, camera in cases:
         rows.append(run_case(name, scene, camera))
         print(rows[-1], flush=True)
-    (RESULTS / "preview_error.json").write_text(json.dumps({"provenance": provenance(), "rows": rows}, indent=2))
+    (RESULTS / "preview_error.json").write_text(json.dumps({"provenance": source, "rows": rows}, indent=2))
     print(f"\n{'scene':14s} {'image_rel_mse':>13s} {'hdr_rel_err':>11s} {'mean_flip':>9s} {'mean_rel_diff':>13s} "
           f"{'preview_s':>9s} {'reference_s':>11s}")
     for r in rows:
