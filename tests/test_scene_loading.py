@@ -849,6 +849,39 @@ def test_truncated_glb(tmp_path):
             load_scene(path)
 
 
+def _glb_with_padded_json(b: GltfBuilder) -> tuple[bytearray, int]:
+    """(GLB bytes, JSON chunk length) of a builder's scene whose JSON chunk ends in 1-4 spaces,
+    so that dropping its last byte still leaves valid JSON."""
+    data = bytes(b.blob) + b"\0" * (-len(b.blob) % 4)
+    gltf = json.loads(json.dumps(b.json))
+    gltf["buffers"] = [{"byteLength": len(data)}]
+    js = json.dumps(gltf).encode()
+    js += b" " * (4 - len(js) % 4)
+    body = struct.pack("<II", len(js), 0x4E4F534A) + js + struct.pack("<II", len(data), 0x004E4942) + data
+    return bytearray(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body), len(js)
+
+
+@pytest.mark.parametrize("chunk, delta", [("JSON", -1), ("JSON", 1), ("BIN", -1), ("BIN", 1)])
+def test_glb_chunk_length_off_by_one_is_refused(tmp_path, chunk, delta):
+    glb, json_length = _glb_with_padded_json(one_triangle())
+    path = tmp_path / "t.glb"
+    path.write_bytes(bytes(glb))
+    assert load_scene(path).triangle_count == 1
+    at = 12 if chunk == "JSON" else 20 + json_length  # the chunk's length field
+    struct.pack_into("<I", glb, at, struct.unpack_from("<I", glb, at)[0] + delta)
+    path.write_bytes(bytes(glb))
+    with pytest.raises(SceneError, match=r"GLB chunk .*(not a multiple of 4|past the end)"):
+        load_scene(path)
+
+
+def test_glb_header_length_must_match_the_file(tmp_path):
+    glb, _ = _glb_with_padded_json(one_triangle())
+    path = tmp_path / "t.glb"
+    path.write_bytes(bytes(glb) + b"\0" * 4)  # trailing bytes the header does not count
+    with pytest.raises(SceneError, match="header says"):
+        load_scene(path)
+
+
 def test_required_extensions(tmp_path):
     b = one_triangle()
     b.json["extensionsUsed"] = b.json["extensionsRequired"] = ["KHR_materials_sheen", "EXT_fancy_thing"]

@@ -1,7 +1,8 @@
 """The glTF container: a .glb / .gltf file -> its JSON document and the bytes it refers to.
 
-GLB layout checks: the header's version and length, chunks inside the file, the first
-chunk JSON.
+GLB layout checks follow the glTF 2.0 spec strictly: the header's length is the file's
+length, every chunk length is a multiple of 4 and the chunks tile the file exactly, the
+first chunk is JSON (so a chunk length off by one byte is refused, not read shifted).
 URIs are data: URIs or relative file names that resolve inside the scene's folder (no
 scheme, no absolute path, no `..`). The service's upload checks use the same functions.
 """
@@ -45,19 +46,26 @@ def glb_chunk_spans(data: Any) -> tuple[tuple[int, int], tuple[int, int] | None]
         raise SceneError(f"GLB container version {version} is not supported (need 2)")
     if length > len(data):
         raise SceneError(f"GLB file is truncated: header says {length} bytes, file has {len(data)}")
+    if length < len(data):
+        raise SceneError(f"GLB header says {length} bytes, but the file has {len(data)}")
     offset, json_span, bin_span = 12, None, None
-    while offset + 8 <= length:
+    while offset < length:
+        if offset + 8 > length:
+            raise SceneError(f"GLB chunk header at byte {offset} is truncated")
         chunk_length, chunk_type = struct.unpack_from("<II", data, offset)
         start, end = offset + 8, offset + 8 + chunk_length
         if end > length:
             raise SceneError("GLB chunk runs past the end of the file")
+        if chunk_length % 4:
+            raise SceneError(f"GLB chunk at byte {offset} has length {chunk_length}, not a multiple of 4 "
+                             "(chunks are padded to 4 bytes)")
         if json_span is None:
             if chunk_type != CHUNK_JSON:
                 raise SceneError("GLB file does not start with a JSON chunk")
             json_span = (start, end)
         elif chunk_type == CHUNK_BIN and bin_span is None:
             bin_span = (start, end)
-        offset = end + (-chunk_length % 4)  # chunks are 4-byte aligned
+        offset = end
     if json_span is None:
         raise SceneError("GLB file has no JSON chunk")
     return json_span, bin_span
