@@ -17,7 +17,7 @@ import os
 import struct
 import warnings
 from pathlib import Path
-from urllib.parse import unquote
+from urllib.parse import quote_from_bytes, unquote
 
 import numpy as np
 import pytest
@@ -769,6 +769,36 @@ def test_data_uri_buffer(tmp_path):
     )
     assert load_scene(path).triangle_count == 1
     assert not list(tmp_path.glob("*.bin"))
+
+
+def test_data_uri_larger_than_its_buffer_is_refused_before_decoding(tmp_path, monkeypatch):
+    b = one_triangle()
+    blob = bytes(b.blob) + b"\0" * (-len(b.blob) % 4)
+    payload = base64.b64encode(blob + b"\0" * 4).decode()  # 4 bytes more than byteLength declares
+    path = b.write(tmp_path, bin_uri="data:application/octet-stream;base64," + payload)
+    decoded = []
+    monkeypatch.setattr(base64, "b64decode", lambda *a, **k: decoded.append(a) or b"")
+    with pytest.raises(SceneError, match=rf"buffers\[0\]\.uri data decodes to {len(blob) + 4} bytes.*{len(blob)}"):
+        load_scene(path)
+    assert decoded == []  # refused from the payload's length, nothing decoded
+
+
+@pytest.mark.parametrize("wrap", ["", "\n", "\r\n  "])
+def test_data_uri_of_exactly_its_byte_length_loads(tmp_path, wrap):
+    b = one_triangle()
+    blob = bytes(b.blob) + b"\0" * (-len(b.blob) % 4)
+    encoded = base64.b64encode(blob).decode()
+    payload = wrap.join(encoded[i:i + 16] for i in range(0, len(encoded), 16))  # wrapped lines
+    path = b.write(tmp_path, bin_uri="data:application/octet-stream;base64," + payload)
+    assert load_scene(path).triangle_count == 1
+
+
+def test_percent_encoded_data_uri_larger_than_its_buffer_is_refused(tmp_path):
+    b = one_triangle()
+    blob = bytes(b.blob) + b"\0" * (-len(b.blob) % 4)
+    path = b.write(tmp_path, bin_uri="data:application/octet-stream," + quote_from_bytes(blob + b"\0"))
+    with pytest.raises(SceneError, match="decodes to"):
+        load_scene(path)
 
 
 def test_missing_buffer_file_is_named(tmp_path):

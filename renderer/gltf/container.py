@@ -30,6 +30,8 @@ MAX_BUFFER_BYTES = 256 << 20      # one glTF buffer or external file
 GLB_MAGIC = b"glTF"
 CHUNK_JSON, CHUNK_BIN = 0x4E4F534A, 0x004E4942
 _URI_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*:")
+# What str.split() strips from an ASCII string (base64 payloads may be wrapped).
+_ASCII_WHITESPACE = " \t\n\r\x0b\x0c\x1c\x1d\x1e\x1f"
 
 
 # --------------------------------------------------------------------------- GLB and JSON
@@ -106,19 +108,41 @@ def parse_gltf_json(raw: bytes) -> dict:
 
 # --------------------------------------------------------------------------- URIs
 
-def decode_data_uri(uri: str, where: str) -> bytes:
-    """The payload of a data: URI (at most MAX_BUFFER_BYTES)."""
+def data_uri_min_size(uri: str) -> int:
+    """The fewest bytes a data: URI's payload decodes to, counted without decoding it
+    (exact for valid base64; percent-encoding: each %XX is one byte)."""
+    header, _, payload = uri[5:].partition(",")
+    if not header.endswith(";base64"):
+        return len(payload) - 2 * payload.count("%")
+    if payload.isascii():
+        chars = len(payload) - sum(payload.count(c) for c in _ASCII_WHITESPACE)
+    else:  # other whitespace is stripped before decoding too: count what is left
+        chars = len("".join(payload.split()))
+    padding = len(payload.rstrip()) - len(payload.rstrip().rstrip("="))
+    return max(chars * 3 // 4 - min(padding, 2), 0)
+
+
+def decode_data_uri(uri: str, where: str, max_bytes: int = MAX_BUFFER_BYTES) -> bytes:
+    """The payload of a data: URI; refused before decoding when it would exceed
+    `max_bytes` (a buffer's declared byteLength, or MAX_BUFFER_BYTES)."""
     header, sep, payload = uri[5:].partition(",")
     if not sep:
         raise SceneError(f"{where}.uri is a data: URI without a ',' before its payload")
     if len(payload) * 3 // 4 > MAX_BUFFER_BYTES:
         raise SceneError(f"{where}.uri data is over the {MAX_BUFFER_BYTES >> 20} MiB limit")
+    size = data_uri_min_size(uri)
+    if size > max_bytes:
+        raise SceneError(f"{where}.uri data decodes to {size} bytes, more than the {max_bytes} it may hold")
     if header.endswith(";base64"):
         try:
-            return base64.b64decode("".join(payload.split()), validate=True)
+            data = base64.b64decode("".join(payload.split()), validate=True)
         except (binascii.Error, ValueError):
             raise SceneError(f"{where}.uri holds invalid base64 data") from None
-    return urllib.parse.unquote_to_bytes(payload)
+    else:
+        data = urllib.parse.unquote_to_bytes(payload)
+    if len(data) > max_bytes:
+        raise SceneError(f"{where}.uri data decodes to {len(data)} bytes, more than the {max_bytes} it may hold")
+    return data
 
 
 def relative_file_name(uri: str, where: str) -> str:
@@ -160,12 +184,13 @@ class GltfFile:
     hash: Any = field(default_factory=hashlib.sha256)
     _hashed_files: set[Path] = field(default_factory=set)
 
-    def read_uri(self, uri: Any, where: str, missing_ok: bool = False) -> bytes | None:
-        """Bytes of a data: URI or of a relative file inside the scene's folder
-        (None for a missing file when missing_ok)."""
+    def read_uri(self, uri: Any, where: str, missing_ok: bool = False,
+                 max_bytes: int = MAX_BUFFER_BYTES) -> bytes | None:
+        """Bytes of a data: URI (at most `max_bytes`) or of a relative file inside the
+        scene's folder (None for a missing file when missing_ok)."""
         uri = as_str(uri, f"{where}.uri")
         if uri.startswith("data:"):
-            return decode_data_uri(uri, where)
+            return decode_data_uri(uri, where, max_bytes)
         name = relative_file_name(uri, where)
         target = resolve_in_folder(name, self.path.parent, uri, where)
         if not target.is_file():
@@ -203,7 +228,7 @@ def read_gltf_file(path: Path) -> GltfFile:
 
 
 def read_buffers(file: GltfFile) -> list[memoryview]:
-    """Every glTF buffer's bytes, cut to its byteLength."""
+    """Every glTF buffer's bytes, cut to its byteLength; a data: URI may not hold more."""
     buffers = []
     for i, raw in enumerate(section(file.gltf, "buffers")):
         where = f"buffers[{i}]"
@@ -213,7 +238,7 @@ def read_buffers(file: GltfFile) -> list[memoryview]:
             raise SceneError(f"{where} is {length >> 20} MiB, over the "
                              f"{MAX_BUFFER_BYTES >> 20} MiB limit")
         if "uri" in buf:
-            data = file.read_uri(buf["uri"], where)
+            data = file.read_uri(buf["uri"], where, max_bytes=length)
         elif i == 0 and file.glb_bin is not None:
             data = file.glb_bin
         else:
