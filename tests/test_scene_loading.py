@@ -1265,3 +1265,103 @@ def test_every_sample_file_loads_or_raises_scene_error(scenes_dir):
             assert str(exc).startswith(path.name)
             continue
         assert _all_finite(scene), path
+
+
+# --------------------------------------------------------------------------- node-graph budget
+
+
+def _layered_dag(b: GltfBuilder, levels: int, width: int, mesh: int | None) -> None:
+    """`levels` layers of `width` nodes, each node listing every node of the next layer (no
+    duplicates): width ** (levels + 1) leaf instances from a graph of (levels + 1) * width nodes."""
+    first = len(b.json["nodes"])
+    for lv in range(levels):
+        nxt = first + (lv + 1) * width
+        for _ in range(width):
+            b.node(root=lv == 0, children=list(range(nxt, nxt + width)))
+    for _ in range(width):
+        b.node(root=False, **({} if mesh is None else {"mesh": mesh}))
+
+
+def test_duplicate_children_are_refused_naming_the_node(tmp_path):
+    """Issue 13.4's file: 41 nodes, each listing its child 10 times (10^40 instances)."""
+    b = GltfBuilder()
+    mesh = b.mesh(TRIANGLE)
+    for i in range(40):
+        b.node(root=i == 0, children=[i + 1] * 10)
+    b.node(root=False, mesh=mesh)
+    path = b.write(tmp_path, "dup.glb", glb=True)
+    assert path.stat().st_size < 4096
+    with pytest.raises(SceneError, match=r"nodes\[0\]\.children lists node 1 10 times"):
+        load_scene(path)
+
+
+def test_exponential_node_dag_is_refused_before_the_walk(tmp_path, monkeypatch):
+    """2^41 instances from 82 nodes: refused from the counts, no node is walked."""
+    from renderer.gltf import loader
+
+    b = GltfBuilder()
+    _layered_dag(b, levels=40, width=2, mesh=b.mesh(TRIANGLE))
+    walked = []
+    monkeypatch.setattr(loader, "walk_nodes", lambda *a: walked.append(a) or iter(()))
+    with pytest.raises(SceneError, match="instantiates more than 1000000 nodes"):
+        load_scene(b.write(tmp_path, "dag.glb", glb=True))
+    assert walked == []
+
+
+def test_instanced_triangles_over_the_limit_are_refused_before_the_walk(tmp_path, monkeypatch):
+    """4^5 = 1024 instances of a 1-triangle mesh: 1024 load, a limit of 1023 refuses them unwalked."""
+    from renderer.gltf import meshes
+
+    b = GltfBuilder()
+    _layered_dag(b, levels=4, width=4, mesh=b.mesh(TRIANGLE))
+    assert load_scene(b.write(tmp_path), max_triangles=1024).triangle_count == 1024
+    calls = []
+    monkeypatch.setattr(meshes.MeshReader, "mesh_parts", lambda *a: calls.append(a) or [])
+    with pytest.raises(SceneError, match="more than 1023 triangles"):
+        load_scene(b.write(tmp_path), max_triangles=1023)
+    assert calls == []
+
+
+def test_instance_counts_are_memoised_per_node():
+    """Each node's child list is read once, whatever the sharing (here 2^60 instances)."""
+    from renderer.gltf.nodes import NodeGraph, instanced_total, subtree_totals
+
+    class CountingList(list):
+        reads = 0
+
+        def __getitem__(self, i):
+            CountingList.reads += 1
+            return super().__getitem__(i)
+
+    levels, width = 60, 2
+    children = [list(range((lv + 1) * width, (lv + 2) * width)) for lv in range(levels) for _ in range(width)]
+    children += [[] for _ in range(width)]
+    postorder = list(range(len(children)))[::-1]  # every child index is larger than its parent's
+    graph = NodeGraph(CountingList(children), postorder)
+    assert instanced_total(graph, [0, 1], [1] * len(children), limit=10**30) == 2 ** (levels + 2) - 2
+    assert CountingList.reads == len(children)
+    assert instanced_total(graph, [0, 1], [1] * len(children), limit=1000) == 1001  # capped
+    diamond = NodeGraph([[1, 2], [3], [3], []], [3, 1, 2, 0])  # 0 -> 1, 2 -> 3: node 3 twice
+    assert subtree_totals(diamond, [1, 1, 1, 1], limit=100) == [5, 2, 2, 1]
+    assert subtree_totals(diamond, [0, 0, 0, 7], limit=100) == [14, 7, 7, 7]
+
+
+def test_triangle_estimates_match_the_loaded_scenes(scenes_dir):
+    """The budget counted from the JSON alone equals the triangles the walk makes, for
+    every sample scene that loads (so no valid scene is refused by the estimate)."""
+    from renderer.gltf.container import read_gltf_file
+    from renderer.gltf.meshes import node_triangle_estimates
+    from renderer.gltf.nodes import check_node_graph, instanced_total, scene_roots
+
+    checked = 0
+    for path in sorted(p for ext in ("*.gltf", "*.glb") for p in scenes_dir.rglob(ext)):
+        try:
+            scene = load_scene(path)
+        except SceneError:
+            continue
+        gltf = read_gltf_file(path).gltf
+        graph = check_node_graph(gltf, [])
+        roots = scene_roots(gltf, [])
+        assert instanced_total(graph, roots, node_triangle_estimates(gltf), 10**9) == scene.triangle_count, path
+        checked += 1
+    assert checked >= 30

@@ -5,7 +5,7 @@ checks      JSON type checks (`as_int`, `as_dict`, ...) and section / entry look
 extensions  supported / ignored / refused extensions, the asset version
 accessors   buffer views, strided and sparse accessors -> numpy
 materials   materials, textures, images (decoded lazily, sRGB -> linear)
-nodes       scene roots, graph checks, transforms, the walk, GPU instancing
+nodes       scene roots, graph checks, instance counting, transforms, the walk, GPU instancing
 lights      KHR_lights_punctual lights and perspective cameras
 meshes      primitives, morph targets, world-space parts, assembly into a Scene
 loader      one load in order

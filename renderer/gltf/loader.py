@@ -1,5 +1,5 @@
 """One glTF load, in order: container -> asset and extensions -> buffers -> images ->
-node graph checks -> materials -> node walk (meshes, lights,
+node graph checks and instance budget -> materials -> node walk (meshes, lights,
 cameras) -> Scene. The order fixes the content hash (files in the order read) and the
 order of warnings."""
 
@@ -13,8 +13,14 @@ from renderer.gltf.container import read_buffers, read_gltf_file
 from renderer.gltf.extensions import check_asset_and_extensions
 from renderer.gltf.lights import read_camera, read_light
 from renderer.gltf.materials import MaterialReader, read_image_bytes
-from renderer.gltf.meshes import MeshReader, assemble_scene
-from renderer.gltf.nodes import check_node_graph, instance_matrices, scene_roots, walk_nodes
+from renderer.gltf.meshes import MeshReader, assemble_scene, node_triangle_estimates
+from renderer.gltf.nodes import (
+    check_instance_budget,
+    check_node_graph,
+    instance_matrices,
+    scene_roots,
+    walk_nodes,
+)
 from renderer.scene_types import Camera, Light, Scene
 
 
@@ -29,6 +35,7 @@ def load_gltf(path: Path, max_triangles: int) -> Scene:
     roots = scene_roots(gltf, warnings)
     graph = check_node_graph(gltf, warnings)
     materials = MaterialReader(file, image_bytes, warnings).all_materials()
+    check_instance_budget(graph, roots, node_triangle_estimates(gltf), max_triangles)
     meshes = MeshReader(gltf, accessors, max_triangles, warnings)
     parts: list[dict] = []
     lights: list[Light] = []

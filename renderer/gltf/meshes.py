@@ -50,6 +50,50 @@ def _triangle_count(index_count: int, mode: int) -> int:
     return max(index_count - 2, 0) if mode in (5, 6) else 0
 
 
+def node_triangle_estimates(gltf: dict) -> list[int]:
+    """(n_nodes,) triangles each node's own mesh adds per instance of the node, its
+    EXT_mesh_gpu_instancing count included, from the JSON's counts alone (no buffer is
+    read). Exact for a valid file; whatever is malformed counts 0 here and is reported
+    by the walk."""
+    accessors = gltf.get("accessors") if isinstance(gltf.get("accessors"), list) else []
+    meshes = gltf.get("meshes") if isinstance(gltf.get("meshes"), list) else []
+
+    def count_of(ref: Any) -> int:
+        if isinstance(ref, int) and not isinstance(ref, bool) and 0 <= ref < len(accessors):
+            acc = accessors[ref]
+            if isinstance(acc, dict) and isinstance(acc.get("count"), int) and acc["count"] > 0:
+                return int(acc["count"])
+        return 0
+
+    per_mesh: dict[int, int] = {}
+    for m, mesh in enumerate(meshes):
+        total = 0
+        prims = mesh.get("primitives") if isinstance(mesh, dict) else None
+        for prim in prims if isinstance(prims, list) else []:
+            if not isinstance(prim, dict) or not isinstance(prim.get("attributes"), dict):
+                continue
+            mode = prim.get("mode", 4)
+            if "POSITION" not in prim["attributes"] or mode not in (4, 5, 6) or isinstance(mode, bool):
+                continue
+            ref = prim["indices"] if "indices" in prim else prim["attributes"]["POSITION"]
+            total += _triangle_count(count_of(ref), int(mode))
+        per_mesh[m] = total
+    out = []
+    nodes = gltf.get("nodes") if isinstance(gltf.get("nodes"), list) else []
+    for node in nodes:
+        mesh = node.get("mesh") if isinstance(node, dict) else None
+        own = per_mesh.get(mesh, 0) if isinstance(mesh, int) and not isinstance(mesh, bool) else 0
+        ext = node.get("extensions") if isinstance(node, dict) else None
+        inst = ext.get("EXT_mesh_gpu_instancing") if isinstance(ext, dict) else None
+        attrs = inst.get("attributes") if isinstance(inst, dict) else None
+        if own and isinstance(attrs, dict):
+            counts = [count_of(attrs[k]) for k in ("TRANSLATION", "ROTATION", "SCALE") if k in attrs]
+            if counts:
+                own *= min(counts)
+        out.append(own)
+    return out
+
+
 class MeshReader:
     """Builds world-space parts of meshes at node instances; primitives are decoded once
     per (mesh, primitive, morph weights). Counts triangles against `max_triangles`."""

@@ -1,6 +1,12 @@
-"""The glTF node graph: scene roots, graph checks, transforms, the walk and
-EXT_mesh_gpu_instancing. A node reached through several parents (glTF asks for a tree)
-is instanced once per parent."""
+"""The glTF node graph: scene roots, graph checks, instance counting, transforms, the walk
+and EXT_mesh_gpu_instancing.
+
+A node may be reached through several parents (glTF asks for a tree; each parent then
+instances it), so the number of node instances can grow exponentially with the file's
+size. `check_node_graph` rejects cycles and duplicate children, and `subtree_totals`
+counts instances (or instanced triangles) once per node in post-order, without expanding
+the DAG, so `check_instance_budget` refuses a hostile graph before the walk starts.
+"""
 
 from __future__ import annotations
 
@@ -116,9 +122,14 @@ class NodeGraph:
 
 
 def check_node_graph(gltf: dict, warnings: list[str]) -> NodeGraph:
-    """Reject cycles in the node hierarchy (iterative DFS, no recursion); warn on shared children."""
+    """Reject duplicate children and cycles (iterative DFS, no recursion); warn on shared children."""
     n = len(section(gltf, "nodes"))
     children = [node_children(gltf, i) for i in range(n)]
+    for i, c in enumerate(children):
+        if len(set(c)) != len(c):
+            dup = next(x for x in c if c.count(x) > 1)
+            raise SceneError(f"nodes[{i}].children lists node {dup} {c.count(dup)} times "
+                             "(each child may appear once)")
     parents = np.zeros(n, dtype=np.int64)
     for c in children:
         parents[c] += 1
@@ -149,20 +160,47 @@ def check_node_graph(gltf: dict, warnings: list[str]) -> NodeGraph:
     return graph
 
 
+def subtree_totals(graph: NodeGraph, per_node: Sequence[int], limit: int) -> list[int]:
+    """(n_nodes,) sum of `per_node` over every node instance in each node's subtree, the
+    node itself included, computed once per node (each child list read once), capped at
+    limit + 1 so that the integers stay small however deep the sharing goes."""
+    totals = [0] * len(graph.children)
+    for node in graph.postorder:
+        total = per_node[node] + sum(totals[c] for c in graph.children[node])
+        totals[node] = min(total, limit + 1)
+    return totals
+
+
+def instanced_total(graph: NodeGraph, roots: Sequence[int], per_node: Sequence[int], limit: int) -> int:
+    """Sum of `per_node` over every node instance reached from `roots`, capped at limit + 1."""
+    totals = subtree_totals(graph, per_node, limit)
+    return min(sum(totals[r] for r in roots), limit + 1)
+
+
+def check_instance_budget(graph: NodeGraph, roots: Sequence[int], triangles_per_node: Sequence[int],
+                          max_triangles: int) -> None:
+    """Refuse, before any walk, a graph that instantiates more than MAX_NODE_VISITS nodes or
+    more than `max_triangles` triangles (`triangles_per_node`: each node's own, instancing included)."""
+    if instanced_total(graph, roots, [1] * len(graph.children), MAX_NODE_VISITS) > MAX_NODE_VISITS:
+        raise SceneError(f"the node tree instantiates more than {MAX_NODE_VISITS} nodes")
+    if instanced_total(graph, roots, triangles_per_node, max_triangles) > max_triangles:
+        raise SceneError(f"scene has more than {max_triangles} triangles (limit max_triangles)")
+
+
 def walk_nodes(gltf: dict, graph: NodeGraph, roots: Sequence[int]) -> Iterator[tuple[int, dict, np.ndarray, str]]:
     """Depth-first over every node instance reached from `roots`, children in list order:
-    (node index, node JSON, (4, 4) world matrix, "nodes[i]")."""
+    (node index, node JSON, (4, 4) world matrix, "nodes[i]"). Local matrices are parsed
+    once per node."""
     nodes = section(gltf, "nodes")
+    local: dict[int, np.ndarray] = {}
     stack: list[tuple[int, Any]] = [(r, np.eye(4)) for r in reversed(roots)]
-    visits = 0
     while stack:
         index, parent = stack.pop()
-        visits += 1
-        if visits > MAX_NODE_VISITS:
-            raise SceneError(f"the node tree instantiates more than {MAX_NODE_VISITS} nodes")
         where = f"nodes[{index}]"
         node = as_dict(nodes[index], where)
         with np.errstate(over="ignore", invalid="ignore"):  # checked where it is used
-            world = parent @ local_matrix(node, where)
+            if index not in local:
+                local[index] = local_matrix(node, where)
+            world = parent @ local[index]
         yield index, node, world, where
         stack.extend((c, world) for c in reversed(graph.children[index]))
