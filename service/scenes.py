@@ -8,35 +8,42 @@ Layout under the data dir:
     tmp/                            staging; a scene folder appears only complete (rename)
 
 A zip is extracted entry by entry with caps on entry count, total size and per-entry compression
-ratio; names that are absolute, contain `..`, or are links are refused. Every URI in the glTF is
-checked to name a file inside the upload before the loader runs (the loader checks again).
+ratio; names that are absolute, contain `..`, or are links are refused. The GLB layout and every URI
+in the glTF are checked before the loader runs, by the loader's own container code
+(`renderer.gltf.container`), so the two cannot drift apart.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import math
 import os
 import shutil
 import stat
-import struct
 import uuid
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
-from urllib.parse import unquote, urlparse
 
+from renderer.gltf.container import (
+    GLB_MAGIC,
+    check_data_uri_size,
+    parse_gltf_json,
+    read_glb_json,
+    relative_file_name,
+    resolve_in_folder,
+)
+from renderer.scene_types import SceneError
 from service.errors import ApiError
 from service.settings import Settings
 
 log = logging.getLogger("probebake.service")
 
-GLB_MAGIC = b"glTF"
 ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")
 CHUNK = 1 << 20
+MAX_GLB_JSON_BYTES = 64 * 1024 * 1024
 
 
 @dataclass
@@ -231,40 +238,20 @@ def _pick_entry(files: list[PurePosixPath]) -> PurePosixPath:
 # ---- glTF URI checks -----------------------------------------------------------------------------
 
 
-def read_glb_json(path: Path) -> dict[str, Any]:
-    with open(path, "rb") as f:
-        header = f.read(20)
-        if len(header) < 20:
-            raise scene_invalid("the GLB is truncated: shorter than its 20-byte header")
-        magic, version, _length, chunk_len, chunk_type = struct.unpack("<4sIIII", header)
-        if magic != GLB_MAGIC:
-            raise scene_invalid("not a GLB file")
-        if version != 2:
-            raise scene_invalid(f"GLB version {version}; only glTF 2.0 is supported")
-        if chunk_type != 0x4E4F534A:
-            raise scene_invalid("the GLB's first chunk is not its JSON chunk")
-        if chunk_len > 64 * 1024 * 1024:
-            raise scene_invalid(f"the GLB's JSON chunk claims {chunk_len} bytes")
-        raw = f.read(chunk_len)
-    if len(raw) < chunk_len:
-        raise scene_invalid("the GLB is truncated inside its JSON chunk")
-    return _parse_json(raw, "the GLB's JSON chunk")
-
-
-def _parse_json(raw: bytes, what: str) -> dict[str, Any]:
+def read_gltf_document(path: Path, fmt: str) -> dict[str, Any]:
+    """The glTF JSON of a staged .glb (its JSON chunk only, the GLB layout checked) or .gltf,
+    read by the renderer's own container code; any problem is a 422."""
     try:
-        doc = json.loads(raw.decode("utf-8-sig"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise scene_invalid(f"{what} is not valid JSON: {exc}") from None
-    except RecursionError:
-        raise scene_invalid(f"{what} is nested too deeply to be a glTF document") from None
-    if not isinstance(doc, dict):
-        raise scene_invalid(f"{what} is not a JSON object")
-    return doc
+        raw = read_glb_json(path, MAX_GLB_JSON_BYTES) if fmt == "glb" else path.read_bytes()
+        return parse_gltf_json(raw)
+    except SceneError as exc:
+        raise scene_invalid(str(exc)) from None
 
 
-def check_uris(doc: dict[str, Any], base: Path, root: Path, kind: str) -> None:
-    """Every buffer and image URI must be a data: URI or a relative path to a file in the upload."""
+def check_uris(doc: dict[str, Any], base: Path, kind: str) -> None:
+    """Every buffer and image URI must be a data: URI (a buffer's no larger than its byteLength)
+    or a relative path to a file of the upload, by the loader's own URI rules; only a zip
+    upload can bring files. Malformed entries are left to the loader."""
     for section in ("buffers", "images"):
         items = doc.get(section)
         if not isinstance(items, list):
@@ -272,23 +259,23 @@ def check_uris(doc: dict[str, Any], base: Path, root: Path, kind: str) -> None:
         for i, item in enumerate(items):
             if not isinstance(item, dict) or not isinstance(item.get("uri"), str):
                 continue
-            uri = item["uri"]
-            if uri.startswith("data:"):
-                continue
-            label = f"{section[:-1]} {i} ({uri!r})"
-            parsed = urlparse(uri)
-            if parsed.scheme or parsed.netloc:
-                raise scene_invalid(f"{label} is a URL; only files inside the upload are read")
-            rel = unquote(parsed.path).replace("\\", "/")
-            if rel.startswith("/") or any(p == ".." for p in rel.split("/")):
-                raise scene_invalid(f"{label} points outside the upload")
-            if kind != "zip":
-                raise scene_invalid(f"{label} refers to an external file; upload a zip holding the .gltf and its files")
-            target = (base / rel).resolve()
-            if not target.is_relative_to(root.resolve()):
-                raise scene_invalid(f"{label} points outside the upload")
+            uri, where = item["uri"], f"{section}[{i}]"
+            declared = item.get("byteLength")
+            try:
+                if uri.startswith("data:"):
+                    if section == "buffers" and isinstance(declared, int) and not isinstance(declared, bool):
+                        check_data_uri_size(uri, where, declared)
+                    continue
+                name = relative_file_name(uri, where)
+                if kind != "zip":
+                    raise scene_invalid(
+                        f"{where}.uri {uri!r} refers to an external file; upload a zip holding the .gltf and its files"
+                    )
+                target = resolve_in_folder(name, base, uri, where)
+            except SceneError as exc:
+                raise scene_invalid(str(exc)) from None
             if not target.is_file():
-                raise scene_invalid(f"{label} is missing from the upload")
+                raise scene_invalid(f"{where}.uri {uri!r}: file {name!r} is missing from the upload")
 
 
 # ---- the whole ingest ------------------------------------------------------------------------------
@@ -317,11 +304,8 @@ def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> Prepare
             entry_path = staging / entry
             shutil.copyfile(upload.path, entry_path)
         fmt = "glb" if entry_path.suffix.lower() == ".glb" else "gltf"
-        if fmt == "glb":
-            doc = read_glb_json(entry_path)
-        else:
-            doc = _parse_json(entry_path.read_bytes(), f"{entry_path.name}")
-        check_uris(doc, entry_path.parent, staging / "files" if kind == "zip" else staging, kind)
+        doc = read_gltf_document(entry_path, fmt)
+        check_uris(doc, entry_path.parent, kind)
         os.replace(upload.path, staging / "upload.bin")
         return PreparedScene(staging, fmt, entry)
     except BaseException:

@@ -8,9 +8,11 @@ behind a real `probebake serve` process is exercised in tests/test_service_proce
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import os
+import struct
 import sys
 import threading
 import time
@@ -277,6 +279,24 @@ def test_gltf_uris_stay_inside_the_upload(client):
     # a bare .gltf cannot bring its files
     detail = assert_error(upload(client, gltf, {"Content-Type": "model/gltf+json"}), 422, "scene_invalid")
     assert "zip" in detail["message"]
+
+
+def test_glb_layout_and_data_uri_size_are_checked_at_upload(client):
+    """The upload checks are the loader's container code: a chunk length off by one byte and a
+    data: URI larger than its buffer's byteLength are refused with 422 (issue 13.5, 13.8)."""
+    glb = bytearray(room_glb())
+    struct.pack_into("<I", glb, 12, struct.unpack_from("<I", glb, 12)[0] - 1)
+    detail = assert_error(upload(client, bytes(glb)), 422, "scene_invalid")
+    assert "multiple of 4" in detail["message"], detail
+    gltf, blob = gltf_with_bin()
+    doc = json.loads(gltf)
+    doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob + bytes(4)).decode()
+    detail = assert_error(upload(client, json.dumps(doc).encode(), {"Content-Type": "model/gltf+json"}), 422,
+                          "scene_invalid")
+    assert f"buffers[0].uri data decodes to {len(blob) + 4} bytes" in detail["message"], detail
+    doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    r = upload(client, json.dumps(doc).encode(), {"Content-Type": "model/gltf+json"})
+    assert r.status_code in (200, 201) and r.json()["triangles"] == 14, r.text
 
 
 def test_upload_limits_and_bad_bodies(make_client):

@@ -122,6 +122,13 @@ def data_uri_min_size(uri: str) -> int:
     return max(chars * 3 // 4 - min(padding, 2), 0)
 
 
+def check_data_uri_size(uri: str, where: str, max_bytes: int) -> None:
+    """Refuse a data: URI whose payload decodes to more than `max_bytes`, without decoding it."""
+    size = data_uri_min_size(uri)
+    if size > max_bytes:
+        raise SceneError(f"{where}.uri data decodes to {size} bytes, more than the {max_bytes} it may hold")
+
+
 def decode_data_uri(uri: str, where: str, max_bytes: int = MAX_BUFFER_BYTES) -> bytes:
     """The payload of a data: URI; refused before decoding when it would exceed
     `max_bytes` (a buffer's declared byteLength, or MAX_BUFFER_BYTES)."""
@@ -130,9 +137,7 @@ def decode_data_uri(uri: str, where: str, max_bytes: int = MAX_BUFFER_BYTES) -> 
         raise SceneError(f"{where}.uri is a data: URI without a ',' before its payload")
     if len(payload) * 3 // 4 > MAX_BUFFER_BYTES:
         raise SceneError(f"{where}.uri data is over the {MAX_BUFFER_BYTES >> 20} MiB limit")
-    size = data_uri_min_size(uri)
-    if size > max_bytes:
-        raise SceneError(f"{where}.uri data decodes to {size} bytes, more than the {max_bytes} it may hold")
+    check_data_uri_size(uri, where, max_bytes)
     if header.endswith(";base64"):
         try:
             data = base64.b64decode("".join(payload.split()), validate=True)
