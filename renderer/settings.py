@@ -13,7 +13,8 @@ class BakeSettings:
 
     cube_resolution: int = 32            # capture face size R (texels)
     cache_density: float = 64.0          # surface-cache lattice points per scene diagonal
-    cache_max_points: int = 200_000      # cap on surface-cache points (density lowered to fit)
+    cache_max_points: int = 200_000      # cap on surface-cache points (density lowered to fit, with a warning)
+    cache_max_level: int = 64            # cap on one triangle's lattice level (steps along its longest edge)
     gather_rays: int = 64                # cosine rays per cache point per gather
     emitter_shadow_samples: int = 32     # shadow rays per (cache point, emitter triangle)
     probe_emitter_samples: int = 64      # shadow rays per (probe, emitter triangle)
@@ -66,7 +67,11 @@ class BakeSettings:
     def validate(self) -> None:
         checks = [
             (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
-            (self.cache_density > 0, "cache_density must be positive"),
+            (0 < self.cache_density <= 4096, "cache_density must be within (0, 4096]"),
+            (1_000 <= self.cache_max_points <= 50_000_000, "cache_max_points must be within 1000..50000000"),
+            (1 <= self.cache_max_level <= 512, "cache_max_level must be within 1..512"),
+            (1 <= self.analytic_emitters_max <= 65_536, "analytic_emitters_max must be within 1..65536"),
+            (self.shadow_ray_budget >= 1_000, "shadow_ray_budget must be >= 1000"),
             (self.gather_rays >= 4, "gather_rays must be >= 4"),
             (self.emitter_shadow_samples >= 1 and self.probe_emitter_samples >= 1,
              "shadow sample counts must be >= 1"),

@@ -31,6 +31,11 @@ from .settings import BakeSettings
 from .sh import TRIANGLE_RULE_BARY, TRIANGLE_RULE_WEIGHTS, lambert_polygon_irradiance
 
 _SHRINK = 0.005 # cache points sit this fraction inside their triangle (away from edges)
+_CLUSTER_EDGE = 1.0   # triangles shorter than this many spacings share cluster points
+_LAYER_GAP = 0.1      # a cluster splits where its members' offsets along its normal leave this gap (spacings)
+_BUCKET_SUB = 2       # normal buckets: each cube face split sub x sub
+_LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equilateral triangle
+_AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
 
 
 def orthonormal_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -92,46 +97,171 @@ class SurfaceCache:
         Points marked invalid (buried: most of their rays hit back faces) get weight 0 and the
         others are renormalised, as lightmappers dilate over invalid texels; when all three are
         invalid the plain weights stay."""
+        idx, w = self.lookup_plain(tri, back, u, v)
+        return idx, renormalise_valid(idx, w, self.valid)
+
+    def lookup_plain(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray):
+        """`lookup` without the buried-point renormalisation."""
         base = self.tri_base[tri, back.astype(np.int64)]
         local, w = lattice_weights(self.tri_level[tri], u, v)
         idx = np.where(base[:, None] >= 0, base[:, None] + local, 0)
         w = np.where(base[:, None] >= 0, w, 0.0)
-        if self.valid is not None and len(idx):
-            wv = w * self.valid[idx]
-            total = wv.sum(axis=1, keepdims=True)
-            w = np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w.sum(axis=1, keepdims=True), w)
         return idx, w
+
+
+def renormalise_valid(idx: np.ndarray, w: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+    """Weights (N, 3) with invalid points' weight moved onto the valid ones of the same lookup."""
+    if valid is None or not len(idx):
+        return w
+    wv = w * valid[idx]
+    total = wv.sum(axis=1, keepdims=True)
+    return np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w.sum(axis=1, keepdims=True), w)
+
+
+def normal_buckets(normals: np.ndarray, sub: int = _BUCKET_SUB) -> np.ndarray:
+    """(N,) int64 bucket of each unit normal: the cube face it points through (6) times a
+    sub x sub split of that face. A normal and its opposite always land on different faces."""
+    n = np.asarray(normals, np.float64)
+    if not len(n):
+        return np.zeros(0, np.int64)
+    a = np.abs(n)
+    axis = a.argmax(axis=1)
+    rows = np.arange(len(n))
+    major = np.maximum(a[rows, axis], 1e-30)
+    face = axis * 2 + (n[rows, axis] < 0)
+    o1 = n[rows, (axis + 1) % 3] / major
+    o2 = n[rows, (axis + 2) % 3] / major
+    q1 = np.clip(np.floor((o1 + 1.0) * 0.5 * sub), 0, sub - 1).astype(np.int64)
+    q2 = np.clip(np.floor((o2 + 1.0) * 0.5 * sub), 0, sub - 1).astype(np.int64)
+    return (face * sub + q1) * sub + q2
+
+
+@dataclass
+class _Layout:
+    """Where the points go at one spacing: per-triangle lattice levels for the triangles that
+    own a lattice, and cluster ids (C clusters) for the sides of the triangles that share."""
+
+    spacing: float
+    level: np.ndarray          # (T,) lattice level (0 for clustered and degenerate triangles)
+    owns: np.ndarray           # (T,) bool: the triangle owns its lattice
+    cluster_side: np.ndarray   # (K,) 0 front / 1 back of each clustered triangle side
+    cluster_tri: np.ndarray    # (K,) its triangle
+    cluster_id: np.ndarray     # (K,) its cluster, 0..C-1
+    clusters: int
+    capped_level: int          # triangles whose lattice level was clamped to cache_max_level
+    lattice_total: int         # points on the triangles that own a lattice
+
+    @property
+    def total(self) -> int:
+        return int(self.lattice_total + self.clusters)
+
+
+def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.ndarray, double: np.ndarray,
+            emissive: np.ndarray, spacing: float, max_level: int) -> _Layout:
+    """Points spent by area: a triangle at least `_CLUSTER_EDGE` spacings long keeps its own
+    lattice (about area / spacing^2 points); smaller ones, which would each own a point however
+    little area they hold, share: their sides are grouped into world-space cells of one spacing,
+    per normal bucket (so the two sides of a wall, or opposite-facing surfaces, never share),
+    then split wherever the members' offsets along the cluster's normal leave a gap of over
+    `_LAYER_GAP` spacings (two same-facing layers, e.g. a floor and the slab under it).
+    Emissive triangles keep their own points (analytic emitters need theirs). Lattice levels
+    follow the longest edge, capped by area (`_AREA_LEVEL`), so slivers do not spend k^2 / 2
+    points on a strip that holds almost no area; isosceles right triangles (quads) keep the
+    edge's level."""
+    degenerate = areas <= 0
+    small = (edge < _CLUSTER_EDGE * spacing) & ~emissive & ~degenerate
+    # level: one lattice step per spacing along the longest edge, but no more points than
+    # _AREA_LEVEL x the area warrants (a sliver 10 spacings long holds ~nothing: a few points)
+    by_area = np.ceil(_AREA_LEVEL * np.sqrt(2.0 * _LATTICE_DENSITY * areas) / spacing)  # k^2 / 2 points
+    raw = np.where(edge < 0.5 * spacing, 0, np.minimum(np.ceil(edge / spacing), np.maximum(by_area, 1)))
+    raw = raw.astype(np.int64)
+    capped = int((raw > max_level).sum())
+    level = np.minimum(raw, max_level)
+    level[degenerate | small] = 0
+    owns = ~small & ~degenerate
+    sides = 1 + double.astype(np.int64)
+    lattice_total = int((lattice_size(level) * sides)[owns].sum())
+
+    rows = np.nonzero(small)[0]
+    two = rows[double[rows]]
+    k_tri = np.concatenate([rows, two])
+    k_side = np.concatenate([np.zeros(len(rows), np.int64), np.ones(len(two), np.int64)])
+    if not len(k_tri):
+        return _Layout(spacing, level, owns, k_side, k_tri, np.zeros(0, np.int64), 0, capped, lattice_total)
+    n_side = normals[k_tri] * np.where(k_side == 0, 1.0, -1.0)[:, None]
+    centre = tris[k_tri].mean(axis=1)
+    cell = np.floor(centre / spacing).astype(np.int64)
+    key = np.concatenate([normal_buckets(n_side)[:, None], cell], axis=1)
+    _, cluster = np.unique(key, axis=0, return_inverse=True)
+    cluster = cluster.reshape(-1)
+    # split each cell's cluster at gaps along its (area-weighted) mean normal
+    a = areas[k_tri]
+    mean_n = np.zeros((cluster.max() + 1, 3))
+    np.add.at(mean_n, cluster, n_side * a[:, None])
+    mean_n /= np.maximum(np.linalg.norm(mean_n, axis=1, keepdims=True), 1e-300)
+    h = (centre * mean_n[cluster]).sum(axis=1)
+    order = np.lexsort((h, cluster))
+    new = np.ones(len(order), bool)
+    new[1:] = (cluster[order][1:] != cluster[order][:-1]) | (np.diff(h[order]) > _LAYER_GAP * spacing)
+    final = np.empty(len(order), np.int64)
+    final[order] = np.cumsum(new) - 1
+    return _Layout(spacing, level, owns, k_side, k_tri, final, int(new.sum()), capped, lattice_total)
 
 
 def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: BakeSettings,
                         diagonal: float) -> SurfaceCache:
-    """Lay out the lattice on every reflecting or emitting triangle side."""
+    """Lay out the cache on every reflecting or emitting triangle side: lattices on triangles
+    of at least `_CLUSTER_EDGE` spacings, shared cluster points on the smaller ones (see
+    `_layout`). If the points needed exceed `cache_max_points` the spacing grows until they fit,
+    and the cache's stats carry a warning that says so."""
     tris = triangles_local
     t_count = len(tris)
     areas = scene.triangle_areas
+    normals = scene.face_normals
     double = scene.triangle_double_sided()
+    emissive_mats = np.array([float(np.max(m.emissive)) > 0 for m in scene.materials], bool)
+    emissive = emissive_mats[scene.material_index] if t_count else np.zeros(0, bool)
     edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1) if t_count else np.zeros(0)
-    spacing = diagonal / settings.cache_density
+    wanted = diagonal / settings.cache_density
+    spacing = wanted
+    needed = None
+    warnings: list[dict] = []
     while True:
-        level = np.where(edge < 0.5 * spacing, 0, np.ceil(edge / spacing)).astype(np.int64)
-        level = np.minimum(level, 64)
-        level[areas <= 0] = 0
-        sides = 1 + double.astype(np.int64)
-        total = int((lattice_size(level) * sides).sum())
-        if total <= settings.cache_max_points or spacing > diagonal:
+        lay = _layout(tris, normals, areas, edge, double, emissive, spacing, settings.cache_max_level)
+        if needed is None:
+            needed = lay.total
+        if lay.total <= settings.cache_max_points or spacing > diagonal:
             break
         spacing *= 1.25
-    counts = lattice_size(level)
+    if spacing > wanted:
+        warnings.append({
+            "setting": "cache_max_points", "value": settings.cache_max_points, "needed": int(needed),
+            "message": f"surface cache: {needed} points needed at spacing {wanted:.3g} m (cache_density "
+                       f"{settings.cache_density:g}) exceed cache_max_points={settings.cache_max_points}; "
+                       f"spacing raised to {spacing:.3g} m ({lay.total} points), so indirect light is "
+                       f"{spacing / wanted:.2g}x coarser than asked: raise cache_max_points to >= {needed}"})
+    if lay.capped_level:
+        warnings.append({
+            "setting": "cache_max_level", "value": settings.cache_max_level,
+            "message": f"surface cache: {lay.capped_level} triangles are longer than cache_max_level="
+                       f"{settings.cache_max_level} lattice steps of {spacing:.3g} m; their lattice is "
+                       f"coarser than the spacing: raise cache_max_level"})
+    level = lay.level
+    owns = lay.owns
+    counts = np.where(owns, lattice_size(level), 0)
+    side_counts = np.stack([counts, np.where(double & owns, counts, 0)], axis=1).ravel()
+    starts = np.concatenate([[0], np.cumsum(side_counts)[:-1]]).reshape(t_count, 2) if t_count else \
+        np.zeros((0, 2), np.int64)
     tri_base = np.full((t_count, 2), -1, dtype=np.int64)
-    side_counts = np.stack([counts, np.where(double, counts, 0)], axis=1).ravel()
-    starts = np.concatenate([[0], np.cumsum(side_counts)[:-1]]).reshape(t_count, 2)
-    tri_base[:, 0] = starts[:, 0]
-    tri_base[double, 1] = starts[double, 1]
+    tri_base[owns, 0] = starts[owns, 0]
+    tri_base[owns & double, 1] = starts[owns & double, 1]
+    n_lattice = int(side_counts.sum())
+    tri_base[lay.cluster_tri, lay.cluster_side] = n_lattice + lay.cluster_id
 
-    # positions: per level, the lattice barycentrics shrunk towards the centroid
+    # lattice points: per level, the lattice barycentrics shrunk towards the centroid
     tri_ids, bary_u, bary_v = [], [], []
-    for lv in np.unique(level):
-        rows = np.nonzero(level == lv)[0]
+    for lv in np.unique(level[owns]):
+        rows = np.nonzero(owns & (level == lv))[0]
         uv = lattice_barycentrics(int(lv))
         tri_ids.append(np.repeat(rows, len(uv)))
         bary_u.append(np.tile(uv[:, 0], len(rows)))
@@ -142,15 +272,17 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     bary_v = np.concatenate(bary_v) if bary_v else np.zeros(0)
     order = np.argsort(tri_ids, kind="stable")
     tri_ids, bary_u, bary_v = tri_ids[order], bary_u[order], bary_v[order]
-    front_local = np.arange(len(tri_ids)) - np.repeat(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    owned_counts = counts[owns]
+    firsts = np.concatenate([[0], np.cumsum(owned_counts)[:-1]]).astype(np.int64) if len(owned_counts) else \
+        np.zeros(0, np.int64)
+    front_local = np.arange(len(tri_ids)) - np.repeat(firsts, owned_counts)
     u_s = (bary_u - 1 / 3) * (1 - _SHRINK) + 1 / 3
     v_s = (bary_v - 1 / 3) * (1 - _SHRINK) + 1 / 3
     bary = np.stack([1 - u_s - v_s, u_s, v_s], axis=1)
     pos_front = np.einsum("nk,nkj->nj", bary, tris[tri_ids])
-    normals = scene.face_normals
     albedo_front, emission_front = _prefiltered_materials(scene, tri_ids, bary, level[tri_ids])
 
-    total = int(side_counts.sum())
+    total = n_lattice + lay.clusters
     position = np.zeros((total, 3))
     normal = np.zeros((total, 3))
     triangle = np.zeros(total, np.int64)
@@ -164,8 +296,50 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
         triangle[dst] = tri_ids[keep]
         albedo[dst] = albedo_front[keep]
         emission[dst] = emission_front[keep]
-    return SurfaceCache(tri_base, level, position, normal, triangle, np.clip(albedo, 0.0, 1.0),
-                        np.maximum(emission, 0.0), spacing)
+    if lay.clusters:
+        _fill_clusters(scene, tris, normals, areas, lay, n_lattice, position, normal, triangle, albedo,
+                       emission)
+    cache = SurfaceCache(tri_base, level, position, normal, triangle, np.clip(albedo, 0.0, 1.0),
+                         np.maximum(emission, 0.0), spacing)
+    cache.stats = {"spacing_requested": wanted, "lattice_points": n_lattice, "cluster_points": lay.clusters,
+                   "clustered_sides": int(len(lay.cluster_tri)),
+                   "degenerate_triangles": int((areas <= 0).sum()), "warnings": warnings}
+    return cache
+
+
+def _fill_clusters(scene: Scene, tris, normals, areas, lay: _Layout, offset: int, position, normal, triangle,
+                   albedo, emission) -> None:
+    """One point per cluster: on its member nearest the members' area-weighted centroid (so that
+    rays start on a real surface, not inside a curved one), with the area-weighted mean normal,
+    albedo and emission of its members (each member's prefiltered over its whole area)."""
+    c = lay.clusters
+    k_tri, cid = lay.cluster_tri, lay.cluster_id
+    sign = np.where(lay.cluster_side == 0, 1.0, -1.0)[:, None]
+    a = areas[k_tri]
+    centre = tris[k_tri].mean(axis=1)
+    bary = np.full((len(k_tri), 3), 1.0 / 3.0)
+    alb, emi = _prefiltered_materials(scene, k_tri, bary, np.zeros(len(k_tri), np.int64))
+    weight = np.zeros(c)
+    np.add.at(weight, cid, a)
+    weight = np.maximum(weight, 1e-300)[:, None]
+    mean = np.zeros((c, 3))
+    np.add.at(mean, cid, centre * a[:, None])
+    mean /= weight
+    n_mean = np.zeros((c, 3))
+    np.add.at(n_mean, cid, normals[k_tri] * sign * a[:, None])
+    n_mean /= np.maximum(np.linalg.norm(n_mean, axis=1, keepdims=True), 1e-300)
+    for src, dst in ((alb, albedo), (emi, emission)):
+        acc = np.zeros((c, 3))
+        np.add.at(acc, cid, src * a[:, None])
+        dst[offset:] = acc / weight
+    d2 = ((centre - mean[cid]) ** 2).sum(axis=1)
+    order = np.lexsort((d2, cid))
+    first = order[np.concatenate([[True], cid[order][1:] != cid[order][:-1]])]
+    rep = np.empty(c, np.int64)
+    rep[cid[first]] = first
+    position[offset:] = centre[rep]
+    normal[offset:] = n_mean
+    triangle[offset:] = k_tri[rep]
 
 
 def _prefiltered_materials(scene: Scene, tri: np.ndarray, bary: np.ndarray, level: np.ndarray,
@@ -205,6 +379,7 @@ class EmitterSet:
     radiance: np.ndarray
     double_sided: np.ndarray
     gathered: np.ndarray
+    gathered_power: float = 0.0   # fraction of the emitted power (radiance x area) left to the gather
 
     @property
     def count(self) -> int:
@@ -233,7 +408,9 @@ def select_emitters(scene: Scene, triangles_local: np.ndarray, max_analytic: int
     analytic = order[:max_analytic]
     gathered[candidates[order[max_analytic:]]] = True
     ids = candidates[analytic]
-    return EmitterSet(ids, triangles_local[ids], mean[analytic], scene.triangle_double_sided()[ids], gathered)
+    left = float(power[order[max_analytic:]].sum() / max(power.sum(), 1e-300))
+    return EmitterSet(ids, triangles_local[ids], mean[analytic], scene.triangle_double_sided()[ids], gathered,
+                      left)
 
 
 def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np.ndarray | None,
@@ -359,7 +536,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     local = cosine_directions(rays).astype(np.float32)
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
-    rows_all, cols_all, vals_all, records = [], [], [], []
+    records = []
     miss = np.zeros(m)
     back_fraction = np.zeros(m)
     chunk = max(1, (1 << 21) // rays)
@@ -374,24 +551,28 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         dirs = np.einsum("rk,mkj->mrj", local, spin)
         origin = cache.position[start:stop] + cache.normal[start:stop] * eps
         hits = caster.trace(np.repeat(origin, rays, axis=0), dirs.reshape(-1, 3), t_min=eps)
-        point = np.repeat(np.arange(start, stop), rays)
+        del dirs
         hit = hits.hit
         miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
         back_fraction[start:stop] = (hit & hits.back).reshape(-1, rays).mean(axis=1)
-        records.append((point[hit], hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit]))
+        # look up now (compact: int32 / float32), renormalise over valid points once all are known
+        idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit])
+        point = (np.nonzero(hit)[0] // rays).astype(np.int32)       # row within the chunk
+        records.append((start, stop, point, idx.astype(np.int32), w.astype(np.float32)))
+        del hits, hit, idx, w
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
-    for point, tri, back, u, v in records:
-        idx, w = cache.lookup(tri, back, u, v)
-        rows_all.append(np.repeat(point, 3))
-        cols_all.append(idx.ravel())
-        vals_all.append((w / rays).ravel())
-    rows = np.concatenate(rows_all) if rows_all else np.zeros(0, np.int64)
-    cols = np.concatenate(cols_all) if cols_all else np.zeros(0, np.int64)
-    vals = np.concatenate(vals_all) if vals_all else np.zeros(0)
-    keep = vals > 0
-    matrix = sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(m, m))
+    blocks = []
+    for k, (start, stop, point, idx, w) in enumerate(records):
+        w = renormalise_valid(idx, w.astype(np.float64), cache.valid) / rays
+        keep = (w > 0).ravel()
+        block = sp.csr_matrix((w.ravel()[keep], (np.repeat(point, 3)[keep], idx.ravel()[keep])),
+                              shape=(stop - start, m))
+        block.sum_duplicates()
+        blocks.append(block)
+        records[k] = None
+    matrix = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((m, m))
     return matrix, miss, m * rays
 
 
