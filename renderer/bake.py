@@ -7,6 +7,7 @@ arguments. It owns one GpuContext for the whole bake and releases it at the end.
 from __future__ import annotations
 
 import json
+import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -132,6 +133,17 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
         max_analytic = int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
         emitters = select_emitters(scene, tris_local, max_analytic)
+        warnings = [{"setting": None, "source": "scene", "message": f"scene: {w}"} for w in scene.warnings]
+        warnings += cache.stats.get("warnings", [])
+        if emitters.gathered.any():
+            binding = "shadow_ray_budget" if max_analytic < s.analytic_emitters_max else "analytic_emitters_max"
+            warnings.append({
+                "setting": binding, "value": getattr(s, binding),
+                "needed": emitters.count + int(emitters.gathered.sum()),
+                "message": f"emitters: {int(emitters.gathered.sum())} emissive triangles "
+                           f"({emitters.gathered_power:.1%} of the emitted power) are gathered (found by rays and "
+                           f"rasterised, with aliasing and noise) instead of analytic: {binding}="
+                           f"{getattr(s, binding)} allows {emitters.count}; raise {binding}"})
         stages.begin("direct", 0.10)
         e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
                                                        eps)
@@ -156,6 +168,12 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,
                            "tail_added": False, "converged": True,
                            "skipped": "no light: no emissive material, punctual light or environment"}
+        if lit and not convergence.get("converged", True):
+            warnings.append({
+                "setting": "max_bounces", "value": s.max_bounces,
+                "message": f"transport: stopped at max_bounces={s.max_bounces} with a relative change of "
+                           f"{convergence['last_relative_change']:.2g} (tolerance {s.bounce_tolerance:g}); "
+                           f"the missing bounces are estimated by the geometric tail only: raise max_bounces"})
         cache.radiance = radiance
         # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact)
         analytic_index = np.full(scene.triangle_count, -1)
@@ -226,6 +244,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "probe_states": {name: sum(v["states"][name] for v in volume_meta) for name in STATE_NAMES.values()},
         "skipped_volumes": [{"name": v["name"], "reason": v["skipped"]} for v in volume_meta if v["skipped"]],
         "surface_cache": {"points": cache.size, "spacing": cache.spacing,
+                          **{k: v for k, v in cache.stats.items() if k != "warnings"},
                           "buried_points": int(cache.size - cache.valid.sum()) if cache.valid is not None else 0,
                           "triangles_by_level": {str(int(k)): int(c) for k, c in
                                                  zip(*np.unique(cache.tri_level, return_counts=True), strict=True)}},
@@ -235,11 +254,12 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "transport": {**convergence, "gather_rays_per_point": s.gather_rays, "gather_rays": int(gather_rays),
                       "tolerance": s.bounce_tolerance},
         "include_punctual_direct": s.include_punctual_direct,
+        "warnings": warnings,
     })
     manifest = {
         "asset": {"generator": f"probebake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
         "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct},
-        "settings": s.as_dict(), "preset": preset, "volumes": volume_meta,
+        "settings": s.as_dict(), "preset": preset, "volumes": volume_meta, "warnings": warnings,
         "depth_map_size": s.depth_resolution + 2, "depth_far": depth_far,
         "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash
                   or scene.content_hash()},
@@ -253,6 +273,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)
+    # the process's high-water mark (a worker that baked before reports the larger of both)
+    stats["peak_rss_bytes"] = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
     written = json.loads((out_dir / "manifest.json").read_text())
     write_json_atomic(out_dir / "manifest.json", {**written, "timings": stats["timings"]})
     write_json_atomic(out_dir / "stats.json", stats)

@@ -223,7 +223,17 @@ def cmd_bake(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGINT, previous)
         progress.close()
     print(summary_line(stats, scene, out_dir, time.monotonic() - t0, len(cameras)))
+    for line in warning_lines(stats):
+        print(line)
     return 0
+
+
+def warning_lines(stats: Any) -> list[str]:
+    """'warning: ...' per entry of stats.json's `warnings` (budgets that bound, approximations)."""
+    items = stats.get("warnings") if isinstance(stats, dict) else None
+    if not isinstance(items, list):
+        return []
+    return [f"warning: {w.get('message', w) if isinstance(w, dict) else w}" for w in items]
 
 
 def summary_line(stats: Any, scene: Any, out_dir: Path, seconds: float, previews: int) -> str:

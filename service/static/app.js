@@ -94,6 +94,8 @@ $("bake").addEventListener("click", async () => {
   $("downloads").innerHTML = "";
   $("previews").innerHTML = "";
   $("stats").hidden = true;
+  $("warnings").innerHTML = "";
+  $("warnings").hidden = true;
   const request = { scene_id: sceneSummary.id, volumes: "auto", preset: $("preset").value, cameras: [] };
   if ($("with-preview").checked) request.cameras.push(frameCamera(sceneSummary.bounds), insideCamera(sceneSummary.bounds));
   try {
@@ -209,6 +211,13 @@ async function finished(bake) {
       show(status, "preview: " + e.message, true);
     }
   }
+  const warnings = (bake.stats && bake.stats.warnings) || [];
+  for (const w of warnings) {
+    const li = document.createElement("li");
+    li.textContent = "warning: " + (typeof w === "string" ? w : w.message);
+    $("warnings").appendChild(li);
+  }
+  $("warnings").hidden = warnings.length === 0;
   if (bake.stats) {
     $("stats").textContent = JSON.stringify(bake.stats, null, 2);
     $("stats").hidden = false;
