@@ -1,0 +1,209 @@
+"""The surface cache's layout (issue 16): points spent by area, small triangles sharing cluster
+points without leaking across sides or layers, and budgets that bind reported as warnings."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from renderer.bake import bake_scene
+from renderer.raycast import make_ray_caster
+from renderer.scene_types import Light, Material
+from renderer.settings import BakeSettings
+from renderer.transport import (
+    build_surface_cache,
+    gather_matrix,
+    normal_buckets,
+    punctual_irradiance,
+    solve_bounces,
+)
+from tests import scenes
+
+WHITE = Material("white", base_color=np.full(3, 0.6))
+
+
+def tessellated_quad(origin, u_axis, v_axis, n: int) -> np.ndarray:
+    """(2 n^2, 3, 3) triangles of the parallelogram origin + [0,1] u + [0,1] v, n x n cells,
+    CCW seen from the side u x v points to."""
+    o, u, v = (np.asarray(a, float) for a in (origin, u_axis, v_axis))
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    p00 = o + (i.ravel()[:, None] * u + j.ravel()[:, None] * v) / n
+    du, dv = u / n, v / n
+    a = np.stack([p00, p00 + du, p00 + du + dv], axis=1)
+    b = np.stack([p00, p00 + du + dv, p00 + dv], axis=1)
+    return np.concatenate([a, b])
+
+
+def tessellated_box(lo, hi, n: int) -> np.ndarray:
+    """An outward-facing box, each face n x n cells (12 n^2 triangles)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    e = hi - lo
+    x, y, z = np.diag(e)
+    faces = [(lo + x, y, z), (lo, z, y), (lo + y, z, x), (lo, x, z), (lo + z, x, y), (lo, y, x)]
+    return np.concatenate([tessellated_quad(o, u, v, n) for o, u, v in faces])
+
+
+def _room(with_small: bool):
+    """A closed 3 m room (12 large inward triangles first), a point light under the ceiling,
+    and optionally a finely tessellated 0.4 m block in a floor corner (4,800 tiny triangles)."""
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    parts = [(room, WHITE)]
+    if with_small:
+        parts.append((tessellated_box([1.0, 0.0, 1.0], [1.4, 0.4, 1.4], 20), WHITE))
+    light = Light("point", color=np.ones(3), intensity=10.0, position=np.array([0.0, 2.7, 0.0]))
+    return scenes.make_scene(parts, lights=[light])
+
+
+def _transport(scene, settings: BakeSettings, gpu):
+    """Cache radiance (direct point light + bounces), the way bake.py computes it."""
+    bounds = scene.bounds
+    diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
+    eps = 2e-5 * diagonal
+    cache = build_surface_cache(scene, scene.triangles, settings, diagonal)
+    caster = make_ray_caster(gpu, scene.triangles, settings.ray_backend)
+    e = punctual_irradiance(cache.position, cache.normal, scene.lights, np.zeros(3), caster, eps)
+    transfer, miss, _ = gather_matrix(cache, caster, settings.gather_rays, np.random.default_rng(3), eps)
+    source = cache.albedo / np.pi * e
+    cache.radiance, _ = solve_bounces(source, cache.albedo, transfer, settings.bounce_tolerance, 200)
+    return cache
+
+
+def _values_on(cache, tri, u, v):
+    idx, w = cache.lookup(tri, np.zeros(len(tri), bool), u, v)
+    return (cache.radiance[idx] * w[..., None]).sum(axis=1)
+
+
+def test_many_tiny_triangles_do_not_coarsen_the_large_ones(gpu):
+    """4,800 tiny triangles against a 1,000-point cap: they share a few cluster points, the
+    large walls keep the spacing asked for, and their cache values stay within tolerance of the
+    same room without the block (compared away from the block, whose shadow and bounce differ)."""
+    s = BakeSettings.from_preset("draft", {"cache_density": 12.0, "cache_max_points": 1000})
+    with_small, without = _room(True), _room(False)
+    assert with_small.triangle_count > s.cache_max_points
+    a = _transport(with_small, s, gpu)
+    b = _transport(without, s, gpu)
+    assert not a.stats["warnings"] and a.size <= s.cache_max_points
+    assert a.stats["cluster_points"] < 60 and a.stats["clustered_sides"] == 4800
+    # the large triangles' lattices are the same as without the block
+    np.testing.assert_array_equal(a.tri_level[:12], b.tri_level[:12])
+    assert a.spacing == pytest.approx(b.spacing) and a.tri_level[:12].min() >= 5
+    rng = np.random.default_rng(0)
+    tri = rng.integers(0, 12, 4000)
+    r1, r2 = rng.uniform(size=(2, 4000))
+    u, v = np.where(r1 + r2 > 1, 1 - r1, r1), np.where(r1 + r2 > 1, 1 - r2, r2)
+    p = np.einsum("nk,nkj->nj", np.stack([1 - u - v, u, v], axis=1), with_small.triangles[tri])
+    far = np.linalg.norm(p - np.array([1.2, 0.2, 1.2]), axis=1) > 1.2
+    va, vb = _values_on(a, tri[far], u[far], v[far]), _values_on(b, tri[far], u[far], v[far])
+    rel = np.abs(va - vb).mean(axis=1) / vb.mean()
+    assert far.sum() > 2000
+    assert rel.mean() < 0.01 and np.percentile(rel, 95) < 0.03, (rel.mean(), np.percentile(rel, 95))
+
+
+def test_clusters_never_join_two_sides_or_opposite_or_separate_layers():
+    """A double-sided tessellated sheet: its two sides never share a point. Two sheets 2 mm apart
+    facing each other, and two same-facing sheets 10 cm apart, get separate points."""
+    sheet = tessellated_quad([0, 0, 0], [1, 0, 0], [0, 0, -1], 16)           # faces +Y
+    facing = tessellated_quad([0, 0.002, 0], [0, 0, -1], [1, 0, 0], 16)      # faces -Y, 2 mm above
+    below = tessellated_quad([0, -0.1, 0], [1, 0, 0], [0, 0, -1], 16)        # faces +Y, 10 cm below
+    two = Material("two", base_color=np.full(3, 0.5), double_sided=True)
+    scene = scenes.make_scene([(sheet, two), (facing, WHITE), (below, WHITE)])
+    s = BakeSettings.from_preset("default", {"cache_density": 4.0})          # spacing ~0.4 m
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    cache = build_surface_cache(scene, scene.triangles, s, diagonal)
+    n = len(sheet)
+    assert (cache.tri_level == 0).all() and cache.stats["cluster_points"] < len(scene.triangles)
+    front, back = set(cache.tri_base[:n, 0]), set(cache.tri_base[:n, 1])
+    other = set(cache.tri_base[n:2 * n, 0])
+    layer = set(cache.tri_base[2 * n:, 0])
+    assert min(front | back | other | layer) >= 0
+    assert not front & back and not front & other and not back & layer and not front & layer
+    # each point's normal is its members' side: +Y for the sheet's front and the lower layer
+    assert (cache.normal[list(front | layer), 1] > 0.99).all()
+    assert (cache.normal[list(back | other), 1] < -0.99).all()
+
+
+def test_normal_buckets_separate_opposite_normals(rng):
+    n = rng.normal(size=(5000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    assert (normal_buckets(n) != normal_buckets(-n)).all()
+
+
+def test_clustered_lookups_on_the_gpu_match_numpy(gpu, rng):
+    """Capture texels of a scene with clustered triangles show the value numpy's lookup gives
+    for the surface a ray through the texel centre hits (the GLSL twin of SurfaceCache.lookup)."""
+    from renderer.capture import ProbeCapture
+    from renderer.raycast import RayCaster
+    from renderer.sh import cube_directions
+
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    block = tessellated_box([-0.3, 0.0, -0.3], [0.3, 0.6, 0.3], 12)
+    scene = scenes.make_scene([(room, WHITE), (block, WHITE)])
+    tris = scene.triangles
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    cache = build_surface_cache(scene, tris, s, diagonal=float(np.linalg.norm(scene.bounds[1] - scene.bounds[0])))
+    assert cache.stats["clustered_sides"] == len(block)
+    values = rng.uniform(1.0, 2.0, cache.size)
+    res = 16
+    capture = ProbeCapture(gpu, tris, cache, res, 2, 8, 20.0, np.zeros(3))
+    capture.set_cache_radiance(np.repeat(values[:, None], 3, axis=1))
+    probes = np.array([[0.9, 1.0, 0.8], [-1.0, 0.4, 0.2]])
+    capture.render(probes)
+    cubes = capture.atlas.read_cubes(len(probes))
+    dirs = cube_directions(res).reshape(-1, 3)
+    caster = RayCaster(gpu, tris)
+    agree = []
+    for p, cube in zip(probes, cubes, strict=True):
+        hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
+        idx, w = cache.lookup(hits.triangle, hits.back, hits.u, hits.v)
+        expect = np.where(hits.hit, (values[idx] * w).sum(axis=1), 0.0)
+        got = cube[..., 0].reshape(-1)
+        interior = hits.hit & (np.minimum(np.minimum(hits.u, hits.v), 1 - hits.u - hits.v) > 0.02)
+        agree.append((np.abs(got - expect) < 1e-3)[interior | ~hits.hit])
+    agree = np.concatenate(agree)
+    assert agree.mean() > 0.99, agree.mean()
+
+
+def _bake(tmp_path, scene, settings, name="out"):
+    out = tmp_path / name
+    stats = bake_scene(scene, [{"min": [-0.8, 0.3, -0.8], "max": [0.8, 1.7, 0.8], "resolution": [2, 2, 2]}],
+                       out, preset="draft", settings=settings)
+    return stats, json.loads((out / "stats.json").read_text()), json.loads((out / "manifest.json").read_text())
+
+
+def test_a_binding_budget_is_a_warning_in_stats_and_manifest(tmp_path):
+    """cache_max_points too small for the density asked: stats.json, the manifest and the CLI's
+    lines say so, naming the setting; a bake whose budgets do not bind has no warnings."""
+    from service.cli import warning_lines
+
+    scene = scenes.cornell_room()
+    stats, on_disk, manifest = _bake(tmp_path, scene, {"cache_density": 200.0, "cache_max_points": 1000})
+    names = [w["setting"] for w in on_disk["warnings"]]
+    assert "cache_max_points" in names
+    w = on_disk["warnings"][names.index("cache_max_points")]
+    assert w["needed"] > 1000 and "raise cache_max_points" in w["message"]
+    assert on_disk["surface_cache"]["points"] <= 1000
+    assert on_disk["surface_cache"]["spacing"] > on_disk["surface_cache"]["spacing_requested"]
+    assert manifest["warnings"] == on_disk["warnings"]
+    assert any("cache_max_points" in line for line in warning_lines(on_disk))
+    assert on_disk["peak_rss_bytes"] > 0
+    _, quiet, manifest = _bake(tmp_path, scene, {}, "quiet")
+    assert quiet["warnings"] == [] and manifest["warnings"] == []
+
+
+def test_bounce_and_emitter_budgets_warn(tmp_path):
+    """max_bounces reached before the tolerance, and emitters beyond analytic_emitters_max."""
+    scene = scenes.furnace_box(albedo=0.9)
+    _, stats, _ = _bake(tmp_path, scene, {"max_bounces": 2})
+    assert "max_bounces" in [w["setting"] for w in stats["warnings"]]
+    _, stats, _ = _bake(tmp_path, scenes.cornell_room(point_light=False), {"analytic_emitters_max": 1}, "em")
+    em = [w for w in stats["warnings"] if w["setting"] == "analytic_emitters_max"]
+    assert em and "gathered" in em[0]["message"]
+
+
+def test_new_settings_have_bounds():
+    for key, bad in (("cache_max_points", 10), ("cache_max_level", 0), ("cache_density", -1.0),
+                     ("analytic_emitters_max", 0), ("shadow_ray_budget", 5)):
+        with pytest.raises(ValueError, match=key):
+            BakeSettings.from_preset("default", {key: bad})
