@@ -47,7 +47,8 @@ bench-deps: $(STAMP)
 bench-quick: bench-deps
 	$(BIN)/python -m bench.run --quick
 
-# everything: time-vs-error sweeps and charts, the 512-probe scaling run, leaks, preview volumes
+# everything: time-vs-error sweeps and charts, the 512-probe scaling run, leaks, preview volumes,
+# Sponza against the reference (bench/results/large_scene.json)
 bench: bench-deps
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.scaling
@@ -55,6 +56,7 @@ bench: bench-deps
 	$(BIN)/python -m bench.preview_volumes
 	$(BIN)/python -m bench.preview_error
 	$(BIN)/python -m bench.rays
+	$(BIN)/python -m bench.large_scene
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

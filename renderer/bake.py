@@ -127,7 +127,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
                                          s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
-        cache = build_surface_cache(scene, tris_local, s, diagonal)
+        cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
         per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
@@ -149,8 +149,12 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                                                        eps)
         e_punct = np.zeros((cache.size, 3))
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
+        mem = cache.members
         for k, light in enumerate(scene.lights):
             e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
+            if mem is not None:   # a cluster's light is its members' mean (shadows fall within a cell)
+                e = cache.average_over_members(
+                    e, punctual_irradiance(mem.position, mem.normal, [light], origin, caster, eps))
             e_punct += e
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")

@@ -13,7 +13,7 @@ class BakeSettings:
 
     cube_resolution: int = 32            # capture face size R (texels)
     cache_density: float = 64.0          # surface-cache lattice points per scene diagonal
-    cache_max_points: int = 200_000      # cap on surface-cache points (density lowered to fit, with a warning)
+    cache_max_points: int = 400_000      # cap on surface-cache points (density lowered to fit, with a warning)
     cache_max_level: int = 64            # cap on one triangle's lattice level (steps along its longest edge)
     gather_rays: int = 64                # cosine rays per cache point per gather
     emitter_shadow_samples: int = 32     # shadow rays per (cache point, emitter triangle)

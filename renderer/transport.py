@@ -1,8 +1,10 @@
 """Light transport in a world-space surface radiance cache (DESIGN.md step 4).
 
-Design note: every triangle side that reflects light carries a barycentric lattice of
+Design note: every triangle side of at least one spacing carries a barycentric lattice of
 cache points (renderer/lattice.py) spaced by `scene diagonal / cache_density`, so the
-accuracy does not depend on the user's probe spacing. Per cache point:
+accuracy does not depend on the user's probe spacing; smaller triangles share cluster points
+(one per world cell, normal bucket and layer: `_layout`), so the point count follows the
+surface area, not the triangle count. Per cache point:
 
     X = Le_gathered + rho/pi (E_emitters + E_punctual) + rho * f_miss * L_env + rho/N sum_rays X(hit)
 
@@ -35,6 +37,7 @@ _CLUSTER_EDGE = 1.0   # triangles shorter than this many spacings share cluster 
 _LAYER_GAP = 0.1      # a cluster splits where its members' offsets along its normal leave this gap (spacings)
 _BUCKET_SUB = 2       # normal buckets: each cube face split sub x sub
 _LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equilateral triangle
+_BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
 
 
@@ -70,6 +73,19 @@ def triangle_samples(count: int, rng: np.random.Generator) -> np.ndarray:
 
 
 @dataclass
+class ClusterMembers:
+    """Per clustered triangle side (K of them): its cache point, triangle, area, a point on it
+    (centroid, local frame) and its side's normal. Light that varies within a cluster (shadows,
+    1/r^2) is averaged over these, not taken at the cluster's one point."""
+
+    point: np.ndarray
+    triangle: np.ndarray
+    area: np.ndarray
+    position: np.ndarray
+    normal: np.ndarray
+
+
+@dataclass
 class SurfaceCache:
     """tri_base : (T, 2) int64 first cache point of the front / back side (-1: none, black).
     tri_level : (T,) int64 lattice level. Per cache point (M of them): position (M, 3) local
@@ -87,6 +103,23 @@ class SurfaceCache:
     radiance: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     valid: np.ndarray | None = None      # (M,) float 1/0, set by gather_matrix
     stats: dict = field(default_factory=dict)
+    members: ClusterMembers | None = None  # the triangle sides that share cluster points
+
+    def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
+        """values (M, C) at the cache points with each cluster point's row replaced by the
+        area-weighted mean of member_values (K, C) over its members."""
+        mem = self.members
+        if mem is None or not len(mem.point):
+            return values
+        out = values.copy()
+        acc = np.zeros((self.size, values.shape[1]))
+        wsum = np.zeros(self.size)
+        np.add.at(acc, mem.point, member_values * mem.area[:, None])
+        np.add.at(wsum, mem.point, mem.area)
+        rows = wsum > 0
+        out[rows] = acc[rows] / wsum[rows, None]
+        return out
+
 
     @property
     def size(self) -> int:
@@ -157,7 +190,7 @@ class _Layout:
 
 
 def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.ndarray, double: np.ndarray,
-            emissive: np.ndarray, spacing: float, max_level: int) -> _Layout:
+            emissive: np.ndarray, spacing: float, max_level: int, buried: np.ndarray | None = None) -> _Layout:
     """Points spent by area: a triangle at least `_CLUSTER_EDGE` spacings long keeps its own
     lattice (about area / spacing^2 points); smaller ones, which would each own a point however
     little area they hold, share: their sides are grouped into world-space cells of one spacing,
@@ -192,6 +225,8 @@ def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.n
     centre = tris[k_tri].mean(axis=1)
     cell = np.floor(centre / spacing).astype(np.int64)
     key = np.concatenate([normal_buckets(n_side)[:, None], cell], axis=1)
+    if buried is not None:   # buried sides (inside other geometry) never darken a visible cluster
+        key = np.concatenate([key, buried[k_tri, k_side][:, None].astype(np.int64)], axis=1)
     _, cluster = np.unique(key, axis=0, return_inverse=True)
     cluster = cluster.reshape(-1)
     # split each cell's cluster at gaps along its (area-weighted) mean normal
@@ -209,7 +244,7 @@ def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.n
 
 
 def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: BakeSettings,
-                        diagonal: float) -> SurfaceCache:
+                        diagonal: float, caster: RayCaster | None = None, eps: float = 0.0) -> SurfaceCache:
     """Lay out the cache on every reflecting or emitting triangle side: lattices on triangles
     of at least `_CLUSTER_EDGE` spacings, shared cluster points on the smaller ones (see
     `_layout`). If the points needed exceed `cache_max_points` the spacing grows until they fit,
@@ -224,10 +259,12 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1) if t_count else np.zeros(0)
     wanted = diagonal / settings.cache_density
     spacing = wanted
+    buried = _buried_sides(tris, normals, areas, double, emissive, caster, eps, settings.seed) \
+        if caster is not None and t_count else None
     needed = None
     warnings: list[dict] = []
     while True:
-        lay = _layout(tris, normals, areas, edge, double, emissive, spacing, settings.cache_max_level)
+        lay = _layout(tris, normals, areas, edge, double, emissive, spacing, settings.cache_max_level, buried)
         if needed is None:
             needed = lay.total
         if lay.total <= settings.cache_max_points or spacing > diagonal:
@@ -301,10 +338,40 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
                        emission)
     cache = SurfaceCache(tri_base, level, position, normal, triangle, np.clip(albedo, 0.0, 1.0),
                          np.maximum(emission, 0.0), spacing)
+    if lay.clusters:
+        sign = np.where(lay.cluster_side == 0, 1.0, -1.0)[:, None]
+        cache.members = ClusterMembers(n_lattice + lay.cluster_id, lay.cluster_tri, areas[lay.cluster_tri],
+                                       tris[lay.cluster_tri].mean(axis=1), normals[lay.cluster_tri] * sign)
     cache.stats = {"spacing_requested": wanted, "lattice_points": n_lattice, "cluster_points": lay.clusters,
                    "clustered_sides": int(len(lay.cluster_tri)),
                    "degenerate_triangles": int((areas <= 0).sum()), "warnings": warnings}
     return cache
+
+
+def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps: float, seed: int,
+                  rays: int = _BURIED_RAYS) -> np.ndarray:
+    """(T, 2) bool: the side's centroid sees mostly back faces (it lies inside other geometry:
+    Sponza's overlapping solids hold half of its surface), by `rays` cosine rays; such sides
+    cluster apart from visible ones, whose mean they would otherwise darken."""
+    t_count = len(tris)
+    out = np.zeros((t_count, 2), bool)
+    rows = np.nonzero((areas > 0) & ~emissive)[0]
+    sides = [(rows, 0), (rows[double[rows]], 1)]
+    local = cosine_directions(rays)
+    rng = np.random.default_rng([seed, 16])
+    for r, side in sides:
+        if not len(r):
+            continue
+        n = normals[r] * (1.0 if side == 0 else -1.0)
+        t, b = orthonormal_frames(n)
+        phi = rng.uniform(0, 2 * np.pi, len(r))
+        c, s_ = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        t, b = c * t + s_ * b, -s_ * t + c * b
+        d = (local[None, :, 0:1] * t[:, None] + local[None, :, 1:2] * b[:, None] + local[None, :, 2:3] * n[:, None])
+        o = tris[r].mean(axis=1) + n * eps
+        hits = caster.trace(np.repeat(o, rays, axis=0), d.reshape(-1, 3), t_min=eps)
+        out[r, side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
+    return out
 
 
 def _fill_clusters(scene: Scene, tris, normals, areas, lay: _Layout, offset: int, position, normal, triangle,
@@ -534,6 +601,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     the miss fraction (M,) and the number of rays traced; marks `cache.valid`."""
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
+    sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
     records = []
@@ -549,8 +617,11 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         spin[:, 0] = c[:, None] * frames[start:stop, 0] + s[:, None] * frames[start:stop, 1]
         spin[:, 1] = -s[:, None] * frames[start:stop, 0] + c[:, None] * frames[start:stop, 1]
         dirs = np.einsum("rk,mkj->mrj", local, spin)
-        origin = cache.position[start:stop] + cache.normal[start:stop] * eps
-        hits = caster.trace(np.repeat(origin, rays, axis=0), dirs.reshape(-1, 3), t_min=eps)
+        origin = np.repeat(cache.position[start:stop] + cache.normal[start:stop] * eps, rays, axis=0)
+        if sampler is not None:   # a cluster's rays leave from its members, by area, each in its own frame
+            dirs, origin = sampler.rays(start, stop, local, phi, dirs, origin, eps)
+        hits = caster.trace(origin, dirs.reshape(-1, 3), t_min=eps)
+        del origin
         del dirs
         hit = hits.hit
         miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
@@ -574,6 +645,51 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         records[k] = None
     matrix = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((m, m))
     return matrix, miss, m * rays
+
+
+class _MemberSampler:
+    """Ray r of cluster point c leaves from the member at area quantile (r + 1/2) / rays of c's
+    members (stratified by area), lifted by eps along that member's normal, its direction the
+    shared local set in that member's frame (spun by the point's phi): the gather then averages
+    what the whole cluster sees, not what one member in a crevice sees."""
+
+    def __init__(self, cache: SurfaceCache, rays: int) -> None:
+        mem = cache.members
+        order = np.argsort(mem.point, kind="stable")
+        self.point = mem.point[order]
+        self.position = mem.position[order]
+        self.normal = mem.normal[order]
+        area = np.maximum(mem.area[order], 1e-300)
+        cum = np.cumsum(area)
+        first = np.searchsorted(self.point, np.arange(cache.size), side="left")
+        last = np.searchsorted(self.point, np.arange(cache.size), side="right")
+        self.has = last > first
+        before = np.where(first > 0, cum[np.maximum(first - 1, 0)], 0.0)
+        total = np.where(self.has, cum[np.maximum(last - 1, 0)] - before, 0.0)
+        self.before, self.total, self.first, self.last, self.cum = before, total, first, last, cum
+        self.quantile = (np.arange(rays) + 0.5) / rays
+
+    def rays(self, start, stop, local, phi, dirs, origin, eps):
+        rows = np.nonzero(self.has[start:stop])[0]
+        if not len(rows):
+            return dirs, origin
+        pts = rows + start
+        target = self.before[pts, None] + self.quantile[None, :] * self.total[pts, None]     # (n, R)
+        k = np.searchsorted(self.cum, target.ravel(), side="left")
+        k = np.clip(k, np.repeat(self.first[pts], len(self.quantile)), np.repeat(self.last[pts] - 1,
+                                                                                 len(self.quantile)))
+        n = self.normal[k]
+        t, b = orthonormal_frames(n)
+        c = np.repeat(np.cos(phi[rows]), len(self.quantile))[:, None]
+        s = np.repeat(np.sin(phi[rows]), len(self.quantile))[:, None]
+        t, b = c * t + s * b, -s * t + c * b
+        lr = np.tile(local, (len(rows), 1)).astype(np.float64)
+        d = lr[:, :1] * t + lr[:, 1:2] * b + lr[:, 2:3] * n
+        dirs = dirs.copy()
+        dirs[rows] = d.reshape(len(rows), -1, 3).astype(dirs.dtype)
+        o = origin.reshape(stop - start, -1, 3)
+        o[rows] = (self.position[k] + n * eps).reshape(len(rows), -1, 3)
+        return dirs, o.reshape(-1, 3)
 
 
 def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matrix, tolerance: float,
