@@ -7,6 +7,7 @@ arguments. It owns one GpuContext for the whole bake and releases it at the end.
 from __future__ import annotations
 
 import json
+import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -127,19 +128,34 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
                                          s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
-        cache = build_surface_cache(scene, tris_local, s, diagonal)
+        cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
         per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
         max_analytic = int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
         emitters = select_emitters(scene, tris_local, max_analytic)
+        warnings = [{"setting": None, "source": "scene", "message": f"scene: {w}"} for w in scene.warnings]
+        warnings += cache.stats.get("warnings", [])
+        if emitters.gathered.any():
+            binding = "shadow_ray_budget" if max_analytic < s.analytic_emitters_max else "analytic_emitters_max"
+            warnings.append({
+                "setting": binding, "value": getattr(s, binding),
+                "needed": emitters.count + int(emitters.gathered.sum()),
+                "message": f"emitters: {int(emitters.gathered.sum())} emissive triangles "
+                           f"({emitters.gathered_power:.1%} of the emitted power) are gathered (found by rays and "
+                           f"rasterised, with aliasing and noise) instead of analytic: {binding}="
+                           f"{getattr(s, binding)} allows {emitters.count}; raise {binding}"})
         stages.begin("direct", 0.10)
         e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
                                                        eps)
         e_punct = np.zeros((cache.size, 3))
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
+        mem = cache.members
         for k, light in enumerate(scene.lights):
             e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
+            if mem is not None:   # a cluster's light is its members' mean (shadows fall within a cell)
+                e = cache.average_over_members(
+                    e, punctual_irradiance(mem.position, mem.normal, [light], origin, caster, eps))
             e_punct += e
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")
@@ -157,6 +173,12 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,
                            "tail_added": False, "converged": True,
                            "skipped": "no light: no emissive material, punctual light or environment"}
+        if lit and not convergence.get("converged", True):
+            warnings.append({
+                "setting": "max_bounces", "value": s.max_bounces,
+                "message": f"transport: stopped at max_bounces={s.max_bounces} with a relative change of "
+                           f"{convergence['last_relative_change']:.2g} (tolerance {s.bounce_tolerance:g}); "
+                           f"the missing bounces are estimated by the geometric tail only: raise max_bounces"})
         cache.radiance = radiance
         # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact)
         analytic_index = np.full(scene.triangle_count, -1)
@@ -233,6 +255,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "probe_states": {name: sum(v["states"][name] for v in volume_meta) for name in STATE_NAMES.values()},
         "skipped_volumes": [{"name": v["name"], "reason": v["skipped"]} for v in volume_meta if v["skipped"]],
         "surface_cache": {"points": cache.size, "spacing": cache.spacing,
+                          **{k: v for k, v in cache.stats.items() if k != "warnings"},
                           "buried_points": int(cache.size - cache.valid.sum()) if cache.valid is not None else 0,
                           "triangles_by_level": {str(int(k)): int(c) for k, c in
                                                  zip(*np.unique(cache.tri_level, return_counts=True), strict=True)}},
@@ -243,12 +266,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                       "tolerance": s.bounce_tolerance},
         "include_punctual_direct": s.include_punctual_direct,
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
+        "warnings": warnings,
     })
     manifest = {
         "asset": {"generator": f"probebake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
         "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct,
                         "sh_windowing": sh_windowing_convention(s.sh_windowing)},
-        "settings": s.as_dict(), "preset": preset, "volumes": volume_meta,
+        "settings": s.as_dict(), "preset": preset, "volumes": volume_meta, "warnings": warnings,
         "depth_map_size": s.depth_resolution + 2, "depth_far": depth_far,
         "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash
                   or scene.content_hash()},
@@ -261,6 +285,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)
+    # the process's high-water mark (a worker that baked before reports the larger of both)
+    stats["peak_rss_bytes"] = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
     written = json.loads((out_dir / "manifest.json").read_text())
     write_json_atomic(out_dir / "manifest.json", {**written, "timings": stats["timings"]})
     write_json_atomic(out_dir / "stats.json", stats)
