@@ -38,6 +38,7 @@ from tests import scenes
 RESULTS = Path(__file__).resolve().parent / "results"
 CACHE = RESULTS / "cache"
 OFFSET = 0.002
+HIDDEN_FRACTION = 0.02   # receivers under furniture (reference below 2% of the mean) are left out and counted
 
 
 def surface_receivers(scene, count: int, region: tuple, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -122,12 +123,16 @@ def _in_lattice(bake, points) -> np.ndarray:
 def receiver_case(name, scene, volumes, region, preset, rays, count, work, rng) -> dict:
     pts, nrm = surface_receivers(scene, count, region, rng)
     e_ref, e_l2 = reference_at(scene, pts, nrm, rays)
+    # rays never hit a point or spot light: the reference leaves punctual direct light out, as
+    # the probes do (DESIGN.md conventions), and keeps its bounced light
+    hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
+    pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
     out, stats, seconds = _bake(scene, volumes, preset, work)
     bake = load_bake(out)
     e = sample_irradiance(bake, pts, nrm)
     row = {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
            "bake_seconds": round(seconds, 2), "probes": stats.get("probes"),
-           "captured": int(sum(v.captured_count for v in bake.volumes)),
+           "captured": int(sum(v.captured_count for v in bake.volumes)), "hidden_receivers": int(hidden.sum()),
            "min_irradiance": float(e.min()), "errors": errors(e, e_ref, e_l2, nrm, _in_lattice(bake, pts))}
     return row
 

@@ -29,6 +29,7 @@ from .volumes import ProbeVolume
 
 VALID, RELOCATED, INACTIVE, INVALID = 0, 1, 2, 3
 STATE_NAMES = {VALID: "valid", RELOCATED: "relocated", INACTIVE: "inactive", INVALID: "invalid"}
+SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pushed off it (bench.receivers)
 CLOSED_THRESHOLD = 0.75  # back-face ratio (any material) that marks a probe inside a closed object
 
 
@@ -137,7 +138,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     state[inside] = INVALID
     reasons["no_geometry_within_reach"] = int((~inside & ~near).sum()) if not capture_empty else 0
     max_offset = relocation_fraction * float(cell.min())
-    margin = min(0.05 * float(cell.min()), 0.5 * max_offset)
+    margin = min(SURFACE_CLEARANCE * float(cell.min()), 0.5 * max_offset)
     # relocation: step through the nearest back face, if close enough
     rows = np.nonzero(inside)[0]
     if len(rows):
@@ -199,17 +200,22 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
 
 def _surface_within(caster: RayCaster, points_local: np.ndarray, radius: float,
                     triangle_count: int) -> tuple[np.ndarray, np.ndarray]:
-    """(P, 3) points -> the index of a triangle crossing one of the three axis-aligned segments
-    of half-length `radius` centred on each point (-1: none) and the hit's distance from the
-    point along that segment (inf: none)."""
+    """(P, 3) points -> the index of a triangle crossing one of six axis-aligned segments of
+    half-length `radius` near each point (-1: none) and the hit's distance from the point along
+    that segment (inf: none). The segments pass 1% of `radius` to either side of the point
+    (off its axis), so that a point exactly on an edge where two walls meet, which an on-axis
+    segment would cross only at a triangle's border, is still found."""
     axes = np.eye(3)
-    o = (points_local[:, None, :] - radius * axes[None]).reshape(-1, 3)
-    d = np.broadcast_to(axes[None], (len(points_local), 3, 3)).reshape(-1, 3)
+    skew = np.array([0.31, 0.57, 0.76]) / np.linalg.norm([0.31, 0.57, 0.76]) * (1e-2 * radius)
+    side = np.concatenate([skew - axes * (axes @ skew)[:, None], -(skew - axes * (axes @ skew)[:, None])])  # (6, 3)
+    seg = np.concatenate([axes, axes])                                                                     # (6, 3)
+    o = (points_local[:, None, :] - radius * seg[None] + side[None]).reshape(-1, 3)
+    d = np.broadcast_to(seg[None], (len(points_local), 6, 3)).reshape(-1, 3)
     hits = caster.trace(o, d, t_min=0.0, t_max=2.0 * radius)
-    dist = np.where(hits.hit & (hits.triangle < triangle_count), np.abs(hits.t - radius), np.inf).reshape(-1, 3)
+    dist = np.where(hits.hit & (hits.triangle < triangle_count), np.abs(hits.t - radius), np.inf).reshape(-1, 6)
     k = np.argmin(dist, axis=1)
     best = dist[np.arange(len(dist)), k]
-    tri = np.where(np.isfinite(best), hits.triangle.reshape(-1, 3)[np.arange(len(dist)), k], -1)
+    tri = np.where(np.isfinite(best), hits.triangle.reshape(-1, 6)[np.arange(len(dist)), k], -1)
     return tri, best
 
 

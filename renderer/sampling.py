@@ -36,6 +36,7 @@ WEIGHT_EPS = 1e-9            # PROBE_WEIGHT_EPS
 CRUSH_THRESHOLD = 0.2        # PROBE_CRUSH_THRESHOLD
 BACKFACE_FLOOR = 0.2         # PROBE_BACKFACE_FLOOR
 CONFIDENCE_FRACTION = 0.1    # PROBE_CONFIDENCE_FRACTION: visible share of a cell's say that counts as fully seen
+CELL_CONFIDENCE_FRACTION = 0.5  # PROBE_CELL_CONFIDENCE_FRACTION: visible share of the cell's DDGI weight
 CONFIDENCE_FLOOR = 0.05      # PROBE_CONFIDENCE_FLOOR: say of a probe behind the surface (it sees none of it)
 REACH_CELLS = 1.0            # PROBE_REACH_CELLS: full reach beyond the box, in the volume's largest cell side
 TIE_FRACTION = 1e-5          # PROBE_TIE_FRACTION: box distances this close tie (the first candidate wins)
@@ -208,6 +209,26 @@ def depth_moments_octahedral(depth: np.ndarray, probes: np.ndarray, dirs: np.nda
     return (m00 * (1 - fx) + m10 * fx) * (1 - fy) + (m01 * (1 - fx) + m11 * fx) * fy
 
 
+def visibility_octahedral(depth: np.ndarray, probes: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
+                          variance_floor: float) -> np.ndarray:
+    """The GLSL function: (M,) Chebyshev visibility of `dist` in each direction, bilinear over
+    the 4 nearest texels' own tests (depth : (N, S, S, 2) bordered; probes : (M,); dirs : (M, 3))."""
+    side = depth.shape[1]
+    p = octahedral_encode(dirs)
+    x = (p * 0.5 + 0.5) * (side - 2) + 0.5
+    x0 = np.clip(np.floor(x), 0, side - 2)
+    f = np.clip(x - x0, 0.0, 1.0)
+    c, r = x0[:, 0].astype(np.int64), x0[:, 1].astype(np.int64)
+    fx, fy = f[:, 0], f[:, 1]
+
+    def vis(rr, cc):
+        m = depth[probes, rr, cc]
+        return chebyshev_visibility(m[:, 0], m[:, 1], dist, variance_floor, 0.0)
+    top = vis(r, c) * (1 - fx) + vis(r, c + 1) * fx
+    bottom = vis(r + 1, c) * (1 - fx) + vis(r + 1, c + 1) * fx
+    return top * (1 - fy) + bottom * fy
+
+
 def depth_moments_sh(depth_sh: np.ndarray, probes: np.ndarray, dirs: np.ndarray) -> np.ndarray:
     """depth_sh : (N, 9, 2); -> (M, 2) (mean, mean^2) evaluated in each direction."""
     return np.einsum("mk,mkc->mc", sh_basis(dirs), depth_sh[probes])
@@ -267,9 +288,11 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         visible = np.ones(len(pos))
         if mode:
             u, dist = _normalize(biased - x, n)
-            m = (depth_moments_sh(vol.depth_sh, probe, u) if mode == DEPTH_MODES["sh"]
-                 else depth_moments_octahedral(vol.depth, probe, u))
-            visible = chebyshev_visibility(m[:, 0], m[:, 1], dist, k["variance_floor"], 0.0)
+            if mode == DEPTH_MODES["sh"]:
+                m = depth_moments_sh(vol.depth_sh, probe, u)
+                visible = chebyshev_visibility(m[:, 0], m[:, 1], dist, k["variance_floor"], 0.0)
+            else:
+                visible = visibility_octahedral(vol.depth, probe, u, dist, k["variance_floor"])
             w = w * np.maximum(visible, k["chebyshev_min"])
         w = np.where(captured, crush(w) * tri, 0.0)
         total += w[:, None] * e
@@ -278,10 +301,11 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         say = np.where(captured, np.sqrt(np.sqrt(tri)), 0.0)
         seen += say * front * visible
         open_say += say * (front + CONFIDENCE_FLOOR)
-    def share(part, whole):
-        return np.where(whole > 0, np.clip(part / (CONFIDENCE_FRACTION * np.where(whole > 0, whole, 1.0)), 0, 1), 0)
+    def share(part, whole, fraction):
+        return np.where(whole > 0, np.clip(part / (fraction * np.where(whole > 0, whole, 1.0)), 0, 1), 0)
 
-    confidence = np.maximum(share(seen, open_say), share(wsum, wsum_open))
+    confidence = np.maximum(share(seen, open_say, CONFIDENCE_FRACTION),
+                            share(wsum, wsum_open, CELL_CONFIDENCE_FRACTION))
     out = np.where((wsum > WEIGHT_EPS)[:, None],
                    confidence[:, None] * total / np.maximum(wsum, WEIGHT_EPS)[:, None], 0.0)
     if with_confidence:

@@ -1,7 +1,8 @@
 #version 450
 // Cube distances (atlas alpha) -> octahedral mean and mean-squared radial distance per probe
 // (interior texels only; renderer/project.py adds the one-texel border). Each octahedral
-// texel averages SUB x SUB directions spread over its footprint.
+// texel averages SUB x SUB directions spread over its footprint: the surfaces they hit, or the
+// miss distance where none hits.
 #include "include/octahedral.glsl"
 layout(local_size_x = 8, local_size_y = 8) in;
 
@@ -36,6 +37,7 @@ void main() {
     if (texel.x >= depth_size || texel.y >= depth_size) return;
     float sum = 0.0;
     float sum2 = 0.0;
+    float hits = 0.0;
     for (int sy = 0; sy < SUB; ++sy) {
         for (int sx = 0; sx < SUB; ++sx) {
             vec2 p = (vec2(texel) + (vec2(sx, sy) + 0.5) / float(SUB)) / float(depth_size) * 2.0 - 1.0;
@@ -47,11 +49,15 @@ void main() {
             int tile = probe * 6 + face;
             ivec2 origin = ivec2(tile % tiles.x, tile / tiles.x) * resolution;
             float dist = texelFetch(atlas, origin + ij, 0).a;
-            dist = dist < 0.0 ? miss_distance : dist;
-            sum += dist;
-            sum2 += dist * dist;
+            if (dist >= 0.0) {
+                sum += dist;
+                sum2 += dist * dist;
+                hits += 1.0;
+            }
         }
     }
-    float n = float(SUB * SUB);
-    moments[((probe_offset + probe) * depth_size + texel.y) * depth_size + texel.x] = vec2(sum / n, sum2 / n);
+    // moments of the surfaces the texel sees; misses count only where it sees none (a texel on a
+    // silhouette against the sky would otherwise average 0.6 m with 60 m and let light through)
+    vec2 m = hits > 0.0 ? vec2(sum / hits, sum2 / hits) : vec2(miss_distance, miss_distance * miss_distance);
+    moments[((probe_offset + probe) * depth_size + texel.y) * depth_size + texel.x] = m;
 }

@@ -89,8 +89,10 @@ def test_glsl_equals_numpy_twin_on_random_probes(gpu, rng, depth):
             got = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=1)
             e, wsum = sampling.sample_volume_irradiance(bake, v, pts, normals, views, depth)
             assert np.isfinite(got).all()
-            _assert_close_f32(got[:, :3], e)
-            _assert_close_f32(got[:, 3], wsum)
+            # octahedral visibility runs 4 cubed Chebyshev tests per probe on float32 moments
+            worst = 1e-3 if depth == "octahedral" else 3e-4
+            _assert_close_f32(got[:, :3], e, worst=worst)
+            _assert_close_f32(got[:, 3], wsum, worst=worst)
             w = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=2)[:, 0]
             np.testing.assert_allclose(w, sampling.volume_weight(bake, v, pts, normals), atol=1e-5)
         # the blend, with candidates in every order and with gaps

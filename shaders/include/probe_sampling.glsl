@@ -19,20 +19,22 @@
 //   For each of the 8 lattice probes i around g (capture position x_i, after relocation):
 //     trilinear   t_i = prod_k (off_k ? a_k : 1 - a_k)
 //     backface    w_i = ((dot(normalize(x_i - p), n) + 1) / 2)^2 + 0.2         (DDGI)
-//     visibility  d = |b - x_i|, u = (b - x_i) / d, moments (m1, m2) of the probe's radial
-//                 distance in direction u: octahedral map (bilinear over the bordered
+//     visibility  d = |b - x_i|, u = (b - x_i) / d; with moments (m1, m2) of the probe's radial
+//                 distance, chebyshev(m) = 1 if d <= m1, else (s / (s + (d - m1)^2))^3, with
+//                 s = max(m2 - m1^2, variance_floor)                             (DDGI);
+//                 octahedral maps: the bilinear mix of the 4 nearest texels' chebyshev (bordered
 //                 S x S map; bordered texel (col, row) has its centre at octahedral
-//                 ((col - 0.5) / D, (row - 0.5) / D) * 2 - 1, D = S - 2 interior texels)
-//                 or the seed's SH depth (m_k = sum_j Y_j(u) c_kj);
-//                 chebyshev = 1 if d <= m1, else (s / (s + (d - m1)^2))^3 clamped below at
-//                 chebyshev_min, with s = max(m2 - m1^2, variance_floor)       (DDGI)
+//                 ((col - 0.5) / D, (row - 0.5) / D) * 2 - 1, D = S - 2 interior texels), not
+//                 chebyshev of mixed moments, which lets light through silhouettes;
+//                 the seed's SH depth: chebyshev of m_k = sum_j Y_j(u) c_kj;
+//                 the weight uses it clamped below at chebyshev_min
 //                 w_i *= chebyshev (skipped when the volume's depth mode is 0, "none")
 //     crush       w_i < 0.2  ->  w_i *= w_i^2 / 0.2^2                           (DDGI)
 //     weight      W_i = w_i * t_i; probes in state 2 (inactive) or 3 (invalid) get W_i = 0.
 //   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l L_lm,i Y_lm(n) (A = pi,
 //               2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use).
 //   Confidence  c = max(c_cell, c_front), each in [0, 1], over captured probes (0 if none):
-//               c_cell = clamp(W / (PROBE_CONFIDENCE_FRACTION * W0)), W0 = sum crush(backface_i) t_i
+//               c_cell = clamp(W / (PROBE_CELL_CONFIDENCE_FRACTION * W0)), W0 = sum crush(backface_i) t_i
 //                 (the share of the cell's DDGI weight that visibility lets through);
 //               c_front = clamp(sum s_i f_i v_i / (PROBE_CONFIDENCE_FRACTION * sum s_i (f_i + 0.05)))
 //                 with f_i = max(dot(normalize(x_i - p), n), 0)^2 (a probe in front of the
@@ -99,7 +101,8 @@
 const float PROBE_WEIGHT_EPS = 1e-9;
 const float PROBE_CRUSH_THRESHOLD = 0.2;
 const float PROBE_BACKFACE_FLOOR = 0.2;
-const float PROBE_CONFIDENCE_FRACTION = 0.1;
+const float PROBE_CONFIDENCE_FRACTION = 0.1;       // c_front saturates at this visible share
+const float PROBE_CELL_CONFIDENCE_FRACTION = 0.5;  // c_cell saturates at this visible share
 const float PROBE_CONFIDENCE_FLOOR = 0.05;
 const float PROBE_REACH_CELLS = 1.0;
 const float PROBE_TIE_FRACTION = 1e-5;  // boxes this close in distance tie: the first candidate wins
@@ -191,6 +194,23 @@ vec2 probe_depth_octahedral(int first_texel, int side, vec3 dir) {
     return mix(mix(m00, m10, f.x), mix(m01, m11, f.x), f.y);
 }
 
+// Chebyshev visibility of `dist` in direction dir, bilinear over the 4 nearest texels' own
+// tests (not the test of bilinear moments: across a silhouette against the sky the blended
+// mean and variance would let every distance through)
+float probe_visibility_octahedral(int first_texel, int side, vec3 dir, float dist, float variance_floor) {
+    vec2 p = octahedral_encode(dir);
+    float interior = float(side - 2);
+    vec2 x = (p * 0.5 + 0.5) * interior + 0.5;
+    vec2 x0 = clamp(floor(x), vec2(0.0), vec2(float(side - 2)));
+    vec2 f = clamp(x - x0, vec2(0.0), vec2(1.0));
+    int i = first_texel + int(x0.y) * side + int(x0.x);
+    float v00 = chebyshev_visibility(probe_depth[i], dist, variance_floor, 0.0);
+    float v10 = chebyshev_visibility(probe_depth[i + 1], dist, variance_floor, 0.0);
+    float v01 = chebyshev_visibility(probe_depth[i + side], dist, variance_floor, 0.0);
+    float v11 = chebyshev_visibility(probe_depth[i + side + 1], dist, variance_floor, 0.0);
+    return mix(mix(v00, v10, f.x), mix(v01, v11, f.x), f.y);
+}
+
 // (mean, mean^2) from the seed's SH depth in direction dir
 vec2 probe_depth_sh_moments(int probe, vec3 dir) {
     float y[9];
@@ -246,10 +266,10 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
             vec3 probe_to_point = biased - ps.xyz;
             float dist = length(probe_to_point);
             vec3 dir = dist > 0.0 ? probe_to_point / dist : normal;
-            vec2 m = mode == PROBE_DEPTH_SH
-                ? probe_depth_sh_moments(probe, dir)
-                : probe_depth_octahedral(v.depth_info.w + local_probe * side * side, side, dir);
-            visible = chebyshev_visibility(m, dist, v.axis_z.w, 0.0);
+            visible = mode == PROBE_DEPTH_SH
+                ? chebyshev_visibility(probe_depth_sh_moments(probe, dir), dist, v.axis_z.w, 0.0)
+                : probe_visibility_octahedral(v.depth_info.w + local_probe * side * side, side, dir, dist,
+                                              v.axis_z.w);
             w *= max(visible, v.cell_params.w);
         }
         w = probe_crush(w) * tri;
@@ -262,7 +282,7 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
     }
     weight_sum = wsum;
     float c_front = open > 0.0 ? clamp(seen / (PROBE_CONFIDENCE_FRACTION * open), 0.0, 1.0) : 0.0;
-    float c_cell = wsum_open > 0.0 ? clamp(wsum / (PROBE_CONFIDENCE_FRACTION * wsum_open), 0.0, 1.0) : 0.0;
+    float c_cell = wsum_open > 0.0 ? clamp(wsum / (PROBE_CELL_CONFIDENCE_FRACTION * wsum_open), 0.0, 1.0) : 0.0;
     confidence = max(c_front, c_cell);
     return wsum > PROBE_WEIGHT_EPS ? confidence * sum / wsum : vec3(0.0);
 }
