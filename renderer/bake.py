@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .auto_volumes import auto_volume_specs
 from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
@@ -104,7 +105,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
     if not diagonal > 0:
         raise SceneError("the scene has no extent (all vertices coincide)")
-    vols = parse_volumes(volumes, bounds, s.auto_probes_per_axis)
+    auto = isinstance(volumes, str) and volumes == "auto"
+    vols = parse_volumes(volumes, bounds, s.auto_probes_per_axis)   # validates; "auto" is refined below
     if cameras:
         for cam in cameras:
             validate_camera(cam)
@@ -119,6 +121,10 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stats["gl_renderer"] = gpu.renderer
         caster = make_ray_caster(gpu, tris_local, s.ray_backend)
         stats["ray_backend"] = type(caster).__name__
+        if auto:
+            specs, stats["auto_volumes"] = auto_volume_specs(tris_local, bounds, origin, caster,
+                                                             s.auto_probes_per_axis, s.backface_threshold)
+            vols = parse_volumes(specs, bounds)
         plans: list[ProbePlan] = []
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
         # inside a closed double-sided box is found; bench.leak measured the relaxed variant

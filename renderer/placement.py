@@ -160,7 +160,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # from there sees both of its sides (a zero-thickness wall). Push them off it by `margin`,
     # to the side that passes the inside test (the front side when both do).
     if margin > 0 and len(tris_local):
-        for _ in range(2):
+        for attempt in range(3):   # a probe in a room's corner sits on three walls
             rows = np.nonzero(state != INACTIVE)[0]   # also "inside" ones: a probe on a face looks inside
             if not len(rows):
                 break
@@ -180,7 +180,11 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             for side in (1.0, -1.0):  # the front side first
                 q = p + normal * (side * margin - signed)[:, None]
                 inside2, ratio2, near2, _, _ = test(q)
-                ok = ~inside2 & (near2 | capture_empty) & (best < 0)
+                # still on another surface (a corner): the inside test is not yet meaningful, take
+                # the front side and let the next pass push it off that surface too
+                on_next = (_surface_within(caster, q, 0.5 * margin, len(tris_local))[0] >= 0) \
+                    if side > 0 and attempt < 2 else np.zeros(len(q), bool)
+                ok = (~inside2 | on_next) & (near2 | capture_empty) & (best < 0)
                 best = np.where(ok, len(cands), best)
                 best_ratio = np.where(ok, ratio2, best_ratio)
                 cands.append(q)

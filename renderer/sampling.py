@@ -39,6 +39,7 @@ CONFIDENCE_FRACTION = 0.1    # PROBE_CONFIDENCE_FRACTION: visible share of a cel
 CELL_CONFIDENCE_FRACTION = 0.5  # PROBE_CELL_CONFIDENCE_FRACTION: visible share of the cell's DDGI weight
 CONFIDENCE_FLOOR = 0.05      # PROBE_CONFIDENCE_FLOOR: say of a probe behind the surface (it sees none of it)
 REACH_CELLS = 1.0            # PROBE_REACH_CELLS: full reach beyond the box, in the volume's largest cell side
+SKIN_CELLS = 0.05            # PROBE_SKIN_CELLS: full weight this far outside the box (x smallest cell)
 TIE_FRACTION = 1e-5          # PROBE_TIE_FRACTION: box distances this close tie (the first candidate wins)
 HEADER_VEC4S = 8             # vec4s per ProbeVolume in the GLSL struct
 _CHUNK = 1 << 18             # points per compute dispatch
@@ -324,15 +325,17 @@ def volume_outside(vol: VolumeData, points: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def volume_weight(bake: BakeData, volume: int, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """The GLSL function: 1 inside the box; outside, fade x mix(occlusion, 1, fade) with
-    fade = clamp(1 - e / blend_distance) and occlusion = clamp((1 - n . u) / 2), u the direction
-    from the box's closest point. (N,) float64."""
+    """The GLSL function: 1 inside the box and its skin (SKIN_CELLS smallest cells); beyond,
+    fade x mix(occlusion, 1, fade) with fade = clamp(1 - e / blend_distance), e the distance past
+    the skin, and occlusion = clamp((1 - n . u) / 2), u the direction from the box's closest
+    point. (N,) float64."""
     vol = bake.volumes[volume]
     pos = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.asarray(normals, np.float64).reshape(-1, 3)
     if vol.captured_count == 0:
         return np.zeros(len(pos))
     e, u = volume_outside(vol, pos)
+    e = np.maximum(e - SKIN_CELLS * float(vol.cell_size.min()), 0.0)
     fade = np.clip(1.0 - e / vol.blend_distance, 0.0, 1.0) if vol.blend_distance > 0 else np.zeros(len(pos))
     occlusion = np.clip(0.5 - 0.5 * np.einsum("ij,ij->i", n, u), 0.0, 1.0)
     return np.where(e <= 0, 1.0, fade * (occlusion + (1.0 - occlusion) * fade))
@@ -395,16 +398,25 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
             pr[rows, cols] = bake.volumes[v].priority
             if bake.volumes[v].captured_count:
                 dist[rows, cols] = volume_outside(bake.volumes[v], pos[rows])[0]
+    views = None if view_dirs is None else np.asarray(view_dirs, np.float64).reshape(-1, 3)
+    est = np.zeros(cand.shape + (3,))
+    conf = np.zeros(cand.shape)
+    for v in range(count):
+        for k in range(3):
+            rows = np.nonzero((cand[:, k] == v) & ok[:, k] & (w[:, k] > 0))[0]
+            if len(rows):
+                est[rows, k], _, conf[rows, k] = sample_volume_irradiance(
+                    bake, v, pos[rows], n[rows], None if views is None else views[rows], depth, params,
+                    with_confidence=True)
     a = w.copy()
     for k in range(3):
         for j in range(3):
             if j != k:
                 suppress = ok[:, j] & ok[:, k] & (pr[:, j] > pr[:, k])
-                a[:, k] = np.where(suppress, a[:, k] * (1.0 - w[:, j]), a[:, k])
-    a = np.where(ok, a, 0.0)
-    inner = np.zeros((len(pos), 3))
-    blend_seen = np.zeros(len(pos))
-    views = None if view_dirs is None else np.asarray(view_dirs, np.float64).reshape(-1, 3)
+                a[:, k] = np.where(suppress, a[:, k] * (1.0 - w[:, j] * conf[:, j]), a[:, k])
+    a = np.where(ok & (w > 0), a, 0.0)
+    inner = np.einsum("nk,nkc->nc", a, est)
+    blend_seen = (a * conf).sum(axis=1)
     blend_total = a.sum(axis=1)
     best = np.full(len(pos), np.inf)
     nearest_vol = np.full(len(pos), -1, np.int64)
@@ -414,14 +426,6 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
         nearest_vol = np.where(closer, cand[:, k], nearest_vol)
     rest = np.zeros((len(pos), 3))
     for v in range(count):
-        for k in range(3):
-            rows = np.nonzero((cand[:, k] == v) & (a[:, k] > 0))[0]
-            if len(rows):
-                e, _, c = sample_volume_irradiance(bake, v, pos[rows], n[rows],
-                                                   None if views is None else views[rows], depth, params,
-                                                   with_confidence=True)
-                inner[rows] += a[rows, k, None] * e
-                blend_seen[rows] += a[rows, k] * c
         rows = np.nonzero((blend_total < 1.0) & (nearest_vol == v))[0]
         if len(rows):
             f = volume_reach_weight(bake, v, pos[rows])

@@ -140,24 +140,19 @@ def parse_volume(spec: dict, index: int = 0, max_probes: int = 1_000_000) -> Pro
 
 def parse_volumes(specs, bounds: np.ndarray, auto_probes_per_axis: int = 8,
                   max_probes: int = 1_000_000) -> list[ProbeVolume]:
-    """A list of specs, or "auto": one volume fitted inside the scene bounds (2, 3) with
-    `auto_probes_per_axis` probes along its longest axis and the same spacing on the others,
-    the lattice inset by half a cell from the bounds."""
+    """A list of specs, or "auto" resolved from the bounds (2, 3) alone: one volume fitted
+    inside them with `auto_probes_per_axis` probes along the longest axis, the lattice inset by
+    half a cell (renderer/auto_volumes.py `bounds_volume`). The bake resolves "auto" from the
+    geometry instead (`auto_volume_specs`: a lattice per enclosed space plus this one)."""
+    from .auto_volumes import bounds_volume
+
     if isinstance(specs, str):
         if specs != "auto":
             raise VolumeError(f"volumes must be a list of volume specs or \"auto\", got {specs!r}")
         lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
-        size = hi - lo
-        if not (size.max() > 0):
+        if not ((hi - lo).max() > 0):
             raise VolumeError("auto volume: the scene has no extent (no geometry)")
-        spacing = size.max() / auto_probes_per_axis
-        counts = np.maximum(np.round(size / spacing).astype(int), 1)
-        resolution = np.maximum(counts, 2)
-        half = np.where(counts >= 2, (size - size / counts) / 2, np.maximum(size, spacing) * 0.25)
-        half = np.maximum(half, 1e-6 * size.max())
-        spec = {"name": "auto", "center": ((lo + hi) / 2).tolist(), "half_extents": half.tolist(),
-                "resolution": resolution.tolist()}
-        return [parse_volume(spec, 0, max_probes)]
+        return [parse_volume(bounds_volume(bounds, auto_probes_per_axis), 0, max_probes)]
     if not isinstance(specs, list | tuple) or not specs:
         raise VolumeError("volumes must be a non-empty list of volume specs, or \"auto\"")
     volumes = [parse_volume(s, i, max_probes) for i, s in enumerate(specs)]

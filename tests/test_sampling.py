@@ -304,7 +304,8 @@ def test_volume_weight_and_priority(rng):
     n = np.tile([-1.0, 0.0, 0.0], (len(xs), 1))   # facing the small volume
     e = sampling.sample_irradiance(bake, pts, n, use_gpu=False, depth="none")[:, 0]
     lo, hi = np.pi * sh_basis(up)[0, 0], 3 * np.pi * sh_basis(up)[0, 0]
-    assert np.allclose(e[xs <= 0.5], lo) and np.allclose(e[xs >= 1.0], hi)
+    skin = sampling.SKIN_CELLS * float(small.cell_size.min())   # full weight a little past the box
+    assert np.allclose(e[xs <= 0.5 + skin], lo) and np.allclose(e[xs >= 1.0 + skin], hi)
     assert (np.diff(e) >= -1e-12).all() and np.abs(np.diff(e)).max() < 0.2 * (hi - lo)
     # occlusion: a surface facing away from the small volume gets less of it
     w_toward = sampling.volume_weight(bake, 1, pts[40:41], n[40:41])

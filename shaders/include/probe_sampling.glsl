@@ -48,8 +48,10 @@
 //               weight_sum, c in confidence.
 //
 // volume_weight(volume, p, n):
-//   1 inside the box. Outside, with o = the point's offset from the box's closest point
-//   (distance e = |o|, world direction u = R o / e):
+//   1 inside the box and within a skin of PROBE_SKIN_CELLS (0.05) smallest cells around it (the
+//   margin placement pushes probes off surfaces by: receivers on a wall the box ends at stay
+//   inside). Beyond, with o = the point's offset from the box's closest point (distance
+//   e = |o| - skin, world direction u = R o / |o|):
 //     fade = clamp(1 - e / blend_distance, 0, 1)   (0 when blend_distance = 0)
 //     occlusion = clamp((1 - dot(n, u)) / 2, 0, 1)   (1 for a surface facing the volume,
 //                                                    0 for one facing straight away)
@@ -65,8 +67,10 @@
 //
 // sample_irradiance_blended(p, n, v, candidates):
 //   Up to 3 volume indices (-1 = none). w_k = volume_weight; a higher priority suppresses lower
-//   ones: a_k = w_k * prod_{j: priority_j > priority_k} (1 - w_j) (equal priorities blend by
-//   weight). With E_k = c_k Ê_k from sample_volume_irradiance:
+//   ones as far as it sees the point: a_k = w_k * prod_{j: priority_j > priority_k} (1 - w_j c_j)
+//   (equal priorities blend by weight; a room's lattice that cannot see the outer face of its
+//   zero-thickness wall leaves it to the outdoor lattice). With E_k = c_k Ê_k from
+//   sample_volume_irradiance:
 //     inner = sum a_k E_k / max(1, sum a_k c_k)
 //     E = max(inner + (1 - min(1, sum a_k)) * f_n E_n, 0)
 //   with n the candidate whose box is nearest (the first on ties within 1e-5 relative) and f_n its
@@ -105,6 +109,7 @@ const float PROBE_CONFIDENCE_FRACTION = 0.1;       // c_front saturates at this 
 const float PROBE_CELL_CONFIDENCE_FRACTION = 0.5;  // c_cell saturates at this visible share
 const float PROBE_CONFIDENCE_FLOOR = 0.05;
 const float PROBE_REACH_CELLS = 1.0;
+const float PROBE_SKIN_CELLS = 0.05;   // full weight this far outside the box (x smallest cell)
 const float PROBE_TIE_FRACTION = 1e-5;  // boxes this close in distance tie: the first candidate wins
 const int PROBE_DEPTH_NONE = 0;
 const int PROBE_DEPTH_OCTAHEDRAL = 1;
@@ -302,6 +307,8 @@ float volume_weight(int volume, vec3 world_pos, vec3 normal) {
     if (v.depth_info.z <= 0) return 0.0;
     vec3 u;
     float e = probe_volume_outside(v, world_pos, u);
+    float skin = PROBE_SKIN_CELLS * min(v.cell_params.x, min(v.cell_params.y, v.cell_params.z));
+    e = max(e - skin, 0.0);
     if (e <= 0.0) return 1.0;
     float blend = v.center_blend.w;
     float fade = blend > 0.0 ? clamp(1.0 - e / blend, 0.0, 1.0) : 0.0;
@@ -322,26 +329,33 @@ vec3 sample_irradiance_blended(vec3 world_pos, vec3 normal, vec3 view_dir, ivec3
     int count = probe_volume_count();
     float w[3];
     float priority[3];
+    float conf[3];
+    vec3 est[3];
     bool ok[3];
     for (int k = 0; k < 3; ++k) {
         ok[k] = candidates[k] >= 0 && candidates[k] < count;
         w[k] = ok[k] ? volume_weight(candidates[k], world_pos, normal) : 0.0;
         priority[k] = ok[k] ? probe_volumes[candidates[k]].half_priority.w : 0.0;
+        conf[k] = 0.0;
+        est[k] = vec3(0.0);
+        if (w[k] > 0.0) {
+            float ws;
+            est[k] = sample_volume_irradiance(candidates[k], world_pos, normal, view_dir, ws, conf[k]);
+        }
     }
     vec3 inner = vec3(0.0);
     float blend_total = 0.0;
     float blend_seen = 0.0;
     for (int k = 0; k < 3; ++k) {
-        if (!ok[k]) continue;
+        if (!ok[k] || w[k] <= 0.0) continue;
         float ak = w[k];
         for (int j = 0; j < 3; ++j) {
-            if (ok[j] && j != k && priority[j] > priority[k]) ak *= 1.0 - w[j];
+            if (ok[j] && j != k && priority[j] > priority[k]) ak *= 1.0 - w[j] * conf[j];
         }
         if (ak <= 0.0) continue;
-        float ws, ck;
-        inner += ak * sample_volume_irradiance(candidates[k], world_pos, normal, view_dir, ws, ck);
+        inner += ak * est[k];
         blend_total += ak;
-        blend_seen += ak * ck;
+        blend_seen += ak * conf[k];
     }
     vec3 e = inner / max(1.0, blend_seen);
     if (blend_total < 1.0) {

@@ -1,0 +1,217 @@
+"""`"auto"` volumes that fit the scene: a lattice per enclosed space, plus one for the rest.
+
+Design note. A file's bounds are a poor probe box: a living room with a yard and a foundation
+spends most probes on the yard and inside the foundation, and a lattice that straddles a room's
+walls puts probes outside it (in sunlight above the roof) into the cells of receivers inside.
+So `auto` looks at the geometry first:
+
+1. Sample the scene's bounds on a grid (ENCLOSURE_SAMPLES cells on the longest axis) and cast
+   ENCLOSURE_RAYS rays from every cell centre. A point whose rays mostly hit back faces is
+   inside geometry (the classification's rule); one whose rays hit a surface in at least
+   ENCLOSED_HIT_FRACTION of directions is *enclosed* (a room: it sees no sky).
+2. Enclosed cells joined to their 6-neighbours where no surface lies between them form
+   enclosures (two rooms either side of a thin wall are two); each one larger than
+   MIN_ENCLOSURE_CELLS gets a volume: the box of its cells' centres, each face then moved out to
+   the wall (rays from the face along its normal; capped at one sample cell), stopping just
+   short of it: the border probes sit on the walls' inner side (placement pushes them off the
+   surfaces, inwards) and the walls' receivers lie within the volume's skin (sampling gives a
+   volume full weight within 0.05 cells of its box). Spacing: auto_probes_per_axis^3 probes
+   over the box's volume, priority 1, blend distance one cell: where the enclosure opens onto
+   the rest of the scene it fades into the outdoor lattice, and beyond its walls, which its
+   probes cannot see, sampling leaves the point to the outdoor lattice (a volume suppresses
+   lower priorities only as far as its probes see the point).
+3. Geometry outside every enclosure (a yard, outer walls, an open courtyard) gets the old
+   `auto` volume over the whole bounds (auto_probes_per_axis on the longest axis), priority 0,
+   so enclosures win inside their box and the outdoor lattice lights everything else. A scene
+   with no enclosure (open to the sky everywhere) gets only that volume, as before.
+
+The total is capped at MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 probes for all the
+enclosures together (their spacing grows uniformly past it). Everything is deterministic (fixed
+directions, no random numbers), in the scene's local frame (triangles_local = world - origin).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .sh import fibonacci_sphere
+
+ENCLOSURE_SAMPLES = 32          # sample cells on the bounds' longest axis
+ENCLOSURE_RAYS = 48             # rays per sample point
+ENCLOSED_HIT_FRACTION = 0.97    # share of rays that must hit a surface for "enclosed"
+MIN_ENCLOSURE_CELLS = 64        # smaller enclosed pockets (under a sofa, behind a block) get none
+MIN_ENCLOSURE_SHARE = 0.01      # nor do pockets under this share of the sampled cells
+MAX_ENCLOSURE_PROBE_FACTOR = 4  # all enclosures together: at most this many x auto_probes_per_axis^3 probes
+WALL_INSET = 0.01               # the box's faces end this fraction of a sample cell short of the wall
+
+
+def bounds_volume(bounds: np.ndarray, probes_per_axis: int, name: str = "auto") -> dict:
+    """The old auto volume: the bounds (2, 3) with `probes_per_axis` on the longest axis, the same
+    spacing on the others, the lattice inset by half a cell. Returns a volume spec."""
+    lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
+    size = hi - lo
+    spacing = size.max() / probes_per_axis
+    counts = np.maximum(np.round(size / spacing).astype(int), 1)
+    resolution = np.maximum(counts, 2)
+    half = np.where(counts >= 2, (size - size / counts) / 2, np.maximum(size, spacing) * 0.25)
+    half = np.maximum(half, 1e-6 * size.max())
+    return {"name": name, "center": ((lo + hi) / 2).tolist(), "half_extents": half.tolist(),
+            "resolution": resolution.tolist()}
+
+
+def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_threshold: float):
+    """Sample grid over the box lo_local + [0, size]: -> (dims (3,) int, cell (float), enclosed
+    (nz, ny, nx) bool, centres (nz, ny, nx, 3) local)."""
+    cell = float(size.max()) / ENCLOSURE_SAMPLES
+    dims = np.maximum(np.ceil(size / cell - 1e-9).astype(np.int64), 1)
+    axes = [lo_local[k] + (np.arange(dims[k]) + 0.5) * (size[k] / dims[k]) for k in range(3)]
+    z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
+    centres = np.stack([x, y, z], axis=-1)
+    pts = centres.reshape(-1, 3)
+    dirs = fibonacci_sphere(ENCLOSURE_RAYS)
+    reach = 2.0 * float(np.linalg.norm(size))
+    hit = np.zeros(len(pts))
+    back = np.zeros(len(pts))
+    chunk = max(1, 1 << 20 // ENCLOSURE_RAYS)
+    for start in range(0, len(pts), chunk):
+        p = pts[start:start + chunk]
+        o = np.repeat(p, ENCLOSURE_RAYS, axis=0)
+        d = np.tile(dirs, (len(p), 1))
+        hits = caster.trace(o, d, t_min=0.0, t_max=reach)
+        h = hits.hit.reshape(len(p), ENCLOSURE_RAYS)
+        b = (hits.hit & hits.back).reshape(len(p), ENCLOSURE_RAYS)
+        hit[start:start + len(p)] = h.mean(axis=1)
+        back[start:start + len(p)] = b.mean(axis=1)
+    inside = back > backface_threshold
+    enclosed = (~inside) & (hit >= ENCLOSED_HIT_FRACTION)
+    return dims, cell, enclosed.reshape(tuple(dims[::-1])), centres
+
+
+def enclosure_labels(caster, enclosed: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, int]:
+    """Connected enclosures: enclosed sample cells (nz, ny, nx) joined to their 6-neighbours
+    unless a surface lies between the two centres (one ray each), so two rooms either side of a
+    thin wall are two enclosures. -> labels (nz, ny, nx) int (-1 outside) and their count."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    index = np.full(enclosed.shape, -1, np.int64)
+    index[enclosed] = np.arange(int(enclosed.sum()))
+    rows, cols = [], []
+    for axis in range(3):          # array axes are (z, y, x)
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        both = enclosed[tuple(a)] & enclosed[tuple(b)]
+        if not both.any():
+            continue
+        pa, pb = centres[tuple(a)][both], centres[tuple(b)][both]
+        step = pb - pa
+        length = np.linalg.norm(step, axis=1)
+        hits = caster.trace(pa, step / length[:, None], t_min=0.0, t_max=length, any_hit=True)
+        open_pair = ~hits.hit
+        rows.append(index[tuple(a)][both][open_pair])
+        cols.append(index[tuple(b)][both][open_pair])
+    n = int(enclosed.sum())
+    labels = np.full(enclosed.shape, -1, np.int64)
+    if n == 0:
+        return labels, 0
+    r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    graph = coo_matrix((np.ones(len(r)), (r, c)), shape=(n, n))
+    count, which = connected_components(graph, directed=False)
+    labels[enclosed] = which
+    return labels, int(count)
+
+
+def _wall_distance(caster, face_points: np.ndarray, normal: np.ndarray, limit: float) -> float:
+    """Distance from a box face (points (M, 3) on it) to the wall along `normal`: the 75th
+    percentile of the hits within `limit` (furniture against the wall is nearer and takes less
+    of the face than the wall), 0 when fewer than a quarter hit."""
+    hits = caster.trace(face_points, np.broadcast_to(normal, face_points.shape), t_min=0.0, t_max=limit)
+    t = hits.t[hits.hit]
+    if len(t) < max(1, len(face_points) // 4):
+        return 0.0
+    return float(np.percentile(t, 75))
+
+
+def _face_points(lo: np.ndarray, hi: np.ndarray, axis: int, side: int, count: int = 7) -> np.ndarray:
+    """(count^2, 3) points spread over one face of the box lo..hi (inset 10% from its edges)."""
+    others = [k for k in range(3) if k != axis]
+    u = np.linspace(0.1, 0.9, count)
+    a, b = np.meshgrid(u, u, indexing="ij")
+    pts = np.zeros((count * count, 3))
+    pts[:, axis] = hi[axis] if side > 0 else lo[axis]
+    pts[:, others[0]] = lo[others[0]] + a.ravel() * (hi[others[0]] - lo[others[0]])
+    pts[:, others[1]] = lo[others[1]] + b.ravel() * (hi[others[1]] - lo[others[1]])
+    return pts
+
+
+def auto_volume_specs(triangles_local: np.ndarray, bounds: np.ndarray, origin: np.ndarray, caster,
+                      probes_per_axis: int, backface_threshold: float = 0.25) -> tuple[list[dict], dict]:
+    """The `"auto"` volume specs (world coordinates) and a report for stats.json.
+
+    triangles_local : (T, 3, 3) triangles minus `origin`; bounds : (2, 3) world; caster : a
+    RayCaster over triangles_local."""
+    lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
+    size = hi - lo
+    dims, cell, enclosed, centres = enclosure_samples(caster, lo - origin, size, backface_threshold)
+    labels, count = enclosure_labels(caster, enclosed, centres)
+    boxes = []
+    smallest = max(MIN_ENCLOSURE_CELLS, MIN_ENCLOSURE_SHARE * labels.size)
+    for k in range(count):
+        mask = labels == k
+        if mask.sum() < smallest:
+            continue
+        c = centres[mask]
+        box_lo, box_hi = c.min(axis=0), c.max(axis=0)
+        for axis in range(3):
+            for side in (-1, 1):
+                normal = np.zeros(3)
+                normal[axis] = side
+                t = _wall_distance(caster, _face_points(box_lo, box_hi, axis, side), normal, 1.5 * cell)
+                grow = max(min(t, cell) - WALL_INSET * cell, 0.0) if t > 0 else 0.5 * cell
+                if side > 0:
+                    box_hi[axis] += grow
+                else:
+                    box_lo[axis] -= grow
+        boxes.append((box_lo, box_hi, int(mask.sum())))
+    specs: list[dict] = []
+    report = {"sample_cell": cell, "sample_dims": dims.tolist(), "enclosed_samples": int(enclosed.sum()),
+              "enclosures": []}
+    if boxes:
+        target = probes_per_axis ** 3
+        volumes = np.array([float(np.prod(b[1] - b[0])) for b in boxes])
+        spacing = np.cbrt(volumes / target)
+        counts = [np.maximum(np.round((b[1] - b[0]) / s).astype(int), 2) for b, s in zip(boxes, spacing, strict=True)]
+        total = sum(int(np.prod(c)) for c in counts)
+        cap = MAX_ENCLOSURE_PROBE_FACTOR * target
+        if total > cap:
+            spacing = spacing * np.cbrt(total / cap)
+            counts = [np.maximum(np.round((b[1] - b[0]) / s).astype(int), 2)
+                      for b, s in zip(boxes, spacing, strict=True)]
+        for i, ((b_lo, b_hi, n_cells), res) in enumerate(zip(boxes, counts, strict=True)):
+            w_lo, w_hi = b_lo + origin, b_hi + origin
+            cell_size = float(((w_hi - w_lo) / np.maximum(res - 1, 1)).max())
+            specs.append({"name": f"auto_enclosure{i}", "min": w_lo.tolist(), "max": w_hi.tolist(),
+                          "resolution": res.tolist(), "priority": 1.0, "blend_distance": cell_size})
+            report["enclosures"].append({"min": w_lo.tolist(), "max": w_hi.tolist(), "samples": n_cells,
+                                         "resolution": res.tolist()})
+    outdoor = _outdoor_area_fraction(triangles_local, boxes, cell)
+    report["outdoor_area_fraction"] = outdoor
+    if not boxes or outdoor > 0.01:
+        specs.append({**bounds_volume(bounds, probes_per_axis), "priority": 0.0})
+    return specs, report
+
+
+def _outdoor_area_fraction(triangles_local: np.ndarray, boxes: list, cell: float) -> float:
+    """Share of the scene's triangle area whose centroids lie outside every enclosure box grown
+    by one sample cell."""
+    tri = np.asarray(triangles_local, float)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    if not boxes or area.sum() <= 0:
+        return 1.0
+    centroid = tri.mean(axis=1)
+    inside = np.zeros(len(tri), bool)
+    for b_lo, b_hi, _ in boxes:
+        inside |= ((centroid >= b_lo - cell) & (centroid <= b_hi + cell)).all(axis=1)
+    return float(area[~inside].sum() / area.sum())
