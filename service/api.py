@@ -417,6 +417,16 @@ def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str
         message = str(exc)
         code = "too_many_probes" if ("limit" in message or "too many probes" in message) else "volume_invalid"
         raise ApiError(422, code, message) from None
+    if volumes == "auto":
+        # the worker fits "auto" to the geometry (renderer/auto_volumes.py): the bounds lattice
+        # plus at most MAX_ENCLOSURE_PROBE_FACTOR x n^3 probes of enclosures; the key stays "auto"
+        from renderer.auto_volumes import MAX_ENCLOSURE_PROBE_FACTOR
+
+        most = parsed[0].probe_count + MAX_ENCLOSURE_PROBE_FACTOR * resolved.auto_probes_per_axis ** 3
+        if most > max_probes:
+            raise ApiError(422, "too_many_probes",
+                           f"auto volumes may ask for up to {most} probes; the limit is {max_probes}")
+        return {**request, "volumes": "auto", "settings": resolved.as_dict()}
     return {
         **request,
         "volumes": [v.spec() for v in parsed],
