@@ -142,6 +142,15 @@ class ProbeCapture:
         info[:len(tris), 0:2] = cache.tri_base
         info[:len(tris), 2] = cache.tri_level
         self.surface_tris = gpu.buffer(np.ascontiguousarray(info))
+        cut_index = np.full((max(len(tris), 1), 2), -1, np.int32)
+        cuts = np.zeros((1, 32), np.float32)    # per cut cell: 6 planes (vec4), then 2 ivec4 of masks
+        if cache.cut_offset is not None:
+            cut_index[:len(tris)] = cache.cut_offset
+            cuts = np.zeros((len(cache.cut_plane), 32), np.float32)
+            cuts[:, :24] = cache.cut_plane.reshape(-1, 24)
+            cuts.view(np.int32)[:, 24:30] = cache.cut_mask
+        self.surface_cut_index = gpu.buffer(np.ascontiguousarray(cut_index))
+        self.surface_cuts = gpu.buffer(np.ascontiguousarray(cuts))
         self.surface_cache = gpu.buffer(reserve=max(cache.size, 1) * 16)
         self.probes = gpu.buffer(reserve=batch * 16)
         self.program = gpu.program("capture.vert", "capture.frag")
@@ -181,6 +190,8 @@ class ProbeCapture:
         self.surface_cache.bind_to_storage_buffer(1)
         self.tri_data.bind_to_storage_buffer(2)
         self.probes.bind_to_storage_buffer(4)
+        self.surface_cut_index.bind_to_storage_buffer(5)
+        self.surface_cuts.bind_to_storage_buffer(6)
         self.program["probe_base"] = 0
         self.vao.render(moderngl.TRIANGLES, vertices=self.vertex_count, instances=count * 6)
         for i in range(4):

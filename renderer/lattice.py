@@ -53,3 +53,32 @@ def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
     idx[flat] = 0
     w[flat] = np.array([1.0, 0.0, 0.0])
     return idx, w
+
+
+def lattice_cells(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The sub-triangle (cell) of the lattice that (u, v) : (N,) falls in, on triangles of `level`
+    (N,): 2 * lattice_index(level - 1, i, j) + upper, the same (i, j, upper) as
+    `lattice_weights`; 0 on level 0. (N,) int64 in [0, level (level + 1))."""
+    k = np.asarray(level, dtype=np.int64)
+    kf = np.maximum(k, 1).astype(np.float64)
+    s = np.clip(np.asarray(u, np.float64), 0.0, 1.0) * kf
+    t = np.clip(np.asarray(v, np.float64), 0.0, 1.0) * kf
+    j = np.clip(np.floor(t).astype(np.int64), 0, np.maximum(k - 1, 0))
+    i = np.clip(np.floor(s).astype(np.int64), 0, np.maximum(k - 1 - j, 0))
+    upper = ((s - i) + (t - j) > 1.0) & (i + j <= k - 2)
+    return np.where(k > 0, 2 * lattice_index(np.maximum(k - 1, 0), i, j) + upper, 0)
+
+
+def lattice_cell_vertices(level: int) -> np.ndarray:
+    """(level (level + 1), 3) local vertex indices of every cell of a level >= 1 lattice, in
+    `lattice_weights` order (lower (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j));
+    -1 rows for the unused upper slots on the diagonal."""
+    k = int(level)
+    out = np.full((k * (k + 1), 3), -1, np.int64)
+    for j in range(k):
+        for i in range(k - j):
+            c = 2 * lattice_index(k - 1, i, j)
+            out[c] = [lattice_index(k, i, j), lattice_index(k, i + 1, j), lattice_index(k, i, j + 1)]
+            if i + j <= k - 2:
+                out[c + 1] = [lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1), lattice_index(k, i + 1, j)]
+    return out

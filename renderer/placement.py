@@ -150,7 +150,10 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
         if len(cand):
             moved = local[cand] + dirs[cand, k[movable]] * step[movable, None]
             inside2, ratio2, near2, _, _ = test(moved)
-            ok = ~inside2 & (near2 | capture_empty)
+            # and it must share free space with the lattice around it: a probe pushed out of a
+            # block through its bottom, which lies on the floor, lands under the floor, outside
+            ok = ~inside2 & (near2 | capture_empty) & _sees_a_neighbour(caster, moved, local[cand], volume,
+                                                                        origin, eps)
             positions[cand[ok]] = moved[ok] + origin
             state[cand[ok]] = RELOCATED
             ratio[cand[ok]] = ratio2[ok]
@@ -185,6 +188,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
                 on_next = (_surface_within(caster, q, 0.5 * margin, len(tris_local))[0] >= 0) \
                     if side > 0 and attempt < 2 else np.zeros(len(q), bool)
                 ok = (~inside2 | on_next) & (near2 | capture_empty) & (best < 0)
+                ok &= _sees_a_neighbour(caster, q, grid[rows] - origin, volume, origin, eps)
                 best = np.where(ok, len(cands), best)
                 best_ratio = np.where(ok, ratio2, best_ratio)
                 cands.append(q)
@@ -200,6 +204,24 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             state[rows[moved]] = RELOCATED
             state[rows[~moved]] = INVALID
     return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
+
+
+def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndarray, volume: ProbeVolume,
+                      origin: np.ndarray, eps: float) -> np.ndarray:
+    """(P,) True where a relocated point (P, 3) sees, unobstructed, at least one of the lattice
+    points one cell from its own grid point (P, 3) along the volume's axes (local frame = world
+    - origin), or where its grid point has no neighbour inside the volume (a 2-probe axis)."""
+    offsets = np.concatenate([volume.rotation * volume.cell_size, -(volume.rotation * volume.cell_size)], axis=1).T
+    targets = grid_points[:, None, :] + offsets[None]                       # (P, 6, 3)
+    inside = (np.abs(volume.to_local(targets.reshape(-1, 3) + origin)) <= volume.half_extents * (1 + 1e-6) + 1e-9)
+    inside = inside.all(axis=1).reshape(-1, 6)
+    start = np.repeat(moved, 6, axis=0)
+    step = targets.reshape(-1, 3) - start
+    length = np.linalg.norm(step, axis=1)
+    hits = caster.trace(start, step / np.maximum(length, 1e-300)[:, None], t_min=eps,
+                        t_max=np.maximum(length - eps, eps), any_hit=True)
+    free = (~hits.hit).reshape(-1, 6) & inside
+    return free.any(axis=1) | ~inside.any(axis=1)
 
 
 def _surface_within(caster: RayCaster, points_local: np.ndarray, radius: float,

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .lattice import lattice_barycentrics, lattice_size, lattice_weights
+from .lattice import lattice_barycentrics, lattice_cell_vertices, lattice_cells, lattice_size, lattice_weights
 from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
 from .scene_types import Scene
@@ -104,6 +104,9 @@ class SurfaceCache:
     valid: np.ndarray | None = None      # (M,) float 1/0, set by gather_matrix
     stats: dict = field(default_factory=dict)
     members: ClusterMembers | None = None  # the triangle sides that share cluster points
+    cut_offset: np.ndarray | None = None   # (T, 2) first row of a side's cells in cut_plane (-1: no cut)
+    cut_plane: np.ndarray | None = None    # (P, 6, 4) per cell edge and direction, the plane (n, d) of what cuts it
+    cut_mask: np.ndarray | None = None     # (P, 6) int: bit v set when cell vertex v lies on that plane's + side
 
     def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
         """values (M, C) at the cache points with each cluster point's row replaced by the
@@ -125,21 +128,47 @@ class SurfaceCache:
     def size(self) -> int:
         return int(len(self.position))
 
-    def lookup(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray):
+    def lookup(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray,
+               position: np.ndarray | None = None):
         """Cache point indices (N, 3) and weights (N, 3) for hits; weights 0 on black sides.
         Points marked invalid (buried: most of their rays hit back faces) get weight 0 and the
         others are renormalised, as lightmappers dilate over invalid texels; when all three are
         invalid the plain weights stay."""
-        idx, w = self.lookup_plain(tri, back, u, v)
+        idx, w = self.lookup_plain(tri, back, u, v, position)
         return idx, renormalise_valid(idx, w, self.valid)
 
-    def lookup_plain(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray):
-        """`lookup` without the buried-point renormalisation."""
-        base = self.tri_base[tri, back.astype(np.int64)]
+    def lookup_plain(self, tri: np.ndarray, back: np.ndarray, u: np.ndarray, v: np.ndarray,
+                     position: np.ndarray | None = None):
+        """`lookup` without the buried-point renormalisation. With the hits' positions (N, 3)
+        (local frame), a lattice cell that a wall cuts (`lattice_cuts`) interpolates only the
+        vertices on the hit's side of it."""
+        side = back.astype(np.int64)
+        base = self.tri_base[tri, side]
         local, w = lattice_weights(self.tri_level[tri], u, v)
         idx = np.where(base[:, None] >= 0, base[:, None] + local, 0)
         w = np.where(base[:, None] >= 0, w, 0.0)
+        if position is not None and self.cut_offset is not None and len(tri):
+            w = self._apply_cuts(tri, side, u, v, np.asarray(position, np.float64), w)
         return idx, w
+
+    def _apply_cuts(self, tri, side, u, v, position, w):
+        off = self.cut_offset[tri, side]
+        rows = np.nonzero(off >= 0)[0]
+        if not len(rows):
+            return w
+        cell = off[rows] + lattice_cells(self.tri_level[tri[rows]], u[rows], v[rows])
+        plane = self.cut_plane[cell]                                  # (R, 6, 4) one per cut
+        mask = self.cut_mask[cell]                                    # (R, 6)
+        active = np.abs(plane[:, :, :3]).sum(axis=2) > 0              # (R, 6)
+        hit_side = (np.einsum("rej,rj->re", plane[:, :, :3], position[rows]) + plane[:, :, 3]) > 0
+        vertex_side = ((mask[:, :, None] >> np.arange(3)[None, None]) & 1).astype(bool)   # (R, edge, vertex)
+        same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
+        kept = w[rows] * same.all(axis=1)
+        total = kept.sum(axis=1, keepdims=True)
+        out = w.copy()
+        # no vertex on the hit's side of every cut (a sliver of a cell in a room's corner): black
+        out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300), 0.0)
+        return out
 
 
 def renormalise_valid(idx: np.ndarray, w: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
@@ -342,10 +371,99 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
         sign = np.where(lay.cluster_side == 0, 1.0, -1.0)[:, None]
         cache.members = ClusterMembers(n_lattice + lay.cluster_id, lay.cluster_tri, areas[lay.cluster_tri],
                                        tris[lay.cluster_tri].mean(axis=1), normals[lay.cluster_tri] * sign)
+    cut_cells = lattice_cuts(cache, tris, caster) if caster is not None and t_count else 0
     cache.stats = {"spacing_requested": wanted, "lattice_points": n_lattice, "cluster_points": lay.clusters,
+                   "cut_cells": cut_cells,
                    "clustered_sides": int(len(lay.cluster_tri)),
                    "degenerate_triangles": int((areas <= 0).sum()), "warnings": warnings}
     return cache
+
+
+CUT_LIFT = 0.02   # x cache spacing: the edge rays of `lattice_cuts` run this far above the surface
+CUT_SLOTS = 6     # cut planes per lattice cell: each of its 3 edges traced from both ends
+
+
+def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCaster) -> int:
+    """Find the lattice cells that a wall cuts (a ceiling slab running on past a wall's top, a
+    floor under a block or a wall): a ray along each cell edge, CUT_LIFT spacings above the
+    surface, that hits something marks the edge with the plane of the surface it hit. Lookups
+    then interpolate only the cell's vertices on the hit's side of every such plane (two walls
+    meeting in a corner cut one cell twice), so light on one
+    side of a wall does not bleed along one large triangle to the other. Sets cache.cut_offset /
+    cut_plane / cut_mask; returns the number of cut cells."""
+    t_count = len(cache.tri_base)
+    offsets = np.full((t_count, 2), -1, np.int64)
+    planes, masks = [], []
+    rows_total = 0
+    cut_cells = 0
+    lift = CUT_LIFT * cache.spacing
+    face_n = np.cross(triangles_local[:, 1] - triangles_local[:, 0], triangles_local[:, 2] - triangles_local[:, 0])
+    face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
+    for level in np.unique(cache.tri_level):
+        if level < 1:
+            continue
+        cells = lattice_cell_vertices(int(level))                 # (C, 3) local, -1 unused
+        used = cells[:, 0] >= 0
+        for side in (0, 1):
+            sides = np.nonzero((cache.tri_level == level) & (cache.tri_base[:, side] >= 0))[0]
+            if not len(sides):
+                continue
+            for start in range(0, len(sides), max(1, 200_000 // len(cells))):
+                group = sides[start:start + max(1, 200_000 // len(cells))]
+                base = cache.tri_base[group, side]
+                vert = base[:, None, None] + np.where(used[None, :, None], cells[None], 0)   # (G, C, 3)
+                p = cache.position[vert] + cache.normal[vert] * lift
+                start_pts = np.concatenate([p, np.roll(p, -1, axis=2)], axis=2)    # (G, C, 6, 3)
+                end_pts = np.concatenate([np.roll(p, -1, axis=2), p], axis=2)      # edges both ways
+                step = (end_pts - start_pts).reshape(-1, 3)
+                length = np.linalg.norm(step, axis=1)
+                ok = np.repeat(np.broadcast_to(used[None], (len(group), len(cells))).ravel(), CUT_SLOTS) & (length > 0)
+                hit_tri = np.full(len(step), -1, np.int64)
+                hit_pos = np.zeros((len(step), 3))
+                if ok.any():
+                    d = step[ok] / length[ok, None]
+                    origin_pts = start_pts.reshape(-1, 3)[ok]
+                    # each edge is traced from both ends (a cell in a room's corner crosses two walls,
+                    # one seen first from each end), twice, 1% of its length to either side within
+                    # the surface: a ray along the edge itself can slip through the crack where two
+                    # walls meet
+                    side_normal = np.repeat(cache.normal[base], len(cells) * CUT_SLOTS, axis=0)[ok]
+                    side_dir = np.cross(side_normal, d)
+                    side_dir *= (0.01 * length[ok] / np.maximum(np.linalg.norm(side_dir, axis=1), 1e-300))[:, None]
+                    for shift in (side_dir, -side_dir):
+                        o = origin_pts + shift
+                        hits = caster.trace(o, d, t_min=0.0, t_max=length[ok])
+                        new = hits.hit & (hit_tri[ok] < 0)
+                        where = np.nonzero(ok)[0][new]
+                        hit_tri[where] = hits.triangle[new]
+                        hit_pos[where] = o[new] + d[new] * hits.t[new, None]
+                hit_tri = hit_tri.reshape(len(group), len(cells), CUT_SLOTS)
+                hit_pos = hit_pos.reshape(len(group), len(cells), CUT_SLOTS, 3)
+                is_cut = (hit_tri >= 0).any(axis=2)
+                sides_cut = is_cut.any(axis=1)
+                if not sides_cut.any():
+                    continue
+                g_idx = np.nonzero(sides_cut)[0]
+                gi, ci, ei = np.nonzero(hit_tri[g_idx] >= 0)             # every cut: its own plane
+                n = face_n[hit_tri[g_idx[gi], ci, ei]]
+                point = hit_pos[g_idx[gi], ci, ei]
+                plane = np.zeros((len(g_idx), len(cells), CUT_SLOTS, 4))
+                plane[gi, ci, ei, :3] = n
+                plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, point)
+                x = cache.position[vert[g_idx[gi], ci]]                # (K, 3, 3) the cell's vertices
+                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > 0
+                mask = np.zeros((len(g_idx), len(cells), CUT_SLOTS), np.int64)
+                mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1)
+                offsets[group[g_idx], side] = rows_total + np.arange(len(g_idx)) * len(cells)
+                rows_total += len(g_idx) * len(cells)
+                planes.append(plane.reshape(-1, CUT_SLOTS, 4))
+                masks.append(mask.reshape(-1, CUT_SLOTS))
+                cut_cells += int(is_cut[g_idx].sum())
+    if planes:
+        cache.cut_offset = offsets
+        cache.cut_plane = np.concatenate(planes)
+        cache.cut_mask = np.concatenate(masks)
+    return cut_cells
 
 
 def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps: float, seed: int,
@@ -621,16 +739,15 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         if sampler is not None:   # a cluster's rays leave from its members, by area, each in its own frame
             dirs, origin = sampler.rays(start, stop, local, phi, dirs, origin, eps)
         hits = caster.trace(origin, dirs.reshape(-1, 3), t_min=eps)
-        del origin
-        del dirs
         hit = hits.hit
         miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
         back_fraction[start:stop] = (hit & hits.back).reshape(-1, rays).mean(axis=1)
         # look up now (compact: int32 / float32), renormalise over valid points once all are known
-        idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit])
+        hit_pos = (origin[hit] + dirs.reshape(-1, 3)[hit] * hits.t[hit, None]).astype(np.float64)
+        idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit], hit_pos)
         point = (np.nonzero(hit)[0] // rays).astype(np.int32)       # row within the chunk
         records.append((start, stop, point, idx.astype(np.int32), w.astype(np.float32)))
-        del hits, hit, idx, w
+        del hits, hit, idx, w, origin, dirs, hit_pos
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)

@@ -2,6 +2,8 @@
 // Shade each cube texel from the surface radiance cache; write radiance and radial distance.
 #define SURFACE_TRIS_BINDING 0
 #define SURFACE_CACHE_BINDING 1
+#define SURFACE_CUT_INDEX_BINDING 5
+#define SURFACE_CUTS_BINDING 6
 #include "include/surface_cache.glsl"
 
 layout(std430, binding = 2) readonly buffer Triangles { vec4 triangle_data[]; };  // v0, e1, e2 per triangle
@@ -24,7 +26,7 @@ void main() {
     float dist = length(v_position - probe);
     // a sliver triangle seen edge-on can interpolate to non-finite varyings on some rasterisers
     if (isnan(dist) || isinf(dist) || any(isnan(v_bary)) || any(isinf(v_bary))) discard;
-    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y);
+    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, v_position);
     out_radiance_distance = vec4(radiance, dist);
     gl_FragDepth = clamp(dist / depth_far, 0.0, 1.0);
 }

@@ -114,3 +114,46 @@ def test_bake_records_its_windowing(tmp_path):
     assert manifest["conventions"]["sh_windowing"] is None
     a, b = load_bake(tmp_path / "a").volumes[0], load_bake(tmp_path / "b").volumes[0]
     np.testing.assert_array_equal(a.sh[:, 0], b.sh[:, 0])
+
+
+def test_sun_over_a_closed_roof_adds_nothing_inside(gpu, tmp_path, rng):
+    """A sunlit roof slab that overhangs the room's walls and a sunlit ground: auto volumes and
+    the surface cache (whose slab-bottom lattice spans the walls) must keep the sun out."""
+    receivers = shell_receivers(ROOM_LO, ROOM_HI, 30, -0.01, rng)
+    got = {}
+    for sun in (True, False):
+        out = tmp_path / f"sun{sun}"
+        bake_scene(scenes.sun_over_closed_room(sun=sun), "auto", out, preset="draft")
+        gpu.make_current()
+        got[sun] = sample_irradiance(load_bake(out), receivers[0], -receivers[1], gpu=gpu)
+    assert got[False].mean() > 0.05
+    added = (got[True] - got[False]).mean() / got[False].mean()
+    assert abs(added) <= 0.01, added
+
+
+def test_lattice_cut_keeps_each_side_of_a_wall_apart():
+    """One large floor triangle running under a wall: a lookup on either side of the wall
+    interpolates only the floor's cache points on its own side."""
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.transport import build_surface_cache
+
+    floor = np.array([[[-2.0, 0, -2], [6.0, 0, -2], [-2.0, 0, 6]]])[:, ::-1]       # faces up
+    wall = scenes.quad_triangles(np.array([[1.0, 0, -3], [1.0, 1, -3], [1.0, 1, 7], [1.0, 0, 7]]))
+    scene = scenes.make_scene([(floor, scenes.Material("floor")), (wall, scenes.Material("wall", double_sided=True))])
+    tris = scene.triangles
+    cache = build_surface_cache(scene, tris, BakeSettings.from_preset("draft"), 8.0, EmbreeRayCaster(tris), 1e-4)
+    assert cache.stats["cut_cells"] > 0
+    rng = np.random.default_rng(3)
+    u, v = rng.random((2, 4000))
+    keep = u + v < 1
+    u, v = u[keep], v[keep]
+    p = tris[0, 0] + u[:, None] * (tris[0, 1] - tris[0, 0]) + v[:, None] * (tris[0, 2] - tris[0, 0])
+    idx, w = cache.lookup_plain(np.zeros(len(u), np.int64), np.zeros(len(u), bool), u, v, p)
+    side_of_point = p[:, 0] > 1.0
+    side_of_vertex = cache.position[idx][..., 0] > 1.0
+    used = w > 0
+    assert (side_of_vertex[used] == np.broadcast_to(side_of_point[:, None], used.shape)[used]).all()
+    plain_idx, plain_w = cache.lookup_plain(np.zeros(len(u), np.int64), np.zeros(len(u), bool), u, v)
+    crossing = ((cache.position[plain_idx][..., 0] > 1.0) != side_of_point[:, None]) & (plain_w > 0)
+    assert crossing.any()           # without positions the lattice does interpolate across the wall

@@ -207,3 +207,46 @@ def test_new_settings_have_bounds():
                      ("analytic_emitters_max", 0), ("shadow_ray_budget", 5)):
         with pytest.raises(ValueError, match=key):
             BakeSettings.from_preset("default", {key: bad})
+
+
+def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng):
+    """With lattice cuts (blocks on the floor and against a wall cut the floor's and the wall's
+    cells), capture texels show what numpy's position-aware lookup gives for the surface a ray
+    through the texel centre hits."""
+    from renderer.capture import ProbeCapture
+    from renderer.raycast import RayCaster
+    from renderer.sh import cube_directions
+
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    blocks = [scenes.box_triangles([-0.3, 0.0, -0.3], [0.3, 0.6, 0.3]),
+              scenes.box_triangles([0.9, 0.0, -0.5], [1.5, 1.2, 0.4])]
+    scene = scenes.make_scene([(room, WHITE)] + [(b, WHITE) for b in blocks])
+    tris = scene.triangles
+    caster = RayCaster(gpu, tris)
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    cache = build_surface_cache(scene, tris, s, float(np.linalg.norm(scene.bounds[1] - scene.bounds[0])),
+                                caster, 1e-5)
+    assert cache.stats["cut_cells"] > 0
+    values = rng.uniform(1.0, 2.0, cache.size)
+    res = 16
+    capture = ProbeCapture(gpu, tris, cache, res, 2, 8, 20.0, np.zeros(3))
+    capture.set_cache_radiance(np.repeat(values[:, None], 3, axis=1))
+    probes = np.array([[0.6, 0.3, 0.8], [-1.0, 0.4, 0.2]])
+    capture.render(probes)
+    cubes = capture.atlas.read_cubes(len(probes))
+    dirs = cube_directions(res).reshape(-1, 3)
+    agree, moved = [], []
+    for p, cube in zip(probes, cubes, strict=True):
+        hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
+        where = p[None] + dirs * hits.t[:, None]
+        idx, w = cache.lookup(hits.triangle, hits.back, hits.u, hits.v, where)
+        idx0, w0 = cache.lookup(hits.triangle, hits.back, hits.u, hits.v)
+        expect = np.where(hits.hit, (values[idx] * w).sum(axis=1), 0.0)
+        plain = np.where(hits.hit, (values[idx0] * w0).sum(axis=1), 0.0)
+        got = cube[..., 0].reshape(-1)
+        interior = hits.hit & (np.minimum(np.minimum(hits.u, hits.v), 1 - hits.u - hits.v) > 0.02)
+        agree.append((np.abs(got - expect) < 1e-3)[interior | ~hits.hit])
+        moved.append(np.abs(expect - plain)[interior] > 1e-3)
+    agree = np.concatenate(agree)
+    assert agree.mean() > 0.99, agree.mean()
+    assert np.concatenate(moved).mean() > 0.01     # the cuts changed what some texels show

@@ -1,14 +1,22 @@
-// Surface radiance cache lookup: the GLSL twin of renderer/lattice.py.
-// Needs SURFACE_TRIS_BINDING and SURFACE_CACHE_BINDING.
+// Surface radiance cache lookup: the GLSL twin of renderer/lattice.py and
+// renderer/transport.py SurfaceCache.lookup (buried points and cut cells included).
+// Needs SURFACE_TRIS_BINDING, SURFACE_CACHE_BINDING, SURFACE_CUT_INDEX_BINDING, SURFACE_CUTS_BINDING.
 
 // per triangle: x = first cache vertex of the front side, y = of the back side (-1: black), z = level
 layout(std430, binding = SURFACE_TRIS_BINDING) readonly buffer SurfaceTris { ivec4 surface_tris[]; };
 layout(std430, binding = SURFACE_CACHE_BINDING) readonly buffer SurfaceCache { vec4 surface_cache[]; };
+// per triangle: x = first cut row of the front side's cells, y = of the back side's (-1: no cut)
+layout(std430, binding = SURFACE_CUT_INDEX_BINDING) readonly buffer SurfaceCutIndex { ivec2 surface_cut_index[]; };
+// per cell of a cut side, per cell edge and direction e (6): the plane (n, d) of the surface that
+// cuts it (n = 0: none) and in mask[e] bit v set when the cell's vertex v lies on its + side
+struct SurfaceCut { vec4 plane[6]; ivec4 mask_lo; ivec4 mask_hi; };
+layout(std430, binding = SURFACE_CUTS_BINDING) readonly buffer SurfaceCuts { SurfaceCut surface_cuts[]; };
 
 int lattice_index(int k, int i, int j) { return j * (k + 1) - (j * (j - 1)) / 2 + i; }
 
-// Radiance leaving triangle `tri` at barycentrics (u, v) on the given side.
-vec3 surface_radiance(int tri, bool back, float u, float v) {
+// Radiance leaving triangle `tri` at barycentrics (u, v) on the given side; `position` (local
+// frame) picks the side of a wall that cuts the lattice cell.
+vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position) {
     ivec4 info = surface_tris[tri];
     int base = back ? info.y : info.x;
     if (base < 0) return vec3(0.0);
@@ -23,7 +31,8 @@ vec3 surface_radiance(int tri, bool back, float u, float v) {
     float ft = t - float(j);
     ivec3 idx;
     vec3 w;
-    if (fs + ft > 1.0 && i + j <= k - 2) {
+    bool upper = fs + ft > 1.0 && i + j <= k - 2;
+    if (upper) {
         idx = ivec3(lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1), lattice_index(k, i + 1, j));
         w = vec3(fs + ft - 1.0, 1.0 - fs, 1.0 - ft);
     } else {
@@ -32,6 +41,24 @@ vec3 surface_radiance(int tri, bool back, float u, float v) {
     }
     w = max(w, vec3(0.0));
     w /= max(w.x + w.y + w.z, 1e-30);
+    int cut_row = back ? surface_cut_index[tri].y : surface_cut_index[tri].x;
+    if (cut_row >= 0) {
+        SurfaceCut cut = surface_cuts[cut_row + 2 * lattice_index(k - 1, i, j) + (upper ? 1 : 0)];
+        vec3 keep = vec3(1.0);
+        for (int e = 0; e < 6; ++e) {
+            vec4 plane = cut.plane[e];
+            if (abs(plane.x) + abs(plane.y) + abs(plane.z) <= 0.0) continue;
+            int hit_side = dot(plane.xyz, position) + plane.w > 0.0 ? 1 : 0;
+            int m = e < 4 ? cut.mask_lo[e] : cut.mask_hi[e - 4];
+            ivec3 vside = ivec3(m & 1, (m >> 1) & 1, (m >> 2) & 1);
+            keep *= vec3(equal(vside, ivec3(hit_side)));
+        }
+        vec3 kept = w * keep;
+        float kept_total = kept.x + kept.y + kept.z;
+        // no vertex on the hit's side of every cut (a sliver of a cell in a room's corner): black
+        if (kept_total <= 0.0) return vec3(0.0);
+        w = kept / kept_total;
+    }
     vec4 a = surface_cache[base + idx.x];
     vec4 b = surface_cache[base + idx.y];
     vec4 c = surface_cache[base + idx.z];
