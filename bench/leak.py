@@ -28,12 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.provenance import provenance
 from renderer.bake import bake_scene
 from renderer.gpu import GpuContext
 from renderer.sampling import load_bake, sample_irradiance
 from tests import scenes
 
 RESULTS = Path(__file__).resolve().parent / "results"
+SOURCE = provenance()   # taken at import: before a run rewrites the tracked result files
+
 WALLS = (("2cm", 0.02), ("zero", 0.0))
 SPACINGS = (0.5, 1.0)
 LAYOUTS = ("centred", "wall")
@@ -237,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({**result, "table": table.splitlines()}, indent=1))
+    out.write_text(json.dumps({**SOURCE, **result, "table": table.splitlines()}, indent=1))
     return 0
 
 

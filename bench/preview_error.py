@@ -122,7 +122,7 @@ def main(argv=None) -> int:
     for name, scene, camera in cases:
         rows.append(run_case(name, scene, camera))
         print(rows[-1], flush=True)
-    (RESULTS / "preview_error.json").write_text(json.dumps({"provenance": source, "rows": rows}, indent=2))
+    (RESULTS / "preview_error.json").write_text(json.dumps({**source, "provenance": source, "rows": rows}, indent=2))
     print(f"\n{'scene':14s} {'image_rel_mse':>13s} {'hdr_rel_err':>11s} {'mean_flip':>9s} {'mean_rel_diff':>13s} "
           f"{'preview_s':>9s} {'reference_s':>11s}")
     for r in rows:

@@ -32,7 +32,11 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.provenance import provenance
+
 RESULTS = Path(__file__).resolve().parent / "results"
+SOURCE = provenance()   # taken at import: before a run rewrites the tracked result files
+
 ROOM = np.array([[-4.0, 0.0, -4.0], [4.0, 4.0, 4.0]])
 VOLUME = np.array([[-3.8, 0.2, -3.8], [3.8, 3.8, 3.8]])
 RESOLUTION = (17, 9, 17)
@@ -193,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     result = run(args.size, args.repeats, args.quick)
     print_table(result)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    args.out.write_text(json.dumps({**SOURCE, **result}, indent=2))
     print(f"-> {args.out}")
     return 0
 

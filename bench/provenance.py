@@ -21,7 +21,9 @@ def git_commit() -> dict:
             return None
 
     commit = git("rev-parse", "HEAD")
-    status = git("status", "--porcelain", "--untracked-files=no")
+    # the code the figures depend on (result files rewritten by an earlier bench do not count)
+    status = git("status", "--porcelain", "--untracked-files=no", "--", "renderer", "shaders", "bench",
+                 ":(exclude)bench/results")
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 

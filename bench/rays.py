@@ -14,10 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.provenance import provenance
 from renderer.gpu import GpuContext
 from renderer.raycast import EmbreeRayCaster, RayCaster
 
 RESULTS = Path(__file__).parent / "results"
+SOURCE = provenance()   # taken at import: before a run rewrites the tracked result files
+
 
 
 def _brute(tris: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -86,7 +89,7 @@ def main(argv=None) -> int:
               f"{r['embree_mrays_per_s']:14.2f} {r['agreement']:7.4f} {r['gl_vs_brute']:8.4f} "
               f"{r['embree_vs_brute']:12.4f}")
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "rays.json").write_text(json.dumps({"rows": rows}, indent=2))
+    (RESULTS / "rays.json").write_text(json.dumps({**SOURCE, "rows": rows}, indent=2))
     return 0
 
 

@@ -29,9 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from bench import metrics
+from bench.provenance import provenance
 from bench.sh import fibonacci_sphere
 
 RESULTS = Path(__file__).resolve().parent / "results"
+SOURCE = provenance()   # taken at import: before a run rewrites the tracked result files
+
 INSET = 0.15  # probe lattice spans the bounds minus this fraction at each side
 BIG_TRIANGLES = 20_000
 
@@ -476,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         "reference_stats": R.trace_stats(), "table_markdown": table,
     }
     path = RESULTS / f"{mode.label}.json"
-    path.write_text(json.dumps(out, indent=1, default=_json_default))
+    path.write_text(json.dumps({**SOURCE, **out}, indent=1, default=_json_default))
     print("\nscene: default sh_rel_err, time ratio probebake / mitsuba at 1%, reference Mrays/s")
     for name, summ in summaries.items():
         default = next((r for r in rows if r["scene"] == name and r["setting"] == "default"), None)

@@ -22,10 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from bench.metrics import irr_rel_rms, max_probe_err, sh_rel_err
+from bench.provenance import provenance
 from bench.reference import ground_truth_sh, incident_radiance_sh
 from renderer.bake import bake_scene
 
 RESULTS = Path(__file__).parent / "results"
+SOURCE = provenance()   # taken at import: before a run rewrites the tracked result files
+
 
 
 def _volume(lo, hi, n):
@@ -103,7 +106,7 @@ def main(argv=None) -> int:
         print(f"at sh_rel_err {target:.1%}: probebake {ours} s, mitsuba {theirs} s, ratio "
               f"{summary[str(target)]['ratio']}")
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "scaling.json").write_text(json.dumps({"rows": rows, "summary": summary}, indent=2))
+    (RESULTS / "scaling.json").write_text(json.dumps({**SOURCE, "rows": rows, "summary": summary}, indent=2))
     return 0
 
 
