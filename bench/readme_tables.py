@@ -1,0 +1,158 @@
+"""Write the README's benchmark tables from bench/results/*.json (no hand-typed figures).
+
+`python -m bench.readme_tables` replaces every block between `<!-- bench:NAME -->` and
+`<!-- /bench:NAME -->` in README.md with the table made from bench/results/NAME.json, headed
+by the commit the file records (and "tree had code changes" when it says so). A result file
+that is missing or records no commit gives a line saying so instead of figures.
+`--check` exits 1 when README.md is not what the result files give (for CI or a hook).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "bench" / "results"
+BLOCK = re.compile(r"(<!-- bench:(\w+) -->\n)(.*?)(<!-- /bench:\2 -->)", re.S)
+
+
+def _pct(x: float, digits: int = 1) -> str:
+    return f"{100 * x:.{digits}f}%"
+
+
+def _source(name: str, data: dict) -> str:
+    commit = data.get("commit") or (data.get("provenance") or {}).get("commit")
+    if not commit:
+        return f"`bench/results/{name}.json` records no commit: rerun `python -m bench.{name}`."
+    dirty = " (the tree had uncommitted code changes)" if data.get("dirty") else ""
+    return f"From `bench/results/{name}.json`, commit `{commit[:10]}`{dirty}."
+
+
+def receivers(data: dict) -> str:
+    from bench.receivers import format_table
+
+    return format_table(data)
+
+
+def auto_budget(data: dict) -> str:
+    from bench.auto_budget import format_table
+
+    return format_table(data)
+
+
+def quick(data: dict) -> str:
+    lines = ["| scene | method | setting | seconds | sh_rel_err | irr_rel_rms | max_probe_err |",
+             "|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['scene']} | {r['method']} | {r['setting']} | {r['seconds']:.2f} | "
+                     f"{_pct(r['sh_rel_err'], 2)} | {_pct(r['irr_rel_rms'], 2)} | {_pct(r['max_probe_err'])} |")
+    return "\n".join(lines)
+
+
+def scaling(data: dict) -> str:
+    lines = ["| method | setting | probes | seconds | sh_rel_err | irr_rel_rms | max_probe_err |",
+             "|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['method']} | {r['setting']} | {r['probes']} | {r['seconds']:.2f} | "
+                     f"{_pct(r['sh_rel_err'], 2)} | {_pct(r['irr_rel_rms'], 2)} | {_pct(r['max_probe_err'])} |")
+    for err, s in sorted(data.get("summary", {}).items(), key=lambda kv: -float(kv[0])):
+        if s.get("ratio") is not None:
+            lines.append(f"\nAt sh_rel_err {_pct(float(err))}: probebake {s['probebake_s']:.2f} s, Mitsuba "
+                         f"{s['mitsuba_s']:.2f} s (log-interpolated): ratio **{s['ratio']:.2f}**.")
+    return "\n".join(lines)
+
+
+def leak(data: dict) -> str:
+    variants = ("none", "sh", "octahedral")
+    keys = sorted({(r["wall"], r["spacing"], r["layout"]) for r in data["rows"]},
+                  key=lambda k: (k[0] != "2cm", k[1], k[2]))
+    lines = ["| wall | spacing | layout | leak: no visibility | leak: SH depth | leak: octahedral | "
+             "lit error: none / SH / octahedral |", "|---|---|---|---|---|---|---|"]
+    for key in keys:
+        g = {r["variant"]: r for r in data["rows"] if (r["wall"], r["spacing"], r["layout"]) == key}
+        if not all(v in g for v in variants):
+            continue
+        leaks = " | ".join(_pct(g[v]["leak_ratio"], 4) for v in variants)
+        lines.append(f"| {key[0]} | {key[1]} m | {key[2]} | {leaks} | "
+                     + " / ".join(_pct(g[v]["lit_err"]) for v in variants) + " |")
+    return "\n".join(lines)
+
+
+def preview_error(data: dict) -> str:
+    lines = ["| scene | image_rel_mse (tonemapped) | hdr_rel_err (linear) | mean FLIP (LDR) |",
+             "|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['scene']} | {r['image_rel_mse']:.2g} | {_pct(r['hdr_rel_err'])} | {r['mean_flip']:.3f} |")
+    return "\n".join(lines)
+
+
+def large_scene(data: dict) -> str:
+    err = data.get("sh_rel_err")
+    ref = data.get("mitsuba_16k") or {}
+    lines = ["| scene | triangles | probes | bake seconds | peak RSS | cache points | sh_rel_err | "
+             "Mitsuba 16k rays/probe |", "|---|---|---|---|---|---|---|---|"]
+    rss = data.get("bake_peak_rss_bytes") or data.get("peak_rss_bytes") or 0
+    mitsuba = ref.get("sh_rel_err") if isinstance(ref, dict) else None
+    lines.append(f"| {data.get('scene', 'sponza')} | {data.get('triangles', 0):,} | "
+                 f"{data.get('probes_captured', '-')} | {data.get('seconds', 0):.0f} | "
+                 f"{rss / 2**30:.2f} GiB | {data.get('cache_points', '-')} | "
+                 f"{_pct(err) if err is not None else '-'} | {_pct(mitsuba) if mitsuba is not None else '-'} |")
+    return "\n".join(lines)
+
+
+def preview_volumes(data: dict) -> str:
+    lines = ["| lookup | volumes | blend distance | lighting ms | x one volume |", "|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['lookup']} | {r['volumes']} | {r.get('blend_distance', 0)} | {r['lighting_ms']:.0f} | "
+                     f"{r['ratio_to_1']:.2f} |")
+    return "\n".join(lines)
+
+
+def rays(data: dict) -> str:
+    lines = ["| scene | triangles | GL compute (M rays/s) | Embree (M rays/s) | same closest hit |",
+             "|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['gl_mrays_per_s']:.2f} | "
+                     f"{r['embree_mrays_per_s']:.2f} | {_pct(r['agreement'])} |")
+    return "\n".join(lines)
+
+
+TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
+          "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
+          "rays": rays}
+
+
+def render_block(name: str) -> str:
+    path = RESULTS / f"{name}.json"
+    if name not in TABLES:
+        return f"(no table generator named {name})\n"
+    if not path.exists():
+        return f"`bench/results/{name}.json` is missing: run `python -m bench.{name}`.\n"
+    data = json.loads(path.read_text())
+    return f"{_source(name, data)}\n\n{TABLES[name](data)}\n"
+
+
+def rewrite(text: str) -> str:
+    return BLOCK.sub(lambda m: m.group(1) + render_block(m.group(2)) + m.group(4), text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--check", action="store_true", help="exit 1 when README.md differs from the results")
+    args = parser.parse_args(argv)
+    readme = ROOT / "README.md"
+    old = readme.read_text()
+    new = rewrite(old)
+    if args.check:
+        return 0 if new == old else 1
+    readme.write_text(new)
+    print(f"README.md: {len(BLOCK.findall(new))} generated tables")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
