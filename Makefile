@@ -57,6 +57,9 @@ bench: bench-deps
 	$(BIN)/python -m bench.preview_error
 	$(BIN)/python -m bench.rays
 	$(BIN)/python -m bench.large_scene
+	$(BIN)/python -m bench.receivers
+	$(BIN)/python -m bench.auto_budget
+	$(BIN)/python -m bench.readme_tables
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

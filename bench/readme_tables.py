@@ -24,10 +24,17 @@ def _pct(x: float, digits: int = 1) -> str:
     return f"{100 * x:.{digits}f}%"
 
 
-def _source(name: str, data: dict) -> str:
+COMMANDS = {"quick": "bench.run --quick"}
+
+
+def _command(name: str) -> str:
+    return f"python -m {COMMANDS.get(name, 'bench.' + name)}"
+
+
+def _source(name: str, data: dict) -> str | None:
     commit = data.get("commit") or (data.get("provenance") or {}).get("commit")
     if not commit:
-        return f"`bench/results/{name}.json` records no commit: rerun `python -m bench.{name}`."
+        return None
     dirty = " (the tree had uncommitted code changes)" if data.get("dirty") else ""
     return f"From `bench/results/{name}.json`, commit `{commit[:10]}`{dirty}."
 
@@ -48,6 +55,8 @@ def quick(data: dict) -> str:
     lines = ["| scene | method | setting | seconds | sh_rel_err | irr_rel_rms | max_probe_err |",
              "|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
+        if r.get("sh_rel_err") is None:
+            continue
         lines.append(f"| {r['scene']} | {r['method']} | {r['setting']} | {r['seconds']:.2f} | "
                      f"{_pct(r['sh_rel_err'], 2)} | {_pct(r['irr_rel_rms'], 2)} | {_pct(r['max_probe_err'])} |")
     return "\n".join(lines)
@@ -57,6 +66,8 @@ def scaling(data: dict) -> str:
     lines = ["| method | setting | probes | seconds | sh_rel_err | irr_rel_rms | max_probe_err |",
              "|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
+        if "method" not in r:
+            continue
         lines.append(f"| {r['method']} | {r['setting']} | {r['probes']} | {r['seconds']:.2f} | "
                      f"{_pct(r['sh_rel_err'], 2)} | {_pct(r['irr_rel_rms'], 2)} | {_pct(r['max_probe_err'])} |")
     for err, s in sorted(data.get("summary", {}).items(), key=lambda kv: -float(kv[0])):
@@ -131,9 +142,12 @@ def render_block(name: str) -> str:
     if name not in TABLES:
         return f"(no table generator named {name})\n"
     if not path.exists():
-        return f"`bench/results/{name}.json` is missing: run `python -m bench.{name}`.\n"
+        return f"`bench/results/{name}.json` is missing: run `{_command(name)}`.\n"
     data = json.loads(path.read_text())
-    return f"{_source(name, data)}\n\n{TABLES[name](data)}\n"
+    source = _source(name, data)
+    if source is None:   # figures of unknown code are not shown
+        return f"`bench/results/{name}.json` records no commit: rerun `{_command(name)}`.\n"
+    return f"{source}\n\n{TABLES[name](data)}\n"
 
 
 def rewrite(text: str) -> str:
