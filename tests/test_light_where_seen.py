@@ -157,3 +157,32 @@ def test_lattice_cut_keeps_each_side_of_a_wall_apart():
     plain_idx, plain_w = cache.lookup_plain(np.zeros(len(u), np.int64), np.zeros(len(u), bool), u, v)
     crossing = ((cache.position[plain_idx][..., 0] > 1.0) != side_of_point[:, None]) & (plain_w > 0)
     assert crossing.any()           # without positions the lattice does interpolate across the wall
+
+
+def test_auto_puts_no_captured_probe_in_the_foundation_walls_or_furniture(tmp_path):
+    """The furnished house (thick walls, a 1 m foundation, furniture, a yard): `auto` gives the
+    room its own lattice and captures no probe inside solid geometry."""
+    from renderer.placement import INVALID
+
+    scene = scenes.furnished_house()
+    stats = bake_scene(scene, "auto", tmp_path, preset="draft")
+    enclosures = stats["auto_volumes"]["enclosures"]
+    assert len(enclosures) == 1
+    lo, hi = np.array(enclosures[0]["min"]), np.array(enclosures[0]["max"])
+    assert (np.abs(lo - [0, 0, 0]) < 0.05).all() and (np.abs(hi - [6, 3, 5]) < 0.05).all()
+    with np.load(tmp_path / "probes.npz") as z:
+        count = int(z["volume_count"])
+        pos = np.concatenate([z[f"v{i}_positions"] for i in range(count)]).astype(np.float64)
+        state = np.concatenate([z[f"v{i}_state"] for i in range(count)])
+    captured = pos[state < INVALID]
+    in_shell = (((captured > [-0.2, -1.0, -0.2]) & (captured < [6.2, 3.2, 5.2])).all(axis=1)
+                & ~((captured > [0, 0, 0]) & (captured < [6, 3, 5])).all(axis=1))
+    furniture = [([1.0, 0.0, 0.05], [3.0, 0.8, 0.95]), ([5.6, 0.0, 1.0], [5.98, 2.0, 3.0]),
+                 ([2.3, 0.70, 2.2], [3.7, 0.75, 3.0]), ([0.0, 0.0, 4.2], [0.8, 1.0, 5.0])]
+    in_furniture = np.zeros(len(captured), bool)
+    for f_lo, f_hi in furniture:
+        in_furniture |= ((captured > f_lo) & (captured < f_hi)).all(axis=1)
+    assert not in_shell.any(), captured[in_shell][:5]
+    assert not in_furniture.any(), captured[in_furniture][:5]
+    inside_room = ((captured > [0, 0, 0]) & (captured < [6, 3, 5])).all(axis=1)
+    assert inside_room.sum() >= 0.5 * 4 ** 3     # the room holds most of its enclosure's budget
