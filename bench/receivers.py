@@ -172,6 +172,53 @@ def sun_case(preset, work, rng) -> dict:
             "sun_adds_under_roof": float((e["sun"][roof] - e["no_sun"][roof]).mean() / e["no_sun"][roof].mean())}
 
 
+def visibility_sweep(rays: int, count: int, work: Path, rng) -> list[dict]:
+    """The octahedral depth resolution and the sampling biases against receivers: Cornell room
+    (point light), 8 x 6 x 8 lattice, default preset; receiver error and the closed room's
+    outside / inside ratio for each choice, one at a time around the defaults."""
+    from renderer.sampling import SamplingParams
+
+    scene = scenes.cornell_room()
+    room = ([-0.999, 0.0, -0.999], [0.999, 2.0, 0.999])
+    pts, nrm = surface_receivers(scene, count, room, rng)
+    e_ref, e_l2 = reference_at(scene, pts, nrm, rays)
+    keep = e_ref.mean(axis=1) > HIDDEN_FRACTION * e_ref.mean()
+    pts, nrm, e_ref = pts[keep], nrm[keep], e_ref[keep]
+    shell_o, shell_i = [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            p = rng.uniform([-0.95, 0.1, -0.95], [0.95, 1.9, 0.95], (40, 3))
+            p[:, axis] = (1.0 if axis != 1 else 2.0) if sign > 0 else (-1.0 if axis != 1 else 0.0)
+            n = np.zeros((40, 3))
+            n[:, axis] = sign
+            shell_o.append((p + OFFSET * n, n))
+            shell_i.append((p - OFFSET * n, -n))
+    po, no = (np.concatenate(a) for a in zip(*shell_o, strict=True))
+    pi, ni = (np.concatenate(a) for a in zip(*shell_i, strict=True))
+    vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [8, 6, 8]}]
+    rows = []
+    for depth_res in (8, 16, 32):
+        out, _, seconds = _bake_with(scene, vol, {"depth_resolution": depth_res}, work)
+        bake = load_bake(out)
+        biases = (0.05, 0.1, 0.2) if depth_res == 16 else (0.1,)
+        for bias in biases:
+            params = SamplingParams(normal_bias=bias, view_bias=bias)
+            e = sample_irradiance(bake, pts, nrm, params=params)
+            ratio = sample_irradiance(bake, po, no, params=params).mean() / \
+                sample_irradiance(bake, pi, ni, params=params).mean()
+            rows.append({"depth_resolution": depth_res, "bias_cells": bias, "rel_rms": rel_rms(e, e_ref),
+                         "bias": float(np.mean(e - e_ref) / np.mean(e_ref)), "outside_over_inside": float(ratio),
+                         "bake_seconds": round(seconds, 2)})
+    return rows
+
+
+def _bake_with(scene, volumes, settings: dict, work: Path) -> tuple[Path, dict, float]:
+    out = Path(tempfile.mkdtemp(dir=work))
+    t = time.perf_counter()
+    stats = bake_scene(scene, volumes, out, preset="default", settings=settings)
+    return out, stats, time.perf_counter() - t
+
+
 def run(quick: bool) -> dict:
     rng = np.random.default_rng(7)
     rays = 1 << 13 if quick else 1 << 15
@@ -199,8 +246,9 @@ def run(quick: bool) -> dict:
                                     [-1, 0, -1], [1, 2, 1], preset, work, rng))
             rows.append(shell_ratio("cornell closed, auto", cornell, "auto", [-1, 0, -1], [1, 2, 1], preset, work, rng))
             rows.append(sun_case(preset, work, rng))
+        sweep = visibility_sweep(rays, count, work, rng)
     return {"script": "bench/receivers.py", **provenance(), "quick": quick, "reference_rays_per_receiver": rays,
-            "receivers_per_case": count, "offset_m": OFFSET, "rows": rows}
+            "receivers_per_case": count, "offset_m": OFFSET, "rows": rows, "visibility_sweep": sweep}
 
 
 def format_table(result: dict) -> str:
@@ -223,6 +271,14 @@ def format_table(result: dict) -> str:
         else:
             extra.append(f"- {r['case']} ({r['preset']}, auto): the sun adds {100 * r['sun_adds_inside']:+.3f}% "
                          f"inside ({100 * r['sun_adds_under_roof']:+.3f}% under the roof)")
+    sweep = result.get("visibility_sweep", [])
+    if sweep:
+        extra += ["", "Visibility choices (Cornell room with its point light, 8 x 6 x 8, default preset; one "
+                  "change at a time around depth 16, bias 0.1 cell):", "",
+                  "| octahedral depth texels | normal + view bias (cells) | rel_rms | bias | outside / inside |",
+                  "|---|---|---|---|---|"]
+        extra += [f"| {r['depth_resolution']} | {r['bias_cells']} | {100 * r['rel_rms']:.1f}% | "
+                  f"{100 * r['bias']:+.1f}% | {100 * r['outside_over_inside']:.3f}% |" for r in sweep]
     return "\n".join(lines + [""] + extra)
 
 
