@@ -229,9 +229,9 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     for i, (plan, sh, dist_sh, moments) in enumerate(results):
         captured = plan.captured
         res = plan.volume.resolution
-        window = np.zeros(len(sh))
+        window = np.zeros(len(sh))   # the SH stay as projected: sampling applies the window
         if s.sh_windowing == "adaptive" and captured.any():
-            sh[captured], window[captured] = dering_irradiance(sh[captured])
+            _, window[captured] = dering_irradiance(sh[captured])
         windowed_probes += int((window > 0).sum())
         sh = dilate_from_captured(sh, captured, res)
         dist_sh = dilate_from_captured(dist_sh, captured, res)

@@ -108,7 +108,8 @@ def sh_windowing_convention(mode: str) -> dict | None:
     if mode == "none":
         return None
     return {"method": "laplacian (Sloan 2017, Deringing Spherical Harmonics)",
-            "formula": "stored L_lm = raw L_lm / (1 + lambda l^2 (l+1)^2)",
-            "lambda": "per probe in probes.npz v{i}_sh_window (0: not windowed)",
+            "applied": "at sampling: the stored SH are the raw projection; irradiance uses "
+                       "L_lm / (1 + lambda l^2 (l+1)^2)",
+            "lambda": "per probe in probes.npz v{i}_sh_window and the v{i}_sh_window accessor (0: none)",
             "criterion": "per probe, the smallest lambda that makes irradiance >= 0 in every channel on "
                          "1024 Fibonacci directions (renderer/sh.py dering_irradiance)"}

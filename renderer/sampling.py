@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sh import LAMBERT, sh_basis
+from .sh import LAMBERT, laplacian_window, sh_basis
 from .volumes import quaternion_matrix
 
 DEPTH_MODES = {"none": 0, "octahedral": 1, "sh": 2}
@@ -61,8 +61,9 @@ class SamplingParams:
 class VolumeData:
     """One baked volume. center, half_extents : (3,); rotation : (3, 3) local -> world;
     quaternion : (4,) x y z w; resolution : (3,) int; grid_positions, positions : (N, 3)
-    world (positions = capture points after relocation); sh : (N, 9, 3) radiance SH;
-    state : (N,) uint8; depth : (N, S, S, 2) octahedral (mean, mean^2) radial distance with
+    world (positions = capture points after relocation); sh : (N, 9, 3) radiance SH (raw);
+    sh_window : (N,) its deringing lambda, applied on use, or None; state : (N,) uint8;
+    depth : (N, S, S, 2) octahedral (mean, mean^2) radial distance with
     a one-texel border, or None; depth_sh : (N, 9, 2) SH of distance and distance^2, or None."""
 
     name: str
@@ -79,6 +80,7 @@ class VolumeData:
     priority: float = 0.0
     blend_distance: float = 0.0
     quaternion: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
+    sh_window: np.ndarray | None = None   # (N,) deringing lambda per probe (None or 0: none)
 
     @property
     def probe_count(self) -> int:
@@ -138,6 +140,7 @@ def load_bake(bake_dir: Path | str) -> BakeData:
             sh=np.asarray(get("sh"), np.float64), state=np.asarray(get("state"), np.uint8),
             depth=None if depth is None else np.asarray(depth, np.float64),
             depth_sh=None if depth_sh is None else np.asarray(depth_sh, np.float64),
+            sh_window=None if get("sh_window") is None else np.asarray(get("sh_window"), np.float64),
             priority=float(get("priority", 0.0)), blend_distance=float(get("blend_distance", 0.0)),
             quaternion=quat))
     depth_mode = str(manifest.get("settings", {}).get("depth", "octahedral"))
@@ -278,7 +281,10 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         idx = base + off
         tri = np.prod(np.where(off == 1, alpha, 1.0 - alpha), axis=1)
         probe = idx[:, 0] + res[0] * (idx[:, 1] + res[1] * idx[:, 2])
-        e = np.einsum("nk,nkc->nc", y_n, vol.sh[probe])
+        coeffs = vol.sh[probe]
+        if vol.sh_window is not None:
+            coeffs = coeffs * laplacian_window(vol.sh_window[probe])[:, :, None]
+        e = np.einsum("nk,nkc->nc", y_n, coeffs)
         captured = vol.state[probe] <= 1
 
         x = vol.positions[probe]
@@ -491,6 +497,8 @@ class ProbeVolumesGpu:
             pos[row:row + n, :3] = v.positions
             pos[row:row + n, 3] = v.state
             sh[row:row + n, :, :3] = v.sh
+            if v.sh_window is not None:
+                sh[row:row + n, 0, 3] = v.sh_window
             if v.depth_sh is not None:
                 depth_sh[row:row + n] = v.depth_sh
             if v.depth is not None:

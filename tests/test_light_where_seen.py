@@ -99,21 +99,34 @@ def test_dering_window_makes_irradiance_non_negative(rng):
     assert (windowed[:, 0] == sh[:, 0]).all()             # band 0 (the mean) is never changed
 
 
-def test_bake_records_its_windowing(tmp_path):
+def test_bake_records_its_windowing_and_sampling_applies_it(tmp_path, rng):
+    """A lone bright quad above the probes rings (its L2 irradiance goes negative facing away):
+    the bake keeps the raw SH, records each probe's window, and the sampler's per-volume
+    irradiance (before the final clamp) is non-negative in every direction."""
     import json
 
-    from renderer.sampling import load_bake
+    from renderer.sampling import sample_volume_irradiance
 
-    bake_scene(scenes.cornell_room(), "auto", tmp_path / "a", preset="draft")
+    scene = scenes.emissive_quad(center=(0, 1, 0), size=0.5, radiance=20.0)
+    vol = [{"min": [-0.4, 0.2, -0.4], "max": [0.4, 0.6, 0.4], "resolution": [3, 3, 3]}]
+    settings = {"capture_empty_probes": True}
+    bake_scene(scene, vol, tmp_path / "a", preset="draft", settings=settings)
+    bake_scene(scene, vol, tmp_path / "b", preset="draft", settings={**settings, "sh_windowing": "none"})
     manifest = json.loads((tmp_path / "a" / "manifest.json").read_text())
     assert manifest["conventions"]["sh_windowing"]["method"].startswith("laplacian")
-    with np.load(tmp_path / "a" / "probes.npz") as z:
-        assert z["v0_sh_window"].shape == z["v0_state"].shape and (z["v0_sh_window"] >= 0).all()
-    bake_scene(scenes.cornell_room(), "auto", tmp_path / "b", preset="draft", settings={"sh_windowing": "none"})
-    manifest = json.loads((tmp_path / "b" / "manifest.json").read_text())
-    assert manifest["conventions"]["sh_windowing"] is None
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["conventions"]["sh_windowing"] is None
     a, b = load_bake(tmp_path / "a").volumes[0], load_bake(tmp_path / "b").volumes[0]
-    np.testing.assert_array_equal(a.sh[:, 0], b.sh[:, 0])
+    np.testing.assert_array_equal(a.sh, b.sh)                   # stored SH are the raw projection
+    assert (a.sh_window > 0).any() and (b.sh_window == 0).all()
+    pts = np.repeat(a.positions, 200, axis=0)
+    dirs = rng.normal(size=pts.shape)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    bake_a, bake_b = load_bake(tmp_path / "a"), load_bake(tmp_path / "b")
+    raw, _ = sample_volume_irradiance(bake_b, 0, pts, dirs, depth="none")
+    windowed, _ = sample_volume_irradiance(bake_a, 0, pts, dirs, depth="none")
+    scale = raw.max()
+    assert raw.min() < -1e-3 * scale                            # the raw L2 rings below zero
+    assert windowed.min() >= -5e-3 * scale, windowed.min() / scale
 
 
 def test_sun_over_a_closed_roof_adds_nothing_inside(gpu, tmp_path, rng):

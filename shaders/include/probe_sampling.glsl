@@ -31,8 +31,9 @@
 //                 w_i *= chebyshev (skipped when the volume's depth mode is 0, "none")
 //     crush       w_i < 0.2  ->  w_i *= w_i^2 / 0.2^2                           (DDGI)
 //     weight      W_i = w_i * t_i; probes in state 2 (inactive) or 3 (invalid) get W_i = 0.
-//   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l L_lm,i Y_lm(n) (A = pi,
-//               2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use).
+//   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l g_l,i L_lm,i Y_lm(n)
+//               (A = pi, 2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use;
+//               g_l,i = 1 / (1 + lambda_i l^2 (l+1)^2) its deringing window, stored per probe).
 //   Confidence  c = max(c_cell, c_front), each in [0, 1], over captured probes (0 if none):
 //               c_cell = clamp(W / (PROBE_CELL_CONFIDENCE_FRACTION * W0)), W0 = sum crush(backface_i) t_i
 //                 (the share of the cell's DDGI weight that visibility lets through);
@@ -136,7 +137,8 @@ layout(std430, binding = PROBE_VOLUMES_BINDING) readonly buffer ProbeVolumes {
 };
 // per probe: xyz capture position (world), w state (0 valid, 1 relocated, 2 inactive, 3 invalid)
 layout(std430, binding = PROBE_POSITIONS_BINDING) readonly buffer ProbePositions { vec4 probe_position_state[]; };
-// per probe 9 x vec4: rgb radiance SH (DESIGN.md basis and order), w unused
+// per probe 9 x vec4: rgb radiance SH (DESIGN.md basis and order); w of the first: the probe's
+// deringing lambda (v{i}_sh_window), the others unused
 layout(std430, binding = PROBE_SH_BINDING) readonly buffer ProbeSH { vec4 probe_sh[]; };
 // per probe S x S texels [row][col]: (mean, mean^2) radial distance, octahedral with border
 layout(std430, binding = PROBE_DEPTH_BINDING) readonly buffer ProbeDepth { vec2 probe_depth[]; };
@@ -157,15 +159,19 @@ void probe_sh_basis(vec3 d, out float y[9]) {
     y[8] = 0.5462742152960396 * (d.x * d.x - d.y * d.y);
 }
 
-// irradiance of one probe for the normal whose basis values are y_n
+// irradiance of one probe for the normal whose basis values are y_n, with the probe's deringing
+// window (lambda in probe_sh[9 probe].w: band l scaled by 1 / (1 + lambda l^2 (l+1)^2))
 vec3 probe_irradiance(int probe, float y_n[9]) {
     const float A0 = 3.141592653589793;
     const float A1 = 2.0943951023931953;
     const float A2 = 0.7853981633974483;
     int base = probe * 9;
+    float lambda = probe_sh[base].w;
+    float a1 = A1 / (1.0 + 4.0 * lambda);
+    float a2 = A2 / (1.0 + 36.0 * lambda);
     vec3 e = A0 * y_n[0] * probe_sh[base].rgb;
-    for (int k = 1; k < 4; ++k) e += A1 * y_n[k] * probe_sh[base + k].rgb;
-    for (int k = 4; k < 9; ++k) e += A2 * y_n[k] * probe_sh[base + k].rgb;
+    for (int k = 1; k < 4; ++k) e += a1 * y_n[k] * probe_sh[base + k].rgb;
+    for (int k = 4; k < 9; ++k) e += a2 * y_n[k] * probe_sh[base + k].rgb;
     return e;
 }
 
