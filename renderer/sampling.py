@@ -48,11 +48,13 @@ _CHUNK = 1 << 18             # points per compute dispatch
 @dataclass
 class SamplingParams:
     """Per-volume constants of the sampling function. Biases are fractions of the volume's
-    smallest cell size (DDGI's self-shadow bias is of that order); the variance floor keeps the
+    smallest cell size (DDGI's self-shadow bias is of that order; bench.receivers' visibility
+    sweep: 0.2 against 0.1 cut the closed Cornell room's outside / inside from 0.42% to 0.001%
+    at equal receiver error); the variance floor keeps the
     Chebyshev test defined where the depth map holds no variance (a flat wall seen head-on)."""
 
-    normal_bias: float = 0.1          # x min cell: along the surface normal
-    view_bias: float = 0.1            # x min cell: towards the viewer (`sample` uses the normal)
+    normal_bias: float = 0.2          # x min cell: along the surface normal
+    view_bias: float = 0.2            # x min cell: towards the viewer (`sample` uses the normal)
     variance_floor: float = 1e-3      # (x min cell)^2
     chebyshev_min: float = 0.01       # lower clamp of the cubed Chebyshev weight (DDGI: 0.05, see below)
 

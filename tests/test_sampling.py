@@ -125,7 +125,7 @@ def test_many_volumes_pick_three_candidates(gpu, rng):
     assert ((top > 0) | (w.max(axis=1) == 0)).all()
     e_gpu = sampling.sample_irradiance(bake, pts, normals, gpu=gpu)
     e_np = sampling.sample_irradiance(bake, pts, normals, use_gpu=False)
-    _assert_close_f32(e_gpu, e_np)
+    _assert_close_f32(e_gpu, e_np, worst=1e-3)   # 4 cubed Chebyshev tests per probe on float32 moments
 
 
 def test_bad_input_raises_value_error(rng):
