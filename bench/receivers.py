@@ -200,7 +200,7 @@ def visibility_sweep(rays: int, count: int, work: Path, rng) -> list[dict]:
     for depth_res in (8, 16, 32):
         out, _, seconds = _bake_with(scene, vol, {"depth_resolution": depth_res}, work)
         bake = load_bake(out)
-        biases = (0.05, 0.1, 0.2) if depth_res == 16 else (0.1,)
+        biases = (0.05, 0.1, 0.2) if depth_res == 16 else (0.2,)
         for bias in biases:
             params = SamplingParams(normal_bias=bias, view_bias=bias)
             e = sample_irradiance(bake, pts, nrm, params=params)
@@ -274,7 +274,7 @@ def format_table(result: dict) -> str:
     sweep = result.get("visibility_sweep", [])
     if sweep:
         extra += ["", "Visibility choices (Cornell room with its point light, 8 x 6 x 8, default preset; one "
-                  "change at a time around depth 16, bias 0.1 cell):", "",
+                  "change at a time around the defaults, depth 16 and bias 0.2 cell):", "",
                   "| octahedral depth texels | normal + view bias (cells) | rel_rms | bias | outside / inside |",
                   "|---|---|---|---|---|"]
         extra += [f"| {r['depth_resolution']} | {r['bias_cells']} | {100 * r['rel_rms']:.1f}% | "

@@ -15,8 +15,9 @@ So `auto` looks at the geometry first:
    the wall (rays from the face along its normal; capped at one sample cell), stopping just
    short of it: the border probes sit on the walls' inner side (placement pushes them off the
    surfaces, inwards) and the walls' receivers lie within the volume's skin (sampling gives a
-   volume full weight within 0.05 cells of its box). Spacing: auto_probes_per_axis^3 probes
-   over the box's volume, priority 1, blend distance one cell: where the enclosure opens onto
+   volume full weight within 0.05 cells of its box). Spacing: one for all enclosures,
+   auto_probes_per_axis^3 probes over their total volume (a room split by partitions shares the
+   budget of one room), priority 1, blend distance one cell: where the enclosure opens onto
    the rest of the scene it fades into the outdoor lattice, and beyond its walls, which its
    probes cannot see, sampling leaves the point to the outdoor lattice (a volume suppresses
    lower priorities only as far as its probes see the point).
@@ -25,9 +26,10 @@ So `auto` looks at the geometry first:
    so enclosures win inside their box and the outdoor lattice lights everything else. A scene
    with no enclosure (open to the sky everywhere) gets only that volume, as before.
 
-The total is capped at MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 probes for all the
-enclosures together (their spacing grows uniformly past it). Everything is deterministic (fixed
-directions, no random numbers), in the scene's local frame (triangles_local = world - origin).
+With the rounding to whole probes (at least 2 per axis) the enclosures' total is capped at
+MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 (their spacing grows uniformly past it).
+Everything is deterministic (fixed directions, no random numbers), in the scene's local frame
+(triangles_local = world - origin).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ ENCLOSURE_RAYS = 48             # rays per sample point
 ENCLOSED_HIT_FRACTION = 0.97    # share of rays that must hit a surface for "enclosed"
 MIN_ENCLOSURE_CELLS = 64        # smaller enclosed pockets (under a sofa, behind a block) get none
 MIN_ENCLOSURE_SHARE = 0.01      # nor do pockets under this share of the sampled cells
-MAX_ENCLOSURE_PROBE_FACTOR = 4  # all enclosures together: at most this many x auto_probes_per_axis^3 probes
+MAX_ENCLOSURE_PROBE_FACTOR = 2  # all enclosures together: at most this many x auto_probes_per_axis^3 probes
 WALL_INSET = 0.01               # the box's faces end this fraction of a sample cell short of the wall
 
 
@@ -181,14 +183,16 @@ def auto_volume_specs(triangles_local: np.ndarray, bounds: np.ndarray, origin: n
     if boxes:
         target = probes_per_axis ** 3
         volumes = np.array([float(np.prod(b[1] - b[0])) for b in boxes])
-        spacing = np.cbrt(volumes / target)
-        counts = [np.maximum(np.round((b[1] - b[0]) / s).astype(int), 2) for b, s in zip(boxes, spacing, strict=True)]
-        total = sum(int(np.prod(c)) for c in counts)
-        cap = MAX_ENCLOSURE_PROBE_FACTOR * target
-        if total > cap:
-            spacing = spacing * np.cbrt(total / cap)
-            counts = [np.maximum(np.round((b[1] - b[0]) / s).astype(int), 2)
-                      for b, s in zip(boxes, spacing, strict=True)]
+        spacing = float(np.cbrt(volumes.sum() / target))   # one spacing: the enclosures share the budget
+
+        def lattice_counts(step: float) -> list[np.ndarray]:
+            return [np.maximum(np.round((b[1] - b[0]) / step).astype(int), 2) for b in boxes]
+
+        counts = lattice_counts(spacing)
+        cap = MAX_ENCLOSURE_PROBE_FACTOR * target            # rounding and 2-probe minimums add some
+        while sum(int(np.prod(c)) for c in counts) > cap:
+            spacing *= 1.1
+            counts = lattice_counts(spacing)
         for i, ((b_lo, b_hi, n_cells), res) in enumerate(zip(boxes, counts, strict=True)):
             w_lo, w_hi = b_lo + origin, b_hi + origin
             cell_size = float(((w_hi - w_lo) / np.maximum(res - 1, 1)).max())
