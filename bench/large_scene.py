@@ -20,7 +20,6 @@ import dataclasses
 import json
 import os
 import resource
-import subprocess
 import sys
 import tempfile
 import time
@@ -52,16 +51,10 @@ def sponza_scene(root: str | os.PathLike):
 
 
 def git_commit() -> dict:
-    """The commit this ran from and whether the tree had uncommitted changes."""
-    here = Path(__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                                    capture_output=True, text=True, check=True).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": sha, "dirty": dirty}
+    """The commit this ran from and whether its code had uncommitted changes (bench/provenance.py)."""
+    from bench.provenance import git_commit as commit_of_code
+
+    return commit_of_code()
 
 
 def peak_rss_bytes() -> int:
