@@ -3,8 +3,9 @@
 For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
 - back-face ratio (by winding, whatever doubleSided says) above the threshold -> inside
   geometry: relocate the capture point through the nearest back face (virtual offset, at
-  most `relocation_max_fraction` of the smallest cell size) and test again; still inside
-  -> invalid (state 3);
+  most `relocation_max_fraction` of the smallest cell size) and test again; if that fails,
+  through the next nearest back face of another orientation (up to RELOCATION_TRIES faces);
+  none passes -> invalid (state 3);
 - back-face hits on double-sided triangles (when the caller passes `double_sided`) count
   only towards the higher `closed_threshold`: inside a closed double-sided box every ray
   sees a back face, in front of the back of an open double-sided wall at most about half do;
@@ -15,6 +16,25 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
+
+Tolerances (numerical stability, issue 15): every length here is relative, so a scene gives
+the same states at any scale and any distance from the world origin. Rays run in the bake's
+local frame (world - the scene's centre), so float32 positions (Embree, the GL BVH) keep
+~6e-8 of the scene's size wherever it sits. Lengths: `eps` (the caller's ray offset, 2e-5 x
+the scene diagonal), the reach (`reach_cells` x the cell diagonal), the relocation limit
+(`relocation_fraction` x the smallest cell side), the push-off margin and the
+`_surface_within` segments (SURFACE_CLEARANCE x the smallest cell side, and half of it), the
+neighbour test's box tolerance (BOX_TOLERANCE x the half extents). Ratios (back-face
+thresholds) are fractions of the rays. Random ray rotations come from the caller's generator
+in call order, never from coordinates.
+
+Coincident surfaces (a block standing on a floor: the block's bottom and the floor are one
+plane, facing apart) are a tie that float rounding breaks: a ray from inside the block going
+down reports the block's bottom (a back face) at one scale and the floor (a front face) at
+another. Escaping through that bottom lands under the floor and fails the neighbour test, so
+a single "nearest back face" made the probe relocated at one scale and invalid at another.
+Trying the next nearest faces of other orientations (RELOCATION_TRIES) makes the state depend
+on whether an escape exists, not on which of two coincident faces a ray reports.
 """
 
 from __future__ import annotations
@@ -31,6 +51,9 @@ VALID, RELOCATED, INACTIVE, INVALID = 0, 1, 2, 3
 STATE_NAMES = {VALID: "valid", RELOCATED: "relocated", INACTIVE: "inactive", INVALID: "invalid"}
 SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pushed off it (bench.receivers)
 CLOSED_THRESHOLD = 0.75  # back-face ratio (any material) that marks a probe inside a closed object
+RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest first, to relocate a probe
+BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
+SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
 @dataclass
@@ -116,10 +139,10 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     tris_local = np.asarray(triangles_world, np.float64) - origin
     closed = max(float(closed_threshold), float(backface_threshold))
 
-    def test(points_local: np.ndarray):
+    def test(points_local: np.ndarray, generator: np.random.Generator = rng):
         """-> inside (P,), back-face ratio (P,), anything within reach (P,), t of back-face
-        hits (P, rays) (inf elsewhere), ray directions (P, rays, 3)."""
-        o, d = probe_rays(points_local, rays, rng)
+        hits (P, rays) (inf elsewhere), ray directions (P, rays, 3), hit triangles (P, rays)."""
+        o, d = probe_rays(points_local, rays, generator)
         hits = caster.trace(o, d, t_min=eps)
         hit_tri = np.where(hits.hit, hits.triangle, 0)
         back = (hits.hit & hits.back).reshape(-1, rays)
@@ -128,10 +151,10 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
         t_back = np.where(back, hits.t.reshape(-1, rays), np.inf)
         r_all = back.mean(axis=1)
         inside = (back_single.mean(axis=1) > backface_threshold) | (r_all > closed)
-        return inside, r_all, near.any(axis=1), t_back, d.reshape(-1, rays, 3)
+        return inside, r_all, near.any(axis=1), t_back, d.reshape(-1, rays, 3), hit_tri.reshape(-1, rays)
 
     local = grid - origin
-    inside, ratio, near, t_back, dirs = test(local)
+    inside, ratio, near, t_back, dirs, tri_hit = test(local)
     state[~inside & near] = VALID
     if capture_empty:
         state[~inside & ~near] = VALID
@@ -139,17 +162,23 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     reasons["no_geometry_within_reach"] = int((~inside & ~near).sum()) if not capture_empty else 0
     max_offset = relocation_fraction * float(cell.min())
     margin = min(SURFACE_CLEARANCE * float(cell.min()), 0.5 * max_offset)
-    # relocation: step through the nearest back face, if close enough
+    # relocation: step through the nearest back face, if close enough; failing that, through the
+    # next nearest face of another orientation (see the module note on coincident surfaces)
     rows = np.nonzero(inside)[0]
     if len(rows):
-        k = np.argmin(t_back[rows], axis=1)
-        t_near = t_back[rows, k]
-        step = t_near + margin
-        movable = np.isfinite(t_near) & (step <= max_offset)
-        cand = rows[movable]
-        if len(cand):
+        tries = _escape_candidates(t_back[rows], tri_hit[rows], tris_local, RELOCATION_TRIES)   # (R, tries)
+        pending = np.ones(len(rows), bool)
+        retry_rng = rng.spawn(1)[0]   # later tries draw apart: the first try's draws stay as they were
+        for attempt in range(tries.shape[1]):
+            k = tries[:, attempt]
+            t_near = np.where(k >= 0, t_back[rows, np.maximum(k, 0)], np.inf)
+            step = t_near + margin
+            movable = pending & np.isfinite(t_near) & (step <= max_offset)
+            if not movable.any():
+                continue
+            cand = rows[movable]
             moved = local[cand] + dirs[cand, k[movable]] * step[movable, None]
-            inside2, ratio2, near2, _, _ = test(moved)
+            inside2, ratio2, near2, _, _, _ = test(moved, rng if attempt == 0 else retry_rng)
             # and it must share free space with the lattice around it: a probe pushed out of a
             # block through its bottom, which lies on the floor, lands under the floor, outside
             ok = ~inside2 & (near2 | capture_empty) & _sees_a_neighbour(caster, moved, local[cand], volume,
@@ -157,6 +186,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             positions[cand[ok]] = moved[ok] + origin
             state[cand[ok]] = RELOCATED
             ratio[cand[ok]] = ratio2[ok]
+            pending[np.nonzero(movable)[0][ok]] = False
         reasons["inside_relocated"] = int((state[rows] == RELOCATED).sum())
         reasons["inside_not_relocatable"] = int((state[rows] == INVALID).sum())
     # probes (almost) on a surface: rays from them miss the surface they sit on, and a capture
@@ -182,7 +212,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             cands = []
             for side in (1.0, -1.0):  # the front side first
                 q = p + normal * (side * margin - signed)[:, None]
-                inside2, ratio2, near2, _, _ = test(q)
+                inside2, ratio2, near2, _, _, _ = test(q)
                 # still on another surface (a corner): the inside test is not yet meaningful, take
                 # the front side and let the next pass push it off that surface too
                 on_next = (_surface_within(caster, q, 0.5 * margin, len(tris_local))[0] >= 0) \
@@ -213,7 +243,7 @@ def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndar
     - origin), or where its grid point has no neighbour inside the volume (a 2-probe axis)."""
     offsets = np.concatenate([volume.rotation * volume.cell_size, -(volume.rotation * volume.cell_size)], axis=1).T
     targets = grid_points[:, None, :] + offsets[None]                       # (P, 6, 3)
-    inside = (np.abs(volume.to_local(targets.reshape(-1, 3) + origin)) <= volume.half_extents * (1 + 1e-6) + 1e-9)
+    inside = np.abs(volume.to_local(targets.reshape(-1, 3) + origin)) <= volume.half_extents * (1 + BOX_TOLERANCE)
     inside = inside.all(axis=1).reshape(-1, 6)
     start = np.repeat(moved, 6, axis=0)
     step = targets.reshape(-1, 3) - start
@@ -222,6 +252,32 @@ def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndar
                         t_max=np.maximum(length - eps, eps), any_hit=True)
     free = (~hits.hit).reshape(-1, 6) & inside
     return free.any(axis=1) | ~inside.any(axis=1)
+
+
+def _escape_candidates(t_back: np.ndarray, tri_hit: np.ndarray, triangles_local: np.ndarray,
+                       tries: int) -> np.ndarray:
+    """(R, rays) back-face hit distances (inf: none) and hit triangles -> (R, tries) ray indices,
+    nearest first, one per orientation of the face hit (normals within ~2.6 degrees count as one,
+    so the rays that all see one face's plane make one try); -1 pads."""
+    r, n = t_back.shape
+    out = np.full((r, tries), -1, np.int64)
+    if not r or not len(triangles_local):
+        return out
+    v = triangles_local
+    normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    order = np.argsort(t_back, axis=1, kind="stable")
+    for row in range(r):
+        taken: list[np.ndarray] = []
+        for k in order[row]:
+            if not np.isfinite(t_back[row, k]) or len(taken) == tries:
+                break
+            nk = normal[tri_hit[row, k]]
+            if any(float(nk @ m) > 0.999 for m in taken):
+                continue
+            out[row, len(taken)] = k
+            taken.append(nk)
+    return out
 
 
 def _surface_within(caster: RayCaster, points_local: np.ndarray, radius: float,
@@ -239,7 +295,10 @@ def _surface_within(caster: RayCaster, points_local: np.ndarray, radius: float,
     d = np.broadcast_to(seg[None], (len(points_local), 6, 3)).reshape(-1, 3)
     hits = caster.trace(o, d, t_min=0.0, t_max=2.0 * radius)
     dist = np.where(hits.hit & (hits.triangle < triangle_count), np.abs(hits.t - radius), np.inf).reshape(-1, 6)
-    k = np.argmin(dist, axis=1)
+    # a point on an edge is as near to both walls: the first axis within SEGMENT_TIE x radius of
+    # the nearest wins, not whichever float rounding (which changes with scale and offset) puts first
+    nearest = dist.min(axis=1, keepdims=True)
+    k = np.argmax(dist <= nearest + SEGMENT_TIE * radius, axis=1)
     best = dist[np.arange(len(dist)), k]
     tri = np.where(np.isfinite(best), hits.triangle.reshape(-1, 6)[np.arange(len(dist)), k], -1)
     return tri, best
