@@ -11,6 +11,13 @@ layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
 
 uniform float depth_far;       // radial distance mapped to depth 1
 
+// A back face loses depth ties to a front face: at a box's edge (a block's top and front faces
+// meet) or where two surfaces coincide (a block's bottom on the floor) both are at the same
+// distance, and float rounding, which changes with the scene's scale and offset, picked the
+// black back face in some texels at one scale and the lit front face at another (issue 15).
+// 16 steps of the 24-bit depth buffer: ~1e-6 x depth_far, i.e. relative to the scene's size.
+const float BACK_FACE_DEPTH_BIAS = 16.0 / 16777216.0;
+
 in vec3 v_position;
 in vec2 v_bary;
 flat in int v_probe;
@@ -28,5 +35,5 @@ void main() {
     if (isnan(dist) || isinf(dist) || any(isnan(v_bary)) || any(isinf(v_bary))) discard;
     vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, v_position);
     out_radiance_distance = vec4(radiance, dist);
-    gl_FragDepth = clamp(dist / depth_far, 0.0, 1.0);
+    gl_FragDepth = clamp(dist / depth_far + (back ? BACK_FACE_DEPTH_BIAS : 0.0), 0.0, 1.0);
 }
