@@ -110,8 +110,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     if cameras:
         for cam in cameras:
             validate_camera(cam)
+    # Geometry is processed in a local frame (world - the bounds' centre), in float64 here and
+    # float32 in the ray casters and shaders: ~6e-8 of the scene's size however far the scene
+    # sits from the world origin. Outputs are world coordinates again.
     origin = (bounds[0] + bounds[1]) / 2
     tris_local = scene.triangles - origin
+    # ray offset (t_min, lifts off surfaces) relative to the scene's size: ~300 float32 steps of
+    # the local frame's largest coordinate, far below any cell or cache spacing
     eps = 2e-5 * diagonal
     # one generator per stage, so that no stage's random numbers depend on another's count
     rng_classify, rng_gather = (np.random.default_rng(c) for c in np.random.SeedSequence(s.seed).spawn(2))
@@ -240,16 +245,18 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             moments[..., 0] = depth_far
             moments[..., 1] = depth_far**2
         arrays[f"v{i}_resolution"] = res.astype(np.int64)
-        arrays[f"v{i}_grid_positions"] = plan.grid_positions.astype(np.float32)
-        arrays[f"v{i}_positions"] = plan.positions.astype(np.float32)
+        # world positions: float64 in probes.npz (float32 is 8 mm at 1e5 m from the origin), float32 in
+        # probes.bin (glTF accessors have no float64)
+        arrays[f"v{i}_grid_positions"] = plan.grid_positions.astype(np.float64)
+        arrays[f"v{i}_positions"] = plan.positions.astype(np.float64)
         arrays[f"v{i}_sh"] = sh.astype(np.float32)
         arrays[f"v{i}_sh_window"] = window.astype(np.float32)
         arrays[f"v{i}_state"] = plan.state.astype(np.uint8)
         arrays[f"v{i}_depth"] = octahedral_with_border(moments).astype(np.float32)
         if s.depth == "sh":
             arrays[f"v{i}_depth_sh"] = dist_sh.astype(np.float32)
-        arrays[f"v{i}_center"] = plan.volume.center.astype(np.float32)
-        arrays[f"v{i}_half_extents"] = plan.volume.half_extents.astype(np.float32)
+        arrays[f"v{i}_center"] = plan.volume.center.astype(np.float64)
+        arrays[f"v{i}_half_extents"] = plan.volume.half_extents.astype(np.float64)
         arrays[f"v{i}_rotation"] = np.asarray(plan.volume.quaternion, np.float32)
         arrays[f"v{i}_priority"] = np.array(plan.volume.priority, np.float32)
         arrays[f"v{i}_blend_distance"] = np.array(plan.volume.blend_distance, np.float32)

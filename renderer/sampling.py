@@ -439,10 +439,13 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
 
 # ------------------------------------------------------------------------------ GPU upload
 
-def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingParams | None = None) -> np.ndarray:
+def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingParams | None = None,
+                   origin: np.ndarray | None = None) -> np.ndarray:
     """The ProbeVolumes SSBO contents: one ivec4 (volume count) then 8 vec4 per volume,
-    as (1 + 8 V, 4) float32 (int fields stored bit-for-bit)."""
+    as (1 + 8 V, 4) float32 (int fields stored bit-for-bit). Centres are relative to `origin`
+    (3,) (None: the world origin), subtracted in float64 before the float32 cast."""
     params = params or SamplingParams()
+    origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
     mode = DEPTH_MODES[_resolve_depth(bake, depth)]
     out = np.zeros((1 + HEADER_VEC4S * len(bake.volumes), 4), np.float32)
     ints = out.view(np.int32)
@@ -453,7 +456,7 @@ def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingPar
         k = volume_constants(vol, params)
         h = 1 + HEADER_VEC4S * i
         side = vol.depth.shape[1] if vol.depth is not None else 2
-        out[h + 0] = [*vol.center, vol.blend_distance]
+        out[h + 0] = [*(np.asarray(vol.center, np.float64) - origin), vol.blend_distance]
         out[h + 1] = [*vol.half_extents, vol.priority]
         out[h + 2] = [*vol.rotation[:, 0], k["normal_bias"]]
         out[h + 3] = [*vol.rotation[:, 1], k["view_bias"]]
@@ -470,14 +473,20 @@ def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingPar
 class ProbeVolumesGpu:
     """A BakeData in the SSBOs of include/probe_sampling.glsl, made through a GpuContext.
 
+    Positions and centres are uploaded relative to `origin` (3,) (None: the world origin), in
+    float64 before the float32 cast, and the shader must be given points in the same frame
+    (`run_sampling_shader` subtracts it): 1e5 m from the world origin float32 world coordinates
+    are 8 mm apart, relative to a nearby origin they keep ~6e-8 of the distance to it.
     `bind()` binds them to the GLSL's default bindings (10..14) or to the given ones;
     `release()` frees them (the GpuContext frees them anyway when it ends)."""
 
     BINDINGS = {"volumes": 10, "positions": 11, "sh": 12, "depth": 13, "depth_sh": 14}
 
-    def __init__(self, gpu, bake: BakeData, depth: str | None = None, params: SamplingParams | None = None) -> None:
+    def __init__(self, gpu, bake: BakeData, depth: str | None = None, params: SamplingParams | None = None,
+                 origin: np.ndarray | None = None) -> None:
         self.gpu = gpu
         self.bake = bake
+        self.origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64).reshape(3)
         self.depth = _resolve_depth(bake, depth)
         self.params = params or SamplingParams()
         vols = bake.volumes
@@ -488,7 +497,7 @@ class ProbeVolumesGpu:
         row = 0
         for v in vols:
             n = v.probe_count
-            pos[row:row + n, :3] = v.positions
+            pos[row:row + n, :3] = np.asarray(v.positions, np.float64) - self.origin
             pos[row:row + n, 3] = v.state
             sh[row:row + n, :, :3] = v.sh
             if v.depth_sh is not None:
@@ -498,7 +507,7 @@ class ProbeVolumesGpu:
             row += n
         depth_maps = np.concatenate(maps) if maps else np.zeros((1, 2), np.float32)
         self.buffers = {
-            "volumes": gpu.buffer(np.ascontiguousarray(volume_headers(bake, self.depth, self.params))),
+            "volumes": gpu.buffer(np.ascontiguousarray(volume_headers(bake, self.depth, self.params, self.origin))),
             "positions": gpu.buffer(np.ascontiguousarray(pos)),
             "sh": gpu.buffer(np.ascontiguousarray(sh)),
             "depth": gpu.buffer(np.ascontiguousarray(depth_maps)),
@@ -518,9 +527,9 @@ class ProbeVolumesGpu:
 def run_sampling_shader(gpu, volumes: ProbeVolumesGpu, points: np.ndarray, normals: np.ndarray,
                         view_dirs: np.ndarray | None = None, candidates: np.ndarray | None = None,
                         mode: int = 0) -> np.ndarray:
-    """shaders/sample_irradiance.comp over (N, 3) points -> (N, 4) float32: MODE 0 blended
+    """shaders/sample_irradiance.comp over (N, 3) world points -> (N, 4) float32: MODE 0 blended
     irradiance, 1 sample_volume_irradiance of candidates[:, 0] (w = weight sum),
-    2 volume_weight of candidates[:, 0] (in x)."""
+    2 volume_weight of candidates[:, 0] (in x). Points go up relative to `volumes.origin`."""
     pos = np.asarray(points, np.float64).reshape(-1, 3)
     n = np.asarray(normals, np.float64).reshape(-1, 3)
     view = n if view_dirs is None else np.asarray(view_dirs, np.float64).reshape(-1, 3)
@@ -538,7 +547,8 @@ def run_sampling_shader(gpu, volumes: ProbeVolumesGpu, points: np.ndarray, norma
             stop = min(len(pos), start + _CHUNK)
             m = stop - start
             packed = np.zeros((m, 3, 4), np.float32)
-            packed[:, 0, :3], packed[:, 1, :3], packed[:, 2, :3] = pos[start:stop], n[start:stop], view[start:stop]
+            packed[:, 0, :3] = pos[start:stop] - volumes.origin
+            packed[:, 1, :3], packed[:, 2, :3] = n[start:stop], view[start:stop]
             c = np.full((m, 4), -1, np.int32)
             c[:, :cand.shape[1]] = cand[start:stop, :4]
             inputs_buf.write(packed.tobytes())
@@ -595,8 +605,16 @@ def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, norma
     return sample_irradiance_blended(bake, pos, n, view_dirs, None, depth, params)
 
 
+def sampling_origin(bake: BakeData) -> np.ndarray:
+    """(3,) float64 the mean of the volumes' centres: the frame `sample_irradiance` samples in."""
+    if not bake.volumes:
+        return np.zeros(3)
+    return np.mean([np.asarray(v.center, np.float64) for v in bake.volumes], axis=0)
+
+
 def _sample_on(gpu, bake, pos, n, view_dirs, depth, params) -> np.ndarray:
-    volumes = ProbeVolumesGpu(gpu, bake, depth, params)
+    # relative to the volumes' mean centre (float32 precision far from the world origin)
+    volumes = ProbeVolumesGpu(gpu, bake, depth, params, sampling_origin(bake))
     try:
         return run_sampling_shader(gpu, volumes, pos, n, view_dirs)[:, :3].astype(np.float64)
     finally:

@@ -6,6 +6,11 @@
 //
 // Includes include/octahedral.glsl: do not include that file a second time.
 // Bindings default to 10..14; define PROBE_*_BINDING before the #include to move them.
+// "World" below means the uploader's frame: world minus ProbeVolumesGpu's `origin` (zero for the
+// preview; `probebake sample` uses the volumes' mean centre so that float32 positions keep their
+// precision far from the world origin). Points passed in must be in the same frame. Every bias
+// and floor is per volume, in metres derived from its cell (renderer/sampling.py SamplingParams);
+// the constants below are dimensionless.
 //
 // ---------------------------------------------------------------------------------------------
 // Formulas (p = world point, n = unit surface normal, v = unit direction towards the viewer;
