@@ -48,7 +48,7 @@ bench-quick: bench-deps
 	$(BIN)/python -m bench.run --quick
 
 # everything: time-vs-error sweeps and charts, the 512-probe scaling run, leaks, preview volumes,
-# Sponza against the reference (bench/results/large_scene.json)
+# Sponza against the reference (bench/results/large_scene.json), scale / offset stability (stability.json)
 bench: bench-deps
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.scaling
@@ -59,6 +59,7 @@ bench: bench-deps
 	$(BIN)/python -m bench.large_scene
 	$(BIN)/python -m bench.receivers
 	$(BIN)/python -m bench.auto_budget
+	$(BIN)/python -m bench.stability
 	$(BIN)/python -m bench.readme_tables
 
 clean:

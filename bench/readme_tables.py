@@ -123,6 +123,12 @@ def preview_volumes(data: dict) -> str:
     return "\n".join(lines)
 
 
+def stability(data: dict) -> str:
+    from bench.stability import format_table
+
+    return format_table(data)
+
+
 def rays(data: dict) -> str:
     lines = ["| scene | triangles | GL compute (M rays/s) | Embree (M rays/s) | same closest hit |",
              "|---|---|---|---|---|"]
@@ -134,7 +140,7 @@ def rays(data: dict) -> str:
 
 TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays}
+          "rays": rays, "stability": stability}
 
 
 def render_block(name: str) -> str:

@@ -28,6 +28,12 @@ So `auto` looks at the geometry first:
 The total is capped at MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 probes for all the
 enclosures together (their spacing grows uniformly past it). Everything is deterministic (fixed
 directions, no random numbers), in the scene's local frame (triangles_local = world - origin).
+
+Tolerances (issue 15): every length is relative to the sample cell (the bounds' longest side /
+ENCLOSURE_SAMPLES): the wall search (1.5 cells), WALL_INSET, the outdoor test (one cell); the ray
+reach is 2 x the bounds' diagonal; thresholds are fractions of rays or of sampled cells. So the
+same volumes come out (mapped by the transform) at any scale and offset: checked at 1e-4..1e5 and
+1e5 m on cornell_room, two_rooms and furnished_house.
 """
 
 from __future__ import annotations

@@ -16,6 +16,13 @@ Jacobi iterations of that matrix until the largest relative change is under tole
 then the geometric tail is added. X excludes the emission of analytic emitters, which
 the probes add exactly (renderer/emitters.py); dimmer emitters beyond the budget are
 "gathered": their emission is part of X and is found by rays and rasterisation.
+
+Tolerances (issue 15): lengths are relative to the cache spacing (scene diagonal /
+cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, cluster cells, which are counted from the
+scene's centre, not the world origin) or to the scene (`eps`, the caller's ray offset: 2e-5 x the
+diagonal); _SHRINK is barycentric; shadow rays stop 1e-4 (emitters) or 1e-6 (lights) of their
+length short of the target; positions are in the local frame (world - the scene's centre).
+Random numbers come from the stage's generator or from hashes of indices, never coordinates.
 """
 
 from __future__ import annotations
