@@ -1,6 +1,6 @@
 #version 450
 // Preview G-buffer, fragment stage. Outputs (all RGBA32F):
-//   0 world position, w = 1 where a surface was hit (0: background)
+//   0 position relative to the scene's centre (PreviewRenderer.origin), w = 1 where a surface was hit (0: background)
 //   1 shading normal (the face normal by winding, flipped towards the camera on the back of a
 //     double-sided material), w = triangle index
 //   2 albedo (baseColorFactor x texture, linear, clamped to [0, 1]), w = 1 front / 0 back

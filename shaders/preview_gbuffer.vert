@@ -2,7 +2,7 @@
 // Preview G-buffer, vertex stage: one vertex per triangle corner, each carrying its triangle's
 // index (gl_PrimitiveID is not reliable without a geometry stage on llvmpipe). UVs arrive already mapped
 // through each texture's KHR_texture_transform; wrapping happens per fragment.
-in vec3 in_position;      // world
+in vec3 in_position;      // world - the scene's centre (PreviewRenderer.origin); eye and view_projection alike
 in vec2 in_uv_base;       // the base-colour texture's UV set, transformed
 in vec2 in_uv_emissive;   // the emissive texture's UV set, transformed
 in int in_triangle;

@@ -81,7 +81,7 @@ layout(binding = 2) uniform sampler2D g_albedo;
 layout(binding = 3) uniform sampler2D g_emission;
 
 struct PunctualLight {
-    vec4 position_kind;     // xyz world position, w: 0 point, 1 spot, 2 directional
+    vec4 position_kind;     // xyz position (world - the scene's centre), w: 0 point, 1 spot, 2 directional
     vec4 direction_range;   // xyz unit direction the light travels, w: range (<= 0: infinite)
     vec4 color;             // rgb colour x intensity (candela or lux, as given)
     vec4 cone;              // x cos(outer), y 1 / max(cos(inner) - cos(outer), 1e-4)
@@ -90,7 +90,7 @@ layout(std430, binding = 2) readonly buffer Lights { PunctualLight lights[]; };
 
 uniform int light_count;
 uniform int add_punctual_direct;  // 0 when the probes already hold the punctual lights' direct term
-uniform vec3 scene_origin;        // the BVH's frame: world - scene_origin
+uniform vec3 scene_origin;        // the BVH's frame: p - scene_origin (0: the preview renders in that frame)
 uniform float ray_epsilon;
 uniform vec3 eye;
 uniform vec3 environment;         // constant sky radiance, shown where no surface was hit

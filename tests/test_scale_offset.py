@@ -1,6 +1,7 @@
 """Issue 15: the same probe states, SH and receiver irradiance at any scale and any distance from
 the world origin (a small case of bench/stability.py's sweep, through the same functions)."""
 
+import numpy as np
 import pytest
 
 from bench.stability import bake_case, compare, room_with_blocks_case, two_rooms_case
@@ -31,3 +32,29 @@ def test_states_sh_and_irradiance_do_not_depend_on_scale_or_offset(references, t
     sh_tol = 2e-3 if max(abs(o) for o in offset) >= 1e4 else 1e-3
     assert r["sh_rel_max"] < sh_tol, r
     assert r["irr_rel_max"] < 1e-3, r
+
+
+def test_preview_far_from_the_origin(tmp_path):
+    """The preview renders relative to the scene's centre: the Cornell room 1e5 m away looks the
+    same as at the origin (float32 world positions there are 8 mm apart)."""
+    from renderer.bake import bake_scene
+    from renderer.preview import render_preview
+    from renderer.preview.image_files import read_exr
+    from tests import scenes
+
+    shift = np.array([1e5, -3e4, 7e4])
+    vol = {"min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [3, 3, 3]}
+    camera = {"eye": [0.0, 1.0, 0.95], "target": [0.0, 0.7, -1.0], "up": [0, 1, 0], "fov_y": 60.0}
+    images = []
+    for k, t in enumerate((np.zeros(3), shift)):
+        scene = scenes.transform_scene(scenes.cornell_room(), translation=t)
+        v = {**vol, "min": (np.array(vol["min"]) + t).tolist(), "max": (np.array(vol["max"]) + t).tolist()}
+        bake_scene(scene, [v], tmp_path / str(k), preset="draft")
+        cam = {**camera, "eye": (np.array(camera["eye"]) + t).tolist(),
+               "target": (np.array(camera["target"]) + t).tolist()}
+        render_preview(tmp_path / str(k), cam, size=(96, 96), scene=scene, exposure=1.0,
+                       out_hdr=tmp_path / f"{k}.exr")
+        images.append(read_exr(tmp_path / f"{k}.exr").astype(np.float64))
+    a, b = images
+    assert np.isfinite(b).all()
+    assert np.abs(a - b).mean() / a.mean() < 1e-3, np.abs(a - b).mean() / a.mean()

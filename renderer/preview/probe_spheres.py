@@ -30,14 +30,16 @@ def sphere_mesh(subdivisions: int = 2) -> np.ndarray:
 
 
 
-def probe_sphere_records(volumes: list[VolumeData]) -> np.ndarray:
+def probe_sphere_records(volumes: list[VolumeData], origin: np.ndarray | None = None) -> np.ndarray:
     """(P, 11, 4) float32 DebugProbe records of every volume's probes, in volume order:
-    [0] position, sphere radius; [1] state colour, state; [2:11] radiance SH (rgb)."""
+    [0] position (relative to `origin`, None: the world origin), sphere radius; [1] state colour,
+    state; [2:11] radiance SH (rgb)."""
+    shift = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
     records = []
     for v in volumes:
         n = len(v.positions)
         rec = np.zeros((n, 11, 4), np.float32)
-        rec[:, 0, :3] = v.positions
+        rec[:, 0, :3] = np.asarray(v.positions, np.float64) - shift
         rec[:, 0, 3] = SPHERE_RADIUS * float(v.cell_size.min())
         rec[:, 1, :3] = STATE_COLORS[np.minimum(v.state, 3)]
         rec[:, 1, 3] = v.state

@@ -92,8 +92,9 @@ class PreviewFrame:
     with probe spheres for debug="probes"); overlay (H, W, 4) (debug colours composited after
     the tonemap where alpha > 0); mask (H, W) bool surface pixels; gbuffer_ms, lighting_ms;
     timing: the source of those numbers; auto_exposure: `auto_exposure` of the lit image before
-    any debug spheres were drawn; position, normal, albedo (H, W, 3) float32: the G-buffer's
-    world position, shading normal and albedo (zeros where mask is False); irradiance
+    any debug spheres were drawn; position (H, W, 3) float64 world (the G-buffer's position,
+    rendered relative to the scene's centre, plus that centre), normal, albedo (H, W, 3) float32:
+    the G-buffer's shading normal and albedo (zeros where mask is False); irradiance
     (H, W, 3) float32: the probes' irradiance at each surface pixel (zeros elsewhere and in the
     "weights" view)."""
 
@@ -168,7 +169,9 @@ class PreviewRenderer:
         self.light_buffer = self._buffer(packed.lights)
 
     def _upload_volumes(self) -> None:
-        self.probe_volumes = ProbeVolumesGpu(self.gpu, self.bake)   # bindings 10..14
+        # every pass works relative to self.origin (the scene's centre): float32 world positions are
+        # 8 mm apart 1e5 m from the world origin
+        self.probe_volumes = ProbeVolumesGpu(self.gpu, self.bake, origin=self.origin)   # bindings 10..14
         self.grid = build_volume_grid(self.volumes)
         self.grid_buffer = self._buffer(self.grid.cells.reshape(-1))
         self.probe_count = sum(v.probe_count for v in self.volumes)
@@ -209,8 +212,9 @@ class PreviewRenderer:
         ctx = self.gpu.ctx
         eye = np.asarray(camera["eye"], float)
         near, far = clip_planes(eye, self.bounds)
-        view_proj = perspective(camera["fov_y"], width / height, near, far) @ look_at(eye, camera["target"],
-                                                                                      camera["up"])
+        target = np.asarray(camera["target"], float)
+        view_proj = perspective(camera["fov_y"], width / height, near, far) @ look_at(
+            eye - self.origin, target - self.origin, camera["up"])
         vp_bytes = view_proj.T.astype(np.float32).tobytes()
         frame_objects = self.gpu.resources()
         try:
@@ -228,7 +232,7 @@ class PreviewRenderer:
             # G-buffer
             prog = self.gbuffer_program
             prog["view_projection"].write(vp_bytes)
-            prog["eye"].value = tuple(eye.astype(float))
+            prog["eye"].value = tuple((eye - self.origin).astype(float))
             self.triangle_buffer.bind_to_storage_buffer(0)
             self.factor_buffer.bind_to_storage_buffer(1)
             self.descriptor_buffer.bind_to_storage_buffer(2)
@@ -259,9 +263,10 @@ class PreviewRenderer:
             self.probe_volumes.bind()
             uniforms = {"bvh_leaf_count": self.bvh_leaf_count, "light_count": len(self.scene.lights),
                         "add_punctual_direct": int(self.add_punctual_direct),
-                        "scene_origin": tuple(self.origin.astype(float)), "ray_epsilon": 2e-5 * self.diagonal,
-                        "eye": tuple(eye.astype(float)), "environment": tuple(self.scene.environment.astype(float)),
-                        "grid_min": tuple(self.grid.origin.astype(float)),
+                        "scene_origin": (0.0, 0.0, 0.0), "ray_epsilon": 2e-5 * self.diagonal,
+                        "eye": tuple((eye - self.origin).astype(float)),
+                        "environment": tuple(self.scene.environment.astype(float)),
+                        "grid_min": tuple((self.grid.origin - self.origin).astype(float)),
                         "grid_cell_size": tuple(self.grid.cell_size.astype(float)),
                         "grid_dims": tuple(int(d) for d in self.grid.dims)}
             for key, value in uniforms.items():
@@ -280,7 +285,8 @@ class PreviewRenderer:
                     vao.render(moderngl.TRIANGLES, vertices=3)
                 times.append(timer.milliseconds())
             lighting_ms = float(np.median(times))
-            position = _read_rgba(gtex[0], width, height)
+            position = _read_rgba(gtex[0], width, height).astype(np.float64)
+            position[..., :3] += np.where(position[..., 3:] > 0.5, self.origin, 0.0)   # back to world
             normal = _read_rgba(gtex[1], width, height)[..., :3]
             albedo = _read_rgba(gtex[2], width, height)[..., :3]
             irradiance = _read_rgba(probe_irradiance, width, height)[..., :3]
@@ -316,7 +322,7 @@ class PreviewRenderer:
     def _draw_probe_spheres(self, fbo: moderngl.Framebuffer, vp_bytes: bytes, eye: np.ndarray, target: np.ndarray,
                             by_state: bool, frame_objects: GpuResources) -> None:
         ctx = self.gpu.ctx
-        data = probe_sphere_records(self.volumes)
+        data = probe_sphere_records(self.volumes, self.origin)
         buf = frame_objects.buffer(data)
         mesh_data = sphere_mesh()
         mesh = frame_objects.buffer(mesh_data)

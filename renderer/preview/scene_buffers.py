@@ -4,8 +4,8 @@
 the lighting pass's shadow rays (shaders/preview_lighting.frag) read: per-vertex position and
 transformed UVs, per-triangle face normal and material, material factors and texture
 descriptors, one texel array of half floats for every texture (textures over 1024 x 1024 texels
-box-filtered down: no mipmaps), the lights, and the scene's BVH. Positions for ray queries are
-relative to `origin` (the bounds' centre) to keep float32 precision."""
+box-filtered down: no mipmaps), the lights, and the scene's BVH. All positions are
+relative to `origin` (the bounds' centre) to keep float32 precision far from the world origin."""
 
 from __future__ import annotations
 
@@ -102,12 +102,14 @@ class _TexelPacker:
         return texels.view(np.uint32)
 
 
-def pack_lights(scene: Scene) -> np.ndarray:
-    """(max(L, 1), 4, 4) float32 PunctualLight records: position + kind, direction + range
-    (-1: infinite), colour x intensity, (cos outer, 1 / (cos inner - cos outer))."""
+def pack_lights(scene: Scene, origin: np.ndarray | None = None) -> np.ndarray:
+    """(max(L, 1), 4, 4) float32 PunctualLight records: position (relative to `origin`, None: the
+    world origin) + kind, direction + range (-1: infinite), colour x intensity, (cos outer,
+    1 / (cos inner - cos outer))."""
     lights = np.zeros((max(len(scene.lights), 1), 4, 4), np.float32)
+    shift = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
     for i, light in enumerate(scene.lights):
-        lights[i, 0, :3] = light.position
+        lights[i, 0, :3] = np.asarray(light.position, np.float64) - shift
         lights[i, 0, 3] = _LIGHT_KIND[light.kind]
         lights[i, 1, :3] = light.direction
         lights[i, 1, 3] = light.range if math.isfinite(light.range) and light.range > 0 else -1.0
@@ -119,7 +121,8 @@ def pack_lights(scene: Scene) -> np.ndarray:
 
 
 def pack_scene(scene: Scene, origin: np.ndarray) -> SceneBuffers:
-    """The preview's buffers of `scene`; ray-query positions relative to `origin` (3,)."""
+    """The preview's buffers of `scene`, every position relative to `origin` (3,) (the G-buffer's
+    vertices, the BVH, the lights): float32 keeps ~6e-8 of the scene's size wherever it sits."""
     t_count = scene.triangle_count
     packer = _TexelPacker()
     factors = np.zeros((len(scene.materials), 2, 4), np.float32)
@@ -141,11 +144,11 @@ def pack_scene(scene: Scene, origin: np.ndarray) -> SceneBuffers:
                 mapped = np.nan_to_num(transform_uv(tex, uv), nan=0.0, posinf=0.0, neginf=0.0)
             target[rows] = np.clip(mapped, -1e6, 1e6).reshape(-1, 3, 2)
     texels = packer.texels()
-    vertices = np.concatenate([scene.triangles.astype(np.float32), uv_base, uv_emissive], axis=2)
+    vertices = np.concatenate([(scene.triangles - origin).astype(np.float32), uv_base, uv_emissive], axis=2)
     triangles = np.zeros((t_count, 4), np.float32)
     triangles[:, :3] = scene.face_normals
     triangles[:, 3] = scene.material_index
     bvh = build_bvh(scene.triangles - origin)
     return SceneBuffers(vertices.astype(np.float32).reshape(-1, 7), np.repeat(np.arange(t_count, dtype=np.int32), 3),
-                        triangles, factors, descs, texels, pack_lights(scene), bvh.node_bounds, bvh.leaf_triangles,
-                        bvh.leaf_count, origin)
+                        triangles, factors, descs, texels, pack_lights(scene, origin), bvh.node_bounds,
+                        bvh.leaf_triangles, bvh.leaf_count, origin)
