@@ -267,16 +267,21 @@ def _escape_candidates(t_back: np.ndarray, tri_hit: np.ndarray, triangles_local:
     normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
     order = np.argsort(t_back, axis=1, kind="stable")
-    for row in range(r):
-        taken: list[np.ndarray] = []
-        for k in order[row]:
-            if not np.isfinite(t_back[row, k]) or len(taken) == tries:
-                break
-            nk = normal[tri_hit[row, k]]
-            if any(float(nk @ m) > 0.999 for m in taken):
-                continue
-            out[row, len(taken)] = k
-            taken.append(nk)
+    t_sorted = np.take_along_axis(t_back, order, axis=1)
+    n_sorted = normal[np.take_along_axis(tri_hit, order, axis=1)]          # (R, rays, 3)
+    taken = np.zeros((r, tries, 3))
+    count = np.zeros(r, np.int64)
+    rows = np.arange(r)
+    for j in range(n):   # greedy, nearest first, over all rows at once
+        ok = np.isfinite(t_sorted[:, j]) & (count < tries)
+        if not ok.any():
+            break
+        dup = ((np.einsum("rtk,rk->rt", taken, n_sorted[:, j]) > 0.999)
+               & (np.arange(tries)[None, :] < count[:, None])).any(axis=1)
+        new = rows[ok & ~dup]
+        out[new, count[new]] = order[new, j]
+        taken[new, count[new]] = n_sorted[new, j]
+        count[new] += 1
     return out
 
 
