@@ -43,6 +43,8 @@ _SHRINK = 0.005 # cache points sit this fraction inside their triangle (away fro
 _CLUSTER_EDGE = 1.0   # triangles shorter than this many spacings share cluster points
 _LAYER_GAP = 0.1      # a cluster splits where its members' offsets along its normal leave this gap (spacings)
 _BUCKET_SUB = 2       # normal buckets: each cube face split sub x sub
+_BUCKET_SNAP = 1e-6   # normal components this close to a bucket border count as on it (direction cosines)
+_DEGENERATE_AREA = 1e-10  # x spacing^2: slivers this small hold no point (rounding decides whether their area is 0)
 _LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equilateral triangle
 _BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
@@ -189,17 +191,27 @@ def renormalise_valid(idx: np.ndarray, w: np.ndarray, valid: np.ndarray | None) 
 
 def normal_buckets(normals: np.ndarray, sub: int = _BUCKET_SUB) -> np.ndarray:
     """(N,) int64 bucket of each unit normal: the cube face it points through (6) times a
-    sub x sub split of that face. A normal and its opposite always land on different faces."""
+    sub x sub split of that face. A normal and its opposite always land on different faces.
+
+    Axis-aligned normals (most walls) lie exactly on the sub = 2 split and 45-degree ones on a
+    face border, where rounding noise (components of 1e-16 that a scale or an offset changes)
+    decided the bucket, hence the clusters and the cache itself (issue 15: 4% SH on godot_zdm2
+    moved by 100 m). Components within _BUCKET_SNAP of a border are snapped onto it first, and
+    ties between axes go to the lower axis."""
     n = np.asarray(normals, np.float64)
     if not len(n):
         return np.zeros(0, np.int64)
     a = np.abs(n)
-    axis = a.argmax(axis=1)
+    axis = np.argmax(a >= a.max(axis=1, keepdims=True) - _BUCKET_SNAP, axis=1)
     rows = np.arange(len(n))
     major = np.maximum(a[rows, axis], 1e-30)
     face = axis * 2 + (n[rows, axis] < 0)
-    o1 = n[rows, (axis + 1) % 3] / major
-    o2 = n[rows, (axis + 2) % 3] / major
+
+    def snapped(x):
+        x = np.where(np.abs(x) < _BUCKET_SNAP, 0.0, x)
+        return np.where(np.abs(np.abs(x) - 1.0) < _BUCKET_SNAP, np.sign(x), x)
+    o1 = snapped(n[rows, (axis + 1) % 3] / major)
+    o2 = snapped(n[rows, (axis + 2) % 3] / major)
     q1 = np.clip(np.floor((o1 + 1.0) * 0.5 * sub), 0, sub - 1).astype(np.int64)
     q2 = np.clip(np.floor((o2 + 1.0) * 0.5 * sub), 0, sub - 1).astype(np.int64)
     return (face * sub + q1) * sub + q2
@@ -237,7 +249,7 @@ def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.n
     follow the longest edge, capped by area (`_AREA_LEVEL`), so slivers do not spend k^2 / 2
     points on a strip that holds almost no area; isosceles right triangles (quads) keep the
     edge's level."""
-    degenerate = areas <= 0
+    degenerate = areas <= _DEGENERATE_AREA * spacing * spacing
     small = (edge < _CLUSTER_EDGE * spacing) & ~emissive & ~degenerate
     # level: one lattice step per spacing along the longest edge, but no more points than
     # _AREA_LEVEL x the area warrants (a sliver 10 spacings long holds ~nothing: a few points)
@@ -382,7 +394,8 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     cache.stats = {"spacing_requested": wanted, "lattice_points": n_lattice, "cluster_points": lay.clusters,
                    "cut_cells": cut_cells,
                    "clustered_sides": int(len(lay.cluster_tri)),
-                   "degenerate_triangles": int((areas <= 0).sum()), "warnings": warnings}
+                   "degenerate_triangles": int((areas <= _DEGENERATE_AREA * spacing * spacing).sum()),
+                   "warnings": warnings}
     return cache
 
 
@@ -483,13 +496,15 @@ def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps
     rows = np.nonzero((areas > 0) & ~emissive)[0]
     sides = [(rows, 0), (rows[double[rows]], 1)]
     local = cosine_directions(rays)
-    rng = np.random.default_rng([seed, 16])
+    # one angle per (triangle, side) drawn for every triangle, so that a side's rays do not depend
+    # on how many triangles before it are degenerate (rounding decides some slivers' zero area)
+    spin = np.random.default_rng([seed, 16]).uniform(0, 2 * np.pi, (t_count, 2))
     for r, side in sides:
         if not len(r):
             continue
         n = normals[r] * (1.0 if side == 0 else -1.0)
         t, b = orthonormal_frames(n)
-        phi = rng.uniform(0, 2 * np.pi, len(r))
+        phi = spin[r, side]
         c, s_ = np.cos(phi)[:, None], np.sin(phi)[:, None]
         t, b = c * t + s_ * b, -s_ * t + c * b
         d = (local[None, :, 0:1] * t[:, None] + local[None, :, 1:2] * b[:, None] + local[None, :, 2:3] * n[:, None])
