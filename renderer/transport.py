@@ -50,10 +50,17 @@ _BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
 
 
+_FRAME_BRANCH = -0.3141592653589793   # orthonormal_frames switches branch below this n_z (see there)
+
+
 def orthonormal_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) unit normals -> tangents, bitangents (N, 3) (Duff et al. 2017)."""
+    """(N, 3) unit normals -> tangents, bitangents (N, 3) (Duff et al. 2017). Duff's branch
+    switch at n_z = 0 sat on every wall (n_z = +-1e-16 by rounding, which a scale or an offset
+    changes): the frame, hence every gather ray of the point, flipped. The +1 branch is exact
+    down to n_z > -1, so the switch moves to n_z = -pi/10, where no axis-aligned or 45-degree
+    surface lies (issue 15)."""
     n = normals
-    sign = np.where(n[:, 2] >= 0, 1.0, -1.0)
+    sign = np.where(n[:, 2] >= _FRAME_BRANCH, 1.0, -1.0)
     a = -1.0 / (sign + n[:, 2])
     b = n[:, 0] * n[:, 1] * a
     t = np.stack([1.0 + sign * n[:, 0] ** 2 * a, sign * b, -sign * n[:, 0]], axis=1)
@@ -539,8 +546,10 @@ def _fill_clusters(scene: Scene, tris, normals, areas, lay: _Layout, offset: int
         acc = np.zeros((c, 3))
         np.add.at(acc, cid, src * a[:, None])
         dst[offset:] = acc / weight
-    d2 = ((centre - mean[cid]) ** 2).sum(axis=1)
-    order = np.lexsort((d2, cid))
+    # nearest member to the centroid; equal distances (a quad's two halves are symmetric about
+    # its centre) tie to the lower triangle index, not to whichever rounding put nearer
+    d2 = np.round(((centre - mean[cid]) ** 2).sum(axis=1) / lay.spacing ** 2, 9)
+    order = np.lexsort((k_tri, d2, cid))
     first = order[np.concatenate([[True], cid[order][1:] != cid[order][:-1]])]
     rep = np.empty(c, np.int64)
     rep[cid[first]] = first
