@@ -313,8 +313,8 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     def share(part, whole, fraction):
         return np.where(whole > 0, np.clip(part / (fraction * np.where(whole > 0, whole, 1.0)), 0, 1), 0)
 
-    confidence = np.maximum(share(seen, open_say, CONFIDENCE_FRACTION),
-                            share(wsum, wsum_open, CELL_CONFIDENCE_FRACTION))
+    confidence = crush(np.maximum(share(seen, open_say, CONFIDENCE_FRACTION),
+                                  share(wsum, wsum_open, CELL_CONFIDENCE_FRACTION)))
     out = np.where((wsum > WEIGHT_EPS)[:, None],
                    confidence[:, None] * total / np.maximum(wsum, WEIGHT_EPS)[:, None], 0.0)
     if with_confidence:

@@ -39,7 +39,7 @@
 //   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l g_l,i L_lm,i Y_lm(n)
 //               (A = pi, 2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use;
 //               g_l,i = 1 / (1 + lambda_i l^2 (l+1)^2) its deringing window, stored per probe).
-//   Confidence  c = max(c_cell, c_front), each in [0, 1], over captured probes (0 if none):
+//   Confidence  c = crush(max(c_cell, c_front)), each in [0, 1], over captured probes (0 if none):
 //               c_cell = clamp(W / (PROBE_CELL_CONFIDENCE_FRACTION * W0)), W0 = sum crush(backface_i) t_i
 //                 (the share of the cell's DDGI weight that visibility lets through);
 //               c_front = clamp(sum s_i f_i v_i / (PROBE_CONFIDENCE_FRACTION * sum s_i (f_i + 0.05)))
@@ -48,7 +48,9 @@
 //                 the cell fades out continuously) and v_i the Chebyshev weight WITHOUT its lower
 //                 clamp (1 when the depth mode is "none"): a receiver 2 mm from a lattice plane
 //                 whose probes all lie behind a wall is still lit by the visible probes a cell
-//                 away. Where no probe sees the point both vanish.
+//                 away. Where no probe sees the point both vanish. c = crush(max(c_cell, c_front)):
+//                 below 0.2 it falls as c^3, so a 0.3% share seen of a probe that looks straight
+//                 at a bright emitter does not light the outside of a roof.
 //   Result      c * Ê. A point that no captured probe sees gets no light from this volume:
 //               nothing is renormalised past what visibility allows. W is returned in
 //               weight_sum, c in confidence.
@@ -299,7 +301,7 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
     weight_sum = wsum;
     float c_front = open > 0.0 ? clamp(seen / (PROBE_CONFIDENCE_FRACTION * open), 0.0, 1.0) : 0.0;
     float c_cell = wsum_open > 0.0 ? clamp(wsum / (PROBE_CELL_CONFIDENCE_FRACTION * wsum_open), 0.0, 1.0) : 0.0;
-    confidence = max(c_front, c_cell);
+    confidence = probe_crush(max(c_front, c_cell));   // a sliver of confidence must not carry a bright probe's light
     return wsum > PROBE_WEIGHT_EPS ? confidence * sum / wsum : vec3(0.0);
 }
 
