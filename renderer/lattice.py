@@ -29,9 +29,9 @@ def lattice_barycentrics(level: int) -> np.ndarray:
     return np.array([(i / level, j / level) for j in range(level + 1) for i in range(level + 1 - j)])
 
 
-def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Interpolation at barycentrics (u, v) : (N,) on triangles of `level` : (N,) ->
-    local vertex indices (N, 3) int64 and weights (N, 3) float64 (sum 1, non-negative)."""
+def _lattice_cell(level: np.ndarray, u: np.ndarray, v: np.ndarray):
+    """(k, i, j, fs, ft, upper) of the lattice cell that (u, v) : (N,) falls in on triangles of
+    `level` (N,): row j, column i, the fractions within it and whether it is the upper cell."""
     k = np.asarray(level, dtype=np.int64)
     kf = np.maximum(k, 1).astype(np.float64)
     s = np.clip(np.asarray(u, np.float64), 0.0, 1.0) * kf
@@ -39,7 +39,13 @@ def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
     j = np.clip(np.floor(t).astype(np.int64), 0, np.maximum(k - 1, 0))
     i = np.clip(np.floor(s).astype(np.int64), 0, np.maximum(k - 1 - j, 0))
     fs, ft = s - i, t - j
-    upper = (fs + ft > 1.0) & (i + j <= k - 2)
+    return k, i, j, fs, ft, (fs + ft > 1.0) & (i + j <= k - 2)
+
+
+def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interpolation at barycentrics (u, v) : (N,) on triangles of `level` : (N,) ->
+    local vertex indices (N, 3) int64 and weights (N, 3) float64 (sum 1, non-negative)."""
+    k, i, j, fs, ft, upper = _lattice_cell(level, u, v)
     # lower sub-triangle (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j)
     a_i, a_j = np.where(upper, i + 1, i), np.where(upper, j + 1, j)
     b_i, b_j = np.where(upper, i, i + 1), np.where(upper, j + 1, j)
@@ -59,13 +65,7 @@ def lattice_cells(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     """The sub-triangle (cell) of the lattice that (u, v) : (N,) falls in, on triangles of `level`
     (N,): 2 * lattice_index(level - 1, i, j) + upper, the same (i, j, upper) as
     `lattice_weights`; 0 on level 0. (N,) int64 in [0, level (level + 1))."""
-    k = np.asarray(level, dtype=np.int64)
-    kf = np.maximum(k, 1).astype(np.float64)
-    s = np.clip(np.asarray(u, np.float64), 0.0, 1.0) * kf
-    t = np.clip(np.asarray(v, np.float64), 0.0, 1.0) * kf
-    j = np.clip(np.floor(t).astype(np.int64), 0, np.maximum(k - 1, 0))
-    i = np.clip(np.floor(s).astype(np.int64), 0, np.maximum(k - 1 - j, 0))
-    upper = ((s - i) + (t - j) > 1.0) & (i + j <= k - 2)
+    k, i, j, _, _, upper = _lattice_cell(level, u, v)
     return np.where(k > 0, 2 * lattice_index(np.maximum(k - 1, 0), i, j) + upper, 0)
 
 

@@ -200,39 +200,39 @@ def octahedral_decode(p: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=-1, keepdims=True)
 
 
-def depth_moments_octahedral(depth: np.ndarray, probes: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """depth : (N, S, S, 2) bordered maps; probes : (M,) rows of depth; dirs : (M, 3)
-    -> (M, 2) bilinear (mean, mean^2) in each direction."""
-    side = depth.shape[1]
+def _octahedral_taps(side: int, dirs: np.ndarray):
+    """The 4 bilinear taps of a bordered S x S octahedral map in each direction (M, 3):
+    -> row (M,), column (M,) of the top-left tap and the fractions fx, fy (M,) towards the others."""
     p = octahedral_encode(dirs)
     x = (p * 0.5 + 0.5) * (side - 2) + 0.5
     x0 = np.clip(np.floor(x), 0, side - 2)
     f = np.clip(x - x0, 0.0, 1.0)
-    c, r = x0[:, 0].astype(np.int64), x0[:, 1].astype(np.int64)
-    fx, fy = f[:, :1], f[:, 1:]
-    m00, m10 = depth[probes, r, c], depth[probes, r, c + 1]
-    m01, m11 = depth[probes, r + 1, c], depth[probes, r + 1, c + 1]
-    return (m00 * (1 - fx) + m10 * fx) * (1 - fy) + (m01 * (1 - fx) + m11 * fx) * fy
+    return x0[:, 1].astype(np.int64), x0[:, 0].astype(np.int64), f[:, 0], f[:, 1]
+
+
+def _bilinear(t00, t10, t01, t11, fx, fy):
+    """Bilinear mix of four taps (t10 is +x of t00, t01 is +y) with fractions fx, fy."""
+    return (t00 * (1 - fx) + t10 * fx) * (1 - fy) + (t01 * (1 - fx) + t11 * fx) * fy
+
+
+def depth_moments_octahedral(depth: np.ndarray, probes: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """depth : (N, S, S, 2) bordered maps; probes : (M,) rows of depth; dirs : (M, 3)
+    -> (M, 2) bilinear (mean, mean^2) in each direction."""
+    r, c, fx, fy = _octahedral_taps(depth.shape[1], dirs)
+    return _bilinear(depth[probes, r, c], depth[probes, r, c + 1], depth[probes, r + 1, c],
+                     depth[probes, r + 1, c + 1], fx[:, None], fy[:, None])
 
 
 def visibility_octahedral(depth: np.ndarray, probes: np.ndarray, dirs: np.ndarray, dist: np.ndarray,
                           variance_floor: float) -> np.ndarray:
     """The GLSL function: (M,) Chebyshev visibility of `dist` in each direction, bilinear over
     the 4 nearest texels' own tests (depth : (N, S, S, 2) bordered; probes : (M,); dirs : (M, 3))."""
-    side = depth.shape[1]
-    p = octahedral_encode(dirs)
-    x = (p * 0.5 + 0.5) * (side - 2) + 0.5
-    x0 = np.clip(np.floor(x), 0, side - 2)
-    f = np.clip(x - x0, 0.0, 1.0)
-    c, r = x0[:, 0].astype(np.int64), x0[:, 1].astype(np.int64)
-    fx, fy = f[:, 0], f[:, 1]
+    r, c, fx, fy = _octahedral_taps(depth.shape[1], dirs)
 
     def vis(rr, cc):
         m = depth[probes, rr, cc]
         return chebyshev_visibility(m[:, 0], m[:, 1], dist, variance_floor, 0.0)
-    top = vis(r, c) * (1 - fx) + vis(r, c + 1) * fx
-    bottom = vis(r + 1, c) * (1 - fx) + vis(r + 1, c + 1) * fx
-    return top * (1 - fy) + bottom * fy
+    return _bilinear(vis(r, c), vis(r, c + 1), vis(r + 1, c), vis(r + 1, c + 1), fx, fy)
 
 
 def depth_moments_sh(depth_sh: np.ndarray, probes: np.ndarray, dirs: np.ndarray) -> np.ndarray:

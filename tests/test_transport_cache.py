@@ -130,12 +130,23 @@ def test_normal_buckets_separate_opposite_normals(rng):
     assert (normal_buckets(n) != normal_buckets(-n)).all()
 
 
+def _capture_cubes(gpu, tris, cache, values, probes, res=16):
+    """Render the capture of `probes` with cache values (M,) and return the cubes' first channel
+    per probe, flattened (P, 6 res^2), with the texel directions (6 res^2, 3)."""
+    from renderer.capture import ProbeCapture
+    from renderer.sh import cube_directions
+
+    capture = ProbeCapture(gpu, tris, cache, res, len(probes), 8, 20.0, np.zeros(3))
+    capture.set_cache_radiance(np.repeat(values[:, None], 3, axis=1))
+    capture.render(probes)
+    cubes = capture.atlas.read_cubes(len(probes))
+    return cubes[..., 0].reshape(len(probes), -1), cube_directions(res).reshape(-1, 3)
+
+
 def test_clustered_lookups_on_the_gpu_match_numpy(gpu, rng):
     """Capture texels of a scene with clustered triangles show the value numpy's lookup gives
     for the surface a ray through the texel centre hits (the GLSL twin of SurfaceCache.lookup)."""
-    from renderer.capture import ProbeCapture
     from renderer.raycast import RayCaster
-    from renderer.sh import cube_directions
 
     room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
     block = tessellated_box([-0.3, 0.0, -0.3], [0.3, 0.6, 0.3], 12)
@@ -145,20 +156,14 @@ def test_clustered_lookups_on_the_gpu_match_numpy(gpu, rng):
     cache = build_surface_cache(scene, tris, s, diagonal=float(np.linalg.norm(scene.bounds[1] - scene.bounds[0])))
     assert cache.stats["clustered_sides"] == len(block)
     values = rng.uniform(1.0, 2.0, cache.size)
-    res = 16
-    capture = ProbeCapture(gpu, tris, cache, res, 2, 8, 20.0, np.zeros(3))
-    capture.set_cache_radiance(np.repeat(values[:, None], 3, axis=1))
     probes = np.array([[0.9, 1.0, 0.8], [-1.0, 0.4, 0.2]])
-    capture.render(probes)
-    cubes = capture.atlas.read_cubes(len(probes))
-    dirs = cube_directions(res).reshape(-1, 3)
+    cubes, dirs = _capture_cubes(gpu, tris, cache, values, probes)
     caster = RayCaster(gpu, tris)
     agree = []
-    for p, cube in zip(probes, cubes, strict=True):
+    for p, got in zip(probes, cubes, strict=True):
         hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
         idx, w = cache.lookup(hits.triangle, hits.back, hits.u, hits.v)
         expect = np.where(hits.hit, (values[idx] * w).sum(axis=1), 0.0)
-        got = cube[..., 0].reshape(-1)
         interior = hits.hit & (np.minimum(np.minimum(hits.u, hits.v), 1 - hits.u - hits.v) > 0.02)
         agree.append((np.abs(got - expect) < 1e-3)[interior | ~hits.hit])
     agree = np.concatenate(agree)
@@ -213,9 +218,7 @@ def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng):
     """With lattice cuts (blocks on the floor and against a wall cut the floor's and the wall's
     cells), capture texels show what numpy's position-aware lookup gives for the surface a ray
     through the texel centre hits."""
-    from renderer.capture import ProbeCapture
     from renderer.raycast import RayCaster
-    from renderer.sh import cube_directions
 
     room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
     blocks = [scenes.box_triangles([-0.3, 0.0, -0.3], [0.3, 0.6, 0.3]),
@@ -228,22 +231,16 @@ def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng):
                                 caster, 1e-5)
     assert cache.stats["cut_cells"] > 0
     values = rng.uniform(1.0, 2.0, cache.size)
-    res = 16
-    capture = ProbeCapture(gpu, tris, cache, res, 2, 8, 20.0, np.zeros(3))
-    capture.set_cache_radiance(np.repeat(values[:, None], 3, axis=1))
     probes = np.array([[0.6, 0.3, 0.8], [-1.0, 0.4, 0.2]])
-    capture.render(probes)
-    cubes = capture.atlas.read_cubes(len(probes))
-    dirs = cube_directions(res).reshape(-1, 3)
+    cubes, dirs = _capture_cubes(gpu, tris, cache, values, probes)
     agree, moved = [], []
-    for p, cube in zip(probes, cubes, strict=True):
+    for p, got in zip(probes, cubes, strict=True):
         hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
         where = p[None] + dirs * hits.t[:, None]
         idx, w = cache.lookup(hits.triangle, hits.back, hits.u, hits.v, where)
         idx0, w0 = cache.lookup(hits.triangle, hits.back, hits.u, hits.v)
         expect = np.where(hits.hit, (values[idx] * w).sum(axis=1), 0.0)
         plain = np.where(hits.hit, (values[idx0] * w0).sum(axis=1), 0.0)
-        got = cube[..., 0].reshape(-1)
         interior = hits.hit & (np.minimum(np.minimum(hits.u, hits.v), 1 - hits.u - hits.v) > 0.02)
         agree.append((np.abs(got - expect) < 1e-3)[interior | ~hits.hit])
         moved.append(np.abs(expect - plain)[interior] > 1e-3)
