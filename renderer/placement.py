@@ -12,7 +12,9 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
 - a probe (almost) on a surface (a triangle crosses one of three short axis segments around
   it: rays from it miss the surface it sits on, and its capture would see both sides; one
   on a block's face even looks "inside") is pushed off the surface by a small margin, to
-  the front side if that passes the inside test, else to the back; neither -> invalid;
+  the front side if that passes the inside test, else to the back; neither -> invalid. This
+  test also runs on probes that look inactive: one exactly on the line where two walls meet
+  starts its rays on both planes, which they then miss;
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
@@ -194,7 +196,10 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # to the side that passes the inside test (the front side when both do).
     if margin > 0 and len(tris_local):
         for attempt in range(3):   # a probe in a room's corner sits on three walls
-            rows = np.nonzero(state != INACTIVE)[0]   # also "inside" ones: a probe on a face looks inside
+            # also "inside" ones (a probe on a face looks inside) and, on the first pass, inactive
+            # ones: a probe exactly on the edge where two walls meet starts its rays on both
+            # planes, so they miss them and it looks as if no geometry were within reach
+            rows = np.arange(n) if attempt == 0 else np.nonzero(state != INACTIVE)[0]
             if not len(rows):
                 break
             p = positions[rows] - origin
@@ -228,6 +233,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
                 positions[rows[sel]] = q[sel] + origin
                 ratio[rows[sel]] = best_ratio[sel]
             was = state[rows]
+            reasons["no_geometry_within_reach"] -= int((was == INACTIVE).sum())
             reasons["on_surface_relocated"] += int((moved & (was != RELOCATED)).sum())
             reasons["inside_not_relocatable"] -= int((moved & (was == INVALID)).sum())
             reasons["on_surface_not_relocatable"] += int((~moved & (was != INVALID)).sum())

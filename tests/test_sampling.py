@@ -486,3 +486,31 @@ def test_classification_double_sided_wall_and_probes_on_surfaces(gpu, rng):
     moved = plan.positions[at_wall, 0]
     assert (moved > 1e-3).all() and (moved < 0.5 * 0.5).all()  # to the front (+X) side, within the cell
     assert plan.reasons["on_surface_relocated"] == 4
+
+
+def test_probes_on_a_rooms_edges_and_corners_are_captured(gpu):
+    """A lattice whose box is the room's inner box puts probes on the lines where two walls meet
+    and on the corners. Rays from such a probe start on both planes and miss them, and the far
+    walls lie beyond the reach, so it once looked as if no geometry were near and stayed
+    inactive: receivers where a wall meets the ceiling had no probe on their side (bench.receivers:
+    Cornell 12 x 9 x 12, side receivers 8.7% -> 2.4%). Every one must be pushed into the room."""
+    white = Material("white", base_color=np.full(3, 0.7))
+    scene = scenes.make_scene([(scenes.box_triangles([-1, 0, -1], [1, 2, 1], inward=True), white)])
+    caster = RayCaster(gpu, scene.triangles)
+    vol = parse_volume({"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [12, 9, 12]})
+    plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, 64, 0.25, 0.5, 2.0, False, 1e-5,
+                           np.random.default_rng(3))
+    g = plan.grid_positions
+    on_bounds = np.isclose(g, [-1, 0, -1]) | np.isclose(g, [1, 2, 1])
+    edges = on_bounds.sum(axis=1) >= 2
+    assert edges.sum() == 4 * (12 - 2) + 4 * (12 - 2) + 4 * (9 - 2) + 8   # 12 edge lines + 8 corners
+    assert (plan.state[edges] == RELOCATED).all()
+    # pushed inside the room, off every wall it sat on, by less than a cell
+    cell = vol.cell_size.min()
+    pos = plan.positions[edges]
+    clearance = np.minimum(pos - [-1, 0, -1], [1, 2, 1] - pos)
+    assert (clearance > 1e-3).all()
+    assert (np.abs(pos - g[edges]).max(axis=1) < 0.5 * cell).all()
+    assert plan.reasons["no_geometry_within_reach"] == int((plan.state == 2).sum())
+    centre = (np.abs(g - [0, 1, 0]) < 0.3).all(axis=1)   # over 0.72 m (the reach) from every wall
+    assert centre.any() and (plan.state[centre] == 2).all()
