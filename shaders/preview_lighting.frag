@@ -163,34 +163,52 @@ void main() {
 
     ivec3 candidates = select_candidates(p, n);
 #if DEBUG_WEIGHTS
-    // the weights sample_irradiance_blended uses (priority suppression included), renormalised;
-    // dimmed where every weight vanishes and the nearest box is used alone
+    // each volume's share of the light at the point, as sample_irradiance_blended weighs it:
+    // a_k c_k / max(1, sum a c) with a_k = w_k x prod (1 - w_j c_j) over higher priorities (c the
+    // volume's confidence), plus the nearest volume's reach share (1 - sum a) f c_n, drawn at
+    // 30% of its colour; black where no volume lights the point
     float w[3];
-    float total = 0.0;
-    for (int k = 0; k < 3; ++k) w[k] = candidates[k] >= 0 ? volume_weight(candidates[k], p, n) : 0.0;
-    float eff[3];
+    float conf[3];
+    float prio[3];
     for (int k = 0; k < 3; ++k) {
-        eff[k] = w[k];
+        w[k] = candidates[k] >= 0 ? volume_weight(candidates[k], p, n) : 0.0;
+        prio[k] = candidates[k] >= 0 ? probe_volumes[candidates[k]].half_priority.w : 0.0;
+        conf[k] = 0.0;
+        if (w[k] > 0.0) {
+            float ws;
+            sample_volume_irradiance(candidates[k], p, n, v, ws, conf[k]);
+        }
+    }
+    float a[3];
+    float blend_total = 0.0;
+    float blend_seen = 0.0;
+    for (int k = 0; k < 3; ++k) {
+        a[k] = candidates[k] >= 0 ? w[k] : 0.0;
         for (int j = 0; j < 3; ++j)
-            if (j != k && candidates[j] >= 0 && candidates[k] >= 0
-                && probe_volumes[candidates[j]].half_priority.w > probe_volumes[candidates[k]].half_priority.w)
-                eff[k] *= 1.0 - w[j];
-        total += eff[k];
+            if (j != k && candidates[j] >= 0 && candidates[k] >= 0 && prio[j] > prio[k])
+                a[k] *= 1.0 - w[j] * conf[j];
+        a[k] = max(a[k], 0.0);
+        blend_total += a[k];
+        blend_seen += a[k] * conf[k];
     }
     vec3 heat = vec3(0.0);
-    if (total > PROBE_WEIGHT_EPS) {
-        for (int k = 0; k < 3; ++k)
-            if (eff[k] > 0.0) heat += eff[k] / total * volume_palette(candidates[k]);
-    } else if (candidates.x >= 0) {
-        int nearest = candidates.x;
-        float nearest_e = 3.4e38;
+    for (int k = 0; k < 3; ++k)
+        if (a[k] > 0.0) heat += a[k] * conf[k] / max(1.0, blend_seen) * volume_palette(candidates[k]);
+    if (blend_total < 1.0) {
+        int nearest = -1;
+        float best = 3.4e38;
         for (int k = 0; k < 3; ++k) {
-            if (candidates[k] < 0) continue;
+            if (candidates[k] < 0 || probe_volumes[candidates[k]].depth_info.z <= 0) continue;
             vec3 u;
-            float e = probe_volume_outside(probe_volumes[candidates[k]], p, u);
-            if (e < nearest_e) { nearest_e = e; nearest = candidates[k]; }
+            float d = probe_volume_outside(probe_volumes[candidates[k]], p, u);
+            if (d < best * (1.0 - PROBE_TIE_FRACTION)) { best = d; nearest = candidates[k]; }
         }
-        heat = 0.3 * volume_palette(nearest);
+        float f = nearest >= 0 ? volume_reach_weight(nearest, p) : 0.0;
+        if (f > 0.0) {
+            float ws, cn;
+            sample_volume_irradiance(nearest, p, n, v, ws, cn);
+            heat += 0.3 * (1.0 - blend_total) * f * cn * volume_palette(nearest);
+        }
     }
     float shade = 0.35 + 0.65 * abs(dot(n, v));
     out_overlay = vec4(heat * shade, 1.0);

@@ -148,3 +148,28 @@ def test_a_resource_group_releases_what_it_made(gpu):
     gpu.ctx.detect_framebuffer(0).use()
     assert len(gpu._resources) == before
     assert gpu.timer_query() is gpu.timer_query()   # one query per context, reused
+
+
+def test_weights_view_is_black_where_no_volume_lights_the_point(gpu, tmp_path):
+    """The weights view draws each volume's share of the light as the sampler weighs it
+    (confidence included): the outer faces of a closed lit house, 0.2 m outside its room volume's
+    box (within the volume's reach) but seen by none of its probes, are black there as in the lit
+    image; the room's inner faces are coloured."""
+    out = tmp_path / "closed"
+    bake_scene(scenes.furnished_house(yard=False), [{"min": [0, 0, 0], "max": [6, 3, 5], "spacing": 1.0}], out,
+               preset="draft")
+    renderer = _renderer(gpu, out)
+    try:
+        outside = renderer.render({"eye": [9.5, 5.0, 9.0], "target": [3.0, 1.2, 2.5], "fov_y": 50}, SIZE,
+                                  debug="weights")
+        inside = renderer.render({"eye": [5.5, 2.0, 4.5], "target": [1.0, 1.0, 0.5], "fov_y": 70}, SIZE,
+                                 debug="weights")
+        lit = renderer.render({"eye": [9.5, 5.0, 9.0], "target": [3.0, 1.2, 2.5], "fov_y": 50}, SIZE)
+    finally:
+        renderer.release()
+    assert outside.mask.mean() > 0.2 and inside.mask.mean() > 0.9
+    assert (outside.overlay[outside.mask][:, 3] > 0).all()
+    assert outside.overlay[outside.mask][:, :3].max() < 1e-6
+    assert lit.radiance[lit.mask].max() < 1e-6
+    coloured = inside.overlay[inside.mask][:, :3].max(axis=1)
+    assert (coloured > 0.05).mean() > 0.9
