@@ -232,7 +232,7 @@ def run(quick: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for preset in presets:
-            for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12]):
+            for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12], [16, 12, 16]):
                 vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": res}]
                 rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, room, preset,
                                           rays, count, work, rng))
