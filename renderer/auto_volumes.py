@@ -21,7 +21,23 @@ So `auto` looks at the geometry first:
    the rest of the scene it fades into the outdoor lattice, and beyond its walls, which its
    probes cannot see, sampling leaves the point to the outdoor lattice (a volume suppresses
    lower priorities only as far as its probes see the point).
-3. Geometry outside every enclosure (a yard, outer walls, an open courtyard) gets the old
+3. Detail (adaptive density near objects, in the spirit of Unity's adaptive probe volumes):
+   geometry inside an enclosure that is not its shell (furniture, blocks: triangles whose
+   centroid lies more than DETAIL_SHELL_MARGIN cells inside the box) is marked on a grid of the
+   enclosure's spacing; each 26-connected group of marked cells gets a lattice of half the
+   spacing over its box grown by one enclosure cell (clipped to the enclosure), priority 2,
+   blend distance one detail cell. Shadows and contact light next to objects change within a
+   cell of the enclosure's lattice, which trilinear interpolation cannot follow (bench.receivers:
+   the furnished room 9.5% -> 5.1% with hand-placed detail boxes, against 6.6% for the whole
+   room at half the spacing, 2.2 x the probes). Their probes together are at most
+   MAX_DETAIL_PROBE_FACTOR x the enclosures' (the detail spacing grows past it, up to
+   DETAIL_MAX_SPACING x the enclosure's; groups that still do not fit are left out, largest
+   first). A group whose grown box fills over DETAIL_MAX_SHARE of its enclosure gets none: objects
+   spread all over a room call for a denser room lattice (auto_probes_per_axis), not a second
+   one over the same box (Cornell room with its two blocks: 5.8% at 506 probes, 5.9% with such a
+   lattice at 1,454). The sampling pass still reads at most 8 probes per volume and 3 volumes
+   per point.
+4. Geometry outside every enclosure (a yard, outer walls, an open courtyard) gets the old
    `auto` volume over the whole bounds (auto_probes_per_axis on the longest axis), priority 0,
    so enclosures win inside their box and the outdoor lattice lights everything else. A scene
    with no enclosure (open to the sky everywhere) gets only that volume, as before.
@@ -51,6 +67,11 @@ MIN_ENCLOSURE_CELLS = 64        # smaller enclosed pockets (under a sofa, behind
 MIN_ENCLOSURE_SHARE = 0.01      # nor do pockets under this share of the sampled cells
 MAX_ENCLOSURE_PROBE_FACTOR = 2  # all enclosures together: at most this many x auto_probes_per_axis^3 probes
 WALL_INSET = 0.01               # the box's faces end this fraction of a sample cell short of the wall
+DETAIL_SHELL_MARGIN = 0.05      # x enclosure spacing: triangles this far inside the box are objects, not shell
+MAX_DETAIL_PROBE_FACTOR = 4.0   # detail lattices together: at most this many x the enclosures' probes
+DETAIL_MAX_SHARE = 0.5          # a group whose box fills more of its enclosure gets no detail lattice
+DETAIL_MAX_SPACING = 0.75       # x enclosure spacing: the detail spacing grows to fit the budget up to this
+DETAIL_PRIORITY = 2.0
 
 
 def bounds_volume(bounds: np.ndarray, probes_per_axis: int, name: str = "auto") -> dict:
@@ -155,7 +176,8 @@ def _face_points(lo: np.ndarray, hi: np.ndarray, axis: int, side: int, count: in
 
 
 def auto_volume_specs(triangles_local: np.ndarray, bounds: np.ndarray, origin: np.ndarray, caster,
-                      probes_per_axis: int, backface_threshold: float = 0.25) -> tuple[list[dict], dict]:
+                      probes_per_axis: int, backface_threshold: float = 0.25,
+                      detail: bool = True) -> tuple[list[dict], dict]:
     """The `"auto"` volume specs (world coordinates) and a report for stats.json.
 
     triangles_local : (T, 3, 3) triangles minus `origin`; bounds : (2, 3) world; caster : a
@@ -206,6 +228,18 @@ def auto_volume_specs(triangles_local: np.ndarray, bounds: np.ndarray, origin: n
                           "resolution": res.tolist(), "priority": 1.0, "blend_distance": cell_size})
             report["enclosures"].append({"min": w_lo.tolist(), "max": w_hi.tolist(), "samples": n_cells,
                                          "resolution": res.tolist()})
+        if detail:
+            base = sum(int(np.prod(c)) for c in counts)
+            groups = [(b_lo, b_hi, box) for b_lo, b_hi, _ in boxes
+                      for box in object_groups(triangles_local, b_lo, b_hi, spacing)]
+            details, detail_spacing = detail_lattices(groups, spacing, MAX_DETAIL_PROBE_FACTOR * base)
+            for j, (d_lo, d_hi, res) in enumerate(details):
+                specs.append({"name": f"auto_detail{j}", "min": (d_lo + origin).tolist(),
+                              "max": (d_hi + origin).tolist(), "resolution": res.tolist(),
+                              "priority": DETAIL_PRIORITY, "blend_distance": detail_spacing})
+            report["detail"] = {"groups": len(groups), "volumes": len(details), "spacing": detail_spacing,
+                                "probes": int(sum(int(np.prod(r)) for _, _, r in details)),
+                                "left_out": len(groups) - len(details)}
     outdoor = _outdoor_area_fraction(triangles_local, boxes, cell)
     report["outdoor_area_fraction"] = outdoor
     if not boxes or outdoor > 0.01:
@@ -225,3 +259,103 @@ def _outdoor_area_fraction(triangles_local: np.ndarray, boxes: list, cell: float
     for b_lo, b_hi, _ in boxes:
         inside |= ((centroid >= b_lo - cell) & (centroid <= b_hi + cell)).all(axis=1)
     return float(area[~inside].sum() / area.sum())
+
+
+def _triangle_samples(tri: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points on triangles (T, 3, 3) no farther apart than about `step` along their edges:
+    (P, 3) points and (P,) the index of their triangle."""
+    edge = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(axis=1)
+    steps = np.clip(np.ceil(edge / step), 1, 64).astype(int)
+    pts, owner = [], []
+    for n in np.unique(steps):
+        rows = np.nonzero(steps == n)[0]
+        i, j = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        keep = i + j <= n
+        u, v = i[keep] / n, j[keep] / n                                   # (K,)
+        t = tri[rows]
+        p = t[:, None, 0] + u[None, :, None] * (t[:, None, 1] - t[:, None, 0]) \
+            + v[None, :, None] * (t[:, None, 2] - t[:, None, 0])          # (R, K, 3)
+        pts.append(p.reshape(-1, 3))
+        owner.append(np.repeat(rows, len(u)))
+    return np.concatenate(pts), np.concatenate(owner)
+
+
+def _connected_groups(occupied: np.ndarray) -> tuple[np.ndarray, int]:
+    """26-connected labels (-1: empty) of a boolean grid and their count."""
+    labels = np.where(occupied, np.arange(occupied.size).reshape(occupied.shape), occupied.size)
+    while True:
+        padded = np.pad(labels, 1, constant_values=occupied.size)
+        low = labels.copy()
+        for dz in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    shifted = padded[1 + dz:padded.shape[0] - 1 + dz, 1 + dy:padded.shape[1] - 1 + dy,
+                                     1 + dx:padded.shape[2] - 1 + dx]
+                    low = np.minimum(low, shifted)
+        low = np.where(occupied, low, occupied.size)
+        if np.array_equal(low, labels):
+            break
+        labels = low
+    roots, dense = np.unique(labels[occupied], return_inverse=True)
+    out = np.full(occupied.shape, -1, np.int64)
+    out[occupied] = dense
+    return out, len(roots)
+
+
+def object_groups(triangles_local: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray,
+                  spacing: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Boxes (lo, hi) (3,) each, local frame, around the groups of objects inside an enclosure
+    box: triangles whose centroid lies DETAIL_SHELL_MARGIN x spacing inside it, sampled on a
+    grid of `spacing` cells; 26-connected cells form a group; its box is its points' bounds grown
+    by one `spacing`, clipped to the enclosure (left out past DETAIL_MAX_SHARE of its volume)."""
+    tri = np.asarray(triangles_local, float)
+    margin = DETAIL_SHELL_MARGIN * spacing
+    centroid = tri.mean(axis=1)
+    inside = ((centroid > box_lo + margin) & (centroid < box_hi - margin)).all(axis=1)
+    if not inside.any():
+        return []
+    pts, _ = _triangle_samples(tri[inside], 0.5 * spacing)
+    pts = pts[((pts >= box_lo) & (pts <= box_hi)).all(axis=1)]
+    if not len(pts):
+        return []
+    dims = np.maximum(np.ceil((box_hi - box_lo) / spacing).astype(int), 1)
+    cell = np.minimum(((pts - box_lo) / spacing).astype(int), dims - 1)
+    occupied = np.zeros(dims[::-1], bool)                               # (z, y, x)
+    occupied[cell[:, 2], cell[:, 1], cell[:, 0]] = True
+    labels, count = _connected_groups(occupied)
+    group = labels[cell[:, 2], cell[:, 1], cell[:, 0]]
+    out = []
+    whole = float(np.prod(box_hi - box_lo))
+    for g in range(count):
+        p = pts[group == g]
+        lo, hi = np.maximum(p.min(axis=0) - spacing, box_lo), np.minimum(p.max(axis=0) + spacing, box_hi)
+        if np.prod(hi - lo) <= DETAIL_MAX_SHARE * whole:
+            out.append((lo, hi))
+    return out
+
+
+def detail_lattices(groups: list, spacing: float, budget: float) -> tuple[list, float]:
+    """Lattices (lo, hi, resolution (3,) int) for the object groups [(enclosure lo, hi, (box lo,
+    hi))] at half the enclosure spacing, grown (x 1.1 steps) up to DETAIL_MAX_SPACING x spacing
+    while their probes exceed the budget; then the largest groups are left out until they fit.
+    Returns the lattices and the detail spacing."""
+    if not groups:
+        return [], 0.5 * spacing
+
+    def counts(step: float) -> list[np.ndarray]:
+        return [np.maximum(np.round((hi - lo) / step).astype(int) + 1, 2) for _, _, (lo, hi) in groups]
+
+    step = 0.5 * spacing
+    res = counts(step)
+    while sum(int(np.prod(r)) for r in res) > budget and step * 1.1 <= DETAIL_MAX_SPACING * spacing:
+        step *= 1.1
+        res = counts(step)
+    order = np.argsort([int(np.prod(r)) for r in res], kind="stable")   # smallest first
+    kept, total = [], 0
+    for i in order:
+        n = int(np.prod(res[i]))
+        if total + n > budget:
+            break
+        kept.append(int(i))
+        total += n
+    return [(groups[i][2][0], groups[i][2][1], res[i]) for i in sorted(kept)], step

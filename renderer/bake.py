@@ -128,7 +128,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stats["ray_backend"] = type(caster).__name__
         if auto:
             specs, stats["auto_volumes"] = auto_volume_specs(tris_local, bounds, origin, caster,
-                                                             s.auto_probes_per_axis, s.backface_threshold)
+                                                             s.auto_probes_per_axis, s.backface_threshold,
+                                                             detail=s.auto_detail)
             vols = parse_volumes(specs, bounds)
         plans: list[ProbePlan] = []
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe

@@ -32,6 +32,7 @@ class BakeSettings:
     depth_resolution: int = 16           # octahedral interior texels per side (+1 border each side)
     sh_windowing: str = "adaptive"       # "adaptive": per-probe Laplacian window so irradiance >= 0; "none"
     auto_probes_per_axis: int = 8
+    auto_detail: bool = True             # `auto`: finer lattices around objects inside enclosures
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
     seed: int = 0

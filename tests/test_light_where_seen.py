@@ -199,3 +199,57 @@ def test_auto_puts_no_captured_probe_in_the_foundation_walls_or_furniture(tmp_pa
     assert not in_furniture.any(), captured[in_furniture][:5]
     inside_room = ((captured > [0, 0, 0]) & (captured < [6, 3, 5])).all(axis=1)
     assert inside_room.sum() >= 0.5 * 4 ** 3     # the room holds most of its enclosure's budget
+
+
+def test_auto_adds_finer_lattices_around_furniture(gpu):
+    """Adaptive density: inside the furnished room, `auto` adds a lattice at half the room's
+    spacing around each piece of furniture (grown by one room cell, within the room's box,
+    priority above the room's), none without auto_detail, and none for the Cornell room, whose
+    two blocks together fill over half of it."""
+    from renderer.auto_volumes import auto_volume_specs
+    from renderer.raycast import RayCaster
+
+    def specs_of(scene, detail=True):
+        tris = scene.triangles
+        bounds = np.stack([tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)])
+        origin = bounds.mean(axis=0)
+        caster = RayCaster(gpu, tris - origin)
+        return auto_volume_specs(tris - origin, bounds, origin, caster, 8, detail=detail)
+
+    specs, report = specs_of(scenes.furnished_house())
+    room = next(s for s in specs if s["name"].startswith("auto_enclosure"))
+    details = [s for s in specs if s["name"].startswith("auto_detail")]
+    assert report["detail"]["volumes"] == len(details) == 4 and report["detail"]["left_out"] == 0
+    room_lo, room_hi = np.array(room["min"]), np.array(room["max"])
+    room_spacing = ((room_hi - room_lo) / (np.array(room["resolution"]) - 1)).max()
+    furniture = [([1.0, 0.0, 0.05], [3.0, 0.8, 0.95]), ([5.6, 0.0, 1.0], [5.98, 2.0, 3.0]),
+                 ([2.3, 0.0, 2.2], [3.7, 0.75, 3.0]), ([0.0, 0.0, 4.2], [0.8, 1.0, 5.0])]
+    for f_lo, f_hi in furniture:
+        f_lo, f_hi = np.clip(f_lo, room_lo, room_hi), np.clip(f_hi, room_lo, room_hi)
+        holding = [d for d in details if (np.array(d["min"]) <= f_lo + 1e-9).all()
+                   and (np.array(d["max"]) >= f_hi - 1e-9).all()]
+        assert len(holding) == 1, (f_lo, f_hi)
+    for d in details:
+        lo, hi, res = np.array(d["min"]), np.array(d["max"]), np.array(d["resolution"])
+        assert (lo >= room_lo - 1e-9).all() and (hi <= room_hi + 1e-9).all()
+        assert d["priority"] > room["priority"]
+        step = (hi - lo) / (res - 1)
+        assert (step <= 0.55 * room_spacing).all() and (step >= 0.3 * room_spacing).all()
+        assert np.prod(hi - lo) < 0.5 * np.prod(room_hi - room_lo)
+    plain, plain_report = specs_of(scenes.furnished_house(), detail=False)
+    assert not any(s["name"].startswith("auto_detail") for s in plain) and "detail" not in plain_report
+    cornell, _ = specs_of(scenes.cornell_room())
+    assert not any(s["name"].startswith("auto_detail") for s in cornell)
+
+
+def test_connected_groups_join_diagonal_neighbours_only():
+    from renderer.auto_volumes import _connected_groups
+
+    grid = np.zeros((4, 5, 6), bool)
+    grid[0, 0, 0] = grid[1, 1, 1] = True          # diagonal neighbours: one group
+    grid[3, 4, 5] = grid[3, 4, 4] = True          # a second group
+    grid[0, 4, 5] = True                          # alone
+    labels, count = _connected_groups(grid)
+    assert count == 3
+    assert labels[0, 0, 0] == labels[1, 1, 1] != labels[3, 4, 5] == labels[3, 4, 4] != labels[0, 4, 5]
+    assert (labels[~grid] == -1).all()
