@@ -74,6 +74,13 @@ DETAIL_MAX_SPACING = 0.75       # x enclosure spacing: the detail spacing grows 
 DETAIL_PRIORITY = 2.0
 
 
+def auto_probe_bound(bounds_probes: int, probes_per_axis: int, detail: bool) -> int:
+    """The most probes `auto` can ask for: the bounds lattice's, the enclosures' cap and, with
+    detail, MAX_DETAIL_PROBE_FACTOR x that cap (the service checks it before queueing)."""
+    enclosures = MAX_ENCLOSURE_PROBE_FACTOR * probes_per_axis ** 3
+    return int(bounds_probes + enclosures * (1 + (MAX_DETAIL_PROBE_FACTOR if detail else 0)))
+
+
 def bounds_volume(bounds: np.ndarray, probes_per_axis: int, name: str = "auto") -> dict:
     """The old auto volume: the bounds (2, 3) with `probes_per_axis` on the longest axis, the same
     spacing on the others, the lattice inset by half a cell. Returns a volume spec."""

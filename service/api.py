@@ -419,10 +419,10 @@ def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str
         raise ApiError(422, code, message) from None
     if volumes == "auto":
         # the worker fits "auto" to the geometry (renderer/auto_volumes.py): the bounds lattice
-        # plus at most MAX_ENCLOSURE_PROBE_FACTOR x n^3 probes of enclosures; the key stays "auto"
-        from renderer.auto_volumes import MAX_ENCLOSURE_PROBE_FACTOR
+        # plus the enclosures' and their detail lattices' caps; the key stays "auto"
+        from renderer.auto_volumes import auto_probe_bound
 
-        most = parsed[0].probe_count + MAX_ENCLOSURE_PROBE_FACTOR * resolved.auto_probes_per_axis ** 3
+        most = auto_probe_bound(parsed[0].probe_count, resolved.auto_probes_per_axis, resolved.auto_detail)
         if most > max_probes:
             raise ApiError(422, "too_many_probes",
                            f"auto volumes may ask for up to {most} probes; the limit is {max_probes}")
