@@ -106,10 +106,10 @@ def errors(e, e_ref, e_l2, normals, inside_box) -> dict:
     return out
 
 
-def _bake(scene, volumes, preset: str, work: Path) -> tuple[Path, dict, float]:
+def _bake(scene, volumes, preset: str, work: Path, settings: dict | None = None) -> tuple[Path, dict, float]:
     out = Path(tempfile.mkdtemp(dir=work))
     t = time.perf_counter()
-    stats = bake_scene(scene, volumes, out, preset=preset)
+    stats = bake_scene(scene, volumes, out, preset=preset, settings=settings)
     return out, stats, time.perf_counter() - t
 
 
@@ -120,14 +120,14 @@ def _in_lattice(bake, points) -> np.ndarray:
     return inside
 
 
-def receiver_case(name, scene, volumes, region, preset, rays, count, work, rng) -> dict:
+def receiver_case(name, scene, volumes, region, preset, rays, count, work, rng, settings=None) -> dict:
     pts, nrm = surface_receivers(scene, count, region, rng)
     e_ref, e_l2 = reference_at(scene, pts, nrm, rays)
     # rays never hit a point or spot light: the reference leaves punctual direct light out, as
     # the probes do (DESIGN.md conventions), and keeps its bounced light
     hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
     pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
-    out, stats, seconds = _bake(scene, volumes, preset, work)
+    out, stats, seconds = _bake(scene, volumes, preset, work, settings)
     bake = load_bake(out)
     e = sample_irradiance(bake, pts, nrm)
     row = {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
@@ -241,6 +241,8 @@ def run(quick: bool) -> dict:
                                       [{"min": [0, 0, 0], "max": [6, 3, 5], "spacing": 0.5}],
                                       house_room, preset, rays, count, work, rng))
             rows.append(receiver_case("house auto", house, "auto", house_room, preset, rays, count, work, rng))
+            rows.append(receiver_case("house auto, no detail lattices", house, "auto", house_room, preset, rays,
+                                      count, work, rng, settings={"auto_detail": False}))
             rows.append(shell_ratio("cornell closed, room volume", cornell,
                                     [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [4, 4, 4]}],
                                     [-1, 0, -1], [1, 2, 1], preset, work, rng))
