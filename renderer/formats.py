@@ -38,6 +38,26 @@ _COMPONENT = {np.dtype(np.float32): 5126, np.dtype(np.uint8): 5121, np.dtype(np.
               np.dtype(np.uint32): 5125}
 
 
+_TYPE_OF_LAST_AXIS = {2: "VEC2", 3: "VEC3", 4: "VEC4"}
+_COMPONENTS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def accessor_for(shape: list[int], component_type: int, data: np.ndarray | None = None) -> dict:
+    """A valid glTF accessor (without bufferView) for a row-major array of `shape`: the type
+    from the last axis (3 -> VEC3, 2 -> VEC2, 4 -> VEC4, else SCALAR; (N, 9, 3) is N x 9 VEC3),
+    count in elements of that type, min / max per component from `data` when given."""
+    kind = _TYPE_OF_LAST_AXIS.get(shape[-1], "SCALAR") if len(shape) >= 2 else "SCALAR"
+    comps = _COMPONENTS[kind]
+    count = int(np.prod(shape)) // comps
+    acc = {"componentType": component_type, "count": count, "type": kind}
+    if data is not None and data.size:
+        flat = np.asarray(data).reshape(count, comps)
+        cast = float if flat.dtype.kind == "f" else int
+        acc["min"] = [cast(v) for v in flat.min(axis=0)]
+        acc["max"] = [cast(v) for v in flat.max(axis=0)]
+    return acc
+
+
 def write_json_atomic(path: Path, data: dict) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, allow_nan=False))
@@ -70,12 +90,8 @@ def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: di
             chunks.append(b"\0" * pad)
             offset += pad
         views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(raw), "name": key})
-        acc = {"bufferView": len(views) - 1, "componentType": _COMPONENT[data.dtype],
-               "count": int(data.shape[0]), "type": "SCALAR", "name": key,
-               "shape": list(data.shape)}
-        if data.dtype.kind == "f" and data.size:
-            acc["min"] = [float(data.min())]
-            acc["max"] = [float(data.max())]
+        acc = {"bufferView": len(views) - 1, **accessor_for(list(data.shape), _COMPONENT[data.dtype], data),
+               "name": key, "shape": list(data.shape)}
         accessors.append(acc)
         chunks.append(raw)
         offset += len(raw)
@@ -87,8 +103,10 @@ def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: di
     manifest["buffers"] = [{"uri": "probes.bin", "byteLength": len(blob)}]
     manifest["bufferViews"] = views
     manifest["accessors"] = accessors
-    manifest["layout_note"] = ("accessors follow glTF (componentType 5126 float32, 5121 uint8, 5125 uint32), "
-                               "type SCALAR with the full array shape in 'shape', row-major")
+    manifest["layout_note"] = ("accessors follow glTF (componentType 5126 float32, 5121 uint8, 5125 uint32); "
+                               "type by the array's last axis (3 VEC3, 2 VEC2, 4 VEC4, else SCALAR), count = "
+                               "elements of that type, min / max per component; the full array shape in "
+                               "'shape', row-major")
     write_json_atomic(out_dir / "manifest.json", manifest)
 
 

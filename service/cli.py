@@ -1,4 +1,4 @@
-"""The `probebake` console script: bake, sample, preview, serve (and worker), as in CONTRACT.md.
+"""The `probebake` console script: bake, sample, preview, export, serve (and worker), as in CONTRACT.md.
 
 Bad input (a scene the loader rejects, a bad volume spec, unreadable JSON, a missing file) exits
 with status 2 and one line `probebake: error: ...` on stderr, never a traceback.
@@ -322,6 +322,25 @@ def cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from renderer.exports import EXPORT_FORMATS, export_bake
+
+    bake_dir = _bake_dir(args.dir)
+    if args.format not in EXPORT_FORMATS:
+        raise InputError(f"--format must be one of {', '.join(EXPORT_FORMATS)} (got {args.format})")
+    out_dir = Path(args.out) if args.out else bake_dir / "exports" / args.format
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {out_dir} exists and is not a directory")
+    try:
+        result = export_bake(bake_dir, args.format, out_dir)
+    except ValueError as exc:
+        raise InputError(f"{args.dir}: {exc}") from None
+    print(f"exported {args.format}: {', '.join(result.files)} -> {out_dir}")
+    for item in result.skipped:
+        print(f"warning: volume {item['volume']} not exported: {item['reason']}")
+    return 0
+
+
 def _settings_from(args: argparse.Namespace):
     from service.settings import Settings
 
@@ -417,6 +436,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "weights (per-volume blend weights)")
     p.add_argument("--stats", metavar="STATS.json", help="write render timings here")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("export", help="write a bake in a format an engine loads as it is")
+    p.add_argument("dir", metavar="DIR", help="a bake output folder")
+    p.add_argument("--format", required=True, choices=("threejs", "bevy", "gltf"),
+                   help="threejs: LightProbeGrid atlas + loader; bevy: irradiance volume KTX2 (RGB9E5) + "
+                        "transforms; gltf: probes.gltf + probes.bin (valid glTF accessors)")
+    p.add_argument("--out", metavar="OUT", help="output folder (default DIR/exports/FORMAT)")
+    p.set_defaults(func=cmd_export)
 
     for name, helptext, func in (
         ("serve", "run the HTTP service (and its worker)", cmd_serve),
