@@ -5,7 +5,7 @@ FROM python:3.11-slim-bookworm
 
 RUN apt-get update \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends \
-      libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglvnd0 make \
+      libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglvnd0 make nodejs npm \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
@@ -13,6 +13,10 @@ COPY pyproject.toml README.md ./
 COPY renderer renderer
 COPY shaders shaders
 COPY service service
+COPY package.json package-lock.json ./
+# the page's pinned npm packages, vendored into service/static/vendor (make setup does the same)
+RUN npm ci --ignore-scripts --no-audit --no-fund --loglevel=error \
+ && python -m service.webassets && rm -rf node_modules
 RUN pip install --no-cache-dir .
 
 ENV PROBEBAKE_DATA=/data

@@ -3,11 +3,12 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+WEB_STAMP := node_modules/.probebake-vendored
 HOST    ?= 127.0.0.1
 PORT    ?= 8000
 export PROBEBAKE_SCENES ?= $(abspath ../shared/scenes)
 
-.PHONY: setup system-deps serve test lint bench bench-quick bench-deps clean
+.PHONY: setup system-deps web-deps browser-deps serve test test-browser lint bench bench-quick bench-deps clean
 
 # Mesa's EGL + llvmpipe (software OpenGL 4.5): installed when missing and we are root.
 system-deps:
@@ -28,16 +29,46 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
-setup: $(STAMP)
+# the web page's pinned npm packages (package.json + package-lock.json: three, swagger-ui-dist, redoc,
+# and for the tests playwright-core, gltf-validator, ktx-parse), vendored into service/static/vendor
+$(WEB_STAMP): package.json package-lock.json renderer/exports/LightProbeGridLoader.js service/webassets.py | $(STAMP)
+	@if ! command -v npm >/dev/null 2>&1 && [ "$$(id -u)" = "0" ]; then \
+	  echo "installing Node.js and npm"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm >/dev/null; \
+	fi
+	@if command -v npm >/dev/null 2>&1; then \
+	  npm ci --ignore-scripts --no-audit --no-fund --loglevel=error && $(BIN)/python -m service.webassets && touch $(WEB_STAMP); \
+	else \
+	  echo "npm missing: the viewer, /docs and /redoc need Node.js 18+ and npm ('sudo apt-get install nodejs npm')"; \
+	fi
 
-serve: $(STAMP)
+web-deps: $(WEB_STAMP)
+
+# Debian's chromium for the browser tests (driven by playwright-core; no browser is downloaded)
+browser-deps:
+	@if [ ! -x /usr/bin/chromium ]; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    echo "installing chromium (browser tests)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	  else \
+	    echo "chromium missing: the browser tests will skip ('sudo apt-get install chromium')"; \
+	  fi; \
+	fi
+
+setup: $(STAMP) $(WEB_STAMP)
+
+serve: $(STAMP) $(WEB_STAMP)
 	$(BIN)/probebake serve --host $(HOST) --port $(PORT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check renderer service tests bench
 
-test: $(STAMP) lint
+test: $(STAMP) $(WEB_STAMP) browser-deps lint
 	$(BIN)/python -m pytest -q
+
+# the browser tests alone (tests/test_browser.py): upload, volumes, bake, viewer, downloads, /docs
+test-browser: $(STAMP) $(WEB_STAMP) browser-deps
+	$(BIN)/python -m pytest -q tests/test_browser.py tests/test_exports.py
 
 bench-deps: $(STAMP)
 	$(BIN)/pip install -q -e '.[bench]'
@@ -63,4 +94,4 @@ bench: bench-deps
 	$(BIN)/python -m bench.readme_tables
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache node_modules service/static/vendor

@@ -14,7 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from service import api
+from service import api, routes_viewer
 from service.api import Ctx, ServiceContext
 from service.errors import ApiError, error_body, install_error_handlers
 from service.models import ErrorBody, HealthPublic, WorkerHealth
@@ -57,11 +57,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 ctx.pool = None
             store.dispose()
 
-    app = FastAPI(title="probebake", version="1", description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(title="probebake", version="1", description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)  # /docs, /redoc: routes_viewer, from local assets
     app.state.ctx = ctx
     install_error_handlers(app)
     app.add_middleware(JsonBodyCap, limit=settings.max_json_bytes)
     app.include_router(api.router)
+    routes_viewer.install(app)
 
     @app.get(
         "/healthz",

@@ -1,0 +1,84 @@
+"""The web page's third-party assets: pinned npm packages (package.json / package-lock.json, `npm ci`)
+copied into service/static/vendor/ at install time (`make setup` runs `python -m service.webassets`).
+Nothing is fetched from the internet at run time; the page and /docs, /redoc load these files.
+
+| package (npm) | files | used by |
+|---|---|---|
+| three | build/three.module.js, three.core.js; examples/jsm controls/, utils/, loaders/GLTFLoader.js, lighting/LightProbeGrid*WebGL + Utils | the viewer |
+| swagger-ui-dist | swagger-ui-bundle.js, swagger-ui.css, favicon-32x32.png | /docs |
+| redoc | bundles/redoc.standalone.js | /redoc |
+
+plus renderer/exports/LightProbeGridLoader.js (the threejs export's loader) as vendor/probebake/.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STATIC_DIR = Path(__file__).parent / "static"
+VENDOR_DIR = STATIC_DIR / "vendor"
+VENDOR_URL = "/static/vendor"
+
+# (npm package, path inside it, destination under vendor/)
+ASSETS = [
+    ("three", "build/three.module.js", "three/build/three.module.js"),
+    ("three", "build/three.core.js", "three/build/three.core.js"),
+    ("three", "LICENSE", "three/LICENSE"),
+    ("three", "examples/jsm/controls", "three/addons/controls"),
+    ("three", "examples/jsm/utils", "three/addons/utils"),
+    ("three", "examples/jsm/loaders/GLTFLoader.js", "three/addons/loaders/GLTFLoader.js"),
+    ("three", "examples/jsm/lighting/LightProbeGridWebGL.js", "three/addons/lighting/LightProbeGridWebGL.js"),
+    ("three", "examples/jsm/lighting/LightProbeGridUtils.js", "three/addons/lighting/LightProbeGridUtils.js"),
+    ("swagger-ui-dist", "swagger-ui-bundle.js", "swagger-ui/swagger-ui-bundle.js"),
+    ("swagger-ui-dist", "swagger-ui.css", "swagger-ui/swagger-ui.css"),
+    ("swagger-ui-dist", "favicon-32x32.png", "swagger-ui/favicon-32x32.png"),
+    ("swagger-ui-dist", "LICENSE", "swagger-ui/LICENSE"),
+    ("redoc", "bundles/redoc.standalone.js", "redoc/redoc.standalone.js"),
+    ("redoc", "LICENSE", "redoc/LICENSE"),
+]
+LOADER = ROOT / "renderer" / "exports" / "LightProbeGridLoader.js"
+
+
+def vendored(path: str) -> bool:
+    return (VENDOR_DIR / path).is_file()
+
+
+def vendor(node_modules: Path = ROOT / "node_modules", dest: Path = VENDOR_DIR) -> dict[str, str]:
+    """Copy ASSETS from node_modules into dest; returns {package: version}. FileNotFoundError
+    names what is missing (run `npm ci` first)."""
+    versions: dict[str, str] = {}
+    missing = [f"{pkg}/{src}" for pkg, src, _ in ASSETS if not (node_modules / pkg / src).exists()]
+    if missing:
+        raise FileNotFoundError(f"not in {node_modules}: {', '.join(missing)} (run `npm ci`)")
+    if dest.exists():
+        shutil.rmtree(dest)
+    for pkg, src, dst in ASSETS:
+        source, target = node_modules / pkg / src, dest / dst
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if source.is_dir():
+            shutil.copytree(source, target)
+        else:
+            shutil.copyfile(source, target)
+        versions[pkg] = json.loads((node_modules / pkg / "package.json").read_text())["version"]
+    (dest / "probebake").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(LOADER, dest / "probebake" / "LightProbeGridLoader.js")
+    (dest / "VERSIONS.json").write_text(json.dumps(versions, indent=2, sort_keys=True))
+    return versions
+
+
+def main() -> int:
+    try:
+        versions = vendor()
+    except FileNotFoundError as exc:
+        print(f"webassets: {exc}", file=sys.stderr)
+        return 1
+    print("vendored into service/static/vendor: " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
