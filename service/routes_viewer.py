@@ -171,7 +171,8 @@ def _zip_folder(folder: Path, prefix: str) -> bytes:
     return buf.getvalue()
 
 
-FormatParam = Annotated[str, PathParam(description="threejs | bevy | gltf", json_schema_extra={"enum": list(EXPORT_FORMATS)})]
+FormatParam = Annotated[str, PathParam(description="threejs | bevy | gltf",
+                                       json_schema_extra={"enum": list(EXPORT_FORMATS)})]
 
 
 @router.get("/bakes/{bake_id}/exports/{fmt}.zip", tags=["outputs"], response_class=Response,

@@ -4,7 +4,8 @@ Nothing is fetched from the internet at run time; the page and /docs, /redoc loa
 
 | package (npm) | files | used by |
 |---|---|---|
-| three | build/three.module.js, three.core.js; examples/jsm controls/, utils/, loaders/GLTFLoader.js, lighting/LightProbeGrid*WebGL + Utils | the viewer |
+| three | build/three.module.js, three.core.js; examples/jsm controls/, utils/, | the viewer |
+|  | loaders/GLTFLoader.js, lighting/LightProbeGridWebGL.js + Utils |  |
 | swagger-ui-dist | swagger-ui-bundle.js, swagger-ui.css, favicon-32x32.png | /docs |
 | redoc | bundles/redoc.standalone.js | /redoc |
 

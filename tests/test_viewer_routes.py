@@ -12,17 +12,19 @@ import zipfile
 import pytest
 
 from service.webassets import vendored
+from tests import test_service
 from tests.test_service import (
     GLB,
     SMALL_VOLUME,
     assert_error,
     bake_request,
     ctx_of,
-    make_client,  # noqa: F401  (fixture)
     run_worker_once,
     scene_id,
 )
 from tests.test_service_support import glb_bytes, room_glb
+
+make_client = test_service.make_client  # the same fixture
 
 REAL_RENDERER = "renderer.bake:bake_scene"
 
