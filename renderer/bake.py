@@ -174,7 +174,10 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         gathered = emitters.gathered[cache.triangle][:, None]
         lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or (scene.environment > 0).any())
         if lit:
-            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
+            transfer, miss, gather_rays = gather_matrix(
+                cache, caster, s.gather_rays, rng_gather, eps,
+                progress=lambda f: stages.report(0.20 + 0.08 * f, "transport: gather rays"))
+            stages.report(0.28, "transport: bounces")
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
                       + cache.albedo * miss[:, None] * scene.environment[None, :])
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,

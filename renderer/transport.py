@@ -745,9 +745,11 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
 
 
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
-                  eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
+                  eps: float, invalid_backface: float = 0.5,
+                  progress=None) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
-    the miss fraction (M,) and the number of rays traced; marks `cache.valid`."""
+    the miss fraction (M,) and the number of rays traced; marks `cache.valid`. progress(f), when
+    given, is called with the fraction of points traced after each chunk."""
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
@@ -778,6 +780,8 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit], hit_pos)
         point = (np.nonzero(hit)[0] // rays).astype(np.int32)       # row within the chunk
         records.append((start, stop, point, idx.astype(np.int32), w.astype(np.float32)))
+        if progress is not None:
+            progress(stop / m)
         del hits, hit, idx, w, origin, dirs, hit_pos
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
