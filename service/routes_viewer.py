@@ -223,7 +223,8 @@ def install(app: FastAPI) -> None:
             openapi_url=app.openapi_url or "/openapi.json", title=f"{title} - API",
             swagger_js_url=f"{VENDOR_URL}/swagger-ui/swagger-ui-bundle.js",
             swagger_css_url=f"{VENDOR_URL}/swagger-ui/swagger-ui.css",
-            swagger_favicon_url=f"{VENDOR_URL}/swagger-ui/favicon-32x32.png")
+            swagger_favicon_url=f"{VENDOR_URL}/swagger-ui/favicon-32x32.png",
+            swagger_ui_parameters={"validatorUrl": None})  # no badge from validator.swagger.io
 
     @app.get("/redoc", include_in_schema=False)
     def redoc() -> Any:

@@ -10,6 +10,8 @@ Nothing is fetched from the internet at run time; the page and /docs, /redoc loa
 | redoc | bundles/redoc.standalone.js | /redoc |
 
 plus renderer/exports/LightProbeGridLoader.js (the threejs export's loader) as vendor/probebake/.
+ReDoc's bundle hard-codes one image on its CDN (the "API docs by Redocly" logo): the copy points it
+at a local SVG instead (PATCHES), so that /redoc makes no request outside the service.
 """
 
 from __future__ import annotations
@@ -42,6 +44,12 @@ ASSETS = [
     ("redoc", "LICENSE", "redoc/LICENSE"),
 ]
 LOADER = ROOT / "renderer" / "exports" / "LightProbeGridLoader.js"
+# (destination, text in the package's file, replacement): CDN URLs inside bundles made local
+PATCHES = [
+    ("redoc/redoc.standalone.js", "https://cdn.redoc.ly/redoc/logo-mini.svg", f"{VENDOR_URL}/redoc/logo-mini.svg"),
+]
+LOGO_SVG = ('<svg xmlns="http://www.w3.org/2000/svg" width="16" height="16" viewBox="0 0 16 16">'
+            '<circle cx="8" cy="8" r="6" fill="#8a94a0"/></svg>\n')
 
 
 def vendored(path: str) -> bool:
@@ -65,6 +73,13 @@ def vendor(node_modules: Path = ROOT / "node_modules", dest: Path = VENDOR_DIR) 
         else:
             shutil.copyfile(source, target)
         versions[pkg] = json.loads((node_modules / pkg / "package.json").read_text())["version"]
+    for dst, old, new in PATCHES:
+        target = dest / dst
+        text = target.read_text(encoding="utf-8")
+        if old not in text:
+            raise FileNotFoundError(f"{dst}: {old} not found (the package changed: review PATCHES)")
+        target.write_text(text.replace(old, new), encoding="utf-8")
+    (dest / "redoc" / "logo-mini.svg").write_text(LOGO_SVG)
     (dest / "probebake").mkdir(parents=True, exist_ok=True)
     shutil.copyfile(LOADER, dest / "probebake" / "LightProbeGridLoader.js")
     (dest / "VERSIONS.json").write_text(json.dumps(versions, indent=2, sort_keys=True))

@@ -12,7 +12,8 @@ const state = {
   busy: { upload: false, bake: false },
   bakesOffset: 0,
   streamAbort: null,
-  progress: null,     // {id, t0, p0, stage, stageStart}
+  progress: null,     // {t0, p0}: where the ETA is measured from
+  cacheHits: new Set(), // bakes a POST answered as a cache hit in this page (the record itself may be the original)
 };
 window.probebake = state;
 
@@ -345,6 +346,7 @@ $('bake').addEventListener('click', async () => {
   try {
     const { body } = await api('/v1/bakes', { method: 'POST', body: JSON.stringify(request), headers: { 'Content-Type': 'application/json' } });
     localStorage.setItem('probebake-bake', body.id);
+    if (body.cached) state.cacheHits.add(body.id);
     await loadBakeList(true);
     if (body.cached) {
       show(status, `cache hit: bake ${body.id.slice(0, 8)} reuses an identical earlier bake`, 'ok');
@@ -492,7 +494,7 @@ async function loadBakeList(reset = false) {
     badge.className = `badge ${b.status}`;
     badge.textContent = b.status;
     button.append(badge, ` ${when} · ${b.preset} · ${vols}`);
-    if (b.cached) {
+    if (b.cached || state.cacheHits.has(b.id)) {
       const c = document.createElement('span');
       c.className = 'badge cached';
       c.textContent = 'cache hit';
