@@ -143,6 +143,15 @@ TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "s
           "rays": rays, "stability": stability}
 
 
+def viewer_exports(data: dict) -> str:
+    from bench.viewer_exports import format_table
+
+    return format_table(data)
+
+
+TABLES["viewer_exports"] = viewer_exports
+
+
 def render_block(name: str) -> str:
     path = RESULTS / f"{name}.json"
     if name not in TABLES:

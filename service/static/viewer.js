@@ -67,7 +67,7 @@ export class Viewer extends EventTarget {
   resize() {
     const w = Math.max(this.container.clientWidth, 1);
     const h = Math.max(Math.round(w * (window.innerWidth < 700 ? 0.8 : 0.62)), 1);
-    this.renderer.setSize(w, h);
+    this.renderer.setSize(w, h, false); // the canvas's CSS size is the container's (style.css)
     this.camera.aspect = w / h;
     this.camera.updateProjectionMatrix();
     this.requestRender();

@@ -108,6 +108,8 @@ try {
   await page.waitForTimeout(300);
   check('lit_fraction_baked', await page.evaluate(() => window.probebakeViewer.litFraction()));
   check('previews', await page.$$eval('#previews img', (imgs) => imgs.map((i) => [i.naturalWidth, i.naturalHeight])));
+  await page.evaluate(() => window.scrollTo(0, 0));
+  await page.waitForTimeout(200);
   await page.screenshot({ path: path.join(outDir, 'viewer.png') });
 
   // ---- downloads
@@ -144,6 +146,7 @@ try {
     .map((e) => `${e.tagName.toLowerCase()}#${e.id}.${e.className}`).slice(0, 10)));
   const hash = await page.$eval('#scene-summary .hash', (e) => { const r = e.getBoundingClientRect(); return [r.left, r.right]; });
   check('narrow_hash_box', hash);
+  await page.evaluate(() => window.scrollTo(0, 0));
   await page.screenshot({ path: path.join(outDir, 'viewer-390.png'), fullPage: false });
 
   // ---- docs, with the internet refused
