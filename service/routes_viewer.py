@@ -154,7 +154,11 @@ def _export_dir(ctx, rec: BakeRecord, fmt: str) -> Path:
         tmp = out.parent / f".{fmt}-{uuid.uuid4().hex}"
         try:
             export_bake(_output_dir(ctx, rec), fmt, tmp)
-            os.replace(tmp, out)
+            try:
+                os.replace(tmp, out)
+            except OSError:   # another process wrote the same export first: keep that one
+                if not out.is_dir():
+                    raise
         except ValueError as exc:
             raise ApiError(422, "export_failed", str(exc)) from None
         finally:
