@@ -80,7 +80,7 @@ bench-quick: bench-deps
 
 # everything: time-vs-error sweeps and charts, the 512-probe scaling run, leaks, preview volumes,
 # Sponza against the reference (bench/results/large_scene.json), scale / offset stability (stability.json)
-bench: bench-deps
+bench: bench-deps web-deps browser-deps
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.scaling
 	$(BIN)/python -m bench.leak
@@ -91,6 +91,7 @@ bench: bench-deps
 	$(BIN)/python -m bench.receivers
 	$(BIN)/python -m bench.auto_budget
 	$(BIN)/python -m bench.stability
+	$(BIN)/python -m bench.viewer_exports
 	$(BIN)/python -m bench.readme_tables
 
 clean:
