@@ -256,3 +256,23 @@ def test_export_cli(bake_dir, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "service.cli", "export", str(tmp_path), "--format", "gltf"],
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "not a bake output folder" in proc.stderr
+
+
+def test_rgb9e5_encoding_against_an_independent_decode(rng):
+    from renderer.exports.bevy import RGB9E5_MAX, encode_rgb9e5
+
+    values = np.abs(rng.normal(size=(5000, 3))) * np.exp(rng.uniform(-20, 12, (5000, 1)))
+    values[:10] = 0.0
+    values[10] = [1e9, 0.5, np.inf]
+    values[11] = [np.nan, 1.0, 2.0]
+    got = _decode_e5b9g9r9(encode_rgb9e5(values))
+    assert np.isfinite(got).all() and (got >= 0).all()
+    np.testing.assert_array_equal(got[:10], 0.0)
+    assert got[10].max() <= RGB9E5_MAX and got[10, 0] == pytest.approx(RGB9E5_MAX)
+    ok = np.isfinite(values).all(axis=1) & (values.max(axis=1) < RGB9E5_MAX)
+    ok[:12] = False
+    err = np.abs(got[ok] - values[ok]).max(axis=1)
+    # shared exponent, 9-bit mantissas rounded: half a step, the step 2^(e - 24) of the largest
+    # channel's exponent (at most 2^-8 of it), never below 2^-24 (the smallest exponent)
+    bound = np.maximum(values[ok].max(axis=1) * 2.0 ** -9, 2.0 ** -25)
+    assert (err <= bound * (1 + 1e-9)).all()
