@@ -95,6 +95,7 @@ def test_viewer_is_lit_by_the_probes(page_report):
     assert c["grids"] == 1 and "LightProbeGrid" in c["viewer_status"]
     assert c["probe_spheres"] == 3 * 2 * 3
     assert c["lit_fraction_baked"] > 0.02
+    assert c["lit_fraction_irradiance_spheres"] > 0.02
     assert len(c["previews"]) == 2 and all(w > 0 and h > 0 for w, h in c["previews"])
 
 

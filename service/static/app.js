@@ -633,9 +633,13 @@ async function loadProbes(bake) {
     const res = accessorArray(manifest, bin, `v${i}_resolution`);
     const half = accessorArray(manifest, bin, `v${i}_half_extents`);
     if (!positions || !stateArr || !sh) continue;
+    const lambda = accessorArray(manifest, bin, `v${i}_sh_window`);
+    const band = [0, 1, 1, 1, 2, 2, 2, 2, 2];
+    // the deringing window our sampler applies: band l scaled by 1 / (1 + lambda l^2 (l+1)^2)
+    const window = lambda ? (p, k) => 1 / (1 + lambda[p] * (band[k] * (band[k] + 1)) ** 2) : null;
     let radius = 0.05;
     if (res && half) radius = Math.min(...[0, 1, 2].map((k) => (2 * half[k]) / Math.max(res[k] - 1, 1))) * 0.12;
-    volumes.push({ positions, state: stateArr, sh, radius });
+    volumes.push({ positions, state: stateArr, sh, radius, window });
   }
   viewer.setProbes({ volumes });
   const [{ body: grid }, gridBin] = await Promise.all([

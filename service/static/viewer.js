@@ -178,19 +178,51 @@ export class Viewer extends EventTarget {
     const matrix = new THREE.Matrix4();
     for (const vol of this.probeData.volumes) {
       const n = vol.state.length;
-      const geometry = new THREE.SphereGeometry(vol.radius, 16, 10);
-      const material = new THREE.MeshBasicMaterial({ toneMapped: this.probeMode === 'irradiance' });
+      const geometry = new THREE.SphereGeometry(vol.radius, 24, 16);
+      let material;
+      if (this.probeMode === 'irradiance') {
+        // each sphere shaded by its own SH: E(n) / pi on the sphere's normal (what an albedo-1
+        // surface facing n sends back), the 9 RGB coefficients packed like three.js's atlas
+        for (let t = 0; t < 7; t++) {
+          const packed = new Float32Array(4 * n);
+          for (let i = 0; i < n; i++) {
+            for (let k = 0; k < 4; k++) {
+              const f = 4 * t + k;
+              packed[4 * i + k] = f < 27 ? vol.sh[27 * i + f] * (vol.window ? vol.window(i, Math.floor(f / 3)) : 1) : 0;
+            }
+          }
+          geometry.setAttribute(`sh${t}`, new THREE.InstancedBufferAttribute(packed, 4));
+        }
+        material = new THREE.ShaderMaterial({
+          vertexShader: `
+            attribute vec4 sh0; attribute vec4 sh1; attribute vec4 sh2; attribute vec4 sh3;
+            attribute vec4 sh4; attribute vec4 sh5; attribute vec4 sh6;
+            varying vec3 vColor;
+            void main() {
+              vec3 n = normalize(normal);
+              vec3 c1 = vec3(sh0.w, sh1.xy), c2 = vec3(sh1.zw, sh2.x), c5 = vec3(sh3.w, sh4.xy), c6 = vec3(sh4.zw, sh5.x);
+              vec3 e = sh0.xyz * 0.886227 + 1.023328 * (c1 * n.y + c2 * n.z + sh2.yzw * n.x)
+                + 0.858086 * (sh3.xyz * n.x * n.y + c5 * n.y * n.z + sh5.yzw * n.x * n.z)
+                + c6 * (0.743125 * n.z * n.z - 0.247708) + sh6.xyz * 0.429043 * (n.x * n.x - n.y * n.y);
+              vColor = max(e, vec3(0.0)) / 3.14159265;
+              gl_Position = projectionMatrix * modelViewMatrix * instanceMatrix * vec4(position, 1.0);
+            }`,
+          fragmentShader: `
+            varying vec3 vColor;
+            void main() {
+              gl_FragColor = vec4(vColor, 1.0);
+              #include <tonemapping_fragment>
+              #include <colorspace_fragment>
+            }`,
+        });
+      } else {
+        material = new THREE.MeshBasicMaterial({ toneMapped: false });
+      }
       const mesh = new THREE.InstancedMesh(geometry, material, n);
       for (let i = 0; i < n; i++) {
         matrix.makeTranslation(vol.positions[3 * i], vol.positions[3 * i + 1], vol.positions[3 * i + 2]);
         mesh.setMatrixAt(i, matrix);
-        if (this.probeMode === 'state') color.setHex(STATE_COLORS[vol.state[i]] ?? 0xffffff);
-        else {
-          // mean irradiance over the sphere / pi = L00 Y00 (the radiance an albedo-1 surface would send)
-          const k = 0.282095;
-          color.setRGB(vol.sh[27 * i] * k, vol.sh[27 * i + 1] * k, vol.sh[27 * i + 2] * k, THREE.LinearSRGBColorSpace);
-        }
-        mesh.setColorAt(i, color);
+        if (this.probeMode === 'state') mesh.setColorAt(i, color.setHex(STATE_COLORS[vol.state[i]] ?? 0xffffff));
       }
       mesh.instanceMatrix.needsUpdate = true;
       if (mesh.instanceColor) mesh.instanceColor.needsUpdate = true;

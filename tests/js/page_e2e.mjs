@@ -107,6 +107,11 @@ try {
   check('probe_spheres', await page.evaluate(() => window.probebakeViewer.probeMeshes.reduce((n, m) => n + m.count, 0)));
   await page.waitForTimeout(300);
   check('lit_fraction_baked', await page.evaluate(() => window.probebakeViewer.litFraction()));
+  await page.selectOption('#probe-mode', 'irradiance');
+  await page.waitForTimeout(300);
+  check('lit_fraction_irradiance_spheres', await page.evaluate(() => window.probebakeViewer.litFraction()));
+  await page.selectOption('#probe-mode', 'state');
+  await page.waitForTimeout(200);
   check('previews', await page.$$eval('#previews img', (imgs) => imgs.map((i) => [i.naturalWidth, i.naturalHeight])));
   await page.evaluate(() => window.scrollTo(0, 0));
   await page.waitForTimeout(200);
