@@ -261,6 +261,21 @@ def _spectrum_or_attr(values: np.ndarray, attr: str) -> dict:
     return {"type": "mesh_attribute", "name": attr}
 
 
+def mitsuba_envmap_rows(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) image in renderer/environment.py's convention (row j centred at v = (j + 1/2) / H)
+    -> (2H + 1, W, 3) rows for Mitsuba's envmap, whose row k sits at v = k / (rows - 1): our
+    bilinear knots are among its rows and our lookup is linear between them, so Mitsuba's
+    bilinear lookup reproduces ours exactly (columns already agree: centres at (i + 1/2) / W)."""
+    img = np.asarray(image, np.float64)
+    h = img.shape[0]
+    v = np.arange(2 * h + 1) / (2 * h)
+    y = np.clip(v * h - 0.5, 0.0, h - 1.0)
+    j0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
+    j1 = np.minimum(j0 + 1, h - 1)
+    f = (y - j0)[:, None, None]
+    return np.ascontiguousarray(img[j0] * (1 - f) + img[j1] * f, np.float32)
+
+
 def build_reference_scene(scene) -> ReferenceScene:
     """Mitsuba scene of `scene` (see the module docstring for the mapping)."""
     mi = import_mitsuba()
@@ -339,7 +354,15 @@ def build_reference_scene(scene) -> ReferenceScene:
                                    "irradiance": _rgb(power)}
         else:
             notes.append(f"light {li}: unknown kind {light.kind!r} skipped")
-    if np.any(scene.environment > 0):
+    env_map = getattr(scene, "environment_map", None)
+    if env_map is not None and env_map.image is not None:
+        # renderer/environment.py's mapping is Mitsuba's envmap unrotated (u = 0 along -Z, top row +Y);
+        # rotation_deg is the same right-handed turn about +Y
+        desc["environment"] = {"type": "envmap", "bitmap": mi.Bitmap(mitsuba_envmap_rows(env_map.image)),
+                               "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], float(env_map.rotation_deg))}
+    elif env_map is not None and np.any(env_map.color > 0):
+        desc["environment"] = {"type": "constant", "radiance": _rgb(env_map.color)}
+    elif np.any(scene.environment > 0):
         desc["environment"] = {"type": "constant", "radiance": _rgb(scene.environment)}
     return ReferenceScene(mi.load_dict(desc), scene.content_hash(), notes)
 

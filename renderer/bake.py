@@ -18,6 +18,8 @@ from . import __version__
 from .auto_volumes import auto_volume_specs
 from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
+from .environment import CONVENTION as ENVIRONMENT_CONVENTION
+from .environment import cache_sky_irradiance, probe_sky_sh, resolve_environment, sky_strata
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
@@ -91,14 +93,18 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
 
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
-               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None) -> dict:
+               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
+               asset_dir: Path | str | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
     preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
-    ValueError (bad settings) or BakeCanceled."""
+    ValueError (bad settings) or BakeCanceled. asset_dir: where settings.environment's image
+    name resolves (default: the scene file's folder)."""
     out_dir = Path(out_dir)
     stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
     s = BakeSettings.from_preset(preset, settings)
+    env = resolve_environment(s.environment, scene, asset_dir)   # the sky; a bad image fails here
+    sky = not env.is_black
     if scene.triangle_count == 0:
         raise SceneError("the scene has no triangles to bake")
     bounds = scene.bounds
@@ -170,13 +176,17 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             e_punct += e
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")
+        e_sky = np.zeros((cache.size, 3))
+        if sky:   # sky irradiance per cache point: stratified visibility x the sky's exact stratum integrals
+            stages.begin("sky", 0.15)
+            e_sky = cache_sky_irradiance(env, sky_strata(env, s.sky_cache_strata), cache.position, cache.normal,
+                                         caster, eps, s.sky_edge_rays, s.seed)
         stages.begin("transport", 0.20)
         gathered = emitters.gathered[cache.triangle][:, None]
-        lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or (scene.environment > 0).any())
+        lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or sky)
         if lit:
-            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
-            source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
-                      + cache.albedo * miss[:, None] * scene.environment[None, :])
+            transfer, _miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
+            source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
                                                   s.max_bounces)
         else:  # nothing emits: every probe is black, skip the gather and the bounces
@@ -202,15 +212,19 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stages.begin("capture", 0.30)
         probe_far = max(float(np.abs(p.positions - origin).max()) for p in plans)
         depth_far = 4.0 * (diagonal + probe_far)
+        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh
         capture = ProbeCapture(gpu, tris_local, cache, s.cube_resolution, s.batch_probes, s.depth_resolution,
-                               depth_far, scene.environment)
+                               depth_far, np.zeros(3))
+        probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
-        for plan in plans:
+        for vi, plan in enumerate(plans):
             rows = np.nonzero(plan.captured)[0]
             n = len(plan.grid_positions)
+            sky_sh = np.zeros((n, 9, 3))
+            sky_vis = np.zeros((n, 9))
             sh = np.zeros((n, 9, 3))
             dist_sh = np.zeros((n, 9, 2))
             moments = np.zeros((n, s.depth_resolution, s.depth_resolution, 2))
@@ -221,17 +235,23 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                 b_sh += probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
+                if sky:
+                    keys = np.int64(vi) * np.int64(1 << 32) + batch.astype(np.int64)
+                    sky_sh[batch], sky_vis[batch] = probe_sky_sh(env, probe_strata, local, keys, caster, eps,
+                                                                 s.sky_edge_rays, s.seed)
+                    b_sh += sky_sh[batch]
                 sh[batch], dist_sh[batch], moments[batch] = b_sh, b_dsh, b_mom
                 done += len(batch)
                 stages.report(0.30 + 0.65 * done / total_captured, "capture")
-            results.append((plan, sh, dist_sh, moments))
+            results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis))
         stats["rays_traced"] = int(caster.rays_traced)
 
     stages.begin("write", 0.95)
-    arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64)}
+    arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),
+                                     "environment_sh": env.sh().astype(np.float32)}
     volume_meta = []
     windowed_probes = 0
-    for i, (plan, sh, dist_sh, moments) in enumerate(results):
+    for i, (plan, sh, dist_sh, moments, sky_sh, sky_vis) in enumerate(results):
         captured = plan.captured
         res = plan.volume.resolution
         window = np.zeros(len(sh))   # the SH stay as projected: sampling applies the window
@@ -239,6 +259,9 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             _, window[captured] = dering_irradiance(sh[captured])
         windowed_probes += int((window > 0).sum())
         sh = dilate_from_captured(sh, captured, res)
+        if sky:   # sky occlusion (the SH of the sky's visibility) and the directly seen sky inside v{i}_sh
+            arrays[f"v{i}_sky_visibility"] = dilate_from_captured(sky_vis, captured, res).astype(np.float32)
+            arrays[f"v{i}_sky_sh"] = dilate_from_captured(sky_sh, captured, res).astype(np.float32)
         dist_sh = dilate_from_captured(dist_sh, captured, res)
         moments = dilate_from_captured(moments, captured, res)
         if not captured.any():
@@ -263,6 +286,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         volume_meta.append({**plan.volume.spec(), "probe_count": int(len(plan.state)),
                             "states": plan.counts(), "reasons": dict(plan.reasons), "skipped": plan.skipped_reason})
 
+    # the sky is the bake's only light: every probe is linear in its colour (relight_constant_sky)
+    sky_only = bool(sky and not emitters.count and not emitters.gathered.any() and not scene.lights)
     stats.update({
         "volumes": volume_meta,
         "probe_states": {name: sum(v["states"][name] for v in volume_meta) for name in STATE_NAMES.values()},
@@ -278,14 +303,20 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "transport": {**convergence, "gather_rays_per_point": s.gather_rays, "gather_rays": int(gather_rays),
                       "tolerance": s.bounce_tolerance},
         "include_punctual_direct": s.include_punctual_direct,
+        "environment": {**env.describe(), "sky_only_light": sky_only,
+                        "probe_strata": s.sky_probe_strata if sky else 0,
+                        "cache_strata": s.sky_cache_strata if sky else 0},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
         "warnings": warnings,
     })
     manifest = {
         "asset": {"generator": f"probebake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
         "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct,
+                        "environment": ENVIRONMENT_CONVENTION,
                         "sh_windowing": sh_windowing_convention(s.sh_windowing)},
         "settings": s.as_dict(), "preset": preset, "volumes": volume_meta, "warnings": warnings,
+        "environment": {**env.describe(), "sh": env.sh().tolist(), "sky_only_light": sky_only,
+                        "sky_occlusion": sky},
         "depth_map_size": s.depth_resolution + 2, "depth_far": depth_far,
         "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash
                   or scene.content_hash()},

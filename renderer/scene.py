@@ -53,7 +53,9 @@ def load_scene(path: str | Path, *, max_triangles: int = 5_000_000) -> Scene:
     missing, malformed, unsupported, or larger than `max_triangles` triangles."""
     path = Path(path)
     try:
-        return load_gltf(path, max_triangles)
+        scene = load_gltf(path, max_triangles)
+        scene.source_dir = str(path.resolve().parent)   # environment image names resolve here
+        return scene
     except SceneError as exc:
         raise SceneError(f"{path.name}: {exc}") from None
     except MemoryError:

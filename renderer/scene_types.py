@@ -79,7 +79,9 @@ class Scene:
     """triangles : (T, 3, 3) float64 world positions, CCW = front.
     material_index : (T,) int32 into `materials`.
     uv_sets : list of (T, 3, 2) float32, one per glTF TEXCOORD_n (zeros where a primitive has none).
-    environment : (3,) constant radiance of the sky seen where rays escape (zeros: black)."""
+    environment : (3,) constant radiance of the sky seen where rays escape (zeros: black).
+    environment_map : a renderer.environment.Environment (EXT_lights_image_based, or set in code),
+    used instead of `environment` when set. source_dir : the scene file's folder (image names)."""
 
     triangles: np.ndarray
     material_index: np.ndarray
@@ -90,6 +92,8 @@ class Scene:
     cameras: list[Camera] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     source_hash: str = ""
+    environment_map: object | None = None
+    source_dir: str = ""
 
     def __post_init__(self) -> None:
         self.triangles = np.ascontiguousarray(self.triangles, dtype=np.float64).reshape(-1, 3, 3)
@@ -157,4 +161,6 @@ class Scene:
                            list(light.direction), light.range, light.inner_cone,
                            light.outer_cone)).encode())
         h.update(self.environment.tobytes())
+        if self.environment_map is not None:
+            h.update(self.environment_map.hash_bytes())
         return h.hexdigest()

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from .environment import environment_spec
+
 PRESETS = ("draft", "default", "high")
 
 
@@ -35,6 +37,12 @@ class BakeSettings:
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
     seed: int = 0
+    # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
+    # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
+    environment: dict | None = None
+    sky_probe_strata: int = 2048         # sky strata per probe (one ray each, edges refined)
+    sky_cache_strata: int = 512          # sky strata per cache point (over the sphere; half traced)
+    sky_edge_rays: int = 16              # sub-stratum rays in a stratum at a visibility edge (square)
 
     @classmethod
     def from_preset(cls, preset: str = "default", overrides: dict | None = None) -> BakeSettings:
@@ -66,7 +74,11 @@ class BakeSettings:
         return base
 
     def validate(self) -> None:
+        self.environment = environment_spec(self.environment)
         checks = [
+            (64 <= self.sky_probe_strata <= 65_536, "sky_probe_strata must be within 64..65536"),
+            (32 <= self.sky_cache_strata <= 16_384, "sky_cache_strata must be within 32..16384"),
+            (1 <= self.sky_edge_rays <= 256, "sky_edge_rays must be within 1..256"),
             (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
             (0 < self.cache_density <= 4096, "cache_density must be within (0, 4096]"),
             (1_000 <= self.cache_max_points <= 50_000_000, "cache_max_points must be within 1000..50000000"),
@@ -98,9 +110,11 @@ class BakeSettings:
 _PRESET_VALUES = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=4_000_000, bounce_tolerance=1e-3,
-                  max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
+                  max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
+                  sky_cache_strata=128, sky_edge_rays=9),
     "default": {},
     "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=64_000_000, bounce_tolerance=1e-5,
-                 max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
+                 max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
+                 sky_cache_strata=1024, sky_edge_rays=64),
 }

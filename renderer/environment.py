@@ -1,0 +1,549 @@
+"""Environment light (the sky): a constant radiance or an equirectangular HDR image.
+
+Conventions (CONTRACT.md; every manifest repeats them under conventions.environment):
+
+- world +Y is up; the image's top row looks up (+Y), its bottom row down (-Y);
+- u (column, left to right) is the azimuth: u = 0 (the left edge) looks along -Z, u = 0.25
+  along +X, u = 0.5 (the centre column) along +Z, u = 0.75 along -X; v (row, top to bottom)
+  is acos(y) / pi. direction(u, v) = (sin 2pi u sin pi v, cos pi v, -cos 2pi u sin pi v): the
+  mapping of Mitsuba's `envmap` (bench/reference.py uses it unrotated);
+- `rotation_deg` turns the sky about +Y, right-handed (90 degrees takes what the image shows
+  at +Z to +X): world direction d sees the image at R_y(-a) d;
+- pixel (row j, column i) covers u in [i, i+1] / W, v in [j, j+1] / H; lookups are bilinear
+  between pixel centres (u wraps, v clamps);
+- values are radiance in the units of emissive radiance (a sky of constant radiance L gives
+  irradiance pi L on an unoccluded up-facing surface), times `intensity`, linear.
+
+Transport (the functions at the bottom) integrates the sky over a fixed world-space grid of
+equal-area strata (rows in z, columns in azimuth). The sky's own integrals over each stratum
+(of L Y_lm for probes, of L omega for cache points) are computed once from the image at a
+fine sub-grid; rays only find what each stratum's visible fraction is: one jittered ray per
+stratum, and strata whose visibility differs from a neighbour's (window frames, the
+horizon of a ground plane) are refined with `edge_rays` sub-stratum rays. A stratum that is
+wholly visible therefore contributes its exact integral (an unoccluded probe gets the sky's
+exact SH), and a sun that is visible is never missed by sampling.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .scene_types import SceneError
+from .sh import sh_basis
+
+MAX_IMAGE_PIXELS = 16 * 1024 * 1024      # 8192 x 2048 or 5792 x 2896: the largest image read
+MAX_IMAGE_BYTES = 512 * 1024 * 1024
+MAX_RADIANCE = 1e9                       # per pixel / colour channel, after intensity
+IMAGE_SUFFIXES = (".hdr", ".exr")
+
+CONVENTION = {
+    "up": "+Y",
+    "mapping": "equirectangular: u (left to right) is the azimuth, u = 0 looks along -Z, u = 0.25 along +X, "
+               "u = 0.5 along +Z, u = 0.75 along -X; v (top to bottom) = acos(y) / pi, the top row looks +Y; "
+               "direction(u, v) = (sin(2 pi u) sin(pi v), cos(pi v), -cos(2 pi u) sin(pi v))",
+    "rotation": "rotation_deg turns the sky about +Y, right-handed: a world direction d sees the image at R_y(-a) d",
+    "pixels": "pixel (row j, column i) covers u in [i, i+1]/W, v in [j, j+1]/H; bilinear between pixel centres, "
+              "u wraps, v clamps",
+    "units": "radiance in the units of emissive radiance (constant sky L: irradiance pi L on an unoccluded "
+             "up-facing surface), times intensity, linear",
+}
+
+
+class EnvironmentImageError(SceneError):
+    """A bad environment image (missing, corrupt, huge, NaN / negative pixels), named."""
+
+
+# ------------------------------------------------------------------------------ the spec
+
+
+def environment_spec(value) -> dict | None:
+    """Validate a `settings.environment` value and return its normal form:
+    None, {"color": [r, g, b]}, {"image": NAME, "intensity": k, "rotation_deg": a} or
+    {"from_scene": True}. Raises ValueError naming the problem."""
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise ValueError("environment must be an object: {\"color\": [r, g, b]}, {\"image\": NAME, ...} "
+                         "or {\"from_scene\": true}")
+    kinds = [k for k in ("color", "image", "from_scene") if k in value]
+    if len(kinds) != 1:
+        raise ValueError("environment needs exactly one of color, image, from_scene")
+    kind = kinds[0]
+    allowed = {"color": {"color"}, "image": {"image", "intensity", "rotation_deg"},
+               "from_scene": {"from_scene", "intensity", "rotation_deg"}}[kind]
+    extra = sorted(set(value) - allowed)
+    if extra:
+        raise ValueError(f"environment: unknown key {extra[0]!r} for a {kind} environment")
+    if kind == "color":
+        color = value["color"]
+        if (not isinstance(color, list | tuple) or len(color) != 3
+                or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in color)):
+            raise ValueError("environment.color must be a list of 3 numbers")
+        c = np.asarray(color, np.float64)
+        if not np.isfinite(c).all() or (c < 0).any() or (c > MAX_RADIANCE).any():
+            raise ValueError(f"environment.color must be finite, >= 0 and <= {MAX_RADIANCE:g}")
+        return {"color": [float(x) for x in c]}
+    out: dict = {}
+    if kind == "image":
+        name = value["image"]
+        if not isinstance(name, str) or not name.strip():
+            raise ValueError("environment.image must be a file name (.hdr or .exr)")
+        check_image_name(name)
+        out["image"] = name
+    else:
+        if value["from_scene"] is not True:
+            raise ValueError("environment.from_scene must be true")
+        out["from_scene"] = True
+    for key, default, lo, hi in (("intensity", 1.0, 0.0, 1e6), ("rotation_deg", 0.0, -3600.0, 3600.0)):
+        v = value.get(key, default)
+        if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or not lo <= v <= hi:
+            raise ValueError(f"environment.{key} must be a number within {lo:g}..{hi:g}")
+        out[key] = float(v)
+    return out
+
+
+def check_image_name(name: str) -> None:
+    """A bundle-relative image name: no absolute path, no '..', a .hdr or .exr suffix."""
+    p = Path(name)
+    if Path(name).suffix.lower() not in IMAGE_SUFFIXES:
+        raise ValueError(f"environment image {name!r}: must be a .hdr (Radiance RGBE) or .exr file")
+    if name.startswith(("/", "\\")) or p.is_absolute() or ".." in p.parts or ":" in name:
+        raise ValueError(f"environment image {name!r}: must be a name inside the scene's folder "
+                         "(no absolute path, no '..')")
+
+
+# ------------------------------------------------------------------------------ reading images
+
+
+def _hdr_size(data: bytes, name: str) -> tuple[int, int]:
+    """(height, width) from a Radiance header, before any decoding."""
+    if not data.startswith((b"#?RADIANCE", b"#?RGBE")):
+        raise EnvironmentImageError(f"environment image {name}: not a Radiance HDR file (no #?RADIANCE header)")
+    end = data.find(b"\n\n", 0, 65536)
+    if end < 0:
+        raise EnvironmentImageError(f"environment image {name}: corrupt Radiance header")
+    line_end = data.find(b"\n", end + 2, end + 2 + 256)
+    parts = data[end + 2:line_end if line_end > 0 else end + 258].split()
+    if len(parts) != 4 or parts[0] not in (b"-Y", b"+Y") or parts[2] not in (b"+X", b"-X"):
+        raise EnvironmentImageError(f"environment image {name}: unsupported or corrupt resolution line")
+    try:
+        return int(parts[1]), int(parts[3])
+    except ValueError:
+        raise EnvironmentImageError(f"environment image {name}: corrupt resolution line") from None
+
+
+def _check_size(height: int, width: int, name: str, max_pixels: int) -> None:
+    if height < 2 or width < 2:
+        raise EnvironmentImageError(f"environment image {name}: {width} x {height} is too small (>= 2 x 2)")
+    if height * width > max_pixels:
+        raise EnvironmentImageError(f"environment image {name}: {width} x {height} exceeds the limit of "
+                                f"{max_pixels} pixels")
+    if abs(width - 2 * height) > max(1, 0.01 * width):
+        raise EnvironmentImageError(f"environment image {name}: {width} x {height} is not equirectangular "
+                                "(width must be twice the height)")
+
+
+def read_environment_image(path: Path | str, name: str | None = None,
+                           max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """An equirectangular .hdr (Radiance RGBE, imagecodecs) or .exr (OpenEXR) -> (H, W, 3)
+    float32 linear RGB. Raises EnvironmentImageError naming the file for a missing, corrupt, huge,
+    non-2:1, NaN, infinite or negative image."""
+    path = Path(path)
+    name = name or path.name
+    suffix = path.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise EnvironmentImageError(f"environment image {name}: must be a .hdr or .exr file")
+    if not path.is_file():
+        raise EnvironmentImageError(f"environment image {name}: no such file")
+    if path.stat().st_size > MAX_IMAGE_BYTES:
+        raise EnvironmentImageError(f"environment image {name}: file larger than {MAX_IMAGE_BYTES >> 20} MiB")
+    if suffix == ".hdr":
+        import imagecodecs
+
+        data = path.read_bytes()
+        h, w = _hdr_size(data, name)
+        _check_size(h, w, name, max_pixels)
+        try:
+            image = np.asarray(imagecodecs.rgbe_decode(data), np.float32)
+        except Exception as exc:  # the codec's own errors: truncated or corrupt pixel data
+            raise EnvironmentImageError(f"environment image {name}: corrupt Radiance pixel data ({exc})") from None
+    else:
+        image = _read_exr(path, name, max_pixels)
+    if image.ndim != 3 or image.shape[2] < 3:
+        raise EnvironmentImageError(f"environment image {name}: expected RGB pixels, got shape {image.shape}")
+    image = np.ascontiguousarray(image[:, :, :3], np.float32)
+    _check_size(image.shape[0], image.shape[1], name, max_pixels)
+    check_pixels(image, name)
+    return image
+
+
+def _read_exr(path: Path, name: str, max_pixels: int) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(path), separate_channels=True, header_only=True) as f:
+            header = f.header()
+        box = header.get("dataWindow")
+        (x0, y0), (x1, y1) = box
+        _check_size(int(y1) - int(y0) + 1, int(x1) - int(x0) + 1, name, max_pixels)
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            channels = f.channels()
+            planes = []
+            for key in ("R", "G", "B"):
+                if key not in channels:
+                    raise EnvironmentImageError(f"environment image {name}: no {key} channel "
+                                            f"(channels: {', '.join(sorted(channels))})")
+                planes.append(np.asarray(channels[key].pixels, np.float32))
+    except EnvironmentImageError:
+        raise
+    except Exception as exc:   # OpenEXR raises plain exceptions for truncated / corrupt files
+        raise EnvironmentImageError(f"environment image {name}: not a readable OpenEXR file ({exc})") from None
+    return np.stack(planes, axis=-1)
+
+
+def check_pixels(image: np.ndarray, name: str) -> None:
+    """NaN, infinite, negative or absurd pixels -> EnvironmentImageError naming the first one."""
+    bad = ~np.isfinite(image)
+    for mask, what in ((bad, "NaN or infinite"), (~bad & (image < 0), "negative"),
+                       (~bad & (image > MAX_RADIANCE), f"larger than {MAX_RADIANCE:g}")):
+        if mask.any():
+            j, i, _ = np.argwhere(mask)[0]
+            raise EnvironmentImageError(f"environment image {name}: {int(mask.any(axis=2).sum())} pixels are "
+                                    f"{what} (first at row {j}, column {i})")
+
+
+def write_hdr(path: Path | str, image: np.ndarray) -> None:
+    """(H, W, 3) float32 -> a Radiance .hdr file (for tests and benches)."""
+    import imagecodecs
+
+    Path(path).write_bytes(imagecodecs.rgbe_encode(np.ascontiguousarray(image, np.float32)))
+
+
+def write_exr(path: Path | str, image: np.ndarray) -> None:
+    """(H, W, 3) float32 -> an OpenEXR file of float32 R, G, B channels."""
+    import OpenEXR
+
+    img = np.ascontiguousarray(image, np.float32)
+    channels = {k: np.ascontiguousarray(img[:, :, c]) for c, k in enumerate("RGB")}
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels) as f:
+        f.write(str(path))
+
+
+# ------------------------------------------------------------------------------ the environment
+
+
+def equirect_directions(u: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Image-frame directions (N, 3) from azimuth fraction u and height z = cos(pi v)."""
+    s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    return np.stack([np.sin(2 * np.pi * u) * s, z, -np.cos(2 * np.pi * u) * s], axis=-1)
+
+
+def _rotate_y(d: np.ndarray, degrees: float) -> np.ndarray:
+    a = math.radians(degrees)
+    c, s = math.cos(a), math.sin(a)
+    x, y, z = d[..., 0], d[..., 1], d[..., 2]
+    return np.stack([c * x + s * z, y, -s * x + c * z], axis=-1)
+
+
+@dataclass
+class Environment:
+    """The sky. color : (3,) constant radiance (used where image is None);
+    image : (H, W, 3) float32 linear radiance with intensity applied, or None;
+    rotation_deg about +Y; source: 'none', 'color', 'image' or 'scene'; name: the image's name."""
+
+    color: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    image: np.ndarray | None = None
+    rotation_deg: float = 0.0
+    source: str = "none"
+    name: str = ""
+    intensity: float = 1.0
+    _sh: np.ndarray | None = field(default=None, repr=False)
+
+    @classmethod
+    def constant(cls, color) -> Environment:
+        c = np.asarray(color, np.float64).reshape(3)
+        return cls(color=c, source="color" if (c > 0).any() else "none")
+
+    @property
+    def is_black(self) -> bool:
+        if self.image is not None:
+            return not bool((self.image > 0).any())
+        return not bool((self.color > 0).any())
+
+    @property
+    def is_constant(self) -> bool:
+        return self.image is None
+
+    def radiance(self, directions: np.ndarray) -> np.ndarray:
+        """(N, 3) world directions (unit) -> (N, 3) float64 radiance arriving from them."""
+        d = np.asarray(directions, np.float64).reshape(-1, 3)
+        if self.image is None:
+            return np.broadcast_to(self.color, d.shape).copy()
+        e = _rotate_y(d, -self.rotation_deg)
+        h, w = self.image.shape[:2]
+        u = (np.arctan2(e[:, 0], -e[:, 2]) / (2 * np.pi)) % 1.0
+        v = np.arccos(np.clip(e[:, 1], -1.0, 1.0)) / np.pi
+        x = u * w - 0.5
+        y = np.clip(v * h - 0.5, 0.0, h - 1.0)
+        x0 = np.floor(x)
+        fx = (x - x0)[:, None]
+        i0 = x0.astype(np.int64) % w
+        i1 = (i0 + 1) % w
+        j0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
+        j1 = np.minimum(j0 + 1, h - 1)
+        fy = (y - j0)[:, None]
+        img = self.image
+        top = img[j0, i0] * (1 - fx) + img[j0, i1] * fx
+        bottom = img[j1, i0] * (1 - fx) + img[j1, i1] * fx
+        return (top * (1 - fy) + bottom * fy).astype(np.float64)
+
+    def sh(self) -> np.ndarray:
+        """(9, 3) float64 L2 radiance SH of the sky (DESIGN.md's basis), by quadrature over a
+        2x supersampled grid of the bilinear image (exact for a constant)."""
+        if self._sh is None:
+            if self.image is None:
+                out = np.zeros((9, 3))
+                out[0] = self.color * np.sqrt(4 * np.pi)
+            else:
+                h, w = self.image.shape[:2]
+                out = np.zeros((9, 3))
+                rows, cols = 2 * h, 2 * w
+                u = (np.arange(cols) + 0.5) / cols
+                omega_cell = 2 * np.pi / cols * 2.0 / rows   # equal-area cells in (u, z)
+                for start in range(0, rows, 256):
+                    z = 1.0 - 2.0 * (np.arange(start, min(rows, start + 256)) + 0.5) / rows
+                    uu, zz = np.meshgrid(u, z)
+                    d = _rotate_y(equirect_directions(uu.ravel(), zz.ravel()), self.rotation_deg)
+                    out += np.einsum("nk,nc->kc", sh_basis(d), self.radiance(d)) * omega_cell
+            self._sh = out
+        return self._sh
+
+    def describe(self) -> dict:
+        """What the manifest records about this sky."""
+        if self.image is None:
+            return {"source": self.source, "type": "constant", "color": [float(c) for c in self.color]}
+        return {"source": self.source, "type": "equirectangular", "image": self.name,
+                "width": int(self.image.shape[1]), "height": int(self.image.shape[0]),
+                "intensity": self.intensity, "rotation_deg": self.rotation_deg,
+                "sha256": hashlib.sha256(np.ascontiguousarray(self.image).tobytes()).hexdigest()}
+
+    def hash_bytes(self) -> bytes:
+        if self.image is None:
+            return np.asarray(self.color, np.float64).tobytes()
+        return np.ascontiguousarray(self.image).tobytes() + np.float64(self.rotation_deg).tobytes()
+
+
+def resolve_environment(spec: dict | None, scene, asset_dir: Path | str | None = None,
+                        max_pixels: int = MAX_IMAGE_PIXELS) -> Environment:
+    """The bake's sky: the settings' spec (normal form) when given, else the scene's own
+    (`scene.environment_map` from EXT_lights_image_based, or `scene.environment`, a constant).
+    Image names resolve inside asset_dir (default: the scene file's folder)."""
+    own = getattr(scene, "environment_map", None)
+    if spec is None:
+        if own is not None:
+            return own
+        return Environment.constant(scene.environment)
+    if "color" in spec:
+        env = Environment.constant(spec["color"])
+        return env
+    if "from_scene" in spec:
+        if own is None:
+            raise EnvironmentImageError("environment.from_scene: the scene has no EXT_lights_image_based light")
+        if own.image is None:
+            return Environment.constant(own.color * spec["intensity"])
+        return Environment(image=own.image * np.float32(spec["intensity"]),
+                           rotation_deg=own.rotation_deg + spec["rotation_deg"], source="scene", name=own.name,
+                           intensity=spec["intensity"])
+    name = spec["image"]
+    check_image_name(name)
+    base = Path(asset_dir) if asset_dir is not None else Path(getattr(scene, "source_dir", "") or ".")
+    path = (base / name).resolve()
+    try:
+        path.relative_to(base.resolve())
+    except ValueError:
+        raise EnvironmentImageError(f"environment image {name}: outside the scene's folder") from None
+    image = read_environment_image(path, name, max_pixels)
+    image = image * np.float32(spec["intensity"])
+    check_pixels(image, name)
+    return Environment(image=image, rotation_deg=spec["rotation_deg"], source="image", name=name,
+                       intensity=spec["intensity"])
+
+
+# ------------------------------------------------------------------------------ strata
+
+
+@dataclass
+class SkyStrata:
+    """A fixed world grid of rows x cols equal-area strata (rows in z from +1 down, columns in
+    world azimuth atan2(x, -z)), with the sky's integrals over each:
+    y : (S, 9) integral of Y_lm; ly : (S, 9, 3) of L Y_lm; g : (S, 3) of omega;
+    lg : (S, 3, 3) of L_c omega_j [stratum, j, c]."""
+
+    rows: int
+    cols: int
+    y: np.ndarray
+    ly: np.ndarray
+    g: np.ndarray
+    lg: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return self.rows * self.cols
+
+    def directions(self, stratum: np.ndarray, jitter: np.ndarray) -> np.ndarray:
+        """(N,) stratum ids and (N, 2) offsets in [0, 1)^2 -> (N, 3) world directions."""
+        r, c = np.divmod(stratum, self.cols)
+        z = 1.0 - 2.0 * (r + jitter[:, 0]) / self.rows
+        u = (c + jitter[:, 1]) / self.cols
+        return equirect_directions(u, z)
+
+
+def sky_strata(env: Environment, count: int, sub: int = 8) -> SkyStrata:
+    """About `count` strata (rows = round(sqrt(count / 2)), cols = 2 rows), each integrated on a
+    sub x sub grid of equal-area cells."""
+    rows = max(2, int(round(math.sqrt(count / 2.0))))
+    cols = 2 * rows
+    s = rows * cols
+    # Gauss-Legendre in height, midpoint in azimuth (the Y_lm are low polynomials in the height)
+    nodes, weights = np.polynomial.legendre.leggauss(sub)
+    a = (np.arange(sub) + 0.5) / sub
+    jz, ju = np.meshgrid((nodes + 1) / 2, a, indexing="ij")
+    jit = np.stack([jz.ravel(), ju.ravel()], axis=1)                      # (sub^2, 2)
+    omega = (np.repeat(weights / 2, sub) / sub * 4 * np.pi / s)[None, :, None]   # (1, sub^2, 1)
+    y = np.zeros((s, 9))
+    ly = np.zeros((s, 9, 3))
+    g = np.zeros((s, 3))
+    lg = np.zeros((s, 3, 3))
+    stride = max(1, (1 << 18) // len(jit))
+    for start in range(0, s, stride):
+        ids = np.arange(start, min(s, start + stride))
+        sid = np.repeat(ids, len(jit))
+        grid = SkyStrata(rows, cols, y, ly, g, lg)
+        d = grid.directions(sid, np.tile(jit, (len(ids), 1)))
+        basis = sh_basis(d).reshape(len(ids), len(jit), 9)
+        rad = env.radiance(d).reshape(len(ids), len(jit), 3)
+        dd = d.reshape(len(ids), len(jit), 3)
+        y[ids] = (basis * omega).sum(axis=1)
+        ly[ids] = np.einsum("njk,njc->nkc", basis * omega, rad)
+        g[ids] = (dd * omega).sum(axis=1)
+        lg[ids] = np.einsum("njd,njc->ndc", dd * omega, rad)
+    return SkyStrata(rows, cols, y, ly, g, lg)
+
+
+def _hash_unit(keys: np.ndarray, salt: int) -> np.ndarray:
+    """(...) int64 keys -> (...) floats in [0, 1) (splitmix64), independent of array order."""
+    with np.errstate(over="ignore"):
+        x = np.asarray(keys, np.int64).astype(np.uint64) + np.uint64(salt) * np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        x = x ^ (x >> np.uint64(31))
+    return (x >> np.uint64(11)).astype(np.float64) / float(1 << 53)
+
+
+def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray, active: np.ndarray,
+                       caster, eps: float, edge_rays: int, seed: int) -> np.ndarray:
+    """Visible fraction (P, S) of each active stratum from each origin (local frame): one
+    jittered any-hit ray per active stratum, then `edge_rays` (a square number) stratified
+    sub-rays in every stratum whose coarse answer differs from one of its 4 neighbours'
+    (azimuth wraps). keys (P,) int64 make each origin's jitter its own (repeatable)."""
+    p, s = active.shape
+    vis = np.zeros((p, s))
+    pi, si = np.nonzero(active)
+    if not len(pi):
+        return vis
+    base = (keys[pi] * np.int64(s) + si) * np.int64(4) + np.int64(seed) * np.int64(1_000_003)
+    jitter = np.stack([_hash_unit(base, 1), _hash_unit(base, 2)], axis=1)
+    dirs = strata.directions(si, jitter)
+    hits = caster.trace(origins[pi], dirs, t_min=eps, any_hit=True)
+    vis[pi, si] = ~hits.hit
+    # edges: a coarse answer that differs from a neighbour's (only active neighbours count)
+    v = vis.reshape(p, strata.rows, strata.cols)
+    act = active.reshape(p, strata.rows, strata.cols)
+    edge = np.zeros_like(act)
+    for axis, shift in ((2, 1), (2, -1), (1, 1), (1, -1)):
+        if axis == 1:   # rows do not wrap
+            nb = np.roll(v, shift, axis=1)
+            nact = np.roll(act, shift, axis=1)
+            if shift == 1:
+                nact[:, 0] = False
+            else:
+                nact[:, -1] = False
+        else:
+            nb = np.roll(v, shift, axis=2)
+            nact = np.roll(act, shift, axis=2)
+        edge |= act & nact & (nb != v)
+    edge = edge.reshape(p, s)
+    ep, es = np.nonzero(edge)
+    k = max(1, int(round(math.sqrt(edge_rays))))
+    if len(ep) and k > 1:
+        a = np.arange(k)
+        gz, gu = np.meshgrid(a, a, indexing="ij")
+        cells = np.stack([gz.ravel(), gu.ravel()], axis=1).astype(np.float64)      # (k^2, 2)
+        ebase = (keys[ep] * np.int64(s) + es) * np.int64(4) + np.int64(seed) * np.int64(1_000_003)
+        sub_key = ebase[:, None] * np.int64(k * k + 7) + np.arange(k * k)[None, :]
+        jit = (cells[None] + np.stack([_hash_unit(sub_key, 3), _hash_unit(sub_key, 4)], axis=-1)) / k
+        d = strata.directions(np.repeat(es, k * k), jit.reshape(-1, 2))
+        chunk = max(1, (1 << 21) // (k * k))
+        frac = np.zeros(len(ep))
+        for start in range(0, len(ep), chunk):
+            rows = slice(start, min(len(ep), start + chunk))
+            n = rows.stop - rows.start
+            h = caster.trace(np.repeat(origins[ep[rows]], k * k, axis=0), d[rows.start * k * k:rows.stop * k * k],
+                             t_min=eps, any_hit=True)
+            frac[rows] = (~h.hit).reshape(n, k * k).mean(axis=1)
+        vis[ep, es] = frac
+    return vis
+
+
+def probe_sky_sh(env: Environment, strata: SkyStrata, positions_local: np.ndarray, keys: np.ndarray,
+                 caster, eps: float, edge_rays: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The sky a probe sees directly: radiance SH (P, 9, 3) and the SH of its sky visibility
+    (P, 9) (sky occlusion: integral of V Y_lm), from `stratum_visibility`."""
+    pos = np.asarray(positions_local, np.float64).reshape(-1, 3)
+    active = np.ones((len(pos), strata.count), bool)
+    vis = stratum_visibility(strata, pos, np.asarray(keys, np.int64), active, caster, eps, edge_rays, seed)
+    return np.einsum("ps,skc->pkc", vis, strata.ly), vis @ strata.y
+
+
+def cache_sky_irradiance(env: Environment, strata: SkyStrata, positions: np.ndarray, normals: np.ndarray,
+                         caster, eps: float, edge_rays: int, seed: int) -> np.ndarray:
+    """(M, 3) sky irradiance at surface points (local frame) with unit normals: per stratum
+    above the point's horizon, its visible fraction times max(0, n . integral of L omega)
+    (exact for a stratum wholly above the horizon)."""
+    m = len(positions)
+    out = np.zeros((m, 3))
+    chunk = max(1, (1 << 21) // strata.count)
+    for start in range(0, m, chunk):
+        rows = np.arange(start, min(m, start + chunk))
+        n = normals[rows]
+        active = (n @ strata.g.T) > 0                                       # (R, S)
+        origin = positions[rows] + n * eps
+        vis = stratum_visibility(strata, origin, rows.astype(np.int64), active, caster, eps, edge_rays,
+                                 seed + 17)
+        e = np.maximum(np.einsum("rd,sdc->rsc", n, strata.lg), 0.0)        # (R, S, 3)
+        out[rows] = np.einsum("rs,rsc->rc", vis * active, e)
+    return out
+
+
+# ------------------------------------------------------------------------------ relighting
+
+
+def relight_constant_sky(sh: np.ndarray, sky_sh: np.ndarray, sky_visibility: np.ndarray, old_color,
+                         new_color, sky_only: bool) -> np.ndarray:
+    """Probe SH (N, 9, 3) under a new constant sky from the stored sky occlusion:
+    sh - sky_sh + new_color x sky_visibility replaces the directly seen sky exactly. The rest
+    (bounced light) is scaled by new / old per channel when the sky is the bake's only light
+    (the transport is linear in the source, so this is exact up to float32), else kept as baked."""
+    sh = np.asarray(sh, np.float64)
+    direct_new = np.asarray(sky_visibility, np.float64)[..., None] * np.asarray(new_color, np.float64)
+    rest = sh - np.asarray(sky_sh, np.float64)
+    if sky_only:
+        old = np.asarray(old_color, np.float64)
+        scale = np.divide(np.asarray(new_color, np.float64), old, out=np.zeros(3), where=old > 0)
+        rest = rest * scale
+    return rest + direct_new
