@@ -248,7 +248,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
 
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),
-                                     "environment_sh": env.sh().astype(np.float32)}
+                                     # deringed, so that a sharp sky's irradiance stays >= 0 in sampling
+                                     "environment_sh": dering_irradiance(env.sh()[None])[0][0].astype(np.float32)}
     volume_meta = []
     windowed_probes = 0
     for i, (plan, sh, dist_sh, moments, sky_sh, sky_vis) in enumerate(results):

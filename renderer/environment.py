@@ -187,9 +187,7 @@ def _read_exr(path: Path, name: str, max_pixels: int) -> np.ndarray:
 
     try:
         with OpenEXR.File(str(path), separate_channels=True, header_only=True) as f:
-            header = f.header()
-        box = header.get("dataWindow")
-        (x0, y0), (x1, y1) = box
+            (x0, y0), (x1, y1) = f.header()["dataWindow"]   # read inside: the header lives with the file
         _check_size(int(y1) - int(y0) + 1, int(x1) - int(x0) + 1, name, max_pixels)
         with OpenEXR.File(str(path), separate_channels=True) as f:
             channels = f.channels()
@@ -390,6 +388,7 @@ class SkyStrata:
     ly: np.ndarray
     g: np.ndarray
     lg: np.ndarray
+    _tables: tuple | None = field(default=None, repr=False)
 
     @property
     def count(self) -> int:
@@ -428,10 +427,12 @@ def sky_strata(env: Environment, count: int, sub: int = 8) -> SkyStrata:
         basis = sh_basis(d).reshape(len(ids), len(jit), 9)
         rad = env.radiance(d).reshape(len(ids), len(jit), 3)
         dd = d.reshape(len(ids), len(jit), 3)
-        y[ids] = (basis * omega).sum(axis=1)
-        ly[ids] = np.einsum("njk,njc->nkc", basis * omega, rad)
-        g[ids] = (dd * omega).sum(axis=1)
-        lg[ids] = np.einsum("njd,njc->ndc", dd * omega, rad)
+        bw = (basis * omega).transpose(0, 2, 1)                               # (n, 9, sub^2)
+        dw = (dd * omega).transpose(0, 2, 1)                                  # (n, 3, sub^2)
+        y[ids] = bw.sum(axis=2)
+        ly[ids] = bw @ rad
+        g[ids] = dw.sum(axis=2)
+        lg[ids] = dw @ rad
     return SkyStrata(rows, cols, y, ly, g, lg)
 
 
@@ -445,58 +446,64 @@ def _hash_unit(keys: np.ndarray, salt: int) -> np.ndarray:
     return (x >> np.uint64(11)).astype(np.float64) / float(1 << 53)
 
 
+_JITTER_SETS = 8   # precomputed jittered directions per stratum; each (origin, stratum) picks one
+
+
+def _direction_tables(strata: SkyStrata, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(S, J, 3) float32 one jittered direction per stratum and set; (S, J, k^2, 3) float32 a
+    jittered k x k sub-grid per stratum and set. Fixed by (grid, k, seed): no trigonometry per ray."""
+    key = (strata.rows, k, seed)
+    if strata._tables is not None and strata._tables[0] == key:
+        return strata._tables[1], strata._tables[2]
+    rng = np.random.default_rng([seed, strata.rows, k, 0x5C7])
+    s, j = strata.count, _JITTER_SETS
+    ids = np.repeat(np.arange(s), j)
+    coarse = strata.directions(ids, rng.random((s * j, 2))).reshape(s, j, 3).astype(np.float32)
+    a = np.arange(k)
+    gz, gu = np.meshgrid(a, a, indexing="ij")
+    cells = np.stack([gz.ravel(), gu.ravel()], axis=1).astype(np.float64)            # (k^2, 2)
+    jit = (cells[None] + rng.random((s * j, k * k, 2))) / k
+    fine = strata.directions(np.repeat(ids, k * k), jit.reshape(-1, 2)).reshape(s, j, k * k, 3).astype(np.float32)
+    strata._tables = (key, coarse, fine)
+    return coarse, fine
+
+
 def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray, active: np.ndarray,
                        caster, eps: float, edge_rays: int, seed: int) -> np.ndarray:
     """Visible fraction (P, S) of each active stratum from each origin (local frame): one
-    jittered any-hit ray per active stratum, then `edge_rays` (a square number) stratified
-    sub-rays in every stratum whose coarse answer differs from one of its 4 neighbours'
-    (azimuth wraps). keys (P,) int64 make each origin's jitter its own (repeatable)."""
+    jittered any-hit ray per active stratum, then `edge_rays` (rounded to a square k^2)
+    stratified sub-rays in every stratum whose coarse answer differs from one of its 4
+    neighbours' (azimuth wraps, only active neighbours count). keys (P,) int64 pick each
+    origin's jitter sets (repeatable, independent of batching)."""
     p, s = active.shape
     vis = np.zeros((p, s))
     pi, si = np.nonzero(active)
     if not len(pi):
         return vis
-    base = (keys[pi] * np.int64(s) + si) * np.int64(4) + np.int64(seed) * np.int64(1_000_003)
-    jitter = np.stack([_hash_unit(base, 1), _hash_unit(base, 2)], axis=1)
-    dirs = strata.directions(si, jitter)
-    hits = caster.trace(origins[pi], dirs, t_min=eps, any_hit=True)
+    k = max(1, int(round(math.sqrt(edge_rays))))
+    coarse, fine = _direction_tables(strata, k, seed)
+    pick = (keys[pi] * 7 + si * 3) % _JITTER_SETS
+    hits = caster.trace(origins[pi], coarse[si, pick], t_min=eps, any_hit=True)
     vis[pi, si] = ~hits.hit
-    # edges: a coarse answer that differs from a neighbour's (only active neighbours count)
     v = vis.reshape(p, strata.rows, strata.cols)
     act = active.reshape(p, strata.rows, strata.cols)
     edge = np.zeros_like(act)
     for axis, shift in ((2, 1), (2, -1), (1, 1), (1, -1)):
+        nb = np.roll(v, shift, axis=axis)
+        nact = np.roll(act, shift, axis=axis)
         if axis == 1:   # rows do not wrap
-            nb = np.roll(v, shift, axis=1)
-            nact = np.roll(act, shift, axis=1)
-            if shift == 1:
-                nact[:, 0] = False
-            else:
-                nact[:, -1] = False
-        else:
-            nb = np.roll(v, shift, axis=2)
-            nact = np.roll(act, shift, axis=2)
+            nact[:, 0 if shift == 1 else -1] = False
         edge |= act & nact & (nb != v)
-    edge = edge.reshape(p, s)
-    ep, es = np.nonzero(edge)
-    k = max(1, int(round(math.sqrt(edge_rays))))
+    ep, es = np.nonzero(edge.reshape(p, s))
     if len(ep) and k > 1:
-        a = np.arange(k)
-        gz, gu = np.meshgrid(a, a, indexing="ij")
-        cells = np.stack([gz.ravel(), gu.ravel()], axis=1).astype(np.float64)      # (k^2, 2)
-        ebase = (keys[ep] * np.int64(s) + es) * np.int64(4) + np.int64(seed) * np.int64(1_000_003)
-        sub_key = ebase[:, None] * np.int64(k * k + 7) + np.arange(k * k)[None, :]
-        jit = (cells[None] + np.stack([_hash_unit(sub_key, 3), _hash_unit(sub_key, 4)], axis=-1)) / k
-        d = strata.directions(np.repeat(es, k * k), jit.reshape(-1, 2))
+        epick = (keys[ep] * 5 + es * 11 + 1) % _JITTER_SETS
         chunk = max(1, (1 << 21) // (k * k))
-        frac = np.zeros(len(ep))
         for start in range(0, len(ep), chunk):
             rows = slice(start, min(len(ep), start + chunk))
             n = rows.stop - rows.start
-            h = caster.trace(np.repeat(origins[ep[rows]], k * k, axis=0), d[rows.start * k * k:rows.stop * k * k],
-                             t_min=eps, any_hit=True)
-            frac[rows] = (~h.hit).reshape(n, k * k).mean(axis=1)
-        vis[ep, es] = frac
+            d = fine[es[rows], epick[rows]].reshape(-1, 3)
+            h = caster.trace(np.repeat(origins[ep[rows]], k * k, axis=0), d, t_min=eps, any_hit=True)
+            vis[ep[rows], es[rows]] = (~h.hit).reshape(n, k * k).mean(axis=1)
     return vis
 
 
@@ -517,7 +524,9 @@ def cache_sky_irradiance(env: Environment, strata: SkyStrata, positions: np.ndar
     (exact for a stratum wholly above the horizon)."""
     m = len(positions)
     out = np.zeros((m, 3))
-    chunk = max(1, (1 << 21) // strata.count)
+    s = strata.count
+    lg = strata.lg.transpose(1, 0, 2).reshape(3, s * 3)                     # [d, s * 3 + c]
+    chunk = max(1, (1 << 20) // s)
     for start in range(0, m, chunk):
         rows = np.arange(start, min(m, start + chunk))
         n = normals[rows]
@@ -525,8 +534,8 @@ def cache_sky_irradiance(env: Environment, strata: SkyStrata, positions: np.ndar
         origin = positions[rows] + n * eps
         vis = stratum_visibility(strata, origin, rows.astype(np.int64), active, caster, eps, edge_rays,
                                  seed + 17)
-        e = np.maximum(np.einsum("rd,sdc->rsc", n, strata.lg), 0.0)        # (R, S, 3)
-        out[rows] = np.einsum("rs,rsc->rc", vis * active, e)
+        e = np.maximum(n @ lg, 0.0).reshape(len(rows), s, 3)
+        out[rows] = np.einsum("rs,rsc->rc", vis * active, e, optimize=True)
     return out
 
 

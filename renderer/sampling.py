@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .sh import LAMBERT, laplacian_window, sh_basis
+from .sh import LAMBERT, laplacian_window, sh_basis, sh_irradiance
 from .volumes import quaternion_matrix
 
 DEPTH_MODES = {"none": 0, "octahedral": 1, "sh": 2}
@@ -109,6 +109,9 @@ class BakeData:
     depth_mode: str = "octahedral"
     depth_far: float = 1e4
     manifest: dict = field(default_factory=dict)
+    # (9, 3) radiance SH of the sky (probes.npz `environment_sh`, deringed): the irradiance of a
+    # point outside every volume's reach (zeros: black)
+    environment_sh: np.ndarray = field(default_factory=lambda: np.zeros((9, 3)))
 
 
 def load_bake(bake_dir: Path | str) -> BakeData:
@@ -146,7 +149,8 @@ def load_bake(bake_dir: Path | str) -> BakeData:
             priority=float(get("priority", 0.0)), blend_distance=float(get("blend_distance", 0.0)),
             quaternion=quat))
     depth_mode = str(manifest.get("settings", {}).get("depth", "octahedral"))
-    return BakeData(volumes, depth_mode, float(manifest.get("depth_far", 1e4)), manifest)
+    env_sh = np.asarray(data.get("environment_sh", np.zeros((9, 3))), np.float64).reshape(9, 3)
+    return BakeData(volumes, depth_mode, float(manifest.get("depth_far", 1e4)), manifest, env_sh)
 
 
 def _resolve_depth(bake: BakeData, depth: str | None) -> str:
@@ -433,16 +437,27 @@ def sample_irradiance_blended(bake: BakeData, points: np.ndarray, normals: np.nd
         best = np.where(closer, dist[:, k], best)
         nearest_vol = np.where(closer, cand[:, k], nearest_vol)
     rest = np.zeros((len(pos), 3))
+    reach = np.zeros(len(pos))
     for v in range(count):
         rows = np.nonzero((blend_total < 1.0) & (nearest_vol == v))[0]
         if len(rows):
             f = volume_reach_weight(bake, v, pos[rows])
             rows, f = rows[f > 0], f[f > 0]
+            reach[rows] = f
             if len(rows):
                 e, _ = sample_volume_irradiance(bake, v, pos[rows], n[rows],
                                                 None if views is None else views[rows], depth, params)
                 rest[rows] = ((1.0 - blend_total[rows]) * f)[:, None] * e
+    # what neither the blend nor the nearest reach covers sees the sky (issue 11)
+    outside = np.where(blend_total < 1.0, (1.0 - blend_total) * (1.0 - reach), 0.0)
+    if np.any(bake.environment_sh != 0):
+        rest += outside[:, None] * environment_irradiance(bake.environment_sh, n)
     return np.maximum(inner / np.maximum(1.0, blend_seen)[:, None] + rest, 0.0)
+
+
+def environment_irradiance(env_sh: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(N, 3) irradiance of the unoccluded sky of radiance SH env_sh (9, 3) for unit normals (N, 3)."""
+    return sh_irradiance(np.asarray(env_sh, np.float64)[None], np.asarray(normals, np.float64))[0]
 
 
 # ------------------------------------------------------------------------------ GPU upload
@@ -488,7 +503,7 @@ class ProbeVolumesGpu:
     `bind()` binds them to the GLSL's default bindings (10..14) or to the given ones;
     `release()` frees them (the GpuContext frees them anyway when it ends)."""
 
-    BINDINGS = {"volumes": 10, "positions": 11, "sh": 12, "depth": 13, "depth_sh": 14}
+    BINDINGS = {"volumes": 10, "positions": 11, "sh": 12, "depth": 13, "depth_sh": 14, "environment": 15}
 
     def __init__(self, gpu, bake: BakeData, depth: str | None = None, params: SamplingParams | None = None,
                  origin: np.ndarray | None = None) -> None:
@@ -522,6 +537,7 @@ class ProbeVolumesGpu:
             "sh": gpu.buffer(np.ascontiguousarray(sh)),
             "depth": gpu.buffer(np.ascontiguousarray(depth_maps)),
             "depth_sh": gpu.buffer(np.ascontiguousarray(depth_sh)),
+            "environment": gpu.buffer(np.ascontiguousarray(environment_sh_rows(bake.environment_sh))),
         }
 
     def bind(self, bindings: dict[str, int] | None = None) -> None:
@@ -532,6 +548,13 @@ class ProbeVolumesGpu:
     def release(self) -> None:
         self.gpu.free(*self.buffers.values())
         self.buffers = {}
+
+
+def environment_sh_rows(env_sh: np.ndarray) -> np.ndarray:
+    """The ProbeEnvironment SSBO: (9, 4) float32, rgb radiance SH of the sky, w unused."""
+    out = np.zeros((9, 4), np.float32)
+    out[:, :3] = np.asarray(env_sh, np.float64).reshape(9, 3)
+    return out
 
 
 def run_sampling_shader(gpu, volumes: ProbeVolumesGpu, points: np.ndarray, normals: np.ndarray,

@@ -41,7 +41,7 @@ class BakeSettings:
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
     environment: dict | None = None
     sky_probe_strata: int = 2048         # sky strata per probe (one ray each, edges refined)
-    sky_cache_strata: int = 512          # sky strata per cache point (over the sphere; half traced)
+    sky_cache_strata: int = 128          # sky strata per cache point (over the sphere; half traced)
     sky_edge_rays: int = 16              # sub-stratum rays in a stratum at a visibility edge (square)
 
     @classmethod
@@ -111,10 +111,10 @@ _PRESET_VALUES = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=4_000_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
-                  sky_cache_strata=128, sky_edge_rays=9),
+                  sky_cache_strata=64, sky_edge_rays=9),
     "default": {},
     "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=64_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
-                 sky_cache_strata=1024, sky_edge_rays=64),
+                 sky_cache_strata=512, sky_edge_rays=64),
 }

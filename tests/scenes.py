@@ -190,3 +190,79 @@ def sun_over_closed_room(sun: bool = True) -> Scene:
     down = np.array([0.3, -1.0, 0.2]) / np.linalg.norm([0.3, -1.0, 0.2])
     lights = [Light("directional", np.ones(3), 20.0, direction=down)] if sun else []
     return Scene(np.concatenate(tris), np.concatenate(index), materials, lights, environment=np.zeros(3))
+
+
+def open_field(half: float = 20.0, ground_albedo: float = 0.0, block: bool = False, sky=(1.0, 1.0, 1.0)) -> Scene:
+    """A 2 half x 2 half m ground square at y = 0 (front up) under a constant sky of radiance
+    `sky`; with `block` a 1 x 1 x 1 m box standing on it at (3, 0, 0)..(4, 1, 1). With a black
+    ground, a probe at height h over the centre (and clear of the block) sees exactly
+    L_sky x (4 pi - the square's solid angle 4 asin(half^2 / (half^2 + h^2)))."""
+    ground = Material("ground", base_color=np.full(3, float(ground_albedo)))
+    parts = [(quad_triangles(np.array([[-half, 0, -half], [-half, 0, half], [half, 0, half], [half, 0, -half]],
+                                      float)), ground)]
+    if block:
+        parts.append((box_triangles([3.0, 0.0, 0.0], [4.0, 1.0, 1.0]), Material("block", base_color=np.full(3, 0.6))))
+    return make_scene(parts, environment=sky)
+
+
+def _wall_x_with_hole(x: float, depth: float, height: float, hole: tuple[float, float, float, float],
+                      inward_sign: float) -> np.ndarray:
+    """Triangles of the wall x = const over z 0..depth, y 0..height, minus the opening
+    hole = (z0, z1, y0, y1), facing -X (inward_sign -1) or +X (+1)."""
+    z0, z1, y0, y1 = hole
+    rects = [(0, depth, 0, y0), (0, depth, y1, height), (0, z0, y0, y1), (z1, depth, y0, y1)]
+    tris = []
+    for za, zb, ya, yb in rects:
+        q = np.array([[x, ya, za], [x, ya, zb], [x, yb, zb], [x, yb, za]], float)   # normal -X
+        t = quad_triangles(q)
+        tris.append(t if inward_sign < 0 else t[:, ::-1])
+    return np.concatenate(tris)
+
+
+def window_room(window: tuple[float, float, float, float] = (1.4, 2.6, 1.0, 2.0), ground: bool = True,
+                sun: float = 0.0) -> Scene:
+    """A closed 4 x 3 x 4 m room (inner faces x 0..4, y 0..3, z 0..4, facing in, single-sided:
+    from outside they are back faces and occlude) whose +X wall has one opening
+    `window` = (z0, z1, y0, y1) (default 1.2 x 1 m); no light of its own. With `ground` a
+    30 x 30 m grass square at y = -0.02 outside; with `sun` > 0 a directional light of that many
+    lux shining in through the window from above. Bake it under a sky (settings.environment)."""
+    wall = Material("plaster", base_color=np.array([0.75, 0.72, 0.68]))
+    floor = Material("wood", base_color=np.array([0.45, 0.30, 0.18]))
+    grass = Material("grass", base_color=np.array([0.20, 0.35, 0.12]))
+    inner = box_triangles([0, 0, 0], [4, 3, 4], inward=True)
+    # box_triangles' quads: 0 +X, 1 -X, 2 +Y, 3 -Y, 4 +Z, 5 -Z (two triangles each)
+    keep = [2, 3, 4, 5, 8, 9, 10, 11]                          # -X wall, ceiling, +-Z walls
+    parts = [(inner[keep], wall), (inner[[6, 7]], floor),
+             (_wall_x_with_hole(4.0, 4.0, 3.0, window, -1.0), wall)]
+    if ground:
+        parts.append((quad_triangles(np.array([[-13, -0.02, -13], [-13, -0.02, 17], [17, -0.02, 17],
+                                               [17, -0.02, -13]], float)), grass))
+    lights = []
+    if sun > 0:
+        down = np.array([-0.6, -0.5, 0.1]) / np.linalg.norm([-0.6, -0.5, 0.1])
+        lights.append(Light("directional", np.array([1.0, 0.95, 0.85]), float(sun), direction=down))
+    return make_scene(parts, lights=lights)
+
+
+def procedural_sky(width: int = 256, sun_dir=(0.55, 0.45, 0.2), sun_radiance: float = 40.0,
+                   sun_radius_deg: float = 6.0) -> np.ndarray:
+    """(width / 2, width, 3) float32 equirectangular sky (renderer/environment.py's mapping): a
+    blue gradient brighter at the horizon, a dim brown lower half and a smooth sun lobe around
+    sun_dir (a few degrees wide, so that the reference's and our bilinear lookups agree)."""
+    from renderer.environment import equirect_directions
+
+    h = width // 2
+    u = (np.arange(width) + 0.5) / width
+    z = np.cos(np.pi * (np.arange(h) + 0.5) / h)
+    uu, zz = np.meshgrid(u, z)
+    d = equirect_directions(uu.ravel(), zz.ravel()).reshape(h, width, 3)
+    y = d[..., 1:2]
+    zenith, horizon = np.array([0.25, 0.45, 0.9]), np.array([0.9, 0.95, 1.0])
+    up = np.clip(y, 0, 1)
+    sky = horizon + (zenith - horizon) * np.sqrt(up)
+    lower = np.array([0.25, 0.2, 0.15]) * (1 - 0.5 * np.clip(-y, 0, 1))
+    img = np.where(y >= 0, sky, lower)
+    s = np.asarray(sun_dir, float) / np.linalg.norm(sun_dir)
+    ang = np.degrees(np.arccos(np.clip(d @ s, -1, 1)))
+    img = img + sun_radiance * np.exp(-0.5 * (ang / (sun_radius_deg / 2)) ** 2)[..., None] * np.array([1, 0.9, 0.75])
+    return img.astype(np.float32)

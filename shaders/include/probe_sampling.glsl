@@ -85,9 +85,10 @@
 //   volume_reach_weight. Inside a box (sum a_k >= 1) only the blend counts; where the blend
 //   weights fade out, the nearest volume's reach takes over continuously (at its box face both
 //   give the same c Ê; tiles of one lattice share their border probes, so the switch between
-//   two tiles is continuous too); beyond every reach the point is black (the environment, when
-//   bakes have one). No candidate: black. The final clamp is a guarantee only: bakes dering
-//   their SH (sh_windowing).
+//   two tiles is continuous too); what neither covers, (1 - min(1, sum a_k)) (1 - f_n), sees the
+//   unoccluded sky: + that x E_env(normal) from the bake's environment SH (zeros: black; issue 11).
+//   No candidate: the sky alone. The final clamp is a guarantee only: bakes dering their SH
+//   (sh_windowing).
 // ---------------------------------------------------------------------------------------------
 #ifndef PROBE_SAMPLING_GLSL
 #define PROBE_SAMPLING_GLSL
@@ -108,6 +109,9 @@
 #endif
 #ifndef PROBE_DEPTH_SH_BINDING
 #define PROBE_DEPTH_SH_BINDING 14
+#endif
+#ifndef PROBE_ENVIRONMENT_BINDING
+#define PROBE_ENVIRONMENT_BINDING 15
 #endif
 
 const float PROBE_WEIGHT_EPS = 1e-9;
@@ -151,6 +155,8 @@ layout(std430, binding = PROBE_SH_BINDING) readonly buffer ProbeSH { vec4 probe_
 layout(std430, binding = PROBE_DEPTH_BINDING) readonly buffer ProbeDepth { vec2 probe_depth[]; };
 // per probe 9 x vec2: SH of distance and distance^2 (the seed's SH depth; may be a dummy)
 layout(std430, binding = PROBE_DEPTH_SH_BINDING) readonly buffer ProbeDepthSH { vec2 probe_depth_sh[]; };
+// 9 x vec4: rgb radiance SH of the sky (probes.npz environment_sh, deringed; zeros: no sky)
+layout(std430, binding = PROBE_ENVIRONMENT_BINDING) readonly buffer ProbeEnvironment { vec4 probe_environment_sh[9]; };
 
 int probe_volume_count() { return probe_volume_info.x; }
 
@@ -179,6 +185,16 @@ vec3 probe_irradiance(int probe, float y_n[9]) {
     vec3 e = A0 * y_n[0] * probe_sh[base].rgb;
     for (int k = 1; k < 4; ++k) e += a1 * y_n[k] * probe_sh[base + k].rgb;
     for (int k = 4; k < 9; ++k) e += a2 * y_n[k] * probe_sh[base + k].rgb;
+    return e;
+}
+
+// irradiance of the unoccluded sky for a unit normal (receivers outside every volume's reach)
+vec3 probe_environment_irradiance(vec3 normal) {
+    float y[9];
+    probe_sh_basis(normal, y);
+    vec3 e = 3.141592653589793 * y[0] * probe_environment_sh[0].rgb;
+    for (int k = 1; k < 4; ++k) e += 2.0943951023931953 * y[k] * probe_environment_sh[k].rgb;
+    for (int k = 4; k < 9; ++k) e += 0.7853981633974483 * y[k] * probe_environment_sh[k].rgb;
     return e;
 }
 
@@ -385,6 +401,7 @@ vec3 sample_irradiance_blended(vec3 world_pos, vec3 normal, vec3 view_dir, ivec3
             float ws, cn;
             e += (1.0 - blend_total) * f * sample_volume_irradiance(nearest, world_pos, normal, view_dir, ws, cn);
         }
+        e += (1.0 - blend_total) * (1.0 - f) * probe_environment_irradiance(normal);   // the sky (issue 11)
     }
     return max(e, vec3(0.0));
 }

@@ -1,0 +1,214 @@
+"""The sky (renderer/environment.py): settings spec, image files, the equirect mapping, the
+sky's SH, transport (open field against its closed form), sky occlusion and relighting, and the
+sampling pass's outside-every-volume term (numpy twin and GLSL on the same inputs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from renderer.bake import bake_scene
+from renderer.environment import (
+    Environment,
+    EnvironmentImageError,
+    environment_spec,
+    read_environment_image,
+    relight_constant_sky,
+    resolve_environment,
+    sky_strata,
+    write_exr,
+    write_hdr,
+)
+from renderer.sampling import load_bake, sample_irradiance, sample_irradiance_blended
+from renderer.settings import BakeSettings
+from renderer.sh import fibonacci_sphere, sh_basis, sh_irradiance
+from tests import scenes
+
+Y00 = 0.28209479177387814
+
+
+def _rect_solid_angle(x0, x1, z0, z1, h):
+    """Solid angle of the rectangle [x0, x1] x [z0, z1] (relative to the point) at distance h below."""
+    def f(x, z):
+        return np.arctan2(x * z, h * np.sqrt(x * x + z * z + h * h))
+    return f(x1, z1) - f(x0, z1) - f(x1, z0) + f(x0, z0)
+
+
+# ------------------------------------------------------------------------------ spec and files
+
+
+def test_spec_normal_forms_and_errors():
+    assert environment_spec(None) is None
+    assert environment_spec({"color": [1, 2, 3]}) == {"color": [1.0, 2.0, 3.0]}
+    assert environment_spec({"image": "sky.hdr"}) == {"image": "sky.hdr", "intensity": 1.0, "rotation_deg": 0.0}
+    assert environment_spec({"from_scene": True, "intensity": 2}) == {"from_scene": True, "intensity": 2.0,
+                                                                      "rotation_deg": 0.0}
+    for bad, word in [({"color": [1, 2]}, "3 numbers"), ({"color": [1, -1, 0]}, ">= 0"),
+                      ({"color": [float("nan"), 0, 0]}, "finite"), ({"image": "../x.hdr"}, ".."),
+                      ({"image": "/abs/x.hdr"}, "absolute"), ({"image": "sky.png"}, ".hdr"),
+                      ({"image": "a.hdr", "intensity": -1}, "intensity"), ({"color": [1, 1, 1], "image": "a.hdr"},
+                                                                         "exactly one"),
+                      ({"image": "a.hdr", "gamma": 2}, "gamma"), ("white", "object"),
+                      ({"from_scene": False}, "true")]:
+        with pytest.raises(ValueError, match=word):
+            environment_spec(bad)
+    with pytest.raises(ValueError, match="environment"):
+        BakeSettings.from_preset("default", {"environment": {"color": "red"}})
+    assert BakeSettings.from_preset("draft", {"environment": {"color": [1, 1, 1]}}).environment == {"color": [1.0] * 3}
+
+
+def test_hdr_and_exr_round_trip(tmp_path):
+    img = scenes.procedural_sky(64)
+    write_hdr(tmp_path / "sky.hdr", img)
+    write_exr(tmp_path / "sky.exr", img)
+    hdr = read_environment_image(tmp_path / "sky.hdr")
+    exr = read_environment_image(tmp_path / "sky.exr")
+    assert hdr.shape == exr.shape == img.shape
+    np.testing.assert_allclose(exr, img, rtol=0, atol=0)
+    # RGBE: 8 mantissa bits per channel under the pixel's shared exponent
+    assert (np.abs(hdr - img) <= img.max(axis=2, keepdims=True) / 128).all()
+
+
+@pytest.mark.parametrize("case", ["corrupt", "truncated", "nan", "negative", "huge", "aspect", "missing",
+                                  "exr_corrupt"])
+def test_bad_images_name_the_file(tmp_path, case):
+    img = scenes.procedural_sky(32)
+    path = tmp_path / ("bad.exr" if case.startswith("exr") else "bad.hdr")
+    if case == "corrupt":
+        path.write_bytes(b"not an image at all")
+    elif case == "truncated":
+        write_hdr(path, img)
+        path.write_bytes(path.read_bytes()[:80])
+    elif case in ("nan", "negative"):
+        img[3, 4, 1] = np.nan if case == "nan" else -1.0
+        write_exr(path := tmp_path / "bad.exr", img)
+    elif case == "huge":   # the header claims 100k x 50k: refused before any decoding
+        path.write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 50000 +X 100000\n" + b"\0" * 64)
+    elif case == "aspect":
+        write_hdr(path, np.ones((16, 16, 3), np.float32))
+    elif case == "exr_corrupt":
+        path.write_bytes(b"v/1\x01" + b"\0" * 100)
+    with pytest.raises(EnvironmentImageError, match="bad"):
+        read_environment_image(path)
+
+
+def test_resolve_image_inside_the_scene_folder(tmp_path):
+    write_hdr(tmp_path / "sky.hdr", scenes.procedural_sky(32))
+    scene = scenes.open_field()
+    scene.source_dir = str(tmp_path)
+    env = resolve_environment(environment_spec({"image": "sky.hdr", "intensity": 2.0}), scene)
+    assert env.image is not None and env.describe()["intensity"] == 2.0
+    with pytest.raises(EnvironmentImageError, match="nope.hdr"):
+        resolve_environment(environment_spec({"image": "nope.hdr"}), scene)
+    # no spec: the scene's own constant
+    assert np.allclose(resolve_environment(None, scene).color, 1.0)
+
+
+# ------------------------------------------------------------------------------ mapping and SH
+
+
+def test_equirect_mapping_and_rotation():
+    h, w = 32, 64
+    img = np.zeros((h, w, 3), np.float32)
+    img[:, :, 0] = ((np.arange(w) + 0.5) / w)[None, :]      # u ramp
+    img[:, :, 1] = ((np.arange(h) + 0.5) / h)[:, None]      # v ramp
+    env = Environment(image=img, source="image")
+    dirs = np.array([[1, 0, 0], [0, 0, 1], [-1, 0, 0], [0.6, 0.8, 0]], float)
+    rad = env.radiance(dirs)
+    np.testing.assert_allclose(rad[:3, 0], [0.25, 0.5, 0.75], atol=1e-9)       # +X, +Z, -X
+    assert rad[3, 1] == pytest.approx(np.arccos(0.8) / np.pi, abs=1e-9)
+    turned = Environment(image=img, rotation_deg=90.0, source="image")
+    # a right-handed quarter turn about +Y brings what the image shows at +Z to +X
+    assert turned.radiance(np.array([[1.0, 0, 0]]))[0, 0] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_sky_sh_constant_and_image_against_brute_force():
+    np.testing.assert_allclose(Environment.constant([1, 2, 3]).sh()[0], np.array([1, 2, 3]) / Y00 / 1.0 * Y00**2
+                               * 4 * np.pi, rtol=1e-12)
+    env = Environment(image=scenes.procedural_sky(128), rotation_deg=30.0, source="image")
+    d = fibonacci_sphere(400_000)
+    brute = sh_basis(d).T @ env.radiance(d) * (4 * np.pi / len(d))
+    np.testing.assert_allclose(env.sh(), brute, rtol=0, atol=2e-3 * np.abs(brute).max())
+    # the strata's exact integrals add up to the same SH and to the sky's vector irradiance
+    strata = sky_strata(env, 512)
+    np.testing.assert_allclose(strata.ly.sum(axis=0), env.sh(), atol=1e-3 * np.abs(brute).max())
+    np.testing.assert_allclose(strata.y.sum(axis=0)[0], 4 * np.pi * Y00, rtol=1e-12)
+
+
+# ------------------------------------------------------------------------------ bakes
+
+
+def _bake(tmp_path, scene, volumes, name="bake", preset="draft", **settings):
+    out = tmp_path / name
+    stats = bake_scene(scene, volumes, out, preset=preset, settings=settings)
+    return np.load(out / "probes.npz"), stats, out
+
+
+def test_open_field_matches_visible_solid_angle(tmp_path):
+    """Black ground under a constant sky: band 0 = L x (4 pi - the ground's solid angle) x Y00."""
+    scene = scenes.open_field(half=20.0, ground_albedo=0.0)
+    data, stats, out = _bake(tmp_path, scene, [{"min": [-2, 0.5, -2], "max": [2, 2.5, 2], "resolution": [3, 3, 3]}],
+                             preset="default", environment={"color": [0.5, 1.0, 2.0]})
+    pos = data["v0_positions"]
+    omega = 4 * np.pi - _rect_solid_angle(-20 - pos[:, 0], 20 - pos[:, 0], -20 - pos[:, 2], 20 - pos[:, 2],
+                                          pos[:, 1])
+    np.testing.assert_allclose(data["v0_sh"][:, 0] / (omega[:, None] * Y00), [[0.5, 1.0, 2.0]] * len(pos),
+                               rtol=5e-3)
+    np.testing.assert_allclose(data["v0_sky_visibility"][:, 0], omega * Y00, rtol=5e-3)
+    manifest = load_bake(out).manifest
+    assert manifest["environment"]["type"] == "constant" and manifest["environment"]["sky_only_light"]
+    assert manifest["conventions"]["environment"]["up"] == "+Y"
+    assert stats["environment"]["probe_strata"] > 0
+
+
+def test_relight_constant_sky_matches_rebake(tmp_path):
+    """The sky is the only light: relight from the stored occlusion equals a re-bake (linearity)."""
+    scene = scenes.window_room(ground=True)
+    vols = [{"min": [0.5, 0.5, 0.5], "max": [3.5, 2.5, 3.5], "resolution": [3, 2, 3]}]
+    a, _, _ = _bake(tmp_path, scene, vols, "a", environment={"color": [1.0, 1.0, 1.0]})
+    b, _, _ = _bake(tmp_path, scene, vols, "b", environment={"color": [0.3, 0.6, 1.2]})
+    relit = relight_constant_sky(a["v0_sh"], a["v0_sky_sh"], a["v0_sky_visibility"], [1, 1, 1], [0.3, 0.6, 1.2],
+                                 sky_only=True)
+    np.testing.assert_allclose(relit, b["v0_sh"], rtol=0, atol=1e-5 * np.abs(b["v0_sh"]).max())
+    direct = a["v0_sky_visibility"][..., None] * np.array([0.3, 0.6, 1.2])
+    np.testing.assert_allclose(direct, b["v0_sky_sh"], rtol=0, atol=1e-6 * np.abs(direct).max())
+    low = a["v0_positions"][:, 1] < 1.0      # probes below the window see the sky (above: the ground)
+    assert (a["v0_sky_visibility"][low, 0] > 0).all() and a["v0_sky_visibility"][~low, 0].max() < 1e-3
+
+
+def test_sky_lights_the_room_through_the_window_only(tmp_path):
+    closed = scenes.window_room(window=(1.4, 1.4001, 1.0, 1.0001), ground=False)   # a pinhole: ~closed
+    data, _, _ = _bake(tmp_path, closed, [{"min": [0.5, 0.5, 0.5], "max": [3.5, 2.5, 3.5],
+                                           "resolution": [2, 2, 2]}], environment={"color": [1, 1, 1]})
+    assert np.abs(data["v0_sh"]).max() < 1e-3
+
+
+# ------------------------------------------------------------------------------ sampling
+
+
+def _outside_bake(tmp_path):
+    scene = scenes.open_field(half=20.0, ground_albedo=0.3)
+    env = {"image": "sky.exr", "intensity": 0.5, "rotation_deg": 40.0}
+    scene.source_dir = str(tmp_path)
+    write_exr(tmp_path / "sky.exr", scenes.procedural_sky(64, sun_radiance=5.0, sun_radius_deg=20.0))
+    _, _, out = _bake(tmp_path, scene, [{"min": [-1, 0.5, -1], "max": [1, 1.5, 1], "resolution": [2, 2, 2]}],
+                      environment=env)
+    return load_bake(out)
+
+
+def test_receivers_outside_every_volume_see_the_sky(tmp_path, rng):
+    bake = _outside_bake(tmp_path)
+    env_sh = bake.environment_sh
+    far = rng.uniform(-15, 15, (64, 3)) + np.array([0, 40.0, 0])    # far outside the volume's reach
+    normals = rng.normal(size=(64, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    expected = np.maximum(sh_irradiance(env_sh[None], normals)[0], 0)
+    cpu = sample_irradiance_blended(bake, far, normals)
+    np.testing.assert_allclose(cpu, expected, rtol=1e-9, atol=1e-12)
+    # random points near and across the border: the GLSL twin agrees with numpy
+    pts = rng.uniform(-3, 3, (256, 3)) + np.array([0, 1.0, 0])
+    nn = rng.normal(size=(256, 3))
+    nn /= np.linalg.norm(nn, axis=1, keepdims=True)
+    gpu = sample_irradiance(bake, np.concatenate([far, pts]), np.concatenate([normals, nn]), use_gpu=True)
+    ref = sample_irradiance_blended(bake, np.concatenate([far, pts]), np.concatenate([normals, nn]))
+    np.testing.assert_allclose(gpu, ref, rtol=2e-4, atol=2e-5 * np.abs(ref).max())
