@@ -320,6 +320,7 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
         "cameras": body.camera_specs(),
     }
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
+    _check_environment_image(plan, ctx.data_dir / "scenes" / scene.id / scene.entry)
     key = cache_key(scene.id, plan, ctx.renderer_version())
 
     hits = [h for h in ctx.store.find_succeeded(key) if (_output_dir(ctx, h) / "manifest.json").is_file()]
@@ -386,6 +387,28 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
     ctx.store.add_bake(rec)
     response.headers["Location"] = f"/v1/bakes/{bake_id}"
     return bake_public(rec)
+
+
+def _check_environment_image(plan: dict[str, Any], scene_file: Path) -> None:
+    """settings.environment {"image": NAME}: NAME must be a readable equirect .hdr / .exr in the
+    uploaded bundle, beside the scene's .gltf (422 environment_invalid naming it, before queueing)."""
+    env = (plan.get("settings") or {}).get("environment")
+    if not isinstance(env, dict) or "image" not in env:
+        return
+    try:
+        from renderer.environment import EnvironmentImageError, read_environment_image
+    except ImportError:
+        return
+    base = scene_file.parent.resolve()
+    path = (base / env["image"]).resolve()
+    try:
+        path.relative_to(base)
+        read_environment_image(path, env["image"])
+    except ValueError as exc:
+        if not isinstance(exc, EnvironmentImageError):
+            exc = EnvironmentImageError(f"environment image {env['image']}: outside the scene's folder")
+        raise ApiError(422, "environment_invalid",
+                       f"{exc} (upload the scene as a zip holding the .gltf and the image)") from None
 
 
 def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str, Any]:

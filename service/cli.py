@@ -175,6 +175,9 @@ def cmd_bake(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {args.out} exists and is not a directory")
+    asset_dir = None
+    if args.environment is not None:
+        settings, asset_dir = environment_setting(args.environment, settings)
 
     try:
         from renderer.settings import BakeSettings
@@ -212,6 +215,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
             cameras=cameras or None,
             progress=progress,
             should_cancel=lambda: interrupted["flag"],
+            asset_dir=asset_dir,
         )
     except Exception as exc:
         if type(exc).__name__ == "BakeCanceled":
@@ -226,6 +230,36 @@ def cmd_bake(args: argparse.Namespace) -> int:
     for line in warning_lines(stats):
         print(line)
     return 0
+
+
+def environment_setting(arg: str, settings: dict[str, Any] | None) -> tuple[dict[str, Any], Path | None]:
+    """--environment FILE|r,g,b -> the settings with `environment` set, and the folder its image
+    name resolves in. A FILE is read (and checked) here, so a bad image exits 2 before the bake;
+    an image spec in --settings keeps its intensity and rotation_deg."""
+    settings = dict(settings or {})
+    parts = arg.split(",")
+    if len(parts) == 3:
+        try:
+            color = [float(p) for p in parts]
+        except ValueError:
+            color = None
+        if color is not None:
+            settings["environment"] = {"color": color}
+            return settings, None
+    path = Path(arg)
+    if not path.is_file():
+        raise InputError(f"--environment {arg}: neither r,g,b nor an existing .hdr / .exr file")
+    try:
+        from renderer.environment import read_environment_image
+    except ImportError:
+        raise InputError("--environment needs the renderer installed") from None
+    try:
+        read_environment_image(path, arg)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    old = settings.get("environment") if isinstance(settings.get("environment"), dict) else {}
+    settings["environment"] = {"image": path.name, **{k: old[k] for k in ("intensity", "rotation_deg") if k in old}}
+    return settings, path.resolve().parent
 
 
 def warning_lines(stats: Any) -> list[str]:
@@ -395,6 +429,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("draft", "default", "high"), default="default")
     p.add_argument("--settings", metavar="SETTINGS.json", help="renderer settings overrides (JSON object)")
     p.add_argument("--camera", action="append", metavar="CAMERA.json", help="a preview camera (repeatable)")
+    p.add_argument("--environment", metavar="FILE|r,g,b",
+                   help="the sky: an equirectangular .hdr / .exr (CONTRACT.md's mapping) or a constant radiance r,g,b")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_bake)
 
@@ -452,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except Exception as exc:
         # the renderer's own bad-input errors (SceneError, VolumeError) are one line too
-        if type(exc).__name__ in ("SceneError", "VolumeError"):
+        if type(exc).__name__ in ("SceneError", "VolumeError", "EnvironmentImageError"):
             return _fail(str(exc) or type(exc).__name__)
         if isinstance(exc, ModuleNotFoundError) and (exc.name or "").startswith("renderer"):
             return _fail(f"the renderer is not installed completely ({exc})", status=1)

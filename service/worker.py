@@ -269,6 +269,8 @@ class Worker:
                 return
         if isinstance(exc, _Failure):
             code, message = exc.code, exc.message
+        elif type(exc).__name__ == "EnvironmentImageError":
+            code, message = "environment_invalid", str(exc)
         elif type(exc).__name__ == "SceneError":
             code, message = "scene_invalid", str(exc)
         elif type(exc).__name__ == "VolumeError":
