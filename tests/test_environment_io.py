@@ -1,4 +1,5 @@
 """The sky through the CLI (--environment FILE|r,g,b) and the HTTP API (an image in the scene's zip)."""
+# ruff: noqa: F811  (pytest fixtures imported from the CLI and service tests)
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ import numpy as np
 
 from renderer.environment import write_exr, write_hdr
 from tests import scenes
-from tests.test_cli import assert_one_line_error, inputs, run_main  # noqa: F401 (fixture)
-from tests.test_service import (  # noqa: F401 (fixtures)
+from tests.test_cli import assert_one_line_error, inputs, run_main  # noqa: F401, F811 (fixture)
+from tests.test_service import (  # noqa: F401, F811 (fixtures)
     ZIP,
     assert_error,
     bake_request,
