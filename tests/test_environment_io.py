@@ -9,8 +9,8 @@ import numpy as np
 
 from renderer.environment import write_exr, write_hdr
 from tests import scenes
-from tests.test_cli import assert_one_line_error, inputs, run_main  # noqa: F401, F811 (fixture)
-from tests.test_service import (  # noqa: F401, F811 (fixtures)
+from tests.test_cli import assert_one_line_error, inputs, run_main  # noqa: F401 (fixture)
+from tests.test_service import (  # noqa: F401 (fixtures)
     ZIP,
     assert_error,
     bake_request,
@@ -67,7 +67,8 @@ def test_api_environment_image_in_the_zip(client, tmp_path):
     nan = scenes.procedural_sky(32)
     nan[2, 2] = np.nan
     write_exr(tmp_path / "nan.exr", nan)
-    files = {"room/room.gltf": gltf, "room/room data.bin": blob, "room/env/sky.exr": (tmp_path / "sky.exr").read_bytes(),
+    files = {"room/room.gltf": gltf, "room/room data.bin": blob,
+             "room/env/sky.exr": (tmp_path / "sky.exr").read_bytes(),
              "room/env/nan.exr": (tmp_path / "nan.exr").read_bytes()}
     r = upload(client, zip_bytes(files), ZIP)
     assert r.status_code == 201, r.text
