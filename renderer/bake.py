@@ -19,7 +19,13 @@ from .auto_volumes import auto_volume_specs
 from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
-from .environment import cache_sky_irradiance, probe_sky_sh, resolve_environment, sky_strata
+from .environment import (
+    cache_sky_irradiance,
+    probe_sky_sh,
+    resolve_environment,
+    save_bake_environment,
+    sky_strata,
+)
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
@@ -323,6 +329,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                   or scene.content_hash()},
     }
     write_probe_files(out_dir, arrays, manifest)
+    save_bake_environment(out_dir, env)
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)

@@ -556,3 +556,44 @@ def relight_constant_sky(sh: np.ndarray, sky_sh: np.ndarray, sky_visibility: np.
         scale = np.divide(np.asarray(new_color, np.float64), old, out=np.zeros(3), where=old > 0)
         rest = rest * scale
     return rest + direct_new
+
+
+# ------------------------------------------------------------------------------ previews
+
+BAKE_IMAGE_FILE = "environment.exr"
+
+
+def save_bake_environment(out_dir: Path | str, env: Environment) -> None:
+    """A bake folder keeps its sky image (intensity applied) so that previews show it behind openings."""
+    if env.image is not None:
+        write_exr(Path(out_dir) / BAKE_IMAGE_FILE, env.image)
+
+
+def load_bake_environment(bake_dir: Path | str, manifest: dict) -> Environment | None:
+    """The sky a bake was lit with (None: black or an older bake)."""
+    desc = manifest.get("environment") or {}
+    if desc.get("type") == "constant":
+        env = Environment.constant(desc.get("color", [0, 0, 0]))
+        return None if env.is_black else env
+    path = Path(bake_dir) / BAKE_IMAGE_FILE
+    if desc.get("type") == "equirectangular" and path.is_file():
+        return Environment(image=read_environment_image(path), rotation_deg=float(desc.get("rotation_deg", 0.0)),
+                           source=desc.get("source", "image"), name=desc.get("image", ""))
+    return None
+
+
+def camera_view_directions(camera: dict, width: int, height: int) -> np.ndarray:
+    """(H, W, 3) unit world directions through the pixel centres of a CAMERA.json camera, row 0
+    at the top (the preview's pinhole: look_at + perspective of renderer/preview/camera.py)."""
+    eye, target = np.asarray(camera["eye"], float), np.asarray(camera["target"], float)
+    up = np.asarray(camera.get("up", [0, 1, 0]), float)
+    f = target - eye
+    f /= np.linalg.norm(f)
+    s = np.cross(f, up)
+    s /= np.linalg.norm(s)
+    u = np.cross(s, f)
+    t = math.tan(math.radians(float(camera.get("fov_y", 60.0))) / 2)
+    x = ((np.arange(width) + 0.5) / width * 2 - 1) * t * width / height
+    y = (1 - (np.arange(height) + 0.5) / height * 2) * t
+    d = f[None, None] + x[None, :, None] * s[None, None] + y[:, None, None] * u[None, None]
+    return d / np.linalg.norm(d, axis=2, keepdims=True)

@@ -212,3 +212,26 @@ def test_receivers_outside_every_volume_see_the_sky(tmp_path, rng):
     gpu = sample_irradiance(bake, np.concatenate([far, pts]), np.concatenate([normals, nn]), use_gpu=True)
     ref = sample_irradiance_blended(bake, np.concatenate([far, pts]), np.concatenate([normals, nn]))
     np.testing.assert_allclose(gpu, ref, rtol=2e-4, atol=2e-5 * np.abs(ref).max())
+
+
+def test_preview_shows_the_sky_behind_openings(tmp_path):
+    from renderer.environment import camera_view_directions
+    from renderer.preview.image_files import read_exr
+
+    scene = scenes.window_room(ground=False)
+    scene.source_dir = str(tmp_path)
+    sky = scenes.procedural_sky(64, sun_radiance=3.0, sun_radius_deg=30.0)
+    write_exr(tmp_path / "sky.exr", sky)
+    camera = {"eye": [1.0, 1.5, 2.0], "target": [4.0, 1.5, 2.0], "up": [0, 1, 0], "fov_y": 60}
+    out = tmp_path / "bake"
+    bake_scene(scene, [{"min": [0.5, 0.5, 0.5], "max": [3.5, 2.5, 3.5], "resolution": [2, 2, 2]}], out,
+               preset="draft", settings={"environment": {"image": "sky.exr", "rotation_deg": 10.0}},
+               cameras=[camera])
+    image = read_exr(out / "preview-0.exr")
+    h, w = image.shape[:2]
+    env = Environment(image=sky, rotation_deg=10.0, source="image")
+    expected = env.radiance(camera_view_directions(camera, w, h).reshape(-1, 3)).reshape(h, w, 3)
+    # the window (z 1.4..2.6, y 1..2 at x = 4) seen from 3 m: its centre pixels are sky
+    centre = image[h // 2 - 5:h // 2 + 5, w // 2 - 5:w // 2 + 5]
+    np.testing.assert_allclose(centre, expected[h // 2 - 5:h // 2 + 5, w // 2 - 5:w // 2 + 5], rtol=1e-5)
+    assert (image[5, 5] != expected[5, 5]).any()     # the wall's corner is not the sky

@@ -27,6 +27,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
+from ..environment import camera_view_directions, load_bake_environment
 from ..gpu import GpuContext
 from ..sampling import load_bake
 from ..scene_types import Scene
@@ -107,6 +110,7 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
             camera = scene_cameras(scene)[0] if scene.cameras else default_camera(scene.bounds, aspect=width / height)
         chosen.append(validate_camera(camera))
     bake = load_bake(bake_dir)
+    sky = load_bake_environment(bake_dir, bake.manifest)
     owner = gpu is None
     if owner:
         gpu = GpuContext()
@@ -117,6 +121,11 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
             for camera, outs in zip(chosen, outputs, strict=True):
                 frames = renderer.render_modes(camera, (width, height), sorted(
                     {debug_mode(view) for view, _, _ in outs}, key=str))
+                if sky is not None and None in frames:   # the bake's sky behind openings (issue 11)
+                    f = frames[None]
+                    behind = ~f.mask
+                    f.radiance[behind] = sky.radiance(
+                        camera_view_directions(camera, width, height)[behind]).astype(np.float32)
                 written: dict[str, dict] = {}
                 for view, png, exr in outs:
                     mode = debug_mode(view)

@@ -1,0 +1,236 @@
+"""The sky (issue 11): probes and receivers lit by an environment, against Mitsuba 3.
+
+`python -m bench.sky [--quick]` bakes procedural scenes (tests/scenes.py) under a sky
+(`settings.environment`) and compares them with the path tracer (bench/reference.py: Mitsuba's
+`constant` emitter for a constant sky, `envmap` for an image, its rows resampled so that its
+bilinear lookup is ours):
+
+- `open field`: a black 40 x 40 m ground under a constant sky. Exact: band 0 of every probe is
+  L x (4 pi - the ground's solid angle) x Y00 (furnace-style, no reference needed); the sky
+  visibility output against the same closed form. A grey ground with a block beside it against
+  the reference (sh_rel_err);
+- `window room`: a closed 4 x 3 x 4 m room with one 1.2 x 1 m window and a grass ground outside,
+  under a constant sky and under a procedural HDR image (a blue gradient and a sun lobe, written
+  to a .hdr file and read back, as a user's image would be): sh_rel_err of the probes at the
+  default preset against 2^18-ray reference SH; receiver irradiance (bench/receivers.py's
+  receivers, 2 mm off the room's surfaces) against path-traced irradiance, beside the L2 floor;
+- `relight`: the sky occlusion output (v{i}_sky_visibility) relit with a second constant sky
+  against a full re-bake with that sky (another seed, so independent rays): the directly seen
+  sky, and the whole probe (the sky is the only light there, so bounces scale with it), and in a
+  room with a sun as well, where relighting keeps the bounced light as baked;
+- `time`: the window room lit by a sun alone, by the sun and a constant sky, and by the sun and
+  the image sky, each baked twice (best of two), same preset: seconds and their ratio.
+
+Writes bench/results/sky.json (bench/provenance.py's header) and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.metrics import irr_rel_rms, max_probe_err, sh_rel_err
+from bench.provenance import provenance
+from bench.receivers import HIDDEN_FRACTION, reference_at, rel_rms, surface_receivers
+from renderer.bake import bake_scene
+from renderer.environment import Environment, read_environment_image, relight_constant_sky, write_hdr
+from renderer.sampling import load_bake, sample_irradiance
+from tests import scenes
+
+RESULTS = Path(__file__).resolve().parent / "results"
+Y00 = 0.28209479177387814
+ROOM_VOLUME = {"min": [0.35, 0.35, 0.35], "max": [3.65, 2.65, 3.65], "resolution": [4, 3, 4]}
+ROOM_REGION = ([0.0, 0.0, 0.0], [4.0, 3.0, 4.0])
+SKY_COLOR = [0.8, 0.9, 1.1]
+
+
+def _bake(scene, volumes, settings, work: Path, preset: str = "default", asset_dir=None):
+    out = Path(tempfile.mkdtemp(dir=work))
+    t = time.perf_counter()
+    stats = bake_scene(scene, volumes, out, preset=preset, settings=settings, asset_dir=asset_dir)
+    return out, stats, time.perf_counter() - t
+
+
+def _captured(out: Path):
+    data = np.load(out / "probes.npz")
+    keep = data["v0_state"] <= 1
+    return data, keep
+
+
+def _rect_solid_angle(x0, x1, z0, z1, h):
+    def f(x, z):
+        return np.arctan2(x * z, h * np.sqrt(x * x + z * z + h * h))
+    return f(x1, z1) - f(x0, z1) - f(x1, z0) + f(x0, z0)
+
+
+def open_field(work: Path, preset: str, gt_rays: int) -> list[dict]:
+    from bench.reference import ground_truth_sh
+
+    rows = []
+    vol = [{"min": [-2, 0.25, -2], "max": [2, 2.25, 2], "resolution": [4, 3, 4]}]
+    black = scenes.open_field(half=20.0, ground_albedo=0.0, sky=SKY_COLOR)
+    out, stats, seconds = _bake(black, vol, {"environment": {"color": SKY_COLOR}}, work, preset)
+    data, keep = _captured(out)
+    pos = data["v0_positions"][keep]
+    omega = 4 * np.pi - _rect_solid_angle(-20 - pos[:, 0], 20 - pos[:, 0], -20 - pos[:, 2], 20 - pos[:, 2], pos[:, 1])
+    exact = omega[:, None] * Y00 * np.asarray(SKY_COLOR)
+    band0 = data["v0_sh"][keep][:, 0]
+    vis0 = data["v0_sky_visibility"][keep][:, 0]
+    rows.append({"case": "open field, black ground, constant sky", "preset": preset, "probes": int(keep.sum()),
+                 "bake_seconds": round(seconds, 2),
+                 "band0_max_rel_err": float(np.abs(band0 / exact - 1).max()),
+                 "visibility_max_rel_err": float(np.abs(vis0 / (omega * Y00) - 1).max()),
+                 "higher_bands_over_band0": float(np.abs(data["v0_sh"][keep][:, 1:]).max() / np.abs(band0).max())})
+    grey = scenes.open_field(half=20.0, ground_albedo=0.5, block=True, sky=SKY_COLOR)
+    out, stats, seconds = _bake(grey, vol, {"environment": {"color": SKY_COLOR}}, work, preset)
+    data, keep = _captured(out)
+    gt = ground_truth_sh(grey, data["v0_positions"][keep], gt_rays)
+    sh = data["v0_sh"][keep]
+    rows.append({"case": "open field, grey ground and a block, constant sky", "preset": preset,
+                 "probes": int(keep.sum()), "bake_seconds": round(seconds, 2),
+                 "sh_rel_err": sh_rel_err(sh, gt.sh), "irr_rel_rms": irr_rel_rms(sh, gt.sh),
+                 "max_probe_err": max_probe_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise, "gt_rays": gt_rays})
+    return rows
+
+
+def _sky_image(work: Path) -> tuple[Path, np.ndarray]:
+    """The procedural sky written as a Radiance .hdr and read back (RGBE-quantised, as baked)."""
+    path = work / "sky" / "noon.hdr"
+    path.parent.mkdir(exist_ok=True)
+    write_hdr(path, scenes.procedural_sky(512, sun_radiance=30.0, sun_radius_deg=8.0))
+    return path, read_environment_image(path)
+
+
+def window_room(name: str, env_settings: dict, env: Environment, work: Path, preset: str, gt_rays: int,
+                receiver_rays: int, receivers: int, rng, asset_dir=None) -> dict:
+    from bench.reference import ground_truth_sh
+
+    scene = scenes.window_room(ground=True)
+    scene.environment_map = env          # what the reference renders (the bake reads the settings)
+    out, stats, seconds = _bake(scene, [ROOM_VOLUME], {"environment": env_settings}, work, preset, asset_dir)
+    data, keep = _captured(out)
+    pos = data["v0_positions"][keep]
+    gt = ground_truth_sh(scene, pos, gt_rays)
+    sh = data["v0_sh"][keep]
+    pts, nrm = surface_receivers(scene, receivers, ROOM_REGION, rng)
+    e_ref, e_l2 = reference_at(scene, pts, nrm, receiver_rays)
+    hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
+    pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
+    e = sample_irradiance(load_bake(out), pts, nrm)
+    direct = data["v0_sky_sh"][keep]
+    return {"case": name, "preset": preset, "probes": int(keep.sum()), "bake_seconds": round(seconds, 2),
+            "timings": stats["timings"], "sh_rel_err": sh_rel_err(sh, gt.sh), "irr_rel_rms": irr_rel_rms(sh, gt.sh),
+            "max_probe_err": max_probe_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise, "gt_rays": gt_rays,
+            "direct_sky_share": float(np.linalg.norm(direct) / np.linalg.norm(sh)),
+            "receivers": int(len(pts)), "hidden_receivers": int(hidden.sum()),
+            "receiver_rel_rms": rel_rms(e, e_ref), "receiver_bias": float(np.mean(e - e_ref) / np.mean(e_ref)),
+            "receiver_l2_floor": rel_rms(e_l2, e_ref), "receiver_min": float(e.min())}
+
+
+def relight(work: Path, preset: str) -> list[dict]:
+    rows = []
+    vol = [ROOM_VOLUME]
+    first, second = [1.0, 1.0, 1.0], [0.4, 0.7, 1.3]
+    for label, sun in (("sky only", 0.0), ("sky and a 30 lux sun", 30.0)):
+        scene = scenes.window_room(ground=True, sun=sun)
+        a, _, _ = _bake(scene, vol, {"environment": {"color": first}}, work, preset)
+        b, _, _ = _bake(scene, vol, {"environment": {"color": second}, "seed": 1}, work, preset)
+        da, keep = _captured(a)
+        db, _ = _captured(b)
+        sky_only = json.loads((a / "manifest.json").read_text())["environment"]["sky_only_light"]
+        relit = relight_constant_sky(da["v0_sh"], da["v0_sky_sh"], da["v0_sky_visibility"], first, second,
+                                     sky_only=sky_only)[keep]
+        direct = (da["v0_sky_visibility"][..., None] * np.asarray(second))[keep]
+        rows.append({"case": f"window room, {label}", "preset": preset, "probes": int(keep.sum()),
+                     "sky_only_light": sky_only,
+                     "direct_sky_rel_err": sh_rel_err(direct, db["v0_sky_sh"][keep]),
+                     "whole_probe_rel_err": sh_rel_err(relit, db["v0_sh"][keep]),
+                     "bounced_share_of_rebake": float(np.linalg.norm(db["v0_sh"][keep] - db["v0_sky_sh"][keep])
+                                                      / np.linalg.norm(db["v0_sh"][keep]))})
+    return rows
+
+
+def timing(env_settings_image: dict, work: Path, preset: str, asset_dir) -> dict:
+    scene = scenes.window_room(ground=True, sun=30.0)
+    vol = [ROOM_VOLUME]
+    cases = {"sun only": {}, "sun + constant sky": {"environment": {"color": SKY_COLOR}},
+             "sun + image sky": {"environment": env_settings_image}}
+    seconds, stages = {}, {}
+    for _ in range(2):
+        for name, settings in cases.items():
+            _, stats, s = _bake(scene, vol, settings, work, preset, asset_dir)
+            if s < seconds.get(name, np.inf):
+                seconds[name], stages[name] = s, stats["timings"]
+    base = seconds["sun only"]
+    return {"case": "window room with a sun", "preset": preset, "seconds": {k: round(v, 3) for k, v in seconds.items()},
+            "ratio": {k: round(v / base, 3) for k, v in seconds.items()}, "timings": stages}
+
+
+def run(quick: bool) -> dict:
+    rng = np.random.default_rng(11)
+    gt_rays = 1 << 16 if quick else 1 << 18
+    receiver_rays = 1 << 13 if quick else 1 << 15
+    receivers = 96 if quick else 256
+    preset = "default"
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        hdr_path, image = _sky_image(work)
+        image_settings = {"image": hdr_path.name, "intensity": 1.0, "rotation_deg": 25.0}
+        image_env = Environment(image=image, rotation_deg=25.0, source="image", name=hdr_path.name)
+        rows = open_field(work, preset, gt_rays)
+        rows.append(window_room("window room, constant sky", {"color": SKY_COLOR}, Environment.constant(SKY_COLOR),
+                                work, preset, gt_rays, receiver_rays, receivers, rng))
+        rows.append(window_room("window room, HDR image sky", image_settings, image_env, work, preset, gt_rays,
+                                receiver_rays, receivers, rng, asset_dir=hdr_path.parent))
+        relit = relight(work, preset)
+        timed = timing(image_settings, work, preset, hdr_path.parent)
+    return {"script": "bench/sky.py", **provenance(), "quick": quick, "rows": rows, "relight": relit,
+            "time": timed}
+
+
+def format_table(result: dict) -> str:
+    lines = ["| case | preset | probes | bake s | probe sh_rel_err | irr_rel_rms | max probe | reference noise |"
+             " receivers rel_rms | bias | L2 floor |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    notes = []
+    for r in result["rows"]:
+        if "band0_max_rel_err" in r:
+            notes.append(f"- {r['case']} ({r['preset']}, {r['probes']} probes): band 0 against L x visible solid "
+                         f"angle, worst probe {100 * r['band0_max_rel_err']:.3f}%; sky visibility output "
+                         f"{100 * r['visibility_max_rel_err']:.3f}% (exact: 0)")
+            continue
+        rec = (f"{100 * r['receiver_rel_rms']:.1f}% | {100 * r['receiver_bias']:+.1f}% | "
+               f"{100 * r['receiver_l2_floor']:.1f}%" if "receiver_rel_rms" in r else "- | - | -")
+        lines.append(f"| {r['case']} | {r['preset']} | {r['probes']} | {r['bake_seconds']} | "
+                     f"{100 * r['sh_rel_err']:.2f}% | {100 * r['irr_rel_rms']:.2f}% | {100 * r['max_probe_err']:.1f}% | "
+                     f"{100 * r['gt_rel_noise']:.2f}% | {rec} |")
+    for r in result["relight"]:
+        notes.append(f"- relight, {r['case']}: directly seen sky vs re-bake {100 * r['direct_sky_rel_err']:.2f}%, "
+                     f"whole probe {100 * r['whole_probe_rel_err']:.2f}% (bounced light is "
+                     f"{100 * r['bounced_share_of_rebake']:.0f}% of the probe; "
+                     + ("scaled with the sky, the only light)" if r["sky_only_light"] else "kept as baked)"))
+    t = result["time"]
+    notes.append(f"- time, {t['case']} ({t['preset']}): " + ", ".join(
+        f"{k} {v:.2f} s ({t['ratio'][k]:.2f}x)" for k, v in t["seconds"].items()))
+    return "\n".join(lines + [""] + notes)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer reference rays and receivers")
+    parser.add_argument("--out", default=str(RESULTS / "sky.json"))
+    args = parser.parse_args(argv)
+    result = run(args.quick)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+    print(format_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
