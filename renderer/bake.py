@@ -183,7 +183,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")
         e_sky = np.zeros((cache.size, 3))
-        if sky:   # sky irradiance per cache point: stratified visibility x the sky's exact stratum integrals
+        if sky and s.sky_cache == "strata":   # stratified visibility x the sky's exact stratum integrals
             stages.begin("sky", 0.15)
             e_sky = cache_sky_irradiance(env, sky_strata(env, s.sky_cache_strata), cache.position, cache.normal,
                                          caster, eps, s.sky_edge_rays, s.seed)
@@ -191,7 +191,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         gathered = emitters.gathered[cache.triangle][:, None]
         lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or sky)
         if lit:
-            transfer, _miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
+            # sky_cache "gather": the gather's own cosine rays that escape see the sky (unbiased, no extra rays)
+            by_gather = sky and s.sky_cache == "gather"
+            sky_mean = np.zeros((cache.size, 3))
+            transfer, _miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps,
+                                                         sky=env.radiance if by_gather else None, sky_out=sky_mean)
+            if by_gather:
+                e_sky = np.pi * sky_mean
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
                                                   s.max_bounces)

@@ -494,6 +494,16 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
         if axis == 1:   # rows do not wrap
             nact[:, 0 if shift == 1 else -1] = False
         edge |= act & nact & (nb != v)
+    # and their 4 neighbours: a stratum that an opening covers in part while its own coarse ray
+    # hit the wall is refined too when any neighbour saw the sky (without this ring, small
+    # openings were found too rarely: cache sky irradiance 41% low at 128 strata, bench.sky)
+    ring = edge.copy()
+    for axis, shift in ((2, 1), (2, -1), (1, 1), (1, -1)):
+        nb = np.roll(edge, shift, axis=axis)
+        if axis == 1:
+            nb[:, 0 if shift == 1 else -1] = False
+        ring |= nb & act
+    edge = ring
     ep, es = np.nonzero(edge.reshape(p, s))
     if len(ep) and k > 1:
         epick = (keys[ep] * 5 + es * 11 + 1) % _JITTER_SETS

@@ -41,7 +41,8 @@ class BakeSettings:
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
     environment: dict | None = None
     sky_probe_strata: int = 2048         # sky strata per probe (one ray each, edges refined)
-    sky_cache_strata: int = 128          # sky strata per cache point (over the sphere; half traced)
+    sky_cache: str = "gather"            # cache sky: "gather" (the gather's escaping rays) or "strata"
+    sky_cache_strata: int = 128          # sky_cache "strata": strata per cache point (sphere; half traced)
     sky_edge_rays: int = 16              # sub-stratum rays in a stratum at a visibility edge (square)
 
     @classmethod
@@ -79,6 +80,7 @@ class BakeSettings:
             (64 <= self.sky_probe_strata <= 65_536, "sky_probe_strata must be within 64..65536"),
             (32 <= self.sky_cache_strata <= 16_384, "sky_cache_strata must be within 32..16384"),
             (1 <= self.sky_edge_rays <= 256, "sky_edge_rays must be within 1..256"),
+            (self.sky_cache in ("gather", "strata"), "sky_cache must be 'gather' or 'strata'"),
             (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
             (0 < self.cache_density <= 4096, "cache_density must be within (0, 4096]"),
             (1_000 <= self.cache_max_points <= 50_000_000, "cache_max_points must be within 1000..50000000"),

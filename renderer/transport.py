@@ -745,9 +745,13 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
 
 
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
-                  eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
+                  eps: float, invalid_backface: float = 0.5, sky=None,
+                  sky_out: np.ndarray | None = None) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
-    the miss fraction (M,) and the number of rays traced; marks `cache.valid`."""
+    the miss fraction (M,) and the number of rays traced; marks `cache.valid`. With `sky` (a
+    function of (N, 3) directions -> (N, 3) radiance, renderer/environment.py) the rays that
+    escape look it up: sky_out (M, 3) receives the mean over each point's rays of V x L_sky,
+    i.e. E_sky / pi (the rays are cosine-distributed)."""
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
@@ -772,6 +776,10 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         hits = caster.trace(origin, dirs.reshape(-1, 3), t_min=eps)
         hit = hits.hit
         miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
+        if sky is not None and sky_out is not None:   # escaped rays see the environment (issue 11)
+            escaped = np.zeros((len(hit), 3))
+            escaped[~hit] = sky(dirs.reshape(-1, 3)[~hit].astype(np.float64))
+            sky_out[start:stop] = escaped.reshape(-1, rays, 3).mean(axis=1)
         back_fraction[start:stop] = (hit & hits.back).reshape(-1, rays).mean(axis=1)
         # look up now (compact: int32 / float32), renormalise over valid points once all are known
         hit_pos = (origin[hit] + dirs.reshape(-1, 3)[hit] * hits.t[hit, None]).astype(np.float64)
