@@ -222,13 +222,14 @@ def write_hdr(path: Path | str, image: np.ndarray) -> None:
     Path(path).write_bytes(imagecodecs.rgbe_encode(np.ascontiguousarray(image, np.float32)))
 
 
-def write_exr(path: Path | str, image: np.ndarray) -> None:
-    """(H, W, 3) float32 -> an OpenEXR file of float32 R, G, B channels."""
+def write_exr(path: Path | str, image: np.ndarray, compress: bool = True) -> None:
+    """(H, W, 3) float32 -> an OpenEXR file of float32 R, G, B channels (ZIP or uncompressed)."""
     import OpenEXR
 
     img = np.ascontiguousarray(image, np.float32)
     channels = {k: np.ascontiguousarray(img[:, :, c]) for c, k in enumerate("RGB")}
-    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, channels) as f:
+    mode = OpenEXR.ZIP_COMPRESSION if compress else OpenEXR.NO_COMPRESSION
+    with OpenEXR.File({"compression": mode, "type": OpenEXR.scanlineimage}, channels) as f:
         f.write(str(path))
 
 
@@ -301,23 +302,25 @@ class Environment:
         return (top * (1 - fy) + bottom * fy).astype(np.float64)
 
     def sh(self) -> np.ndarray:
-        """(9, 3) float64 L2 radiance SH of the sky (DESIGN.md's basis), by quadrature over a
-        2x supersampled grid of the bilinear image (exact for a constant)."""
+        """(9, 3) float64 L2 radiance SH of the sky (DESIGN.md's basis): a sum over pixel centres
+        with each pixel's exact solid angle (exact for a constant; for the bilinear image the
+        midpoint rule, error O(pixel^2))."""
         if self._sh is None:
+            out = np.zeros((9, 3))
             if self.image is None:
-                out = np.zeros((9, 3))
                 out[0] = self.color * np.sqrt(4 * np.pi)
             else:
                 h, w = self.image.shape[:2]
-                out = np.zeros((9, 3))
-                rows, cols = 2 * h, 2 * w
-                u = (np.arange(cols) + 0.5) / cols
-                omega_cell = 2 * np.pi / cols * 2.0 / rows   # equal-area cells in (u, z)
-                for start in range(0, rows, 256):
-                    z = 1.0 - 2.0 * (np.arange(start, min(rows, start + 256)) + 0.5) / rows
+                u = (np.arange(w) + 0.5) / w
+                edges = np.cos(np.pi * np.arange(h + 1) / h)
+                omega = (edges[:-1] - edges[1:]) * 2 * np.pi / w          # (H,) per pixel of each row
+                for start in range(0, h, 128):
+                    rows = np.arange(start, min(h, start + 128))
+                    z = np.cos(np.pi * (rows + 0.5) / h)
                     uu, zz = np.meshgrid(u, z)
                     d = _rotate_y(equirect_directions(uu.ravel(), zz.ravel()), self.rotation_deg)
-                    out += np.einsum("nk,nc->kc", sh_basis(d), self.radiance(d)) * omega_cell
+                    weight = np.repeat(omega[rows], w)[:, None]
+                    out += (sh_basis(d) * weight).T @ self.image[rows].reshape(-1, 3).astype(np.float64)
             self._sh = out
         return self._sh
 
@@ -342,8 +345,8 @@ def resolve_environment(spec: dict | None, scene, asset_dir: Path | str | None =
     (`scene.environment_map` from EXT_lights_image_based, or `scene.environment`, a constant).
     Image names resolve inside asset_dir (default: the scene file's folder)."""
     own = getattr(scene, "environment_map", None)
-    if spec is None:
-        if own is not None:
+    if spec is None:   # a glTF file's EXT_lights_image_based lights a bake only with from_scene
+        if own is not None and own.source != "scene":
             return own
         return Environment.constant(scene.environment)
     if "color" in spec:
@@ -402,11 +405,14 @@ class SkyStrata:
         return equirect_directions(u, z)
 
 
-def sky_strata(env: Environment, count: int, sub: int = 8) -> SkyStrata:
+def sky_strata(env: Environment, count: int, sub: int | None = None) -> SkyStrata:
     """About `count` strata (rows = round(sqrt(count / 2)), cols = 2 rows), each integrated on a
-    sub x sub grid of equal-area cells."""
+    sub x sub grid (Gauss-Legendre in height, midpoint in azimuth): by default 4 (exact for the
+    Y_lm of a constant sky), or for an image as many as a stratum is pixels wide (up to 16)."""
     rows = max(2, int(round(math.sqrt(count / 2.0))))
     cols = 2 * rows
+    if sub is None:
+        sub = 4 if env.image is None else int(np.clip(math.ceil(env.image.shape[1] / cols), 4, 16))
     s = rows * cols
     # Gauss-Legendre in height, midpoint in azimuth (the Y_lm are low polynomials in the height)
     nodes, weights = np.polynomial.legendre.leggauss(sub)
@@ -447,6 +453,7 @@ def _hash_unit(keys: np.ndarray, salt: int) -> np.ndarray:
 
 
 _JITTER_SETS = 8   # precomputed jittered directions per stratum; each (origin, stratum) picks one
+_FINE_SETS = 2     # precomputed sub-grids per stratum for the edge rays
 
 
 def _direction_tables(strata: SkyStrata, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -462,8 +469,11 @@ def _direction_tables(strata: SkyStrata, k: int, seed: int) -> tuple[np.ndarray,
     a = np.arange(k)
     gz, gu = np.meshgrid(a, a, indexing="ij")
     cells = np.stack([gz.ravel(), gu.ravel()], axis=1).astype(np.float64)            # (k^2, 2)
-    jit = (cells[None] + rng.random((s * j, k * k, 2))) / k
-    fine = strata.directions(np.repeat(ids, k * k), jit.reshape(-1, 2)).reshape(s, j, k * k, 3).astype(np.float32)
+    jf = _FINE_SETS
+    fine_ids = np.repeat(np.arange(s), jf)
+    jit = (cells[None] + rng.random((s * jf, k * k, 2))) / k
+    fine = strata.directions(np.repeat(fine_ids, k * k), jit.reshape(-1, 2)).reshape(s, jf, k * k, 3)
+    fine = fine.astype(np.float32)
     strata._tables = (key, coarse, fine)
     return coarse, fine
 
@@ -506,7 +516,7 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
     edge = ring
     ep, es = np.nonzero(edge.reshape(p, s))
     if len(ep) and k > 1:
-        epick = (keys[ep] * 5 + es * 11 + 1) % _JITTER_SETS
+        epick = (keys[ep] * 5 + es * 11 + 1) % _FINE_SETS
         chunk = max(1, (1 << 21) // (k * k))
         for start in range(0, len(ep), chunk):
             rows = slice(start, min(len(ep), start + chunk))
@@ -576,7 +586,7 @@ BAKE_IMAGE_FILE = "environment.exr"
 def save_bake_environment(out_dir: Path | str, env: Environment) -> None:
     """A bake folder keeps its sky image (intensity applied) so that previews show it behind openings."""
     if env.image is not None:
-        write_exr(Path(out_dir) / BAKE_IMAGE_FILE, env.image)
+        write_exr(Path(out_dir) / BAKE_IMAGE_FILE, env.image, compress=False)   # float noise barely compresses
 
 
 def load_bake_environment(bake_dir: Path | str, manifest: dict) -> Environment | None:

@@ -131,7 +131,7 @@ def test_sky_sh_constant_and_image_against_brute_force():
     np.testing.assert_allclose(env.sh(), brute, rtol=0, atol=2e-3 * np.abs(brute).max())
     # the strata's exact integrals add up to the same SH and to the sky's vector irradiance
     strata = sky_strata(env, 512)
-    np.testing.assert_allclose(strata.ly.sum(axis=0), env.sh(), atol=1e-3 * np.abs(brute).max())
+    np.testing.assert_allclose(strata.ly.sum(axis=0), brute, atol=3e-3 * np.abs(brute).max())
     np.testing.assert_allclose(strata.y.sum(axis=0)[0], 4 * np.pi * Y00, rtol=1e-12)
 
 

@@ -11,6 +11,7 @@ from renderer.gltf.accessors import AccessorReader
 from renderer.gltf.checks import as_dict
 from renderer.gltf.container import read_buffers, read_gltf_file
 from renderer.gltf.extensions import check_asset_and_extensions
+from renderer.gltf.image_based import read_image_based_light
 from renderer.gltf.lights import read_camera, read_light
 from renderer.gltf.materials import MaterialReader, read_image_bytes
 from renderer.gltf.meshes import MeshReader, assemble_scene, node_triangle_estimates
@@ -53,5 +54,8 @@ def load_gltf(path: Path, max_triangles: int) -> Scene:
             camera = read_camera(gltf, node["camera"], world, where, warnings)
             if camera is not None:
                 cameras.append(camera)
-    return assemble_scene(parts, materials, lights, cameras, warnings, meshes.skipped_modes,
-                          file.hash.hexdigest())
+    image_based = read_image_based_light(gltf, warnings)   # EXT_lights_image_based (issue 11)
+    scene = assemble_scene(parts, materials, lights, cameras, warnings, meshes.skipped_modes,
+                           file.hash.hexdigest())
+    scene.environment_map = image_based
+    return scene
