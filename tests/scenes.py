@@ -266,3 +266,34 @@ def procedural_sky(width: int = 256, sun_dir=(0.55, 0.45, 0.2), sun_radiance: fl
     ang = np.degrees(np.arccos(np.clip(d @ s, -1, 1)))
     img = img + sun_radiance * np.exp(-0.5 * (ang / (sun_radius_deg / 2)) ** 2)[..., None] * np.array([1, 0.9, 0.75])
     return img.astype(np.float32)
+
+
+def scene_glb(scene: Scene, image_based: dict | None = None) -> bytes:
+    """`scene` (triangles, base colours, doubleSided) as GLB bytes, with an optional
+    EXT_lights_image_based light dict (irradianceCoefficients, rotation, intensity) that the
+    default scene names."""
+    import json
+    import struct
+
+    from tests.test_service_support import glb_bytes
+
+    parts = []
+    for i, m in enumerate(scene.materials):
+        tris = scene.triangles[scene.material_index == i]
+        if len(tris):
+            parts.append((tris, {"pbrMetallicRoughness": {"baseColorFactor": [*map(float, m.base_color), 1.0]},
+                                 "doubleSided": bool(m.double_sided)}))
+    glb = glb_bytes(parts)
+    if image_based is None:
+        return glb
+    json_len = struct.unpack_from("<I", glb, 12)[0]
+    doc = json.loads(glb[20:20 + json_len])
+    blob_chunk = glb[20 + json_len:]
+    doc["extensionsUsed"] = ["EXT_lights_image_based"]
+    doc["extensions"] = {"EXT_lights_image_based": {"lights": [image_based]}}
+    doc["scenes"][0]["extensions"] = {"EXT_lights_image_based": {"light": 0}}
+    raw = json.dumps(doc, separators=(",", ":")).encode()
+    while len(raw) % 4:
+        raw += b" "
+    body = struct.pack("<II", len(raw), 0x4E4F534A) + raw + blob_chunk
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body

@@ -235,3 +235,30 @@ def test_preview_shows_the_sky_behind_openings(tmp_path):
     centre = image[h // 2 - 5:h // 2 + 5, w // 2 - 5:w // 2 + 5]
     np.testing.assert_allclose(centre, expected[h // 2 - 5:h // 2 + 5, w // 2 - 5:w // 2 + 5], rtol=1e-5)
     assert (image[5, 5] != expected[5, 5]).any()     # the wall's corner is not the sky
+
+
+def test_ext_lights_image_based_equals_the_explicit_image(tmp_path):
+    """A glTF EXT_lights_image_based light (irradiance SH, a quarter turn about +Y) baked with
+    from_scene gives the probes of the same L2 sky given as an image with rotation_deg."""
+    from renderer.gltf.image_based import sh_sky_image
+    from renderer.scene import load_scene
+
+    radiance_sh = Environment(image=scenes.procedural_sky(64, sun_radiance=2.0, sun_radius_deg=40.0),
+                              source="image").sh()
+    lam = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)[:, None]
+    angle = 30.0
+    quat = [0.0, np.sin(np.radians(angle) / 2), 0.0, np.cos(np.radians(angle) / 2)]
+    room = scenes.window_room(ground=True)
+    glb = tmp_path / "room.glb"
+    glb.write_bytes(scenes.scene_glb(room, {"irradianceCoefficients": (radiance_sh * lam).tolist(),
+                                            "rotation": quat, "intensity": 1.5}))
+    scene = load_scene(glb)
+    assert scene.environment_map is not None and scene.environment_map.source == "scene"
+    write_exr(tmp_path / "l2.exr", sh_sky_image(radiance_sh * 1.5, np.eye(3), width=256))
+    vols = [{"min": [0.5, 0.5, 0.5], "max": [3.5, 2.5, 3.5], "resolution": [2, 2, 2]}]
+    a, _, _ = _bake(tmp_path, scene, vols, "a", environment={"from_scene": True})
+    b, _, _ = _bake(tmp_path, scene, vols, "b", environment={"image": "l2.exr", "rotation_deg": angle})
+    np.testing.assert_allclose(a["v0_sh"], b["v0_sh"], rtol=0, atol=3e-3 * np.abs(b["v0_sh"]).max())
+    # without from_scene the file's light is not used (black)
+    c, _, _ = _bake(tmp_path, scene, vols, "c")
+    assert np.abs(c["v0_sh"]).max() == 0

@@ -40,7 +40,7 @@ def read_image_based_light(gltf: dict, warnings: list[str]) -> Environment | Non
         own = as_dict(scenes[s].get("extensions", {}), f"scenes[{s}].extensions").get(NAME)
         if own is not None:
             index = as_int(as_dict(own, f"scenes[{s}].extensions.{NAME}").get("light"),
-                           f"scenes[{s}].extensions.{NAME}.light", 0, len(lights) - 1)
+                           f"scenes[{s}].extensions.{NAME}.light", 0, len(lights))
     if index is None:
         if len(lights) > 1:
             warnings.append(f"{NAME}: {len(lights)} lights and no scene names one: the first is used")
