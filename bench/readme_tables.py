@@ -138,9 +138,15 @@ def rays(data: dict) -> str:
     return "\n".join(lines)
 
 
+def sky(data: dict) -> str:
+    from bench.sky import format_table
+
+    return format_table(data)
+
+
 TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays, "stability": stability}
+          "rays": rays, "stability": stability, "sky": sky}
 
 
 def render_block(name: str) -> str:

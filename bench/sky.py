@@ -108,29 +108,59 @@ def _sky_image(work: Path) -> tuple[Path, np.ndarray]:
 
 
 def window_room(name: str, env_settings: dict, env: Environment, work: Path, preset: str, gt_rays: int,
-                receiver_rays: int, receivers: int, rng, asset_dir=None) -> dict:
+                receiver_rays: int, receivers: int, rng, asset_dir=None, volume: dict = ROOM_VOLUME) -> dict:
     from bench.reference import ground_truth_sh
 
     scene = scenes.window_room(ground=True)
     scene.environment_map = env          # what the reference renders (the bake reads the settings)
-    out, stats, seconds = _bake(scene, [ROOM_VOLUME], {"environment": env_settings}, work, preset, asset_dir)
+    out, stats, seconds = _bake(scene, [volume], {"environment": env_settings}, work, preset, asset_dir)
     data, keep = _captured(out)
     pos = data["v0_positions"][keep]
-    gt = ground_truth_sh(scene, pos, gt_rays)
     sh = data["v0_sh"][keep]
+    row = {"case": name, "preset": preset, "probes": int(keep.sum()), "bake_seconds": round(seconds, 2),
+           "timings": stats["timings"]}
+    if gt_rays:
+        gt = ground_truth_sh(scene, pos, gt_rays)
+        direct = data["v0_sky_sh"][keep]
+        row.update({"sh_rel_err": sh_rel_err(sh, gt.sh), "irr_rel_rms": irr_rel_rms(sh, gt.sh),
+                    "max_probe_err": max_probe_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise, "gt_rays": gt_rays,
+                    "direct_sky_share": float(np.linalg.norm(direct) / np.linalg.norm(sh))})
     pts, nrm = surface_receivers(scene, receivers, ROOM_REGION, rng)
     e_ref, e_l2 = reference_at(scene, pts, nrm, receiver_rays)
     hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
     pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
     e = sample_irradiance(load_bake(out), pts, nrm)
-    direct = data["v0_sky_sh"][keep]
-    return {"case": name, "preset": preset, "probes": int(keep.sum()), "bake_seconds": round(seconds, 2),
-            "timings": stats["timings"], "sh_rel_err": sh_rel_err(sh, gt.sh), "irr_rel_rms": irr_rel_rms(sh, gt.sh),
-            "max_probe_err": max_probe_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise, "gt_rays": gt_rays,
-            "direct_sky_share": float(np.linalg.norm(direct) / np.linalg.norm(sh)),
-            "receivers": int(len(pts)), "hidden_receivers": int(hidden.sum()),
-            "receiver_rel_rms": rel_rms(e, e_ref), "receiver_bias": float(np.mean(e - e_ref) / np.mean(e_ref)),
-            "receiver_l2_floor": rel_rms(e_l2, e_ref), "receiver_min": float(e.min())}
+    row.update({"receivers": int(len(pts)), "hidden_receivers": int(hidden.sum()),
+                "receiver_rel_rms": rel_rms(e, e_ref), "receiver_bias": float(np.mean(e - e_ref) / np.mean(e_ref)),
+                "receiver_l2_floor": rel_rms(e_l2, e_ref), "receiver_min": float(e.min())})
+    return row
+
+
+def image_based_light(work: Path, preset: str) -> dict:
+    """glTF EXT_lights_image_based (irradiance SH, a 30 degree turn, intensity 1.5) with
+    from_scene against the same L2 sky as an explicit .exr with rotation_deg 30."""
+    from renderer.environment import write_exr
+    from renderer.gltf.image_based import sh_sky_image
+    from renderer.scene import load_scene
+
+    radiance_sh = Environment(image=scenes.procedural_sky(256, sun_radiance=3.0, sun_radius_deg=30.0),
+                              source="image").sh()
+    lam = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)[:, None]
+    angle = 30.0
+    quat = [0.0, float(np.sin(np.radians(angle) / 2)), 0.0, float(np.cos(np.radians(angle) / 2))]
+    glb = work / "ibl" / "room.glb"
+    glb.parent.mkdir(exist_ok=True)
+    glb.write_bytes(scenes.scene_glb(scenes.window_room(ground=True), {
+        "irradianceCoefficients": (radiance_sh * lam).tolist(), "rotation": quat, "intensity": 1.5}))
+    write_exr(glb.parent / "l2.exr", sh_sky_image(radiance_sh * 1.5, np.eye(3), width=256))
+    scene = load_scene(glb)
+    a, _, sa = _bake(scene, [ROOM_VOLUME], {"environment": {"from_scene": True}}, work, preset)
+    b, _, sb = _bake(scene, [ROOM_VOLUME], {"environment": {"image": "l2.exr", "rotation_deg": angle}}, work, preset)
+    da, keep = _captured(a)
+    db, _ = _captured(b)
+    return {"case": "window room, EXT_lights_image_based vs the explicit image", "preset": preset,
+            "probes": int(keep.sum()), "sh_rel_diff": sh_rel_err(da["v0_sh"][keep], db["v0_sh"][keep]),
+            "bake_seconds": [round(sa, 2), round(sb, 2)]}
 
 
 def relight(work: Path, preset: str) -> list[dict]:
@@ -156,9 +186,9 @@ def relight(work: Path, preset: str) -> list[dict]:
     return rows
 
 
-def timing(env_settings_image: dict, work: Path, preset: str, asset_dir) -> dict:
+def timing(env_settings_image: dict, work: Path, preset: str, asset_dir, volume: dict) -> dict:
     scene = scenes.window_room(ground=True, sun=30.0)
-    vol = [ROOM_VOLUME]
+    vol = [volume]
     cases = {"sun only": {}, "sun + constant sky": {"environment": {"color": SKY_COLOR}},
              "sun + image sky": {"environment": env_settings_image}}
     seconds, stages = {}, {}
@@ -168,7 +198,9 @@ def timing(env_settings_image: dict, work: Path, preset: str, asset_dir) -> dict
             if s < seconds.get(name, np.inf):
                 seconds[name], stages[name] = s, stats["timings"]
     base = seconds["sun only"]
-    return {"case": "window room with a sun", "preset": preset, "seconds": {k: round(v, 3) for k, v in seconds.items()},
+    res = volume["resolution"]
+    return {"case": f"window room with a sun, {res[0]}x{res[1]}x{res[2]} probes", "preset": preset,
+            "seconds": {k: round(v, 3) for k, v in seconds.items()},
             "ratio": {k: round(v / base, 3) for k, v in seconds.items()}, "timings": stages}
 
 
@@ -188,10 +220,15 @@ def run(quick: bool) -> dict:
                                 work, preset, gt_rays, receiver_rays, receivers, rng))
         rows.append(window_room("window room, HDR image sky", image_settings, image_env, work, preset, gt_rays,
                                 receiver_rays, receivers, rng, asset_dir=hdr_path.parent))
+        dense = {**ROOM_VOLUME, "resolution": [8, 6, 8]}
+        rows.append(window_room("window room, constant sky, 8x6x8 (receivers only)", {"color": SKY_COLOR},
+                                Environment.constant(SKY_COLOR), work, preset, 0, receiver_rays, receivers, rng,
+                                volume=dense))
+        ibl = image_based_light(work, preset)
         relit = relight(work, preset)
-        timed = timing(image_settings, work, preset, hdr_path.parent)
-    return {"script": "bench/sky.py", **provenance(), "quick": quick, "rows": rows, "relight": relit,
-            "time": timed}
+        timed = [timing(image_settings, work, preset, hdr_path.parent, v) for v in (ROOM_VOLUME, dense)]
+    return {"script": "bench/sky.py", **provenance(), "quick": quick, "rows": rows, "image_based": ibl,
+            "relight": relit, "time": timed}
 
 
 def format_table(result: dict) -> str:
@@ -207,17 +244,20 @@ def format_table(result: dict) -> str:
             continue
         rec = (f"{100 * r['receiver_rel_rms']:.1f}% | {100 * r['receiver_bias']:+.1f}% | "
                f"{100 * r['receiver_l2_floor']:.1f}%" if "receiver_rel_rms" in r else "- | - | -")
-        lines.append(f"| {r['case']} | {r['preset']} | {r['probes']} | {r['bake_seconds']} | "
-                     f"{100 * r['sh_rel_err']:.2f}% | {100 * r['irr_rel_rms']:.2f}% | {100 * r['max_probe_err']:.1f}% | "
-                     f"{100 * r['gt_rel_noise']:.2f}% | {rec} |")
+        probe = (f"{100 * r['sh_rel_err']:.2f}% | {100 * r['irr_rel_rms']:.2f}% | {100 * r['max_probe_err']:.1f}% | "
+                 f"{100 * r['gt_rel_noise']:.2f}%" if "sh_rel_err" in r else "- | - | - | -")
+        lines.append(f"| {r['case']} | {r['preset']} | {r['probes']} | {r['bake_seconds']} | {probe} | {rec} |")
+    ibl = result.get("image_based")
+    if ibl:
+        notes.append(f"- {ibl['case']} ({ibl['preset']}): probe SH differ by {100 * ibl['sh_rel_diff']:.2f}%")
     for r in result["relight"]:
         notes.append(f"- relight, {r['case']}: directly seen sky vs re-bake {100 * r['direct_sky_rel_err']:.2f}%, "
                      f"whole probe {100 * r['whole_probe_rel_err']:.2f}% (bounced light is "
                      f"{100 * r['bounced_share_of_rebake']:.0f}% of the probe; "
                      + ("scaled with the sky, the only light)" if r["sky_only_light"] else "kept as baked)"))
-    t = result["time"]
-    notes.append(f"- time, {t['case']} ({t['preset']}): " + ", ".join(
-        f"{k} {v:.2f} s ({t['ratio'][k]:.2f}x)" for k, v in t["seconds"].items()))
+    for t in result["time"]:
+        notes.append(f"- time, {t['case']} ({t['preset']}, best of 2): " + ", ".join(
+            f"{k} {v:.2f} s ({t['ratio'][k]:.2f}x)" for k, v in t["seconds"].items()))
     return "\n".join(lines + [""] + notes)
 
 
