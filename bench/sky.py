@@ -108,12 +108,14 @@ def _sky_image(work: Path) -> tuple[Path, np.ndarray]:
 
 
 def window_room(name: str, env_settings: dict, env: Environment, work: Path, preset: str, gt_rays: int,
-                receiver_rays: int, receivers: int, rng, asset_dir=None, volume: dict = ROOM_VOLUME) -> dict:
+                receiver_rays: int, receivers: int, rng, asset_dir=None, volume: dict = ROOM_VOLUME,
+                extra: dict | None = None) -> dict:
     from bench.reference import ground_truth_sh
 
     scene = scenes.window_room(ground=True)
     scene.environment_map = env          # what the reference renders (the bake reads the settings)
-    out, stats, seconds = _bake(scene, [volume], {"environment": env_settings}, work, preset, asset_dir)
+    out, stats, seconds = _bake(scene, [volume], {"environment": env_settings, **(extra or {})}, work, preset,
+                                asset_dir)
     data, keep = _captured(out)
     pos = data["v0_positions"][keep]
     sh = data["v0_sh"][keep]
@@ -125,6 +127,8 @@ def window_room(name: str, env_settings: dict, env: Environment, work: Path, pre
         row.update({"sh_rel_err": sh_rel_err(sh, gt.sh), "irr_rel_rms": irr_rel_rms(sh, gt.sh),
                     "max_probe_err": max_probe_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise, "gt_rays": gt_rays,
                     "direct_sky_share": float(np.linalg.norm(direct) / np.linalg.norm(sh))})
+    if not receivers:
+        return row
     pts, nrm = surface_receivers(scene, receivers, ROOM_REGION, rng)
     e_ref, e_l2 = reference_at(scene, pts, nrm, receiver_rays)
     hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
@@ -220,6 +224,12 @@ def run(quick: bool) -> dict:
                                 work, preset, gt_rays, receiver_rays, receivers, rng))
         rows.append(window_room("window room, HDR image sky", image_settings, image_env, work, preset, gt_rays,
                                 receiver_rays, receivers, rng, asset_dir=hdr_path.parent))
+        # what the remaining probe error is made of: more samples of the cache's sky and bounces
+        for label, extra in (("sky_cache_rays 192", {"sky_cache_rays": 192}), ("gather_rays 256", {"gather_rays": 256}),
+                             ("sky_cache strata 2048", {"sky_cache": "strata", "sky_cache_strata": 2048}),
+                             ("sky_probe_strata 8192", {"sky_probe_strata": 8192})):
+            rows.append(window_room(f"window room, constant sky, {label}", {"color": SKY_COLOR},
+                                    Environment.constant(SKY_COLOR), work, preset, gt_rays, 0, 0, rng, extra=extra))
         dense = {**ROOM_VOLUME, "resolution": [8, 6, 8]}
         rows.append(window_room("window room, constant sky, 8x6x8 (receivers only)", {"color": SKY_COLOR},
                                 Environment.constant(SKY_COLOR), work, preset, 0, receiver_rays, receivers, rng,

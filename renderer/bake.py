@@ -20,6 +20,7 @@ from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
+    cache_sky_extra_rays,
     cache_sky_irradiance,
     probe_sky_sh,
     resolve_environment,
@@ -197,6 +198,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             transfer, _miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps,
                                                          sky=env.radiance if by_gather else None, sky_out=sky_mean)
             if by_gather:
+                if s.sky_cache_rays:   # more sky samples than the gather's: any-hit cosine rays, pooled
+                    stages.begin("sky", 0.25)
+                    extra = cache_sky_extra_rays(env, cache.position, cache.normal, caster, s.sky_cache_rays, eps,
+                                                 s.seed)
+                    sky_mean = (s.gather_rays * sky_mean + s.sky_cache_rays * extra) / (s.gather_rays
+                                                                                        + s.sky_cache_rays)
+                    stages.begin("transport", 0.28)
                 e_sky = np.pi * sky_mean
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,

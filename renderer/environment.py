@@ -617,3 +617,33 @@ def camera_view_directions(camera: dict, width: int, height: int) -> np.ndarray:
     y = (1 - (np.arange(height) + 0.5) / height * 2) * t
     d = f[None, None] + x[None, :, None] * s[None, None] + y[:, None, None] * u[None, None]
     return d / np.linalg.norm(d, axis=2, keepdims=True)
+
+
+def cache_sky_extra_rays(env: Environment, positions: np.ndarray, normals: np.ndarray, caster, rays: int,
+                         eps: float, seed: int) -> np.ndarray:
+    """(M, 3) mean of V x L_sky over `rays` extra cosine-distributed any-hit rays per surface point
+    (a spiral set spun per point by a hash of its index): E_sky / pi, unbiased, added to what the
+    gather's own escaping rays found (sky_cache "gather")."""
+    from .transport import cosine_directions, orthonormal_frames
+
+    m = len(positions)
+    out = np.zeros((m, 3))
+    if not rays or not m:
+        return out
+    local = cosine_directions(rays)
+    tangent, bitangent = orthonormal_frames(normals)
+    chunk = max(1, (1 << 20) // rays)
+    for start in range(0, m, chunk):
+        rows = np.arange(start, min(m, start + chunk))
+        phi = 2 * np.pi * _hash_unit(rows.astype(np.int64) + np.int64(seed) * np.int64(7_919), 5)
+        c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        t = c * tangent[rows] + s * bitangent[rows]
+        b = -s * tangent[rows] + c * bitangent[rows]
+        d = (local[None, :, :1] * t[:, None] + local[None, :, 1:2] * b[:, None]
+             + local[None, :, 2:3] * normals[rows][:, None]).reshape(-1, 3)
+        origin = np.repeat(positions[rows] + normals[rows] * eps, rays, axis=0)
+        hit = caster.trace(origin, d, t_min=eps, any_hit=True).hit
+        rad = np.zeros((len(d), 3))
+        rad[~hit] = env.radiance(d[~hit])
+        out[rows] = rad.reshape(len(rows), rays, 3).mean(axis=1)
+    return out

@@ -42,6 +42,7 @@ class BakeSettings:
     environment: dict | None = None
     sky_probe_strata: int = 2048         # sky strata per probe (one ray each, edges refined)
     sky_cache: str = "gather"            # cache sky: "gather" (the gather's escaping rays) or "strata"
+    sky_cache_rays: int = 0              # sky_cache "gather": extra any-hit cosine rays per cache point (pooled)
     sky_cache_strata: int = 128          # sky_cache "strata": strata per cache point (sphere; half traced)
     sky_edge_rays: int = 16              # sub-stratum rays in a stratum at a visibility edge (square)
 
@@ -81,6 +82,7 @@ class BakeSettings:
             (32 <= self.sky_cache_strata <= 16_384, "sky_cache_strata must be within 32..16384"),
             (1 <= self.sky_edge_rays <= 256, "sky_edge_rays must be within 1..256"),
             (self.sky_cache in ("gather", "strata"), "sky_cache must be 'gather' or 'strata'"),
+            (0 <= self.sky_cache_rays <= 4096, "sky_cache_rays must be within 0..4096"),
             (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
             (0 < self.cache_density <= 4096, "cache_density must be within (0, 4096]"),
             (1_000 <= self.cache_max_points <= 50_000_000, "cache_max_points must be within 1000..50000000"),
