@@ -262,3 +262,18 @@ def test_ext_lights_image_based_equals_the_explicit_image(tmp_path):
     # without from_scene the file's light is not used (black)
     c, _, _ = _bake(tmp_path, scene, vols, "c")
     assert np.abs(c["v0_sh"]).max() == 0
+
+
+def test_cache_sky_variants_agree_on_open_ground(tmp_path):
+    """The three ways the surface cache finds its sky (the gather's escaping rays, plus extra
+    any-hit rays, or the strata) agree where nothing is smaller than a stratum: open ground."""
+    scene = scenes.open_field(half=10.0, ground_albedo=0.6, block=True)
+    vols = [{"min": [-2, 0.3, -2], "max": [2, 1.3, 2], "resolution": [3, 2, 3]}]
+    base = {"environment": {"color": [1.0, 1.0, 1.0]}}
+    a, _, _ = _bake(tmp_path, scene, vols, "gather", **base)
+    b, stats, _ = _bake(tmp_path, scene, vols, "extra", **base, sky_cache_rays=64)
+    c, _, _ = _bake(tmp_path, scene, vols, "strata", **base, sky_cache="strata", sky_cache_strata=256)
+    assert "sky" in stats["timings"]
+    ref = np.abs(a["v0_sh"]).max()
+    for other in (b, c):
+        np.testing.assert_allclose(other["v0_sh"], a["v0_sh"], rtol=0, atol=0.01 * ref)
