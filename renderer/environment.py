@@ -391,6 +391,7 @@ class SkyStrata:
     ly: np.ndarray
     g: np.ndarray
     lg: np.ndarray
+    env: Environment | None = None
     _tables: tuple | None = field(default=None, repr=False)
 
     @property
@@ -439,7 +440,7 @@ def sky_strata(env: Environment, count: int, sub: int | None = None) -> SkyStrat
         ly[ids] = bw @ rad
         g[ids] = dw.sum(axis=2)
         lg[ids] = dw @ rad
-    return SkyStrata(rows, cols, y, ly, g, lg)
+    return SkyStrata(rows, cols, y, ly, g, lg, env)
 
 
 def _hash_unit(keys: np.ndarray, salt: int) -> np.ndarray:
@@ -457,7 +458,7 @@ _FINE_SETS = 2     # precomputed sub-grids per stratum for the edge rays
 
 
 def _direction_tables(strata: SkyStrata, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(S, J, 3) float32 one jittered direction per stratum and set; (S, J, k^2, 3) float32 a
+    """(S, J, 3) float32 one jittered direction per stratum and set; (S, J2, k^2, 3) float32 a
     jittered k x k sub-grid per stratum and set. Fixed by (grid, k, seed): no trigonometry per ray."""
     key = (strata.rows, k, seed)
     if strata._tables is not None and strata._tables[0] == key:
@@ -474,22 +475,28 @@ def _direction_tables(strata: SkyStrata, k: int, seed: int) -> tuple[np.ndarray,
     jit = (cells[None] + rng.random((s * jf, k * k, 2))) / k
     fine = strata.directions(np.repeat(fine_ids, k * k), jit.reshape(-1, 2)).reshape(s, jf, k * k, 3)
     fine = fine.astype(np.float32)
-    strata._tables = (key, coarse, fine)
+    # the sky's radiance at the sub-rays (an image only): edge strata weight their visible
+    # fraction by it, so that a window edge across a sun counts the sun's side right
+    env = strata.env
+    fine_l = None if env is None or env.image is None else \
+        env.radiance(fine.reshape(-1, 3).astype(np.float64)).reshape(s, jf, k * k, 3)
+    strata._tables = (key, coarse, fine, fine_l)
     return coarse, fine
 
 
 def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray, active: np.ndarray,
-                       caster, eps: float, edge_rays: int, seed: int) -> np.ndarray:
+                       caster, eps: float, edge_rays: int, seed: int, weighted: bool = False):
     """Visible fraction (P, S) of each active stratum from each origin (local frame): one
     jittered any-hit ray per active stratum, then `edge_rays` (rounded to a square k^2)
     stratified sub-rays in every stratum whose coarse answer differs from one of its 4
     neighbours' (azimuth wraps, only active neighbours count). keys (P,) int64 pick each
-    origin's jitter sets (repeatable, independent of batching)."""
+    origin's jitter sets (repeatable, independent of batching). weighted: also return (P, S, 3)
+    the fraction weighted by the sky's radiance at the sub-rays (an image sky; else the same)."""
     p, s = active.shape
     vis = np.zeros((p, s))
     pi, si = np.nonzero(active)
     if not len(pi):
-        return vis
+        return (vis, np.zeros((p, s, 3))) if weighted else vis
     k = max(1, int(round(math.sqrt(edge_rays))))
     coarse, fine = _direction_tables(strata, k, seed)
     pick = (keys[pi] * 7 + si * 3) % _JITTER_SETS
@@ -517,13 +524,27 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
     ep, es = np.nonzero(edge.reshape(p, s))
     if len(ep) and k > 1:
         epick = (keys[ep] * 5 + es * 11 + 1) % _FINE_SETS
+        fine_l = strata._tables[3] if weighted else None
+        if fine_l is not None:
+            vis_w = np.repeat(vis[:, :, None], 3, axis=2)
         chunk = max(1, (1 << 21) // (k * k))
         for start in range(0, len(ep), chunk):
             rows = slice(start, min(len(ep), start + chunk))
             n = rows.stop - rows.start
             d = fine[es[rows], epick[rows]].reshape(-1, 3)
             h = caster.trace(np.repeat(origins[ep[rows]], k * k, axis=0), d, t_min=eps, any_hit=True)
-            vis[ep[rows], es[rows]] = (~h.hit).reshape(n, k * k).mean(axis=1)
+            seen = (~h.hit).reshape(n, k * k)
+            vis[ep[rows], es[rows]] = seen.mean(axis=1)
+            if fine_l is not None:
+                lum = fine_l[es[rows], epick[rows]]                                   # (n, k^2, 3)
+                total = lum.sum(axis=1)
+                frac = np.divide((lum * seen[:, :, None]).sum(axis=1), total,
+                                 out=np.repeat(seen.mean(axis=1)[:, None], 3, axis=1), where=total > 0)
+                vis_w[ep[rows], es[rows]] = frac
+        if weighted and fine_l is not None:
+            return vis, vis_w
+    if weighted:
+        return vis, np.repeat(vis[:, :, None], 3, axis=2)
     return vis
 
 
@@ -533,8 +554,9 @@ def probe_sky_sh(env: Environment, strata: SkyStrata, positions_local: np.ndarra
     (P, 9) (sky occlusion: integral of V Y_lm), from `stratum_visibility`."""
     pos = np.asarray(positions_local, np.float64).reshape(-1, 3)
     active = np.ones((len(pos), strata.count), bool)
-    vis = stratum_visibility(strata, pos, np.asarray(keys, np.int64), active, caster, eps, edge_rays, seed)
-    return np.einsum("ps,skc->pkc", vis, strata.ly), vis @ strata.y
+    vis, vis_w = stratum_visibility(strata, pos, np.asarray(keys, np.int64), active, caster, eps, edge_rays, seed,
+                                    weighted=True)
+    return np.einsum("psc,skc->pkc", vis_w, strata.ly), vis @ strata.y
 
 
 def cache_sky_irradiance(env: Environment, strata: SkyStrata, positions: np.ndarray, normals: np.ndarray,
