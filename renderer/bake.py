@@ -23,6 +23,7 @@ from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
+from .relight import TransportState, geometry_key, save_transport_state, state_from_bake
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
@@ -31,6 +32,7 @@ from .transport import (
     direct_emitter_irradiance,
     gather_matrix,
     punctual_irradiance,
+    refresh_cache_emission,
     select_emitters,
     solve_bounces,
 )
@@ -91,10 +93,13 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
 
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
-               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None) -> dict:
+               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
+               reuse: TransportState | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
-    preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
-    ValueError (bad settings) or BakeCanceled."""
+    preview-K.png per camera, transport_state.npz). Returns the stats dict. `reuse`: an earlier
+    bake's geometry-only state (renderer/relight.py), whose classification, surface cache and
+    gather matrix are taken as they are. Raises SceneError (also when `reuse` belongs to other
+    geometry), VolumeError, ValueError (bad settings) or BakeCanceled."""
     out_dir = Path(out_dir)
     stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
@@ -130,16 +135,24 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             specs, stats["auto_volumes"] = auto_volume_specs(tris_local, bounds, origin, caster,
                                                              s.auto_probes_per_axis, s.backface_threshold)
             vols = parse_volumes(specs, bounds)
-        plans: list[ProbePlan] = []
+        key = geometry_key(scene, [v.spec() for v in vols], s)
+        if reuse is not None and reuse.key != key:
+            raise SceneError("relight: the scene's geometry, materials, volumes or settings differ from the "
+                             "earlier bake's (only lights, emission strengths and the sky may change): bake again")
+        plans: list[ProbePlan] = reuse.apply_plans(vols) if reuse is not None else []
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
         # inside a closed double-sided box is found; bench.leak measured the relaxed variant
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
-        for vol in vols:
+        for vol in vols if reuse is None else []:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
                                          s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
-        cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
+        if reuse is not None:
+            cache = reuse.cache
+            refresh_cache_emission(scene, tris_local, cache)   # emission strengths may have changed
+        else:
+            cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
         per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
@@ -173,8 +186,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stages.begin("transport", 0.20)
         gathered = emitters.gathered[cache.triangle][:, None]
         lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or (scene.environment > 0).any())
-        if lit:
+        transfer = miss = None
+        if lit and reuse is not None and reuse.transfer is not None:
+            transfer, miss, gather_rays = reuse.transfer, reuse.miss, 0
+        elif lit:
             transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
+            transfer = transfer.astype(np.float32)   # as transport_state.npz holds it: a relight solves the same
+        if lit:
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
                       + cache.albedo * miss[:, None] * scene.environment[None, :])
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
@@ -278,6 +296,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "transport": {**convergence, "gather_rays_per_point": s.gather_rays, "gather_rays": int(gather_rays),
                       "tolerance": s.bounce_tolerance},
         "include_punctual_direct": s.include_punctual_direct,
+        "relight": {"reused_geometry": reuse is not None, "geometry_key": key,
+                    "state_written": bool(s.keep_transport_state)},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
         "warnings": warnings,
     })
@@ -291,6 +311,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                   or scene.content_hash()},
     }
     write_probe_files(out_dir, arrays, manifest)
+    if s.keep_transport_state:
+        save_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss))
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)

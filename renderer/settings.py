@@ -35,6 +35,7 @@ class BakeSettings:
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
     seed: int = 0
+    keep_transport_state: bool = True    # write transport_state.npz: what `relight` reuses (renderer/relight.py)
 
     @classmethod
     def from_preset(cls, preset: str = "default", overrides: dict | None = None) -> BakeSettings:

@@ -406,6 +406,30 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     return cache
 
 
+def refresh_cache_emission(scene: Scene, triangles_local: np.ndarray, cache: SurfaceCache) -> None:
+    """Recompute cache.emission (M, 3) from `scene`'s materials on the cache's own layout (a relight:
+    same geometry, other emission strengths). Only emissive triangles' lattice points emit (they
+    never cluster); their barycentrics and prefiltering are `build_surface_cache`'s."""
+    emission = np.zeros_like(cache.emission)
+    emissive_mats = np.array([float(np.max(m.emissive)) > 0 for m in scene.materials], bool)
+    rows = np.nonzero(emissive_mats[scene.material_index] & (cache.tri_base[:, 0] >= 0))[0] \
+        if len(scene.material_index) else np.zeros(0, np.int64)
+    for lv in np.unique(cache.tri_level[rows]):
+        tri = rows[cache.tri_level[rows] == lv]
+        uv = lattice_barycentrics(int(lv))
+        u_s = (uv[:, 0] - 1 / 3) * (1 - _SHRINK) + 1 / 3
+        v_s = (uv[:, 1] - 1 / 3) * (1 - _SHRINK) + 1 / 3
+        bary = np.tile(np.stack([1 - u_s - v_s, u_s, v_s], axis=1), (len(tri), 1))
+        tri_ids = np.repeat(tri, len(uv))
+        _, emi = _prefiltered_materials(scene, tri_ids, bary, np.full(len(tri_ids), lv))
+        local = np.tile(np.arange(len(uv)), len(tri))
+        for side in (0, 1):
+            base = cache.tri_base[tri_ids, side]
+            keep = base >= 0
+            emission[base[keep] + local[keep]] = emi[keep]
+    cache.emission = np.maximum(emission, 0.0)
+
+
 CUT_LIFT = 0.02   # x cache spacing: the edge rays of `lattice_cuts` run this far above the surface
 CUT_SLOTS = 6     # cut planes per lattice cell: each of its 3 edges traced from both ends
 
@@ -744,22 +768,36 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
     return total
 
 
+_EARLY_STRIDE = 4        # gather: every 4th ray of the set first; points these find buried stop there
+_EARLY_BURIED = 0.75     # ... when more than this fraction of those rays hit back faces
+
+
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
                   eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
-    the miss fraction (M,) and the number of rays traced; marks `cache.valid`."""
+    the miss fraction (M,) and the number of rays traced; marks `cache.valid`.
+
+    Two passes per chunk: every `_EARLY_STRIDE`-th ray of the shared set first; a point more than
+    `_EARLY_BURIED` of whose early rays hit back faces is buried (inside other geometry: half of
+    Sponza's points) and keeps those rays only, the others trace the rest of the set, so their
+    rows are the same as with one pass. A buried point's value is used only where every vertex
+    of a lookup is buried (`renormalise_valid`)."""
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
+    early = np.arange(0, rays, _EARLY_STRIDE) if rays >= 4 * _EARLY_STRIDE else np.arange(rays)
+    later = np.setdiff1d(np.arange(rays), early)
     records = []
     miss = np.zeros(m)
     back_fraction = np.zeros(m)
+    traced_total = 0
     chunk = max(1, (1 << 21) // rays)
     for start in range(0, m, chunk):
         stop = min(m, start + chunk)
-        phi = rng.uniform(0, 2 * np.pi, stop - start)
+        n = stop - start
+        phi = rng.uniform(0, 2 * np.pi, n)
         c, s = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
         # rotate each point's frame about its normal by phi, then map the shared local set
         spin = frames[start:stop].copy()
@@ -769,22 +807,30 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         origin = np.repeat(cache.position[start:stop] + cache.normal[start:stop] * eps, rays, axis=0)
         if sampler is not None:   # a cluster's rays leave from its members, by area, each in its own frame
             dirs, origin = sampler.rays(start, stop, local, phi, dirs, origin, eps)
-        hits = caster.trace(origin, dirs.reshape(-1, 3), t_min=eps)
-        hit = hits.hit
-        miss[start:stop] = (~hit).reshape(-1, rays).mean(axis=1)
-        back_fraction[start:stop] = (hit & hits.back).reshape(-1, rays).mean(axis=1)
-        # look up now (compact: int32 / float32), renormalise over valid points once all are known
-        hit_pos = (origin[hit] + dirs.reshape(-1, 3)[hit] * hits.t[hit, None]).astype(np.float64)
-        idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit], hit_pos)
-        point = (np.nonzero(hit)[0] // rays).astype(np.int32)       # row within the chunk
-        records.append((start, stop, point, idx.astype(np.int32), w.astype(np.float32)))
-        del hits, hit, idx, w, origin, dirs, hit_pos
+        origin = origin.reshape(n, rays, 3)
+        first = _trace_gather(caster, cache, origin[:, early], dirs[:, early], eps)
+        buried = first["back"].mean(axis=1) > _EARLY_BURIED if len(later) else np.zeros(n, bool)
+        rest = np.nonzero(~buried)[0]
+        second = _trace_gather(caster, cache, origin[rest][:, later], dirs[rest][:, later], eps)
+        traced = np.where(buried, len(early), rays)
+        traced_total += int(traced.sum())
+        miss_count = (~first["hit"]).sum(axis=1).astype(np.float64)
+        back_count = first["back"].sum(axis=1).astype(np.float64)
+        miss_count[rest] += (~second["hit"]).sum(axis=1)
+        back_count[rest] += second["back"].sum(axis=1)
+        miss[start:stop] = miss_count / traced
+        back_fraction[start:stop] = back_count / traced
+        point = np.concatenate([first["point"], rest[second["point"]]]).astype(np.int32)   # row within the chunk
+        idx = np.concatenate([first["idx"], second["idx"]])
+        w = np.concatenate([first["w"], second["w"]])
+        records.append((start, stop, point, idx, w, (1.0 / traced).astype(np.float32)))
+        del first, second, origin, dirs
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
     blocks = []
-    for k, (start, stop, point, idx, w) in enumerate(records):
-        w = renormalise_valid(idx, w.astype(np.float64), cache.valid) / rays
+    for k, (start, stop, point, idx, w, scale) in enumerate(records):
+        w = renormalise_valid(idx, w.astype(np.float64), cache.valid) * scale[point, None]
         keep = (w > 0).ravel()
         block = sp.csr_matrix((w.ravel()[keep], (np.repeat(point, 3)[keep], idx.ravel()[keep])),
                               shape=(stop - start, m))
@@ -792,7 +838,24 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         blocks.append(block)
         records[k] = None
     matrix = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((m, m))
-    return matrix, miss, m * rays
+    return matrix, miss, traced_total
+
+
+def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, dirs: np.ndarray, eps: float) -> dict:
+    """Trace (n, r, 3) gather rays; per ray hit / back-face flags (n, r), and per hit its row
+    point (H,), lattice indices (H, 3) int32 and weights (H, 3) float32 (no valid renormalisation)."""
+    n, r = origin.shape[:2]
+    if not n or not r:
+        return {"hit": np.zeros((n, r), bool), "back": np.zeros((n, r), bool), "point": np.zeros(0, np.int64),
+                "idx": np.zeros((0, 3), np.int32), "w": np.zeros((0, 3), np.float32)}
+    o = origin.reshape(-1, 3)
+    d = dirs.reshape(-1, 3)
+    hits = caster.trace(o, d, t_min=eps)
+    hit = hits.hit
+    hit_pos = (o[hit] + d[hit] * hits.t[hit, None]).astype(np.float64)
+    idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit], hit_pos)
+    return {"hit": hit.reshape(n, r), "back": (hit & hits.back).reshape(n, r),
+            "point": np.nonzero(hit)[0] // r, "idx": idx.astype(np.int32), "w": w.astype(np.float32)}
 
 
 class _MemberSampler:

@@ -1,0 +1,180 @@
+"""Relight without re-bake (issue 12): keep what depends on geometry alone, redo what light changes.
+
+Design note: a bake's probe classification (positions and states), surface-cache layout
+(points, buried flags, lattice cuts) and gather matrix depend on the triangles, the materials'
+reflectance and sidedness, which triangles emit, the volumes and the settings, never on the
+lights, the emission strengths or the sky. `TransportState` holds them with a `geometry_key`
+over exactly those inputs; `bake_scene(..., reuse=state)` takes them as they are and recomputes
+direct light, bounces, capture and projection. The random numbers of the recomputed stages do
+not depend on the skipped ones (one generator per stage), so a relight equals a full bake of the
+relit scene bit for bit on the same machine. Every bake writes the state to
+`transport_state.npz` (npz without pickles: safe to load from a folder a user hands us) unless
+`keep_transport_state` is false; `relight_bake` reads it from an earlier bake's folder.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from .placement import ProbePlan
+from .scene_types import Scene, SceneError
+from .settings import BakeSettings
+from .transport import ClusterMembers, SurfaceCache
+
+STATE_FILE = "transport_state.npz"
+STATE_VERSION = 1
+# settings that change only light, never geometry-derived state: they may differ in a relight
+LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analytic_emitters_max",
+                       "shadow_ray_budget", "bounce_tolerance", "max_bounces", "include_punctual_direct",
+                       "sh_windowing")
+
+
+def geometry_key(scene: Scene, volume_specs: list[dict], settings: BakeSettings) -> str:
+    """SHA-256 over what classification, the cache layout and the gather matrix depend on:
+    triangles, material indices, each material's base colour (factor and texture), sidedness and
+    whether it emits, texture coordinates, the resolved volume specs and the settings other
+    than `LIGHT_ONLY_SETTINGS`. Lights, emission strengths and the environment are left out."""
+    h = hashlib.sha256(f"probebake-geometry-{STATE_VERSION}".encode())
+    h.update(np.ascontiguousarray(scene.triangles, np.float64).tobytes())
+    h.update(np.ascontiguousarray(scene.material_index, np.int32).tobytes())
+    for m in scene.materials:
+        h.update(np.asarray(m.base_color, np.float64).tobytes())
+        h.update(bytes([bool(m.double_sided), bool(float(np.max(m.emissive)) > 0)]))
+        tex = m.base_color_texture
+        if tex is not None:
+            h.update(np.ascontiguousarray(tex.image).tobytes())
+            h.update(np.asarray(tex.uv_transform, np.float64).tobytes())
+            h.update(bytes([tex.texcoord]))
+    for uv in scene.uv_sets:
+        h.update(np.ascontiguousarray(uv).tobytes())
+    geometric = {k: v for k, v in settings.as_dict().items() if k not in LIGHT_ONLY_SETTINGS}
+    h.update(json.dumps({"volumes": volume_specs, "settings": geometric}, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+@dataclass
+class TransportState:
+    """The geometry-only part of a bake. plans : per volume, positions (N, 3) world, state (N,),
+    backface_ratio (N,), reasons, skipped reason; cache : the SurfaceCache without radiance;
+    transfer : (M, M) CSR float32 gather matrix or None (the bake had no light), miss : (M,)."""
+
+    key: str
+    plans: list[dict]
+    cache: SurfaceCache
+    transfer: sp.csr_matrix | None
+    miss: np.ndarray | None
+
+    def apply_plans(self, volumes) -> list[ProbePlan]:
+        """ProbePlans for `volumes` (the parsed specs the key was made from)."""
+        return [ProbePlan(vol, p["grid_positions"], p["positions"], p["state"], p["backface_ratio"],
+                          p["skipped_reason"], dict(p["reasons"])) for vol, p in zip(volumes, self.plans, strict=True)]
+
+
+def state_from_bake(key: str, plans: list[ProbePlan], cache: SurfaceCache, transfer, miss) -> TransportState:
+    return TransportState(key, [{"grid_positions": p.grid_positions, "positions": p.positions, "state": p.state,
+                                 "backface_ratio": p.backface_ratio, "skipped_reason": p.skipped_reason,
+                                 "reasons": dict(p.reasons)} for p in plans], cache, transfer, miss)
+
+
+_CACHE_ARRAYS = ("tri_base", "tri_level", "position", "normal", "triangle", "albedo", "emission", "valid",
+                 "cut_offset", "cut_plane", "cut_mask")
+_MEMBER_ARRAYS = ("point", "triangle", "area", "position", "normal")
+
+
+def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
+    """Write `transport_state.npz` into out_dir (no pickled objects)."""
+    arrays: dict[str, np.ndarray] = {}
+    c = state.cache
+    for name in _CACHE_ARRAYS:
+        value = getattr(c, name)
+        if value is not None:
+            arrays[f"cache_{name}"] = np.asarray(value)
+    if c.members is not None:
+        for name in _MEMBER_ARRAYS:
+            arrays[f"members_{name}"] = np.asarray(getattr(c.members, name))
+    if state.transfer is not None:
+        t = state.transfer.tocsr()
+        arrays.update(transfer_data=t.data.astype(np.float32), transfer_indices=t.indices.astype(np.int32),
+                      transfer_indptr=t.indptr.astype(np.int64), miss=np.asarray(state.miss, np.float64))
+    plan_meta = []
+    for i, p in enumerate(state.plans):
+        for name in ("grid_positions", "positions", "state", "backface_ratio"):
+            arrays[f"plan{i}_{name}"] = np.asarray(p[name])
+        plan_meta.append({"skipped_reason": p["skipped_reason"], "reasons": p["reasons"]})
+    meta = {"version": STATE_VERSION, "key": state.key, "spacing": c.spacing, "size": c.size,
+            "cache_stats": {k: v for k, v in c.stats.items() if k != "warnings"},
+            "cache_warnings": c.stats.get("warnings", []), "plans": plan_meta}
+    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    path = Path(out_dir) / STATE_FILE
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def load_transport_state(bake_dir: Path | str) -> TransportState:
+    """Read an earlier bake's `transport_state.npz`; SceneError when missing or unreadable."""
+    path = Path(bake_dir) / STATE_FILE
+    if not path.is_file():
+        raise SceneError(f"{bake_dir} holds no {STATE_FILE} (baked with keep_transport_state false, or by an "
+                         f"older version): bake again instead of relighting")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(bytes(data.pop("meta_json")).decode())
+    except (OSError, ValueError, KeyError) as exc:
+        raise SceneError(f"{path} is not a readable transport state: {exc}") from None
+    if meta.get("version") != STATE_VERSION:
+        raise SceneError(f"{path} is transport state version {meta.get('version')}, this build reads "
+                         f"{STATE_VERSION}: bake again")
+    kw = {name: data.get(f"cache_{name}") for name in _CACHE_ARRAYS}
+    valid, cut = kw.pop("valid"), {k: kw.pop(k) for k in ("cut_offset", "cut_plane", "cut_mask")}
+    cache = SurfaceCache(**kw, spacing=float(meta["spacing"]))
+    cache.valid = valid
+    cache.cut_offset, cache.cut_plane, cache.cut_mask = cut["cut_offset"], cut["cut_plane"], cut["cut_mask"]
+    cache.stats = {**meta["cache_stats"], "warnings": meta["cache_warnings"]}
+    if "members_point" in data:
+        cache.members = ClusterMembers(*(data[f"members_{n}"] for n in _MEMBER_ARRAYS))
+    transfer = miss = None
+    if "transfer_data" in data:
+        m = cache.size
+        transfer = sp.csr_matrix((data["transfer_data"], data["transfer_indices"], data["transfer_indptr"]),
+                                 shape=(m, m))
+        miss = data["miss"]
+    plans = []
+    for i, p in enumerate(meta["plans"]):
+        plans.append({**{n: data[f"plan{i}_{n}"] for n in ("grid_positions", "positions", "state",
+                                                           "backface_ratio")}, **p})
+    return TransportState(meta["key"], plans, cache, transfer, miss)
+
+
+def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,
+                 settings: dict | None = None, progress=None, should_cancel=None) -> dict:
+    """Bake `scene` (the earlier bake's geometry with other lights, emission strengths or sky)
+    into out_dir reusing the earlier bake's classification, surface cache and gather matrix.
+    Volumes, preset and settings are the earlier bake's; `settings` may change only
+    `LIGHT_ONLY_SETTINGS`. Raises SceneError when the geometry differs (a full bake is needed)."""
+    from .bake import bake_scene
+
+    earlier = Path(earlier_dir)
+    manifest_path = earlier / "manifest.json"
+    if not manifest_path.is_file():
+        raise SceneError(f"{earlier} is not a bake output folder (no manifest.json)")
+    manifest = json.loads(manifest_path.read_text())
+    overrides = dict(manifest.get("settings", {}))
+    for key, value in (settings or {}).items():
+        if key not in LIGHT_ONLY_SETTINGS and overrides.get(key) != value:
+            raise ValueError(f"setting {key!r} changes geometry-derived state: a relight may change only "
+                             f"{', '.join(LIGHT_ONLY_SETTINGS)}")
+        overrides[key] = value
+    specs = [{k: v[k] for k in ("name", "center", "half_extents", "rotation", "resolution", "priority",
+                                "blend_distance")} for v in manifest["volumes"]]
+    state = load_transport_state(earlier)
+    return bake_scene(scene, specs, out_dir, preset=manifest.get("preset", "default"), settings=overrides,
+                      cameras=cameras, progress=progress, should_cancel=should_cancel, reuse=state)

@@ -1,0 +1,81 @@
+"""Relight without re-bake (issue 12): an earlier bake's geometry-only state reused when only lights
+or emission strengths change, equal to a full bake of the relit scene; refused when geometry changes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from renderer.bake import bake_scene
+from renderer.relight import STATE_FILE, load_transport_state, relight_bake
+from renderer.scene_types import SceneError
+from tests import scenes
+
+VOLUME = [{"min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [3, 3, 3]}]
+
+
+def _moved_light(scene, position):
+    out = dataclasses.replace(scene, lights=[dataclasses.replace(scene.lights[0], position=np.asarray(position))])
+    out.source_hash = ""
+    return out
+
+
+def _sh(folder):
+    return np.load(folder / "probes.npz")["v0_sh"].astype(np.float64)
+
+
+def test_relight_after_moving_a_light_equals_a_full_bake(tmp_path):
+    first = scenes.cornell_room()
+    stats_a = bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
+    assert (tmp_path / "a" / STATE_FILE).is_file() and not stats_a["relight"]["reused_geometry"]
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    bake_scene(moved, VOLUME, tmp_path / "full", preset="draft")
+    stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit")
+    assert stats["relight"]["reused_geometry"] and stats["transport"]["gather_rays"] == 0
+    assert stats["relight"]["geometry_key"] == stats_a["relight"]["geometry_key"]
+    full, relit, before = _sh(tmp_path / "full"), _sh(tmp_path / "relit"), _sh(tmp_path / "a")
+    # the light moved: the probes changed a lot, and the relight follows the full bake
+    assert np.linalg.norm(full - before) > 0.05 * np.linalg.norm(full)
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+    a, b = json.loads((tmp_path / "full" / "manifest.json").read_text()), \
+        json.loads((tmp_path / "relit" / "manifest.json").read_text())
+    assert a["volumes"] == b["volumes"] and a["settings"] == b["settings"]
+
+
+def test_relight_after_changing_emission_equals_a_full_bake(tmp_path):
+    first = scenes.cornell_room(point_light=False, panel_radiance=10.0)
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
+    brighter = scenes.cornell_room(point_light=False, panel_radiance=3.0)
+    bake_scene(brighter, VOLUME, tmp_path / "full", preset="draft")
+    relight_bake(brighter, tmp_path / "a", tmp_path / "relit")
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+    np.testing.assert_allclose(relit, _sh(tmp_path / "a") * 0.3, rtol=1e-3, atol=1e-5)   # linear in emission
+
+
+def test_relight_of_an_unlit_bake_gathers_then(tmp_path):
+    dark = _moved_light(scenes.cornell_room(point_light=True, panel_radiance=0.0), [0.5, 1.6, -0.5])
+    dark.lights = []
+    bake_scene(dark, VOLUME, tmp_path / "a", preset="draft")
+    assert load_transport_state(tmp_path / "a").transfer is None
+    lit = scenes.cornell_room(point_light=True, panel_radiance=0.0)
+    bake_scene(lit, VOLUME, tmp_path / "full", preset="draft")
+    stats = relight_bake(lit, tmp_path / "a", tmp_path / "relit")
+    assert stats["transport"]["gather_rays"] > 0
+    np.testing.assert_allclose(_sh(tmp_path / "relit"), _sh(tmp_path / "full"), rtol=0, atol=1e-6)
+
+
+def test_relight_refuses_other_geometry_or_geometric_settings(tmp_path):
+    first = scenes.cornell_room()
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
+    moved_block = dataclasses.replace(first, triangles=first.triangles + np.array([0.0, 0.0, 1e-3]))
+    with pytest.raises(SceneError, match="bake again"):
+        relight_bake(moved_block, tmp_path / "a", tmp_path / "b")
+    with pytest.raises(ValueError, match="geometry-derived"):
+        relight_bake(first, tmp_path / "a", tmp_path / "c", settings={"gather_rays": 16})
+    bake_scene(first, VOLUME, tmp_path / "none", preset="draft", settings={"keep_transport_state": False})
+    with pytest.raises(SceneError, match="no transport_state"):
+        relight_bake(first, tmp_path / "none", tmp_path / "d")
