@@ -228,6 +228,44 @@ def cmd_bake(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_relight(args: argparse.Namespace) -> int:
+    """Bake the scene again reusing an earlier bake's geometry-only state (renderer/relight.py):
+    lights, emission strengths and the sky may differ, geometry may not."""
+    earlier = _bake_dir(args.dir)
+    settings = read_settings(args.settings)
+    cameras = [read_camera(c) for c in args.camera or []]
+    scene_path = Path(args.scene)
+    if not scene_path.is_file():
+        raise InputError(f"scene file not found: {args.scene}")
+    if scene_path.suffix.lower() not in (".glb", ".gltf"):
+        raise InputError(f"scene must be a .glb or .gltf file (got {scene_path.name})")
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {args.out} exists and is not a directory")
+    if out_dir.resolve() == earlier.resolve():
+        raise InputError("--out must be another folder than the earlier bake's")
+    from renderer.relight import relight_bake
+    from renderer.scene import load_scene
+
+    t0 = time.monotonic()
+    scene = load_scene(scene_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    progress = Progress()
+    try:
+        stats = relight_bake(scene, earlier, out_dir, cameras=cameras or None, settings=settings,
+                             progress=progress)
+    except ValueError as exc:
+        if type(exc).__name__ in ("SceneError", "VolumeError"):
+            raise
+        raise InputError(f"settings: {exc}") from None
+    finally:
+        progress.close()
+    print(summary_line(stats, scene, out_dir, time.monotonic() - t0, len(cameras)).replace("baked", "relit", 1))
+    for line in warning_lines(stats):
+        print(line)
+    return 0
+
+
 def warning_lines(stats: Any) -> list[str]:
     """'warning: ...' per entry of stats.json's `warnings` (budgets that bound, approximations)."""
     items = stats.get("warnings") if isinstance(stats, dict) else None
@@ -397,6 +435,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", action="append", metavar="CAMERA.json", help="a preview camera (repeatable)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("relight", help="bake again with other lights / emission, reusing an earlier bake's geometry")
+    p.add_argument("dir", metavar="DIR", help="the earlier bake's output folder (holds transport_state.npz)")
+    p.add_argument("--scene", required=True, metavar="SCENE", help=".glb or .gltf: the same geometry, relit")
+    p.add_argument("--settings", metavar="SETTINGS.json", help="light-only setting overrides (JSON object)")
+    p.add_argument("--camera", action="append", metavar="CAMERA.json", help="a preview camera (repeatable)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=cmd_relight)
 
     p = sub.add_parser("sample", help="irradiance at points with normals, from a bake")
     p.add_argument("dir", metavar="DIR", help="a bake output folder")

@@ -79,3 +79,26 @@ def test_relight_refuses_other_geometry_or_geometric_settings(tmp_path):
     bake_scene(first, VOLUME, tmp_path / "none", preset="draft", settings={"keep_transport_state": False})
     with pytest.raises(SceneError, match="no transport_state"):
         relight_bake(first, tmp_path / "none", tmp_path / "d")
+
+
+def test_cli_relight(tmp_path, capsys):
+    from service.cli import main
+    from tests.test_service_support import room_glb
+
+    (tmp_path / "room.glb").write_bytes(room_glb(panel_radiance=4.0))
+    (tmp_path / "dim.glb").write_bytes(room_glb(panel_radiance=1.0))
+    (tmp_path / "other.glb").write_bytes(room_glb(size=2.5))
+    volumes = tmp_path / "volumes.json"
+    volumes.write_text(json.dumps([{"min": [-0.6, 0.4, -0.6], "max": [0.6, 1.6, 0.6], "resolution": [2, 2, 2]}]))
+    assert main(["bake", str(tmp_path / "room.glb"), "--volumes", str(volumes), "--preset", "draft",
+                 "--out", str(tmp_path / "a")]) == 0
+    assert main(["relight", str(tmp_path / "a"), "--scene", str(tmp_path / "dim.glb"),
+                 "--out", str(tmp_path / "b")]) == 0
+    assert "relit" in capsys.readouterr().out
+    np.testing.assert_allclose(_sh(tmp_path / "b"), _sh(tmp_path / "a") / 4.0, rtol=1e-3, atol=1e-6)
+    assert main(["relight", str(tmp_path / "a"), "--scene", str(tmp_path / "other.glb"),
+                 "--out", str(tmp_path / "c")]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]   # after the progress lines
+    assert last.startswith("probebake: error: relight:") and "bake again" in last
+    assert main(["relight", str(tmp_path / "nowhere"), "--scene", str(tmp_path / "dim.glb"),
+                 "--out", str(tmp_path / "d")]) == 2
