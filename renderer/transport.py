@@ -914,8 +914,9 @@ def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matri
     ratio = 0.0
     bounces = 0
     scale_floor = 1e-3 * max(float(np.abs(source).mean()), 1e-300)
+    vector_dtype = np.float32 if transfer.dtype == np.float32 else np.float64   # no per-bounce upcast copy
     while bounces < max_bounces:
-        delta = albedo * (transfer @ delta)
+        delta = albedo * (transfer @ delta.astype(vector_dtype))
         x = x + delta
         bounces += 1
         norm = float(np.abs(delta).max())

@@ -39,6 +39,7 @@ from service.models import (
     BakeStatus,
     ErrorBody,
     ErrorInfo,
+    RelightCreate,
     SampleRequest,
     SampleResponse,
     SceneSummary,
@@ -320,6 +321,13 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
         "cameras": body.camera_specs(),
     }
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
+    return _submit_bake(ctx, owner, scene, request, plan, response)
+
+
+def _submit_bake(ctx: ServiceContext, owner: str, scene: SceneRecord, request: dict[str, Any],
+                 plan: dict[str, Any], response: Response) -> BakePublic:
+    """A cache hit (200), the same request already active, or a new queued bake (202)."""
+    settings = ctx.settings
     key = cache_key(scene.id, plan, ctx.renderer_version())
 
     hits = [h for h in ctx.store.find_succeeded(key) if (_output_dir(ctx, h) / "manifest.json").is_file()]
@@ -386,6 +394,39 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
     ctx.store.add_bake(rec)
     response.headers["Location"] = f"/v1/bakes/{bake_id}"
     return bake_public(rec)
+
+
+@router.post(
+    "/bakes/{bake_id}/relight",
+    status_code=202,
+    response_model=BakePublic,
+    tags=["bakes"],
+    summary="Bake a relit scene (other lights, emission or sky) reusing an earlier bake's geometry",
+    responses={200: {"model": BakePublic, "description": "cache hit"}, **_ERRORS},
+)
+def relight_bake(bake_id: BakeId, body: RelightCreate, response: Response, ctx: Ctx, owner: Owner) -> BakePublic:
+    earlier = _bake_for(ctx, bake_id, owner)
+    if earlier.status != "succeeded":
+        raise ApiError(409, "bake_not_finished", f"bake {bake_id} is {earlier.status}; relight a succeeded bake")
+    if not (_output_dir(ctx, earlier) / "transport_state.npz").is_file():
+        raise ApiError(409, "no_transport_state", f"bake {bake_id} kept no transport state "
+                       "(keep_transport_state false, or an older version): bake again instead")
+    scene = _scene_for(ctx, body.scene_id, owner)
+    if len(body.cameras) > ctx.settings.max_cameras:
+        raise ApiError(422, "too_many_cameras", f"{len(body.cameras)} cameras; the limit is {ctx.settings.max_cameras}")
+    from renderer.relight import LIGHT_ONLY_SETTINGS
+
+    before = earlier.request or {}
+    geometric = sorted(k for k, v in body.settings.items()
+                       if k not in LIGHT_ONLY_SETTINGS and (before.get("settings") or {}).get(k) != v)
+    if geometric:
+        raise ApiError(422, "relight_settings", f"settings {', '.join(geometric)} change geometry-derived state; a "
+                       f"relight may change only {', '.join(LIGHT_ONLY_SETTINGS)}")
+    # the relit bake equals a full bake of the same request with the new scene: it shares its cache key
+    request = {"volumes": before.get("volumes", "auto"), "preset": before.get("preset", "default"),
+               "settings": {**(before.get("settings") or {}), **body.settings}, "cameras": body.camera_specs()}
+    plan = plan_bake(request, scene.summary.get("bounds"), ctx.settings.max_probes_per_bake)
+    return _submit_bake(ctx, owner, scene, {**request, "relight_of": earlier.output_id}, plan, response)
 
 
 def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str, Any]:

@@ -186,6 +186,21 @@ class BakeCreate(BaseModel):
         return [c.to_spec() for c in self.cameras]
 
 
+class RelightCreate(BaseModel):
+    """POST /v1/bakes/{id}/relight: bake `scene_id` (the earlier bake's geometry with other lights,
+    emission strengths or sky) reusing the earlier bake's classification, surface cache and gather
+    matrix. Volumes and preset are the earlier bake's; `settings` may change light-only settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    scene_id: SceneId
+    settings: dict[str, JsonValue] = Field(default_factory=dict, description="light-only setting overrides")
+    cameras: list[CameraSpec] = Field(default_factory=list, description="one preview image per camera")
+
+    def camera_specs(self) -> list[dict[str, Any]]:
+        return [c.to_spec() for c in self.cameras]
+
+
 class BakeStatus(StrEnum):
     queued = "queued"
     running = "running"

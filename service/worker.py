@@ -30,6 +30,7 @@ import time
 import traceback
 import uuid
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -191,6 +192,10 @@ class Worker:
         if should_cancel():
             raise _Stop()
         request = claim.request
+        if request.get("relight_of"):   # reuse an earlier bake's geometry-only state (renderer/relight.py)
+            from renderer.relight import relight_bake
+
+            bake = partial(_relight, relight_bake, self.data_dir / "bakes" / str(request["relight_of"]))
         stats = bake(
             scene,
             request["volumes"],
@@ -292,6 +297,16 @@ class Worker:
         """Give a bake back to the queue without using up an attempt (graceful shutdown)."""
         self.store.release(claim)
         log.info("bake %s released back to the queue", claim.bake_id)
+
+
+def _relight(relight_bake, earlier_dir: Path, scene, volumes, out_dir, preset="default", settings=None,
+             cameras=None, progress=None, should_cancel=None):
+    """The bake callable's signature over renderer.relight.relight_bake (volumes, preset and the
+    geometric settings come from the earlier bake's manifest)."""
+    if not (earlier_dir / "manifest.json").is_file():
+        raise _Failure("relight_source_missing", "the earlier bake's outputs are no longer stored: bake again")
+    return relight_bake(scene, earlier_dir, out_dir, cameras=cameras, settings=settings, progress=progress,
+                        should_cancel=should_cancel)
 
 
 class _Failure(Exception):

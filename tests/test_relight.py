@@ -102,3 +102,46 @@ def test_cli_relight(tmp_path, capsys):
     assert last.startswith("probebake: error: relight:") and "bake again" in last
     assert main(["relight", str(tmp_path / "nowhere"), "--scene", str(tmp_path / "dim.glb"),
                  "--out", str(tmp_path / "d")]) == 2
+
+
+def test_http_relight_reuses_the_earlier_bake(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+    from service.worker import Worker
+    from tests.test_service_support import room_glb
+
+    settings = Settings(data=tmp_path / "data", workers=0, bake_callable="renderer.bake:bake_scene",
+                        poll_interval_s=0.02, progress_interval_s=0.0, heartbeat_interval_s=0.2)
+    with TestClient(create_app(settings)) as client:
+        ctx = client.app.state.ctx
+
+        def upload(data):
+            r = client.post("/v1/scenes", content=data, headers={"content-type": "model/gltf-binary"})
+            assert r.status_code in (200, 201), r.text
+            return r.json()["id"]
+
+        bright, dim, other = upload(room_glb(panel_radiance=4.0)), upload(room_glb(panel_radiance=1.0)), \
+            upload(room_glb(size=2.5))
+        volume = {"min": [-0.6, 0.4, -0.6], "max": [0.6, 1.6, 0.6], "resolution": [2, 2, 2]}
+        first = client.post("/v1/bakes", json={"scene_id": bright, "volumes": [volume], "preset": "draft"}).json()
+        assert client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim}).status_code == 409
+        assert Worker(ctx.settings, store=ctx.store).run_once()
+        r = client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim})
+        assert r.status_code == 202, r.text
+        assert client.post(f"/v1/bakes/{first['id']}/relight",
+                           json={"scene_id": dim, "settings": {"gather_rays": 8}}).status_code == 422
+        assert Worker(ctx.settings, store=ctx.store).run_once()
+        relit = client.get(f"/v1/bakes/{r.json()['id']}").json()
+        assert relit["status"] == "succeeded", relit
+        assert relit["stats"]["relight"]["reused_geometry"]
+        a = np.load(tmp_path / "data" / "bakes" / first["id"] / "probes.npz")["v0_sh"]
+        b = np.load(tmp_path / "data" / "bakes" / r.json()["id"] / "probes.npz")["v0_sh"]
+        np.testing.assert_allclose(b, a / 4.0, rtol=1e-3, atol=1e-6)
+        # the same relit request again is a cache hit; other geometry fails with a message
+        assert client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim}).status_code == 200
+        r = client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": other})
+        assert Worker(ctx.settings, store=ctx.store).run_once()
+        failed = client.get(f"/v1/bakes/{r.json()['id']}").json()
+        assert failed["status"] == "failed" and "bake again" in failed["error"]["message"]
