@@ -29,9 +29,9 @@ from .settings import BakeSettings
 from .sh import dering_irradiance
 from .transport import (
     build_surface_cache,
+    cache_punctual_irradiance,
     direct_emitter_irradiance,
     gather_matrix,
-    punctual_irradiance,
     refresh_cache_emission,
     select_emitters,
     solve_bounces,
@@ -174,12 +174,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                                                        eps)
         e_punct = np.zeros((cache.size, 3))
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
-        mem = cache.members
         for k, light in enumerate(scene.lights):
-            e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
-            if mem is not None:   # a cluster's light is its members' mean (shadows fall within a cell)
-                e = cache.average_over_members(
-                    e, punctual_irradiance(mem.position, mem.normal, [light], origin, caster, eps))
+            e = cache_punctual_irradiance(cache, light, origin, caster, eps)
             e_punct += e
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")

@@ -772,6 +772,17 @@ _EARLY_STRIDE = 4        # gather: every 4th ray of the set first; points these 
 _EARLY_BURIED = 0.75     # ... when more than this fraction of those rays hit back faces
 
 
+def cache_punctual_irradiance(cache: SurfaceCache, light, origin: np.ndarray, caster: RayCaster,
+                              eps: float) -> np.ndarray:
+    """(M, 3) irradiance from one punctual light at the cache points; a cluster point's is the mean
+    over its members (shadows fall within a cell)."""
+    e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
+    mem = cache.members
+    if mem is not None and len(mem.point):
+        e = cache.average_over_members(e, punctual_irradiance(mem.position, mem.normal, [light], origin, caster, eps))
+    return e
+
+
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
                   eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
