@@ -187,7 +187,6 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             transfer, miss, gather_rays = reuse.transfer, reuse.miss, 0
         elif lit:
             transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
-            transfer = transfer.astype(np.float32)   # as transport_state.npz holds it: a relight solves the same
         if lit:
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
                       + cache.albedo * miss[:, None] * scene.environment[None, :])

@@ -785,8 +785,8 @@ def cache_punctual_irradiance(cache: SurfaceCache, light, origin: np.ndarray, ca
 
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
                   eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
-    """Trace `rays` cosine rays per cache point. Returns T (M x M, rows sum to the hit fraction),
-    the miss fraction (M,) and the number of rays traced; marks `cache.valid`.
+    """Trace `rays` cosine rays per cache point. Returns T (M x M float32 CSR, rows sum to the hit
+    fraction), the miss fraction (M,) and the number of rays traced; marks `cache.valid`.
 
     Two passes per chunk: every `_EARLY_STRIDE`-th ray of the shared set first; a point more than
     `_EARLY_BURIED` of whose early rays hit back faces is buried (inside other geometry: half of
@@ -843,12 +843,13 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     for k, (start, stop, point, idx, w, scale) in enumerate(records):
         w = renormalise_valid(idx, w.astype(np.float64), cache.valid) * scale[point, None]
         keep = (w > 0).ravel()
-        block = sp.csr_matrix((w.ravel()[keep], (np.repeat(point, 3)[keep], idx.ravel()[keep])),
-                              shape=(stop - start, m))
+        # float32 weights (a ray's weight is 1/rays; rounding ~6e-8 of it): half the memory of float64
+        block = sp.csr_matrix((w.ravel()[keep].astype(np.float32), (np.repeat(point, 3)[keep], idx.ravel()[keep])),
+                              shape=(stop - start, m), dtype=np.float32)
         block.sum_duplicates()
         blocks.append(block)
         records[k] = None
-    matrix = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((m, m))
+    matrix = sp.vstack(blocks, format="csr", dtype=np.float32) if blocks else sp.csr_matrix((m, m), dtype=np.float32)
     return matrix, miss, traced_total
 
 
