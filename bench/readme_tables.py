@@ -104,12 +104,14 @@ def preview_error(data: dict) -> str:
 def large_scene(data: dict) -> str:
     err = data.get("sh_rel_err")
     ref = data.get("mitsuba_16k") or {}
-    lines = ["| scene | triangles | probes | bake seconds | peak RSS | cache points | sh_rel_err | "
-             "Mitsuba 16k rays/probe |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| scene | triangles | probes | bake seconds | of which transport / capture | peak RSS | cache points | "
+             "sh_rel_err | Mitsuba 16k rays/probe |", "|---|---|---|---|---|---|---|---|---|"]
     rss = data.get("bake_peak_rss_bytes") or data.get("peak_rss_bytes") or 0
     mitsuba = ref.get("sh_rel_err") if isinstance(ref, dict) else None
+    t = data.get("timings") or {}
+    split = f"{t.get('cache', 0) + t.get('direct', 0) + t.get('transport', 0):.0f} / {t.get('capture', 0):.0f}"
     lines.append(f"| {data.get('scene', 'sponza')} | {data.get('triangles', 0):,} | "
-                 f"{data.get('probes_captured', '-')} | {data.get('seconds', 0):.0f} | "
+                 f"{data.get('probes_captured', '-')} | {data.get('seconds', 0):.0f} | {split} | "
                  f"{rss / 2**30:.2f} GiB | {data.get('cache_points', '-')} | "
                  f"{_pct(err) if err is not None else '-'} | {_pct(mitsuba) if mitsuba is not None else '-'} |")
     return "\n".join(lines)
@@ -138,9 +140,40 @@ def rays(data: dict) -> str:
     return "\n".join(lines)
 
 
+def transport_cost(data: dict) -> str:
+    lines = ["| scene | triangles | cache points (before / after) | transport s (before / after) | "
+             "us per point (before / after) | us per triangle (before / after) | sh_rel_err (before / after) |",
+             "|---|---|---|---|---|---|---|"]
+    before = {r["scene"]: r for r in (data.get("before") or {}).get("rows", [])}
+
+    def pair(b, a, fmt):
+        return f"{fmt(b) if b is not None else '-'} / {fmt(a) if a is not None else '-'}"
+    for r in data.get("after", {}).get("rows", []):
+        b = before.get(r["scene"], {})
+        lines.append(f"| {r['scene']} | {r['triangles']:,} | {pair(b.get('cache_points'), r['cache_points'], str)} | "
+                     f"{pair(b.get('transport_seconds'), r['transport_seconds'], lambda x: f'{x:.2f}')} | "
+                     f"{pair(b.get('us_per_cache_point'), r['us_per_cache_point'], lambda x: f'{x:.0f}')} | "
+                     f"{pair(b.get('us_per_triangle'), r['us_per_triangle'], lambda x: f'{x:.0f}')} | "
+                     f"{pair(b.get('sh_rel_err'), r.get('sh_rel_err'), _pct)} |")
+    src = (data.get("before") or {}).get("commit")
+    if src:
+        lines.append(f"\nBefore: commit `{src[:10]}` ({data['before'].get('source')}).")
+    return "\n".join(lines)
+
+
+def relight(data: dict) -> str:
+    lines = ["| scene | triangles | probes | full bake s | relight s | speed-up | relight vs full | "
+             "sh_rel_err full / relight | light move changed probes by |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['probes']} | {r['full_bake_seconds']:.2f} | "
+                     f"{r['relight_seconds']:.2f} | {r['speedup']:.1f}x | {r['relight_vs_full']:.1e} | "
+                     f"{_pct(r['sh_rel_err_full'])} / {_pct(r['sh_rel_err_relight'])} | {_pct(r['moved_vs_first'])} |")
+    return "\n".join(lines)
+
+
 TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays, "stability": stability}
+          "rays": rays, "stability": stability, "transport_cost": transport_cost, "relight": relight}
 
 
 def render_block(name: str) -> str:
