@@ -27,7 +27,6 @@ import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 HERE = Path(__file__).resolve()
-SKIP_DEFAULT = ()
 
 
 def _scenes(only: set[str] | None):
@@ -77,26 +76,23 @@ def measure_one(name: str, preset: str, gt_rays: int) -> dict:
     return row
 
 
-def run_all(preset: str, gt_rays: int, only: set[str] | None, source: Path | None) -> list[dict]:
-    """Each scene in its own process (peak RSS per bake); `source`: the checkout whose renderer runs."""
-    rows = []
-    names = [n for n, _ in _scenes(only)]
+def _run_one(name: str, preset: str, gt_rays: int, source: Path | None) -> dict | None:
+    """One scene in its own process (peak RSS per bake); `source`: the checkout whose renderer runs."""
     env = dict(os.environ)
     root = Path(source).resolve() if source else HERE.parent.parent
     env["PYTHONPATH"] = str(root) + (os.pathsep + str(HERE.parent.parent) if source else "")
-    for name in names:
-        cmd = [sys.executable, str(HERE), "--one", name, "--preset", preset, "--gt-rays", str(gt_rays)]
-        proc = subprocess.run(cmd, env=env, cwd=str(root), capture_output=True, text=True)
-        if proc.returncode != 0:
-            print(f"{name}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
-            continue
-        row = json.loads(proc.stdout.strip().splitlines()[-1])
-        rows.append(row)
-        print(f"  {name:22s} {row['triangles']:>8d} tris {row['cache_points']:>8d} pts  transport "
-              f"{row['transport_seconds']:7.2f} s  {row['us_per_cache_point']:7.1f} us/pt  "
-              f"{row['us_per_triangle']:7.1f} us/tri  sh_rel_err {row.get('sh_rel_err', float('nan')):.4f}",
-              file=sys.stderr, flush=True)
-    return rows
+    cmd = [sys.executable, str(HERE), "--one", name, "--preset", preset, "--gt-rays", str(gt_rays)]
+    proc = subprocess.run(cmd, env=env, cwd=str(root), capture_output=True, text=True)
+    if proc.returncode != 0:
+        print(f"{name}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
+        return None
+    row = json.loads(proc.stdout.strip().splitlines()[-1])
+    label = "before" if source else "after"
+    print(f"  {label:6s} {name:22s} {row['triangles']:>8d} tris {row['cache_points']:>8d} pts  "
+          f"transport {row['transport_seconds']:7.2f} s  {row['us_per_cache_point']:7.1f} us/pt  "
+          f"{row['us_per_triangle']:7.1f} us/tri  sh_rel_err {row.get('sh_rel_err', float('nan')):.4f}",
+          file=sys.stderr, flush=True)
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -119,14 +115,21 @@ def main(argv: list[str] | None = None) -> int:
 
     only = set(args.scenes.split(",")) if args.scenes else None
     result = {**git_commit(), "machine": machine_info(), "preset": args.preset, "gt_rays": args.gt_rays}
+    before, after = [], []
     if args.before:
-        print(f"before ({args.before}):", file=sys.stderr)
-        before_commit = subprocess.run(["git", "-C", args.before, "rev-parse", "HEAD"], capture_output=True,
-                                       text=True).stdout.strip()
-        result["before"] = {"source": str(args.before), "commit": before_commit,
-                            "rows": run_all(args.preset, args.gt_rays, only, Path(args.before))}
-    print("after (this checkout):", file=sys.stderr)
-    result["after"] = {"rows": run_all(args.preset, args.gt_rays, only, None)}
+        result["before"] = {"source": str(args.before), "rows": before,
+                            "commit": subprocess.run(["git", "-C", args.before, "rev-parse", "HEAD"],
+                                                     capture_output=True, text=True).stdout.strip()}
+    result["after"] = {"rows": after}
+    # before and after alternate scene by scene, so that a change in the machine's load hits both alike
+    for name in [n for n, _ in _scenes(only)]:
+        if args.before:
+            row = _run_one(name, args.preset, args.gt_rays, Path(args.before))
+            if row is not None:
+                before.append(row)
+        row = _run_one(name, args.preset, args.gt_rays, None)
+        if row is not None:
+            after.append(row)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2, default=float))

@@ -814,7 +814,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         spin = frames[start:stop].copy()
         spin[:, 0] = c[:, None] * frames[start:stop, 0] + s[:, None] * frames[start:stop, 1]
         spin[:, 1] = -s[:, None] * frames[start:stop, 0] + c[:, None] * frames[start:stop, 1]
-        dirs = np.einsum("rk,mkj->mrj", local, spin)
+        dirs = np.matmul(local[None], spin)        # (n, rays, 3): the local set in each spun frame
         origin = np.repeat(cache.position[start:stop] + cache.normal[start:stop] * eps, rays, axis=0)
         if sampler is not None:   # a cluster's rays leave from its members, by area, each in its own frame
             dirs, origin = sampler.rays(start, stop, local, phi, dirs, origin, eps)
