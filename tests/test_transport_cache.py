@@ -247,3 +247,32 @@ def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng):
     agree = np.concatenate(agree)
     assert agree.mean() > 0.99, agree.mean()
     assert np.concatenate(moved).mean() > 0.01     # the cuts changed what some texels show
+
+
+def test_two_pass_gather_keeps_visible_rows_and_stops_early_on_buried_points(gpu, monkeypatch):
+    """A block sunk into a floor buries the floor's lattice points under it. The two-pass gather
+    (every 4th ray first, buried points stop there) gives the visible points the same rows as one
+    pass over all rays, marks the buried ones invalid in both, and traces fewer rays."""
+    import renderer.transport as T
+
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    block = scenes.box_triangles([-1.0, -0.5, -1.0], [0.6, 0.8, 0.6])     # its bottom half under the floor
+    light = Light("point", color=np.ones(3), intensity=10.0, position=np.array([0.0, 2.7, 0.0]))
+    scene = scenes.make_scene([(room, WHITE), (block, WHITE)], lights=[light])
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    caster = make_ray_caster(gpu, scene.triangles, "embree")
+    two = build_surface_cache(scene, scene.triangles, s, diagonal)
+    one = build_surface_cache(scene, scene.triangles, s, diagonal)
+    t2, miss2, rays2 = gather_matrix(two, caster, 64, np.random.default_rng(5), 1e-4)
+    monkeypatch.setattr(T, "_EARLY_STRIDE", 1)                           # every ray in the first pass
+    t1, miss1, rays1 = gather_matrix(one, caster, 64, np.random.default_rng(5), 1e-4)
+    assert rays1 == 64 * one.size and rays2 < rays1
+    buried = one.valid == 0
+    assert buried.sum() > 20 and (two.valid[~buried] == 1).mean() > 0.99
+    visible = np.nonzero(~buried & (two.valid == 1))[0]
+    diff = abs(t2[visible] - t1[visible]).max()
+    assert diff < 1e-6, diff
+    np.testing.assert_allclose(miss2[visible], miss1[visible])
+    # the buried points the first pass found keep that pass's rays only (rows of 16 rays' weights)
+    assert (two.valid[buried] == 0).all()
