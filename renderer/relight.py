@@ -87,6 +87,23 @@ _CACHE_ARRAYS = ("tri_base", "tri_level", "position", "normal", "triangle", "alb
 _MEMBER_ARRAYS = ("point", "triangle", "area", "position", "normal")
 
 
+def _narrow(a: np.ndarray) -> np.ndarray:
+    """Integer arrays in the smallest of uint8 / int32 that holds them exactly (floats untouched:
+    a relight must see the very same positions and planes); `_widen` restores int64."""
+    if a.dtype.kind not in "iu" or not a.size:
+        return a
+    lo, hi = int(a.min()), int(a.max())
+    for dtype in (np.uint8, np.int32):
+        info = np.iinfo(dtype)
+        if info.min <= lo and hi <= info.max:
+            return a.astype(dtype)
+    return a
+
+
+def _widen(a: np.ndarray | None) -> np.ndarray | None:
+    return a.astype(np.int64) if a is not None and a.dtype.kind in "iu" else a
+
+
 def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     """Write `transport_state.npz` into out_dir (no pickled objects)."""
     arrays: dict[str, np.ndarray] = {}
@@ -94,10 +111,10 @@ def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     for name in _CACHE_ARRAYS:
         value = getattr(c, name)
         if value is not None:
-            arrays[f"cache_{name}"] = np.asarray(value)
+            arrays[f"cache_{name}"] = _narrow(np.asarray(value))
     if c.members is not None:
         for name in _MEMBER_ARRAYS:
-            arrays[f"members_{name}"] = np.asarray(getattr(c.members, name))
+            arrays[f"members_{name}"] = _narrow(np.asarray(getattr(c.members, name)))
     if state.transfer is not None:
         t = state.transfer.tocsr()
         arrays.update(transfer_data=t.data.astype(np.float32), transfer_indices=t.indices.astype(np.int32),
@@ -133,14 +150,14 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     if meta.get("version") != STATE_VERSION:
         raise SceneError(f"{path} is transport state version {meta.get('version')}, this build reads "
                          f"{STATE_VERSION}: bake again")
-    kw = {name: data.get(f"cache_{name}") for name in _CACHE_ARRAYS}
+    kw = {name: _widen(data.get(f"cache_{name}")) for name in _CACHE_ARRAYS}
     valid, cut = kw.pop("valid"), {k: kw.pop(k) for k in ("cut_offset", "cut_plane", "cut_mask")}
     cache = SurfaceCache(**kw, spacing=float(meta["spacing"]))
     cache.valid = valid
     cache.cut_offset, cache.cut_plane, cache.cut_mask = cut["cut_offset"], cut["cut_plane"], cut["cut_mask"]
     cache.stats = {**meta["cache_stats"], "warnings": meta["cache_warnings"]}
     if "members_point" in data:
-        cache.members = ClusterMembers(*(data[f"members_{n}"] for n in _MEMBER_ARRAYS))
+        cache.members = ClusterMembers(*(_widen(data[f"members_{n}"]) for n in _MEMBER_ARRAYS))
     transfer = miss = None
     if "transfer_data" in data:
         m = cache.size
