@@ -142,8 +142,8 @@ def rays(data: dict) -> str:
 
 def transport_cost(data: dict) -> str:
     lines = ["| scene | triangles | cache points (before / after) | transport s (before / after) | "
-             "us per point (before / after) | us per triangle (before / after) | sh_rel_err (before / after) |",
-             "|---|---|---|---|---|---|---|"]
+             "us per point (before / after) | us per triangle (before / after) | bake CPU s (before / after) | "
+             "sh_rel_err (before / after) |", "|---|---|---|---|---|---|---|---|"]
     before = {r["scene"]: r for r in (data.get("before") or {}).get("rows", [])}
 
     def pair(b, a, fmt):
@@ -154,6 +154,7 @@ def transport_cost(data: dict) -> str:
                      f"{pair(b.get('transport_seconds'), r['transport_seconds'], lambda x: f'{x:.2f}')} | "
                      f"{pair(b.get('us_per_cache_point'), r['us_per_cache_point'], lambda x: f'{x:.0f}')} | "
                      f"{pair(b.get('us_per_triangle'), r['us_per_triangle'], lambda x: f'{x:.0f}')} | "
+                     f"{pair(b.get('bake_cpu_seconds'), r.get('bake_cpu_seconds'), lambda x: f'{x:.1f}')} | "
                      f"{pair(b.get('sh_rel_err'), r.get('sh_rel_err'), _pct)} |")
     src = (data.get("before") or {}).get("commit")
     if src:
@@ -162,11 +163,12 @@ def transport_cost(data: dict) -> str:
 
 
 def relight(data: dict) -> str:
-    lines = ["| scene | triangles | probes | full bake s | relight s | speed-up | relight vs full | "
+    lines = ["| scene | triangles | probes | full bake s | relight s | speed-up (wall / CPU) | relight vs full | "
              "sh_rel_err full / relight | light move changed probes by |", "|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['probes']} | {r['full_bake_seconds']:.2f} | "
-                     f"{r['relight_seconds']:.2f} | {r['speedup']:.1f}x | {r['relight_vs_full']:.1e} | "
+                     f"{r['relight_seconds']:.2f} | {r['speedup']:.1f}x / {r.get('cpu_speedup', 0):.1f}x | "
+                     f"{r['relight_vs_full']:.1e} | "
                      f"{_pct(r['sh_rel_err_full'])} / {_pct(r['sh_rel_err_relight'])} | {_pct(r['moved_vs_first'])} |")
     return "\n".join(lines)
 

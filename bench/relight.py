@@ -64,12 +64,12 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             bake_scene(case.scene, case.volumes, tmp / "first", preset=args.preset)
             first_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             full_stats = bake_scene(moved, case.volumes, tmp / "full", preset=args.preset)
-            full_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            full_s, full_cpu = time.perf_counter() - t0, time.process_time() - c0
+            t0, c0 = time.perf_counter(), time.process_time()
             relit_stats = relight_bake(moved, tmp / "first", tmp / "relit")
-            relit_s = time.perf_counter() - t0
+            relit_s, relit_cpu = time.perf_counter() - t0, time.process_time() - c0
             state_bytes = (tmp / "first" / "transport_state.npz").stat().st_size
             full, relit, first = (np.load(tmp / d / "probes.npz") for d in ("full", "relit", "first"))
             keep = np.asarray(full["v0_state"]) <= 1
@@ -81,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         row = {"scene": case.name, "triangles": int(case.scene.triangle_count), "probes": int(keep.sum()),
                "first_bake_seconds": round(first_s, 3), "full_bake_seconds": round(full_s, 3),
                "relight_seconds": round(relit_s, 3), "speedup": round(full_s / max(relit_s, 1e-9), 2),
+               "full_bake_cpu_seconds": round(full_cpu, 3), "relight_cpu_seconds": round(relit_cpu, 3),
+               "cpu_speedup": round(full_cpu / max(relit_cpu, 1e-9), 2),
                "relight_vs_full": float(np.linalg.norm(sh_relit - sh_full) / max(np.linalg.norm(sh_full), 1e-300)),
                "moved_vs_first": float(np.linalg.norm(sh_full - sh_first) / max(np.linalg.norm(sh_full), 1e-300)),
                "sh_rel_err_full": metrics.sh_rel_err(sh_full, gt.sh),
@@ -88,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
                "state_bytes": int(state_bytes), "full_timings": full_stats["timings"],
                "relight_timings": relit_stats["timings"]}
         rows.append(row)
-        print(f"{case.name:22s} full {full_s:6.2f} s  relight {relit_s:6.2f} s  x{row['speedup']:.1f}  "
+        print(f"{case.name:22s} full {full_s:6.2f} s  relight {relit_s:6.2f} s  x{row['speedup']:.1f} "
+              f"(CPU x{row['cpu_speedup']:.1f})  "
               f"relight vs full {row['relight_vs_full']:.1e}  sh_rel_err {row['sh_rel_err_relight']:.4f} "
               f"(moving the light changed the probes by {row['moved_vs_first']:.1%})", flush=True)
     result = {**git_commit(), "machine": machine_info(), "preset": args.preset, "gt_rays": args.gt_rays,

@@ -3,7 +3,8 @@
 Per scene (bench.run's procedural and shared scenes, plus Sponza as bench.large_scene builds it),
 one whole bake at the default preset of a 2 x 2 x 2 lattice (the probe-count-independent part
 dominates), timed per stage from stats.json: `cache` (layout, buried sides, lattice cuts),
-`direct` (emitters, punctual lights) and `transport` (gather rays, matrix, bounces). Reported:
+`direct` (emitters, punctual lights) and `transport` (gather rays, matrix, bounces), and the
+bake's process CPU time (all threads: steadier than wall time on a shared machine). Reported:
 cache points, gather rays, seconds, seconds per cache point and per triangle, peak RSS (each bake
 in its own process), and the probes' sh_rel_err against the bench reference at --gt-rays per probe
 (so that a cheaper transport that is less accurate shows it). `--before DIR` measures the same
@@ -54,9 +55,9 @@ def measure_one(name: str, preset: str, gt_rays: int) -> dict:
 
     scene = dict(_scenes({name}))[name]
     with tempfile.TemporaryDirectory(prefix="probebake-cost-") as out:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         stats = bake_scene(scene, _volume(scene.bounds), out, preset=preset)
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         data = np.load(Path(out) / "probes.npz")
         keep = np.asarray(data["v0_state"]) <= 1
         sh = np.asarray(data["v0_sh"], np.float64)[keep]
@@ -66,7 +67,8 @@ def measure_one(name: str, preset: str, gt_rays: int) -> dict:
     points = int(stats["surface_cache"]["points"])
     row = {"scene": name, "triangles": int(scene.triangle_count), "cache_points": points,
            "gather_rays": int(stats["transport"].get("gather_rays", 0)), "bounces": stats["transport"].get("bounces"),
-           "bake_seconds": round(seconds, 3), "timings": t, "transport_seconds": round(transport_s, 3),
+           "bake_seconds": round(seconds, 3), "bake_cpu_seconds": round(cpu, 3),
+           "timings": t, "transport_seconds": round(transport_s, 3),
            "us_per_cache_point": round(1e6 * transport_s / max(points, 1), 2),
            "us_per_triangle": round(1e6 * transport_s / max(scene.triangle_count, 1), 2),
            "peak_rss_bytes": stats.get("peak_rss_bytes"), "probes": int(len(sh))}
@@ -90,7 +92,7 @@ def _run_one(name: str, preset: str, gt_rays: int, source: Path | None) -> dict 
     label = "before" if source else "after"
     print(f"  {label:6s} {name:22s} {row['triangles']:>8d} tris {row['cache_points']:>8d} pts  "
           f"transport {row['transport_seconds']:7.2f} s  {row['us_per_cache_point']:7.1f} us/pt  "
-          f"{row['us_per_triangle']:7.1f} us/tri  sh_rel_err {row.get('sh_rel_err', float('nan')):.4f}",
+          f"{row['us_per_triangle']:7.1f} us/tri  cpu {row['bake_cpu_seconds']:6.2f} s  sh_rel_err {row.get('sh_rel_err', float('nan')):.4f}",
           file=sys.stderr, flush=True)
     return row
 
