@@ -92,7 +92,8 @@ def _run_one(name: str, preset: str, gt_rays: int, source: Path | None) -> dict 
     label = "before" if source else "after"
     print(f"  {label:6s} {name:22s} {row['triangles']:>8d} tris {row['cache_points']:>8d} pts  "
           f"transport {row['transport_seconds']:7.2f} s  {row['us_per_cache_point']:7.1f} us/pt  "
-          f"{row['us_per_triangle']:7.1f} us/tri  cpu {row['bake_cpu_seconds']:6.2f} s  sh_rel_err {row.get('sh_rel_err', float('nan')):.4f}",
+          f"{row['us_per_triangle']:7.1f} us/tri  cpu {row['bake_cpu_seconds']:6.2f} s  "
+          f"sh_rel_err {row.get('sh_rel_err', float('nan')):.4f}",
           file=sys.stderr, flush=True)
     return row
 
