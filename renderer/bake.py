@@ -23,7 +23,7 @@ from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
-from .relight import TransportState, geometry_key, save_transport_state, state_from_bake
+from .relight import TransportState, emitter_key, geometry_key, save_transport_state, state_from_bake
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
@@ -170,8 +170,13 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                            f"rasterised, with aliasing and noise) instead of analytic: {binding}="
                            f"{getattr(s, binding)} allows {emitters.count}; raise {binding}"})
         stages.begin("direct", 0.10)
-        e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
-                                                       eps)
+        e_key = emitter_key(emitters, s)
+        same_emitters = reuse is not None and reuse.emitter_key == e_key and reuse.emitter_irradiance is not None
+        if same_emitters:   # a relight that changed no emitter: their shadowed light is the earlier bake's
+            e_emit, emit_stats = reuse.emitter_irradiance, dict(reuse.emitter_stats or {})
+        else:
+            e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
+                                                           eps)
         e_punct = np.zeros((cache.size, 3))
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
         for k, light in enumerate(scene.lights):
@@ -221,23 +226,29 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
-        for plan in plans:
+        probe_emitter = []   # per volume (N, 9, 3): the analytic emitters' part of each probe's SH
+        for vi, plan in enumerate(plans):
             rows = np.nonzero(plan.captured)[0]
             n = len(plan.grid_positions)
             sh = np.zeros((n, 9, 3))
             dist_sh = np.zeros((n, 9, 2))
             moments = np.zeros((n, s.depth_resolution, s.depth_resolution, 2))
+            e_sh = np.zeros((n, 9, 3))
+            reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse.probe_emitter_sh is not None else None
             for start in range(0, len(rows), s.batch_probes):
                 batch = rows[start:start + s.batch_probes]
                 local = plan.positions[batch] - origin
                 b_sh, b_dsh, b_mom = capture.capture(local)
-                b_sh += probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                e_sh[batch] = reuse_sh[batch] if reuse_sh is not None else \
+                    probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                b_sh += e_sh[batch]
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
                 sh[batch], dist_sh[batch], moments[batch] = b_sh, b_dsh, b_mom
                 done += len(batch)
                 stages.report(0.30 + 0.65 * done / total_captured, "capture")
             results.append((plan, sh, dist_sh, moments))
+            probe_emitter.append(e_sh)
         stats["rays_traced"] = int(caster.rays_traced)
 
     stages.begin("write", 0.95)
@@ -291,7 +302,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "transport": {**convergence, "gather_rays_per_point": s.gather_rays, "gather_rays": int(gather_rays),
                       "tolerance": s.bounce_tolerance},
         "include_punctual_direct": s.include_punctual_direct,
-        "relight": {"reused_geometry": reuse is not None, "geometry_key": key,
+        "relight": {"reused_geometry": reuse is not None, "geometry_key": key, "reused_emitter_light": same_emitters,
                     "state_written": bool(s.keep_transport_state)},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
         "warnings": warnings,
@@ -307,7 +318,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     }
     write_probe_files(out_dir, arrays, manifest)
     if s.keep_transport_state:
-        save_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss))
+        save_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key, e_emit, emit_stats,
+                                                      probe_emitter))
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)

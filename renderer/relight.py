@@ -69,6 +69,13 @@ class TransportState:
     cache: SurfaceCache
     transfer: sp.csr_matrix | None
     miss: np.ndarray | None
+    # analytic emitters' shadowed light (cache points (M, 3), each volume's probes (N, 9, 3)), valid
+    # while `emitter_key` (which triangles, their radiance, the sample counts) is unchanged: a moved
+    # point light leaves it as it was
+    emitter_key: str = ""
+    emitter_irradiance: np.ndarray | None = None
+    emitter_stats: dict | None = None
+    probe_emitter_sh: list | None = None
 
     def apply_plans(self, volumes) -> list[ProbePlan]:
         """ProbePlans for `volumes` (the parsed specs the key was made from)."""
@@ -76,10 +83,22 @@ class TransportState:
                           p["skipped_reason"], dict(p["reasons"])) for vol, p in zip(volumes, self.plans, strict=True)]
 
 
-def state_from_bake(key: str, plans: list[ProbePlan], cache: SurfaceCache, transfer, miss) -> TransportState:
+def emitter_key(emitters, settings: BakeSettings) -> str:
+    """SHA-256 over what the analytic emitters' shadowed light depends on besides geometry."""
+    h = hashlib.sha256(b"probebake-emitters-1")
+    h.update(np.asarray(emitters.ids, np.int64).tobytes())
+    h.update(np.asarray(emitters.radiance, np.float64).tobytes())
+    h.update(np.packbits(np.asarray(emitters.gathered, bool)).tobytes())
+    h.update(json.dumps([settings.emitter_shadow_samples, settings.probe_emitter_samples, settings.seed]).encode())
+    return h.hexdigest()
+
+
+def state_from_bake(key: str, plans: list[ProbePlan], cache: SurfaceCache, transfer, miss, emitters_key: str = "",
+                    emitter_irradiance=None, emitter_stats=None, probe_emitter_sh=None) -> TransportState:
     return TransportState(key, [{"grid_positions": p.grid_positions, "positions": p.positions, "state": p.state,
                                  "backface_ratio": p.backface_ratio, "skipped_reason": p.skipped_reason,
-                                 "reasons": dict(p.reasons)} for p in plans], cache, transfer, miss)
+                                 "reasons": dict(p.reasons)} for p in plans], cache, transfer, miss,
+                          emitters_key, emitter_irradiance, emitter_stats, probe_emitter_sh)
 
 
 _CACHE_ARRAYS = ("tri_base", "tri_level", "position", "normal", "triangle", "albedo", "emission", "valid",
@@ -119,14 +138,19 @@ def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
         t = state.transfer.tocsr()
         arrays.update(transfer_data=t.data.astype(np.float32), transfer_indices=t.indices.astype(np.int32),
                       transfer_indptr=t.indptr.astype(np.int64), miss=np.asarray(state.miss, np.float64))
+    if state.emitter_irradiance is not None:
+        arrays["emitter_irradiance"] = np.asarray(state.emitter_irradiance, np.float64)
     plan_meta = []
     for i, p in enumerate(state.plans):
         for name in ("grid_positions", "positions", "state", "backface_ratio"):
             arrays[f"plan{i}_{name}"] = np.asarray(p[name])
+        if state.probe_emitter_sh is not None:
+            arrays[f"plan{i}_emitter_sh"] = np.asarray(state.probe_emitter_sh[i], np.float64)
         plan_meta.append({"skipped_reason": p["skipped_reason"], "reasons": p["reasons"]})
     meta = {"version": STATE_VERSION, "key": state.key, "spacing": c.spacing, "size": c.size,
             "cache_stats": {k: v for k, v in c.stats.items() if k != "warnings"},
-            "cache_warnings": c.stats.get("warnings", []), "plans": plan_meta}
+            "cache_warnings": c.stats.get("warnings", []), "plans": plan_meta,
+            "emitter_key": state.emitter_key, "emitter_stats": state.emitter_stats}
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     path = Path(out_dir) / STATE_FILE
     tmp = path.with_suffix(".tmp.npz")
@@ -168,7 +192,10 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     for i, p in enumerate(meta["plans"]):
         plans.append({**{n: data[f"plan{i}_{n}"] for n in ("grid_positions", "positions", "state",
                                                            "backface_ratio")}, **p})
-    return TransportState(meta["key"], plans, cache, transfer, miss)
+    emitter_sh = [data[f"plan{i}_emitter_sh"] for i in range(len(plans))] \
+        if plans and all(f"plan{i}_emitter_sh" in data for i in range(len(plans))) else None
+    return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
+                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,

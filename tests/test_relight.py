@@ -35,6 +35,7 @@ def test_relight_after_moving_a_light_equals_a_full_bake(tmp_path):
     bake_scene(moved, VOLUME, tmp_path / "full", preset="draft")
     stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit")
     assert stats["relight"]["reused_geometry"] and stats["transport"]["gather_rays"] == 0
+    assert stats["relight"]["reused_emitter_light"]          # the panel did not change: its shadow rays are reused
     assert stats["relight"]["geometry_key"] == stats_a["relight"]["geometry_key"]
     full, relit, before = _sh(tmp_path / "full"), _sh(tmp_path / "relit"), _sh(tmp_path / "a")
     # the light moved: the probes changed a lot, and the relight follows the full bake
@@ -50,7 +51,7 @@ def test_relight_after_changing_emission_equals_a_full_bake(tmp_path):
     bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
     brighter = scenes.cornell_room(point_light=False, panel_radiance=3.0)
     bake_scene(brighter, VOLUME, tmp_path / "full", preset="draft")
-    relight_bake(brighter, tmp_path / "a", tmp_path / "relit")
+    assert not relight_bake(brighter, tmp_path / "a", tmp_path / "relit")["relight"]["reused_emitter_light"]
     full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
     assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
     np.testing.assert_allclose(relit, _sh(tmp_path / "a") * 0.3, rtol=1e-3, atol=1e-5)   # linear in emission
