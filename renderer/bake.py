@@ -133,7 +133,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stats["ray_backend"] = type(caster).__name__
         if auto:
             specs, stats["auto_volumes"] = auto_volume_specs(tris_local, bounds, origin, caster,
-                                                             s.auto_probes_per_axis, s.backface_threshold)
+                                                             s.auto_probes_per_axis, s.backface_threshold,
+                                                             detail=s.auto_detail)
             vols = parse_volumes(specs, bounds)
         key = geometry_key(scene, [v.spec() for v in vols], s)
         if reuse is not None and reuse.key != key:
@@ -191,8 +192,11 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         if lit and reuse is not None and reuse.transfer is not None:
             transfer, miss, gather_rays = reuse.transfer, reuse.miss, 0
         elif lit:
-            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
+            transfer, miss, gather_rays = gather_matrix(
+                cache, caster, s.gather_rays, rng_gather, eps,
+                progress=lambda f: stages.report(0.20 + 0.08 * f, "transport: gather rays"))
         if lit:
+            stages.report(0.28, "transport: bounces")
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
                       + cache.albedo * miss[:, None] * scene.environment[None, :])
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,

@@ -784,9 +784,11 @@ def cache_punctual_irradiance(cache: SurfaceCache, light, origin: np.ndarray, ca
 
 
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
-                  eps: float, invalid_backface: float = 0.5) -> tuple[sp.csr_matrix, np.ndarray, int]:
+                  eps: float, invalid_backface: float = 0.5,
+                  progress=None) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M float32 CSR, rows sum to the hit
     fraction), the miss fraction (M,) and the number of rays traced; marks `cache.valid`.
+    progress(f), when given, is called with the fraction of points traced after each chunk.
 
     Two passes per chunk: every `_EARLY_STRIDE`-th ray of the shared set first; a point more than
     `_EARLY_BURIED` of whose early rays hit back faces is buried (inside other geometry: half of
@@ -836,6 +838,8 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         w = np.concatenate([first["w"], second["w"]])
         records.append((start, stop, point, idx, w, (1.0 / traced).astype(np.float32)))
         del first, second, origin, dirs
+        if progress is not None:
+            progress(stop / m)
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
