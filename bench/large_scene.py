@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         "light": {"kind": "point", "intensity_cd": LIGHT_INTENSITY, "position": list(LIGHT_POSITION)},
         "volume": ATRIUM, "preset": args.preset, "settings": overrides,
         "seconds": round(seconds, 2), "peak_rss_bytes": rss_after_bake,
+        # the machine's load when the bake ended: on a shared machine wall times stretch with it
+        "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "bake_peak_rss_bytes": stats.get("peak_rss_bytes"),
         "cache_points": stats["surface_cache"]["points"], "surface_cache": stats["surface_cache"],
         "timings": stats.get("timings"), "warnings": stats.get("warnings", []),
