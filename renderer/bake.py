@@ -32,14 +32,16 @@ from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
+from .relight import TransportState, emitter_key, geometry_key, save_transport_state, state_from_bake
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
 from .transport import (
     build_surface_cache,
+    cache_punctual_irradiance,
     direct_emitter_irradiance,
     gather_matrix,
-    punctual_irradiance,
+    refresh_cache_emission,
     select_emitters,
     solve_bounces,
 )
@@ -101,11 +103,13 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
                progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
-               asset_dir: Path | str | None = None) -> dict:
+               asset_dir: Path | str | None = None, reuse: TransportState | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
-    preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
-    ValueError (bad settings) or BakeCanceled. asset_dir: where settings.environment's image
-    name resolves (default: the scene file's folder)."""
+    preview-K.png per camera, transport_state.npz). Returns the stats dict. asset_dir: where
+    settings.environment's image name resolves (default: the scene file's folder). `reuse`: an
+    earlier bake's geometry-only state (renderer/relight.py), whose classification, surface cache
+    and gather matrix are taken as they are. Raises SceneError (also when `reuse` belongs to other
+    geometry), VolumeError, ValueError (bad settings) or BakeCanceled."""
     out_dir = Path(out_dir)
     stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
@@ -144,16 +148,24 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                                                              s.auto_probes_per_axis, s.backface_threshold,
                                                              detail=s.auto_detail)
             vols = parse_volumes(specs, bounds)
-        plans: list[ProbePlan] = []
+        key = geometry_key(scene, [v.spec() for v in vols], s)
+        if reuse is not None and reuse.key != key:
+            raise SceneError("relight: the scene's geometry, materials, volumes or settings differ from the "
+                             "earlier bake's (only lights, emission strengths and the sky may change): bake again")
+        plans: list[ProbePlan] = reuse.apply_plans(vols) if reuse is not None else []
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
         # inside a closed double-sided box is found; bench.leak measured the relaxed variant
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
-        for vol in vols:
+        for vol in vols if reuse is None else []:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
                                          s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
                                          s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
-        cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
+        if reuse is not None:
+            cache = reuse.cache
+            refresh_cache_emission(scene, tris_local, cache)   # emission strengths may have changed
+        else:
+            cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
         per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
@@ -171,16 +183,17 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                            f"rasterised, with aliasing and noise) instead of analytic: {binding}="
                            f"{getattr(s, binding)} allows {emitters.count}; raise {binding}"})
         stages.begin("direct", 0.10)
-        e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
-                                                       eps)
+        e_key = emitter_key(emitters, s)
+        same_emitters = reuse is not None and reuse.emitter_key == e_key and reuse.emitter_irradiance is not None
+        if same_emitters:   # a relight that changed no emitter: their shadowed light is the earlier bake's
+            e_emit, emit_stats = reuse.emitter_irradiance, dict(reuse.emitter_stats or {})
+        else:
+            e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
+                                                           eps)
         e_punct = np.zeros((cache.size, 3))
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
-        mem = cache.members
         for k, light in enumerate(scene.lights):
-            e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
-            if mem is not None:   # a cluster's light is its members' mean (shadows fall within a cell)
-                e = cache.average_over_members(
-                    e, punctual_irradiance(mem.position, mem.normal, [light], origin, caster, eps))
+            e = cache_punctual_irradiance(cache, light, origin, caster, eps)
             e_punct += e
             if not (e > 0).any():
                 lights_unused.append(light.name or f"light{k}")
@@ -192,13 +205,19 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stages.begin("transport", 0.20)
         gathered = emitters.gathered[cache.triangle][:, None]
         lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or sky)
-        if lit:
-            # sky_cache "gather": the gather's own cosine rays that escape see the sky (unbiased, no extra rays)
-            by_gather = sky and s.sky_cache == "gather"
-            sky_mean = np.zeros((cache.size, 3))
-            transfer, _miss, gather_rays = gather_matrix(
+        # sky_cache "gather": the gather's own cosine rays that escape see the sky (unbiased, no extra rays)
+        by_gather = sky and s.sky_cache == "gather"
+        sky_mean = np.zeros((cache.size, 3))
+        transfer = miss = None
+        if lit and reuse is not None and reuse.transfer is not None:
+            transfer, miss, gather_rays = reuse.transfer, reuse.miss, 0
+            if by_gather:   # the kept matrix holds no escaping directions: fresh cosine sky rays instead
+                sky_mean = cache_sky_extra_rays(env, cache.position, cache.normal, caster, s.gather_rays, eps, s.seed)
+        elif lit:
+            transfer, miss, gather_rays = gather_matrix(
                 cache, caster, s.gather_rays, rng_gather, eps, sky=env.radiance if by_gather else None,
                 sky_out=sky_mean, progress=lambda f: stages.report(0.20 + 0.08 * f, "transport: gather rays"))
+        if lit:
             stages.report(0.28, "transport: bounces")
             if by_gather:
                 if s.sky_cache_rays:   # more sky samples than the gather's: any-hit cosine rays, pooled
@@ -243,6 +262,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
+        probe_emitter = []   # per volume (N, 9, 3): the analytic emitters' part of each probe's SH
         for vi, plan in enumerate(plans):
             rows = np.nonzero(plan.captured)[0]
             n = len(plan.grid_positions)
@@ -251,11 +271,15 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             sh = np.zeros((n, 9, 3))
             dist_sh = np.zeros((n, 9, 2))
             moments = np.zeros((n, s.depth_resolution, s.depth_resolution, 2))
+            e_sh = np.zeros((n, 9, 3))
+            reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse.probe_emitter_sh is not None else None
             for start in range(0, len(rows), s.batch_probes):
                 batch = rows[start:start + s.batch_probes]
                 local = plan.positions[batch] - origin
                 b_sh, b_dsh, b_mom = capture.capture(local)
-                b_sh += probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                e_sh[batch] = reuse_sh[batch] if reuse_sh is not None else \
+                    probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                b_sh += e_sh[batch]
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
                 if sky:
@@ -267,6 +291,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                 done += len(batch)
                 stages.report(0.30 + 0.65 * done / total_captured, "capture")
             results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis))
+            probe_emitter.append(e_sh)
         stats["rays_traced"] = int(caster.rays_traced)
 
     stages.begin("write", 0.95)
@@ -330,6 +355,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         "environment": {**env.describe(), "sky_only_light": sky_only,
                         "probe_strata": s.sky_probe_strata if sky else 0,
                         "cache_strata": s.sky_cache_strata if sky else 0},
+        "relight": {"reused_geometry": reuse is not None, "geometry_key": key, "reused_emitter_light": same_emitters,
+                    "state_written": bool(s.keep_transport_state)},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
         "warnings": warnings,
     })
@@ -347,6 +374,9 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     }
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
+    if s.keep_transport_state:
+        save_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key, e_emit, emit_stats,
+                                                      probe_emitter))
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)

@@ -46,6 +46,7 @@ class BakeSettings:
     sky_cache_rays: int = 0              # sky_cache "gather": extra any-hit cosine rays per cache point (pooled)
     sky_cache_strata: int = 128          # sky_cache "strata": strata per cache point (sphere; half traced)
     sky_edge_rays: int = 16              # sub-stratum rays in a stratum at a visibility edge (square)
+    keep_transport_state: bool = True    # write transport_state.npz: what `relight` reuses (renderer/relight.py)
 
     @classmethod
     def from_preset(cls, preset: str = "default", overrides: dict | None = None) -> BakeSettings:

@@ -1,0 +1,148 @@
+"""Relight without re-bake (issue 12): an earlier bake's geometry-only state reused when only lights
+or emission strengths change, equal to a full bake of the relit scene; refused when geometry changes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from renderer.bake import bake_scene
+from renderer.relight import STATE_FILE, load_transport_state, relight_bake
+from renderer.scene_types import SceneError
+from tests import scenes
+
+VOLUME = [{"min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [3, 3, 3]}]
+
+
+def _moved_light(scene, position):
+    out = dataclasses.replace(scene, lights=[dataclasses.replace(scene.lights[0], position=np.asarray(position))])
+    out.source_hash = ""
+    return out
+
+
+def _sh(folder):
+    return np.load(folder / "probes.npz")["v0_sh"].astype(np.float64)
+
+
+def test_relight_after_moving_a_light_equals_a_full_bake(tmp_path):
+    first = scenes.cornell_room()
+    stats_a = bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
+    assert (tmp_path / "a" / STATE_FILE).is_file() and not stats_a["relight"]["reused_geometry"]
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    bake_scene(moved, VOLUME, tmp_path / "full", preset="draft")
+    stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit")
+    assert stats["relight"]["reused_geometry"] and stats["transport"]["gather_rays"] == 0
+    assert stats["relight"]["reused_emitter_light"]          # the panel did not change: its shadow rays are reused
+    assert stats["relight"]["geometry_key"] == stats_a["relight"]["geometry_key"]
+    full, relit, before = _sh(tmp_path / "full"), _sh(tmp_path / "relit"), _sh(tmp_path / "a")
+    # the light moved: the probes changed a lot, and the relight follows the full bake
+    assert np.linalg.norm(full - before) > 0.05 * np.linalg.norm(full)
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+    a, b = json.loads((tmp_path / "full" / "manifest.json").read_text()), \
+        json.loads((tmp_path / "relit" / "manifest.json").read_text())
+    assert a["volumes"] == b["volumes"] and a["settings"] == b["settings"]
+
+
+def test_relight_after_changing_emission_equals_a_full_bake(tmp_path):
+    first = scenes.cornell_room(point_light=False, panel_radiance=10.0)
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
+    brighter = scenes.cornell_room(point_light=False, panel_radiance=3.0)
+    bake_scene(brighter, VOLUME, tmp_path / "full", preset="draft")
+    assert not relight_bake(brighter, tmp_path / "a", tmp_path / "relit")["relight"]["reused_emitter_light"]
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+    np.testing.assert_allclose(relit, _sh(tmp_path / "a") * 0.3, rtol=1e-3, atol=1e-5)   # linear in emission
+
+
+def test_relight_of_an_unlit_bake_gathers_then(tmp_path):
+    dark = _moved_light(scenes.cornell_room(point_light=True, panel_radiance=0.0), [0.5, 1.6, -0.5])
+    dark.lights = []
+    bake_scene(dark, VOLUME, tmp_path / "a", preset="draft")
+    assert load_transport_state(tmp_path / "a").transfer is None
+    lit = scenes.cornell_room(point_light=True, panel_radiance=0.0)
+    bake_scene(lit, VOLUME, tmp_path / "full", preset="draft")
+    stats = relight_bake(lit, tmp_path / "a", tmp_path / "relit")
+    assert stats["transport"]["gather_rays"] > 0
+    np.testing.assert_allclose(_sh(tmp_path / "relit"), _sh(tmp_path / "full"), rtol=0, atol=1e-6)
+
+
+def test_relight_refuses_other_geometry_or_geometric_settings(tmp_path):
+    first = scenes.cornell_room()
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft")
+    moved_block = dataclasses.replace(first, triangles=first.triangles + np.array([0.0, 0.0, 1e-3]))
+    with pytest.raises(SceneError, match="bake again"):
+        relight_bake(moved_block, tmp_path / "a", tmp_path / "b")
+    with pytest.raises(ValueError, match="geometry-derived"):
+        relight_bake(first, tmp_path / "a", tmp_path / "c", settings={"gather_rays": 16})
+    bake_scene(first, VOLUME, tmp_path / "none", preset="draft", settings={"keep_transport_state": False})
+    with pytest.raises(SceneError, match="no transport_state"):
+        relight_bake(first, tmp_path / "none", tmp_path / "d")
+
+
+def test_cli_relight(tmp_path, capsys):
+    from service.cli import main
+    from tests.test_service_support import room_glb
+
+    (tmp_path / "room.glb").write_bytes(room_glb(panel_radiance=4.0))
+    (tmp_path / "dim.glb").write_bytes(room_glb(panel_radiance=1.0))
+    (tmp_path / "other.glb").write_bytes(room_glb(size=2.5))
+    volumes = tmp_path / "volumes.json"
+    volumes.write_text(json.dumps([{"min": [-0.6, 0.4, -0.6], "max": [0.6, 1.6, 0.6], "resolution": [2, 2, 2]}]))
+    assert main(["bake", str(tmp_path / "room.glb"), "--volumes", str(volumes), "--preset", "draft",
+                 "--out", str(tmp_path / "a")]) == 0
+    assert main(["relight", str(tmp_path / "a"), "--scene", str(tmp_path / "dim.glb"),
+                 "--out", str(tmp_path / "b")]) == 0
+    assert "relit" in capsys.readouterr().out
+    np.testing.assert_allclose(_sh(tmp_path / "b"), _sh(tmp_path / "a") / 4.0, rtol=1e-3, atol=1e-6)
+    assert main(["relight", str(tmp_path / "a"), "--scene", str(tmp_path / "other.glb"),
+                 "--out", str(tmp_path / "c")]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]   # after the progress lines
+    assert last.startswith("probebake: error: relight:") and "bake again" in last
+    assert main(["relight", str(tmp_path / "nowhere"), "--scene", str(tmp_path / "dim.glb"),
+                 "--out", str(tmp_path / "d")]) == 2
+
+
+def test_http_relight_reuses_the_earlier_bake(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+    from service.worker import Worker
+    from tests.test_service_support import room_glb
+
+    settings = Settings(data=tmp_path / "data", workers=0, bake_callable="renderer.bake:bake_scene",
+                        poll_interval_s=0.02, progress_interval_s=0.0, heartbeat_interval_s=0.2)
+    with TestClient(create_app(settings)) as client:
+        ctx = client.app.state.ctx
+
+        def upload(data):
+            r = client.post("/v1/scenes", content=data, headers={"content-type": "model/gltf-binary"})
+            assert r.status_code in (200, 201), r.text
+            return r.json()["id"]
+
+        bright, dim, other = upload(room_glb(panel_radiance=4.0)), upload(room_glb(panel_radiance=1.0)), \
+            upload(room_glb(size=2.5))
+        volume = {"min": [-0.6, 0.4, -0.6], "max": [0.6, 1.6, 0.6], "resolution": [2, 2, 2]}
+        first = client.post("/v1/bakes", json={"scene_id": bright, "volumes": [volume], "preset": "draft"}).json()
+        assert client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim}).status_code == 409
+        assert Worker(ctx.settings, store=ctx.store).run_once()
+        r = client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim})
+        assert r.status_code == 202, r.text
+        assert client.post(f"/v1/bakes/{first['id']}/relight",
+                           json={"scene_id": dim, "settings": {"gather_rays": 8}}).status_code == 422
+        assert Worker(ctx.settings, store=ctx.store).run_once()
+        relit = client.get(f"/v1/bakes/{r.json()['id']}").json()
+        assert relit["status"] == "succeeded", relit
+        assert relit["stats"]["relight"]["reused_geometry"]
+        a = np.load(tmp_path / "data" / "bakes" / first["id"] / "probes.npz")["v0_sh"]
+        b = np.load(tmp_path / "data" / "bakes" / r.json()["id"] / "probes.npz")["v0_sh"]
+        np.testing.assert_allclose(b, a / 4.0, rtol=1e-3, atol=1e-6)
+        # the same relit request again is a cache hit; other geometry fails with a message
+        assert client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim}).status_code == 200
+        r = client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": other})
+        assert Worker(ctx.settings, store=ctx.store).run_once()
+        failed = client.get(f"/v1/bakes/{r.json()['id']}").json()
+        assert failed["status"] == "failed" and "bake again" in failed["error"]["message"]
