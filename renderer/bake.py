@@ -16,12 +16,12 @@ import numpy as np
 
 from . import __version__
 from .auto_volumes import auto_volume_specs
-from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
+from .ray_capture import choose_capture_method, make_probe_capture
 from .raycast import make_ray_caster
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
@@ -91,10 +91,26 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
 
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
-               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None) -> dict:
+               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
+               gpu: GpuContext | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
     preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
-    ValueError (bad settings) or BakeCanceled."""
+    ValueError (bad settings) or BakeCanceled.
+
+    gpu: a GpuContext to bake on (a worker's, kept across bakes: its program cache survives);
+    everything the bake and its previews make on it is released when the bake ends, the
+    context itself is not. None: the bake makes one and releases it."""
+    if gpu is not None:
+        with gpu.scope():
+            return _bake_on(gpu, scene, volumes, out_dir, preset, settings, cameras, progress, should_cancel)
+    with GpuContext() as own:
+        return _bake_on(own, scene, volumes, out_dir, preset, settings, cameras, progress, should_cancel)
+
+
+def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
+             settings: dict | None, cameras: list[dict] | None, progress: ProgressFn | None,
+             should_cancel: Callable[[], bool] | None) -> dict:
+    """bake_scene on the context `gpu` (its objects released by the caller's scope)."""
     out_dir = Path(out_dir)
     stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
@@ -122,7 +138,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     rng_classify, rng_gather = (np.random.default_rng(c) for c in np.random.SeedSequence(s.seed).spawn(2))
     stats: dict = {"renderer_version": RENDERER_VERSION, "preset": preset, "triangles": scene.triangle_count}
 
-    with GpuContext() as gpu:
+    with gpu.scope():
         stats["gl_renderer"] = gpu.renderer
         caster = make_ray_caster(gpu, tris_local, s.ray_backend)
         stats["ray_backend"] = type(caster).__name__
@@ -202,8 +218,11 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stages.begin("capture", 0.30)
         probe_far = max(float(np.abs(p.positions - origin).max()) for p in plans)
         depth_far = 4.0 * (diagonal + probe_far)
-        capture = ProbeCapture(gpu, tris_local, cache, s.cube_resolution, s.batch_probes, s.depth_resolution,
-                               depth_far, scene.environment)
+        capture_method = choose_capture_method(s.capture_method, gpu.software, caster, scene.triangle_count,
+                                               s.cube_resolution)
+        stats["capture_method"] = capture_method
+        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, s.batch_probes,
+                                     s.depth_resolution, depth_far, scene.environment, caster)
         capture.set_cache_radiance(texel, cache.valid)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
@@ -294,7 +313,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)
-        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene)   # every view, PNG and EXR
+        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene, gpu=gpu)   # every view, PNG and EXR
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)

@@ -43,10 +43,10 @@ class CubeAtlas:
         self.resolution = resolution
         self.tiles = atlas_layout(batch, resolution)
         size = (self.tiles[0] * resolution, self.tiles[1] * resolution)
-        self.color = gpu.track(gpu.ctx.texture(size, 4, dtype="f4"))
+        self.color = gpu.texture(size, 4, dtype="f4")
         self.color.filter = (moderngl.NEAREST, moderngl.NEAREST)
-        self.depth = gpu.track(gpu.ctx.depth_texture(size))
-        self.fbo = gpu.track(gpu.ctx.framebuffer(color_attachments=[self.color], depth_attachment=self.depth))
+        self.depth = gpu.depth_texture(size)
+        self.fbo = gpu.framebuffer([self.color], self.depth)
         self.size = size
 
     def write_cubes(self, cubes: np.ndarray) -> None:
@@ -118,8 +118,47 @@ class CubeProjector:
         return sh, dist_sh, moments.astype(np.float64)
 
 
+class SurfaceCacheGpu:
+    """The surface cache's lookup tables on the GPU (the buffers `include/surface_cache.glsl`
+    reads), shared by the rasterised and the ray-traced capture."""
+
+    def __init__(self, gpu: GpuContext, triangle_count: int, cache: SurfaceCache) -> None:
+        self.gpu = gpu
+        t = int(triangle_count)
+        info = np.zeros((max(t, 1), 4), np.int32)
+        info[:t, 0:2] = cache.tri_base
+        info[:t, 2] = cache.tri_level
+        self.tris = gpu.buffer(np.ascontiguousarray(info))
+        cut_index = np.full((max(t, 1), 2), -1, np.int32)
+        cuts = np.zeros((1, 32), np.float32)    # per cut cell: 6 planes (vec4), then 2 ivec4 of masks
+        if cache.cut_offset is not None:
+            cut_index[:t] = cache.cut_offset
+            cuts = np.zeros((len(cache.cut_plane), 32), np.float32)
+            cuts[:, :24] = cache.cut_plane.reshape(-1, 24)
+            cuts.view(np.int32)[:, 24:30] = cache.cut_mask
+        self.cut_index = gpu.buffer(np.ascontiguousarray(cut_index))
+        self.cuts = gpu.buffer(np.ascontiguousarray(cuts))
+        self.radiance = gpu.buffer(reserve=max(cache.size, 1) * 16)
+
+    def set_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
+        """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
+        data = np.zeros((max(len(texel_radiance), 1), 4), np.float32)
+        data[:len(texel_radiance), :3] = texel_radiance
+        data[:len(texel_radiance), 3] = 1.0 if valid is None else valid
+        self.radiance.write(data.tobytes())
+
+    def bind(self) -> None:
+        """Bind to the surface_cache.glsl bindings 0, 1, 5, 6."""
+        self.tris.bind_to_storage_buffer(0)
+        self.radiance.bind_to_storage_buffer(1)
+        self.cut_index.bind_to_storage_buffer(5)
+        self.cuts.bind_to_storage_buffer(6)
+
+
 class ProbeCapture:
     """Rasterises the scene into cube atlases, shaded from the surface cache."""
+
+    method = "raster"
 
     def __init__(self, gpu: GpuContext, triangles_local: np.ndarray, cache: SurfaceCache,
                  resolution: int, batch: int, depth_size: int, depth_far: float,
@@ -138,24 +177,10 @@ class ProbeCapture:
         tri_data[:, 1, :3] = tris[:, 1] - tris[:, 0]
         tri_data[:, 2, :3] = tris[:, 2] - tris[:, 0]
         self.tri_data = gpu.buffer(np.ascontiguousarray(tri_data) if len(tris) else np.zeros(12, np.float32))
-        info = np.zeros((max(len(tris), 1), 4), np.int32)
-        info[:len(tris), 0:2] = cache.tri_base
-        info[:len(tris), 2] = cache.tri_level
-        self.surface_tris = gpu.buffer(np.ascontiguousarray(info))
-        cut_index = np.full((max(len(tris), 1), 2), -1, np.int32)
-        cuts = np.zeros((1, 32), np.float32)    # per cut cell: 6 planes (vec4), then 2 ivec4 of masks
-        if cache.cut_offset is not None:
-            cut_index[:len(tris)] = cache.cut_offset
-            cuts = np.zeros((len(cache.cut_plane), 32), np.float32)
-            cuts[:, :24] = cache.cut_plane.reshape(-1, 24)
-            cuts.view(np.int32)[:, 24:30] = cache.cut_mask
-        self.surface_cut_index = gpu.buffer(np.ascontiguousarray(cut_index))
-        self.surface_cuts = gpu.buffer(np.ascontiguousarray(cuts))
-        self.surface_cache = gpu.buffer(reserve=max(cache.size, 1) * 16)
+        self.surface = SurfaceCacheGpu(gpu, len(tris), cache)
         self.probes = gpu.buffer(reserve=batch * 16)
         self.program = gpu.program("capture.vert", "capture.frag")
-        self.vao = gpu.track(gpu.ctx.vertex_array(self.program, [(self.vbo, "3f", "in_position")])) \
-            if len(tris) else None
+        self.vao = gpu.vertex_array(self.program, [(self.vbo, "3f", "in_position")]) if len(tris) else None
         self.program["face_matrix"].write(np.ascontiguousarray(
             face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
         self.program["tiles"] = self.atlas.tiles
@@ -165,10 +190,13 @@ class ProbeCapture:
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
-        data = np.zeros((max(len(texel_radiance), 1), 4), np.float32)
-        data[:len(texel_radiance), :3] = texel_radiance
-        data[:len(texel_radiance), 3] = 1.0 if valid is None else valid
-        self.surface_cache.write(data.tobytes())
+        self.surface.set_radiance(texel_radiance, valid)
+
+    def clear_to_misses(self) -> None:
+        """The one place a rasterised texel that sees no geometry gets its value: the atlas is
+        cleared to it before the draw (the ray capture's counterpart is `miss_texel` in
+        shaders/capture_rays.comp)."""
+        self.atlas.fbo.clear(*self.environment.astype(np.float32), -1.0, depth=1.0)
 
     def render(self, positions: np.ndarray) -> None:
         """positions : (B, 3) local frame, B <= batch -> atlas filled."""
@@ -178,24 +206,18 @@ class ProbeCapture:
         self.probes.write(data.tobytes())
         ctx = self.gpu.ctx
         self.atlas.fbo.use()
-        self.atlas.fbo.clear(*self.environment.astype(np.float32), -1.0, depth=1.0)
+        self.clear_to_misses()
         if self.vao is None or count == 0:
             return
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
         ctx.depth_func = "<"
-        for i in range(4):
-            ctx.enable_direct(0x3000 + i)  # GL_CLIP_DISTANCE0..3
-        self.surface_tris.bind_to_storage_buffer(0)
-        self.surface_cache.bind_to_storage_buffer(1)
+        self.surface.bind()
         self.tri_data.bind_to_storage_buffer(2)
         self.probes.bind_to_storage_buffer(4)
-        self.surface_cut_index.bind_to_storage_buffer(5)
-        self.surface_cuts.bind_to_storage_buffer(6)
         self.program["probe_base"] = 0
-        self.vao.render(moderngl.TRIANGLES, vertices=self.vertex_count, instances=count * 6)
-        for i in range(4):
-            ctx.disable_direct(0x3000 + i)
+        with self.gpu.clip_distances(4):
+            self.vao.render(moderngl.TRIANGLES, vertices=self.vertex_count, instances=count * 6)
         ctx.disable(moderngl.DEPTH_TEST)
 
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

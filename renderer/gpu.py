@@ -10,8 +10,10 @@ and used on one thread (moderngl#623); the service's worker process owns one.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 
@@ -20,6 +22,8 @@ import moderngl
 SHADER_ROOT = Path(str(resources.files("shaders")))
 _INCLUDE = re.compile(r'^\s*#include\s+"([^"]+)"\s*$')
 _MAX_INCLUDE_DEPTH = 8
+# GL_CLIP_DISTANCE0: moderngl names no clip-distance capability, so this is the one raw GL enum
+GL_CLIP_DISTANCE0 = 0x3000
 
 
 class ShaderError(RuntimeError):
@@ -97,6 +101,9 @@ class GpuContext:
         self._resources: list = []
         self._timer_query: moderngl.Query | None = None
         self.renderer = self.ctx.info.get("GL_RENDERER", "unknown")
+        name = self.renderer.lower()
+        # Mesa's CPU rasterisers: rays on the CPU and ray-traced capture pay there
+        self.software = "llvmpipe" in name or "softpipe" in name or "swrast" in name
 
     def make_current(self) -> None:
         """Make this context current on the calling thread again (another GpuContext made and
@@ -178,6 +185,40 @@ class GpuContext:
                 self._resources.remove(obj)
             except ValueError:
                 pass
+
+    @contextlib.contextmanager
+    def clip_distances(self, count: int) -> Iterator[None]:
+        """Enable gl_ClipDistance[0..count) for the draws inside the block."""
+        for i in range(count):
+            self.ctx.enable_direct(GL_CLIP_DISTANCE0 + i)
+        try:
+            yield
+        finally:
+            for i in range(count):
+                self.ctx.disable_direct(GL_CLIP_DISTANCE0 + i)
+
+    def memory_barrier(self) -> None:
+        """Make image / buffer writes of earlier compute passes visible to later passes."""
+        self.ctx.memory_barrier()
+
+    @contextlib.contextmanager
+    def scope(self) -> Iterator[GpuContext]:
+        """One pass or one bake on this context: every object made through the context inside
+        the block is released, in reverse order, when it ends (programs stay cached), so one
+        context serves many bakes and previews without growing."""
+        self.make_current()
+        before = {id(obj) for obj in self._resources}
+        try:
+            yield self
+        finally:
+            made = [obj for obj in self._resources if id(obj) not in before]
+            self._resources = [obj for obj in self._resources if id(obj) in before]
+            for obj in reversed(made):
+                obj.release()
+
+    def live_objects(self) -> int:
+        """Objects made through this context and not yet released (programs not counted)."""
+        return len(self._resources)
 
     def check_error(self) -> None:
         err = self.ctx.error

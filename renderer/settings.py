@@ -34,6 +34,7 @@ class BakeSettings:
     auto_probes_per_axis: int = 8
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
+    capture_method: str = "auto"         # cube capture: "raster", "rays" (texel rays), "auto" (by device, scene size)
     seed: int = 0
 
     @classmethod
@@ -86,6 +87,7 @@ class BakeSettings:
             (2 <= self.auto_probes_per_axis <= 64, "auto_probes_per_axis must be within 2..64"),
             (1 <= self.batch_probes <= 1024, "batch_probes must be within 1..1024"),
             (self.ray_backend in ("auto", "gl", "embree"), "ray_backend must be auto, gl or embree"),
+            (self.capture_method in ("auto", "raster", "rays"), "capture_method must be auto, raster or rays"),
         ]
         for ok, message in checks:
             if not ok:

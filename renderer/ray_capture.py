@@ -1,0 +1,149 @@
+"""Ray-traced cube capture: the rasterised capture's atlas, made by casting each texel's ray.
+
+Design note: on a software rasteriser a 262k-triangle scene costs ~160 ms per probe of
+vertex work whatever the face size, while the texel rays of one probe (6 R^2, 6,144 at
+R = 32) cost a few ms through Embree. `RayCapture` writes exactly the atlas `ProbeCapture`
+rasterises (rgb = the surface cache's radiance of the first surface the texel-centre ray hits,
+looked up by `surface_radiance` of include/surface_cache.glsl from the same buffers;
+a = radial distance, -1 for a miss), and the same `CubeProjector` projects it. Rays come from
+the bake's ray caster: Embree's hits are uploaded and shaded by shaders/capture_rays.comp; with
+the compute-shader caster (a GPU) the same shader traces its BVH itself (TRACE_IN_SHADER), so
+nothing is read back. `choose_capture_method` picks rasterisation or rays per device and
+scene size (the `capture_method` setting forces either); bench/capture.py measures both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .capture import CubeAtlas, CubeProjector, ProbeCapture, SurfaceCacheGpu
+from .gpu import GpuContext
+from .raycast import EmbreeRayCaster, RayCaster
+from .sh import cube_directions
+from .transport import SurfaceCache
+
+_LOCAL_SIZE = 64
+_MAX_GROUPS_X = 65535
+
+CAPTURE_METHODS = ("auto", "raster", "rays")
+
+# bench/capture.py on llvmpipe + Embree (2 cores): rasterising costs ~ RASTER_NS_PER_TRIANGLE
+# per triangle per probe (vertex-bound, whatever the face size) plus fill; a texel ray
+# (trace + upload + shading) ~ RAY_NS_PER_TEXEL. Rays win when triangles x the first exceed
+# 6 R^2 x the second.
+RASTER_NS_PER_TRIANGLE = 600.0
+RAY_NS_PER_TEXEL = 700.0
+
+
+def choose_capture_method(method: str, software_gl: bool, caster, triangles: int, resolution: int) -> str:
+    """'raster' or 'rays'. 'auto': rays on a software rasteriser with the Embree caster when the
+    scene's vertex work outweighs the texel rays (bench/capture.py's per-triangle and per-ray
+    costs); rasterisation on a GPU (it rasterises millions of triangles per ms) or without Embree."""
+    if method not in CAPTURE_METHODS:
+        raise ValueError(f"capture_method must be one of {', '.join(CAPTURE_METHODS)}, got {method!r}")
+    if method != "auto":
+        return method
+    if not software_gl or not isinstance(caster, EmbreeRayCaster):
+        return "raster"
+    raster = triangles * RASTER_NS_PER_TRIANGLE
+    rays = 6 * resolution * resolution * RAY_NS_PER_TEXEL
+    return "rays" if raster > rays else "raster"
+
+
+class RayCapture:
+    """Cube atlases by ray casting, shaded from the surface cache; `ProbeCapture`'s interface."""
+
+    method = "rays"
+
+    def __init__(self, gpu: GpuContext, triangles_local: np.ndarray, cache: SurfaceCache,
+                 resolution: int, batch: int, depth_size: int, depth_far: float,
+                 environment: np.ndarray, caster: EmbreeRayCaster | RayCaster) -> None:
+        self.gpu = gpu
+        self.batch = batch
+        self.resolution = resolution
+        self.depth_far = float(depth_far)
+        self.environment = np.asarray(environment, float)
+        self.caster = caster
+        self.atlas = CubeAtlas(gpu, batch, resolution)
+        self.projector = CubeProjector(gpu, self.atlas, depth_size)
+        self.surface = SurfaceCacheGpu(gpu, len(triangles_local), cache)
+        dirs = cube_directions(resolution).reshape(-1, 3)           # (6 R^2, 3) [face, row, column]
+        self.directions = dirs                                      # float64, for the CPU tracer
+        packed = np.zeros((len(dirs), 4), np.float32)
+        packed[:, :3] = dirs
+        self.direction_buffer = gpu.buffer(np.ascontiguousarray(packed))
+        self.probes = gpu.buffer(reserve=batch * 16)
+        self.trace_in_shader = isinstance(caster, RayCaster)
+        self.hits = None if self.trace_in_shader else gpu.buffer(reserve=batch * len(dirs) * 16)
+        self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=int(self.trace_in_shader))
+        # the rasteriser's near plane: nothing closer than this is seen
+        self.near = 1e-6 * self.depth_far
+
+    def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
+        """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
+        self.surface.set_radiance(texel_radiance, valid)
+
+    def trace_texels(self, positions: np.ndarray) -> np.ndarray:
+        """positions (B, 3) local frame -> (B * 6 R^2, 4) hit records [code, t, u, v] (code int32:
+        triangle, -2 - triangle for a back face, -1 a miss), [probe, face, row, column]."""
+        n_dir = len(self.directions)
+        origins = np.repeat(np.asarray(positions, np.float64), n_dir, axis=0)
+        dirs = np.tile(self.directions, (len(positions), 1))
+        hits = self.caster.trace(origins, dirs, t_min=self.near, t_max=self.depth_far)
+        records = np.zeros((len(origins), 4), np.float32)
+        code = np.where(hits.hit, np.where(hits.back, -2 - hits.triangle, hits.triangle), -1)
+        records.view(np.int32)[:, 0] = code.astype(np.int32)
+        records[:, 1] = hits.t
+        records[:, 2] = hits.u
+        records[:, 3] = hits.v
+        return records
+
+    def render(self, positions: np.ndarray) -> None:
+        """positions : (B, 3) local frame, B <= batch -> atlas filled (every texel of B probes)."""
+        count = len(positions)
+        if count == 0:
+            return
+        data = np.zeros((self.batch, 4), np.float32)
+        data[:count, :3] = positions
+        self.probes.write(data.tobytes())
+        prog = self.program
+        if self.trace_in_shader:
+            self.caster.nodes.bind_to_storage_buffer(8)
+            self.caster.tris.bind_to_storage_buffer(9)
+            prog["bvh_leaf_count"] = self.caster.leaf_count
+            self.caster.rays_traced += count * len(self.directions)
+        else:
+            self.hits.write(self.trace_texels(positions).tobytes())
+            self.hits.bind_to_storage_buffer(8)
+        self.surface.bind()
+        self.probes.bind_to_storage_buffer(4)
+        self.direction_buffer.bind_to_storage_buffer(7)
+        self.atlas.color.bind_to_image(0, read=False, write=True)
+        uniforms = {"resolution": self.resolution, "tiles": self.atlas.tiles, "probe_count": count,
+                    "near_plane": self.near, "depth_far": self.depth_far,
+                    "environment": tuple(float(x) for x in self.environment)}
+        for name, value in uniforms.items():
+            if name in prog:        # the compiler drops what a variant does not read (near_plane)
+                prog[name] = value
+        groups = (count * len(self.directions) + _LOCAL_SIZE - 1) // _LOCAL_SIZE
+        gx = min(groups, _MAX_GROUPS_X)
+        prog.run(group_x=gx, group_y=(groups + gx - 1) // gx)
+        self.gpu.memory_barrier()
+
+    def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Trace and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
+        self.render(positions)
+        return self.projector.project(len(positions), miss_distance=self.depth_far)
+
+
+def make_probe_capture(gpu: GpuContext, method: str, triangles_local: np.ndarray, cache: SurfaceCache,
+                       resolution: int, batch: int, depth_size: int, depth_far: float,
+                       environment: np.ndarray, caster) -> ProbeCapture | RayCapture:
+    """The capture `method` ('raster' or 'rays', as `choose_capture_method` resolved it) names."""
+    if method == "rays":
+        return RayCapture(gpu, triangles_local, cache, resolution, batch, depth_size, depth_far,
+                          environment, caster)
+    if method == "raster":
+        return ProbeCapture(gpu, triangles_local, cache, resolution, batch, depth_size, depth_far,
+                            environment)
+    raise ValueError(f"unknown capture method {method!r}")

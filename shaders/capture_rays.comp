@@ -1,0 +1,71 @@
+#version 450
+// Ray-traced cube capture: one invocation per (probe, face texel) writes the same atlas texel the
+// rasterised capture (capture.vert/.frag) writes: rgb = the surface cache's radiance of the first
+// surface the texel-centre ray hits, a = its radial distance (-1: a miss, shaded by
+// miss_texel below). TRACE_IN_SHADER=1 traces against the BVH of renderer/bvh.py (a GPU);
+// 0 reads hits traced elsewhere (Embree on the CPU), laid out [probe, face, row, column].
+#define SURFACE_TRIS_BINDING 0
+#define SURFACE_CACHE_BINDING 1
+#define SURFACE_CUT_INDEX_BINDING 5
+#define SURFACE_CUTS_BINDING 6
+#include "include/surface_cache.glsl"
+#if TRACE_IN_SHADER
+#define BVH_NODES_BINDING 8
+#define BVH_TRIS_BINDING 9
+#include "include/raycast.glsl"
+#else
+struct TexelHit { int code; float t; float u; float v; };   // code: triangle, -2 - triangle (back), -1 miss
+layout(std430, binding = 8) readonly buffer Hits { TexelHit texel_hits[]; };
+#endif
+
+layout(local_size_x = 64) in;
+
+layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
+layout(std430, binding = 7) readonly buffer Directions { vec4 texel_directions[]; };   // (6, R, R)
+layout(rgba32f, binding = 0) writeonly uniform image2D atlas_image;
+
+uniform int resolution;
+uniform ivec2 tiles;
+uniform int probe_count;
+uniform float near_plane;      // rays start here (the rasteriser's near plane)
+uniform float depth_far;       // nothing is seen beyond (the rasteriser's far plane)
+uniform vec3 environment;      // constant radiance where a texel sees no geometry
+
+// The one place a ray capture texel that sees no geometry gets its value (the rasterised
+// capture's counterpart is ProbeCapture.clear_to_misses).
+vec4 miss_texel(vec3 direction) {
+    return vec4(environment, -1.0);
+}
+
+void main() {
+    int per_probe = 6 * resolution * resolution;
+    int texel = int((gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x) * 64u + gl_LocalInvocationID.x);
+    if (texel >= probe_count * per_probe) return;
+    int probe = texel / per_probe;
+    int rem = texel - probe * per_probe;
+    int face = rem / (resolution * resolution);
+    int pix = rem - face * resolution * resolution;
+    int row = pix / resolution;
+    int col = pix - row * resolution;
+    int tile = probe * 6 + face;
+    ivec2 where = ivec2(tile % tiles.x, tile / tiles.x) * resolution + ivec2(col, row);
+    vec3 dir = texel_directions[rem].xyz;
+    vec3 origin = probe_positions[probe].xyz;
+#if TRACE_IN_SHADER
+    Hit h = trace_ray(origin, dir, near_plane, depth_far, false);
+    int tri = h.triangle;
+    bool back = h.back;
+    float t = h.t, u = h.u, v = h.v;
+#else
+    TexelHit h = texel_hits[texel];
+    int tri = h.code >= 0 ? h.code : (h.code <= -2 ? -2 - h.code : -1);
+    bool back = h.code <= -2;
+    float t = h.t, u = h.u, v = h.v;
+#endif
+    if (tri < 0 || !(t < depth_far)) {
+        imageStore(atlas_image, where, miss_texel(dir));
+        return;
+    }
+    vec3 position = origin + t * dir;
+    imageStore(atlas_image, where, vec4(surface_radiance(tri, back, u, v, position), t));
+}
