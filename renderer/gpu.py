@@ -100,6 +100,10 @@ class GpuContext:
         self._programs: dict[tuple, moderngl.Program | moderngl.ComputeShader] = {}
         self._resources: list = []
         self._timer_query: moderngl.Query | None = None
+        # GL name 0 (nothing to release): bound before framebuffers are released, since moderngl
+        # rebinds the framebuffer it last used (after a texture read, for one), and binding a
+        # deleted name is GL_INVALID_OPERATION
+        self._default_framebuffer = self.ctx.detect_framebuffer(0)
         self.renderer = self.ctx.info.get("GL_RENDERER", "unknown")
         name = self.renderer.lower()
         # Mesa's CPU rasterisers: rays on the CPU and ray-traced capture pay there
@@ -175,8 +179,13 @@ class GpuContext:
         """A new group of GPU objects made through this context and released together."""
         return GpuResources(self)
 
+    def _unbind_before_release(self, objs) -> None:
+        if any(isinstance(obj, moderngl.Framebuffer) for obj in objs):
+            self._default_framebuffer.use()
+
     def free(self, *objs) -> None:
         """Release objects before the context ends (e.g. per batch)."""
+        self._unbind_before_release(objs)
         for obj in objs:
             if obj is None:
                 continue
@@ -213,6 +222,7 @@ class GpuContext:
         finally:
             made = [obj for obj in self._resources if id(obj) not in before]
             self._resources = [obj for obj in self._resources if id(obj) in before]
+            self._unbind_before_release(made)
             for obj in reversed(made):
                 obj.release()
 
