@@ -138,7 +138,19 @@ def rays(data: dict) -> str:
     return "\n".join(lines)
 
 
-TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
+def capture(data: dict) -> str:
+    lines = ["| scene | triangles | probes | raster ms/probe | rays (Embree) ms/probe | rays (GL compute) ms/probe | "
+             "raster SH err | rays SH err | rays vs raster | `auto` picks |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        m = r["methods"]
+        lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['probes']} | {m['raster']['ms_per_probe']:.1f} | "
+                     f"{m['rays']['ms_per_probe']:.1f} | {m['rays_gl']['ms_per_probe']:.1f} | "
+                     f"{m['raster']['sh_rel_err']:.2e} | {m['rays']['sh_rel_err']:.2e} | "
+                     f"{m['rays']['vs_raster']:.1e} | {r['auto_picks']} |")
+    return "\n".join(lines)
+
+
+TABLES = {"capture": capture, "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
           "rays": rays, "stability": stability}
 
