@@ -62,12 +62,23 @@ def cache_field(cache, diagonal: float) -> np.ndarray:
     return cache.albedo * smooth[:, None]
 
 
-def probe_positions(tris_local: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
-    """(count, 3) random points in the middle 60% of the scene's bounds (local frame)."""
+def probe_positions(tris_local: np.ndarray, count: int, caster, seed: int = 0) -> np.ndarray:
+    """(count, 3) random points in the middle 60% of the scene's bounds (local frame) that a bake
+    would capture: under 25% of 64 random rays hit a back face (placement's inside test), so
+    no probe sits inside a block, where coincident faces (a block's bottom on the floor) make a
+    tie that both methods break differently and a bake never captures."""
     pts = tris_local.reshape(-1, 3)
     lo, hi = pts.min(0), pts.max(0)
     rng = np.random.default_rng(seed)
-    return rng.uniform(lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo), (count, 3))
+    dirs = rng.normal(size=(64, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    kept: list[np.ndarray] = []
+    while sum(len(k) for k in kept) < count:
+        cand = rng.uniform(lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo), (4 * count, 3))
+        hits = caster.trace(np.repeat(cand, len(dirs), axis=0), np.tile(dirs, (len(cand), 1)), t_min=1e-6)
+        back = (hits.hit & hits.back).reshape(len(cand), len(dirs)).mean(axis=1)
+        kept.append(cand[back < 0.25])
+    return np.concatenate(kept)[:count]
 
 
 def run_capture(capture, positions: np.ndarray, batch: int) -> tuple[np.ndarray, float]:
@@ -97,12 +108,12 @@ def measure(name: str, probes: int, resolution: int, batch: int = 64) -> dict:
     eps = 2e-5 * diagonal
     depth_far = 8.0 * diagonal
     settings = BakeSettings.from_preset("default")
-    positions = probe_positions(tris, probes)
     row: dict = {"scene": label, "triangles": int(scene.triangle_count), "probes": probes,
                  "resolution": resolution, "methods": {}}
     with GpuContext() as gpu:
         row["gl_renderer"] = gpu.renderer
         embree = EmbreeRayCaster(tris)
+        positions = probe_positions(tris, probes, embree)
         t0 = time.perf_counter()
         cache = build_surface_cache(scene, tris, settings, diagonal, embree, eps)
         row["cache_points"], row["cache_s"] = cache.size, round(time.perf_counter() - t0, 2)
@@ -139,6 +150,8 @@ def measure(name: str, probes: int, resolution: int, batch: int = 64) -> dict:
         gpu.check_error()
     r = row["methods"]
     row["raster_over_rays"] = round(r["raster"]["ms_per_probe"] / r["rays"]["ms_per_probe"], 3)
+    faster = "rays" if r["rays"]["ms_per_probe"] < r["raster"]["ms_per_probe"] else "raster"
+    row["auto_picked_the_faster"] = row["auto_picks"] == faster
     return row
 
 

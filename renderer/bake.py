@@ -89,6 +89,13 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
     return out
 
 
+def analytic_emitter_cap(s: BakeSettings, cache_points: int, probes: int) -> int:
+    """How many emitter triangles are analytic: each costs (cache points x emitter_shadow_samples
+    + probes x probe_emitter_samples) shadow rays, within shadow_ray_budget (the rest are gathered)."""
+    per_emitter = cache_points * s.emitter_shadow_samples + probes * s.probe_emitter_samples
+    return int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
+
+
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
                progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
@@ -158,8 +165,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
-        per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
-        max_analytic = int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
+        max_analytic = analytic_emitter_cap(s, cache.size, n_probes)
         emitters = select_emitters(scene, tris_local, max_analytic)
         warnings = [{"setting": None, "source": "scene", "message": f"scene: {w}"} for w in scene.warnings]
         warnings += cache.stats.get("warnings", [])

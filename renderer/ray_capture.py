@@ -27,12 +27,12 @@ _MAX_GROUPS_X = 65535
 
 CAPTURE_METHODS = ("auto", "raster", "rays")
 
-# bench/capture.py on llvmpipe + Embree (2 cores): rasterising costs ~ RASTER_NS_PER_TRIANGLE
-# per triangle per probe (vertex-bound, whatever the face size) plus fill; a texel ray
-# (trace + upload + shading) ~ RAY_NS_PER_TEXEL. Rays win when triangles x the first exceed
-# 6 R^2 x the second.
-RASTER_NS_PER_TRIANGLE = 600.0
-RAY_NS_PER_TEXEL = 700.0
+# bench/capture.py on llvmpipe + Embree (2 cores): rasterising costs ~2.8 us per triangle per
+# probe (6 faces, vertex-bound, whatever the face size) over a fixed cost both methods share
+# (projection, read-back); the texel rays add ~0.6 us per texel (trace, upload, shading). Rays
+# win when triangles x the first exceed 6 R^2 x the second: ~1,300 triangles at R = 32.
+RASTER_NS_PER_TRIANGLE = 2800.0
+RAY_NS_PER_TEXEL = 600.0
 
 
 def choose_capture_method(method: str, software_gl: bool, caster, triangles: int, resolution: int) -> str:

@@ -98,11 +98,17 @@ class BakeSettings:
 
 
 _PRESET_VALUES = {
+    # shadow_ray_budget scales as each preset's cost per emitter triangle does (cache points ~ density^2
+    # x samples, probes x samples), so that a denser preset never gathers (rasterises, aliased) an
+    # emitter triangle that a sparser one integrates exactly (tests/test_presets.py): draft's at most
+    # (24/64)^2 x 8/32 of default's, high's at least (128/64)^2 x 64/32 = 8x
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, shadow_ray_budget=4_000_000, bounce_tolerance=1e-3,
+                  probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
     "default": {},
+    # high at 64M (4x default) lost one of cornellbox_vinc3r's 10 light triangles to gathering: 5.2%
+    # SH error against default's 1.1% (issue 12)
     "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
-                 probe_emitter_samples=128, shadow_ray_budget=64_000_000, bounce_tolerance=1e-5,
+                 probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
 }

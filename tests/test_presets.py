@@ -121,3 +121,20 @@ def test_denser_presets_are_never_worse(tmp_path):
 def test_denser_capture_and_cache_alone_are_never_worse(tmp_path, setting, values):
     errors = _errors(tmp_path, {f"{setting}={v}": ("default", {setting: v}) for v in values})
     _assert_monotone(errors, [f"{setting}={v}" for v in values])
+
+
+def test_denser_presets_never_treat_fewer_emitters_analytically():
+    """A denser preset's shadow-ray budget covers its larger cost per emitter (more cache points,
+    more samples), for any scene size up to the cache cap: no emitter triangle that a sparser
+    preset integrates exactly is gathered (rasterised) by a denser one."""
+    from renderer.bake import analytic_emitter_cap
+    from renderer.settings import BakeSettings
+
+    presets = [BakeSettings.from_preset(p) for p in ("draft", "default", "high")]
+    for points_at_default in (500, 5_000, 25_000, 100_000, 400_000):
+        for probes in (8, 512, 4096):
+            caps = []
+            for s in presets:
+                points = min(points_at_default * (s.cache_density / 64.0) ** 2, s.cache_max_points)
+                caps.append(analytic_emitter_cap(s, int(points), probes))
+            assert caps == sorted(caps), (points_at_default, probes, caps)
