@@ -140,7 +140,8 @@ def rays(data: dict) -> str:
 
 def capture(data: dict) -> str:
     lines = ["| scene | triangles | probes | raster ms/probe | rays (Embree) ms/probe | rays (GL compute) ms/probe | "
-             "raster SH err | rays SH err | rays vs raster | `auto` picks |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "raster SH err | rays SH err | rays vs raster | `auto` picks |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         m = r["methods"]
         lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['probes']} | {m['raster']['ms_per_probe']:.1f} | "
@@ -150,7 +151,8 @@ def capture(data: dict) -> str:
     return "\n".join(lines)
 
 
-TABLES = {"capture": capture, "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
+TABLES = {"capture": capture,
+          "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
           "rays": rays, "stability": stability}
 

@@ -100,8 +100,8 @@ def _errors(tmp_path, variants: dict[str, tuple[str, dict]]) -> dict[str, float]
                    settings={"capture_empty_probes": True, "sh_windowing": "none", **settings})
         data = np.load(out / "probes.npz")
         sh = data["v0_sh"].astype(np.float64)
-        exact = np.stack([exact_sh(p) for p in data["v0_positions"]])
-        errors[label] = float(np.linalg.norm(sh - exact[..., None]) / np.linalg.norm(np.repeat(exact[..., None], 3, -1)))
+        exact = np.repeat(np.stack([exact_sh(p) for p in data["v0_positions"]])[..., None], 3, axis=-1)
+        errors[label] = float(np.linalg.norm(sh - exact) / np.linalg.norm(exact))
     return errors
 
 
