@@ -106,8 +106,6 @@ _PRESET_VALUES = {
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
     "default": {},
-    # high at 64M (4x default) lost one of cornellbox_vinc3r's 10 light triangles to gathering: 5.2%
-    # SH error against default's 1.1% (issue 12)
     "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
