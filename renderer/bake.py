@@ -36,7 +36,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport1"
+RENDERER_VERSION = f"{__version__}+transport1+capture2"  # capture2: ray-traced capture, preset budgets
 
 ProgressFn = Callable[[float, str], None]
 
