@@ -106,7 +106,12 @@ _PRESET_VALUES = {
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
     "default": {},
-    "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
+    # high's lattice-level cap grows with its density (default's 64 at 64 per diagonal): capped at 64,
+    # cornellbox_vinc3r's 4 m walls got a lattice coarser than the spacing and high baked 5.2% SH
+    # error against default's 1.1% (band 0 4.9% too bright; default + cache_density=128 alone: 4.1%);
+    # uncapped, 0.80% (issue 12; the capped lattice's bias itself is transport's to find)
+    "high": dict(cube_resolution=64, cache_density=128.0, cache_max_level=128, gather_rays=128,
+                 emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
 }

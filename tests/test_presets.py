@@ -138,3 +138,15 @@ def test_denser_presets_never_treat_fewer_emitters_analytically():
                 points = min(points_at_default * (s.cache_density / 64.0) ** 2, s.cache_max_points)
                 caps.append(analytic_emitter_cap(s, int(points), probes))
             assert caps == sorted(caps), (points_at_default, probes, caps)
+
+
+def test_no_preset_caps_a_triangles_lattice():
+    """No edge is longer than the scene's diagonal, so a lattice-level cap of at least the density
+    (points per diagonal) never binds: every preset keeps its lattice at its spacing (capped at
+    64, high's lattice went coarser than its spacing and high baked cornellbox_vinc3r at 5.2% SH
+    error against default's 1.1%)."""
+    from renderer.settings import BakeSettings
+
+    for preset in ("draft", "default", "high"):
+        s = BakeSettings.from_preset(preset)
+        assert s.cache_max_level >= s.cache_density, preset
