@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{row['scene']:>22} {row['triangles']:>7} tris  " + "  ".join(
             f"{k}: {v['ms_per_probe']:.2f} ms/probe err {v['sh_rel_err']:.2e}" for k, v in m.items())
             + f"  rays vs raster {m['rays']['vs_raster']:.2e}  auto -> {row['auto_picks']}", flush=True)
-    out = {**SOURCE, "bench": "capture", "rows": rows}
+    out = {**SOURCE, "bench": "capture", "load_average": list(os.getloadavg()), "rows": rows}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"wrote {args.out}")
