@@ -43,7 +43,8 @@ def measure(case, gt_rays: int) -> dict:
             "sh_rel_err": metrics.sh_rel_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise,
             "band0_ratio": float(sh[lit, 0].sum() / gt.sh[lit, 0].sum()) if lit.any() else None,
             "binding_settings": sorted({w.get("setting") for w in b["stats"].get("warnings", []) if w.get("setting")})}
-        print(f"{case.name:>20} {preset:>8} {b['seconds']:7.1f} s  sh_rel_err {row['presets'][preset]['sh_rel_err']:.3e}"
+        err = row["presets"][preset]["sh_rel_err"]
+        print(f"{case.name:>20} {preset:>8} {b['seconds']:7.1f} s  sh_rel_err {err:.3e}"
               f"  (reference noise {gt.rel_noise:.1e})", flush=True)
     e = [row["presets"][p]["sh_rel_err"] for p in PRESETS]
     row["monotone"] = bool(e[0] >= e[1] >= e[2])
