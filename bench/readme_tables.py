@@ -151,7 +151,18 @@ def capture(data: dict) -> str:
     return "\n".join(lines)
 
 
-TABLES = {"capture": capture,
+def presets(data: dict) -> str:
+    lines = ["| scene | draft | default | high | monotone | high's band-0 ratio | reference noise |",
+             "|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        p = r["presets"]
+        cells = " | ".join(f"{_pct(p[k]['sh_rel_err'], 2)} ({p[k]['seconds']:.0f} s)" for k in ("draft", "default", "high"))
+        lines.append(f"| {r['scene']} | {cells} | {'yes' if r['monotone'] else 'NO'} | "
+                     f"{p['high']['band0_ratio']:.4f} | {_pct(p['high']['gt_rel_noise'], 2)} |")
+    return "\n".join(lines)
+
+
+TABLES = {"capture": capture, "presets": presets,
           "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
           "rays": rays, "stability": stability}
