@@ -156,7 +156,8 @@ def presets(data: dict) -> str:
              "|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         p = r["presets"]
-        cells = " | ".join(f"{_pct(p[k]['sh_rel_err'], 2)} ({p[k]['seconds']:.0f} s)" for k in ("draft", "default", "high"))
+        cells = " | ".join(f"{_pct(p[k]['sh_rel_err'], 2)} ({p[k]['seconds']:.0f} s)"
+                           for k in ("draft", "default", "high"))
         lines.append(f"| {r['scene']} | {cells} | {'yes' if r['monotone'] else 'NO'} | "
                      f"{p['high']['band0_ratio']:.4f} | {_pct(p['high']['gt_rel_noise'], 2)} |")
     return "\n".join(lines)
