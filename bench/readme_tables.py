@@ -163,10 +163,25 @@ def presets(data: dict) -> str:
     return "\n".join(lines)
 
 
+def sky(data: dict) -> str:
+    from bench.sky import format_table
+
+    return format_table(data)
+
+
 TABLES = {"capture": capture, "presets": presets,
           "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays, "stability": stability}
+          "rays": rays, "stability": stability, "sky": sky}
+
+
+def viewer_exports(data: dict) -> str:
+    from bench.viewer_exports import format_table
+
+    return format_table(data)
+
+
+TABLES["viewer_exports"] = viewer_exports
 
 
 def render_block(name: str) -> str:

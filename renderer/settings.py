@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from .environment import environment_spec
+
 PRESETS = ("draft", "default", "high")
 
 
@@ -32,10 +34,19 @@ class BakeSettings:
     depth_resolution: int = 16           # octahedral interior texels per side (+1 border each side)
     sh_windowing: str = "adaptive"       # "adaptive": per-probe Laplacian window so irradiance >= 0; "none"
     auto_probes_per_axis: int = 8
+    auto_detail: bool = True             # `auto`: finer lattices around objects inside enclosures
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
     capture_method: str = "auto"         # cube capture: "raster", "rays" (texel rays), "auto" (by device, scene size)
     seed: int = 0
+    # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
+    # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
+    environment: dict | None = None
+    sky_probe_strata: int = 2048         # sky strata per probe (one ray each, edges refined)
+    sky_cache: str = "gather"            # cache sky: "gather" (the gather's escaping rays) or "strata"
+    sky_cache_rays: int = 0              # sky_cache "gather": extra any-hit cosine rays per cache point (pooled)
+    sky_cache_strata: int = 128          # sky_cache "strata": strata per cache point (sphere; half traced)
+    sky_edge_rays: int = 16              # sub-stratum rays in a stratum at a visibility edge (square)
 
     @classmethod
     def from_preset(cls, preset: str = "default", overrides: dict | None = None) -> BakeSettings:
@@ -67,7 +78,13 @@ class BakeSettings:
         return base
 
     def validate(self) -> None:
+        self.environment = environment_spec(self.environment)
         checks = [
+            (64 <= self.sky_probe_strata <= 65_536, "sky_probe_strata must be within 64..65536"),
+            (32 <= self.sky_cache_strata <= 16_384, "sky_cache_strata must be within 32..16384"),
+            (1 <= self.sky_edge_rays <= 256, "sky_edge_rays must be within 1..256"),
+            (self.sky_cache in ("gather", "strata"), "sky_cache must be 'gather' or 'strata'"),
+            (0 <= self.sky_cache_rays <= 4096, "sky_cache_rays must be within 0..4096"),
             (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
             (0 < self.cache_density <= 4096, "cache_density must be within (0, 4096]"),
             (1_000 <= self.cache_max_points <= 50_000_000, "cache_max_points must be within 1000..50000000"),
@@ -104,7 +121,8 @@ _PRESET_VALUES = {
     # (24/64)^2 x 8/32 of default's, high's at least (128/64)^2 x 64/32 = 8x
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
-                  max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
+                  max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
+                  sky_cache_strata=64, sky_edge_rays=9),
     "default": {},
     # high's lattice-level cap grows with its density (default's 64 at 64 per diagonal): capped at 64,
     # cornellbox_vinc3r's 4 m walls got a lattice coarser than the spacing and high baked 5.2% SH
@@ -113,5 +131,6 @@ _PRESET_VALUES = {
     "high": dict(cube_resolution=64, cache_density=128.0, cache_max_level=128, gather_rays=128,
                  emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
-                 max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
+                 max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
+                 sky_cache_strata=512, sky_edge_rays=64),
 }

@@ -1,4 +1,4 @@
-"""The `probebake` console script: bake, sample, preview, serve (and worker), as in CONTRACT.md.
+"""The `probebake` console script: bake, sample, preview, export, serve (and worker), as in CONTRACT.md.
 
 Bad input (a scene the loader rejects, a bad volume spec, unreadable JSON, a missing file) exits
 with status 2 and one line `probebake: error: ...` on stderr, never a traceback.
@@ -175,6 +175,9 @@ def cmd_bake(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {args.out} exists and is not a directory")
+    asset_dir = None
+    if args.environment is not None:
+        settings, asset_dir = environment_setting(args.environment, settings)
 
     try:
         from renderer.settings import BakeSettings
@@ -212,6 +215,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
             cameras=cameras or None,
             progress=progress,
             should_cancel=lambda: interrupted["flag"],
+            asset_dir=asset_dir,
         )
     except Exception as exc:
         if type(exc).__name__ == "BakeCanceled":
@@ -226,6 +230,36 @@ def cmd_bake(args: argparse.Namespace) -> int:
     for line in warning_lines(stats):
         print(line)
     return 0
+
+
+def environment_setting(arg: str, settings: dict[str, Any] | None) -> tuple[dict[str, Any], Path | None]:
+    """--environment FILE|r,g,b -> the settings with `environment` set, and the folder its image
+    name resolves in. A FILE is read (and checked) here, so a bad image exits 2 before the bake;
+    an image spec in --settings keeps its intensity and rotation_deg."""
+    settings = dict(settings or {})
+    parts = arg.split(",")
+    if len(parts) == 3:
+        try:
+            color = [float(p) for p in parts]
+        except ValueError:
+            color = None
+        if color is not None:
+            settings["environment"] = {"color": color}
+            return settings, None
+    path = Path(arg)
+    if not path.is_file():
+        raise InputError(f"--environment {arg}: neither r,g,b nor an existing .hdr / .exr file")
+    try:
+        from renderer.environment import read_environment_image
+    except ImportError:
+        raise InputError("--environment needs the renderer installed") from None
+    try:
+        read_environment_image(path, arg)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    old = settings.get("environment") if isinstance(settings.get("environment"), dict) else {}
+    settings["environment"] = {"image": path.name, **{k: old[k] for k in ("intensity", "rotation_deg") if k in old}}
+    return settings, path.resolve().parent
 
 
 def warning_lines(stats: Any) -> list[str]:
@@ -322,6 +356,25 @@ def cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from renderer.exports import EXPORT_FORMATS, export_bake
+
+    bake_dir = _bake_dir(args.dir)
+    if args.format not in EXPORT_FORMATS:
+        raise InputError(f"--format must be one of {', '.join(EXPORT_FORMATS)} (got {args.format})")
+    out_dir = Path(args.out) if args.out else bake_dir / "exports" / args.format
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {out_dir} exists and is not a directory")
+    try:
+        result = export_bake(bake_dir, args.format, out_dir)
+    except ValueError as exc:
+        raise InputError(f"{args.dir}: {exc}") from None
+    print(f"exported {args.format}: {', '.join(result.files)} -> {out_dir}")
+    for item in result.skipped:
+        print(f"warning: volume {item['volume']} not exported: {item['reason']}")
+    return 0
+
+
 def _settings_from(args: argparse.Namespace):
     from service.settings import Settings
 
@@ -395,6 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("draft", "default", "high"), default="default")
     p.add_argument("--settings", metavar="SETTINGS.json", help="renderer settings overrides (JSON object)")
     p.add_argument("--camera", action="append", metavar="CAMERA.json", help="a preview camera (repeatable)")
+    p.add_argument("--environment", metavar="FILE|r,g,b",
+                   help="the sky: an equirectangular .hdr / .exr (CONTRACT.md's mapping) or a constant radiance r,g,b")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_bake)
 
@@ -417,6 +472,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "weights (per-volume blend weights)")
     p.add_argument("--stats", metavar="STATS.json", help="write render timings here")
     p.set_defaults(func=cmd_preview)
+
+    p = sub.add_parser("export", help="write a bake in a format an engine loads as it is")
+    p.add_argument("dir", metavar="DIR", help="a bake output folder")
+    p.add_argument("--format", required=True, choices=("threejs", "bevy", "gltf"),
+                   help="threejs: LightProbeGrid atlas + loader; bevy: irradiance volume KTX2 (RGB9E5) + "
+                        "transforms; gltf: probes.gltf + probes.bin (valid glTF accessors)")
+    p.add_argument("--out", metavar="OUT", help="output folder (default DIR/exports/FORMAT)")
+    p.set_defaults(func=cmd_export)
 
     for name, helptext, func in (
         ("serve", "run the HTTP service (and its worker)", cmd_serve),
@@ -452,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
     except Exception as exc:
         # the renderer's own bad-input errors (SceneError, VolumeError) are one line too
-        if type(exc).__name__ in ("SceneError", "VolumeError"):
+        if type(exc).__name__ in ("SceneError", "VolumeError", "EnvironmentImageError"):
             return _fail(str(exc) or type(exc).__name__)
         if isinstance(exc, ModuleNotFoundError) and (exc.name or "").startswith("renderer"):
             return _fail(f"the renderer is not installed completely ({exc})", status=1)
