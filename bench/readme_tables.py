@@ -140,6 +140,31 @@ def rays(data: dict) -> str:
     return "\n".join(lines)
 
 
+def capture(data: dict) -> str:
+    lines = ["| scene | triangles | probes | raster ms/probe | rays (Embree) ms/probe | rays (GL compute) ms/probe | "
+             "raster SH err | rays SH err | rays vs raster | `auto` picks |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        m = r["methods"]
+        lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['probes']} | {m['raster']['ms_per_probe']:.1f} | "
+                     f"{m['rays']['ms_per_probe']:.1f} | {m['rays_gl']['ms_per_probe']:.1f} | "
+                     f"{m['raster']['sh_rel_err']:.2e} | {m['rays']['sh_rel_err']:.2e} | "
+                     f"{m['rays']['vs_raster']:.1e} | {r['auto_picks']} |")
+    return "\n".join(lines)
+
+
+def presets(data: dict) -> str:
+    lines = ["| scene | draft | default | high | monotone | high's band-0 ratio | reference noise |",
+             "|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        p = r["presets"]
+        cells = " | ".join(f"{_pct(p[k]['sh_rel_err'], 2)} ({p[k]['seconds']:.0f} s)"
+                           for k in ("draft", "default", "high"))
+        lines.append(f"| {r['scene']} | {cells} | {'yes' if r['monotone'] else 'NO'} | "
+                     f"{p['high']['band0_ratio']:.4f} | {_pct(p['high']['gt_rel_noise'], 2)} |")
+    return "\n".join(lines)
+
+
 def sky(data: dict) -> str:
     from bench.sky import format_table
 
@@ -179,7 +204,8 @@ def relight(data: dict) -> str:
     return "\n".join(lines)
 
 
-TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
+TABLES = {"capture": capture, "presets": presets,
+          "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
           "rays": rays, "stability": stability, "sky": sky, "transport_cost": transport_cost, "relight": relight}
 

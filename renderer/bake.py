@@ -16,7 +16,6 @@ import numpy as np
 
 from . import __version__
 from .auto_volumes import auto_volume_specs
-from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
@@ -31,6 +30,7 @@ from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write
 from .gpu import GpuContext
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
+from .ray_capture import choose_capture_method, make_probe_capture
 from .raycast import make_ray_caster
 from .relight import TransportState, emitter_key, geometry_key, save_transport_state, state_from_bake
 from .scene_types import Scene, SceneError
@@ -47,7 +47,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport1"
+RENDERER_VERSION = f"{__version__}+transport1+capture2"  # capture2: ray-traced capture, preset budgets
 
 ProgressFn = Callable[[float, str], None]
 
@@ -100,16 +100,41 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
     return out
 
 
+def analytic_emitter_cap(s: BakeSettings, cache_points: int, probes: int) -> int:
+    """How many emitter triangles are analytic: each costs (cache points x emitter_shadow_samples
+    + probes x probe_emitter_samples) shadow rays, within shadow_ray_budget (the rest are gathered)."""
+    per_emitter = cache_points * s.emitter_shadow_samples + probes * s.probe_emitter_samples
+    return int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
+
+
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
                progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
-               asset_dir: Path | str | None = None, reuse: TransportState | None = None) -> dict:
+               asset_dir: Path | str | None = None, reuse: TransportState | None = None,
+               gpu: GpuContext | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
     preview-K.png per camera, transport_state.npz). Returns the stats dict. asset_dir: where
     settings.environment's image name resolves (default: the scene file's folder). `reuse`: an
     earlier bake's geometry-only state (renderer/relight.py), whose classification, surface cache
     and gather matrix are taken as they are. Raises SceneError (also when `reuse` belongs to other
-    geometry), VolumeError, ValueError (bad settings) or BakeCanceled."""
+    geometry), VolumeError, ValueError (bad settings) or BakeCanceled.
+
+    gpu: a GpuContext to bake on (a worker's, kept across bakes: its program cache survives);
+    everything the bake and its previews make on it is released when the bake ends, the
+    context itself is not. None: the bake makes one and releases it."""
+    args = (scene, volumes, out_dir, preset, settings, cameras, progress, should_cancel, asset_dir, reuse)
+    if gpu is not None:
+        with gpu.scope():
+            return _bake_on(gpu, *args)
+    with GpuContext() as own:
+        return _bake_on(own, *args)
+
+
+def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
+             settings: dict | None, cameras: list[dict] | None, progress: ProgressFn | None,
+             should_cancel: Callable[[], bool] | None, asset_dir: Path | str | None,
+             reuse: TransportState | None) -> dict:
+    """bake_scene on the context `gpu` (its objects released by the caller's scope)."""
     out_dir = Path(out_dir)
     stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
@@ -139,7 +164,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     rng_classify, rng_gather = (np.random.default_rng(c) for c in np.random.SeedSequence(s.seed).spawn(2))
     stats: dict = {"renderer_version": RENDERER_VERSION, "preset": preset, "triangles": scene.triangle_count}
 
-    with GpuContext() as gpu:
+    with gpu.scope():
         stats["gl_renderer"] = gpu.renderer
         caster = make_ray_caster(gpu, tris_local, s.ray_backend)
         stats["ray_backend"] = type(caster).__name__
@@ -168,8 +193,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
-        per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
-        max_analytic = int(min(s.analytic_emitters_max, max(1, s.shadow_ray_budget // max(per_emitter, 1))))
+        max_analytic = analytic_emitter_cap(s, cache.size, n_probes)
         emitters = select_emitters(scene, tris_local, max_analytic)
         warnings = [{"setting": None, "source": "scene", "message": f"scene: {w}"} for w in scene.warnings]
         warnings += cache.stats.get("warnings", [])
@@ -254,9 +278,12 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stages.begin("capture", 0.30)
         probe_far = max(float(np.abs(p.positions - origin).max()) for p in plans)
         depth_far = 4.0 * (diagonal + probe_far)
+        capture_method = choose_capture_method(s.capture_method, gpu.software, caster, scene.triangle_count,
+                                               s.cube_resolution)
+        stats["capture_method"] = capture_method
         # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh
-        capture = ProbeCapture(gpu, tris_local, cache, s.cube_resolution, s.batch_probes, s.depth_resolution,
-                               depth_far, np.zeros(3))
+        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, s.batch_probes,
+                                     s.depth_resolution, depth_far, np.zeros(3), caster)
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
@@ -380,7 +407,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)
-        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene)   # every view, PNG and EXR
+        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene, gpu=gpu)   # every view, PNG and EXR
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)

@@ -37,6 +37,7 @@ class BakeSettings:
     auto_detail: bool = True             # `auto`: finer lattices around objects inside enclosures
     batch_probes: int = 128
     ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
+    capture_method: str = "auto"         # cube capture: "raster", "rays" (texel rays), "auto" (by device, scene size)
     seed: int = 0
     # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
@@ -104,6 +105,7 @@ class BakeSettings:
             (2 <= self.auto_probes_per_axis <= 64, "auto_probes_per_axis must be within 2..64"),
             (1 <= self.batch_probes <= 1024, "batch_probes must be within 1..1024"),
             (self.ray_backend in ("auto", "gl", "embree"), "ray_backend must be auto, gl or embree"),
+            (self.capture_method in ("auto", "raster", "rays"), "capture_method must be auto, raster or rays"),
         ]
         for ok, message in checks:
             if not ok:
@@ -114,13 +116,22 @@ class BakeSettings:
 
 
 _PRESET_VALUES = {
+    # shadow_ray_budget scales as each preset's cost per emitter triangle does (cache points ~ density^2
+    # x samples, probes x samples), so that a denser preset never gathers (rasterises, aliased) an
+    # emitter triangle that a sparser one integrates exactly (tests/test_presets.py): draft's at most
+    # (24/64)^2 x 8/32 of default's, high's at least (128/64)^2 x 64/32 = 8x
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, shadow_ray_budget=4_000_000, bounce_tolerance=1e-3,
+                  probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
                   sky_cache_strata=64, sky_edge_rays=9),
     "default": {},
-    "high": dict(cube_resolution=64, cache_density=128.0, gather_rays=128, emitter_shadow_samples=64,
-                 probe_emitter_samples=128, shadow_ray_budget=64_000_000, bounce_tolerance=1e-5,
+    # high's lattice-level cap grows with its density (default's 64 at 64 per diagonal): capped at 64,
+    # cornellbox_vinc3r's 4 m walls got a lattice coarser than the spacing and high baked 5.2% SH
+    # error against default's 1.1% (band 0 4.9% too bright; default + cache_density=128 alone: 4.1%);
+    # uncapped, 0.80% (issue 12; the capped lattice's bias itself is transport's to find)
+    "high": dict(cube_resolution=64, cache_density=128.0, cache_max_level=128, gather_rays=128,
+                 emitter_shadow_samples=64,
+                 probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
                  sky_cache_strata=512, sky_edge_rays=64),
 }
