@@ -1,101 +1,151 @@
-"""Bake settings and the three presets (what each sets is documented in README's table)."""
+"""Bake settings, the three presets and the preview camera, as pydantic models.
+
+One field = one line, and its bounds are defined there, once: the CLI (`--settings`), the
+service (`POST /v1/bakes` `settings`, `cameras`), OpenAPI and the renderer all validate
+with these models, so a value the service accepts is a value the worker can bake. Upper
+bounds keep every setting's own cost finite; what a combination of settings costs in
+memory is estimated before a bake starts (`renderer.memory.estimate_bake_memory`).
+
+Numbers are strict about kind: an int setting takes a whole number (3 or 3.0, not 3.5,
+not true, not "3"), a float setting takes any finite number, a bool setting only true or
+false. What each preset sets is in README's table.
+"""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    create_model,
+    model_validator,
+)
 
 PRESETS = ("draft", "default", "high")
 
 
-@dataclass
-class BakeSettings:
-    """Everything that changes a bake's result (part of the cache key)."""
+def _whole_number(value: Any) -> Any:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError("must be a whole number")
+    if isinstance(value, float):
+        if not math.isfinite(value) or value != int(value):
+            raise ValueError("must be a whole number")
+        return int(value)
+    return value
 
-    cube_resolution: int = 32            # capture face size R (texels)
-    cache_density: float = 64.0          # surface-cache lattice points per scene diagonal
-    cache_max_points: int = 400_000      # cap on surface-cache points (density lowered to fit, with a warning)
-    cache_max_level: int = 64            # cap on one triangle's lattice level (steps along its longest edge)
-    gather_rays: int = 64                # cosine rays per cache point per gather
-    emitter_shadow_samples: int = 32     # shadow rays per (cache point, emitter triangle)
-    probe_emitter_samples: int = 64      # shadow rays per (probe, emitter triangle)
-    analytic_emitters_max: int = 256     # brightest emissive triangles treated as area lights
-    shadow_ray_budget: int = 16_000_000  # caps analytic emitters x (cache points + probes) x samples
-    bounce_tolerance: float = 1e-4       # stop when the largest relative change is below this
-    max_bounces: int = 200
-    classify_rays: int = 64              # rays per lattice point for inside/empty tests
-    backface_threshold: float = 0.25     # fraction of back-face hits that marks "inside"
-    relocation_max_fraction: float = 0.5  # of the smallest cell size
-    reach_cells: float = 2.0             # "no geometry within reach": nothing within this many cells
-    include_punctual_direct: bool = False
-    capture_empty_probes: bool = False
-    depth: str = "octahedral"            # or "sh" (the seed's SH depth, for comparison)
-    depth_resolution: int = 16           # octahedral interior texels per side (+1 border each side)
-    sh_windowing: str = "adaptive"       # "adaptive": per-probe Laplacian window so irradiance >= 0; "none"
-    auto_probes_per_axis: int = 8
-    batch_probes: int = 128
-    ray_backend: str = "auto"            # "gl" (compute shader), "embree" (CPU), "auto"
-    seed: int = 0
+
+def _number(value: Any) -> Any:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError("must be a number")
+    return value
+
+
+Int = Annotated[int, BeforeValidator(_whole_number)]
+Float = Annotated[float, BeforeValidator(_number), Field(allow_inf_nan=False)]
+Bool = StrictBool
+
+
+class SettingsError(ValueError):
+    """A bad bake setting; the message names it (`setting 'gather_rays' must be <= 1024 ...`)."""
+
+
+class BakeSettings(BaseModel):
+    """Everything that changes a bake's result (part of the cache key). Bounds are inclusive
+    unless `gt`/`lt`."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    cube_resolution: Int = Field(32, ge=4, le=256, description="capture face size R (texels)")
+    cache_density: Float = Field(64.0, gt=0, le=4096, description="surface-cache lattice points per scene diagonal")
+    cache_max_points: Int = Field(400_000, ge=1_000, le=50_000_000, description="cap on surface-cache points (density lowered to fit, with a warning)")  # noqa: E501
+    cache_max_level: Int = Field(64, ge=1, le=512, description="cap on one triangle's lattice level (steps along its longest edge)")  # noqa: E501
+    gather_rays: Int = Field(64, ge=4, le=1024, description="cosine rays per cache point per gather")
+    emitter_shadow_samples: Int = Field(32, ge=1, le=1024, description="shadow rays per (cache point, emitter triangle)")  # noqa: E501
+    probe_emitter_samples: Int = Field(64, ge=1, le=4096, description="shadow rays per (probe, emitter triangle)")
+    analytic_emitters_max: Int = Field(256, ge=1, le=65_536, description="brightest emissive triangles treated as area lights")  # noqa: E501
+    shadow_ray_budget: Int = Field(16_000_000, ge=1_000, le=1_000_000_000, description="caps analytic emitters x (cache points + probes) x samples")  # noqa: E501
+    bounce_tolerance: Float = Field(1e-4, gt=0, lt=1, description="stop when the largest relative change is below this")
+    max_bounces: Int = Field(200, ge=0, le=10_000, description="most bounce iterations")
+    classify_rays: Int = Field(64, ge=8, le=1024, description="rays per lattice point for inside/empty tests")
+    backface_threshold: Float = Field(0.25, gt=0, le=1, description="fraction of back-face hits that marks 'inside'")
+    relocation_max_fraction: Float = Field(0.5, ge=0, le=1, description="farthest relocation, of the smallest cell size")  # noqa: E501
+    reach_cells: Float = Field(2.0, gt=0, le=64, description="'no geometry within reach': nothing within this many cells")  # noqa: E501
+    include_punctual_direct: Bool = Field(False, description="store punctual lights' direct light in the SH too")
+    capture_empty_probes: Bool = Field(False, description="capture probes with no geometry within reach")
+    depth: Literal["octahedral", "sh"] = Field("octahedral", description="octahedral moments, or the seed's SH depth (comparison)")  # noqa: E501
+    depth_resolution: Int = Field(16, ge=4, le=64, description="octahedral interior texels per side (+1 border each side)")  # noqa: E501
+    sh_windowing: Literal["adaptive", "none"] = Field("adaptive", description="per-probe Laplacian window so irradiance >= 0, or none")  # noqa: E501
+    auto_probes_per_axis: Int = Field(8, ge=2, le=64, description="probes per axis of 'auto' volumes")
+    batch_probes: Int = Field(128, ge=1, le=1024, description="probes captured per instanced draw")
+    ray_backend: Literal["auto", "gl", "embree"] = Field("auto", description="gl (compute shader), embree (CPU), auto")  # noqa: E501
+    seed: Int = Field(0, ge=0, le=2**63 - 1, description="random seed (a bake is repeatable bit for bit)")
 
     @classmethod
     def from_preset(cls, preset: str = "default", overrides: dict | None = None) -> BakeSettings:
+        """The preset's values with `overrides` on top; SettingsError names a bad preset or setting."""
         if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
-        base = cls(**_PRESET_VALUES[preset])
-        if overrides:
-            known = {f.name: f for f in fields(cls)}
-            for key, value in overrides.items():
-                if key not in known:
-                    raise ValueError(f"unknown setting {key!r}")
-                default = getattr(base, key)
-                try:
-                    if isinstance(default, bool):
-                        if not isinstance(value, bool):
-                            raise TypeError
-                    elif isinstance(default, int):
-                        if isinstance(value, bool) or int(value) != value:
-                            raise TypeError
-                        value = int(value)
-                    elif isinstance(default, float):
-                        value = float(value)
-                    elif isinstance(default, str):
-                        value = str(value)
-                except (TypeError, ValueError):
-                    raise ValueError(f"setting {key!r} must be a {type(default).__name__}") from None
-                setattr(base, key, value)
-        base.validate()
-        return base
-
-    def validate(self) -> None:
-        checks = [
-            (4 <= self.cube_resolution <= 256, "cube_resolution must be within 4..256"),
-            (0 < self.cache_density <= 4096, "cache_density must be within (0, 4096]"),
-            (1_000 <= self.cache_max_points <= 50_000_000, "cache_max_points must be within 1000..50000000"),
-            (1 <= self.cache_max_level <= 512, "cache_max_level must be within 1..512"),
-            (1 <= self.analytic_emitters_max <= 65_536, "analytic_emitters_max must be within 1..65536"),
-            (self.shadow_ray_budget >= 1_000, "shadow_ray_budget must be >= 1000"),
-            (self.gather_rays >= 4, "gather_rays must be >= 4"),
-            (self.emitter_shadow_samples >= 1 and self.probe_emitter_samples >= 1,
-             "shadow sample counts must be >= 1"),
-            (0 < self.bounce_tolerance < 1, "bounce_tolerance must be within (0, 1)"),
-            (0 <= self.max_bounces <= 10_000, "max_bounces must be within 0..10000"),
-            (self.classify_rays >= 8, "classify_rays must be >= 8"),
-            (0 < self.backface_threshold <= 1, "backface_threshold must be within (0, 1]"),
-            (self.depth in ("octahedral", "sh"), "depth must be 'octahedral' or 'sh'"),
-            (self.sh_windowing in ("adaptive", "none"), "sh_windowing must be 'adaptive' or 'none'"),
-            (4 <= self.depth_resolution <= 64, "depth_resolution must be within 4..64"),
-            (2 <= self.auto_probes_per_axis <= 64, "auto_probes_per_axis must be within 2..64"),
-            (1 <= self.batch_probes <= 1024, "batch_probes must be within 1..1024"),
-            (self.ray_backend in ("auto", "gl", "embree"), "ray_backend must be auto, gl or embree"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
+            raise SettingsError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
+        if overrides is not None and not isinstance(overrides, dict):
+            raise SettingsError("settings must be a JSON object of setting: value")
+        try:
+            return cls.model_validate({**_PRESET_VALUES[preset], **(overrides or {})})
+        except ValidationError as exc:
+            raise SettingsError(settings_error_message(exc)) from None
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        return self.model_dump(mode="json")
 
 
-_PRESET_VALUES = {
+def settings_error_message(exc: ValidationError) -> str:
+    """The first error of a BakeSettings validation as one line naming the setting."""
+    parts = []
+    for err in exc.errors()[:3]:
+        name = ".".join(str(p) for p in err.get("loc", ()) if not str(p).startswith("function-")) or "settings"
+        msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+        if err.get("type") == "extra_forbidden":
+            parts.append(f"unknown setting {name!r}")
+        else:
+            got = err.get("input")
+            parts.append(f"setting {name!r} {_phrase(msg)} (got {got!r})")
+    return "; ".join(parts)
+
+
+def _phrase(msg: str) -> str:
+    """pydantic's 'Input should be less than or equal to 1024' -> 'must be <= 1024'."""
+    for long, short in (("Input should be less than or equal to", "must be <="),
+                        ("Input should be greater than or equal to", "must be >="),
+                        ("Input should be less than", "must be <"), ("Input should be greater than", "must be >"),
+                        ("Input should be", "must be")):
+        if msg.startswith(long):
+            return short + msg[len(long):]
+    return msg
+
+
+def _optional_fields(model: type[BaseModel]) -> dict[str, Any]:
+    """Every field of `model` as an optional field with the same type, bounds and description."""
+    out = {}
+    for name, info in model.model_fields.items():
+        kind = Annotated[info.annotation, *info.metadata] if info.metadata else info.annotation
+        annotation = kind | None  # type: ignore[operator]
+        out[name] = (annotation, Field(None, description=f"{info.description} (default {info.default!r})"))
+    return out
+
+
+BakeSettingsOverrides = create_model(  # the same fields, each optional: what a request may override
+    "BakeSettingsOverrides",
+    __config__=ConfigDict(extra="forbid"),
+    __doc__="Overrides of the preset's bake settings; each one bounded as in `renderer.settings.BakeSettings`.",
+    **_optional_fields(BakeSettings),
+)
+
+
+_PRESET_VALUES: dict[str, dict[str, Any]] = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=4_000_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4),
@@ -104,3 +154,54 @@ _PRESET_VALUES = {
                  probe_emitter_samples=128, shadow_ray_budget=64_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12),
 }
+
+
+# --------------------------------------------------------------------------- the camera
+
+FiniteFloat = Annotated[float, BeforeValidator(_number), Field(allow_inf_nan=False)]
+Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+
+class Camera(BaseModel):
+    """CAMERA.json: a perspective camera for a preview image (world space, metres, degrees)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    eye: Vec3 = Field(description="camera position")
+    target: Vec3 = Field(description="the point looked at; must differ from eye")
+    up: Vec3 = Field((0.0, 1.0, 0.0), description="up direction; not zero, not parallel to target - eye")
+    fov_y: FiniteFloat = Field(60.0, ge=1, le=170, description="vertical field of view, degrees")
+    name: str | None = Field(None, max_length=200)
+
+    @model_validator(mode="after")
+    def _check_frame(self) -> Camera:
+        view = [t - e for e, t in zip(self.eye, self.target, strict=True)]
+        length = math.sqrt(sum(c * c for c in view))
+        if not length > 1e-9 * (1.0 + math.sqrt(sum(c * c for c in self.eye))):
+            raise ValueError("eye and target must differ")
+        u = self.up
+        f = [c / length for c in view]
+        cross = (f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0])
+        if math.sqrt(sum(c * c for c in cross)) < 1e-6 * max(math.sqrt(sum(c * c for c in u)), 1e-300):
+            raise ValueError("up must not be zero or parallel to the view direction")
+        return self
+
+    def to_spec(self) -> dict[str, Any]:
+        """The plain CAMERA.json dict (floats, lists; no name when absent)."""
+        return self.model_dump(mode="json", exclude_none=True)
+
+
+def camera_error_message(exc: ValidationError) -> str:
+    """A camera's first validation error as one line: `camera: eye must be ...`."""
+    err = exc.errors()[0]
+    loc = [str(p) for p in err.get("loc", ())]
+    msg = str(err.get("msg", "invalid")).removeprefix("Value error, ")
+    if err.get("type") == "extra_forbidden":
+        return f"camera: unknown field(s) {', '.join(loc)}"
+    if loc and loc[0] in ("eye", "target", "up"):
+        if err.get("type") == "missing" and len(loc) == 1:
+            return f"camera: {loc[0]} is required (a list of 3 numbers)"
+        return f"camera: {loc[0]} must be a list of 3 finite numbers ({msg})"
+    if loc and loc[0] == "fov_y":
+        return f"camera: fov_y must be a number of degrees within 1..170 ({msg}, got {err.get('input')!r})"
+    return f"camera: {'.'.join(loc) + ': ' if loc else ''}{msg}"

@@ -316,7 +316,7 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
     request = {
         "volumes": body.volume_specs(),
         "preset": body.preset,
-        "settings": body.settings,
+        "settings": body.settings_dict(),
         "cameras": body.camera_specs(),
     }
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)

@@ -88,6 +88,15 @@ def validation_message(errors: list[dict]) -> str:
     return "; ".join(lines)
 
 
+def validation_code(errors: list[dict]) -> str:
+    """`settings_invalid` when every error is in a bake's `settings` (the code the renderer's own
+    check gave before the settings had a schema), else `validation_error`."""
+    where = [e["loc"] for e in clean_errors(errors)]
+    if where and all(w == "settings" or w.startswith("settings.") for w in where):
+        return "settings_invalid"
+    return "validation_error"
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
@@ -105,7 +114,7 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = list(exc.errors())
-        body = error_body("validation_error", validation_message(errors))
+        body = error_body(validation_code(errors), validation_message(errors))
         body["detail"]["errors"] = clean_errors(errors)[:50]
         return JSONResponse(body, status_code=422)
 

@@ -13,7 +13,9 @@ from datetime import datetime
 from enum import StrEnum
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from renderer.settings import BakeSettingsOverrides, Camera
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
@@ -111,30 +113,9 @@ class VolumeSpec(BaseModel):
         return self.model_dump(mode="json", exclude_none=True)
 
 
-class CameraSpec(BaseModel):
-    """CAMERA.json: a perspective camera for a preview image."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    eye: Vec3
-    target: Vec3
-    up: Vec3 = (0.0, 1.0, 0.0)
-    fov_y: FiniteFloat = Field(60.0, gt=0, lt=180, description="vertical field of view, degrees")
-    name: str | None = Field(None, max_length=200)
-
-    @model_validator(mode="after")
-    def _check_frame(self) -> CameraSpec:
-        d = [t - e for e, t in zip(self.eye, self.target, strict=True)]
-        if math.sqrt(sum(c * c for c in d)) < 1e-9:
-            raise ValueError("eye and target must differ")
-        u = self.up
-        cross = (d[1] * u[2] - d[2] * u[1], d[2] * u[0] - d[0] * u[2], d[0] * u[1] - d[1] * u[0])
-        if math.sqrt(sum(c * c for c in cross)) < 1e-9 * (1 + math.sqrt(sum(c * c for c in u))):
-            raise ValueError("up must not be zero or parallel to the view direction")
-        return self
-
-    def to_spec(self) -> dict[str, Any]:
-        return self.model_dump(mode="json", exclude_none=True)
+class CameraSpec(Camera):
+    """CAMERA.json: a perspective camera for a preview image (the renderer's own model,
+    `renderer.settings.Camera`: one set of bounds for the CLI, the service and the renderer)."""
 
 
 class BakeCreate(BaseModel):
@@ -159,25 +140,15 @@ class BakeCreate(BaseModel):
     scene_id: SceneId
     volumes: Literal["auto"] | Annotated[list[VolumeSpec], Field(min_length=1)] = "auto"
     preset: Preset = "default"
-    settings: dict[str, JsonValue] = Field(default_factory=dict, description="renderer settings overrides")
+    settings: BakeSettingsOverrides = Field(  # type: ignore[valid-type]
+        default_factory=BakeSettingsOverrides,
+        description="overrides of the preset's renderer settings, each bounded (renderer/settings.py)",
+    )
     cameras: list[CameraSpec] = Field(default_factory=list, description="one preview image per camera")
 
-    @field_validator("settings")
-    @classmethod
-    def _finite_settings(cls, value: dict[str, Any]) -> dict[str, Any]:
-        def walk(v: Any, where: str) -> None:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError(f"settings.{where} must be a finite number")
-            if isinstance(v, dict):
-                for k, item in v.items():
-                    walk(item, f"{where}.{k}")
-            elif isinstance(v, list):
-                for i, item in enumerate(v):
-                    walk(item, f"{where}[{i}]")
-
-        for key, item in value.items():
-            walk(item, key)
-        return value
+    def settings_dict(self) -> dict[str, Any]:
+        """The overrides the request set (absent and null ones left out)."""
+        return self.settings.model_dump(mode="json", exclude_none=True)
 
     def volume_specs(self) -> list[dict[str, Any]] | str:
         return "auto" if self.volumes == "auto" else [v.to_spec() for v in self.volumes]

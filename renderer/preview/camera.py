@@ -6,50 +6,33 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from pydantic import ValidationError
 
 from ..scene_types import Camera, Scene
+from ..settings import Camera as CameraModel
+from ..settings import camera_error_message
 
 
 def validate_camera(camera) -> dict:
     """CAMERA.json dict (or a scene_types.Camera) -> normalised dict {eye, target, up, fov_y[, name]}.
 
-    Raises ValueError naming the problem: eye/target/up must be finite 3-vectors, eye != target,
-    up not parallel to the view direction, 1 <= fov_y <= 170 degrees."""
+    The rules are `renderer.settings.Camera`'s (the service's and the CLI's too); raises
+    ValueError naming the problem: eye/target/up finite 3-vectors, eye != target, up not
+    parallel to the view direction, 1 <= fov_y <= 170 degrees."""
     if isinstance(camera, Camera):
         camera = {"eye": camera.eye, "target": camera.target, "up": camera.up, "fov_y": camera.fov_y,
-                  "name": camera.name}
+                  "name": camera.name or None}
     if not isinstance(camera, dict):
         raise ValueError("camera must be a JSON object with eye, target, up and fov_y")
-    unknown = set(camera) - {"eye", "target", "up", "fov_y", "name"}
-    if unknown:
-        raise ValueError(f"camera: unknown field(s) {', '.join(sorted(unknown))}")
-    out: dict = {}
-    for key, default in (("eye", None), ("target", None), ("up", (0.0, 1.0, 0.0))):
-        value = camera.get(key, default)
-        if value is None:
-            raise ValueError(f"camera: {key} is required (a list of 3 numbers)")
-        try:
-            vec = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"camera: {key} must be a list of 3 numbers") from None
-        if vec.shape != (3,) or not np.isfinite(vec).all():
-            raise ValueError(f"camera: {key} must be a list of 3 finite numbers, got {value!r}")
-        out[key] = [float(v) for v in vec]
-    fov = camera.get("fov_y", 60.0)
-    if isinstance(fov, bool) or not isinstance(fov, int | float | np.floating | np.integer) \
-            or not math.isfinite(float(fov)) or not 1.0 <= float(fov) <= 170.0:
-        raise ValueError(f"camera: fov_y must be a number of degrees within 1..170, got {fov!r}")
-    out["fov_y"] = float(fov)
-    view = np.subtract(out["target"], out["eye"])
-    length = float(np.linalg.norm(view))
-    if not length > 1e-9 * (1.0 + float(np.linalg.norm(out["eye"]))):
-        raise ValueError("camera: eye and target must differ")
-    up = np.asarray(out["up"])
-    if np.linalg.norm(np.cross(view / length, up)) < 1e-6 * max(float(np.linalg.norm(up)), 1e-300):
-        raise ValueError("camera: up must not be zero or parallel to the view direction")
-    if camera.get("name"):
-        out["name"] = str(camera["name"])
-    return out
+    plain = {k: (v.tolist() if isinstance(v, np.ndarray | np.generic) else v) for k, v in camera.items()}
+    if plain.get("name"):
+        plain["name"] = str(plain["name"])[:200]
+    else:
+        plain.pop("name", None)
+    try:
+        return CameraModel.model_validate(plain).to_spec()
+    except ValidationError as exc:
+        raise ValueError(camera_error_message(exc)) from None
 
 
 def default_camera(bounds: np.ndarray, fov_y: float = 50.0, aspect: float = 1.0) -> dict:
