@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cancel import checkpoint
 from .sh import fibonacci_sphere
 
 ENCLOSURE_SAMPLES = 32          # sample cells on the bounds' longest axis
@@ -80,8 +81,9 @@ def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_t
     reach = 2.0 * float(np.linalg.norm(size))
     hit = np.zeros(len(pts))
     back = np.zeros(len(pts))
-    chunk = max(1, 1 << 20 // ENCLOSURE_RAYS)
+    chunk = max(1, (1 << 20) // ENCLOSURE_RAYS)
     for start in range(0, len(pts), chunk):
+        checkpoint()
         p = pts[start:start + chunk]
         o = np.repeat(p, ENCLOSURE_RAYS, axis=0)
         d = np.tile(dirs, (len(p), 1))

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import __version__
 from .auto_volumes import auto_volume_specs
+from .cancel import cancellation, checkpoint
 from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
@@ -65,9 +66,13 @@ class _Stages:
             self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + time.perf_counter() - self._start
             self._stage = None
 
-    def report(self, fraction: float, stage: str) -> None:
+    def check(self) -> None:
+        """Raise BakeCanceled when the caller asked to stop (renderer.cancel.checkpoint calls this)."""
         if self.should_cancel is not None and self.should_cancel():
             raise BakeCanceled("bake canceled")
+
+    def report(self, fraction: float, stage: str) -> None:
+        self.check()
         if self.progress is not None:
             self.progress(float(min(max(fraction, 0.0), 1.0)), stage)
 
@@ -91,12 +96,20 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
 
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
-               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None) -> dict:
+               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
+               max_memory_bytes: int | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
     preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
-    ValueError (bad settings) or BakeCanceled."""
-    out_dir = Path(out_dir)
+    ValueError (bad settings), BakeTooLarge (its memory estimate passes `max_memory_bytes`)
+    or BakeCanceled. `should_cancel` is polled at every checkpoint of every stage
+    (renderer.cancel), so a cancel takes effect within about a second."""
     stages = _Stages(progress, should_cancel)
+    with cancellation(stages.check):
+        return _bake(scene, volumes, Path(out_dir), preset, settings, cameras, stages, max_memory_bytes)
+
+
+def _bake(scene: Scene, volumes: list[dict] | str, out_dir: Path, preset: str, settings: dict | None,
+          cameras: list[dict] | None, stages: _Stages, max_memory_bytes: int | None) -> dict:
     stages.begin("plan", 0.0)
     s = BakeSettings.from_preset(preset, settings)
     if scene.triangle_count == 0:
@@ -163,6 +176,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
         mem = cache.members
         for k, light in enumerate(scene.lights):
+            checkpoint()
             e = punctual_irradiance(cache.position, cache.normal, [light], origin, caster, eps)
             if mem is not None:   # a cluster's light is its members' mean (shadows fall within a cell)
                 e = cache.average_over_members(
@@ -232,6 +246,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     volume_meta = []
     windowed_probes = 0
     for i, (plan, sh, dist_sh, moments) in enumerate(results):
+        checkpoint()
         captured = plan.captured
         res = plan.volume.resolution
         window = np.zeros(len(sh))   # the SH stay as projected: sampling applies the window

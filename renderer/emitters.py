@@ -12,9 +12,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cancel import checkpoint
 from .raycast import RayCaster
 from .sh import sh_basis, triangle_sh
 from .transport import EmitterSet, emitter_visibility, punctual_irradiance
+
+PAIR_CHUNK_RAYS = 1 << 19   # (probe, emitter) pairs x shadow samples traced at once
 
 
 def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCaster, samples: int,
@@ -26,15 +29,17 @@ def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCas
         n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
         side = (positions - tri[0]) @ n_e
         facing = np.abs(side) > 0 if emitters.double_sided[j] else side > 0
-        rows = np.nonzero(facing)[0]
-        if not len(rows):
-            continue
-        vis = emitter_visibility(caster, positions, None, emitters, rows, np.full(len(rows), j),
-                                 samples, seed, eps)
-        lit = vis > 0
-        rows, vis = rows[lit], vis[lit]
-        coeffs = triangle_sh(tri[None] - positions[rows, None, :])          # (n, 9)
-        out[rows] += (coeffs * vis[:, None])[:, :, None] * emitters.radiance[j][None, None, :]
+        facing_rows = np.nonzero(facing)[0]
+        step = max(1, PAIR_CHUNK_RAYS // samples)   # pairs x samples at once: bounded memory
+        for start in range(0, len(facing_rows), step):
+            checkpoint()
+            rows = facing_rows[start:start + step]
+            vis = emitter_visibility(caster, positions, None, emitters, rows, np.full(len(rows), j),
+                                     samples, seed, eps)
+            lit = vis > 0
+            rows, vis = rows[lit], vis[lit]
+            coeffs = triangle_sh(tri[None] - positions[rows, None, :])          # (n, 9)
+            out[rows] += (coeffs * vis[:, None])[:, :, None] * emitters.radiance[j][None, None, :]
     return out
 
 

@@ -39,10 +39,13 @@ on whether an escape exists, not on which of two coincident faces a ray reports.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
+from .cancel import checkpoint
 from .raycast import RayCaster
 from .sh import fibonacci_sphere
 from .volumes import ProbeVolume
@@ -53,6 +56,7 @@ SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pus
 CLOSED_THRESHOLD = 0.75  # back-face ratio (any material) that marks a probe inside a closed object
 RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest first, to relocate a probe
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
+CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
@@ -110,7 +114,8 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
                     caster: RayCaster, rays: int, backface_threshold: float, relocation_fraction: float,
                     reach_cells: float, capture_empty: bool, eps: float,
                     rng: np.random.Generator, double_sided: np.ndarray | None = None,
-                    closed_threshold: float = CLOSED_THRESHOLD) -> ProbePlan:
+                    closed_threshold: float = CLOSED_THRESHOLD,
+                    check: Callable[[], None] | None = None) -> ProbePlan:
     """Classify one volume's lattice points (world) using the caster (local frame = world - origin).
 
     double_sided : (T,) bool per triangle (its material's doubleSided), or None (all single-sided).
@@ -118,7 +123,12 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     hits on double-sided ones only count towards `closed_threshold` (of all rays, with every
     other back-face hit): a probe inside a closed double-sided box sees back faces all round
     (ratio ~1) while one in front of the back of an open double-sided wall sees at most half
-    the sphere's worth, and that wall is lit on both sides, so the probe is fine."""
+    the sphere's worth, and that wall is lit on both sides, so the probe is fine.
+
+    Rays are traced in chunks of CLASSIFY_CHUNK_RAYS (memory does not grow with
+    classify_rays x probes; the random rotations are drawn in the same order, so the states do
+    not depend on the chunking) and `check` (cancellation) is called between chunks."""
+    check = check or checkpoint
     grid = volume.grid_positions()
     n = len(grid)
     cell = volume.cell_size
@@ -139,22 +149,39 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     tris_local = np.asarray(triangles_world, np.float64) - origin
     closed = max(float(closed_threshold), float(backface_threshold))
 
-    def test(points_local: np.ndarray, generator: np.random.Generator = rng):
-        """-> inside (P,), back-face ratio (P,), anything within reach (P,), t of back-face
-        hits (P, rays) (inf elsewhere), ray directions (P, rays, 3), hit triangles (P, rays)."""
+    def test_chunk(points_local: np.ndarray, generator: np.random.Generator, keep: bool):
         o, d = probe_rays(points_local, rays, generator)
         hits = caster.trace(o, d, t_min=eps)
         hit_tri = np.where(hits.hit, hits.triangle, 0)
         back = (hits.hit & hits.back).reshape(-1, rays)
         back_single = (hits.hit & hits.back & ~two_sided[hit_tri]).reshape(-1, rays)
         near = (hits.hit & (hits.t <= reach)).reshape(-1, rays)
-        t_back = np.where(back, hits.t.reshape(-1, rays), np.inf)
         r_all = back.mean(axis=1)
         inside = (back_single.mean(axis=1) > backface_threshold) | (r_all > closed)
-        return inside, r_all, near.any(axis=1), t_back, d.reshape(-1, rays, 3), hit_tri.reshape(-1, rays)
+        if not keep:
+            return inside, r_all, near.any(axis=1), None
+        t_back = np.where(back, hits.t.reshape(-1, rays), np.inf)[inside]
+        return inside, r_all, near.any(axis=1), (t_back, d.reshape(-1, rays, 3)[inside],
+                                                 hit_tri.reshape(-1, rays)[inside])
+
+    def test(points_local: np.ndarray, generator: np.random.Generator = rng, keep: bool = False):
+        """-> inside (P,), back-face ratio (P,), anything within reach (P,), and with `keep`, for
+        the inside points only (R = inside.sum()): t of back-face hits (R, rays) (inf elsewhere),
+        ray directions (R, rays, 3), hit triangles (R, rays)."""
+        step = max(1, CLASSIFY_CHUNK_RAYS // rays)
+        parts = []
+        for start in range(0, len(points_local), step):
+            check()
+            parts.append(test_chunk(points_local[start:start + step], generator, keep))
+        if not parts:
+            parts.append(test_chunk(points_local, generator, keep))
+        inside, r_all, near = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        if not keep:
+            return inside, r_all, near, None
+        return inside, r_all, near, tuple(np.concatenate([p[3][i] for p in parts]) for i in range(3))
 
     local = grid - origin
-    inside, ratio, near, t_back, dirs, tri_hit = test(local)
+    inside, ratio, near, (t_back, dirs, tri_hit) = test(local, keep=True)   # per-ray arrays: inside rows
     state[~inside & near] = VALID
     if capture_empty:
         state[~inside & ~near] = VALID
@@ -166,19 +193,19 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # next nearest face of another orientation (see the module note on coincident surfaces)
     rows = np.nonzero(inside)[0]
     if len(rows):
-        tries = _escape_candidates(t_back[rows], tri_hit[rows], tris_local, RELOCATION_TRIES)   # (R, tries)
+        tries = _escape_candidates(t_back, tri_hit, tris_local, RELOCATION_TRIES, check)   # (R, tries)
         pending = np.ones(len(rows), bool)
         retry_rng = rng.spawn(1)[0]   # later tries draw apart: the first try's draws stay as they were
         for attempt in range(tries.shape[1]):
             k = tries[:, attempt]
-            t_near = np.where(k >= 0, t_back[rows, np.maximum(k, 0)], np.inf)
+            t_near = np.where(k >= 0, t_back[np.arange(len(rows)), np.maximum(k, 0)], np.inf)
             step = t_near + margin
             movable = pending & np.isfinite(t_near) & (step <= max_offset)
             if not movable.any():
                 continue
             cand = rows[movable]
-            moved = local[cand] + dirs[cand, k[movable]] * step[movable, None]
-            inside2, ratio2, near2, _, _, _ = test(moved, rng if attempt == 0 else retry_rng)
+            moved = local[cand] + dirs[np.nonzero(movable)[0], k[movable]] * step[movable, None]
+            inside2, ratio2, near2, _ = test(moved, rng if attempt == 0 else retry_rng)
             # and it must share free space with the lattice around it: a probe pushed out of a
             # block through its bottom, which lies on the floor, lands under the floor, outside
             ok = ~inside2 & (near2 | capture_empty) & _sees_a_neighbour(caster, moved, local[cand], volume,
@@ -194,6 +221,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # to the side that passes the inside test (the front side when both do).
     if margin > 0 and len(tris_local):
         for attempt in range(3):   # a probe in a room's corner sits on three walls
+            check()
             rows = np.nonzero(state != INACTIVE)[0]   # also "inside" ones: a probe on a face looks inside
             if not len(rows):
                 break
@@ -212,7 +240,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             cands = []
             for side in (1.0, -1.0):  # the front side first
                 q = p + normal * (side * margin - signed)[:, None]
-                inside2, ratio2, near2, _, _, _ = test(q)
+                inside2, ratio2, near2, _ = test(q)
                 # still on another surface (a corner): the inside test is not yet meaningful, take
                 # the front side and let the next pass push it off that surface too
                 on_next = (_surface_within(caster, q, 0.5 * margin, len(tris_local))[0] >= 0) \
@@ -255,7 +283,7 @@ def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndar
 
 
 def _escape_candidates(t_back: np.ndarray, tri_hit: np.ndarray, triangles_local: np.ndarray,
-                       tries: int) -> np.ndarray:
+                       tries: int, check: Callable[[], None] | None = None) -> np.ndarray:
     """(R, rays) back-face hit distances (inf: none) and hit triangles -> (R, tries) ray indices,
     nearest first, one per orientation of the face hit (normals within ~2.6 degrees count as one,
     so the rays that all see one face's plane make one try); -1 pads."""
@@ -273,6 +301,7 @@ def _escape_candidates(t_back: np.ndarray, tri_hit: np.ndarray, triangles_local:
     count = np.zeros(r, np.int64)
     rows = np.arange(r)
     for j in range(n):   # greedy, nearest first, over all rows at once
+        (check or checkpoint)()
         ok = np.isfinite(t_sorted[:, j]) & (count < tries)
         if not ok.any():
             break
@@ -309,30 +338,57 @@ def _surface_within(caster: RayCaster, points_local: np.ndarray, radius: float,
     return tri, best
 
 
-def dilate_from_captured(values: np.ndarray, captured: np.ndarray, resolution: np.ndarray) -> np.ndarray:
+def dilate_from_captured(values: np.ndarray, captured: np.ndarray, resolution: np.ndarray,
+                         check: Callable[[], None] | None = None) -> np.ndarray:
     """values : (N, ...) on an x-fastest lattice; fill non-captured entries with the mean of
     captured (or already filled) 26-neighbours, repeating until everything is filled.
-    A lattice with nothing captured stays zero."""
-    nx, ny, nz = (int(v) for v in resolution)
-    grid = values.reshape((nz, ny, nx) + values.shape[1:]).copy()
-    known = captured.reshape(nz, ny, nx).copy()
-    grid[~known] = 0.0
+    A lattice with nothing captured stays zero.
+
+    Vectorised by waves: each wave's neighbour lists come from the masks alone, and one sparse
+    product (neighbours summed in the same order, then divided by their count, as a
+    loop over the 26 offsets would) fills the wave for every channel at once. `check` is
+    called between waves (cancellation)."""
+    n = len(values)
+    flat = values.reshape(n, -1).astype(np.float64 if values.dtype.kind != "f" else values.dtype, copy=True)
+    known = np.asarray(captured, bool).reshape(-1).copy()
+    flat[~known] = 0.0
     if not known.any():
-        return grid.reshape(values.shape)
+        return flat.reshape(values.shape)
+    for rows, matrix, count in dilation_waves(known, resolution):
+        (check or checkpoint)()
+        flat[rows] = (matrix @ flat) / count[:, None]
+    return flat.reshape(values.shape)
+
+
+def dilation_waves(captured: np.ndarray, resolution: np.ndarray):
+    """captured : (N,) bool on an x-fastest lattice -> yields, wave by wave, the lattice
+    indices filled (F,), a CSR (F, N) of ones selecting each one's known 26-neighbours (columns
+    descending: the order in which summing shifted grids adds them, so results are the same
+    bits) and their count (F,)."""
+    nx, ny, nz = (int(v) for v in resolution)
+    known = captured.reshape(nz, ny, nx).copy()
+    offsets = [(dz, dy, dx) for dz in (-1, 0, 1) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dz, dy, dx) != (0, 0, 0)]
     while not known.all():
-        acc = np.zeros_like(grid)
-        cnt = np.zeros(known.shape)
-        for dz in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                for dx in (-1, 0, 1):
-                    if dx == dy == dz == 0:
-                        continue
-                    src = [slice(max(0, -d), s - max(0, d)) for d, s in zip((dz, dy, dx), known.shape, strict=True)]
-                    dst = [slice(max(0, d), s - max(0, -d)) for d, s in zip((dz, dy, dx), known.shape, strict=True)]
-                    k = known[tuple(src)]
-                    acc[tuple(dst)] += np.where(k.reshape(k.shape + (1,) * (grid.ndim - 3)), grid[tuple(src)], 0)
-                    cnt[tuple(dst)] += k
-        fill = ~known & (cnt > 0)
-        grid[fill] = acc[fill] / cnt[fill].reshape((-1,) + (1,) * (grid.ndim - 3))
+        fill = np.zeros_like(known)
+        for dz, dy, dx in offsets:   # a cell is filled when any neighbour is known
+            src = tuple(slice(max(0, -d), s - max(0, d)) for d, s in zip((dz, dy, dx), known.shape, strict=True))
+            dst = tuple(slice(max(0, d), s - max(0, -d)) for d, s in zip((dz, dy, dx), known.shape, strict=True))
+            fill[dst] |= known[src]
+        fill &= ~known
+        if not fill.any():
+            return
+        fz, fy, fx = np.nonzero(fill)
+        cols, rows = [], []
+        for dz, dy, dx in offsets:   # ascending flat offset: dz, then dy, then dx
+            z, y, x = fz + dz, fy + dy, fx + dx
+            ok = (z >= 0) & (z < nz) & (y >= 0) & (y < ny) & (x >= 0) & (x < nx)
+            ok[ok] = known[z[ok], y[ok], x[ok]]
+            rows.append(np.nonzero(ok)[0])
+            cols.append((z[ok] * ny + y[ok]) * nx + x[ok])
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        order = np.lexsort((-c, r))   # per row, the order a loop over offsets adds them in
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=len(fz)))])
+        matrix = sp.csr_matrix((np.ones(len(r)), c[order], indptr), shape=(len(fz), nz * ny * nx))
+        count = np.diff(indptr).astype(np.float64)
+        yield (fz * ny + fy) * nx + fx, matrix, count
         known |= fill
-    return grid.reshape(values.shape)

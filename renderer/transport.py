@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from .cancel import checkpoint
 from .lattice import lattice_barycentrics, lattice_cell_vertices, lattice_cells, lattice_size, lattice_weights
 from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
@@ -436,6 +437,7 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
             if not len(sides):
                 continue
             for start in range(0, len(sides), max(1, 200_000 // len(cells))):
+                checkpoint()
                 group = sides[start:start + max(1, 200_000 // len(cells))]
                 base = cache.tri_base[group, side]
                 vert = base[:, None, None] + np.where(used[None, :, None], cells[None], 0)   # (G, C, 3)
@@ -516,8 +518,12 @@ def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps
         t, b = c * t + s_ * b, -s_ * t + c * b
         d = (local[None, :, 0:1] * t[:, None] + local[None, :, 1:2] * b[:, None] + local[None, :, 2:3] * n[:, None])
         o = tris[r].mean(axis=1) + n * eps
-        hits = caster.trace(np.repeat(o, rays, axis=0), d.reshape(-1, 3), t_min=eps)
-        out[r, side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
+        step = max(1, (1 << 20) // rays)
+        for start in range(0, len(r), step):   # chunked: memory and cancellation
+            checkpoint()
+            part = slice(start, start + step)
+            hits = caster.trace(np.repeat(o[part], rays, axis=0), d[part].reshape(-1, 3), t_min=eps)
+            out[r[part], side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
     return out
 
 
@@ -700,6 +706,7 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         lit = e_geo > 0
         rows, e_geo = rows[lit], e_geo[lit]
         for start in range(0, len(rows), chunk):
+            checkpoint()
             r = rows[start:start + chunk]
             vis = emitter_visibility(caster, origins, cache.normal, emitters, r, np.full(len(r), j),
                                      samples, seed, eps)
@@ -758,6 +765,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     back_fraction = np.zeros(m)
     chunk = max(1, (1 << 21) // rays)
     for start in range(0, m, chunk):
+        checkpoint()
         stop = min(m, start + chunk)
         phi = rng.uniform(0, 2 * np.pi, stop - start)
         c, s = np.cos(phi).astype(np.float32), np.sin(phi).astype(np.float32)
@@ -784,6 +792,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
     blocks = []
     for k, (start, stop, point, idx, w) in enumerate(records):
+        checkpoint()
         w = renormalise_valid(idx, w.astype(np.float64), cache.valid) / rays
         keep = (w > 0).ravel()
         block = sp.csr_matrix((w.ravel()[keep], (np.repeat(point, 3)[keep], idx.ravel()[keep])),
@@ -852,6 +861,7 @@ def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matri
     bounces = 0
     scale_floor = 1e-3 * max(float(np.abs(source).mean()), 1e-300)
     while bounces < max_bounces:
+        checkpoint()
         delta = albedo * (transfer @ delta)
         x = x + delta
         bounces += 1

@@ -27,6 +27,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from ..cancel import checkpoint
 from ..gpu import GpuContext
 from ..sampling import load_bake
 from ..scene_types import Scene
@@ -115,10 +116,12 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
         renderer = PreviewRenderer(gpu, scene, bake)
         try:
             for camera, outs in zip(chosen, outputs, strict=True):
+                checkpoint()
                 frames = renderer.render_modes(camera, (width, height), sorted(
                     {debug_mode(view) for view, _, _ in outs}, key=str))
                 written: dict[str, dict] = {}
                 for view, png, exr in outs:
+                    checkpoint()
                     mode = debug_mode(view)
                     used = _write_outputs(frames[mode], view, exposure, png, exr)
                     written[view] = {"png": png.name if png else None, "exr": exr.name if exr else None,
