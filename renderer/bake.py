@@ -21,6 +21,7 @@ from .capture import ProbeCapture
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
+from .memory import BakeTooLarge, check_bake_memory, estimate_bake_memory
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .raycast import make_ray_caster
@@ -40,6 +41,9 @@ from .volumes import parse_volumes
 RENDERER_VERSION = f"{__version__}+transport1"
 
 ProgressFn = Callable[[float, str], None]
+
+
+__all__ = ["RENDERER_VERSION", "BakeCanceled", "BakeTooLarge", "bake_scene"]
 
 
 class BakeCanceled(Exception):
@@ -153,6 +157,11 @@ def _bake(scene: Scene, volumes: list[dict] | str, out_dir: Path, preset: str, s
                                          s.capture_empty_probes, eps, rng_classify))
         stages.begin("cache", 0.05)
         cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
+        # the cache's real size is known now: estimate the peak before the gather allocates
+        memory = estimate_bake_memory(scene.triangle_count, sum(len(p.grid_positions) for p in plans), s,
+                                      len(cameras or []), cache.size)
+        stats["memory_estimate_bytes"] = memory.bytes
+        check_bake_memory(memory, max_memory_bytes)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
         per_emitter = cache.size * s.emitter_shadow_samples + n_probes * s.probe_emitter_samples
@@ -193,6 +202,7 @@ def _bake(scene: Scene, volumes: list[dict] | str, out_dir: Path, preset: str, s
                       + cache.albedo * miss[:, None] * scene.environment[None, :])
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
                                                   s.max_bounces)
+            del transfer, source   # the gather matrix is the transport's largest allocation
         else:  # nothing emits: every probe is black, skip the gather and the bounces
             gather_rays, radiance = 0, np.zeros((cache.size, 3))
             convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,

@@ -32,6 +32,7 @@ from starlette.requests import ClientDisconnect
 
 from renderer.preview.views import IMAGE_FORMATS, VIEWS, preview_file_name
 from service.errors import ApiError, not_found
+from service.limits import check_bake_memory
 from service.models import (
     BakeCreate,
     BakeLinks,
@@ -320,6 +321,8 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
         "cameras": body.camera_specs(),
     }
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
+    if isinstance(plan.get("settings"), dict) and "cube_resolution" in plan["settings"]:  # the renderer resolved it
+        check_bake_memory(plan, scene.summary, settings.max_bake_memory)
     key = cache_key(scene.id, plan, ctx.renderer_version())
 
     hits = [h for h in ctx.store.find_succeeded(key) if (_output_dir(ctx, h) / "manifest.json").is_file()]

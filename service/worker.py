@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib
+import inspect
 import json
 import logging
 import math
@@ -75,6 +76,18 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
     return str(value)
+
+
+def release_free_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc keeps them otherwise:
+    a worker stayed ~3 GB after a large bake), so a worker returns to its baseline between bakes."""
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 class _Stop(Exception):
@@ -169,6 +182,7 @@ class Worker:
         finally:
             shutil.rmtree(out_tmp, ignore_errors=True)
             self.claim = None
+            release_free_memory()
 
     def _bake(self, claim: Claim, out_dir: Path, stop_reason: list[str]) -> dict[str, Any]:
         scene_rec = self.store.get_scene(claim.scene_id)
@@ -191,6 +205,9 @@ class Worker:
         if should_cancel():
             raise _Stop()
         request = claim.request
+        extra = {}
+        if "max_memory_bytes" in inspect.signature(bake).parameters:  # the renderer's own check (test fakes lack it)
+            extra["max_memory_bytes"] = self.settings.max_bake_memory
         stats = bake(
             scene,
             request["volumes"],
@@ -200,6 +217,7 @@ class Worker:
             cameras=request.get("cameras") or None,
             progress=progress_cb,
             should_cancel=should_cancel,
+            **extra,
         )
         if should_cancel():
             raise _Stop()
@@ -280,6 +298,8 @@ class Worker:
                 "out_of_memory",
                 "the bake ran out of memory; use fewer probes or a smaller preset",
             )
+        elif type(exc).__name__ == "BakeTooLarge":
+            code, message = "bake_memory", str(exc)
         elif isinstance(exc, ValueError):
             code, message = "bake_invalid", f"{exc}"
         else:

@@ -1,0 +1,94 @@
+"""A bake's peak memory, estimated before it starts (issue 13: bounded work for every input).
+
+`estimate_bake_memory` adds up what the bake holds at its largest moment, from the numbers
+known before it runs: triangles, probes, settings and (when known) the surface cache's size.
+The terms follow the allocations that grow with an input or a setting; the work that is
+chunked (classification rays, gather rays, emitter shadow rays, buried-side rays) costs a
+constant per chunk. `bench/memory_estimate.py` measures the estimate against real peak RSS
+(bench/results/memory_estimate.json); the constants below were set from it so that the
+estimate stays above the measured peak. The service refuses a bake whose estimate passes
+PROBEBAKE_MAX_BAKE_MEMORY (413 `bake_memory`), and the worker checks again once the cache's
+real size is known.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .settings import BakeSettings
+
+MIB = 1 << 20
+BASE_BYTES = 220 * MIB             # interpreter, numpy/scipy, GL context, Embree, shaders
+PER_TRIANGLE_BYTES = 2_600         # scene arrays, local copies, BVH / Embree, GL buffers, per-triangle tables
+PER_CACHE_POINT_BYTES = 600        # position, normal, albedo, emission, radiance, lookups, bounce vectors
+GATHER_BYTES_PER_RAY = 80          # per cache point and gather ray: compact records + CSR blocks + the stacked matrix
+CHUNK_TRANSIENT_BYTES = 300 * MIB  # one chunk of ~1-2M rays (origins, directions, hits, lookups), any stage
+PER_PROBE_BYTES = 1_500            # lattice, positions, states, ratios, SH, per-probe stats
+CLASSIFY_BYTES_PER_RAY = 48        # per probe and classify ray, kept for the inside probes (relocation)
+ATLAS_BYTES_PER_TEXEL = 64         # capture atlas: GL targets (3 RGBA32F + depth) and their float readbacks
+PREVIEW_BYTES = 200 * MIB          # 512 x 512 G-buffers, candidate grid, images
+
+
+@dataclass
+class MemoryEstimate:
+    """bytes : the estimated peak; parts : bytes per term (what dominates)."""
+
+    bytes: int
+    parts: dict[str, int]
+
+    def largest(self) -> str:
+        return max(self.parts, key=self.parts.__getitem__)
+
+
+class BakeTooLarge(ValueError):
+    """The bake's estimated peak memory passes the configured budget."""
+
+    def __init__(self, estimate: MemoryEstimate, limit: int):
+        self.estimate, self.limit = estimate, limit
+        super().__init__(
+            f"the bake would need about {estimate.bytes / 2**30:.2f} GiB of memory (mostly "
+            f"{estimate.largest()}), over the limit of {limit / 2**30:.2f} GiB (PROBEBAKE_MAX_BAKE_MEMORY): "
+            "use fewer probes, a smaller preset, or lower the setting named")
+
+
+def cache_points_bound(triangles: int, settings: BakeSettings) -> int:
+    """The most surface-cache points a scene of `triangles` can get: two sides per triangle at
+    the largest lattice level, capped by `cache_max_points` (the layout lowers its density to fit)."""
+    level = settings.cache_max_level
+    per_side = (level + 1) * (level + 2) // 2
+    return int(min(settings.cache_max_points, 2 * max(triangles, 1) * per_side))
+
+
+def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, cameras: int = 0,
+                         cache_points: int | None = None) -> MemoryEstimate:
+    """Estimated peak bytes of a bake of `probes` lattice points (all volumes, before
+    classification) on a scene of `triangles`; `cache_points` None: the bound above."""
+    s = settings
+    points = cache_points_bound(triangles, s) if cache_points is None else int(cache_points)
+    d = s.depth_resolution
+    per_probe_out = 9 * 3 * 8 + 9 * 2 * 8 + d * d * 2 * 8            # SH, SH depth, moments (float64)
+    write = probes * (d * d * 2 * 8 + (d + 2) ** 2 * 2 * 12)          # dilated copy, bordered float64 + float32
+    atlas = s.batch_probes * 6 * s.cube_resolution ** 2 * ATLAS_BYTES_PER_TEXEL
+    parts = {
+        "base": BASE_BYTES,
+        "scene": triangles * PER_TRIANGLE_BYTES,
+        "cache": points * PER_CACHE_POINT_BYTES,
+        "gather matrix (gather_rays x cache points)": points * s.gather_rays * GATHER_BYTES_PER_RAY,
+        "probes": probes * (PER_PROBE_BYTES + per_probe_out),
+        "classification (classify_rays x probes)": probes * s.classify_rays * CLASSIFY_BYTES_PER_RAY,
+        "capture atlas (batch_probes x cube_resolution^2)": atlas,
+        "write (depth_resolution^2 x probes)": write,
+        "ray chunks": CHUNK_TRANSIENT_BYTES,
+        "previews": PREVIEW_BYTES if cameras else 0,
+    }
+    # stages come one after another: only the largest stage-local term counts, on top of what persists
+    persistent = ("base", "scene", "cache", "probes")   # the gather matrix is freed after the bounces
+    local = [k for k in parts if k not in persistent]
+    total = sum(parts[k] for k in persistent) + max(parts[k] for k in local)
+    return MemoryEstimate(int(total), {k: int(v) for k, v in parts.items()})
+
+
+def check_bake_memory(estimate: MemoryEstimate, limit: int | None) -> None:
+    """Raise BakeTooLarge when `limit` (bytes) is set and the estimate passes it."""
+    if limit is not None and limit > 0 and estimate.bytes > limit:
+        raise BakeTooLarge(estimate, limit)
