@@ -32,7 +32,7 @@ from starlette.requests import ClientDisconnect
 
 from renderer.preview.views import IMAGE_FORMATS, VIEWS, preview_file_name
 from service.errors import ApiError, not_found
-from service.limits import check_bake_memory
+from service.limits import check_bake_memory, read_sample_request, sample_request_openapi
 from service.models import (
     BakeCreate,
     BakeLinks,
@@ -604,15 +604,17 @@ def get_preview(bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], 
     response_model=SampleResponse,
     tags=["outputs"],
     summary="Irradiance at world points with normals, from the baked probes",
-    responses={**_FILE_RESPONSES, 413: {"model": ErrorBody}, 501: {"model": ErrorBody}},
+    responses={**_FILE_RESPONSES, 400: {"model": ErrorBody}, 413: {"model": ErrorBody}, 501: {"model": ErrorBody}},
+    openapi_extra=sample_request_openapi(),
 )
-def sample_bake(bake_id: BakeId, body: SampleRequest, ctx: Ctx, owner: Owner) -> SampleResponse:
-    if len(body.points) > ctx.settings.max_sample_points:
-        raise ApiError(
-            413,
-            "too_many_points",
-            f"{len(body.points)} points; the limit is {ctx.settings.max_sample_points}",
-        )
+async def sample_bake(bake_id: BakeId, request: Request, ctx: Ctx, owner: Owner) -> SampleResponse:
+    # the body is counted while it arrives (too many points: 413 before it is parsed), then parsed
+    # by pydantic's JSON parser straight into the model
+    body = await read_sample_request(request, ctx.settings.max_sample_points, ctx.settings.max_json_bytes)
+    return await run_in_threadpool(_sample, ctx, bake_id, owner, body)
+
+
+def _sample(ctx: ServiceContext, bake_id: str, owner: str, body: SampleRequest) -> SampleResponse:
     rec = _bake_for(ctx, bake_id, owner)
     if rec.status != "succeeded":
         raise ApiError(409, "not_ready", f"bake {bake_id} is {rec.status}; sampling needs a succeeded bake")

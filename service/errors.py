@@ -88,6 +88,22 @@ def validation_message(errors: list[dict]) -> str:
     return "; ".join(lines)
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
+
+
+def allowed_methods(app: FastAPI, scope: dict) -> list[str]:
+    """Every method some route of `app` answers at this request's path (Starlette's 405 names only
+    the first matching route's)."""
+    from starlette.routing import Match
+
+    allowed = []
+    for method in _METHODS:
+        probe = {**scope, "method": method}
+        if any(route.matches(probe)[0] == Match.FULL for route in app.router.routes):
+            allowed.append(method)
+    return allowed
+
+
 def validation_code(errors: list[dict]) -> str:
     """`settings_invalid` when every error is in a bake's `settings` (the code the renderer's own
     check gave before the settings had a schema), else `validation_error`."""
@@ -103,13 +119,19 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         detail = exc.detail
+        headers = dict(getattr(exc, "headers", None) or {})
         if isinstance(detail, dict) and "code" in detail and "message" in detail:
             body = {"detail": {"code": str(detail["code"]), "message": str(detail["message"])}}
         else:
             body = error_body(_DEFAULT_CODES.get(exc.status_code, f"http_{exc.status_code}"), str(detail))
-        return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+        if exc.status_code == 405:  # Starlette names only the first matching route's methods
+            allowed = allowed_methods(request.app, request.scope)
+            if allowed:
+                headers["Allow"] = ", ".join(allowed)
+                body["detail"]["message"] = f"{request.method} is not allowed here; allowed: {headers['Allow']}"
+        return JSONResponse(body, status_code=exc.status_code, headers=headers or None)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -46,3 +46,44 @@ def check_bake_memory(plan: dict[str, Any], summary: dict[str, Any], limit: int)
     except BakeTooLarge as exc:
         raise ApiError(413, "bake_memory", str(exc)) from None
     return estimate.bytes
+
+
+# ---- POST /v1/bakes/{id}/sample: bounded before it is materialised -------------------------------
+
+
+async def read_sample_request(request: Any, max_points: int, max_bytes: int) -> Any:
+    """The SampleRequest of a streamed body. While the body arrives its bytes are capped at
+    `max_bytes` (also without a Content-Length) and its '[' counted: every point and normal
+    is one, so a body that holds more than `max_points` of either is refused (413) before any
+    JSON is parsed; then pydantic's JSON parser builds the model (422 on a bad body)."""
+    from fastapi.exceptions import RequestValidationError
+    from pydantic import ValidationError
+
+    from service.models import SampleRequest
+
+    parts, size, brackets = [], 0, 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > max_bytes:
+            raise ApiError(413, "body_too_large", f"the request body is over the limit of {max_bytes} bytes")
+        brackets += chunk.count(b"[")
+        if brackets > 2 * max_points + 2:
+            raise ApiError(413, "too_many_points", f"more than {max_points} points; the limit is {max_points}")
+        parts.append(chunk)
+    raw = b"".join(parts)
+    try:
+        body = SampleRequest.model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [{**e, "loc": ("body", *e.get("loc", ()))} for e in exc.errors(include_url=False)]
+        raise RequestValidationError(errors) from None
+    if len(body.points) > max_points:
+        raise ApiError(413, "too_many_points", f"{len(body.points)} points; the limit is {max_points}")
+    return body
+
+
+def sample_request_openapi() -> dict[str, Any]:
+    """The OpenAPI request body of the sample route (the route reads the body itself)."""
+    from service.models import SampleRequest
+
+    schema = SampleRequest.model_json_schema()
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": schema}}}}

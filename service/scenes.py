@@ -21,6 +21,7 @@ import math
 import os
 import shutil
 import stat
+import urllib.parse
 import uuid
 import zipfile
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ from service.settings import Settings
 log = logging.getLogger("probebake.service")
 
 ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")
+ZIP_RATIO_FLOOR = 64 * 1024   # entries (and archives) that expand to less are not ratio-checked
 CHUNK = 1 << 20
 MAX_GLB_JSON_BYTES = 64 * 1024 * 1024
 
@@ -115,6 +117,15 @@ def detect_format(head: bytes) -> str:
     )
 
 
+def json_too_large(size: int, limit: int) -> ApiError:
+    return ApiError(
+        413,
+        "gltf_json_too_large",
+        f"the glTF JSON is {size} bytes, over the limit of {limit} (PROBEBAKE_MAX_GLTF_JSON_BYTES): "
+        "put large data: URIs into a .bin file (a GLB, or a zip with the .gltf and its files)",
+    )
+
+
 def scene_invalid(message: str) -> ApiError:
     return ApiError(422, "scene_invalid", message)
 
@@ -139,15 +150,30 @@ def _safe_member_path(name: str) -> PurePosixPath | None:
     return PurePosixPath(*parts)
 
 
-def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosixPath]:
-    """Extract a zip upload into `dest` under the caps of `settings`; returns the files written."""
-    try:
-        zf = zipfile.ZipFile(zip_path)
-    except (zipfile.BadZipFile, OSError, ValueError) as exc:
-        raise ApiError(400, "zip_invalid", f"the upload is not a readable zip: {exc}") from None
-    written: list[PurePosixPath] = []
-    with zf:
-        infos = zf.infolist()
+class ZipUpload:
+    """A zip upload opened for extraction under the caps of `settings`: every entry's name and
+    kind checked up front, the total and the whole archive's ratio checked against the declared
+    sizes (so that many entries just under a per-entry threshold cannot add up to a bomb), then
+    `extract` writes one member at a time, stopping the moment it expands past what it declared
+    or the total passes the limit."""
+
+    def __init__(self, zip_path: Path, dest: Path, settings: Settings):
+        self.settings, self.dest = settings, dest
+        try:
+            self.zf = zipfile.ZipFile(zip_path)
+        except (zipfile.BadZipFile, OSError, ValueError) as exc:
+            raise ApiError(400, "zip_invalid", f"the upload is not a readable zip: {exc}") from None
+        archive_bytes = max(zip_path.stat().st_size, 1)
+        try:
+            self.members = self._check(self.zf.infolist(), archive_bytes)
+        except BaseException:
+            self.zf.close()
+            raise
+        self.written: list[PurePosixPath] = []
+        self.total = 0
+
+    def _check(self, infos: list[zipfile.ZipInfo], archive_bytes: int) -> dict[str, zipfile.ZipInfo]:
+        settings = self.settings
         if len(infos) > settings.max_zip_entries:
             raise ApiError(
                 413,
@@ -161,9 +187,8 @@ def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosi
                 "zip_too_large",
                 f"the zip expands to {declared} bytes; the limit is {settings.max_zip_total_bytes}",
             )
+        members: dict[str, zipfile.ZipInfo] = {}
         seen: set[str] = set()
-        total = 0
-        dest.mkdir(parents=True, exist_ok=True)
         for info in infos:
             rel = _safe_member_path(info.filename)
             if rel is None:
@@ -179,46 +204,103 @@ def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosi
             if key in seen:
                 raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice")
             seen.add(key)
-            if info.file_size > 1024 * 1024 and info.file_size > settings.max_zip_ratio * max(info.compress_size, 1):
+            if info.file_size > ZIP_RATIO_FLOOR and info.file_size > settings.max_zip_ratio * max(
+                info.compress_size, 1
+            ):
                 raise ApiError(
                     413,
                     "zip_ratio",
                     f"zip entry {info.filename!r} expands {info.file_size / max(info.compress_size, 1):.0f}"
                     f" times; the limit is {settings.max_zip_ratio:g} (a zip bomb?)",
                 )
-            target = dest.joinpath(*rel.parts)
-            limit = info.file_size
-            try:
-                target.parent.mkdir(parents=True, exist_ok=True)
-            except OSError:
-                raise ApiError(
-                    400,
-                    "zip_invalid",
-                    f"cannot extract {info.filename!r}: a file in the zip has the name of its folder",
-                ) from None
-            try:
-                with zf.open(info) as src, open(target, "xb") as out:
-                    got = 0
-                    while True:
-                        buf = src.read(CHUNK)
-                        if not buf:
-                            break
-                        got += len(buf)
-                        total += len(buf)
-                        if got > limit or total > settings.max_zip_total_bytes:
-                            raise ApiError(
-                                413,
-                                "zip_too_large",
-                                f"zip entry {info.filename!r} expands past its declared size or the "
-                                f"total limit of {settings.max_zip_total_bytes} bytes",
-                            )
-                        out.write(buf)
-            except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, OSError) as exc:
-                if isinstance(exc, FileExistsError):
-                    raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice") from None
-                raise ApiError(400, "zip_invalid", f"cannot extract {info.filename!r}: {exc}") from None
-            written.append(rel)
-    return written
+            members[str(rel)] = info
+        for name in members:   # a file where another entry needs a folder: refused whatever is extracted
+            for parent in PurePosixPath(name).parents:
+                if str(parent) in members:
+                    raise ApiError(
+                        400,
+                        "zip_invalid",
+                        f"cannot extract {name!r}: a file in the zip has the name of its folder",
+                    )
+        # the whole archive's ratio (a small file may compress very well; the archive as a whole may not)
+        if declared > ZIP_RATIO_FLOOR and declared > settings.max_zip_ratio * archive_bytes:
+            raise ApiError(
+                413,
+                "zip_ratio",
+                f"the zip's {len(infos)} entries expand to {declared} bytes, {declared / archive_bytes:.0f} times "
+                f"its size; the limit is {settings.max_zip_ratio:g} (a zip bomb?)",
+            )
+        return members
+
+    def files(self) -> list[PurePosixPath]:
+        return [PurePosixPath(name) for name in self.members]
+
+    def extract(self, rel: PurePosixPath) -> Path:
+        """Write member `rel` under dest (once); returns its path."""
+        info = self.members[str(rel)]
+        target = self.dest.joinpath(*rel.parts)
+        if rel in self.written:
+            return target
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            raise ApiError(
+                400,
+                "zip_invalid",
+                f"cannot extract {info.filename!r}: a file in the zip has the name of its folder",
+            ) from None
+        limit, max_total = info.file_size, self.settings.max_zip_total_bytes
+        try:
+            with self.zf.open(info) as src, open(target, "xb") as out:
+                got = 0
+                while True:
+                    buf = src.read(CHUNK)
+                    if not buf:
+                        break
+                    got += len(buf)
+                    self.total += len(buf)
+                    if got > limit or self.total > max_total:
+                        raise ApiError(
+                            413,
+                            "zip_too_large",
+                            f"zip entry {info.filename!r} expands past its declared size or the "
+                            f"total limit of {max_total} bytes",
+                        )
+                    out.write(buf)
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, OSError) as exc:
+            if isinstance(exc, FileExistsError):
+                raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice") from None
+            raise ApiError(400, "zip_invalid", f"cannot extract {info.filename!r}: {exc}") from None
+        self.written.append(rel)
+        return target
+
+    def close(self) -> None:
+        self.zf.close()
+
+
+def extract_zip(zip_path: Path, dest: Path, settings: Settings) -> list[PurePosixPath]:
+    """Extract every file of a zip upload into `dest` under the caps of `settings`."""
+    archive = ZipUpload(zip_path, dest, settings)
+    try:
+        dest.mkdir(parents=True, exist_ok=True)
+        for rel in archive.files():
+            archive.extract(rel)
+        return list(archive.written)
+    finally:
+        archive.close()
+
+
+def referenced_files(doc: dict[str, Any]) -> list[str]:
+    """The relative file names (percent-decoded) of every buffer and image URI that is not data:."""
+    names = []
+    for section in ("buffers", "images"):
+        items = doc.get(section)
+        if not isinstance(items, list):
+            continue
+        for item in items:
+            if isinstance(item, dict) and isinstance(item.get("uri"), str) and not item["uri"].startswith("data:"):
+                names.append(urllib.parse.unquote(item["uri"]))
+    return names
 
 
 def _pick_entry(files: list[PurePosixPath]) -> PurePosixPath:
@@ -235,14 +317,34 @@ def _pick_entry(files: list[PurePosixPath]) -> PurePosixPath:
     raise ApiError(400, "zip_no_gltf", "the zip holds no .gltf file (it must hold one .gltf and its files)")
 
 
+def _member_for(name: str, entry: PurePosixPath) -> PurePosixPath | None:
+    """The zip member a relative URI of the .gltf at `entry` names (None: it would leave the archive;
+    check_uris then names the problem)."""
+    parts = [p for p in (entry.parent / name.replace("\\", "/")).parts if p not in ("", ".")]
+    out: list[str] = []
+    for p in parts:
+        if p == "..":
+            if not out:
+                return None
+            out.pop()
+        else:
+            out.append(p)
+    return PurePosixPath(*out) if out else None
+
+
 # ---- glTF URI checks -----------------------------------------------------------------------------
 
 
-def read_gltf_document(path: Path, fmt: str) -> dict[str, Any]:
+def read_gltf_document(path: Path, fmt: str, max_json_bytes: int = MAX_GLB_JSON_BYTES) -> dict[str, Any]:
     """The glTF JSON of a staged .glb (its JSON chunk only, the GLB layout checked) or .gltf,
-    read by the renderer's own container code; any problem is a 422."""
+    read by the renderer's own container code; any problem is a 422. JSON over `max_json_bytes`
+    is refused (413) before it is read: parsing amplifies it several times in memory, and big
+    data belongs in a .bin (a GLB's BIN chunk or a zip's file), not in a data: URI."""
+    size = path.stat().st_size if fmt != "glb" else None
+    if size is not None and size > max_json_bytes:
+        raise json_too_large(size, max_json_bytes)
     try:
-        raw = read_glb_json(path, MAX_GLB_JSON_BYTES) if fmt == "glb" else path.read_bytes()
+        raw = read_glb_json(path, max_json_bytes) if fmt == "glb" else path.read_bytes()
         return parse_gltf_json(raw)
     except SceneError as exc:
         raise scene_invalid(str(exc)) from None
@@ -295,16 +397,26 @@ def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> Prepare
     staging.mkdir(parents=True)
     try:
         if kind == "zip":
-            files = extract_zip(upload.path, staging / "files", settings)
-            rel = _pick_entry(files)
-            entry_path = staging / "files" / Path(*rel.parts)
-            entry = str(Path("files", *rel.parts))
+            # only the .gltf and the files it refers to are extracted (and kept)
+            archive = ZipUpload(upload.path, staging / "files", settings)
+            try:
+                rel = _pick_entry(archive.files())
+                entry_path = archive.extract(rel)
+                entry = str(Path("files", *rel.parts))
+                if entry_path.suffix.lower() == ".gltf":
+                    doc = read_gltf_document(entry_path, "gltf", settings.max_gltf_json_bytes)
+                    for name in referenced_files(doc):
+                        member = _member_for(name, rel)
+                        if member is not None and str(member) in archive.members:
+                            archive.extract(member)
+            finally:
+                archive.close()
         else:
             entry = "scene.glb" if kind == "glb" else "scene.gltf"
             entry_path = staging / entry
             shutil.copyfile(upload.path, entry_path)
         fmt = "glb" if entry_path.suffix.lower() == ".glb" else "gltf"
-        doc = read_gltf_document(entry_path, fmt)
+        doc = read_gltf_document(entry_path, fmt, settings.max_gltf_json_bytes)
         check_uris(doc, entry_path.parent, kind)
         os.replace(upload.path, staging / "upload.bin")
         return PreparedScene(staging, fmt, entry)

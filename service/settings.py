@@ -52,6 +52,9 @@ class Settings(BaseSettings):
     max_queued_bakes: int = Field(32, gt=0, description="queued bakes before POST /v1/bakes answers 429")
     max_json_bytes: int = Field(32 * 1024 * 1024, gt=0, description="largest JSON request body")
     max_sample_points: int = Field(100_000, gt=0)
+    max_gltf_json_bytes: int = Field(
+        32 * 1024 * 1024, gt=0, description="largest glTF JSON (a .gltf, or a GLB's JSON chunk) of an upload"
+    )
     max_bake_memory: int = Field(
         8 * 1024**3, gt=0, description="largest estimated peak memory of one bake, bytes (413 bake_memory)"
     )
