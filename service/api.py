@@ -45,7 +45,7 @@ from service.models import (
     SceneSummary,
     VolumeSpec,
 )
-from service.scenes import UploadWriter, load_and_summarize, prepare_upload, too_large
+from service.scenes import ParsePool, UploadWriter, load_and_summarize, prepare_upload, too_large
 from service.settings import Settings
 from service.store import BakeRecord, JobStore, SceneRecord
 from service.worker import WorkerPool, renderer_version
@@ -60,7 +60,7 @@ class ServiceContext:
     settings: Settings
     store: JobStore
     pool: WorkerPool | None = None
-    load_slots: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(2))
+    parse_pool: ParsePool = field(default_factory=ParsePool)
     _renderer_version: str | None = None
 
     @property
@@ -232,22 +232,22 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
             response.status_code = 201 if added else 200
             return SceneSummary.model_validate(existing.summary)
 
-        async with ctx.load_slots:
-            prepared = await run_in_threadpool(prepare_upload, upload, tmp_dir, settings)
+        # staged and parsed in the parse pool's lane for this size (slow large files do not hold
+        # back small ones)
+        prepared = await ctx.parse_pool.run(upload.size, prepare_upload, upload, tmp_dir, settings)
+        try:
+            fut = ctx.parse_pool.run(upload.size, load_and_summarize, prepared, scene_id, upload.size, settings)
             try:
-                loop = asyncio.get_running_loop()
-                fut = loop.run_in_executor(None, load_and_summarize, prepared, scene_id, upload.size, settings)
-                try:
-                    summary = await asyncio.wait_for(fut, settings.scene_load_timeout_s)
-                except TimeoutError:
-                    raise ApiError(
-                        422,
-                        "scene_timeout",
-                        f"reading the scene took longer than {settings.scene_load_timeout_s:g} s",
-                    ) from None
-                await run_in_threadpool(_store_scene, ctx, prepared, scene_id, summary, upload.size)
-            finally:
-                shutil.rmtree(prepared.staging, ignore_errors=True)
+                summary = await asyncio.wait_for(fut, settings.scene_load_timeout_s)
+            except TimeoutError:
+                raise ApiError(
+                    422,
+                    "scene_timeout",
+                    f"reading the scene took longer than {settings.scene_load_timeout_s:g} s",
+                ) from None
+            await run_in_threadpool(_store_scene, ctx, prepared, scene_id, summary, upload.size)
+        finally:
+            shutil.rmtree(prepared.staging, ignore_errors=True)
         added = await run_in_threadpool(ctx.store.add_scene_owner, scene_id, owner)
         response.status_code = 201 if added or existing is None else 200
         return SceneSummary.model_validate(summary)

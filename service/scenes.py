@@ -380,6 +380,43 @@ def check_uris(doc: dict[str, Any], base: Path, kind: str) -> None:
                 raise scene_invalid(f"{where}.uri {uri!r}: file {name!r} is missing from the upload")
 
 
+# ---- the parse pool --------------------------------------------------------------------------------
+
+
+class ParsePool:
+    """Uploads are staged and parsed in two lanes of bounded threads, so that slow files cannot
+    hold every slot: uploads up to `small_bytes` have a lane of their own (a 12-triangle GLB is
+    answered at once while two large, slow ones are parsing), larger ones queue in theirs.
+    Each lane runs at most `workers` parses at a time; the rest wait without a thread."""
+
+    def __init__(self, small_bytes: int = 1 << 20, small_workers: int = 2, large_workers: int = 2):
+        import asyncio
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.small_bytes = small_bytes
+        self.lanes = {
+            "small": (ThreadPoolExecutor(small_workers, thread_name_prefix="parse-small"),
+                      asyncio.Semaphore(small_workers)),
+            "large": (ThreadPoolExecutor(large_workers, thread_name_prefix="parse-large"),
+                      asyncio.Semaphore(large_workers)),
+        }
+
+    def lane(self, size: int) -> str:
+        return "small" if size <= self.small_bytes else "large"
+
+    async def run(self, size: int, fn: Any, *args: Any) -> Any:
+        """fn(*args) in the lane for an upload of `size` bytes."""
+        import asyncio
+
+        executor, slots = self.lanes[self.lane(size)]
+        async with slots:
+            return await asyncio.get_running_loop().run_in_executor(executor, fn, *args)
+
+    def shutdown(self) -> None:
+        for executor, _ in self.lanes.values():
+            executor.shutdown(wait=False, cancel_futures=True)
+
+
 # ---- the whole ingest ------------------------------------------------------------------------------
 
 

@@ -125,7 +125,23 @@ class Worker:
             except Exception:  # a locked database must not kill the heartbeat
                 log.exception("heartbeat failed")
 
+    def sweep_stale_outputs(self) -> int:
+        """Remove `bakes/.tmp/<id>-<token>` folders left by a killed worker whose bake is not
+        running now (a running one belongs to a live worker). Returns how many were removed."""
+        tmp_root = self.data_dir / "bakes" / ".tmp"
+        removed = 0
+        for leftover in tmp_root.glob("*-*") if tmp_root.is_dir() else ():
+            rec = self.store.get_bake(leftover.name.partition("-")[0])
+            if rec is None or rec.status != "running":
+                shutil.rmtree(leftover, ignore_errors=True)
+                removed += 1
+        return removed
+
     def run_forever(self) -> None:
+        try:
+            self.sweep_stale_outputs()
+        except Exception:
+            log.exception("could not sweep stale bake folders")
         self.start_heartbeat()
         log.info("worker %s started (pid %d)", self.id, os.getpid())
         try:
