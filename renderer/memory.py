@@ -82,7 +82,8 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
         "previews": PREVIEW_BYTES if cameras else 0,
     }
     # stages come one after another: only the largest stage-local term counts, on top of what persists
-    persistent = ("base", "scene", "cache", "probes")   # the gather matrix is freed after the bounces
+    # and of one chunk of rays in flight (every stage traces in chunks while it holds its own arrays)
+    persistent = ("base", "scene", "cache", "probes", "ray chunks")   # the gather matrix is freed after the bounces
     local = [k for k in parts if k not in persistent]
     total = sum(parts[k] for k in persistent) + max(parts[k] for k in local)
     return MemoryEstimate(int(total), {k: int(v) for k, v in parts.items()})

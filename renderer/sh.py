@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cancel import checkpoint
+
 SH_COUNT = 9
 BAND_OF = np.array([0, 1, 1, 1, 2, 2, 2, 2, 2])
 # Lambert convolution per band (A_l) and the same per coefficient
@@ -260,6 +262,9 @@ def laplacian_window(lam: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.asarray(lam, np.float64)[:, None] * (l * (l + 1)) ** 2)
 
 
+DERING_CHUNK = 2048   # probes whose irradiance on WINDOW_DIRECTIONS is evaluated at once
+
+
 def dering_irradiance(sh: np.ndarray, iterations: int = 40) -> tuple[np.ndarray, np.ndarray]:
     """Per probe, the smallest Laplacian-window lam (bisection on a log scale) that makes the
     irradiance E(n) = sum A_l w_l L_lm Y_lm(n) of every channel >= 0 on WINDOW_DIRECTIONS
@@ -270,8 +275,13 @@ def dering_irradiance(sh: np.ndarray, iterations: int = 40) -> tuple[np.ndarray,
     y = sh_basis(fibonacci_sphere(WINDOW_DIRECTIONS)) * LAMBERT          # (D, 9)
 
     def min_irradiance(coeffs: np.ndarray, lam: np.ndarray) -> np.ndarray:
-        windowed = coeffs * laplacian_window(lam)[:, :, None]
-        return np.einsum("dk,pkc->pdc", y, windowed).min(axis=(1, 2))
+        out = np.empty(len(coeffs))
+        for start in range(0, len(coeffs), DERING_CHUNK):   # (chunk, D, 3) at a time: bounded memory
+            checkpoint()
+            part = slice(start, start + DERING_CHUNK)
+            windowed = coeffs[part] * laplacian_window(lam[part])[:, :, None]
+            out[part] = np.einsum("dk,pkc->pdc", y, windowed).min(axis=(1, 2))
+        return out
 
     lam = np.zeros(len(sh))
     scale = np.abs(sh[:, 0]).max(axis=1)

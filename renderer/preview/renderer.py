@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import moderngl
 import numpy as np
 
+from ..cancel import checkpoint
 from ..gpu import GpuContext, GpuResources
 from ..sampling import BakeData, ProbeVolumesGpu
 from ..scene_types import Scene
@@ -52,6 +53,8 @@ from .volume_grid import MAX_CANDIDATES, build_volume_grid
 
 DEBUG_VIEWS = ("probes", "state", "weights")
 MAX_IMAGE_SIZE = 16384     # pixels per side
+
+SPHERE_BATCH = 4096   # probe spheres per draw (x 176-byte records: 256-byte aligned offsets)
 
 
 def is_software_gl(renderer: str) -> bool:
@@ -246,6 +249,7 @@ class PreviewRenderer:
             with timer:
                 self.gbuffer_vao.render(moderngl.TRIANGLES, vertices=3 * self.scene.triangle_count)
             gbuffer_ms = timer.milliseconds()
+            checkpoint()
 
             # lighting
             weights = debug == "weights"
@@ -285,6 +289,7 @@ class PreviewRenderer:
                     vao.render(moderngl.TRIANGLES, vertices=3)
                 times.append(timer.milliseconds())
             lighting_ms = float(np.median(times))
+            checkpoint()
             position = _read_rgba(gtex[0], width, height).astype(np.float64)
             position[..., :3] += np.where(position[..., 3:] > 0.5, self.origin, 0.0)   # back to world
             normal = _read_rgba(gtex[1], width, height)[..., :3]
@@ -307,6 +312,7 @@ class PreviewRenderer:
             for mode in (None, "weights", "probes", "state"):   # spheres: probes first, state on top
                 if mode not in modes:
                     continue
+                checkpoint()
                 if mode in ("probes", "state"):
                     self._draw_probe_spheres(dfbo, vp_bytes, eye, np.asarray(camera["target"], float),
                                              mode == "state", frame_objects)
@@ -336,7 +342,14 @@ class PreviewRenderer:
         fbo.use()
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.depth_func = "<="   # a second sphere pass draws over the first one's identical spheres
-        vao.render(moderngl.TRIANGLES, vertices=len(mesh_data), instances=len(data))
+        # in batches (the storage buffer bound from each batch's first record, offsets 256-byte
+        # aligned), drawn in order, with a cancel check between them: 10k spheres take seconds
+        record = data.nbytes // max(len(data), 1)
+        for start in range(0, len(data), SPHERE_BATCH):
+            checkpoint()
+            count = min(SPHERE_BATCH, len(data) - start)
+            buf.bind_to_storage_buffer(0, offset=start * record, size=count * record)
+            vao.render(moderngl.TRIANGLES, vertices=len(mesh_data), instances=count)
         ctx.depth_func = "<"
         ctx.disable(moderngl.DEPTH_TEST)
 
