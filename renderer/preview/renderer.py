@@ -55,6 +55,7 @@ DEBUG_VIEWS = ("probes", "state", "weights")
 MAX_IMAGE_SIZE = 16384     # pixels per side
 
 SPHERE_BATCH = 4096   # probe spheres per draw (x 176-byte records: 256-byte aligned offsets)
+LIGHTING_BAND_ROWS = 64   # rows of the lighting pass per draw (a cancel check between bands on the CPU)
 
 
 def is_software_gl(renderer: str) -> bool:
@@ -285,8 +286,14 @@ class PreviewRenderer:
             times = []
             for _ in range(max(1, int(lighting_repeats))):
                 timer = _PassTimer(self.gpu, self.software)
-                with timer:
-                    vao.render(moderngl.TRIANGLES, vertices=3)
+                with timer:   # in bands of rows (scissor), with a cancel check after each finished band
+                    for y0 in range(0, height, LIGHTING_BAND_ROWS):
+                        ctx.scissor = (0, y0, width, min(LIGHTING_BAND_ROWS, height - y0))
+                        vao.render(moderngl.TRIANGLES, vertices=3)
+                        if self.software:
+                            ctx.finish()
+                            checkpoint()
+                    ctx.scissor = None
                 times.append(timer.milliseconds())
             lighting_ms = float(np.median(times))
             checkpoint()
@@ -350,6 +357,7 @@ class PreviewRenderer:
             count = min(SPHERE_BATCH, len(data) - start)
             buf.bind_to_storage_buffer(0, offset=start * record, size=count * record)
             vao.render(moderngl.TRIANGLES, vertices=len(mesh_data), instances=count)
+            ctx.finish()   # GL is asynchronous: wait here, so that the next check comes after this batch
         ctx.depth_func = "<"
         ctx.disable(moderngl.DEPTH_TEST)
 
