@@ -266,6 +266,7 @@ def _bake(scene: Scene, volumes: list[dict] | str, out_dir: Path, preset: str, s
         sh = dilate_from_captured(sh, captured, res)
         dist_sh = dilate_from_captured(dist_sh, captured, res)
         moments = dilate_from_captured(moments, captured, res)
+        checkpoint()
         if not captured.any():
             moments[..., 0] = depth_far
             moments[..., 1] = depth_far**2
@@ -315,8 +316,11 @@ def _bake(scene: Scene, volumes: list[dict] | str, out_dir: Path, preset: str, s
         "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash
                   or scene.content_hash()},
     }
+    checkpoint()
     write_probe_files(out_dir, arrays, manifest)
+    checkpoint()
     save_preview_scene(out_dir, scene)
+    checkpoint()
     if cameras:
         stages.begin("preview", 0.97)
         stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene)   # every view, PNG and EXR

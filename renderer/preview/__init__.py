@@ -113,7 +113,9 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
         gpu = GpuContext()
     results = []
     try:
+        checkpoint()
         renderer = PreviewRenderer(gpu, scene, bake)
+        checkpoint()
         try:
             for camera, outs in zip(chosen, outputs, strict=True):
                 checkpoint()
