@@ -32,6 +32,7 @@ from starlette.requests import ClientDisconnect
 
 from renderer.preview.views import IMAGE_FORMATS, VIEWS, preview_file_name
 from service.errors import ApiError, not_found
+from service.events import watcher_for
 from service.limits import check_bake_memory, read_sample_request, sample_request_openapi
 from service.models import (
     BakeCreate,
@@ -507,12 +508,22 @@ async def bake_events(bake_id: BakeId, request: Request, ctx: Ctx, owner: Owner)
 
 
 async def _event_stream(ctx: ServiceContext, bake_id: str, request: Request) -> AsyncIterator[str]:
+    yield "retry: 2000\n\n"
+    watcher = watcher_for(ctx.store)   # one database poll for all listeners (service/events.py)
+    watcher.subscribe(bake_id)
+    try:
+        async for chunk in _events_from(watcher, bake_id, request):
+            yield chunk
+    finally:
+        watcher.unsubscribe(bake_id)
+
+
+async def _events_from(watcher, bake_id: str, request: Request) -> AsyncIterator[str]:
     last: tuple | None = None
     last_sent = time.monotonic()
     n = 0
-    yield "retry: 2000\n\n"
     while True:
-        rec = await run_in_threadpool(ctx.store.get_bake, bake_id)
+        rec = await watcher.next(bake_id)
         if rec is None:
             yield f"event: end\ndata: {json.dumps({'id': bake_id, 'status': 'missing'})}\n\n"
             return
@@ -532,7 +543,6 @@ async def _event_stream(ctx: ServiceContext, bake_id: str, request: Request) -> 
             last_sent = time.monotonic()
         if await request.is_disconnected():
             return
-        await asyncio.sleep(0.2)
 
 
 def _finished_output(ctx: ServiceContext, bake_id: str, owner: str, name: str) -> Path:
