@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         except subprocess.TimeoutExpired:
             server.kill()
     data_out = {**SOURCE, "provenance": SOURCE, "sse_clients": args.sse, "pollers": args.pollers,
-                "seconds": args.seconds, **result}
+                "seconds": args.seconds, "load_average_1min": round(os.getloadavg()[0], 2), **result}
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "load.json").write_text(json.dumps(data_out, indent=1))
     print(format_table(data_out))
@@ -179,7 +179,9 @@ def format_table(data: dict) -> str:
              f"| {data['sse_clients']} SSE clients + {data['pollers']} pollers | {lo.get('count', 0)} | "
              f"{lo.get('p50_ms')} | {lo.get('p99_ms')} | {lo.get('max_ms')} |", "",
              f"Over {data['seconds']:g} s: {data['sse_events']} SSE events and {data['polls']} status polls served, "
-             f"{data['errors']} errors{' (' + ', '.join(data['error_kinds']) + ')' if data['errors'] else ''}."]
+             f"{data['errors']} errors{' (' + ', '.join(data['error_kinds']) + ')' if data['errors'] else ''}; "
+             f"the machine's 1-minute load average at the end: {data.get('load_average_1min')} "
+             f"on {data.get('cpus')} CPUs."]
     return "\n".join(lines)
 
 
