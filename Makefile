@@ -60,6 +60,8 @@ bench: bench-deps
 	$(BIN)/python -m bench.receivers
 	$(BIN)/python -m bench.auto_budget
 	$(BIN)/python -m bench.stability
+	$(BIN)/python -m bench.memory_estimate
+	$(BIN)/python -m bench.load
 	$(BIN)/python -m bench.readme_tables
 
 clean:

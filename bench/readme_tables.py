@@ -138,7 +138,20 @@ def rays(data: dict) -> str:
     return "\n".join(lines)
 
 
-TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
+def memory_estimate(data: dict) -> str:
+    from bench.memory_estimate import format_table
+
+    return format_table(data)
+
+
+def load(data: dict) -> str:
+    from bench.load import format_table
+
+    return format_table(data)
+
+
+TABLES = {"memory_estimate": memory_estimate, "load": load,
+          "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
           "rays": rays, "stability": stability}
 
