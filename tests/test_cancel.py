@@ -178,3 +178,37 @@ def test_a_bake_over_its_memory_budget_stops_before_the_gather(tmp_path):
     with pytest.raises(BakeTooLarge, match="PROBEBAKE_MAX_BAKE_MEMORY"):
         bake_scene(scene, _room_volume(scene, (4, 3, 4)), tmp_path, preset="draft", settings={"gather_rays": 1024},
                    max_memory_bytes=300 * 2**20)
+
+
+TRIM_CHILD = r"""
+import json, os, tempfile
+from renderer.bake import bake_scene
+from service.worker import release_free_memory
+from tests import scenes
+
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+scene = scenes.cornell_room()
+lo, hi = scene.bounds
+pad = (hi - lo) * 0.05
+vols = [{"min": (lo + pad).tolist(), "max": (hi - pad).tolist(), "resolution": [4, 3, 4]}]
+with tempfile.TemporaryDirectory() as out:
+    bake_scene(scene, vols, out, preset="draft")
+release_free_memory()
+baseline = rss()
+with tempfile.TemporaryDirectory() as out:
+    bake_scene(scene, vols, out, preset="draft", settings={"gather_rays": 256, "cache_density": 48.0})
+held = rss()
+release_free_memory()
+print(json.dumps({"baseline": baseline, "held": held, "after": rss()}))
+"""
+
+
+def test_worker_memory_returns_to_its_baseline_after_a_bake():
+    """What a worker does after each bake (service.worker.release_free_memory) gives the large
+    bake's freed heap back: resident memory ends near where it was before that bake."""
+    out = subprocess.run([sys.executable, "-c", TRIM_CHILD], capture_output=True, text=True, check=True, timeout=600)
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    assert got["after"] <= got["baseline"] + 64 * 2**20, got
