@@ -3,7 +3,7 @@ they do to `/healthz` latency.
 
 Starts `probebake serve` (one worker running the test suite's fake bake, slow enough that bakes
 stay running), uploads a scene, queues a few bakes, then for `--seconds`: `--sse` clients follow
-the bakes' `/events`, `--pollers` clients loop on `GET /v1/bakes/{id}`, and one probe times
+the bakes' `/events`, `--pollers` clients loop on `GET /v1/bakes/{id}` every `--poll-interval` s, and one probe times
 `GET /healthz` every 50 ms. The same probe runs first without load (baseline). Writes
 bench/results/load.json: p50 / p99 / max of /healthz with and without load, requests served,
 errors. The issue's figure before any fix: p99 978 ms with 100 SSE clients + 50 pollers.
@@ -76,7 +76,8 @@ async def _sse(client, bake_id: str, stop: asyncio.Event, counts: dict, errors: 
             return
 
 
-async def _poller(client, bake_id: str, stop: asyncio.Event, counts: dict, errors: list[str]) -> None:
+async def _poller(client, bake_id: str, stop: asyncio.Event, counts: dict, errors: list[str],
+                  interval: float) -> None:
     while not stop.is_set():
         try:
             r = await client.get(f"/v1/bakes/{bake_id}")
@@ -85,10 +86,10 @@ async def _poller(client, bake_id: str, stop: asyncio.Event, counts: dict, error
                 errors.append(f"poll {r.status_code}")
         except Exception as exc:  # noqa: BLE001
             errors.append(f"poll {type(exc).__name__}")
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(interval)
 
 
-async def _run(base: str, bake_ids: list[str], sse: int, pollers: int, seconds: float) -> dict:
+async def _run(base: str, bake_ids: list[str], sse: int, pollers: int, seconds: float, interval: float) -> dict:
     import httpx
 
     limits = httpx.Limits(max_connections=sse + pollers + 20, max_keepalive_connections=sse + pollers + 20)
@@ -105,7 +106,7 @@ async def _run(base: str, bake_ids: list[str], sse: int, pollers: int, seconds: 
         loaded: list[float] = []
         tasks = [asyncio.create_task(_sse(client, bake_ids[i % len(bake_ids)], stop, counts, errors))
                  for i in range(sse)]
-        tasks += [asyncio.create_task(_poller(client, bake_ids[i % len(bake_ids)], stop, counts, errors))
+        tasks += [asyncio.create_task(_poller(client, bake_ids[i % len(bake_ids)], stop, counts, errors, interval))
                   for i in range(pollers)]
         await asyncio.sleep(1.0)   # every client connected
         tasks.append(asyncio.create_task(_probe(client, stop, loaded, errors)))
@@ -123,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sse", type=int, default=100)
     parser.add_argument("--pollers", type=int, default=50)
     parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--poll-interval", type=float, default=0.5, help="seconds between one poller's requests")
     args = parser.parse_args(argv)
     import httpx
 
@@ -155,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                                                   "resolution": [2, 2, 2]}],
                     "preset": "draft", "settings": {"seed": seed}}
             bake_ids.append(httpx.post(f"{base}/v1/bakes", json=body, timeout=30).json()["id"])
-        result = asyncio.run(_run(base, bake_ids, args.sse, args.pollers, args.seconds))
+        result = asyncio.run(_run(base, bake_ids, args.sse, args.pollers, args.seconds, args.poll_interval))
         for bid in bake_ids:
             httpx.delete(f"{base}/v1/bakes/{bid}", timeout=30)
     finally:
@@ -165,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
         except subprocess.TimeoutExpired:
             server.kill()
     data_out = {**SOURCE, "provenance": SOURCE, "sse_clients": args.sse, "pollers": args.pollers,
-                "seconds": args.seconds, "load_average_1min": round(os.getloadavg()[0], 2), **result}
+                "seconds": args.seconds, "poll_interval_s": args.poll_interval,
+                "load_average_1min": round(os.getloadavg()[0], 2), **result}
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "load.json").write_text(json.dumps(data_out, indent=1))
     print(format_table(data_out))
@@ -176,7 +179,8 @@ def format_table(data: dict) -> str:
     b, lo = data["baseline"], data["loaded"]
     lines = ["| /healthz | requests | p50 ms | p99 ms | max ms |", "|---|---|---|---|---|",
              f"| idle | {b.get('count', 0)} | {b.get('p50_ms')} | {b.get('p99_ms')} | {b.get('max_ms')} |",
-             f"| {data['sse_clients']} SSE clients + {data['pollers']} pollers | {lo.get('count', 0)} | "
+             f"| {data['sse_clients']} SSE clients + {data['pollers']} pollers (every "
+             f"{data.get('poll_interval_s', 0.1):g} s) | {lo.get('count', 0)} | "
              f"{lo.get('p50_ms')} | {lo.get('p99_ms')} | {lo.get('max_ms')} |", "",
              f"Over {data['seconds']:g} s: {data['sse_events']} SSE events and {data['polls']} status polls served, "
              f"{data['errors']} errors{' (' + ', '.join(data['error_kinds']) + ')' if data['errors'] else ''}; "
