@@ -158,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
                     "preset": "draft", "settings": {"seed": seed}}
             bake_ids.append(httpx.post(f"{base}/v1/bakes", json=body, timeout=30).json()["id"])
         result = asyncio.run(_run(base, bake_ids, args.sse, args.pollers, args.seconds, args.poll_interval))
+        # the two loads apart, on the same server: which one costs /healthz its latency
+        result["apart"] = [{"sse_clients": n_sse, "pollers": n_poll,
+                            **asyncio.run(_run(base, bake_ids, n_sse, n_poll, args.seconds, args.poll_interval))}
+                           for n_sse, n_poll in ((args.sse, 0), (0, args.pollers))]
         for bid in bake_ids:
             httpx.delete(f"{base}/v1/bakes/{bid}", timeout=30)
     finally:
@@ -181,7 +185,12 @@ def format_table(data: dict) -> str:
              f"| idle | {b.get('count', 0)} | {b.get('p50_ms')} | {b.get('p99_ms')} | {b.get('max_ms')} |",
              f"| {data['sse_clients']} SSE clients + {data['pollers']} pollers (every "
              f"{data.get('poll_interval_s', 0.1):g} s) | {lo.get('count', 0)} | "
-             f"{lo.get('p50_ms')} | {lo.get('p99_ms')} | {lo.get('max_ms')} |", "",
+             f"{lo.get('p50_ms')} | {lo.get('p99_ms')} | {lo.get('max_ms')} |"]
+    for row in data.get("apart", []):
+        q = row["loaded"]
+        lines.append(f"| {row['sse_clients']} SSE clients + {row['pollers']} pollers | {q.get('count', 0)} | "
+                     f"{q.get('p50_ms')} | {q.get('p99_ms')} | {q.get('max_ms')} |")
+    lines += ["",
              f"Over {data['seconds']:g} s: {data['sse_events']} SSE events and {data['polls']} status polls served, "
              f"{data['errors']} errors{' (' + ', '.join(data['error_kinds']) + ')' if data['errors'] else ''}; "
              f"the machine's 1-minute load average at the end: {data.get('load_average_1min')} "
