@@ -67,7 +67,7 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
     points = cache_points_bound(triangles, s) if cache_points is None else int(cache_points)
     d = s.depth_resolution
     per_probe_out = 9 * 3 * 8 + 9 * 2 * 8 + d * d * 2 * 8            # SH, SH depth, moments (float64)
-    write = probes * (d * d * 2 * 8 + (d + 2) ** 2 * 2 * 12)          # dilated copy, bordered float64 + float32
+    write = probes * (d * d * 2 * 8 * 2 + (d + 2) ** 2 * 2 * 12)      # dilated copies, bordered float64 + float32
     atlas = s.batch_probes * 6 * s.cube_resolution ** 2 * ATLAS_BYTES_PER_TEXEL
     parts = {
         "base": BASE_BYTES,

@@ -24,6 +24,7 @@ import stat
 import urllib.parse
 import uuid
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -267,7 +268,7 @@ class ZipUpload:
                             f"total limit of {max_total} bytes",
                         )
                     out.write(buf)
-        except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, OSError) as exc:
+        except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError, EOFError, OSError, zlib.error) as exc:
             if isinstance(exc, FileExistsError):
                 raise ApiError(400, "zip_unsafe", f"zip holds {info.filename!r} twice") from None
             raise ApiError(400, "zip_invalid", f"cannot extract {info.filename!r}: {exc}") from None

@@ -81,7 +81,7 @@ def test_overrides_model_matches_presets():
 
 
 def test_bake_over_the_memory_budget_is_refused(make_client):
-    c = make_client(max_bake_memory=600 * 2**20)
+    c = make_client(max_bake_memory=2 * 2**30)
     sid = scene_id(c)
     assert c.post("/v1/bakes", json=bake_request(sid)).status_code == 202
     detail = assert_error(c.post("/v1/bakes", json=bake_request(sid, settings={"gather_rays": 1024})), 413,
@@ -285,6 +285,16 @@ def test_worker_sweeps_output_folders_of_bakes_that_are_not_running(make_client)
     (tmp / "cafe-4567").mkdir()
     assert Worker(ctx.settings, store=ctx.store).sweep_stale_outputs() == 2
     assert not any(tmp.iterdir())
+
+
+def test_a_corrupt_deflate_stream_in_a_zip_is_a_400(make_client):
+    """Found by schemathesis: a zip entry whose deflate data is damaged raised zlib.error (a 500)."""
+    c = make_client()
+    data = bytearray(zip_bytes({"scene.glb": room_glb(tag=0.04)}))
+    start = 30 + len("scene.glb")   # the first local header's fixed part and name: then the deflate data
+    for i in range(start + 20, start + 60):
+        data[i] ^= 0x5A
+    assert_error(upload(c, bytes(data), ZIP), 400)
 
 
 def test_glb_chunk_length_off_by_one_is_refused(make_client):
