@@ -92,6 +92,8 @@ bench: bench-deps web-deps browser-deps
 	$(BIN)/python -m bench.auto_budget
 	$(BIN)/python -m bench.stability
 	$(BIN)/python -m bench.viewer_exports
+	$(BIN)/python -m bench.memory_estimate
+	$(BIN)/python -m bench.load
 	$(BIN)/python -m bench.readme_tables
 
 clean:

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import __version__
 from .auto_volumes import auto_volume_specs
+from .cancel import cancellation, checkpoint
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
@@ -28,6 +29,7 @@ from .environment import (
 )
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
+from .memory import BakeTooLarge, check_bake_memory, estimate_bake_memory
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .ray_capture import choose_capture_method, make_probe_capture
@@ -50,6 +52,9 @@ from .volumes import parse_volumes
 RENDERER_VERSION = f"{__version__}+transport1+capture2"  # capture2: ray-traced capture, preset budgets
 
 ProgressFn = Callable[[float, str], None]
+
+
+__all__ = ["RENDERER_VERSION", "BakeCanceled", "BakeTooLarge", "bake_scene"]
 
 
 class BakeCanceled(Exception):
@@ -76,9 +81,13 @@ class _Stages:
             self.seconds[self._stage] = self.seconds.get(self._stage, 0.0) + time.perf_counter() - self._start
             self._stage = None
 
-    def report(self, fraction: float, stage: str) -> None:
+    def check(self) -> None:
+        """Raise BakeCanceled when the caller asked to stop (renderer.cancel.checkpoint calls this)."""
         if self.should_cancel is not None and self.should_cancel():
             raise BakeCanceled("bake canceled")
+
+    def report(self, fraction: float, stage: str) -> None:
+        self.check()
         if self.progress is not None:
             self.progress(float(min(max(fraction, 0.0), 1.0)), stage)
 
@@ -111,32 +120,34 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
                settings: dict | None = None, cameras: list[dict] | None = None,
                progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
                asset_dir: Path | str | None = None, reuse: TransportState | None = None,
-               gpu: GpuContext | None = None) -> dict:
+               gpu: GpuContext | None = None, max_memory_bytes: int | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
     preview-K.png per camera, transport_state.npz). Returns the stats dict. asset_dir: where
     settings.environment's image name resolves (default: the scene file's folder). `reuse`: an
     earlier bake's geometry-only state (renderer/relight.py), whose classification, surface cache
     and gather matrix are taken as they are. Raises SceneError (also when `reuse` belongs to other
-    geometry), VolumeError, ValueError (bad settings) or BakeCanceled.
+    geometry), VolumeError, ValueError (bad settings), BakeTooLarge (its memory estimate passes
+    `max_memory_bytes`) or BakeCanceled. `should_cancel` is polled at every checkpoint of every
+    stage (renderer.cancel), so a cancel takes effect within about a second.
 
     gpu: a GpuContext to bake on (a worker's, kept across bakes: its program cache survives);
     everything the bake and its previews make on it is released when the bake ends, the
     context itself is not. None: the bake makes one and releases it."""
-    args = (scene, volumes, out_dir, preset, settings, cameras, progress, should_cancel, asset_dir, reuse)
-    if gpu is not None:
-        with gpu.scope():
-            return _bake_on(gpu, *args)
-    with GpuContext() as own:
-        return _bake_on(own, *args)
+    stages = _Stages(progress, should_cancel)
+    args = (scene, volumes, out_dir, preset, settings, cameras, stages, asset_dir, reuse, max_memory_bytes)
+    with cancellation(stages.check):
+        if gpu is not None:
+            with gpu.scope():
+                return _bake_on(gpu, *args)
+        with GpuContext() as own:
+            return _bake_on(own, *args)
 
 
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
-             settings: dict | None, cameras: list[dict] | None, progress: ProgressFn | None,
-             should_cancel: Callable[[], bool] | None, asset_dir: Path | str | None,
-             reuse: TransportState | None) -> dict:
+             settings: dict | None, cameras: list[dict] | None, stages: _Stages,
+             asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None) -> dict:
     """bake_scene on the context `gpu` (its objects released by the caller's scope)."""
     out_dir = Path(out_dir)
-    stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
     s = BakeSettings.from_preset(preset, settings)
     env = resolve_environment(s.environment, scene, asset_dir)   # the sky; a bad image fails here
@@ -191,6 +202,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             refresh_cache_emission(scene, tris_local, cache)   # emission strengths may have changed
         else:
             cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
+        # the cache's real size is known now: estimate the peak before the gather allocates
+        memory = estimate_bake_memory(scene.triangle_count, sum(len(p.grid_positions) for p in plans), s,
+                                      len(cameras or []), cache.size)
+        stats["memory_estimate_bytes"] = memory.bytes
+        check_bake_memory(memory, max_memory_bytes)
         # analytic emitters cost (cache points + probes) x samples shadow rays each: keep to the budget
         n_probes = sum(int(p.captured.sum()) for p in plans)
         max_analytic = analytic_emitter_cap(s, cache.size, n_probes)
@@ -217,6 +233,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         e_punct = np.zeros((cache.size, 3))
         lights_unused = []   # lights whose light reaches no surface (outside the scene, range, all shadowed)
         for k, light in enumerate(scene.lights):
+            checkpoint()
             e = cache_punctual_irradiance(cache, light, origin, caster, eps)
             e_punct += e
             if not (e > 0).any():
@@ -255,6 +272,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
                                                   s.max_bounces)
+            del transfer, source   # the gather matrix is the transport's largest allocation
         else:  # nothing emits: every probe is black, skip the gather and the bounces
             gather_rays, radiance = 0, np.zeros((cache.size, 3))
             convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,
@@ -328,6 +346,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     volume_meta = []
     windowed_probes = 0
     for i, (plan, sh, dist_sh, moments, sky_sh, sky_vis) in enumerate(results):
+        checkpoint()
         captured = plan.captured
         res = plan.volume.resolution
         window = np.zeros(len(sh))   # the SH stay as projected: sampling applies the window
@@ -340,6 +359,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             arrays[f"v{i}_sky_sh"] = dilate_from_captured(sky_sh, captured, res).astype(np.float32)
         dist_sh = dilate_from_captured(dist_sh, captured, res)
         moments = dilate_from_captured(moments, captured, res)
+        checkpoint()
         if not captured.any():
             moments[..., 0] = depth_far
             moments[..., 1] = depth_far**2
@@ -399,12 +419,15 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         "scene": {"triangles": scene.triangle_count, "bounds": bounds.tolist(), "hash": scene.source_hash
                   or scene.content_hash()},
     }
+    checkpoint()
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
     if s.keep_transport_state:
         save_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key, e_emit, emit_stats,
                                                       probe_emitter))
+    checkpoint()
     save_preview_scene(out_dir, scene)
+    checkpoint()
     if cameras:
         stages.begin("preview", 0.97)
         stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene, gpu=gpu)   # every view, PNG and EXR

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from .cancel import checkpoint
 from .lattice import lattice_barycentrics, lattice_cell_vertices, lattice_cells, lattice_size, lattice_weights
 from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
@@ -460,6 +461,7 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
             if not len(sides):
                 continue
             for start in range(0, len(sides), max(1, 200_000 // len(cells))):
+                checkpoint()
                 group = sides[start:start + max(1, 200_000 // len(cells))]
                 base = cache.tri_base[group, side]
                 vert = base[:, None, None] + np.where(used[None, :, None], cells[None], 0)   # (G, C, 3)
@@ -540,8 +542,12 @@ def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps
         t, b = c * t + s_ * b, -s_ * t + c * b
         d = (local[None, :, 0:1] * t[:, None] + local[None, :, 1:2] * b[:, None] + local[None, :, 2:3] * n[:, None])
         o = tris[r].mean(axis=1) + n * eps
-        hits = caster.trace(np.repeat(o, rays, axis=0), d.reshape(-1, 3), t_min=eps)
-        out[r, side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
+        step = max(1, (1 << 20) // rays)
+        for start in range(0, len(r), step):   # chunked: memory and cancellation
+            checkpoint()
+            part = slice(start, start + step)
+            hits = caster.trace(np.repeat(o[part], rays, axis=0), d[part].reshape(-1, 3), t_min=eps)
+            out[r[part], side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
     return out
 
 
@@ -724,6 +730,7 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         lit = e_geo > 0
         rows, e_geo = rows[lit], e_geo[lit]
         for start in range(0, len(rows), chunk):
+            checkpoint()
             r = rows[start:start + chunk]
             vis = emitter_visibility(caster, origins, cache.normal, emitters, r, np.full(len(r), j),
                                      samples, seed, eps)
@@ -811,6 +818,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     traced_total = 0
     chunk = max(1, (1 << 21) // rays)
     for start in range(0, m, chunk):
+        checkpoint()
         stop = min(m, start + chunk)
         n = stop - start
         phi = rng.uniform(0, 2 * np.pi, n)
@@ -855,6 +863,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
     blocks = []
     for k, (start, stop, point, idx, w, scale) in enumerate(records):
+        checkpoint()
         w = renormalise_valid(idx, w.astype(np.float64), cache.valid) * scale[point, None]
         keep = (w > 0).ravel()
         # float32 weights (a ray's weight is 1/rays; rounding ~6e-8 of it): half the memory of float64
@@ -942,6 +951,7 @@ def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matri
     scale_floor = 1e-3 * max(float(np.abs(source).mean()), 1e-300)
     vector_dtype = np.float32 if transfer.dtype == np.float32 else np.float64   # no per-bounce upcast copy
     while bounces < max_bounces:
+        checkpoint()
         delta = albedo * (transfer @ delta.astype(vector_dtype))
         x = x + delta
         bounces += 1

@@ -32,6 +32,8 @@ from starlette.requests import ClientDisconnect
 
 from renderer.preview.views import IMAGE_FORMATS, VIEWS, preview_file_name
 from service.errors import ApiError, not_found
+from service.events import watcher_for
+from service.limits import check_bake_memory, read_sample_request, sample_request_openapi
 from service.models import (
     BakeCreate,
     BakeLinks,
@@ -45,7 +47,7 @@ from service.models import (
     SceneSummary,
     VolumeSpec,
 )
-from service.scenes import UploadWriter, load_and_summarize, prepare_upload, too_large
+from service.scenes import ParsePool, UploadWriter, load_and_summarize, prepare_upload, too_large
 from service.settings import Settings
 from service.store import BakeRecord, JobStore, SceneRecord
 from service.worker import WorkerPool, renderer_version
@@ -60,7 +62,7 @@ class ServiceContext:
     settings: Settings
     store: JobStore
     pool: WorkerPool | None = None
-    load_slots: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(2))
+    parse_pool: ParsePool = field(default_factory=ParsePool)
     _renderer_version: str | None = None
 
     @property
@@ -232,22 +234,22 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
             response.status_code = 201 if added else 200
             return SceneSummary.model_validate(existing.summary)
 
-        async with ctx.load_slots:
-            prepared = await run_in_threadpool(prepare_upload, upload, tmp_dir, settings)
+        # staged and parsed in the parse pool's lane for this size (slow large files do not hold
+        # back small ones)
+        prepared = await ctx.parse_pool.run(upload.size, prepare_upload, upload, tmp_dir, settings)
+        try:
+            fut = ctx.parse_pool.run(upload.size, load_and_summarize, prepared, scene_id, upload.size, settings)
             try:
-                loop = asyncio.get_running_loop()
-                fut = loop.run_in_executor(None, load_and_summarize, prepared, scene_id, upload.size, settings)
-                try:
-                    summary = await asyncio.wait_for(fut, settings.scene_load_timeout_s)
-                except TimeoutError:
-                    raise ApiError(
-                        422,
-                        "scene_timeout",
-                        f"reading the scene took longer than {settings.scene_load_timeout_s:g} s",
-                    ) from None
-                await run_in_threadpool(_store_scene, ctx, prepared, scene_id, summary, upload.size)
-            finally:
-                shutil.rmtree(prepared.staging, ignore_errors=True)
+                summary = await asyncio.wait_for(fut, settings.scene_load_timeout_s)
+            except TimeoutError:
+                raise ApiError(
+                    422,
+                    "scene_timeout",
+                    f"reading the scene took longer than {settings.scene_load_timeout_s:g} s",
+                ) from None
+            await run_in_threadpool(_store_scene, ctx, prepared, scene_id, summary, upload.size)
+        finally:
+            shutil.rmtree(prepared.staging, ignore_errors=True)
         added = await run_in_threadpool(ctx.store.add_scene_owner, scene_id, owner)
         response.status_code = 201 if added or existing is None else 200
         return SceneSummary.model_validate(summary)
@@ -317,10 +319,12 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
     request = {
         "volumes": body.volume_specs(),
         "preset": body.preset,
-        "settings": body.settings,
+        "settings": body.settings_dict(),
         "cameras": body.camera_specs(),
     }
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
+    if isinstance(plan.get("settings"), dict) and "cube_resolution" in plan["settings"]:  # the renderer resolved it
+        check_bake_memory(plan, scene.summary, settings.max_bake_memory)
     _check_environment_image(plan, ctx.data_dir / "scenes" / scene.id / scene.entry)
     return _submit_bake(ctx, owner, scene, request, plan, response)
 
@@ -438,16 +442,18 @@ def relight_bake(bake_id: BakeId, body: RelightCreate, response: Response, ctx: 
     from renderer.relight import LIGHT_ONLY_SETTINGS
 
     before = earlier.request or {}
-    geometric = sorted(k for k, v in body.settings.items()
+    geometric = sorted(k for k, v in body.settings_dict().items()
                        if k not in LIGHT_ONLY_SETTINGS and (before.get("settings") or {}).get(k) != v)
     if geometric:
         raise ApiError(422, "relight_settings", f"settings {', '.join(geometric)} change geometry-derived state; a "
                        f"relight may change only {', '.join(LIGHT_ONLY_SETTINGS)}")
     # the relit bake equals a full bake of the same request with the new scene: it shares its cache key
     request = {"volumes": before.get("volumes", "auto"), "preset": before.get("preset", "default"),
-               "settings": {**(before.get("settings") or {}), **body.settings}, "cameras": body.camera_specs()}
+               "settings": {**(before.get("settings") or {}), **body.settings_dict()}, "cameras": body.camera_specs()}
     plan = plan_bake(request, scene.summary.get("bounds"), ctx.settings.max_probes_per_bake)
     _check_environment_image(plan, ctx.data_dir / "scenes" / scene.id / scene.entry)
+    if isinstance(plan.get("settings"), dict) and "cube_resolution" in plan["settings"]:
+        check_bake_memory(plan, scene.summary, ctx.settings.max_bake_memory)
     return _submit_bake(ctx, owner, scene, {**request, "relight_of": earlier.output_id}, plan, response)
 
 
@@ -567,12 +573,22 @@ async def bake_events(bake_id: BakeId, request: Request, ctx: Ctx, owner: Owner)
 
 
 async def _event_stream(ctx: ServiceContext, bake_id: str, request: Request) -> AsyncIterator[str]:
+    yield "retry: 2000\n\n"
+    watcher = watcher_for(ctx.store)   # one database poll for all listeners (service/events.py)
+    watcher.subscribe(bake_id)
+    try:
+        async for chunk in _events_from(watcher, bake_id, request):
+            yield chunk
+    finally:
+        watcher.unsubscribe(bake_id)
+
+
+async def _events_from(watcher, bake_id: str, request: Request) -> AsyncIterator[str]:
     last: tuple | None = None
     last_sent = time.monotonic()
     n = 0
-    yield "retry: 2000\n\n"
     while True:
-        rec = await run_in_threadpool(ctx.store.get_bake, bake_id)
+        rec = await watcher.next(bake_id)
         if rec is None:
             yield f"event: end\ndata: {json.dumps({'id': bake_id, 'status': 'missing'})}\n\n"
             return
@@ -592,7 +608,6 @@ async def _event_stream(ctx: ServiceContext, bake_id: str, request: Request) -> 
             last_sent = time.monotonic()
         if await request.is_disconnected():
             return
-        await asyncio.sleep(0.2)
 
 
 def _finished_output(ctx: ServiceContext, bake_id: str, owner: str, name: str) -> Path:
@@ -664,15 +679,17 @@ def get_preview(bake_id: BakeId, k: Annotated[int, PathParam(ge=0, le=10_000)], 
     response_model=SampleResponse,
     tags=["outputs"],
     summary="Irradiance at world points with normals, from the baked probes",
-    responses={**_FILE_RESPONSES, 413: {"model": ErrorBody}, 501: {"model": ErrorBody}},
+    responses={**_FILE_RESPONSES, 400: {"model": ErrorBody}, 413: {"model": ErrorBody}, 501: {"model": ErrorBody}},
+    openapi_extra=sample_request_openapi(),
 )
-def sample_bake(bake_id: BakeId, body: SampleRequest, ctx: Ctx, owner: Owner) -> SampleResponse:
-    if len(body.points) > ctx.settings.max_sample_points:
-        raise ApiError(
-            413,
-            "too_many_points",
-            f"{len(body.points)} points; the limit is {ctx.settings.max_sample_points}",
-        )
+async def sample_bake(bake_id: BakeId, request: Request, ctx: Ctx, owner: Owner) -> SampleResponse:
+    # the body is counted while it arrives (too many points: 413 before it is parsed), then parsed
+    # by pydantic's JSON parser straight into the model
+    body = await read_sample_request(request, ctx.settings.max_sample_points, ctx.settings.max_json_bytes)
+    return await run_in_threadpool(_sample, ctx, bake_id, owner, body)
+
+
+def _sample(ctx: ServiceContext, bake_id: str, owner: str, body: SampleRequest) -> SampleResponse:
     rec = _bake_for(ctx, bake_id, owner)
     if rec.status != "succeeded":
         raise ApiError(409, "not_ready", f"bake {bake_id} is {rec.status}; sampling needs a succeeded bake")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib
+import inspect
 import json
 import logging
 import math
@@ -78,6 +79,18 @@ def json_safe(value: Any) -> Any:
     return str(value)
 
 
+def release_free_memory() -> None:
+    """Collect garbage and hand freed heap pages back to the OS (glibc keeps them otherwise:
+    a worker stayed ~3 GB after a large bake), so a worker returns to its baseline between bakes."""
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 class _Stop(Exception):
     """Raised inside the bake when it must stop (canceled, claim lost, worker stopping)."""
 
@@ -113,7 +126,23 @@ class Worker:
             except Exception:  # a locked database must not kill the heartbeat
                 log.exception("heartbeat failed")
 
+    def sweep_stale_outputs(self) -> int:
+        """Remove `bakes/.tmp/<id>-<token>` folders left by a killed worker whose bake is not
+        running now (a running one belongs to a live worker). Returns how many were removed."""
+        tmp_root = self.data_dir / "bakes" / ".tmp"
+        removed = 0
+        for leftover in tmp_root.glob("*-*") if tmp_root.is_dir() else ():
+            rec = self.store.get_bake(leftover.name.partition("-")[0])
+            if rec is None or rec.status != "running":
+                shutil.rmtree(leftover, ignore_errors=True)
+                removed += 1
+        return removed
+
     def run_forever(self) -> None:
+        try:
+            self.sweep_stale_outputs()
+        except Exception:
+            log.exception("could not sweep stale bake folders")
         self.start_heartbeat()
         log.info("worker %s started (pid %d)", self.id, os.getpid())
         try:
@@ -170,6 +199,7 @@ class Worker:
         finally:
             shutil.rmtree(out_tmp, ignore_errors=True)
             self.claim = None
+            release_free_memory()
 
     def _bake(self, claim: Claim, out_dir: Path, stop_reason: list[str]) -> dict[str, Any]:
         scene_rec = self.store.get_scene(claim.scene_id)
@@ -196,6 +226,9 @@ class Worker:
             from renderer.relight import relight_bake
 
             bake = partial(_relight, relight_bake, self.data_dir / "bakes" / str(request["relight_of"]))
+        extra = {}
+        if "max_memory_bytes" in inspect.signature(bake).parameters:  # the renderer's own check (test fakes lack it)
+            extra["max_memory_bytes"] = self.settings.max_bake_memory
         stats = bake(
             scene,
             request["volumes"],
@@ -205,6 +238,7 @@ class Worker:
             cameras=request.get("cameras") or None,
             progress=progress_cb,
             should_cancel=should_cancel,
+            **extra,
         )
         if should_cancel():
             raise _Stop()
@@ -287,6 +321,8 @@ class Worker:
                 "out_of_memory",
                 "the bake ran out of memory; use fewer probes or a smaller preset",
             )
+        elif type(exc).__name__ == "BakeTooLarge":
+            code, message = "bake_memory", str(exc)
         elif isinstance(exc, ValueError):
             code, message = "bake_invalid", f"{exc}"
         else:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cancel import checkpoint
 from ..environment import camera_view_directions, load_bake_environment
 from ..gpu import GpuContext
 from ..sampling import load_bake
@@ -116,9 +117,12 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
         gpu = GpuContext()
     results = []
     try:
+        checkpoint()
         renderer = PreviewRenderer(gpu, scene, bake)
+        checkpoint()
         try:
             for camera, outs in zip(chosen, outputs, strict=True):
+                checkpoint()
                 frames = renderer.render_modes(camera, (width, height), sorted(
                     {debug_mode(view) for view, _, _ in outs}, key=str))
                 if sky is not None and None in frames:   # the bake's sky behind openings (issue 11)
@@ -128,6 +132,7 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
                         camera_view_directions(camera, width, height)[behind]).astype(np.float32)
                 written: dict[str, dict] = {}
                 for view, png, exr in outs:
+                    checkpoint()
                     mode = debug_mode(view)
                     used = _write_outputs(frames[mode], view, exposure, png, exr)
                     written[view] = {"png": png.name if png else None, "exr": exr.name if exr else None,
