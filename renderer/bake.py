@@ -272,7 +272,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
                                                   s.max_bounces)
-            del transfer, source   # the gather matrix is the transport's largest allocation
+            del source
+            if not s.keep_transport_state:   # the gather matrix is the transport's largest allocation;
+                transfer = None              # relight's state keeps it until the write stage
         else:  # nothing emits: every probe is black, skip the gather and the bounces
             gather_rays, radiance = 0, np.zeros((cache.size, 3))
             convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,
