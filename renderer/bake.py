@@ -6,6 +6,7 @@ arguments. It owns one GpuContext for the whole bake and releases it at the end.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import resource
 import time
@@ -43,6 +44,8 @@ ProgressFn = Callable[[float, str], None]
 
 class BakeCanceled(Exception):
     """should_cancel() turned true; nothing was written."""
+
+    code = "canceled"
 
 
 class _Stages:
@@ -89,12 +92,28 @@ def octahedral_with_border(interior: np.ndarray) -> np.ndarray:
     return out
 
 
+@contextlib.contextmanager
+def _bake_gpu(shared: GpuContext | None):
+    """The bake's context: `shared` within a scope (released objects, kept context), else a new one."""
+    if shared is None:
+        with GpuContext() as gpu:
+            yield gpu
+    else:
+        shared.make_current()
+        with shared.scope():
+            yield shared
+
+
 def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str = "default",
                settings: dict | None = None, cameras: list[dict] | None = None,
-               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None) -> dict:
+               progress: ProgressFn | None = None, should_cancel: Callable[[], bool] | None = None,
+               gpu: GpuContext | None = None) -> dict:
     """Bake `scene` into out_dir (manifest.json, probes.bin, probes.npz, stats.json,
     preview-K.png per camera). Returns the stats dict. Raises SceneError, VolumeError,
-    ValueError (bad settings) or BakeCanceled."""
+    ValueError (bad settings) or BakeCanceled. `gpu`: a context to use and keep (a worker's, for
+    its life: programs stay cached, every object the bake makes is released at its end); by
+    default the bake makes its own and releases it."""
+    shared_gpu = gpu
     out_dir = Path(out_dir)
     stages = _Stages(progress, should_cancel)
     stages.begin("plan", 0.0)
@@ -122,7 +141,7 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     rng_classify, rng_gather = (np.random.default_rng(c) for c in np.random.SeedSequence(s.seed).spawn(2))
     stats: dict = {"renderer_version": RENDERER_VERSION, "preset": preset, "triangles": scene.triangle_count}
 
-    with GpuContext() as gpu:
+    with _bake_gpu(shared_gpu) as gpu:
         stats["gl_renderer"] = gpu.renderer
         caster = make_ray_caster(gpu, tris_local, s.ray_backend)
         stats["ray_backend"] = type(caster).__name__
@@ -294,7 +313,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     save_preview_scene(out_dir, scene)
     if cameras:
         stages.begin("preview", 0.97)
-        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene)   # every view, PNG and EXR
+        # every view, PNG and EXR
+        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene, gpu=shared_gpu)
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)

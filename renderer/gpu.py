@@ -10,6 +10,7 @@ and used on one thread (moderngl#623); the service's worker process owns one.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 from importlib import resources
@@ -178,6 +179,19 @@ class GpuContext:
                 self._resources.remove(obj)
             except ValueError:
                 pass
+
+    @contextlib.contextmanager
+    def scope(self):
+        """Release, on exit, every object tracked after entry (the program cache stays): what a
+        long-lived context (one per worker process) wraps each bake in."""
+        first = len(self._resources)
+        try:
+            yield self
+        finally:
+            made = self._resources[first:]
+            del self._resources[first:]
+            for obj in reversed(made):
+                obj.release()
 
     def check_error(self) -> None:
         err = self.ctx.error

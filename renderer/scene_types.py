@@ -16,6 +16,8 @@ import numpy as np
 class SceneError(ValueError):
     """Bad scene input, with a message a person can act on."""
 
+    code = "scene_invalid"
+
 
 @dataclass
 class Texture:

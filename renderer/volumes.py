@@ -15,7 +15,12 @@ import numpy as np
 
 
 class VolumeError(ValueError):
-    """A volume spec that cannot be baked; the message names the field."""
+    """A volume spec that cannot be baked; the message names the field. `code`: volume_invalid, or
+    too_many_probes past a probe limit (the service reports it as such)."""
+
+    def __init__(self, message: str, code: str = "volume_invalid") -> None:
+        super().__init__(message)
+        self.code = code
 
 
 @dataclass
@@ -125,12 +130,13 @@ def parse_volume(spec: dict, index: int = 0, max_probes: int = 1_000_000) -> Pro
         with np.errstate(over="ignore"):
             count = np.floor(2 * half / spacing + 1e-9) + 1
         if not np.isfinite(count).all() or count.max() > max_probes:
-            raise VolumeError(f"volume {name!r}: spacing {spacing} gives too many probes")
+            raise VolumeError(f"volume {name!r}: spacing {spacing} gives too many probes", "too_many_probes")
         resolution = np.maximum(count, 2).astype(np.int64)
     else:
         raise VolumeError(f"volume {name!r}: give either resolution or spacing")
     if int(np.prod(resolution.astype(float))) > max_probes:
-        raise VolumeError(f"volume {name!r}: {int(np.prod(resolution))} probes exceed the limit of {max_probes}")
+        raise VolumeError(f"volume {name!r}: {int(np.prod(resolution))} probes exceed the limit of {max_probes}",
+                          "too_many_probes")
     priority = float(spec.get("priority", 0.0) or 0.0)
     blend = float(spec.get("blend_distance", 0.0) or 0.0)
     if not math.isfinite(priority) or not math.isfinite(blend) or blend < 0:
@@ -158,5 +164,5 @@ def parse_volumes(specs, bounds: np.ndarray, auto_probes_per_axis: int = 8,
     volumes = [parse_volume(s, i, max_probes) for i, s in enumerate(specs)]
     total = sum(v.probe_count for v in volumes)
     if total > max_probes:
-        raise VolumeError(f"{total} probes in all exceed the limit of {max_probes} per bake")
+        raise VolumeError(f"{total} probes in all exceed the limit of {max_probes} per bake", "too_many_probes")
     return volumes

@@ -3,23 +3,26 @@ error handlers and the web page. `probebake serve` runs it under uvicorn."""
 
 from __future__ import annotations
 
+import hmac
 import logging
+import os
 import shutil
 import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from service import api
-from service.api import Ctx, ServiceContext
+from service.context import Ctx, ServiceContext
+from service.dispatch import make_dispatcher
 from service.errors import ApiError, error_body, install_error_handlers
-from service.models import ErrorBody, HealthPublic, WorkerHealth
+from service.models import BakeStatus, ErrorBody, HealthPublic, WorkerHealth
 from service.settings import Settings
-from service.store import JobStore
+from service.store import DataDirError, JobStore
 from service.worker import WorkerPool
 
 log = logging.getLogger("probebake.service")
@@ -32,13 +35,13 @@ configured every `/v1` route needs `Authorization: Bearer KEY`."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app, on a checked data folder and an up-to-date database (DataDirError, one line naming
+    the folder or database and the problem, when either is unusable)."""
     settings = settings or Settings()
     data_dir = settings.data_dir
-    for sub in ("scenes", "bakes", "tmp"):
-        (data_dir / sub).mkdir(parents=True, exist_ok=True)
-    store = JobStore(settings.database_url)
-    store.create_tables()
+    store = open_store(settings)
     ctx = ServiceContext(settings=settings, store=store)
+    ctx.dispatcher = make_dispatcher(settings)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -46,7 +49,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         for leftover in (data_dir / "tmp").iterdir():
             shutil.rmtree(leftover, ignore_errors=True) if leftover.is_dir() else leftover.unlink(missing_ok=True)
         store.prune_workers(older_than_s=24 * 3600)
-        if settings.workers > 0:
+        if ctx.dispatcher is not None:
+            # a task lost between the record and the broker (the API died in between): send again;
+            # a bake queued twice is claimed once
+            for bake_id in await run_in_threadpool(store.queued_ids):
+                ctx.dispatcher.submit(bake_id)
+        elif settings.workers > 0:
             ctx.pool = WorkerPool(settings, store)
             await run_in_threadpool(ctx.pool.start)
         try:
@@ -55,6 +63,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             if ctx.pool is not None:
                 await run_in_threadpool(ctx.pool.stop)
                 ctx.pool = None
+            if ctx.dispatcher is not None:
+                ctx.dispatcher.close()
             store.dispose()
 
     app = FastAPI(title="probebake", version="1", description=DESCRIPTION, lifespan=lifespan)
@@ -70,8 +80,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Service and worker health",
         responses={503: {"model": ErrorBody, "description": "no live worker"}},
     )
-    def healthz(ctx: Ctx) -> HealthPublic:
-        return _health(ctx)
+    def healthz(ctx: Ctx, request: Request) -> HealthPublic:
+        return _health(ctx, private=_authorized(ctx, request))
 
     if STATIC_DIR.is_dir():
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
@@ -88,8 +98,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-def _health(ctx: ServiceContext) -> HealthPublic:
+def open_store(settings: Settings) -> JobStore:
+    """Make the folders, open the job database, migrate it to the newest schema and check it."""
+    data_dir = settings.data_dir
+    try:
+        for sub in ("scenes", "bakes", "tmp"):
+            (data_dir / sub).mkdir(parents=True, exist_ok=True)
+        settings.storage_dir.mkdir(parents=True, exist_ok=True)
+        for sub in ("scenes", "bakes"):
+            (settings.storage_dir / sub).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataDirError(f"data folder {data_dir}: {exc.strerror or exc}") from None
+    for folder in {data_dir, settings.storage_dir}:
+        if not os.access(folder, os.W_OK):
+            raise DataDirError(f"data folder {folder} is not writable")
+    store = JobStore(settings.database_url)
+    store.open_checked()
+    return store
+
+
+def _authorized(ctx: ServiceContext, request: Request) -> bool:
+    """Whether /healthz may show bake ids and queue counts: always without keys, else with a valid key."""
+    keys = ctx.settings.api_keys
+    if not keys:
+        return True
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    token = token.strip()
+    return scheme.lower() == "bearer" and any(hmac.compare_digest(token.encode(), k.encode()) for k in keys)
+
+
+def _health(ctx: ServiceContext, private: bool = True) -> HealthPublic:
     settings, store = ctx.settings, ctx.store
+    problem = store.health_problem()
+    if problem is not None:
+        raise ApiError(503, "database_down", problem)
     rows = {w.id: w for w in store.list_workers()}
     workers: list[WorkerHealth] = []
     now = time.time()
@@ -118,6 +160,8 @@ def _health(ctx: ServiceContext) -> HealthPublic:
                 )
             )
     counts = store.count_by_status()
+    if not private:  # no bake ids or queue counts for a caller without a key
+        workers = [w.model_copy(update={"job": None}) for w in workers]
     if not any(w.alive for w in workers):
         detail = ", ".join(f"{w.id}: heartbeat {w.heartbeat_age_s} s ago" for w in workers) or "none registered"
         raise ApiError(503, "worker_down", f"no live bake worker ({detail})")
@@ -125,8 +169,8 @@ def _health(ctx: ServiceContext) -> HealthPublic:
     return HealthPublic(
         status=status,
         workers=workers,
-        queued=counts.get("queued", 0),
-        running=counts.get("running", 0),
+        queued=counts.get(BakeStatus.queued, 0) if private else None,
+        running=counts.get(BakeStatus.running, 0) if private else None,
         renderer_version=ctx.renderer_version(),
     )
 

@@ -354,7 +354,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"probebake: warning: serving on {settings.host} with no API keys (set PROBEBAKE_API_KEYS)",
             file=sys.stderr,
         )
-    app = create_app(settings)
+    from service.store import DataDirError
+
+    try:
+        app = create_app(settings)
+    except DataDirError as exc:
+        raise InputError(str(exc)) from None
     print(
         f"probebake: serving on http://{settings.host}:{settings.port}/ (data: {settings.data_dir})",
         file=sys.stderr,
@@ -364,15 +369,31 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checked_store(settings):
+    """The job database, migrated and checked; a damaged or unreachable one is one line, exit 2."""
+    from service.app import open_store
+    from service.store import DataDirError
+
+    try:
+        return open_store(settings)
+    except DataDirError as exc:
+        raise InputError(str(exc)) from None
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     import logging
 
-    from service.store import JobStore
     from service.worker import Worker
 
     settings = _settings_from(args)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    JobStore(settings.database_url).create_tables()
+    if settings.distributed:  # a Celery worker on PROBEBAKE_BROKER_URL (docs/FARM.md)
+        from service.celery_tasks import run_worker
+
+        _checked_store(settings).dispose()
+        run_worker(settings)
+        return 0
+    _checked_store(settings).dispose()
     worker = Worker(settings)
     signal.signal(signal.SIGTERM, lambda *_: worker.stopping.set())
     signal.signal(signal.SIGINT, lambda *_: worker.stopping.set())

@@ -1,8 +1,9 @@
 """One error shape everywhere: `{"detail": {"code": "...", "message": "..."}}`.
 
-Routes raise `ApiError`; the handlers installed by `install_error_handlers` turn it, FastAPI's
-HTTPException, request validation errors (422) and any unexpected exception (500, which is a bug)
-into that body.
+Routes raise `ApiError`; service.bakes raises `BakeError`s, which carry no HTTP status: the handler
+maps their kind (NotFound 404, Invalid 422, Conflict 409, QueueFull 429 with Retry-After). The
+handlers installed by `install_error_handlers` turn these, FastAPI's HTTPException, request
+validation errors (422) and any unexpected exception (500, which is a bug) into that body.
 """
 
 from __future__ import annotations
@@ -92,6 +93,16 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse(error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers)
+
+    from service.bakes import BakeError, Conflict, Invalid, NotFound, QueueFull
+
+    statuses = {NotFound: 404, Invalid: 422, Conflict: 409, QueueFull: 429}
+
+    @app.exception_handler(BakeError)
+    async def _bake_error(_request: Request, exc: BakeError) -> JSONResponse:
+        status = next((code for kind, code in statuses.items() if isinstance(exc, kind)), 400)
+        headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, QueueFull) else None
+        return JSONResponse(error_body(exc.code, exc.message), status_code=status, headers=headers)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -287,6 +287,6 @@ class WorkerHealth(BaseModel):
 class HealthPublic(BaseModel):
     status: Literal["ok", "degraded"]
     workers: list[WorkerHealth]
-    queued: int
-    running: int
+    queued: int | None = Field(None, description="queued bakes (shown to a caller with a key, or without keys)")
+    running: int | None = Field(None, description="running bakes (as queued)")
     renderer_version: str | None

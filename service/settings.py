@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
@@ -23,6 +23,24 @@ class Settings(BaseSettings):
     # keys: empty = no authentication (bind to loopback then)
     api_keys: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="bearer keys; each key sees only its own scenes and bakes"
+    )
+
+    # distributed mode (docs/FARM.md): a shared database, a broker, a storage every machine sees
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy URL of the job database (default: SQLite in the data dir), e.g. "
+        "postgresql+psycopg://user@host/db",
+    )
+    broker_url: str | None = Field(
+        None, description="Celery broker (redis://... or amqp://...): bakes become Celery tasks, "
+        "run by `probebake worker` processes; unset: the embedded worker pool"
+    )
+    storage_dir: Path | None = Field(
+        None, description="scenes and bake outputs, shared by the API and every worker (default: the data dir)"
+    )
+    redis_prefix: str = Field("probebake", description="prefix of the broker's queue name and keys")
+    visibility_timeout_s: float = Field(
+        6 * 3600.0, gt=0, description="broker visibility timeout: longer than the longest bake"
     )
 
     # workers
@@ -76,6 +94,18 @@ class Settings(BaseSettings):
     def data_dir(self) -> Path:
         return Path(self.data).resolve()
 
+    @model_validator(mode="after")
+    def _defaults_from_data(self) -> Settings:
+        if not self.database_url:
+            self.database_url = f"sqlite:///{self.data_dir / 'probebake.db'}"
+        self.storage_dir = Path(self.storage_dir or self.data_dir).expanduser().resolve()
+        return self
+
     @property
-    def database_url(self) -> str:
-        return f"sqlite:///{self.data_dir / 'probebake.db'}"
+    def distributed(self) -> bool:
+        """Bakes go to Celery workers through the broker (else the embedded pool runs them)."""
+        return bool(self.broker_url)
+
+    @property
+    def queue_name(self) -> str:
+        return f"{self.redis_prefix}.bakes"

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib
+import inspect
 import json
 import logging
 import math
@@ -33,8 +34,11 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from service.models import BakeStatus
+from service.queue import Claim
 from service.settings import Settings
-from service.store import Claim, JobStore
+from service.storage import LocalStorage
+from service.store import JobStore
 
 log = logging.getLogger("probebake.worker")
 
@@ -88,11 +92,16 @@ class Worker:
         self.settings = settings
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self.store = store or JobStore(settings.database_url)
+        self.storage = LocalStorage(settings.storage_dir)
         self.data_dir = settings.data_dir
         self.stopping = threading.Event()
         self.claim: Claim | None = None
         self._heartbeat_thread: threading.Thread | None = None
         self._parent_pid: int | None = None
+        self._gpu: Any = None  # renderer.gpu.GpuContext, made at the first bake that takes one, kept
+        # distributed mode: send a bake's task again (after this worker requeued or released it)
+        self.redispatch: Callable[[str], None] | None = None
+        self._last_sweep = 0.0
 
     # ---- lifecycle --------------------------------------------------------------------------
 
@@ -111,6 +120,21 @@ class Worker:
                 self.store.heartbeat(self.id, self.claim)
             except Exception:  # a locked database must not kill the heartbeat
                 log.exception("heartbeat failed")
+            sweep_due = time.monotonic() - self._last_sweep > self.settings.heartbeat_timeout_s / 4
+            if self.redispatch is not None and sweep_due:
+                self._last_sweep = time.monotonic()
+                try:
+                    self.sweep()
+                except Exception:
+                    log.exception("orphan sweep failed")
+
+    def sweep(self) -> int:
+        """Requeue the bakes of dead workers (and, distributed, send their tasks again)."""
+        def requeued(bake_id: str, status: str) -> None:
+            if status == BakeStatus.queued and self.redispatch is not None:
+                self.redispatch(bake_id)
+
+        return self.store.requeue_orphans(self.settings.heartbeat_timeout_s, self.settings.max_attempts, requeued)
 
     def run_forever(self) -> None:
         self.start_heartbeat()
@@ -126,12 +150,23 @@ class Worker:
                     self.stopping.wait(self.settings.poll_interval_s)
         finally:
             self.store.stop_worker(self.id)
+            self.drop_gpu_context()
             log.info("worker %s stopped", self.id)
 
     def run_once(self) -> bool:
         """Requeue orphans, then claim and run one bake. False when there was nothing to do."""
-        self.store.requeue_orphans(self.settings.heartbeat_timeout_s, self.settings.max_attempts)
+        self.sweep()
         claim = self.store.claim_next(self.id)
+        if claim is None:
+            return False
+        self.run_claim(claim)
+        return True
+
+    def run_bake_id(self, bake_id: str) -> bool:
+        """Distributed mode (one Celery task per bake): claim this bake and run it. False when it is
+        not queued (finished, canceled, or running on a live worker): a duplicate task does nothing."""
+        self.sweep()
+        claim = self.store.claim_bake(bake_id, self.id)
         if claim is None:
             return False
         self.run_claim(claim)
@@ -141,26 +176,20 @@ class Worker:
 
     def run_claim(self, claim: Claim) -> None:
         self.claim = claim
-        bakes_dir = self.data_dir / "bakes"
-        tmp_root = bakes_dir / ".tmp"
-        tmp_root.mkdir(parents=True, exist_ok=True)
-        for stale in tmp_root.glob(f"{claim.bake_id}-*"):
-            shutil.rmtree(stale, ignore_errors=True)
-        out_tmp = tmp_root / f"{claim.bake_id}-{claim.token}"
-        out_tmp.mkdir()
+        out_tmp = self.storage.new_bake_staging(claim.bake_id, claim.token)
         stop_reason: list[str] = []
         try:
             stats = self._bake(claim, out_tmp, stop_reason)
-            final = bakes_dir / claim.bake_id
             if not self.store.still_claimed(claim):
                 log.warning("bake %s: claim lost before it could be stored", claim.bake_id)
                 return
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(out_tmp, final)
-            if (final / "stats.json").is_file() and not stats:
+            output_id = claim.output_id or claim.bake_id
+            if not self.storage.publish_bake(out_tmp, output_id):
+                log.info("bake %s: outputs already published by an earlier attempt; kept", claim.bake_id)
+            final = self.storage.bake_dir(output_id)
+            if (final / "stats.json").is_file():
                 stats = json.loads((final / "stats.json").read_text())
-            self.store.finish(claim, "succeeded", stats=json_safe(stats or {}), stage="done")
+            self.store.finish(claim, BakeStatus.succeeded, stats=json_safe(stats or {}), stage="done")
             log.info("bake %s succeeded", claim.bake_id)
         except BaseException as exc:  # noqa: BLE001 - every outcome must be recorded
             self._record_failure(claim, exc, stop_reason)
@@ -174,7 +203,7 @@ class Worker:
         scene_rec = self.store.get_scene(claim.scene_id)
         if scene_rec is None:
             raise _Failure("scene_missing", f"scene {claim.scene_id} is no longer stored")
-        scene_path = self.data_dir / "scenes" / claim.scene_id / scene_rec.entry
+        scene_path = self.storage.scene_file(claim.scene_id, scene_rec.entry)
         if not scene_path.exists():
             raise _Failure("scene_missing", f"the files of scene {claim.scene_id} are missing from the data dir")
 
@@ -191,6 +220,9 @@ class Worker:
         if should_cancel():
             raise _Stop()
         request = claim.request
+        extra: dict[str, Any] = {}
+        if _takes_keyword(bake, "gpu"):
+            extra["gpu"] = self._gpu_context()
         stats = bake(
             scene,
             request["volumes"],
@@ -200,10 +232,29 @@ class Worker:
             cameras=request.get("cameras") or None,
             progress=progress_cb,
             should_cancel=should_cancel,
+            **extra,
         )
         if should_cancel():
             raise _Stop()
         return stats if isinstance(stats, dict) else {}
+
+    def _gpu_context(self) -> Any:
+        """This worker's one GL context, made on the thread that bakes, kept for the worker's life."""
+        if self._gpu is None:
+            from renderer.gpu import GpuContext
+
+            self._gpu = GpuContext()
+            log.info("worker %s: GL context %s", self.id, self._gpu.renderer)
+        return self._gpu
+
+    def drop_gpu_context(self) -> None:
+        """Release the GL context (after a bake failed unexpectedly, or when the worker stops)."""
+        if self._gpu is not None:
+            try:
+                self._gpu.release()
+            except Exception:
+                log.exception("releasing the GL context failed")
+            self._gpu = None
 
     def _callbacks(self, claim: Claim, stop_reason: list[str]):
         interval = self.settings.progress_interval_s
@@ -249,7 +300,7 @@ class Worker:
         return progress, should_cancel
 
     def _record_failure(self, claim: Claim, exc: BaseException, stop_reason: list[str]) -> None:
-        canceled_by_renderer = type(exc).__name__ == "BakeCanceled"
+        canceled_by_renderer = getattr(exc, "code", None) == "canceled"
         if isinstance(exc, _Stop) or canceled_by_renderer or stop_reason:
             if "stopping" in stop_reason or (self.stopping.is_set() and not stop_reason):
                 self._release(claim)
@@ -260,37 +311,24 @@ class Worker:
             if canceled_by_renderer or isinstance(exc, _Stop) or "canceled" in stop_reason:
                 self.store.finish(
                     claim,
-                    "canceled",
+                    BakeStatus.canceled,
                     error_code="canceled",
                     error_message="canceled by request",
                     stage="canceled",
                 )
                 log.info("bake %s canceled", claim.bake_id)
                 return
-        if isinstance(exc, _Failure):
-            code, message = exc.code, exc.message
-        elif type(exc).__name__ == "SceneError":
-            code, message = "scene_invalid", str(exc)
-        elif type(exc).__name__ == "VolumeError":
-            code, message = "volume_invalid", str(exc)
-        elif isinstance(exc, ImportError):
-            code, message = "renderer_unavailable", f"the renderer is incomplete in this build: {exc}"
-        elif isinstance(exc, MemoryError):
-            code, message = (
-                "out_of_memory",
-                "the bake ran out of memory; use fewer probes or a smaller preset",
-            )
-        elif isinstance(exc, ValueError):
-            code, message = "bake_invalid", f"{exc}"
-        else:
-            code, message = "bake_error", f"{type(exc).__name__}: {exc}"
+        code, message = failure_code(exc)
+        if code == "bake_error":
             log.error("bake %s failed:\n%s", claim.bake_id, "".join(traceback.format_exception(exc)))
-        self.store.finish(claim, "failed", error_code=code, error_message=message or code, stage="failed")
+            self.drop_gpu_context()  # the context may be in a bad state: the next bake makes a new one
+        self.store.finish(claim, BakeStatus.failed, error_code=code, error_message=message or code, stage="failed")
         log.info("bake %s failed: %s: %s", claim.bake_id, code, message)
 
     def _release(self, claim: Claim) -> None:
         """Give a bake back to the queue without using up an attempt (graceful shutdown)."""
-        self.store.release(claim)
+        if self.store.release(claim) and self.redispatch is not None:
+            self.redispatch(claim.bake_id)
         log.info("bake %s released back to the queue", claim.bake_id)
 
 
@@ -299,6 +337,35 @@ class _Failure(Exception):
         super().__init__(message)
         self.code = code
         self.message = message
+
+
+# renderer errors carry a `code` (SceneError: scene_invalid, VolumeError: volume_invalid or
+# too_many_probes, BakeCanceled: canceled); the service reports those codes as they are
+_CODED = ("scene_invalid", "volume_invalid", "too_many_probes", "settings_invalid", "bake_invalid")
+
+
+def failure_code(exc: BaseException) -> tuple[str, str]:
+    """(error code, message) of a failed bake, from the exception's own code where it has one."""
+    if isinstance(exc, _Failure):
+        return exc.code, exc.message
+    code = getattr(exc, "code", None)
+    if isinstance(code, str) and code in _CODED:
+        return code, str(exc)
+    if isinstance(exc, ImportError):
+        return "renderer_unavailable", f"the renderer is incomplete in this build: {exc}"
+    if isinstance(exc, MemoryError):
+        return "out_of_memory", "the bake ran out of memory; use fewer probes or a smaller preset"
+    if isinstance(exc, ValueError):
+        return "bake_invalid", f"{exc}"
+    return "bake_error", f"{type(exc).__name__}: {exc}"
+
+
+def _takes_keyword(func: Callable[..., Any], name: str) -> bool:
+    try:
+        params = inspect.signature(func).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 # ---- the worker process ------------------------------------------------------------------------------

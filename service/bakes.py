@@ -1,0 +1,262 @@
+"""Bakes as the service sees them, with no HTTP in it: planning a request (validated as the renderer
+will read it), its cache key, the cache (a hit of the caller's own, or a copy of another owner's),
+the queue limit, cancel, and the public view of a record.
+
+Errors are `BakeError`s with a code and a message a person can act on; `service.errors` maps each
+kind to its HTTP status (the routers never decide it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import statistics
+import time
+import uuid
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+from service.context import ServiceContext
+from service.models import BakeCreate, BakeLinks, BakePublic, BakeStatus, ErrorInfo, VolumeSpec
+from service.tables import BakeRecord, SceneRecord
+
+
+class BakeError(Exception):
+    """A request the service refuses: `code` (machine-readable) and `message` (for a person)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class NotFound(BakeError):
+    """No such scene or bake (or not the caller's)."""
+
+
+class Invalid(BakeError):
+    """The request cannot be baked as asked (a setting, a volume, too many probes)."""
+
+
+class Conflict(BakeError):
+    """The bake is in a state that does not allow this (finished, not ready)."""
+
+
+class QueueFull(BakeError):
+    """Too many queued bakes; `retry_after_s` is the expected wait."""
+
+    def __init__(self, code: str, message: str, retry_after_s: int):
+        super().__init__(code, message)
+        self.retry_after_s = retry_after_s
+
+
+def _ts(t: float | None) -> datetime | None:
+    return None if t is None else datetime.fromtimestamp(t, UTC)
+
+
+def bake_public(rec: BakeRecord, cached: bool | None = None) -> BakePublic:
+    """The public view of a bake record (GET /v1/bakes/{id})."""
+    request = rec.request or {}
+    base = f"/v1/bakes/{rec.id}"
+    cameras = request.get("cameras") or []
+    error = ErrorInfo(code=rec.error_code, message=rec.error_message or rec.error_code) if rec.error_code else None
+    status = BakeStatus(rec.status)
+    return BakePublic(
+        id=rec.id,
+        scene_id=rec.scene_id,
+        status=status,
+        progress=float(rec.progress or 0.0),
+        stage=rec.stage,
+        error=error,
+        stats=rec.stats if status == BakeStatus.succeeded else None,
+        created_at=_ts(rec.created_at),
+        started_at=_ts(rec.started_at),
+        finished_at=_ts(rec.finished_at),
+        cached=rec.cached if cached is None else cached,
+        cancel_requested=bool(rec.cancel_requested),
+        attempts=int(rec.attempts or 0),
+        preset=request.get("preset", "default"),
+        volumes=request.get("volumes", "auto"),
+        cameras=cameras,
+        settings=request.get("settings") or {},
+        links=BakeLinks(
+            self=base,
+            events=f"{base}/events",
+            manifest=f"{base}/manifest.json",
+            probes_bin=f"{base}/probes.bin",
+            probes_npz=f"{base}/probes.npz",
+            previews=[f"{base}/previews/{k}.png" for k in range(len(cameras))],
+        ),
+    )
+
+
+def cache_key(scene_id: str, request: dict[str, Any], version: str) -> str:
+    """SHA-256 over everything that changes a bake's outputs (canonical JSON)."""
+    doc = {
+        "scene": scene_id,
+        "volumes": request["volumes"],
+        "preset": request["preset"],
+        "settings": request["settings"],
+        "cameras": request["cameras"],
+        "renderer": version,
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def scene_for(ctx: ServiceContext, scene_id: str, owner: str) -> SceneRecord:
+    rec = ctx.store.get_scene(scene_id)
+    if rec is None or not ctx.store.scene_owned(scene_id, owner):
+        raise NotFound("scene_not_found", f"no scene with id {scene_id!r} (upload it with POST /v1/scenes)")
+    return rec
+
+
+def bake_for(ctx: ServiceContext, bake_id: str, owner: str) -> BakeRecord:
+    rec = ctx.store.get_bake(bake_id)
+    if rec is None or rec.owner != owner:
+        raise NotFound("not_found", f"no bake with id {bake_id!r}")
+    return rec
+
+
+def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str, Any]:
+    """Validate a bake request as the renderer will read it (Invalid on a bad setting or volume, or
+    too many probes) and return its normalised form, which the cache key hashes: settings resolved
+    against the preset, volumes as the renderer's oriented boxes ("auto" fitted to the bounds).
+    Falls back to the request itself where the renderer is not importable."""
+    volumes = request["volumes"]
+    try:
+        import numpy as np
+
+        from renderer.settings import BakeSettings
+        from renderer.volumes import VolumeError, parse_volumes
+    except ImportError:
+        if volumes != "auto":
+            probes = sum(VolumeSpec.model_validate(v).probe_count() for v in volumes)
+            if probes > max_probes:
+                raise Invalid(
+                    "too_many_probes", f"the volumes ask for {probes} probes; the limit is {max_probes}"
+                ) from None
+        return request
+    try:
+        resolved = BakeSettings.from_preset(request["preset"], request["settings"])
+    except ValueError as exc:
+        raise Invalid("settings_invalid", f"settings: {exc}") from None
+    try:
+        parsed = parse_volumes(volumes, np.asarray(bounds, dtype=np.float64), resolved.auto_probes_per_axis, max_probes)
+    except VolumeError as exc:
+        raise Invalid(exc.code, str(exc)) from None
+    if volumes == "auto":
+        # the worker fits "auto" to the geometry (renderer/auto_volumes.py): the bounds lattice
+        # plus at most MAX_ENCLOSURE_PROBE_FACTOR x n^3 probes of enclosures; the key stays "auto"
+        from renderer.auto_volumes import MAX_ENCLOSURE_PROBE_FACTOR
+
+        most = parsed[0].probe_count + MAX_ENCLOSURE_PROBE_FACTOR * resolved.auto_probes_per_axis ** 3
+        if most > max_probes:
+            raise Invalid("too_many_probes", f"auto volumes may ask for up to {most} probes; the limit is {max_probes}")
+        return {**request, "volumes": "auto", "settings": resolved.as_dict()}
+    return {
+        **request,
+        "volumes": [v.spec() for v in parsed],
+        "settings": resolved.as_dict(),
+    }
+
+
+@dataclass
+class Submitted:
+    """The outcome of `submit_bake`: the record and how it came about."""
+
+    record: BakeRecord
+    outcome: str  # "cached" (a finished bake, no work), "active" (the same request in flight), "queued"
+
+
+def submit_bake(ctx: ServiceContext, body: BakeCreate, owner: str) -> Submitted:
+    """Plan a bake, answer it from the cache when an identical one succeeded, join an identical one
+    in flight, or queue a new one (QueueFull past the owner's or the service's limit)."""
+    settings = ctx.settings
+    scene = scene_for(ctx, body.scene_id, owner)
+    if body.volumes != "auto" and len(body.volumes) > settings.max_volumes_per_bake:
+        raise Invalid("too_many_volumes", f"{len(body.volumes)} volumes; the limit is {settings.max_volumes_per_bake}")
+    if len(body.cameras) > settings.max_cameras:
+        raise Invalid("too_many_cameras", f"{len(body.cameras)} cameras; the limit is {settings.max_cameras}")
+    request = {
+        "volumes": body.volume_specs(),
+        "preset": body.preset,
+        "settings": body.settings,
+        "cameras": body.camera_specs(),
+    }
+    plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
+    key = cache_key(scene.id, plan, ctx.renderer_version())
+
+    hits = [h for h in ctx.store.find_succeeded(key) if ctx.storage.bake_complete(h.output_id)]
+    hits.sort(key=lambda h: h.owner != owner)  # the caller's own record first; another owner's is copied
+    for hit in hits[:1]:
+        if hit.owner == owner:
+            return Submitted(hit, "cached")
+        now = time.time()
+        copy = BakeRecord(
+            id=uuid.uuid4().hex, owner=owner, scene_id=scene.id, cache_key=key, request=request,
+            status=BakeStatus.succeeded, progress=1.0, stage="done", stats=hit.stats, output_id=hit.output_id,
+            cached=True, attempts=0, created_at=now, started_at=now, finished_at=now, updated_at=now,
+        )
+        ctx.store.add_bake(copy)
+        return Submitted(copy, "cached")
+
+    active = ctx.store.find_active(key, owner)
+    if active is not None:  # the same request is already queued or running: no second bake
+        return Submitted(active, "active")
+
+    queued = ctx.store.count_by_status().get(BakeStatus.queued, 0)
+    if queued >= settings.max_queued_bakes:
+        retry = retry_after_s(ctx)
+        raise QueueFull(
+            "queue_full",
+            f"{queued} bakes are queued (limit {settings.max_queued_bakes}); retry in about {retry} s",
+            retry,
+        )
+    now = time.time()
+    bake_id = uuid.uuid4().hex
+    rec = BakeRecord(
+        id=bake_id, owner=owner, scene_id=scene.id, cache_key=key, request=request, status=BakeStatus.queued,
+        progress=0.0, stage="queued", output_id=bake_id, cached=False, attempts=0, created_at=now, updated_at=now,
+    )
+    ctx.store.add_bake(rec)
+    if ctx.dispatcher is not None:
+        ctx.dispatcher.submit(bake_id)
+    return Submitted(rec, "queued")
+
+
+def retry_after_s(ctx: ServiceContext) -> int:
+    """The expected wait for a queue slot: the median recent bake time over the worker count."""
+    durations = ctx.store.recent_durations()
+    typical = statistics.median(durations) if durations else 10.0
+    workers = max(1, ctx.settings.workers)
+    return int(min(600, max(1, math.ceil(typical / workers))))
+
+
+def cancel_bake(ctx: ServiceContext, bake_id: str, owner: str) -> tuple[BakeRecord, bool]:
+    """Cancel a queued bake at once, a running one at its worker's next batch. Returns the record and
+    whether the bake is still running (stopping). Conflict when it already finished."""
+    rec = bake_for(ctx, bake_id, owner)
+    if rec.status in (BakeStatus.succeeded, BakeStatus.failed):
+        raise Conflict("already_finished", f"bake {bake_id} already {rec.status}; there is nothing to cancel")
+    if rec.status == BakeStatus.canceled:
+        return rec, False
+    status = ctx.store.request_cancel(bake_id)
+    if ctx.dispatcher is not None:
+        ctx.dispatcher.cancel(bake_id)
+    rec = bake_for(ctx, bake_id, owner)
+    if status in (BakeStatus.succeeded, BakeStatus.failed):
+        raise Conflict("already_finished", f"bake {bake_id} already {status}; there is nothing to cancel")
+    return rec, status == BakeStatus.running
+
+
+def finished_output(ctx: ServiceContext, bake_id: str, owner: str, name: str):
+    """The path of a succeeded bake's output file (Conflict before it succeeded, NotFound when missing)."""
+    rec = bake_for(ctx, bake_id, owner)
+    if rec.status != BakeStatus.succeeded:
+        raise Conflict("not_ready", f"bake {bake_id} is {rec.status}; its outputs exist once it succeeded")
+    path = ctx.storage.bake_dir(rec.output_id) / name
+    if not path.is_file():
+        raise NotFound("output_missing", f"bake {bake_id} has no {name}")
+    return path
