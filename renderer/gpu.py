@@ -188,6 +188,9 @@ class GpuContext:
         try:
             yield self
         finally:
+            # moderngl rebinds its last bound framebuffer after making a new one: bind the default
+            # one first, or the next framebuffer made would rebind a deleted one (GL_INVALID_OPERATION)
+            self.ctx.detect_framebuffer(0).use()
             made = self._resources[first:]
             del self._resources[first:]
             for obj in reversed(made):

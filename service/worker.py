@@ -15,6 +15,7 @@ bake (its process is gone) and queues it again.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import importlib
 import inspect
@@ -221,19 +222,22 @@ class Worker:
             raise _Stop()
         request = claim.request
         extra: dict[str, Any] = {}
+        scope: Any = contextlib.nullcontext()
         if _takes_keyword(bake, "gpu"):
             extra["gpu"] = self._gpu_context()
-        stats = bake(
-            scene,
-            request["volumes"],
-            out_dir,
-            preset=request.get("preset", "default"),
-            settings=request.get("settings") or None,
-            cameras=request.get("cameras") or None,
-            progress=progress_cb,
-            should_cancel=should_cancel,
-            **extra,
-        )
+            scope = extra["gpu"].scope()  # previews included: every object the bake made is released
+        with scope:
+            stats = bake(
+                scene,
+                request["volumes"],
+                out_dir,
+                preset=request.get("preset", "default"),
+                settings=request.get("settings") or None,
+                cameras=request.get("cameras") or None,
+                progress=progress_cb,
+                should_cancel=should_cancel,
+                **extra,
+            )
         if should_cancel():
             raise _Stop()
         return stats if isinstance(stats, dict) else {}

@@ -75,3 +75,11 @@ def scenes_dir() -> Path:
 
 def pytest_addoption(parser):
     parser.addoption("--regenerate-golden", action="store_true", help="rewrite tests/golden/*.png")
+
+
+def require_service(reason: str) -> None:
+    """A server the test needs (PostgreSQL, Redis) is absent: skip with the reason, or fail when
+    PROBEBAKE_REQUIRE_SERVICES=1 (.ci/run sets it, so CI always runs the distributed-mode tests)."""
+    if os.environ.get("PROBEBAKE_REQUIRE_SERVICES") == "1":
+        pytest.fail(f"{reason} (PROBEBAKE_REQUIRE_SERVICES=1: this run must not skip it)", pytrace=False)
+    pytest.skip(reason)

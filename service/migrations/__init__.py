@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import logging
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -69,6 +70,7 @@ def _migration_lock(engine: Engine) -> Iterator[None]:
 
 def upgrade(engine: Engine, revision: str = "head") -> None:
     """Create or upgrade the schema of `engine`'s database to `revision`."""
+    logging.getLogger("alembic").setLevel(logging.WARNING)  # a line per plugin and revision at every start
     from alembic import command
 
     with _migration_lock(engine):
