@@ -1,6 +1,9 @@
 # probebake service image: the same install steps as the README, plus Mesa's EGL (llvmpipe).
-# For an NVIDIA GPU run with the NVIDIA container toolkit (--gpus all); EGL then picks the
-# NVIDIA vendor library and the same code runs on the GPU.
+# One image for the API (`probebake serve`) and the bake workers (`probebake worker`): with
+# PROBEBAKE_BROKER_URL set a worker is a Celery worker (docker-compose.yml, docs/FARM.md).
+# For an NVIDIA GPU run with the NVIDIA container toolkit (--gpus all, NVIDIA_DRIVER_CAPABILITIES
+# including graphics); EGL then picks the NVIDIA vendor library (10_nvidia.json) and the same code
+# runs on the GPU.
 FROM python:3.11-slim-bookworm
 
 RUN apt-get update \
@@ -13,7 +16,7 @@ COPY pyproject.toml README.md ./
 COPY renderer renderer
 COPY shaders shaders
 COPY service service
-RUN pip install --no-cache-dir .
+RUN pip install --no-cache-dir ".[farm]"
 
 ENV PROBEBAKE_DATA=/data
 VOLUME /data

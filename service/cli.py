@@ -380,12 +380,31 @@ def _checked_store(settings):
         raise InputError(str(exc)) from None
 
 
+def _worker_check(settings) -> int:
+    """`probebake worker --check`: exit 0 when a worker of this host heartbeats (a container healthcheck)."""
+    import socket
+
+    from service.store import JobStore
+
+    store = JobStore(settings.database_url)
+    try:
+        host = socket.gethostname()
+        alive = [w for w in store.list_workers() if w.hostname == host
+                 and store.worker_alive(w, settings.heartbeat_timeout_s)]
+    finally:
+        store.dispose()
+    print(f"{len(alive)} live worker(s) on {host}")
+    return 0 if alive else 1
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     import logging
 
     from service.worker import Worker
 
     settings = _settings_from(args)
+    if getattr(args, "check", False):
+        return _worker_check(settings)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if settings.distributed:  # a Celery worker on PROBEBAKE_BROKER_URL (docs/FARM.md)
         from service.celery_tasks import run_worker
@@ -441,7 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, helptext, func in (
         ("serve", "run the HTTP service (and its worker)", cmd_serve),
-        ("worker", "run one bake worker against a data dir (no HTTP)", cmd_worker),
+        ("worker", "run one bake worker (no HTTP): on the data dir's queue, or a Celery worker when "
+                   "PROBEBAKE_BROKER_URL is set", cmd_worker),
     ):
         p = sub.add_parser(name, help=helptext)
         if name == "serve":
@@ -455,6 +475,9 @@ def build_parser() -> argparse.ArgumentParser:
             help="scenes, job database and outputs (default ./data, PROBEBAKE_DATA)",
         )
         p.add_argument("--workers", type=int, default=None, help="worker processes (default 1, PROBEBAKE_WORKERS)")
+        if name == "worker":
+            p.add_argument("--check", action="store_true",
+                           help="exit 0 when a worker on this host heartbeats (for container healthchecks)")
         p.set_defaults(func=func)
     return parser
 
