@@ -1,6 +1,6 @@
 """Bakes as the service sees them, with no HTTP in it: planning a request (validated as the renderer
-will read it), its cache key, the cache (a hit of the caller's own, or a copy of another owner's),
-the queue limit, cancel, and the public view of a record.
+will read it), its cache key, the cache (per owner), the queue limits (the service's and each
+owner's), cancel, and the public view of a record.
 
 Errors are `BakeError`s with a code and a message a person can act on; `service.errors` maps each
 kind to its HTTP status (the routers never decide it).
@@ -171,8 +171,8 @@ class Submitted:
 
 
 def submit_bake(ctx: ServiceContext, body: BakeCreate, owner: str) -> Submitted:
-    """Plan a bake, answer it from the cache when an identical one succeeded, join an identical one
-    in flight, or queue a new one (QueueFull past the owner's or the service's limit)."""
+    """Plan a bake, answer it from the caller's cache when an identical one of theirs succeeded, join
+    an identical one in flight, or queue a new one (QueueFull past the owner's or the service's limit)."""
     settings = ctx.settings
     scene = scene_for(ctx, body.scene_id, owner)
     if body.volumes != "auto" and len(body.volumes) > settings.max_volumes_per_bake:
@@ -188,19 +188,11 @@ def submit_bake(ctx: ServiceContext, body: BakeCreate, owner: str) -> Submitted:
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
     key = cache_key(scene.id, plan, ctx.renderer_version())
 
-    hits = [h for h in ctx.store.find_succeeded(key) if ctx.storage.bake_complete(h.output_id)]
-    hits.sort(key=lambda h: h.owner != owner)  # the caller's own record first; another owner's is copied
-    for hit in hits[:1]:
-        if hit.owner == owner:
-            return Submitted(hit, "cached")
-        now = time.time()
-        copy = BakeRecord(
-            id=uuid.uuid4().hex, owner=owner, scene_id=scene.id, cache_key=key, request=request,
-            status=BakeStatus.succeeded, progress=1.0, stage="done", stats=hit.stats, output_id=hit.output_id,
-            cached=True, attempts=0, created_at=now, started_at=now, finished_at=now, updated_at=now,
-        )
-        ctx.store.add_bake(copy)
-        return Submitted(copy, "cached")
+    # the cache is per owner: another key's identical bake is baked again for this one, so that
+    # neither the answer nor its timing tells one owner what another baked (#13)
+    hits = [h for h in ctx.store.find_succeeded(key, owner) if ctx.storage.bake_complete(h.output_id)]
+    if hits:
+        return Submitted(hits[0], "cached")
 
     active = ctx.store.find_active(key, owner)
     if active is not None:  # the same request is already queued or running: no second bake
@@ -212,6 +204,14 @@ def submit_bake(ctx: ServiceContext, body: BakeCreate, owner: str) -> Submitted:
         raise QueueFull(
             "queue_full",
             f"{queued} bakes are queued (limit {settings.max_queued_bakes}); retry in about {retry} s",
+            retry,
+        )
+    per_owner = settings.max_queued_per_owner
+    if per_owner is not None and (mine := ctx.store.count_queued(owner)) >= per_owner:
+        retry = retry_after_s(ctx)
+        raise QueueFull(
+            "queue_full",
+            f"{mine} of your bakes are queued (limit {per_owner} per API key); retry in about {retry} s",
             retry,
         )
     now = time.time()

@@ -68,6 +68,9 @@ class Settings(BaseSettings):
     max_cameras: int = Field(8, ge=0)
     max_image_size: int = Field(2048, gt=0, description="largest preview width or height, pixels")
     max_queued_bakes: int = Field(32, gt=0, description="queued bakes before POST /v1/bakes answers 429")
+    max_queued_per_owner: int | None = Field(
+        None, gt=0, description="queued bakes of one API key before 429 (default: no limit below max_queued_bakes)"
+    )
     max_json_bytes: int = Field(32 * 1024 * 1024, gt=0, description="largest JSON request body")
     max_sample_points: int = Field(100_000, gt=0)
     scene_load_timeout_s: float = Field(120.0, gt=0)

@@ -139,15 +139,18 @@ class JobStore(QueueMixin):
         with self.session() as s:
             return s.get(BakeRecord, bake_id)
 
-    def find_succeeded(self, cache_key: str) -> list[BakeRecord]:
-        """Succeeded bakes with this cache key, original bakes (not cache copies) first."""
+    def find_succeeded(self, cache_key: str, owner: str | None = None) -> list[BakeRecord]:
+        """Succeeded bakes with this cache key (of this owner, when given), original bakes (not cache
+        copies) first."""
         with self.session() as s:
+            query = select(BakeRecord).where(
+                BakeRecord.cache_key == cache_key,
+                BakeRecord.status == BakeStatus.succeeded,
+            )
+            if owner is not None:
+                query = query.where(BakeRecord.owner == owner)
             rows = s.scalars(
-                select(BakeRecord)
-                .where(
-                    BakeRecord.cache_key == cache_key,
-                    BakeRecord.status == BakeStatus.succeeded,
-                )
+                query
                 .order_by(BakeRecord.cached, BakeRecord.finished_at.desc())
             ).all()
             return list(rows)
@@ -166,6 +169,11 @@ class JobStore(QueueMixin):
                 .order_by(BakeRecord.created_at)
                 .limit(1)
             ).first()
+
+    def count_queued(self, owner: str) -> int:
+        with self.session() as s:
+            return int(s.execute(select(func.count()).select_from(BakeRecord).where(
+                BakeRecord.owner == owner, BakeRecord.status == BakeStatus.queued)).scalar() or 0)
 
     def count_by_status(self) -> dict[str, int]:
         with self.session() as s:

@@ -757,17 +757,56 @@ def test_api_keys_isolate_owners(make_client):
     assert_error(c.post(f"/v1/bakes/{bid}/sample", json={"points": [], "normals": []}, headers=b), 404)
     run_worker_once(c)
 
-    # b uploads the same bytes: b's own copy (201 for b), and the same bake is a cache hit for b, under b's id
+    # b uploads the same bytes: b's own copy (201 for b). The cache is per key: a's identical bake is
+    # no hit for b (that would tell b what a baked); b's bake is queued and baked under b's id
     r = upload(c, headers={**GLB, **b})
     assert r.status_code == 201 and r.json()["id"] == sid
-    hit = c.post("/v1/bakes", json=bake_request(sid), headers=b)
-    assert hit.status_code == 200 and hit.json()["cached"] is True and hit.json()["id"] != bid
-    hid = hit.json()["id"]
+    assert upload(c, headers={**GLB, **b}).status_code == 200
+    mine = c.post("/v1/bakes", json=bake_request(sid), headers=b)
+    assert mine.status_code == 202 and mine.json()["cached"] is False and mine.json()["id"] != bid
+    hid = mine.json()["id"]
+    run_worker_once(c)
     assert c.get(f"/v1/bakes/{hid}/probes.npz", headers=b).status_code == 200
     assert_error(c.get(f"/v1/bakes/{hid}", headers=a), 404)
     assert c.get(f"/v1/bakes/{bid}", headers=a).json()["status"] == "succeeded"
-    # b's second ask returns b's cached record
-    assert c.post("/v1/bakes", json=bake_request(sid), headers=b).json()["id"] == hid
+    # b's second ask is a hit of b's own bake
+    hit = c.post("/v1/bakes", json=bake_request(sid), headers=b)
+    assert hit.status_code == 200 and hit.json()["id"] == hid and hit.json()["cached"] is True
+
+
+def test_healthz_shows_no_bake_ids_or_counts_without_a_key(make_client):
+    c = make_client(api_keys=["key-a"])
+    a = {"Authorization": "Bearer key-a"}
+    sid = scene_id(c, headers={**GLB, **a})
+    bid = c.post("/v1/bakes", json=bake_request(sid), headers=a).json()["id"]
+    w = LiveWorker(c)
+    try:
+        wait_until(lambda: c.get("/healthz", headers=a).status_code == 200, "the worker")
+        with_key = c.get("/healthz", headers=a).json()
+        assert with_key["queued"] is not None and with_key["running"] is not None
+        anonymous = c.get("/healthz")
+        assert anonymous.status_code == 200
+        body = anonymous.json()
+        assert body["queued"] is None and body["running"] is None
+        assert all(worker["job"] is None for worker in body["workers"])
+        assert bid not in anonymous.text
+    finally:
+        w.stop()
+
+
+def test_per_owner_queue_limit(make_client):
+    c = make_client(api_keys=["key-a", "key-b"], max_queued_per_owner=2)
+    a = {"Authorization": "Bearer key-a"}
+    b = {"Authorization": "Bearer key-b"}
+    sid = scene_id(c, headers={**GLB, **a})
+    scene_id(c, headers={**GLB, **b})
+    for preset in ("draft", "default"):
+        assert c.post("/v1/bakes", json=bake_request(sid, preset=preset), headers=a).status_code == 202
+    r = c.post("/v1/bakes", json=bake_request(sid, preset="high"), headers=a)
+    assert_error(r, 429, "queue_full")
+    assert "per API key" in r.json()["detail"]["message"] and int(r.headers["retry-after"]) >= 1
+    # another key still has room
+    assert c.post("/v1/bakes", json=bake_request(sid, preset="high"), headers=b).status_code == 202
 
 
 def test_zip_with_a_file_where_a_folder_must_go(client):

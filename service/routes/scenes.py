@@ -66,10 +66,12 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
     try:
         scene_id = upload.sha256
         existing = await run_in_threadpool(ctx.store.get_scene, scene_id)
-        if existing is not None and ctx.storage.has_scene(scene_id, existing.entry):
-            added = await run_in_threadpool(ctx.store.add_scene_owner, scene_id, owner)
-            response.status_code = 201 if added else 200
+        stored = existing is not None and ctx.storage.has_scene(scene_id, existing.entry)
+        if stored and await run_in_threadpool(ctx.store.scene_owned, scene_id, owner):
+            response.status_code = 200
             return SceneSummary.model_validate(existing.summary)
+        # content stored for another owner is read again as if new (the time it takes tells no owner
+        # what another uploaded); the stored files are kept
 
         async with ctx.load_slots:
             prepared = await run_in_threadpool(prepare_upload, upload, tmp_dir, settings)
@@ -88,7 +90,7 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
             finally:
                 shutil.rmtree(prepared.staging, ignore_errors=True)
         added = await run_in_threadpool(ctx.store.add_scene_owner, scene_id, owner)
-        response.status_code = 201 if added or existing is None else 200
+        response.status_code = 201 if added else 200
         return SceneSummary.model_validate(summary)
     finally:
         upload.path.unlink(missing_ok=True)
