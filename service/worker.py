@@ -138,19 +138,33 @@ class Worker:
         return self.store.requeue_orphans(self.settings.heartbeat_timeout_s, self.settings.max_attempts, requeued)
 
     def run_forever(self) -> None:
-        self.start_heartbeat()
         log.info("worker %s started (pid %d)", self.id, os.getpid())
+        backoff = 0.0
         try:
             while not self.stopping.is_set():
                 try:
+                    if self._heartbeat_thread is None:
+                        self.start_heartbeat()
                     worked = self.run_once()
-                except Exception:
-                    log.exception("worker loop error")
-                    worked = False
+                    backoff = 0.0
+                except Exception as exc:
+                    # a database that stopped answering (damaged, unreachable): one line, then wait
+                    # longer each time (up to 30 s) rather than spin and log a traceback twice a second
+                    problem = self.store.health_problem()
+                    if problem is None:
+                        log.exception("worker loop error")
+                    elif backoff == 0.0:
+                        log.error("worker %s: %s (%s); waiting for it", self.id, problem, type(exc).__name__)
+                    backoff = min(30.0, max(1.0, 2 * backoff))
+                    self.stopping.wait(backoff)
+                    continue
                 if not worked:
                     self.stopping.wait(self.settings.poll_interval_s)
         finally:
-            self.store.stop_worker(self.id)
+            try:
+                self.store.stop_worker(self.id)
+            except Exception:
+                log.error("worker %s: could not record its stop (the database does not answer)", self.id)
             self.drop_gpu_context()
             log.info("worker %s stopped", self.id)
 

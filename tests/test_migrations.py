@@ -155,3 +155,33 @@ def make_client_for_health(tmp_path):
     data = tmp_path / "data"
     with TestClient(create_app(Settings(data=data, workers=0, bake_callable=FAKE_CALLABLE))) as client:
         yield client, data / "probebake.db"
+
+
+def test_a_worker_on_a_database_that_breaks_waits_instead_of_spinning(tmp_path, caplog):
+    import logging
+    import threading
+
+    from service.worker import Worker
+
+    data = tmp_path / "data"
+    settings = Settings(data=data, workers=0, bake_callable=FAKE_CALLABLE, poll_interval_s=0.01,
+                        heartbeat_interval_s=0.05)
+    create_app(settings).state.ctx.store.dispose()
+    worker = Worker(settings)
+    worker.store.engine.dispose()
+    db = data / "probebake.db"
+    for leftover in (db, db.with_name("probebake.db-wal"), db.with_name("probebake.db-shm")):
+        leftover.unlink(missing_ok=True)
+    db.write_bytes(b"garbage" * 1000)
+    caplog.set_level(logging.INFO, logger="probebake.worker")
+    thread = threading.Thread(target=worker.run_forever, daemon=True)
+    thread.start()
+    time.sleep(2.0)
+    worker.stopping.set()
+    thread.join(40)
+    assert not thread.is_alive()
+    loop_lines = [r for r in caplog.records if r.name == "probebake.worker" and r.levelno >= logging.ERROR
+                  and "heartbeat" not in r.getMessage()]
+    # one line naming the database, then silence while it waits (a spinning loop logs ~100 here)
+    assert 1 <= len(loop_lines) <= 3, [r.getMessage() for r in loop_lines]
+    assert str(db) in loop_lines[0].getMessage()
