@@ -244,8 +244,10 @@ def throughput_run(root: Path, glb: bytes, workers: int, seeds: list[int], diges
 
 
 def null_run(root: Path, glb: bytes, bakes: int) -> dict:
-    """The queue alone: bakes that do nothing (the fake renderer of tests/, no steps) through one worker,
-    from POST to the recorded end: dispatch, claim, scene lookup, publish, record."""
+    """The queue alone: bakes that do nothing (the fake renderer of tests/: one step, a few small files)
+    through one worker, all queued before the worker starts. Per bake: the worker's whole cycle (fetch
+    the task, sweep, claim, read the scene, publish, record, acknowledge) and, within it, the gap
+    between one bake's recorded end and the next one's claim (the broker's part)."""
     from tests.test_service_support import FAKE_CALLABLE
 
     farm = Farm(root, "null")
@@ -253,18 +255,19 @@ def null_run(root: Path, glb: bytes, bakes: int) -> dict:
                      "PROBEBAKE_FAKE_STEP_S": "0"})
     try:
         farm.start_api()
-        farm.start_worker()
-        farm.wait_workers(1)
         sid = farm.upload(glb)
         ids = [farm.submit(request_for(sid, seed)) for seed in range(bakes)]
+        farm.start_worker()
         done = farm.wait_all(ids)
-        rows = {r["id"]: r for r in farm.records()}
-        ok = [b for b in ids if done.get(b, {}).get("status") == "succeeded"]
-        wall = max(rows[b]["finished_at"] for b in ok) - min(rows[b]["created_at"] for b in ids)
-        latency = [rows[b]["finished_at"] - rows[b]["created_at"] for b in ok]
-        return {"bakes": bakes, "succeeded": len(ok), "wall_s": round(wall, 3),
-                "queue_overhead_per_bake_s": round(wall / len(ok), 4),
-                "first_bake_latency_s": round(min(latency), 4)}
+        rows = sorted((r for r in farm.records() if done.get(r["id"], {}).get("status") == "succeeded"),
+                      key=lambda r: r["started_at"])
+        wall = rows[-1]["finished_at"] - rows[0]["started_at"]
+        gaps = [b["started_at"] - a["finished_at"] for a, b in zip(rows, rows[1:], strict=False)]
+        in_task = [r["finished_at"] - r["started_at"] for r in rows]
+        return {"bakes": bakes, "succeeded": len(rows), "wall_s": round(wall, 3),
+                "queue_overhead_per_bake_s": round(wall / max(1, len(rows) - 1) if len(rows) > 1 else wall, 4),
+                "claim_to_record_s": round(float(np.mean(in_task)), 4),
+                "end_to_next_claim_s": round(float(np.mean(gaps)), 4) if gaps else None}
     finally:
         farm.close()
 
@@ -282,19 +285,32 @@ def kill_run(root: Path, glb: bytes, seeds: list[int], digests: dict[int, str], 
         stop = threading.Event()
         api_restarted = threading.Event()
 
+        def running_victim(spare: set[str]) -> tuple[int, str] | None:
+            """(pid, bake id) of a worker process with a bake past 5% (from the database), not one of
+            `spare` (a bake killed before: killing one bake MAX_ATTEMPTS times fails it, by design)."""
+            from sqlalchemy import create_engine, text
+
+            engine = create_engine(farm.database_url)
+            with engine.connect() as conn:
+                rows_ = conn.execute(text(
+                    "SELECT w.pid, b.id FROM bakes b JOIN workers w ON w.id = b.worker_id "
+                    "WHERE b.status = 'running' AND b.progress > 0.05 AND NOT w.stopped")).all()
+            engine.dispose()
+            return next(((int(p), str(b)) for p, b in rows_ if b not in spare), None)
+
         def killer() -> None:
             killed = 0
+            pids = {p.pid for p in farm.workers}
             while killed < kills and not stop.is_set():
-                running = [w for w in farm.live_workers() if w.get("job")]
-                target = next((w for w in running if (b := farm.get(w["job"])) and b.get("progress", 0) > 0.05), None)
-                if target is None:
-                    time.sleep(0.1)
+                victim = running_victim({e["bake"] for e in events if "bake" in e})
+                if victim is None or victim[0] not in pids:
+                    time.sleep(0.05)
                     continue
-                os.kill(target["pid"], signal.SIGKILL)
+                os.kill(victim[0], signal.SIGKILL)
+                pids.discard(victim[0])
                 killed += 1
-                events.append({"t": time.time(), "killed_worker_pid": target["pid"], "bake": target["job"]})
-                farm.start_worker()
-                farm.wait_workers(2)
+                events.append({"t": time.time(), "killed_worker_pid": victim[0], "bake": victim[1]})
+                pids.add(farm.start_worker().pid)  # a replacement; the survivor and the sweep go on meanwhile
                 if killed == 2 and not api_restarted.is_set():  # the API dies too, mid-run, and comes back
                     farm.api.kill()
                     farm.api.wait(10)
@@ -321,6 +337,7 @@ def kill_run(root: Path, glb: bytes, seeds: list[int], digests: dict[int, str], 
                 "api_restarts": sum("api_killed" in e for e in events), "succeeded": len(ok),
                 "lost": len(ids) - len(ok), "completed_twice": sum(n > 1 for n in completions.values()),
                 "identical_to_reference": identical, "attempts_histogram": attempts,
+                "killed_bakes_attempts": [rows[e["bake"]]["attempts"] for e in events if "bake" in e],
                 "staging_leftovers": len(leftovers), "events": events}
     finally:
         farm.close()
@@ -334,11 +351,13 @@ def format_table(data: dict) -> str:
                      f"{r['mean_renderer_s']:.2f} | {r['overhead_per_bake_s']:.2f} | "
                      f"{r['identical_to_reference']}/{r['succeeded']} |")
     k, q = data["kills"], data["queue_only"]
+    gap = q["end_to_next_claim_s"]
     lines += ["", f"2 workers / 1 worker throughput: **{data['speedup_2_vs_1']:.2f}x** "
                   f"(load average {data['loadavg_start'][0]:.1f} at the start: the machine was shared). "
-                  f"The queue alone (bakes that do nothing, one worker): "
-                  f"**{1000 * q['queue_overhead_per_bake_s']:.0f} ms** per bake over {q['bakes']} bakes, "
-                  "POST to recorded end.", "",
+                  f"The queue alone (bakes that do nothing, one worker, {q['bakes']} queued): "
+                  f"**{1000 * q['queue_overhead_per_bake_s']:.0f} ms** per bake, of which "
+                  f"{1000 * q['claim_to_record_s']:.0f} ms from claim to recorded end (scene read, files, "
+                  f"records) and {1000 * gap:.0f} ms from one bake's end to the next claim (broker).", "",
               "| bakes | worker kill -9 | API kill -9 + restart | succeeded | lost | completed twice | "
               "identical to undisturbed | attempts (bakes) |",
               "|---|---|---|---|---|---|---|---|",

@@ -129,6 +129,12 @@ def stability(data: dict) -> str:
     return format_table(data)
 
 
+def farm(data: dict) -> str:
+    from bench.farm import format_table
+
+    return format_table(data)
+
+
 def rays(data: dict) -> str:
     lines = ["| scene | triangles | GL compute (M rays/s) | Embree (M rays/s) | same closest hit |",
              "|---|---|---|---|---|"]
@@ -140,7 +146,7 @@ def rays(data: dict) -> str:
 
 TABLES = {"receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays, "stability": stability}
+          "rays": rays, "stability": stability, "farm": farm}
 
 
 def render_block(name: str) -> str:

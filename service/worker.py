@@ -11,6 +11,12 @@ folder to `bakes/<id>/` before marking the bake succeeded. A heartbeat thread st
 its bake every `heartbeat_interval_s`. A worker is killed with its parent (PR_SET_PDEATHSIG), so a
 `kill -9` of the service leaves no orphan rendering; the restarted service sees the dead worker's
 bake (its process is gone) and queues it again.
+
+A worker process makes one GL context at its first bake (when the bake function takes `gpu=`) and
+keeps it for its life; each bake runs inside the context's `scope()`, which releases what the bake
+made. In the distributed mode (service.celery_tasks) the same `Worker` runs one bake per Celery task
+(`run_bake_id`), and its heartbeat thread also sweeps dead workers' bakes back into the queue and
+sends their tasks again (`redispatch`). Outputs go to the shared storage (service.storage).
 """
 
 from __future__ import annotations
