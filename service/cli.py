@@ -214,7 +214,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
             should_cancel=lambda: interrupted["flag"],
         )
     except Exception as exc:
-        if type(exc).__name__ == "BakeCanceled":
+        if getattr(exc, "code", None) == "canceled":   # renderer.bake.BakeCanceled
             progress.close()
             print("probebake: bake canceled", file=sys.stderr)
             return EXIT_INTERRUPTED
@@ -495,8 +495,8 @@ def main(argv: list[str] | None = None) -> int:
         print("probebake: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:
-        # the renderer's own bad-input errors (SceneError, VolumeError) are one line too
-        if type(exc).__name__ in ("SceneError", "VolumeError"):
+        # the renderer's own bad-input errors (SceneError, VolumeError: coded) are one line too
+        if getattr(exc, "code", None) in ("scene_invalid", "volume_invalid", "too_many_probes"):
             return _fail(str(exc) or type(exc).__name__)
         if isinstance(exc, ModuleNotFoundError) and (exc.name or "").startswith("renderer"):
             return _fail(f"the renderer is not installed completely ({exc})", status=1)
