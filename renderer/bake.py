@@ -147,7 +147,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         stats["ray_backend"] = type(caster).__name__
         if auto:
             specs, stats["auto_volumes"] = auto_volume_specs(tris_local, bounds, origin, caster,
-                                                             s.auto_probes_per_axis, s.backface_threshold)
+                                                             s.auto_probes_per_axis, s.backface_threshold,
+                                                             detail=s.auto_detail)
             vols = parse_volumes(specs, bounds)
         plans: list[ProbePlan] = []
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
@@ -193,7 +194,10 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
         gathered = emitters.gathered[cache.triangle][:, None]
         lit = bool(emitters.count or gathered.any() or (e_punct > 0).any() or (scene.environment > 0).any())
         if lit:
-            transfer, miss, gather_rays = gather_matrix(cache, caster, s.gather_rays, rng_gather, eps)
+            transfer, miss, gather_rays = gather_matrix(
+                cache, caster, s.gather_rays, rng_gather, eps,
+                progress=lambda f: stages.report(0.20 + 0.08 * f, "transport: gather rays"))
+            stages.report(0.28, "transport: bounces")
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct)
                       + cache.albedo * miss[:, None] * scene.environment[None, :])
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,

@@ -16,7 +16,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from service import api
+from service import api, routes_viewer
 from service.context import Ctx, ServiceContext
 from service.dispatch import make_dispatcher
 from service.errors import ApiError, error_body, install_error_handlers
@@ -67,11 +67,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 ctx.dispatcher.close()
             store.dispose()
 
-    app = FastAPI(title="probebake", version="1", description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(title="probebake", version="1", description=DESCRIPTION, lifespan=lifespan,
+                  docs_url=None, redoc_url=None)  # /docs, /redoc: routes_viewer, from local assets
     app.state.ctx = ctx
     install_error_handlers(app)
     app.add_middleware(JsonBodyCap, limit=settings.max_json_bytes)
     app.include_router(api.router)
+    routes_viewer.install(app)
 
     @app.get(
         "/healthz",
