@@ -16,6 +16,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 from service.context import ServiceContext
@@ -119,6 +120,28 @@ def bake_for(ctx: ServiceContext, bake_id: str, owner: str) -> BakeRecord:
     return rec
 
 
+def check_environment_image(plan: dict[str, Any], scene_file: Path) -> None:
+    """settings.environment {"image": NAME}: NAME must be a readable equirect .hdr / .exr in the
+    uploaded bundle, beside the scene's .gltf (Invalid environment_invalid naming it, before queueing)."""
+    env = (plan.get("settings") or {}).get("environment")
+    if not isinstance(env, dict) or "image" not in env:
+        return
+    try:
+        from renderer.environment import EnvironmentImageError, read_environment_image
+    except ImportError:
+        return
+    base = scene_file.parent.resolve()
+    path = (base / env["image"]).resolve()
+    try:
+        path.relative_to(base)
+        read_environment_image(path, env["image"])
+    except ValueError as exc:
+        if not isinstance(exc, EnvironmentImageError):
+            exc = EnvironmentImageError(f"environment image {env['image']}: outside the scene's folder")
+        raise Invalid("environment_invalid",
+                      f"{exc} (upload the scene as a zip holding the .gltf and the image)") from None
+
+
 def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str, Any]:
     """Validate a bake request as the renderer will read it (Invalid on a bad setting or volume, or
     too many probes) and return its normalised form, which the cache key hashes: settings resolved
@@ -186,6 +209,7 @@ def submit_bake(ctx: ServiceContext, body: BakeCreate, owner: str) -> Submitted:
         "cameras": body.camera_specs(),
     }
     plan = plan_bake(request, scene.summary.get("bounds"), settings.max_probes_per_bake)
+    check_environment_image(plan, ctx.storage.scene_file(scene.id, scene.entry))
     key = cache_key(scene.id, plan, ctx.renderer_version())
 
     # the cache is per owner: another key's identical bake is baked again for this one, so that

@@ -363,9 +363,11 @@ class _Failure(Exception):
         self.message = message
 
 
-# renderer errors carry a `code` (SceneError: scene_invalid, VolumeError: volume_invalid or
-# too_many_probes, BakeCanceled: canceled); the service reports those codes as they are
-_CODED = ("scene_invalid", "volume_invalid", "too_many_probes", "settings_invalid", "bake_invalid")
+# renderer errors carry a `code` (SceneError: scene_invalid, EnvironmentImageError:
+# environment_invalid, VolumeError: volume_invalid or too_many_probes, BakeCanceled: canceled); the
+# service reports those codes as they are
+_CODED = ("scene_invalid", "volume_invalid", "too_many_probes", "settings_invalid", "bake_invalid",
+          "environment_invalid")
 
 
 def failure_code(exc: BaseException) -> tuple[str, str]:
