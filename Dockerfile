@@ -1,6 +1,9 @@
 # probebake service image: the same install steps as the README, plus Mesa's EGL (llvmpipe).
-# For an NVIDIA GPU run with the NVIDIA container toolkit (--gpus all); EGL then picks the
-# NVIDIA vendor library and the same code runs on the GPU.
+# One image for the API (`probebake serve`) and the bake workers (`probebake worker`): with
+# PROBEBAKE_BROKER_URL set a worker is a Celery worker (docker-compose.yml, docs/FARM.md).
+# For an NVIDIA GPU run with the NVIDIA container toolkit (--gpus all, NVIDIA_DRIVER_CAPABILITIES
+# including graphics); EGL then picks the NVIDIA vendor library (10_nvidia.json) and the same code
+# runs on the GPU.
 FROM python:3.11-slim-bookworm
 
 RUN apt-get update \
@@ -17,7 +20,7 @@ COPY package.json package-lock.json ./
 # the page's pinned npm packages, vendored into service/static/vendor (make setup does the same)
 RUN npm ci --ignore-scripts --no-audit --no-fund --loglevel=error \
  && python -m service.webassets && rm -rf node_modules
-RUN pip install --no-cache-dir .
+RUN pip install --no-cache-dir ".[farm]"
 
 ENV PROBEBAKE_DATA=/data
 VOLUME /data

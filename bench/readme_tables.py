@@ -131,6 +131,12 @@ def stability(data: dict) -> str:
     return format_table(data)
 
 
+def farm(data: dict) -> str:
+    from bench.farm import format_table
+
+    return format_table(data)
+
+
 def rays(data: dict) -> str:
     lines = ["| scene | triangles | GL compute (M rays/s) | Embree (M rays/s) | same closest hit |",
              "|---|---|---|---|---|"]
@@ -222,7 +228,8 @@ def load(data: dict) -> str:
 TABLES = {"capture": capture, "presets": presets, "memory_estimate": memory_estimate, "load": load,
           "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays, "stability": stability, "sky": sky, "transport_cost": transport_cost, "relight": relight}
+          "rays": rays, "stability": stability, "sky": sky, "transport_cost": transport_cost, "relight": relight,
+          "farm": farm}
 
 
 def viewer_exports(data: dict) -> str:

@@ -60,6 +60,8 @@ __all__ = ["RENDERER_VERSION", "BakeCanceled", "BakeTooLarge", "bake_scene"]
 class BakeCanceled(Exception):
     """should_cancel() turned true; nothing was written."""
 
+    code = "canceled"
+
 
 class _Stages:
     """Wall-clock seconds per stage and progress reporting."""

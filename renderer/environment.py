@@ -57,6 +57,8 @@ CONVENTION = {
 class EnvironmentImageError(SceneError):
     """A bad environment image (missing, corrupt, huge, NaN / negative pixels), named."""
 
+    code = "environment_invalid"
+
 
 # ------------------------------------------------------------------------------ the spec
 

@@ -43,6 +43,8 @@ class MemoryEstimate:
 class BakeTooLarge(ValueError):
     """The bake's estimated peak memory passes the configured budget."""
 
+    code = "bake_memory"
+
     def __init__(self, estimate: MemoryEstimate, limit: int):
         self.estimate, self.limit = estimate, limit
         super().__init__(

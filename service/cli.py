@@ -218,7 +218,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
             asset_dir=asset_dir,
         )
     except Exception as exc:
-        if type(exc).__name__ == "BakeCanceled":
+        if getattr(exc, "code", None) == "canceled":   # renderer.bake.BakeCanceled
             progress.close()
             print("probebake: bake canceled", file=sys.stderr)
             return EXIT_INTERRUPTED
@@ -443,7 +443,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"probebake: warning: serving on {settings.host} with no API keys (set PROBEBAKE_API_KEYS)",
             file=sys.stderr,
         )
-    app = create_app(settings)
+    from service.store import DataDirError
+
+    try:
+        app = create_app(settings)
+    except DataDirError as exc:
+        raise InputError(str(exc)) from None
     print(
         f"probebake: serving on http://{settings.host}:{settings.port}/ (data: {settings.data_dir})",
         file=sys.stderr,
@@ -453,15 +458,50 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checked_store(settings):
+    """The job database, migrated and checked; a damaged or unreachable one is one line, exit 2."""
+    from service.app import open_store
+    from service.store import DataDirError
+
+    try:
+        return open_store(settings)
+    except DataDirError as exc:
+        raise InputError(str(exc)) from None
+
+
+def _worker_check(settings) -> int:
+    """`probebake worker --check`: exit 0 when a worker of this host heartbeats (a container healthcheck)."""
+    import socket
+
+    from service.store import JobStore
+
+    store = JobStore(settings.database_url)
+    try:
+        host = socket.gethostname()
+        alive = [w for w in store.list_workers() if w.hostname == host
+                 and store.worker_alive(w, settings.heartbeat_timeout_s)]
+    finally:
+        store.dispose()
+    print(f"{len(alive)} live worker(s) on {host}")
+    return 0 if alive else 1
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     import logging
 
-    from service.store import JobStore
     from service.worker import Worker
 
     settings = _settings_from(args)
+    if getattr(args, "check", False):
+        return _worker_check(settings)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    JobStore(settings.database_url).create_tables()
+    if settings.distributed:  # a Celery worker on PROBEBAKE_BROKER_URL (docs/FARM.md)
+        from service.celery_tasks import run_worker
+
+        _checked_store(settings).dispose()
+        run_worker(settings)
+        return 0
+    _checked_store(settings).dispose()
     worker = Worker(settings)
     signal.signal(signal.SIGTERM, lambda *_: worker.stopping.set())
     signal.signal(signal.SIGINT, lambda *_: worker.stopping.set())
@@ -527,7 +567,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, helptext, func in (
         ("serve", "run the HTTP service (and its worker)", cmd_serve),
-        ("worker", "run one bake worker against a data dir (no HTTP)", cmd_worker),
+        ("worker", "run one bake worker (no HTTP): on the data dir's queue, or a Celery worker when "
+                   "PROBEBAKE_BROKER_URL is set", cmd_worker),
     ):
         p = sub.add_parser(name, help=helptext)
         if name == "serve":
@@ -541,6 +582,9 @@ def build_parser() -> argparse.ArgumentParser:
             help="scenes, job database and outputs (default ./data, PROBEBAKE_DATA)",
         )
         p.add_argument("--workers", type=int, default=None, help="worker processes (default 1, PROBEBAKE_WORKERS)")
+        if name == "worker":
+            p.add_argument("--check", action="store_true",
+                           help="exit 0 when a worker on this host heartbeats (for container healthchecks)")
         p.set_defaults(func=func)
     return parser
 
@@ -558,8 +602,8 @@ def main(argv: list[str] | None = None) -> int:
         print("probebake: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:
-        # the renderer's own bad-input errors (SceneError, VolumeError) are one line too
-        if type(exc).__name__ in ("SceneError", "VolumeError", "EnvironmentImageError"):
+        # the renderer's own bad-input errors (SceneError, VolumeError, EnvironmentImageError: coded)
+        if getattr(exc, "code", None) in ("scene_invalid", "volume_invalid", "too_many_probes", "environment_invalid"):
             return _fail(str(exc) or type(exc).__name__)
         if isinstance(exc, ModuleNotFoundError) and (exc.name or "").startswith("renderer"):
             return _fail(f"the renderer is not installed completely ({exc})", status=1)

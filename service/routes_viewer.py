@@ -128,7 +128,7 @@ def list_bakes(request: Request, ctx: Ctx, owner: Owner, limit: Limit = 20, offs
 def get_scene_file(scene_id: Annotated[str, PathParam(max_length=64)], path: str, ctx: Ctx,
                    owner: Owner) -> FileResponse:
     rec = _scene_for(ctx, scene_id, owner)
-    folder = (ctx.data_dir / "scenes" / rec.id).resolve()
+    folder = ctx.storage.scene_dir(rec.id).resolve()  # the shared storage (the data dir by default)
     target = (folder / path).resolve()
     if not target.is_relative_to(folder) or target.name == "upload.bin" or not target.is_file():
         raise ApiError(404, "file_not_found", f"scene {scene_id} has no file {path!r}")
