@@ -421,6 +421,9 @@ class ParsePool:
 # ---- the whole ingest ------------------------------------------------------------------------------
 
 
+ENVIRONMENT_SUFFIXES = (".hdr", ".exr")   # kept from a zip although no glTF refers to them
+
+
 @dataclass
 class PreparedScene:
     staging: Path  # folder that becomes scenes/<id>/
@@ -435,7 +438,8 @@ def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> Prepare
     staging.mkdir(parents=True)
     try:
         if kind == "zip":
-            # only the .gltf and the files it refers to are extracted (and kept)
+            # only the .gltf, the files it refers to and environment images (.hdr / .exr, which a
+            # bake's settings.environment names; issue 11) are extracted (and kept)
             archive = ZipUpload(upload.path, staging / "files", settings)
             try:
                 rel = _pick_entry(archive.files())
@@ -447,6 +451,9 @@ def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> Prepare
                         member = _member_for(name, rel)
                         if member is not None and str(member) in archive.members:
                             archive.extract(member)
+                for member in archive.files():
+                    if member.suffix.lower() in ENVIRONMENT_SUFFIXES and str(member) in archive.members:
+                        archive.extract(member)
             finally:
                 archive.close()
         else:

@@ -39,7 +39,18 @@ def test_every_numeric_setting_has_both_bounds():
         kinds = {type(m).__name__ for m in info.metadata}
         if info.annotation in (bool,) or typing.get_origin(info.annotation) is typing.Literal:
             continue
+        if name == "environment":   # a structure, checked field by field by renderer.environment.environment_spec
+            continue
         assert kinds & {"Ge", "Gt"} and kinds & {"Le", "Lt"}, f"{name} lacks a bound: {info.metadata}"
+
+
+def test_the_environment_setting_is_bounded_field_by_field():
+    from renderer.settings import SettingsError
+
+    for bad in ({"color": [1, 1]}, {"color": [1, 1, float("nan")]}, {"color": [-1, 0, 0]}, {"image": ""},
+                {"image": "sky.hdr", "intensity": -2}, {"sky": 1}):
+        with pytest.raises(SettingsError, match="environment"):
+            BakeSettings.from_preset("default", {"environment": bad})
 
 
 @pytest.mark.parametrize("setting, value", [("gather_rays", 1_000_000_000), ("classify_rays", 100_000_000),

@@ -49,8 +49,9 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
     status_code=202,
     response_model=BakePublic,
     summary="Bake a relit scene (other lights, emission or sky) reusing an earlier bake's geometry",
-    responses={200: {"model": BakePublic, "description": "cache hit"}, 404: {"model": ErrorBody},
-               409: {"model": ErrorBody}, 422: {"model": ErrorBody}},
+    responses={200: {"model": BakePublic, "description": "cache hit"}, 400: {"model": ErrorBody},
+               404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 413: {"model": ErrorBody},
+               422: {"model": ErrorBody}},
 )
 def relight_bake(bake_id: BakeId, body: RelightCreate, response: Response, ctx: Ctx, owner: Owner) -> BakePublic:
     done = bakes.submit_relight(ctx, bake_id, body, owner)
