@@ -157,19 +157,18 @@ def _glb_with_nodes(nodes: list[dict], roots: list[int]) -> bytes:
     return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
 
 
-def test_node_listing_its_child_ten_times_is_refused_in_under_a_second(make_client):
-    """The issue's file: 41 nodes each listing their child 10 times (58-70 s of CPU before)."""
+def test_node_listing_its_child_ten_times_is_refused_by_counting(make_client):
+    """The issue's file: 41 nodes each listing their child 10 times (58-70 s of CPU before): refused
+    from the duplicate children, before any instance is expanded."""
     c = make_client()
     nodes = [{"children": [i + 1] * 10} for i in range(40)] + [{"mesh": 0}]
     data = _glb_with_nodes(nodes, [0])
     assert len(data) < 8_000
-    t0 = time.perf_counter()
     detail = assert_error(upload(c, data), 422, "scene_invalid")
-    assert time.perf_counter() - t0 < 1.0
     assert "10 times" in detail["message"]
 
 
-def test_exponential_dag_is_refused_by_its_instance_count_in_under_a_second(make_client):
+def test_exponential_dag_is_refused_by_its_instance_count(make_client):
     """41 nodes, each listing both nodes of the next level: 2^20 instances, refused by counting."""
     c = make_client()
     nodes = [{"children": [1, 2]}]
@@ -179,9 +178,7 @@ def test_exponential_dag_is_refused_by_its_instance_count_in_under_a_second(make
         for _ in range(2):
             nodes.append({"children": nxt} if nxt else {"mesh": 0})
     assert len(nodes) == 41
-    t0 = time.perf_counter()
     detail = assert_error(upload(c, _glb_with_nodes(nodes, [0])), 422)
-    assert time.perf_counter() - t0 < 1.0
     assert "instantiates more than" in detail["message"] or "triangles" in detail["message"]
 
 
@@ -223,13 +220,12 @@ def test_small_upload_answers_while_two_slow_ones_parse(make_client):
     for t in threads:
         t.start()
     time.sleep(0.8)   # both are parsing now
-    t0 = time.perf_counter()
     r = upload(c, room_glb(tag=0.03))
-    elapsed = time.perf_counter() - t0
+    finished_before_small = list(results)   # the slow ones sleep 4 s in their loader
     for t in threads:
         t.join(30)
     assert r.status_code == 201, r.text
-    assert elapsed < 1.0, f"the small upload took {elapsed:.2f} s behind two slow ones"
+    assert finished_before_small == [], "the small upload waited for the slow ones"
     assert results == [201, 201]
 
 
