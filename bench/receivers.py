@@ -10,6 +10,10 @@ probe method can beat it). Reports, per case:
 - `rel_rms`: RMS over receivers and channels of (E - E_ref), over mean(E_ref); `bias`: the mean
   difference over mean(E_ref); split by orientation (up / down / side) and by inside / outside
   the lattice's box; `l2_floor` the same metric for the L2 projection;
+- `median_abs`, `worst_5pct_share`, `rel_rms_ci90`: the median receiver's error, the share of the
+  squared error that the worst 5% of receivers carry, and the 5-95% range of rel_rms over
+  bootstrap resamplings of the receivers (how much the figure depends on which were drawn);
+  every case of a scene uses the same receivers, so cases differ by their bake alone;
 - `min_irradiance`: the smallest sampled value (never negative);
 - closed rooms: `outside_over_inside`, irradiance on the walls' outer faces over their inner
   faces (exact: 0); the sun case: what a sun above a closed roof adds inside (exact: 0);
@@ -93,6 +97,15 @@ def rel_rms(e, e_ref) -> float:
     return float(np.sqrt(np.mean((e - e_ref) ** 2)) / max(float(np.mean(e_ref)), 1e-30))
 
 
+def bootstrap_ci(e, e_ref, draws: int = 400, seed: int = 3) -> list[float]:
+    """The 5th and 95th percentiles of rel_rms over `draws` resamplings of the receivers (with
+    replacement): how much the figure depends on which receivers were drawn."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(e), (draws, len(e)))
+    values = [rel_rms(e[i], e_ref[i]) for i in idx]
+    return [float(np.percentile(values, 5)), float(np.percentile(values, 95))]
+
+
 def errors(e, e_ref, e_l2, normals, inside_box) -> dict:
     groups = {"all": np.ones(len(e), bool), "up": normals[:, 1] > 0.7, "down": normals[:, 1] < -0.7,
               "side": np.abs(normals[:, 1]) <= 0.7, "inside_lattice": inside_box, "outside_lattice": ~inside_box}
@@ -103,6 +116,11 @@ def errors(e, e_ref, e_l2, normals, inside_box) -> dict:
         scale = max(float(np.mean(e_ref[m])), 1e-30)
         out[name] = {"receivers": int(m.sum()), "rel_rms": rel_rms(e[m], e_ref[m]),
                      "bias": float(np.mean(e[m] - e_ref[m]) / scale), "l2_floor": rel_rms(e_l2[m], e_ref[m])}
+    # the RMS is carried by a few receivers (contact shadows, narrow gaps): how many, and the typical one
+    sq = np.sort(((e - e_ref) ** 2).sum(axis=1))[::-1]
+    out["all"]["worst_5pct_share"] = float(sq[:max(len(sq) // 20, 1)].sum() / max(sq.sum(), 1e-30))
+    out["all"]["median_abs"] = float(np.median(np.abs(e - e_ref).mean(axis=1)) / max(float(np.mean(e_ref)), 1e-30))
+    out["all"]["rel_rms_ci90"] = bootstrap_ci(e, e_ref)
     return out
 
 
@@ -120,9 +138,15 @@ def _in_lattice(bake, points) -> np.ndarray:
     return inside
 
 
-def receiver_case(name, scene, volumes, region, preset, rays, count, work, rng, settings=None) -> dict:
+def receiver_set(scene, region, rays: int, count: int, rng) -> tuple:
+    """One scene's receivers, drawn once and shared by every case of that scene (so that cases
+    differ by the bake alone): (points, normals, E_ref, E_L2)."""
     pts, nrm = surface_receivers(scene, count, region, rng)
-    e_ref, e_l2 = reference_at(scene, pts, nrm, rays)
+    return (pts, nrm, *reference_at(scene, pts, nrm, rays))
+
+
+def receiver_case(name, scene, volumes, receivers: tuple, preset, work, settings=None) -> dict:
+    pts, nrm, e_ref, e_l2 = receivers
     # rays never hit a point or spot light: the reference leaves punctual direct light out, as
     # the probes do (DESIGN.md conventions), and keeps its bounced light
     hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
@@ -222,7 +246,7 @@ def _bake_with(scene, volumes, settings: dict, work: Path) -> tuple[Path, dict, 
 def run(quick: bool) -> dict:
     rng = np.random.default_rng(7)
     rays = 1 << 13 if quick else 1 << 15
-    count = 96 if quick else 256
+    count = 96 if quick else 512
     presets = ("default",) if quick else ("draft", "default")
     cornell = scenes.cornell_room(point_light=False)
     room = ([-0.999, 0.0, -0.999], [0.999, 2.0, 0.999])
@@ -231,18 +255,20 @@ def run(quick: bool) -> dict:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
+        cornell_receivers = receiver_set(cornell, room, rays, count, rng)
+        house_receivers = receiver_set(house, house_room, rays, count, rng)
         for preset in presets:
             for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12], [16, 12, 16]):
                 vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": res}]
-                rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, room, preset,
-                                          rays, count, work, rng))
-            rows.append(receiver_case("cornell auto", cornell, "auto", room, preset, rays, count, work, rng))
+                rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, cornell_receivers,
+                                          preset, work))
+            rows.append(receiver_case("cornell auto", cornell, "auto", cornell_receivers, preset, work))
             rows.append(receiver_case("house, room volume 0.5 m", house,
                                       [{"min": [0, 0, 0], "max": [6, 3, 5], "spacing": 0.5}],
-                                      house_room, preset, rays, count, work, rng))
-            rows.append(receiver_case("house auto", house, "auto", house_room, preset, rays, count, work, rng))
-            rows.append(receiver_case("house auto, no detail lattices", house, "auto", house_room, preset, rays,
-                                      count, work, rng, settings={"auto_detail": False}))
+                                      house_receivers, preset, work))
+            rows.append(receiver_case("house auto", house, "auto", house_receivers, preset, work))
+            rows.append(receiver_case("house auto, no detail lattices", house, "auto", house_receivers, preset, work,
+                                      settings={"auto_detail": False}))
             rows.append(shell_ratio("cornell closed, room volume", cornell,
                                     [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [4, 4, 4]}],
                                     [-1, 0, -1], [1, 2, 1], preset, work, rng))
@@ -254,9 +280,9 @@ def run(quick: bool) -> dict:
 
 
 def format_table(result: dict) -> str:
-    lines = ["| case | preset | captured probes | bake s | rel_rms | bias | L2 floor | up | down | side |"
-             " inside / outside lattice | min E |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | preset | captured probes | bake s | rel_rms (90% interval) | median abs | worst 5% share |"
+             " bias | L2 floor | up | down | side | inside / outside lattice | min E |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     extra = []
     for r in result["rows"]:
         if "errors" in r:
@@ -264,8 +290,14 @@ def format_table(result: dict) -> str:
 
             def pct(key, field="rel_rms", e=e):
                 return f"{100 * e[key][field]:.1f}%" if key in e else "-"
-            lines.append(f"| {r['case']} | {r['preset']} | {r['captured']} | {r['bake_seconds']} | {pct('all')} | "
-                         f"{100 * e['all']['bias']:+.1f}% | {pct('all', 'l2_floor')} | {pct('up')} | {pct('down')} | "
+            a = e["all"]
+            lo_hi = a.get("rel_rms_ci90")
+            ci = "-" if lo_hi is None else f"{100 * lo_hi[0]:.1f}-{100 * lo_hi[1]:.1f}%"
+            tail = "-" if "worst_5pct_share" not in a else f"{100 * a['worst_5pct_share']:.0f}%"
+            med = "-" if "median_abs" not in a else f"{100 * a['median_abs']:.1f}%"
+            lines.append(f"| {r['case']} | {r['preset']} | {r['captured']} | {r['bake_seconds']} | "
+                         f"{pct('all')} ({ci}) | {med} | {tail} | {100 * e['all']['bias']:+.1f}% | "
+                         f"{pct('all', 'l2_floor')} | {pct('up')} | {pct('down')} | "
                          f"{pct('side')} | {pct('inside_lattice')} / {pct('outside_lattice')} | "
                          f"{r['min_irradiance']:.3g} |")
         elif "outside_over_inside" in r:
