@@ -241,6 +241,15 @@ def viewer_exports(data: dict) -> str:
 TABLES["viewer_exports"] = viewer_exports
 
 
+def target_error(data: dict) -> str:
+    from bench.target_error import format_table
+
+    return format_table(data)
+
+
+TABLES["target_error"] = target_error
+
+
 def render_block(name: str) -> str:
     path = RESULTS / f"{name}.json"
     if name not in TABLES:

@@ -38,6 +38,7 @@ from .relight import TransportState, emitter_key, geometry_key, save_transport_s
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
+from .target_error import bake_to_target
 from .transport import (
     build_surface_cache,
     cache_punctual_irradiance,
@@ -136,13 +137,40 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     everything the bake and its previews make on it is released when the bake ends, the
     context itself is not. None: the bake makes one and releases it."""
     stages = _Stages(progress, should_cancel)
+    target = BakeSettings.from_preset(preset, settings).target_error
     args = (scene, volumes, out_dir, preset, settings, cameras, stages, asset_dir, reuse, max_memory_bytes)
+    bake = _bake_on if target is None or reuse is not None else _bake_to_target
     with cancellation(stages.check):
         if gpu is not None:
             with gpu.scope():
-                return _bake_on(gpu, *args)
+                return bake(gpu, *args)
         with GpuContext() as own:
-            return _bake_on(own, *args)
+            return bake(own, *args)
+
+
+def _bake_to_target(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
+                    settings: dict | None, cameras: list[dict] | None, stages: _Stages,
+                    asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None) -> dict:
+    """settings.target_error: the ladder of renderer/target_error.py, each level one `_bake_on`
+    (progress mapped into its share), the previews once, for the chosen level."""
+    overrides = dict(settings or {})
+    target = float(overrides["target_error"])
+
+    def bake_level(level_settings: dict, folder: Path, start: float, stop: float) -> dict:
+        def progress(fraction: float, stage: str) -> None:
+            stages.report(start + (stop - start) * fraction, stage)
+        level_stages = _Stages(progress, stages.should_cancel)
+        with gpu.scope():
+            return _bake_on(gpu, scene, volumes, folder, preset, level_settings, None, level_stages, asset_dir,
+                            None, max_memory_bytes)
+
+    out_dir = Path(out_dir)
+    stats = bake_to_target(bake_level, out_dir, preset, overrides, target)
+    if cameras:
+        stats["previews"] = render_bake_previews(out_dir, cameras, scene=scene, gpu=gpu)
+        write_json_atomic(out_dir / "stats.json", stats)
+    stages.report(1.0, "done")
+    return stats
 
 
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,

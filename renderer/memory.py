@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .settings import BakeSettings
+from .target_error import finest_level
 
 MIB = 1 << 20
 BASE_BYTES = 480 * MIB             # interpreter, numpy/scipy, GL context, Embree, shaders, and what glibc's
@@ -65,8 +66,9 @@ def cache_points_bound(triangles: int, settings: BakeSettings) -> int:
 def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, cameras: int = 0,
                          cache_points: int | None = None) -> MemoryEstimate:
     """Estimated peak bytes of a bake of `probes` lattice points (all volumes, before
-    classification) on a scene of `triangles`; `cache_points` None: the bound above."""
-    s = settings
+    classification) on a scene of `triangles`; `cache_points` None: the bound above. With
+    target_error, the finest level the ladder may bake (renderer/target_error.py)."""
+    s = finest_level(settings)
     points = cache_points_bound(triangles, s) if cache_points is None else int(cache_points)
     d = s.depth_resolution
     per_probe_out = 9 * 3 * 8 + 9 * 2 * 8 + d * d * 2 * 8            # SH, SH depth, moments (float64)

@@ -54,7 +54,7 @@ def geometry_key(scene: Scene, volume_specs: list[dict], settings: BakeSettings)
             h.update(bytes([tex.texcoord]))
     for uv in scene.uv_sets:
         h.update(np.ascontiguousarray(uv).tobytes())
-    geometric = {k: v for k, v in settings.as_dict().items() if k not in LIGHT_ONLY_SETTINGS}
+    geometric = {k: v for k, v in settings.as_dict().items() if k not in LIGHT_ONLY_SETTINGS and k != "target_error"}
     h.update(json.dumps({"volumes": volume_specs, "settings": geometric}, sort_keys=True, default=str).encode())
     return h.hexdigest()
 

@@ -99,6 +99,8 @@ class BakeSettings(BaseModel):
     sky_cache_strata: Int = Field(128, ge=32, le=16_384, description="sky_cache strata: strata per cache point")
     sky_edge_rays: Int = Field(16, ge=1, le=256, description="sub-stratum rays in a stratum at a visibility edge")
     keep_transport_state: Bool = Field(True, description="write transport_state.npz: what relight reuses")
+    # renderer/target_error.py: None bakes this preset as it is
+    target_error: Float | None = Field(None, ge=1e-4, le=0.5, description="SH relative error to reach: bake the accuracy levels draft, default, high until the estimate is at or below it (stats.json target_error)")  # noqa: E501
 
     @field_validator("environment", mode="before")
     @classmethod
