@@ -81,6 +81,13 @@ def test_bake_uses_exactly_the_edited_volumes(page_report):
     assert c["gizmo_moved_m"] >= 0
 
 
+def test_the_sky_controls_reach_the_bake_as_settings_environment(page_report):
+    c = page_report["checks"]
+    assert c["sky_fields_hidden_for_default"] is True and c["sky_color_field_shown"] is True
+    # white picked, intensity 0.25: sRGB 1.0 is linear 1.0, so the radiance is 0.25 on every channel
+    assert c["baked_settings"]["environment"] == {"color": [0.25, 0.25, 0.25]}
+
+
 def test_progress_runs_to_the_end_with_stages_and_busy_buttons(page_report):
     c = page_report["checks"]
     lines = " ".join(c["progress_lines"])

@@ -293,6 +293,36 @@ for (const b of document.querySelectorAll('button.mode')) {
 
 // ---- bake ------------------------------------------------------------------------------------------
 
+// the sky controls -> settings.environment (renderer/environment.py's forms); a colour picker is
+// sRGB-encoded, radiance is linear: the picked colour is linearised, then scaled by the intensity
+function srgbToLinear(c) { return c <= 0.04045 ? c / 12.92 : Math.pow((c + 0.055) / 1.055, 2.4); }
+
+function readSky() {
+  const kind = $('sky-kind').value;
+  const intensity = Number($('sky-intensity').value || 1);
+  if (!(intensity >= 0)) throw new Error('sky intensity must be a number >= 0');
+  if (kind === 'color') {
+    const hex = $('sky-color').value;
+    const rgb = [1, 3, 5].map((i) => srgbToLinear(parseInt(hex.slice(i, i + 2), 16) / 255) * intensity);
+    return { color: rgb.map((x) => Math.round(x * 1e6) / 1e6) };
+  }
+  const rotation = Number($('sky-rotation').value || 0);
+  if (kind === 'image') {
+    const name = $('sky-image').value.trim();
+    if (!name) throw new Error('sky: name the .hdr or .exr image inside the uploaded zip');
+    return { image: name, intensity, rotation_deg: rotation };
+  }
+  if (kind === 'from_scene') return { from_scene: true, intensity, rotation_deg: rotation };
+  return null;
+}
+
+function showSkyFields() {
+  const kind = $('sky-kind').value;
+  for (const el of document.querySelectorAll('fieldset.sky label[class]')) {
+    el.hidden = !el.classList.contains('sky-' + kind);
+  }
+}
+
 function readSettings() {
   const settings = {};
   for (const el of document.querySelectorAll('[data-setting]')) {
@@ -301,6 +331,8 @@ function readSettings() {
       settings[key] = el.type === 'number' ? Number(el.value) : el.value;
     }
   }
+  const sky = readSky();
+  if (sky) settings.environment = sky;
   const extra = $('settings-json').value.trim();
   if (extra) {
     let doc;
@@ -327,6 +359,9 @@ function viewerCamera() {
   const eye = cam.position.toArray();
   return { eye, target: eye.map((v, i) => v + dir.getComponent(i)), up: [0, 1, 0], fov_y: cam.fov };
 }
+
+$('sky-kind').addEventListener('change', showSkyFields);
+showSkyFields();
 
 $('bake').addEventListener('click', async () => {
   if (!state.scene) return;

@@ -81,6 +81,12 @@ try {
 
   // ---- bake
   await page.selectOption('#preset', 'draft');
+  await page.click('summary:has-text("settings")');
+  check('sky_fields_hidden_for_default', await page.isHidden('#sky-color'));
+  await page.selectOption('#sky-kind', 'color');
+  await page.fill('#sky-color', '#ffffff');
+  await page.fill('#sky-intensity', '0.25');
+  check('sky_color_field_shown', await page.isVisible('#sky-color'));
   await page.click('#bake');
   const seen = new Set();
   let disabledWhileBusy = true;
@@ -100,6 +106,7 @@ try {
   check('bake_id', bakeId);
   const record = await page.evaluate(async (id) => (await fetch(`/v1/bakes/${id}`)).json(), bakeId);
   check('baked_volumes', record.volumes);
+  check('baked_settings', record.settings);
   check('page_volumes', pageVolumes);
   await page.waitForFunction(() => /LightProbeGrid/.test(document.getElementById('viewer-status').textContent), null, { timeout: 60000 });
   check('viewer_status', await page.textContent('#viewer-status'));
