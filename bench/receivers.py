@@ -14,7 +14,9 @@ probe method can beat it). Reports, per case:
   squared error that the worst 5% of receivers carry, and the 5-95% range of rel_rms over
   bootstrap resamplings of the receivers (how much the figure depends on which were drawn);
   every case of a scene uses the same receivers, so cases differ by their bake alone;
-- `min_irradiance`: the smallest sampled value (never negative);
+- `min_irradiance`: the smallest sampled value (never negative). Receivers lie on visible
+  surfaces: a surface point that another surface covers within 1.5x the offset (the ceiling
+  behind a ceiling panel) is not drawn;
 - closed rooms: `outside_over_inside`, irradiance on the walls' outer faces over their inner
   faces (exact: 0); the sun case: what a sun above a closed roof adds inside (exact: 0);
 - probe counts by state and bake seconds.
@@ -61,11 +63,35 @@ def surface_receivers(scene, count: int, region: tuple, rng) -> tuple[np.ndarray
         flip = u + v > 1
         u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
         p = tri[k, 0] + u[:, None] * (tri[k, 1] - tri[k, 0]) + v[:, None] * (tri[k, 2] - tri[k, 0])
+        # a point of a surface that another surface covers closer than the offset (the ceiling behind a
+        # ceiling panel) is no receiver: its offset point lies in front of the cover, not of the surface
+        keep = ((p + OFFSET * normal[k] > lo) & (p + OFFSET * normal[k] < hi)).all(axis=1)
+        keep[keep] = ~covered(tri, p[keep], normal[k][keep], 1.5 * OFFSET)
         p = p + OFFSET * normal[k]
-        keep = ((p > lo) & (p < hi)).all(axis=1)
         pts.append(p[keep])
         nrm.append(normal[k][keep])
     return np.concatenate(pts)[:count], np.concatenate(nrm)[:count]
+
+
+def covered(triangles: np.ndarray, points: np.ndarray, normals: np.ndarray, reach: float) -> np.ndarray:
+    """(N,) True where the segment from each of the (N, 3) points along its unit normal, `reach`
+    long, crosses one of the (T, 3, 3) triangles (Moller-Trumbore, brute force: procedural scenes)."""
+    v0, e1, e2 = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    out = np.zeros(len(points), bool)
+    for s in range(0, len(points), 256):
+        o = points[s:s + 256, None, :]
+        d = np.broadcast_to(normals[s:s + 256, None, :] * reach, (len(o), len(v0), 3))
+        pv = np.cross(d, e2[None])
+        det = np.einsum("ntk,tk->nt", pv, e1)
+        ok = np.abs(det) > 1e-12 * reach
+        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+        tv = o - v0[None]
+        u = np.einsum("ntk,ntk->nt", tv, pv) * inv
+        qv = np.cross(tv, np.broadcast_to(e1[None], tv.shape))
+        v = np.einsum("ntk,ntk->nt", d, qv) * inv
+        t = np.einsum("ntk,tk->nt", qv, e2) * inv
+        out[s:s + 256] = (ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-6) & (t < 1)).any(axis=1)
+    return out
 
 
 def _cached(kind: str, scene, arrays, rays: int, compute):
