@@ -283,6 +283,9 @@ def run(quick: bool) -> dict:
         work = Path(tmp)
         cornell_receivers = receiver_set(cornell, room, rays, count, rng)
         house_receivers = receiver_set(house, house_room, rays, count, rng)
+        # a large open space: a 40 x 40 m grey ground and a 1 m block under a constant sky, around the block
+        field = scenes.open_field(half=20.0, ground_albedo=0.5, block=True, sky=(0.6, 0.7, 0.9))
+        field_receivers = receiver_set(field, ([-1.0, 0.0, -2.0], [8.0, 1.5, 3.0]), rays, count, rng)
         for preset in presets:
             for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12], [16, 12, 16]):
                 vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": res}]
@@ -295,6 +298,7 @@ def run(quick: bool) -> dict:
             rows.append(receiver_case("house auto", house, "auto", house_receivers, preset, work))
             rows.append(receiver_case("house auto, no detail lattices", house, "auto", house_receivers, preset, work,
                                       settings={"auto_detail": False}))
+            rows.append(receiver_case("open field + block, sky, auto", field, "auto", field_receivers, preset, work))
             rows.append(shell_ratio("cornell closed, room volume", cornell,
                                     [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [4, 4, 4]}],
                                     [-1, 0, -1], [1, 2, 1], preset, work, rng))
