@@ -60,8 +60,10 @@ setup: $(STAMP) $(WEB_STAMP)
 serve: $(STAMP) $(WEB_STAMP)
 	$(BIN)/probebake serve --host $(HOST) --port $(PORT)
 
+# ruff on everything; mypy on renderer/ and service/ (pyproject.toml's [tool.mypy]: zero errors)
 lint: $(STAMP)
 	$(BIN)/ruff check renderer service tests bench
+	$(BIN)/mypy
 
 test: $(STAMP) $(WEB_STAMP) browser-deps lint
 	$(BIN)/python -m pytest -q

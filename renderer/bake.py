@@ -11,6 +11,7 @@ import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -70,7 +71,7 @@ class _Stages:
         self.seconds: dict[str, float] = {}
         self.progress = progress
         self.should_cancel = should_cancel
-        self._stage = None
+        self._stage: str | None = None
         self._start = time.perf_counter()
 
     def begin(self, stage: str, fraction: float) -> None:
@@ -213,7 +214,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         n_probes = sum(int(p.captured.sum()) for p in plans)
         max_analytic = analytic_emitter_cap(s, cache.size, n_probes)
         emitters = select_emitters(scene, tris_local, max_analytic)
-        warnings = [{"setting": None, "source": "scene", "message": f"scene: {w}"} for w in scene.warnings]
+        warnings: list[dict[str, Any]] = [{"setting": None, "source": "scene", "message": f"scene: {w}"}
+                                          for w in scene.warnings]
         warnings += cache.stats.get("warnings", [])
         if emitters.gathered.any():
             binding = "shadow_ray_budget" if max_analytic < s.analytic_emitters_max else "analytic_emitters_max"
@@ -228,6 +230,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         e_key = emitter_key(emitters, s)
         same_emitters = reuse is not None and reuse.emitter_key == e_key and reuse.emitter_irradiance is not None
         if same_emitters:   # a relight that changed no emitter: their shadowed light is the earlier bake's
+            assert reuse is not None and reuse.emitter_irradiance is not None  # = same_emitters
             e_emit, emit_stats = reuse.emitter_irradiance, dict(reuse.emitter_stats or {})
         else:
             e_emit, emit_stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed,
@@ -321,7 +324,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             dist_sh = np.zeros((n, 9, 2))
             moments = np.zeros((n, s.depth_resolution, s.depth_resolution, 2))
             e_sh = np.zeros((n, 9, 3))
-            reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse.probe_emitter_sh is not None else None
+            reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse is not None \
+                and reuse.probe_emitter_sh is not None else None
             for start in range(0, len(rows), s.batch_probes):
                 batch = rows[start:start + s.batch_probes]
                 local = plan.positions[batch] - origin
@@ -331,7 +335,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 b_sh += e_sh[batch]
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
-                if sky:
+                if probe_strata is not None:   # = sky
                     keys = np.int64(vi) * np.int64(1 << 32) + batch.astype(np.int64)
                     sky_sh[batch], sky_vis[batch] = probe_sky_sh(env, probe_strata, local, keys, caster, eps,
                                                                  s.sky_edge_rays, s.seed)

@@ -16,7 +16,7 @@ import math
 import moderngl
 import numpy as np
 
-from .gpu import GpuContext
+from .gpu import GpuContext, uniform
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .transport import SurfaceCache
 
@@ -132,6 +132,7 @@ class SurfaceCacheGpu:
         cut_index = np.full((max(t, 1), 2), -1, np.int32)
         cuts = np.zeros((1, 32), np.float32)    # per cut cell: 6 planes (vec4), then 2 ivec4 of masks
         if cache.cut_offset is not None:
+            assert cache.cut_plane is not None and cache.cut_mask is not None  # set with cut_offset
             cut_index[:t] = cache.cut_offset
             cuts = np.zeros((len(cache.cut_plane), 32), np.float32)
             cuts[:, :24] = cache.cut_plane.reshape(-1, 24)
@@ -181,7 +182,7 @@ class ProbeCapture:
         self.probes = gpu.buffer(reserve=batch * 16)
         self.program = gpu.program("capture.vert", "capture.frag")
         self.vao = gpu.vertex_array(self.program, [(self.vbo, "3f", "in_position")]) if len(tris) else None
-        self.program["face_matrix"].write(np.ascontiguousarray(
+        uniform(self.program, "face_matrix").write(np.ascontiguousarray(
             face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
         self.program["tiles"] = self.atlas.tiles
         self.near = 1e-6 * self.depth_far
@@ -196,7 +197,8 @@ class ProbeCapture:
         """The one place a rasterised texel that sees no geometry gets its value: the atlas is
         cleared to it before the draw (the ray capture's counterpart is `miss_texel` in
         shaders/capture_rays.comp)."""
-        self.atlas.fbo.clear(*self.environment.astype(np.float32), -1.0, depth=1.0)
+        r, g, b = (float(c) for c in self.environment.astype(np.float32))
+        self.atlas.fbo.clear(r, g, b, -1.0, depth=1.0)
 
     def render(self, positions: np.ndarray) -> None:
         """positions : (B, 3) local frame, B <= batch -> atlas filled."""

@@ -526,6 +526,7 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
     ep, es = np.nonzero(edge.reshape(p, s))
     if len(ep) and k > 1:
         epick = (keys[ep] * 5 + es * 11 + 1) % _FINE_SETS
+        assert strata._tables is not None  # filled by _direction_tables above
         fine_l = strata._tables[3] if weighted else None
         if fine_l is not None:
             vis_w = np.repeat(vis[:, :, None], 3, axis=2)

@@ -72,7 +72,7 @@ def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: di
         if value.dtype.kind == "f" and not np.isfinite(value).all():
             raise ValueError(f"refusing to write non-finite values in {key}")
     tmp_npz = out_dir / "probes.tmp.npz"
-    np.savez(tmp_npz, **arrays)
+    np.savez(tmp_npz, **arrays)  # type: ignore[arg-type]  # mypy: the **dict could hold allow_pickle
     os.replace(tmp_npz, out_dir / "probes.npz")
 
     views, accessors, chunks = [], [], []

@@ -16,6 +16,7 @@ import re
 from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
+from typing import cast
 
 import moderngl
 
@@ -84,19 +85,25 @@ def _rename_error(message: str, files: list[str]) -> str:
     return re.sub(r"\b(\d+):(\d+)\(", lambda m: sub(m) + "(", message)
 
 
+def uniform(program: moderngl.Program | moderngl.ComputeShader, name: str) -> moderngl.Uniform:
+    """`program[name]` as the plain uniform it is (for `.write(bytes)`; set values by `program[name] = v`)."""
+    return cast(moderngl.Uniform, program[name])
+
+
 class GpuContext:
     """Headless GL 4.5 context; every GPU object of a bake is made and released here."""
 
     def __init__(self, backend: str | None = None) -> None:
         backend = backend or os.environ.get("PROBEBAKE_GL_BACKEND", "egl")
         try:
-            self.ctx = moderngl.create_context(standalone=True, backend=backend, require=450)
+            self.ctx = moderngl.create_context(
+                standalone=True, backend=backend, require=450)  # type: ignore[arg-type]  # stub: **settings: dict
         except Exception as exc:  # no EGL / no GL 4.5: say what to install
             raise RuntimeError(
                 f"could not create a headless OpenGL 4.5 context through {backend}: {exc}. "
                 "Install Mesa's EGL (apt-get install libegl1 libegl-mesa0 libgl1-mesa-dri)."
             ) from exc
-        self.ctx.gc_mode = None
+        self.ctx.gc_mode = None  # type: ignore[assignment]  # None (manual release) is valid; the stub says str
         self._programs: dict[tuple, moderngl.Program | moderngl.ComputeShader] = {}
         self._resources: list = []
         self._timer_query: moderngl.Query | None = None
@@ -124,7 +131,7 @@ class GpuContext:
                 self._programs[key] = self.ctx.compute_shader(source)
             except moderngl.Error as exc:
                 raise ShaderError(f"{name}: {_rename_error(str(exc), files)}") from None
-        return self._programs[key]
+        return cast(moderngl.ComputeShader, self._programs[key])  # keys starting 'compute'
 
     def program(self, vertex: str, fragment: str, **defines: object) -> moderngl.Program:
         """A render program from two files under shaders/, cached by (names, defines)."""
@@ -138,7 +145,7 @@ class GpuContext:
                 msg = str(exc)
                 files = ffiles if "fragment" in msg.lower() else vfiles
                 raise ShaderError(f"{vertex}+{fragment}: {_rename_error(msg, files)}") from None
-        return self._programs[key]
+        return cast(moderngl.Program, self._programs[key])  # keys starting 'render'
 
     # -- resources ----------------------------------------------------------------------------
     def track(self, obj):

@@ -89,7 +89,7 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
     }
     # stages come one after another: only the largest stage-local term counts, on top of what persists
     # and of one chunk of rays in flight (every stage traces in chunks while it holds its own arrays)
-    persistent = ("base", "scene", "cache", "probes", "ray chunks")
+    persistent: tuple[str, ...] = ("base", "scene", "cache", "probes", "ray chunks")
     if s.keep_transport_state:   # relight's state keeps the gather matrix until the write stage
         persistent += ("gather matrix (gather_rays x cache points)",)
     # otherwise the gather matrix is freed after the bounces

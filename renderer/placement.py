@@ -242,7 +242,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             signed = np.einsum("ij,ij->i", p - v[:, 0], normal)
             best = np.full(len(rows), -1)
             best_ratio = np.zeros(len(rows))
-            cands = []
+            cands: list[np.ndarray] = []
             for side in (1.0, -1.0):  # the front side first
                 q = p + normal * (side * margin - signed)[:, None]
                 inside2, ratio2, near2, _ = test(q)

@@ -107,12 +107,14 @@ class RayCapture:
         data[:count, :3] = positions
         self.probes.write(data.tobytes())
         prog = self.program
-        if self.trace_in_shader:
-            self.caster.nodes.bind_to_storage_buffer(8)
-            self.caster.tris.bind_to_storage_buffer(9)
-            prog["bvh_leaf_count"] = self.caster.leaf_count
-            self.caster.rays_traced += count * len(self.directions)
+        caster = self.caster
+        if isinstance(caster, RayCaster):   # = self.trace_in_shader
+            caster.nodes.bind_to_storage_buffer(8)
+            caster.tris.bind_to_storage_buffer(9)
+            prog["bvh_leaf_count"] = caster.leaf_count
+            caster.rays_traced += count * len(self.directions)
         else:
+            assert self.hits is not None  # made when rays are traced on the CPU
             self.hits.write(self.trace_texels(positions).tobytes())
             self.hits.bind_to_storage_buffer(8)
         self.surface.bind()

@@ -18,6 +18,7 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, overload
 
 import numpy as np
 import scipy.sparse as sp
@@ -120,6 +121,10 @@ def _narrow(a: np.ndarray) -> np.ndarray:
     return a
 
 
+@overload
+def _widen(a: np.ndarray) -> np.ndarray: ...
+@overload
+def _widen(a: np.ndarray | None) -> np.ndarray | None: ...
 def _widen(a: np.ndarray | None) -> np.ndarray | None:
     return a.astype(np.int64) if a is not None and a.dtype.kind in "iu" else a
 
@@ -155,7 +160,7 @@ def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     path = Path(out_dir) / STATE_FILE
     tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
+    np.savez(tmp, **arrays)  # type: ignore[arg-type]  # mypy: the **dict could hold allow_pickle
     tmp.replace(path)
     return path
 
@@ -175,7 +180,7 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     if meta.get("version") != STATE_VERSION:
         raise SceneError(f"{path} is transport state version {meta.get('version')}, this build reads "
                          f"{STATE_VERSION}: bake again")
-    kw = {name: _widen(data.get(f"cache_{name}")) for name in _CACHE_ARRAYS}
+    kw: dict[str, Any] = {name: _widen(data.get(f"cache_{name}")) for name in _CACHE_ARRAYS}
     valid, cut = kw.pop("valid"), {k: kw.pop(k) for k in ("cut_offset", "cut_plane", "cut_mask")}
     cache = SurfaceCache(**kw, spacing=float(meta["spacing"]))
     cache.valid = valid

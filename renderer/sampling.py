@@ -302,9 +302,11 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         if mode:
             u, dist = _normalize(biased - x, n)
             if mode == DEPTH_MODES["sh"]:
+                assert vol.depth_sh is not None  # _resolve_depth checked the mode's maps exist
                 m = depth_moments_sh(vol.depth_sh, probe, u)
                 visible = chebyshev_visibility(m[:, 0], m[:, 1], dist, k["variance_floor"], 0.0)
             else:
+                assert vol.depth is not None
                 visible = visibility_octahedral(vol.depth, probe, u, dist, k["variance_floor"])
             w = w * np.maximum(visible, k["chebyshev_min"])
         w = np.where(captured, crush(w) * tri, 0.0)

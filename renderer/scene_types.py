@@ -9,8 +9,12 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .environment import Environment
 
 
 class SceneError(ValueError):
@@ -94,7 +98,7 @@ class Scene:
     cameras: list[Camera] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     source_hash: str = ""
-    environment_map: object | None = None
+    environment_map: Environment | None = None
     source_dir: str = ""
 
     def __post_init__(self) -> None:

@@ -11,6 +11,8 @@ looks along `cube_directions` (the OpenGL cube-map table: +X -> (1, -t, -s), ...
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from .cancel import checkpoint
@@ -223,8 +225,9 @@ def polygon_second_moment(vertices: np.ndarray) -> np.ndarray:
     if vertices.shape[-2] == 3:
         omega = triangle_solid_angle(vertices[..., 0, :], vertices[..., 1, :], vertices[..., 2, :])
     else:
-        omega = sum(triangle_solid_angle(vertices[..., 0, :], vertices[..., k, :], vertices[..., k + 1, :])
-                    for k in range(1, vertices.shape[-2] - 1))
+        omega = cast(np.ndarray, sum(  # >= 2 terms: never the start value 0
+            triangle_solid_angle(vertices[..., 0, :], vertices[..., k, :], vertices[..., k + 1, :])
+            for k in range(1, vertices.shape[-2] - 1)))
     eye = np.eye(3)
     return (omega[..., None, None] * eye - 0.5 * sigma[..., None, None] * outer) / 3.0
 

@@ -352,17 +352,19 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     tri_base[lay.cluster_tri, lay.cluster_side] = n_lattice + lay.cluster_id
 
     # lattice points: per level, the lattice barycentrics shrunk towards the centroid
-    tri_ids, bary_u, bary_v = [], [], []
+    id_parts: list[np.ndarray] = []
+    u_parts: list[np.ndarray] = []
+    v_parts: list[np.ndarray] = []
     for lv in np.unique(level[owns]):
         rows = np.nonzero(owns & (level == lv))[0]
         uv = lattice_barycentrics(int(lv))
-        tri_ids.append(np.repeat(rows, len(uv)))
-        bary_u.append(np.tile(uv[:, 0], len(rows)))
-        bary_v.append(np.tile(uv[:, 1], len(rows)))
+        id_parts.append(np.repeat(rows, len(uv)))
+        u_parts.append(np.tile(uv[:, 0], len(rows)))
+        v_parts.append(np.tile(uv[:, 1], len(rows)))
     # reorder into the tri_base layout (front side of triangle t, then its back side)
-    tri_ids = np.concatenate(tri_ids) if tri_ids else np.zeros(0, np.int64)
-    bary_u = np.concatenate(bary_u) if bary_u else np.zeros(0)
-    bary_v = np.concatenate(bary_v) if bary_v else np.zeros(0)
+    tri_ids = np.concatenate(id_parts) if id_parts else np.zeros(0, np.int64)
+    bary_u = np.concatenate(u_parts) if u_parts else np.zeros(0)
+    bary_v = np.concatenate(v_parts) if v_parts else np.zeros(0)
     order = np.argsort(tri_ids, kind="stable")
     tri_ids, bary_u, bary_v = tri_ids[order], bary_u[order], bary_v[order]
     owned_counts = counts[owns]
@@ -471,8 +473,8 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                 step = (end_pts - start_pts).reshape(-1, 3)
                 length = np.linalg.norm(step, axis=1)
                 ok = np.repeat(np.broadcast_to(used[None], (len(group), len(cells))).ravel(), CUT_SLOTS) & (length > 0)
-                hit_tri = np.full(len(step), -1, np.int64)
-                hit_pos = np.zeros((len(step), 3))
+                hit_tri: np.ndarray = np.full(len(step), -1, np.int64)
+                hit_pos: np.ndarray = np.zeros((len(step), 3))
                 if ok.any():
                     d = step[ok] / length[ok, None]
                     origin_pts = start_pts.reshape(-1, 3)[ok]
@@ -492,7 +494,7 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                         hit_pos[where] = o[new] + d[new] * hits.t[new, None]
                 hit_tri = hit_tri.reshape(len(group), len(cells), CUT_SLOTS)
                 hit_pos = hit_pos.reshape(len(group), len(cells), CUT_SLOTS, 3)
-                is_cut = (hit_tri >= 0).any(axis=2)
+                is_cut = np.any(hit_tri >= 0, axis=2)
                 sides_cut = is_cut.any(axis=1)
                 if not sides_cut.any():
                     continue
@@ -812,7 +814,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
     early = np.arange(0, rays, _EARLY_STRIDE) if rays >= 4 * _EARLY_STRIDE else np.arange(rays)
     later = np.setdiff1d(np.arange(rays), early)
-    records = []
+    records: list = []   # per chunk a tuple, None once its block is built
     miss = np.zeros(m)
     back_fraction = np.zeros(m)
     traced_total = 0
@@ -901,6 +903,7 @@ class _MemberSampler:
 
     def __init__(self, cache: SurfaceCache, rays: int) -> None:
         mem = cache.members
+        assert mem is not None  # built only for a cache with cluster members
         order = np.argsort(mem.point, kind="stable")
         self.point = mem.point[order]
         self.position = mem.position[order]

@@ -113,7 +113,8 @@ def parse_volume(spec: dict, index: int = 0, max_probes: int = 1_000_000) -> Pro
         norm = np.linalg.norm(q)
         if norm < 1e-8:
             raise VolumeError(f"volume {name!r}: rotation quaternion has zero length")
-        quat = tuple(float(v) for v in q / norm)
+        qx, qy, qz, qw = (float(v) for v in q / norm)
+        quat = (qx, qy, qz, qw)
     if spec.get("resolution") is not None:
         res = spec["resolution"]
         if (not isinstance(res, list | tuple) or len(res) != 3

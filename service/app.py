@@ -106,15 +106,15 @@ def open_store(settings: Settings) -> JobStore:
     try:
         for sub in ("scenes", "bakes", "tmp"):
             (data_dir / sub).mkdir(parents=True, exist_ok=True)
-        settings.storage_dir.mkdir(parents=True, exist_ok=True)
+        settings.storage_path.mkdir(parents=True, exist_ok=True)
         for sub in ("scenes", "bakes"):
-            (settings.storage_dir / sub).mkdir(parents=True, exist_ok=True)
+            (settings.storage_path / sub).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataDirError(f"data folder {data_dir}: {exc.strerror or exc}") from None
-    for folder in {data_dir, settings.storage_dir}:
+    for folder in {data_dir, settings.storage_path}:
         if not os.access(folder, os.W_OK):
             raise DataDirError(f"data folder {folder} is not writable")
-    store = JobStore(settings.database_url)
+    store = JobStore(settings.job_database_url)
     store.open_checked()
     return store
 

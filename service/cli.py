@@ -13,7 +13,7 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from pydantic import ValidationError
 
@@ -124,7 +124,7 @@ def load_points(path: str, what: str):
 class Progress:
     """A tqdm bar on a terminal; plain `stage` lines (one per stage change) otherwise."""
 
-    def __init__(self, stream=None):
+    def __init__(self, stream: TextIO | None = None) -> None:
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.bar = None
@@ -257,7 +257,9 @@ def environment_setting(arg: str, settings: dict[str, Any] | None) -> tuple[dict
         read_environment_image(path, arg)
     except ValueError as exc:
         raise InputError(str(exc)) from None
-    old = settings.get("environment") if isinstance(settings.get("environment"), dict) else {}
+    old = settings.get("environment")
+    if not isinstance(old, dict):
+        old = {}
     settings["environment"] = {"image": path.name, **{k: old[k] for k in ("intensity", "rotation_deg") if k in old}}
     return settings, path.resolve().parent
 def cmd_relight(args: argparse.Namespace) -> int:
@@ -475,7 +477,7 @@ def _worker_check(settings) -> int:
 
     from service.store import JobStore
 
-    store = JobStore(settings.database_url)
+    store = JobStore(settings.job_database_url)
     try:
         host = socket.gethostname()
         alive = [w for w in store.list_workers() if w.hostname == host

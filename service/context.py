@@ -39,7 +39,7 @@ class ServiceContext:
 
     def __post_init__(self) -> None:
         if self.storage is None:
-            self.storage = LocalStorage(self.settings.storage_dir)
+            self.storage = LocalStorage(self.settings.storage_path)
 
     @property
     def data_dir(self) -> Path:
@@ -50,7 +50,7 @@ class ServiceContext:
 
         if self._renderer_version in (None, "unavailable"):
             self._renderer_version = renderer_version(self.settings)
-        return self._renderer_version  # type: ignore[return-value]
+        return self._renderer_version
 
 
 async def get_ctx(request: Request) -> ServiceContext:

@@ -9,6 +9,8 @@ validation errors (422) and any unexpected exception (500, which is a bug) into 
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, MutableMapping, Sequence
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -65,7 +67,7 @@ def _location(loc: tuple | list) -> str:
     return out or "body"
 
 
-def clean_errors(errors: list[dict]) -> list[dict]:
+def clean_errors(errors: Sequence[Mapping[str, Any]]) -> list[dict]:
     """Drop the 'should be auto' branch of a failed `"auto" | [VolumeSpec]` union when the list branch
     has a more useful error, and give every error a readable location."""
     has_detail = {_location(e.get("loc", ())) for e in errors if e.get("type") != "literal_error"}
@@ -80,7 +82,7 @@ def clean_errors(errors: list[dict]) -> list[dict]:
     return out or [{"loc": "body", "msg": "invalid request", "type": "value_error"}]
 
 
-def validation_message(errors: list[dict]) -> str:
+def validation_message(errors: Sequence[Mapping[str, Any]]) -> str:
     """A one-paragraph summary of pydantic errors, e.g. `volumes[0]: resolution must be >= 2 ...`."""
     cleaned = clean_errors(errors)
     lines = [f"{e['loc']}: {e['msg']}" for e in cleaned[:5]]
@@ -92,7 +94,7 @@ def validation_message(errors: list[dict]) -> str:
 _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
-def allowed_methods(app: FastAPI, scope: dict) -> list[str]:
+def allowed_methods(app: FastAPI, scope: MutableMapping[str, Any]) -> list[str]:
     """Every method some route of `app` answers at this request's path (Starlette's 405 names only
     the first matching route's)."""
     from starlette.routing import Match

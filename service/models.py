@@ -140,7 +140,7 @@ class BakeCreate(BaseModel):
     scene_id: SceneId
     volumes: Literal["auto"] | Annotated[list[VolumeSpec], Field(min_length=1)] = "auto"
     preset: Preset = "default"
-    settings: BakeSettingsOverrides = Field(  # type: ignore[valid-type]
+    settings: BakeSettingsOverrides = Field(
         default_factory=BakeSettingsOverrides,
         description="overrides of the preset's renderer settings, each bounded (renderer/settings.py)",
     )
@@ -165,7 +165,7 @@ class RelightCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     scene_id: SceneId
-    settings: BakeSettingsOverrides = Field(  # type: ignore[valid-type]
+    settings: BakeSettingsOverrides = Field(
         default_factory=BakeSettingsOverrides, description="light-only setting overrides (renderer/relight.py)")
     cameras: list[CameraSpec] = Field(default_factory=list, description="one preview image per camera")
 

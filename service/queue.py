@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session
 
 from service.models import BakeStatus
 from service.procinfo import process_alive, process_start_time
-from service.tables import BakeRecord, WorkerRecord
+from service.tables import BakeRecord, WorkerRecord, rows_changed
 
 ALIVE_GRACE = 10  # a running bake of a live local worker process is requeued after this many heartbeat timeouts
 
@@ -89,7 +89,7 @@ class QueueMixin:
                 )
                 .execution_options(synchronize_session=False)
             )
-            if not res.rowcount:
+            if not rows_changed(res):
                 return None
             row = s.scalars(select(BakeRecord).where(BakeRecord.claim_token == token)).one()
             s.execute(update(WorkerRecord).where(WorkerRecord.id == worker_id).values(job_id=row.id))
@@ -99,41 +99,30 @@ class QueueMixin:
         """Write progress and stage; False when the claim was lost (requeued or finished elsewhere)."""
         now = time.time()
         with self.session() as s:
-            res = s.execute(
-                update(BakeRecord)
-                .where(
-                    BakeRecord.id == claim.bake_id,
-                    BakeRecord.claim_token == claim.token,
-                    BakeRecord.status == BakeStatus.running,
-                )
-                .values(
-                    progress=max(0.0, min(1.0, float(progress))),
-                    stage=stage,
-                    heartbeat_at=now,
-                    updated_at=now,
-                )
-            )
-            return bool(res.rowcount)
+            return _update_claimed(s, claim.bake_id, claim.token, {
+                "progress": max(0.0, min(1.0, float(progress))), "stage": stage, "heartbeat_at": now, "updated_at": now,
+            })
 
     def should_stop(self, claim: Claim) -> bool:
         """True when the bake was canceled or the claim is no longer ours."""
-        with self.session() as s:
-            row = s.execute(
-                select(BakeRecord.cancel_requested, BakeRecord.claim_token, BakeRecord.status).where(
-                    BakeRecord.id == claim.bake_id
-                )
-            ).first()
+        row = self._claim_state(claim)
         if row is None:
             return True
         cancel, token, status = row
         return bool(cancel) or token != claim.token or status != BakeStatus.running
 
     def still_claimed(self, claim: Claim) -> bool:
+        row = self._claim_state(claim)
+        return row is not None and row[1] == claim.token and row[2] == BakeStatus.running
+
+    def _claim_state(self, claim: Claim) -> Any:
+        """(cancel_requested, claim_token, status) of the claim's bake, or None when it is gone."""
         with self.session() as s:
-            row = s.execute(
-                select(BakeRecord.claim_token, BakeRecord.status).where(BakeRecord.id == claim.bake_id)
+            return s.execute(
+                select(BakeRecord.cancel_requested, BakeRecord.claim_token, BakeRecord.status).where(
+                    BakeRecord.id == claim.bake_id
+                )
             ).first()
-        return row is not None and row[0] == claim.token and row[1] == BakeStatus.running
 
     def finish(
         self,
@@ -158,39 +147,17 @@ class QueueMixin:
         if status == BakeStatus.succeeded:
             values.update(progress=1.0, stats=stats)
         with self.session() as s:
-            res = s.execute(
-                update(BakeRecord)
-                .where(
-                    BakeRecord.id == claim.bake_id,
-                    BakeRecord.claim_token == claim.token,
-                    BakeRecord.status == BakeStatus.running,
-                )
-                .values(**values)
-            )
-            return bool(res.rowcount)
+            return _update_claimed(s, claim.bake_id, claim.token, values)
 
     def release(self, claim: Claim) -> bool:
         """Give a claimed bake back to the queue without using up an attempt (graceful shutdown)."""
         now = time.time()
         with self.session() as s:
-            res = s.execute(
-                update(BakeRecord)
-                .where(
-                    BakeRecord.id == claim.bake_id,
-                    BakeRecord.claim_token == claim.token,
-                    BakeRecord.status == BakeStatus.running,
-                )
-                .values(
-                    status=BakeStatus.queued,
-                    claim_token=None,
-                    worker_id=None,
-                    progress=0.0,
-                    stage="requeued",
-                    attempts=case((BakeRecord.attempts > 0, BakeRecord.attempts - 1), else_=0),
-                    updated_at=now,
-                )
-            )
-            return bool(res.rowcount)
+            return _update_claimed(s, claim.bake_id, claim.token, {
+                "status": BakeStatus.queued, "claim_token": None, "worker_id": None, "progress": 0.0,
+                "stage": "requeued", "attempts": case((BakeRecord.attempts > 0, BakeRecord.attempts - 1), else_=0),
+                "updated_at": now,
+            })
 
     def heartbeat(self, worker_id: str, claim: Claim | None) -> None:
         now = time.time()
@@ -304,19 +271,22 @@ class QueueMixin:
                 else:
                     values = {"status": BakeStatus.queued, "stage": "requeued", "progress": 0.0}
                 values.update(claim_token=None, worker_id=None, updated_at=now)
-                res = s.execute(
-                    update(BakeRecord)
-                    .where(
-                        BakeRecord.id == bake.id,
-                        BakeRecord.status == BakeStatus.running,
-                        BakeRecord.claim_token == bake.claim_token,
-                    )
-                    .values(**values)
-                )
-                if res.rowcount:
+                if _update_claimed(s, bake.id, bake.claim_token, values):
                     changed += 1
                     if on_requeue is not None:
                         on_requeue(bake.id, values["status"])
         return changed
 
 
+def _update_claimed(s: Session, bake_id: str, token: str | None, values: dict[str, Any]) -> bool:
+    """UPDATE bake `bake_id` with `values` only while it runs under claim `token`; whether it did."""
+    res = s.execute(
+        update(BakeRecord)
+        .where(
+            BakeRecord.id == bake_id,
+            BakeRecord.claim_token == token,
+            BakeRecord.status == BakeStatus.running,
+        )
+        .values(**values)
+    )
+    return bool(rows_changed(res))

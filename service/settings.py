@@ -111,6 +111,18 @@ class Settings(BaseSettings):
         return self
 
     @property
+    def job_database_url(self) -> str:
+        """`database_url` after the data folder's default (the validator sets it: never None)."""
+        assert self.database_url is not None
+        return self.database_url
+
+    @property
+    def storage_path(self) -> Path:
+        """`storage_dir` after the data folder's default (the validator sets it: never None)."""
+        assert self.storage_dir is not None
+        return self.storage_dir
+
+    @property
     def distributed(self) -> bool:
         """Bakes go to Celery workers through the broker (else the embedded pool runs them)."""
         return bool(self.broker_url)

@@ -18,7 +18,15 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.models import BakeStatus
 from service.procinfo import process_alive, process_start_time  # noqa: F401  (re-exported)
 from service.queue import ALIVE_GRACE, Claim, QueueMixin  # noqa: F401  (re-exported)
-from service.tables import FINISHED, BakeRecord, Base, SceneOwner, SceneRecord, WorkerRecord  # noqa: F401
+from service.tables import (  # noqa: F401
+    FINISHED,
+    BakeRecord,
+    Base,
+    SceneOwner,
+    SceneRecord,
+    WorkerRecord,
+    rows_changed,
+)
 
 
 class DataDirError(Exception):
@@ -193,7 +201,7 @@ class JobStore(QueueMixin):
                 .order_by(BakeRecord.finished_at.desc())
                 .limit(limit)
             ).all()
-            return [float(f - s_) for s_, f in rows]
+            return [float(f - s_) for s_, f in rows if s_ is not None and f is not None]  # none are (WHERE)
 
     def request_cancel(self, bake_id: str) -> str:
         """Cancel a bake: a queued one at once, a running one at its worker's next batch.
@@ -216,7 +224,7 @@ class JobStore(QueueMixin):
                     error_message="canceled before it started",
                 )
             )
-            if res.rowcount:
+            if rows_changed(res):
                 return BakeStatus.canceled
             s.execute(
                 update(BakeRecord)

@@ -8,7 +8,10 @@ Times are float seconds since the epoch (UTC), so that heartbeats compare exactl
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 from sqlalchemy import JSON, Boolean, Enum, Float, ForeignKey, Index, Integer, String, Text
+from sqlalchemy.engine import CursorResult, Result
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 from service.models import BakeStatus
@@ -88,3 +91,9 @@ class WorkerRecord(Base):
     heartbeat_at: Mapped[float] = mapped_column(Float)
     job_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     stopped: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+def rows_changed(result: Result[Any]) -> int:
+    """Rows an UPDATE / DELETE changed (`Session.execute` is typed as returning the plain `Result`;
+    a DML statement's is a `CursorResult`)."""
+    return cast(CursorResult, result).rowcount

@@ -111,8 +111,8 @@ class Worker:
     def __init__(self, settings: Settings, worker_id: str | None = None, store: JobStore | None = None):
         self.settings = settings
         self.id = worker_id or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        self.store = store or JobStore(settings.database_url)
-        self.storage = LocalStorage(settings.storage_dir)
+        self.store = store or JobStore(settings.job_database_url)
+        self.storage = LocalStorage(settings.storage_path)
         self.data_dir = settings.data_dir
         self.stopping = threading.Event()
         self.claim: Claim | None = None
@@ -318,7 +318,7 @@ class Worker:
 
     def _callbacks(self, claim: Claim, stop_reason: list[str]):
         interval = self.settings.progress_interval_s
-        state = {"last_write": 0.0, "stage": None, "last_check": 0.0, "stop": False}
+        state: dict[str, Any] = {"last_write": 0.0, "stage": None, "last_check": 0.0, "stop": False}
 
         def progress(fraction: float, stage: str | None = None) -> None:
             now = time.monotonic()

@@ -15,7 +15,7 @@ from renderer.gltf.container import MAX_BUFFER_BYTES
 from renderer.gltf.extensions import COMPRESSION_EXTENSIONS
 from renderer.scene_types import SceneError
 
-COMPONENT_DTYPES = {
+COMPONENT_DTYPES: dict[int, np.dtype] = {
     5120: np.dtype("<i1"), 5121: np.dtype("<u1"), 5122: np.dtype("<i2"),
     5123: np.dtype("<u2"), 5125: np.dtype("<u4"), 5126: np.dtype("<f4"),
 }

@@ -50,13 +50,17 @@ def _triangle_count(index_count: int, mode: int) -> int:
     return max(index_count - 2, 0) if mode in (5, 6) else 0
 
 
+def _list_or_empty(value: Any) -> list:
+    return value if isinstance(value, list) else []
+
+
 def node_triangle_estimates(gltf: dict) -> list[int]:
     """(n_nodes,) triangles each node's own mesh adds per instance of the node, its
     EXT_mesh_gpu_instancing count included, from the JSON's counts alone (no buffer is
     read). Exact for a valid file; whatever is malformed counts 0 here and is reported
     by the walk."""
-    accessors = gltf.get("accessors") if isinstance(gltf.get("accessors"), list) else []
-    meshes = gltf.get("meshes") if isinstance(gltf.get("meshes"), list) else []
+    accessors = _list_or_empty(gltf.get("accessors"))
+    meshes = _list_or_empty(gltf.get("meshes"))
 
     def count_of(ref: Any) -> int:
         if isinstance(ref, int) and not isinstance(ref, bool) and 0 <= ref < len(accessors):
@@ -79,7 +83,7 @@ def node_triangle_estimates(gltf: dict) -> list[int]:
             total += _triangle_count(count_of(ref), int(mode))
         per_mesh[m] = total
     out = []
-    nodes = gltf.get("nodes") if isinstance(gltf.get("nodes"), list) else []
+    nodes = _list_or_empty(gltf.get("nodes"))
     for node in nodes:
         mesh = node.get("mesh") if isinstance(node, dict) else None
         own = per_mesh.get(mesh, 0) if isinstance(mesh, int) and not isinstance(mesh, bool) else 0

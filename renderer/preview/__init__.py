@@ -113,12 +113,11 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
     bake = load_bake(bake_dir)
     sky = load_bake_environment(bake_dir, bake.manifest)
     owner = gpu is None
-    if owner:
-        gpu = GpuContext()
+    context = GpuContext() if gpu is None else gpu
     results = []
     try:
         checkpoint()
-        renderer = PreviewRenderer(gpu, scene, bake)
+        renderer = PreviewRenderer(context, scene, bake)
         checkpoint()
         try:
             for camera, outs in zip(chosen, outputs, strict=True):
@@ -156,7 +155,7 @@ def _render_cameras(bake_dir: Path | str, cameras: list, size: tuple[int, int], 
             renderer.release()
     finally:
         if owner:
-            gpu.release()
+            context.release()
     return results
 
 
@@ -200,7 +199,8 @@ def render_previews(bake_dir: Path | str, cameras: list, size: tuple[int, int] =
     hdrs = list(out_hdrs) if out_hdrs is not None else [None] * len(cameras)
     if len(pngs) != len(cameras) or len(hdrs) != len(cameras):
         raise ValueError("give one output path (or None) per camera")
-    outputs = [[(chosen, _optional_path(p), _optional_path(h))] for p, h in zip(pngs, hdrs, strict=True)]
+    outputs: list[list[tuple[str, Path | None, Path | None]]] = [
+        [(chosen, _optional_path(p), _optional_path(h))] for p, h in zip(pngs, hdrs, strict=True)]
     return _render_cameras(bake_dir, cameras, size, outputs, scene, exposure, gpu)
 
 
@@ -215,7 +215,7 @@ def render_bake_previews(bake_dir: Path | str, cameras: list, size: tuple[int, i
     bake_dir = Path(bake_dir)
     ordered = ["lit", *[check_view(v) for v in views if v != "lit"]]
     hdr = {check_view(v) for v in hdr_views}
-    outputs = [[(v, bake_dir / preview_file_name(k, v, "png"),
+    outputs: list[list[tuple[str, Path | None, Path | None]]] = [[(v, bake_dir / preview_file_name(k, v, "png"),
                  bake_dir / preview_file_name(k, v, "exr") if v in hdr else None)
                 for v in ordered] for k in range(len(cameras))]
     return _render_cameras(bake_dir, cameras, size, outputs, scene, None, gpu)

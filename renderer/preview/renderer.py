@@ -42,7 +42,7 @@ import moderngl
 import numpy as np
 
 from ..cancel import checkpoint
-from ..gpu import GpuContext, GpuResources
+from ..gpu import GpuContext, GpuResources, uniform
 from ..sampling import BakeData, ProbeVolumesGpu
 from ..scene_types import Scene
 from .camera import clip_planes, look_at, perspective, validate_camera
@@ -203,10 +203,10 @@ class PreviewRenderer:
             if m not in (None, *DEBUG_VIEWS):
                 raise ValueError(f"debug must be one of {', '.join(DEBUG_VIEWS)} (or None), got {m!r}")
         if "weights" in modes and len(set(modes)) > 1:
-            frames = self.render_modes(camera, size, [m for m in modes if m != "weights"], lighting_repeats,
-                                       scan_all_volumes)
-            frames.update(self.render_modes(camera, size, ["weights"], lighting_repeats, scan_all_volumes))
-            return frames
+            split = self.render_modes(camera, size, [m for m in modes if m != "weights"], lighting_repeats,
+                                      scan_all_volumes)
+            split.update(self.render_modes(camera, size, ["weights"], lighting_repeats, scan_all_volumes))
+            return split
         camera = validate_camera(camera)
         self.gpu.make_current()
         debug = modes[0] if modes else None
@@ -235,8 +235,8 @@ class PreviewRenderer:
 
             # G-buffer
             prog = self.gbuffer_program
-            prog["view_projection"].write(vp_bytes)
-            prog["eye"].value = tuple((eye - self.origin).astype(float))
+            uniform(prog, "view_projection").write(vp_bytes)
+            prog["eye"] = tuple((eye - self.origin).astype(float))
             self.triangle_buffer.bind_to_storage_buffer(0)
             self.factor_buffer.bind_to_storage_buffer(1)
             self.descriptor_buffer.bind_to_storage_buffer(2)
@@ -260,11 +260,12 @@ class PreviewRenderer:
                 t.use(location=unit)
             for unit, name in enumerate(("g_position", "g_normal", "g_albedo", "g_emission")):
                 if name in lprog:
-                    lprog[name].value = unit
+                    lprog[name] = unit
             self.bvh_nodes.bind_to_storage_buffer(0)
             self.bvh_tris.bind_to_storage_buffer(1)
             self.light_buffer.bind_to_storage_buffer(2)
             self.grid_buffer.bind_to_storage_buffer(3)
+            assert self.probe_volumes is not None  # uploaded in __init__
             self.probe_volumes.bind()
             uniforms = {"bvh_leaf_count": self.bvh_leaf_count, "light_count": len(self.scene.lights),
                         "add_punctual_direct": int(self.add_punctual_direct),
@@ -276,7 +277,7 @@ class PreviewRenderer:
                         "grid_dims": tuple(int(d) for d in self.grid.dims)}
             for key, value in uniforms.items():
                 if key in lprog:
-                    lprog[key].value = value
+                    lprog[key] = value
             vao = frame_objects.vertex_array(lprog)
             lfbo.use()
             ctx.disable(moderngl.DEPTH_TEST)
@@ -340,10 +341,10 @@ class PreviewRenderer:
         mesh_data = sphere_mesh()
         mesh = frame_objects.buffer(mesh_data)
         prog = self.gpu.program("preview_probes.vert", "preview_probes.frag", COLOR_BY_STATE=int(by_state))
-        prog["view_projection"].write(vp_bytes)
+        uniform(prog, "view_projection").write(vp_bytes)
         if "eye_direction" in prog:
             d = target - eye
-            prog["eye_direction"].value = tuple((d / np.linalg.norm(d)).astype(float))
+            prog["eye_direction"] = tuple((d / np.linalg.norm(d)).astype(float))
         vao = frame_objects.vertex_array(prog, [(mesh, "3f", "in_direction")])
         buf.bind_to_storage_buffer(0)
         fbo.use()

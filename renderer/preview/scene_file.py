@@ -67,7 +67,7 @@ def save_preview_scene(out_dir: Path | str, scene: Scene) -> Path:
     arrays["meta_json"] = np.array(json.dumps(meta))
     path = out_dir / PREVIEW_SCENE_FILE
     tmp = out_dir / "scene.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
+    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # mypy: the **dict could hold allow_pickle
     tmp.replace(path)
     return path
 

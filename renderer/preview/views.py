@@ -42,6 +42,7 @@ def preview_file_name(k: int, view: str = "lit", fmt: str = "png") -> str:
 def view_radiance(frame: PreviewFrame, view: str) -> np.ndarray:
     """(H, W, 3) float32 linear values of `view` before any debug overlay (the frame must come
     from `debug_mode(view)`)."""
+    assert frame.albedo is not None and frame.irradiance is not None  # every PreviewRenderer frame has them
     if view == "indirect":
         return np.where(frame.mask[..., None], frame.albedo * frame.irradiance / np.float32(np.pi),
                         np.float32(0.0)).astype(np.float32)

@@ -30,7 +30,7 @@ def run_migrations_online() -> None:
     if not url:
         from service.settings import Settings
 
-        url = Settings().database_url
+        url = Settings().job_database_url
     engine = create_engine(url)
     with engine.begin() as connection:
         _run(connection)

@@ -67,7 +67,7 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
         scene_id = upload.sha256
         existing = await run_in_threadpool(ctx.store.get_scene, scene_id)
         stored = existing is not None and ctx.storage.has_scene(scene_id, existing.entry)
-        if stored and await run_in_threadpool(ctx.store.scene_owned, scene_id, owner):
+        if existing is not None and stored and await run_in_threadpool(ctx.store.scene_owned, scene_id, owner):
             response.status_code = 200
             return SceneSummary.model_validate(existing.summary)
         # content stored for another owner is read again as if new (the time it takes tells no owner
