@@ -121,11 +121,8 @@ def build_cases(mode: Mode, only: set[str] | None) -> list[Case]:
     if not root or not Path(root).is_dir():
         print(f"real scenes skipped: PROBEBAKE_SCENES={root!r} is not a folder", file=sys.stderr)
         return cases
-    try:
-        from renderer.scene import load_scene
-    except ImportError as exc:
-        print(f"real scenes skipped: renderer.scene.load_scene unavailable ({exc})", file=sys.stderr)
-        return cases
+    from renderer.scene import load_scene
+
     for name, rel in wanted:
         path = Path(root) / rel
         if not path.exists():
@@ -149,12 +146,9 @@ def build_cases(mode: Mode, only: set[str] | None) -> list[Case]:
 # --------------------------------------------------------------------------- probebake
 
 def load_bake_api():
-    """renderer.bake.bake_scene, or None with the reason printed."""
-    try:
-        from renderer.bake import bake_scene
-    except Exception as exc:  # noqa: BLE001 - ImportError, or a half-written module
-        print(f"probebake rows skipped: renderer.bake is not importable yet ({exc})", file=sys.stderr)
-        return None
+    """renderer.bake.bake_scene (imported only when probebake rows are wanted)."""
+    from renderer.bake import bake_scene
+
     return bake_scene
 
 
@@ -488,8 +482,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f", ratio {summ['time_ratio_at_1pct']:.2f}" if "time_ratio_at_1pct" in summ else ", ratio -", end="")
         print(f", {max(speeds):.2f} Mrays/s" if speeds else "")
     print(f"\nwrote {path} and {len(charts)} charts in {total:.0f} s")
-    if bake_scene is None and not args.no_probebake:
-        print("note: no probebake rows (renderer.bake not importable yet)")
     return 0
 
 

@@ -196,9 +196,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # inside a closed double-sided box is found; bench.leak measured the relaxed variant
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
         for vol in vols if reuse is None else []:
-            plans.append(classify_probes(vol, scene.triangles, origin, caster, s.classify_rays,
-                                         s.backface_threshold, s.relocation_max_fraction, s.reach_cells,
-                                         s.capture_empty_probes, eps, rng_classify))
+            plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
         stages.begin("cache", 0.05)
         if reuse is not None:
             cache = reuse.cache

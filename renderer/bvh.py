@@ -19,7 +19,7 @@ LEAF_SIZE = 4
 class Bvh:
     """node_bounds : (N, 2, 4) float32, min xyz / max xyz per heap node (w unused).
     leaf_triangles : (L * LEAF_SIZE, 3, 4) float32: v0, e1 = v1 - v0, e2 = v2 - v0 per slot,
-        w of v0 holds the original triangle index (as float bits), -1 for padding.
+        w of v0 holds the original triangle index as a float value (exact below 2^24), -1 for padding.
     leaf_count : L, a power of two."""
 
     node_bounds: np.ndarray

@@ -2,8 +2,8 @@
 
 Rasterised cube texels alias sharp emitter edges (CALIBRATION.md: ~9% at 64^2), so the
 capture shows analytic emitters without their mean emission and this module adds, per
-probe, the SH integral of each emitter triangle (renderer.sh.triangle_sh: band 0 and 1
-exact, band 2 by subdivided quadrature) times its mean radiance, times its visible
+probe, the SH integral of each emitter triangle (renderer.sh.triangle_sh: exact in every
+band, from the solid angle and the first and second moments) times its mean radiance, times its visible
 fraction from shadow rays. Punctual lights' direct light (a delta in direction) is added
 only when `include_punctual_direct` is set.
 """

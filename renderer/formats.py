@@ -122,7 +122,7 @@ def read_accessor(out_dir: Path, manifest: dict, name: str) -> np.ndarray:
 
 
 def sh_windowing_convention(mode: str) -> dict | None:
-    """The manifest's record of the deringing window applied to the stored SH (None: none)."""
+    """The manifest's record of the deringing window sampling applies to the stored (raw) SH (None: none)."""
     if mode == "none":
         return None
     return {"method": "laplacian (Sloan 2017, Deringing Spherical Harmonics)",

@@ -6,9 +6,6 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   most `relocation_max_fraction` of the smallest cell size) and test again; if that fails,
   through the next nearest back face of another orientation (up to RELOCATION_TRIES faces);
   none passes -> invalid (state 3);
-- back-face hits on double-sided triangles (when the caller passes `double_sided`) count
-  only towards the higher `closed_threshold`: inside a closed double-sided box every ray
-  sees a back face, in front of the back of an open double-sided wall at most about half do;
 - a probe (almost) on a surface (a triangle crosses one of three short axis segments around
   it: rays from it miss the surface it sits on, and its capture would see both sides; one
   on a block's face even looks "inside") is pushed off the surface by a small margin, to
@@ -43,6 +40,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -52,10 +50,12 @@ from .raycast import RayCaster
 from .sh import fibonacci_sphere
 from .volumes import ProbeVolume
 
+if TYPE_CHECKING:
+    from .settings import BakeSettings
+
 VALID, RELOCATED, INACTIVE, INVALID = 0, 1, 2, 3
 STATE_NAMES = {VALID: "valid", RELOCATED: "relocated", INACTIVE: "inactive", INVALID: "invalid"}
 SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pushed off it (bench.receivers)
-CLOSED_THRESHOLD = 0.75  # back-face ratio (any material) that marks a probe inside a closed object
 RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest first, to relocate a probe
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
@@ -113,24 +113,19 @@ def volume_has_geometry(volume: ProbeVolume, triangles_world: np.ndarray, reach:
 
 
 def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np.ndarray,
-                    caster: RayCaster, rays: int, backface_threshold: float, relocation_fraction: float,
-                    reach_cells: float, capture_empty: bool, eps: float,
-                    rng: np.random.Generator, double_sided: np.ndarray | None = None,
-                    closed_threshold: float = CLOSED_THRESHOLD,
+                    caster: RayCaster, settings: BakeSettings, eps: float, rng: np.random.Generator,
                     check: Callable[[], None] | None = None) -> ProbePlan:
-    """Classify one volume's lattice points (world) using the caster (local frame = world - origin).
-
-    double_sided : (T,) bool per triangle (its material's doubleSided), or None (all single-sided).
-    Back-face hits on single-sided triangles mark "inside" above `backface_threshold`; back-face
-    hits on double-sided ones only count towards `closed_threshold` (of all rays, with every
-    other back-face hit): a probe inside a closed double-sided box sees back faces all round
-    (ratio ~1) while one in front of the back of an open double-sided wall sees at most half
-    the sphere's worth, and that wall is lit on both sides, so the probe is fine.
+    """Classify one volume's lattice points (world) using the caster (local frame = world - origin),
+    with the settings' classify_rays, backface_threshold, relocation_max_fraction, reach_cells and
+    capture_empty_probes. Back-face hits count by winding, whatever doubleSided says.
 
     Rays are traced in chunks of CLASSIFY_CHUNK_RAYS (memory does not grow with
     classify_rays x probes; the random rotations are drawn in the same order, so the states do
     not depend on the chunking) and `check` (cancellation) is called between chunks."""
     check = check or checkpoint
+    rays, backface_threshold = settings.classify_rays, settings.backface_threshold
+    relocation_fraction, reach_cells = settings.relocation_max_fraction, settings.reach_cells
+    capture_empty = settings.capture_empty_probes
     grid = volume.grid_positions()
     n = len(grid)
     cell = volume.cell_size
@@ -146,20 +141,16 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
         reasons["no_geometry_within_reach"] = n
         return ProbePlan(volume, grid, positions, state, ratio, "no geometry within reach of the volume", reasons)
-    two_sided = (np.zeros(len(triangles_world), bool) if double_sided is None
-                 else np.asarray(double_sided, bool).reshape(-1))
     tris_local = np.asarray(triangles_world, np.float64) - origin
-    closed = max(float(closed_threshold), float(backface_threshold))
 
     def test_chunk(points_local: np.ndarray, generator: np.random.Generator, keep: bool):
         o, d = probe_rays(points_local, rays, generator)
         hits = caster.trace(o, d, t_min=eps)
         hit_tri = np.where(hits.hit, hits.triangle, 0)
         back = (hits.hit & hits.back).reshape(-1, rays)
-        back_single = (hits.hit & hits.back & ~two_sided[hit_tri]).reshape(-1, rays)
         near = (hits.hit & (hits.t <= reach)).reshape(-1, rays)
         r_all = back.mean(axis=1)
-        inside = (back_single.mean(axis=1) > backface_threshold) | (r_all > closed)
+        inside = r_all > backface_threshold
         if not keep:
             return inside, r_all, near.any(axis=1), None
         t_back = np.where(back, hits.t.reshape(-1, rays), np.inf)[inside]

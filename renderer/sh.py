@@ -123,7 +123,7 @@ def sh_rotation(rotation: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# Emitter polygons seen from a point: exact solid angle, vector moment, band-2 by quadrature.
+# Emitter polygons seen from a point: exact solid angle, vector and second moments (every band exact).
 
 def triangle_solid_angle(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """(..., 3) vertices relative to the eye -> (...) solid angle (Van Oosterom & Strackee)."""

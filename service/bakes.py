@@ -21,7 +21,7 @@ from typing import Any
 
 from service.context import ServiceContext
 from service.limits import check_bake_memory
-from service.models import BakeCreate, BakeLinks, BakePublic, BakeStatus, ErrorInfo, RelightCreate, VolumeSpec
+from service.models import BakeCreate, BakeLinks, BakePublic, BakeStatus, ErrorInfo, RelightCreate
 from service.tables import BakeRecord, SceneRecord
 
 
@@ -127,10 +127,8 @@ def check_environment_image(plan: dict[str, Any], scene_file: Path) -> None:
     env = (plan.get("settings") or {}).get("environment")
     if not isinstance(env, dict) or "image" not in env:
         return
-    try:
-        from renderer.environment import EnvironmentImageError, read_environment_image
-    except ImportError:
-        return
+    from renderer.environment import EnvironmentImageError, read_environment_image
+
     base = scene_file.parent.resolve()
     path = (base / env["image"]).resolve()
     try:
@@ -146,22 +144,13 @@ def check_environment_image(plan: dict[str, Any], scene_file: Path) -> None:
 def plan_bake(request: dict[str, Any], bounds: Any, max_probes: int) -> dict[str, Any]:
     """Validate a bake request as the renderer will read it (Invalid on a bad setting or volume, or
     too many probes) and return its normalised form, which the cache key hashes: settings resolved
-    against the preset, volumes as the renderer's oriented boxes ("auto" fitted to the bounds).
-    Falls back to the request itself where the renderer is not importable."""
-    volumes = request["volumes"]
-    try:
-        import numpy as np
+    against the preset, volumes as the renderer's oriented boxes ("auto" fitted to the bounds)."""
+    import numpy as np
 
-        from renderer.settings import BakeSettings
-        from renderer.volumes import VolumeError, parse_volumes
-    except ImportError:
-        if volumes != "auto":
-            probes = sum(VolumeSpec.model_validate(v).probe_count() for v in volumes)
-            if probes > max_probes:
-                raise Invalid(
-                    "too_many_probes", f"the volumes ask for {probes} probes; the limit is {max_probes}"
-                ) from None
-        return request
+    from renderer.settings import BakeSettings
+    from renderer.volumes import VolumeError, parse_volumes
+
+    volumes = request["volumes"]
     try:
         resolved = BakeSettings.from_preset(request["preset"], request["settings"])
     except ValueError as exc:

@@ -179,15 +179,12 @@ def cmd_bake(args: argparse.Namespace) -> int:
     if args.environment is not None:
         settings, asset_dir = environment_setting(args.environment, settings)
 
+    from renderer.settings import BakeSettings
+
     try:
-        from renderer.settings import BakeSettings
-    except ImportError:
-        pass
-    else:
-        try:
-            BakeSettings.from_preset(args.preset, settings)
-        except ValueError as exc:
-            raise InputError(f"settings{' ' + args.settings if args.settings else ''}: {exc}") from None
+        BakeSettings.from_preset(args.preset, settings)
+    except ValueError as exc:
+        raise InputError(f"settings{' ' + args.settings if args.settings else ''}: {exc}") from None
     from renderer.scene import load_scene
 
     interrupted = {"flag": False}
@@ -249,10 +246,8 @@ def environment_setting(arg: str, settings: dict[str, Any] | None) -> tuple[dict
     path = Path(arg)
     if not path.is_file():
         raise InputError(f"--environment {arg}: neither r,g,b nor an existing .hdr / .exr file")
-    try:
-        from renderer.environment import read_environment_image
-    except ImportError:
-        raise InputError("--environment needs the renderer installed") from None
+    from renderer.environment import read_environment_image
+
     try:
         read_environment_image(path, arg)
     except ValueError as exc:
@@ -312,7 +307,7 @@ def summary_line(stats: Any, scene: Any, out_dir: Path, seconds: float, previews
     """One human line about a finished bake, from whatever stats.json holds."""
     parts = [f"{getattr(scene, 'triangle_count', '?')} triangles"]
     if isinstance(stats, dict):
-        counts = stats.get("probe_states") or stats.get("probe_counts")
+        counts = stats.get("probe_states")
         if isinstance(counts, dict):
             total = sum(v for v in counts.values() if isinstance(v, int | float))
             detail = ", ".join(f"{k} {v}" for k, v in counts.items() if isinstance(v, int | float))

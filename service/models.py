@@ -101,13 +101,6 @@ class VolumeSpec(BaseModel):
         assert self.half_extents is not None
         return tuple(2 * h for h in self.half_extents)  # type: ignore[return-value]
 
-    def probe_count(self) -> int:
-        """Probes this volume asks for (for spacing: an upper bound, ceil(extent / spacing) + 1 per axis)."""
-        if self.resolution is not None:
-            return math.prod(self.resolution)
-        assert self.spacing is not None
-        return math.prod(max(2, math.ceil(e / self.spacing - 1e-9) + 1) for e in self.extent)
-
     def to_spec(self) -> dict[str, Any]:
         """The plain CONTRACT.md dict the renderer takes (absent fields left out)."""
         return self.model_dump(mode="json", exclude_none=True)

@@ -14,6 +14,7 @@ import pytest
 from renderer import placement
 from renderer.bake import BakeCanceled, bake_scene
 from renderer.placement import dilate_from_captured
+from renderer.settings import BakeSettings
 from tests import scenes
 
 STAGES = ("plan", "cache", "direct", "transport", "capture", "write", "preview")
@@ -135,8 +136,8 @@ def test_classification_in_chunks_gives_the_same_states(monkeypatch, rng):
     out = []
     for chunk in (1 << 20, 300):
         monkeypatch.setattr(placement, "CLASSIFY_CHUNK_RAYS", chunk)
-        plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(tris), 32, 0.25, 0.5, 2.0,
-                                         False, 1e-5, np.random.default_rng(7))
+        plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(tris),
+                                         BakeSettings(classify_rays=32), 1e-5, np.random.default_rng(7))
         out.append(plan)
     a, b = out
     assert np.array_equal(a.state, b.state) and np.array_equal(a.positions, b.positions)

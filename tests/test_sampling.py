@@ -13,6 +13,7 @@ from renderer.placement import INVALID, RELOCATED, VALID, classify_probes, dilat
 from renderer.raycast import RayCaster
 from renderer.sampling import BakeData, SamplingParams, VolumeData
 from renderer.scene_types import Material
+from renderer.settings import BakeSettings
 from renderer.sh import LAMBERT, sh_basis, sh_rotation
 from renderer.volumes import parse_volume, quaternion_matrix
 from tests import scenes
@@ -449,9 +450,10 @@ def test_probe_inside_double_sided_box_relocated_or_invalid_and_dilated(tmp_path
     assert stats["probe_states"] == {"valid": 24, "relocated": 1, "inactive": 0, "invalid": 2}
 
 
-def test_classification_double_sided_wall_and_probes_on_surfaces(gpu, rng):
-    """Direct calls: the back of an open double-sided wall is not 'inside'; a closed
-    double-sided box still is; a probe on a zero-thickness wall is pushed off it."""
+def test_classification_by_winding_and_probes_on_surfaces(gpu, rng):
+    """Direct calls: "inside" is judged by winding whatever doubleSided says (DESIGN step 2): a
+    probe behind an open double-sided wall's back face looks inside, one in a closed double-sided
+    box is inside; a probe on a zero-thickness wall is pushed off it."""
     white = Material("white", base_color=np.full(3, 0.7))
     two = Material("wall", base_color=np.full(3, 0.7), double_sided=True)
     wall = scenes.quad_triangles(np.array([[0, 0, -1], [0, 2, -1], [0, 2, 1], [0, 0, 1]], float))  # faces +X
@@ -460,26 +462,22 @@ def test_classification_double_sided_wall_and_probes_on_surfaces(gpu, rng):
         (wall, two),
         (scenes.box_triangles([1.2, 0.2, -0.8], [1.9, 0.8, 0.8]), two),  # holds (1.5, 0.5, +-0.5) 0.3 deep
     ])
-    ds = np.array([scene.materials[m].double_sided for m in scene.material_index])
     origin = np.zeros(3)
     caster = RayCaster(gpu, scene.triangles)
     # x = -0.2 (0.2 m behind the wall's back face), 0.225, 0.65, 1.075 (free), 1.5 (in the box at y = 0.5)
     vol = parse_volume({"min": [-0.2, 0.5, -0.5], "max": [1.5, 1.5, 0.5], "resolution": [5, 2, 2]})
-    args = (vol, scene.triangles, origin, caster, 64, 0.25, 0.5, 2.0, False, 1e-5)
-    with_ds = classify_probes(*args, np.random.default_rng(1), double_sided=ds)
-    without = classify_probes(*args, np.random.default_rng(1))
-    x = with_ds.grid_positions[:, 0]
+    settings = BakeSettings(classify_rays=64, backface_threshold=0.25, relocation_max_fraction=0.5, reach_cells=2.0)
+    plan = classify_probes(vol, scene.triangles, origin, caster, settings, 1e-5, np.random.default_rng(1))
+    x = plan.grid_positions[:, 0]
     behind = np.isclose(x, -0.2)  # 0.2 m behind the wall's back face
-    assert (with_ds.state[behind] == VALID).all()
-    assert (without.state[behind] != VALID).all()  # winding only: looks "inside"
-    in_box = np.isclose(x, 1.5) & (with_ds.grid_positions[:, 1] < 0.8)
+    assert (plan.state[behind] != VALID).all()  # winding only: looks "inside"
+    in_box = np.isclose(x, 1.5) & (plan.grid_positions[:, 1] < 0.8)
     assert in_box.sum() == 2
-    assert (with_ds.state[in_box] == INVALID).all() and (without.state[in_box] == INVALID).all()
-    assert (with_ds.state[~behind & ~in_box] == VALID).all()
+    assert (plan.state[in_box] == INVALID).all()
+    assert (plan.state[~behind & ~in_box] == VALID).all()
     # a lattice with a probe plane on the zero-thickness wall (x = 0)
     on_wall = parse_volume({"min": [0.0, 0.5, -0.5], "max": [1.0, 1.5, 0.5], "resolution": [3, 2, 2]})
-    plan = classify_probes(on_wall, scene.triangles, origin, caster, 64, 0.25, 0.5, 2.0, False, 1e-5,
-                           np.random.default_rng(2), double_sided=ds)
+    plan = classify_probes(on_wall, scene.triangles, origin, caster, settings, 1e-5, np.random.default_rng(2))
     at_wall = np.isclose(plan.grid_positions[:, 0], 0.0)
     assert at_wall.sum() == 4
     assert (plan.state[at_wall] == RELOCATED).all()
@@ -498,7 +496,7 @@ def test_probes_on_a_rooms_edges_and_corners_are_captured(gpu):
     scene = scenes.make_scene([(scenes.box_triangles([-1, 0, -1], [1, 2, 1], inward=True), white)])
     caster = RayCaster(gpu, scene.triangles)
     vol = parse_volume({"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [12, 9, 12]})
-    plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, 64, 0.25, 0.5, 2.0, False, 1e-5,
+    plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, BakeSettings(classify_rays=64), 1e-5,
                            np.random.default_rng(3))
     g = plan.grid_positions
     on_bounds = np.isclose(g, [-1, 0, -1]) | np.isclose(g, [1, 2, 1])

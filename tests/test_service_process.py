@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.loadcheck import cache_hit_latency, poll_latency
 from service.app import create_app
-from service.loadcheck import cache_hit_latency, poll_latency
 from service.settings import Settings
 from tests.test_service_support import FAKE_CALLABLE, room_glb
 

@@ -91,11 +91,9 @@ def _sample(ctx: ServiceContext, bake_id: str, owner: str, body: SampleRequest) 
         raise ApiError(409, "not_ready", f"bake {bake_id} is {rec.status}; sampling needs a succeeded bake")
     if not body.points:
         return SampleResponse(irradiance=[])
-    try:
-        from renderer.sampling import sample_irradiance
-    except ImportError as exc:
-        raise ApiError(501, "not_available", f"sampling is not available in this build ({exc})") from None
     import numpy as np
+
+    from renderer.sampling import sample_irradiance
 
     points = np.asarray(body.points, dtype=np.float64).reshape(-1, 3)
     normals = np.asarray(body.normals, dtype=np.float64).reshape(-1, 3)

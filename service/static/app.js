@@ -600,7 +600,7 @@ function statsTables(stats) {
     for (const [k, v] of rows) { const tr = t.insertRow(); tr.insertCell().textContent = k; tr.insertCell().textContent = v; }
     root.append(h, t);
   };
-  const counts = stats.probe_states || stats.probe_counts || {};
+  const counts = stats.probe_states || {};
   table('probes', Object.entries(counts).map(([k, v]) => [k, String(v)]));
   const timings = stats.timings || {};
   table('time per stage (s)', Object.entries(timings).map(([k, v]) => [k, String(num(v, 2))]));

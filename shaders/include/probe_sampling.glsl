@@ -1,7 +1,7 @@
 // Probe sampling: the ONE function that turns baked probe volumes into irradiance at a
-// surface point. Used by the preview's lighting pass, `probebake sample` (through
-// shaders/sample_irradiance.comp) and the bake. renderer/sampling.py holds the numpy twin of
-// every function here (the reference the tests compare against) and `ProbeVolumesGpu`, which
+// surface point. Used by the preview's lighting pass and `probebake sample` (through
+// shaders/sample_irradiance.comp); the bake itself samples no probes. renderer/sampling.py
+// holds the numpy twin of every function here (the reference the tests compare against) and `ProbeVolumesGpu`, which
 // uploads a bake into the buffers below and binds them.
 //
 // Includes include/octahedral.glsl: do not include that file a second time.
@@ -87,8 +87,8 @@
 //   give the same c Ê; tiles of one lattice share their border probes, so the switch between
 //   two tiles is continuous too); what neither covers, (1 - min(1, sum a_k)) (1 - f_n), sees the
 //   unoccluded sky: + that x E_env(normal) from the bake's environment SH (zeros: black; issue 11).
-//   No candidate: the sky alone. The final clamp is a guarantee only: bakes dering their SH
-//   (sh_windowing).
+//   No candidate: the sky alone. The final clamp is a guarantee only: each probe's deringing
+//   window (sh_windowing; its lambda stored beside the raw SH) is applied here, on use.
 // ---------------------------------------------------------------------------------------------
 #ifndef PROBE_SAMPLING_GLSL
 #define PROBE_SAMPLING_GLSL

@@ -1,7 +1,7 @@
 """A short, bounded load run against a probebake service (loopback only): status-poll latency under
 N concurrent clients, and the time of a cache-hit POST /v1/bakes.
 
-    python -m service.loadcheck --base http://127.0.0.1:8000 --bake BAKE_ID [--clients 50 --requests 20]
+    python -m bench.loadcheck --base http://127.0.0.1:8000 --bake BAKE_ID [--clients 50 --requests 20]
 
 Prints one JSON object. The number of requests and the wall time are both capped.
 """
