@@ -31,11 +31,14 @@ class ShaderError(RuntimeError):
     """A shader failed to preprocess, compile or link; the message names file and line."""
 
 
-def preprocess(name: str, defines: dict[str, object] | None = None) -> tuple[str, list[str]]:
+def preprocess(name: str, defines: dict[str, object] | None = None,
+               require_used: bool = True) -> tuple[str, list[str]]:
     """Expand `#include "file"` (relative to shaders/) and insert `#define`s after `#version`.
 
     Returns (source, files): `#line L F` directives number each file by its index in
-    `files`, so a compiler message "F:L" maps back to files[F], line L.
+    `files`, so a compiler message "F:L" maps back to files[F], line L. A define that no code
+    of the expanded files names (a misspelt one: GLSL would ignore it) is a ShaderError, unless
+    `require_used` is False (the caller checks the stages of a program together).
     """
     files: list[str] = []
 
@@ -70,11 +73,33 @@ def preprocess(name: str, defines: dict[str, object] | None = None) -> tuple[str
         return out
 
     lines = expand(name, ())
+    if require_used:
+        check_defines_used(defines or {}, files, name)
     # #version must be the first line of the whole source
     version = [i for i, line in enumerate(lines) if line.startswith("#version")]
     if version and version[0] != 0:
         lines.insert(0, lines.pop(version[0]))
     return "\n".join(lines) + "\n", files
+
+
+_COMMENTS = re.compile(r"//[^\n]*|/\*.*?\*/", re.S)
+_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
+def shader_identifiers(files: list[str]) -> set[str]:
+    """Every identifier in the code (comments left out) of these files under shaders/."""
+    names: set[str] = set()
+    for rel in files:
+        names.update(_IDENTIFIER.findall(_COMMENTS.sub(" ", (SHADER_ROOT / rel).read_text())))
+    return names
+
+
+def check_defines_used(defines: dict[str, object], files: list[str], what: str) -> None:
+    """ShaderError naming every define that the code of `files` never names (misspelt)."""
+    unused = sorted(set(defines) - shader_identifiers(files))
+    if unused:
+        raise ShaderError(f"{what}: #define {', '.join(unused)} is never used by the shader source "
+                          f"({', '.join(files)}): misspelt?")
 
 
 def _rename_error(message: str, files: list[str]) -> str:
@@ -137,8 +162,9 @@ class GpuContext:
         """A render program from two files under shaders/, cached by (names, defines)."""
         key = ("render", vertex, fragment, tuple(sorted(defines.items())))
         if key not in self._programs:
-            vs, vfiles = preprocess(vertex, defines)
-            fs, ffiles = preprocess(fragment, defines)
+            vs, vfiles = preprocess(vertex, defines, require_used=False)
+            fs, ffiles = preprocess(fragment, defines, require_used=False)
+            check_defines_used(defines, vfiles + ffiles, f"{vertex}+{fragment}")
             try:
                 self._programs[key] = self.ctx.program(vertex_shader=vs, fragment_shader=fs)
             except moderngl.Error as exc:

@@ -174,13 +174,6 @@ def test_usage_errors_exit_2(capsys):
 
 # ---- real bakes (subprocess) ------------------------------------------------------------------------
 
-def renderer_or_skip(module: str = "renderer.bake"):
-    try:
-        __import__(module)
-    except ImportError as exc:
-        pytest.skip(f"{module} is not importable yet ({exc})")
-
-
 def probebake(*args, timeout: float = 300) -> subprocess.CompletedProcess:
     script = Path(sys.executable).parent / "probebake"
     cmd = [str(script)] if script.is_file() else ([shutil.which("probebake")] if shutil.which("probebake")
@@ -190,7 +183,6 @@ def probebake(*args, timeout: float = 300) -> subprocess.CompletedProcess:
 
 
 def test_bake_writes_the_contract_files(inputs):
-    renderer_or_skip()
     out = inputs["out"]
     r = probebake("bake", inputs["scene"], "--volumes", inputs["volumes"], "--preset", "draft", "--out", out)
     assert r.returncode == 0, r.stderr
@@ -205,7 +197,6 @@ def test_bake_writes_the_contract_files(inputs):
 
 
 def test_bake_with_a_camera_writes_a_preview(inputs):
-    renderer_or_skip("renderer.preview")
     out = inputs["out"]
     r = probebake("bake", inputs["scene"], "--volumes", "auto", "--preset", "draft", "--camera", inputs["camera"],
                   "--out", out)
@@ -214,8 +205,6 @@ def test_bake_with_a_camera_writes_a_preview(inputs):
 
 
 def test_sample_and_preview_a_bake(inputs):
-    renderer_or_skip("renderer.sampling")
-    renderer_or_skip("renderer.preview")
     out = inputs["out"]
     assert probebake("bake", inputs["scene"], "--volumes", inputs["volumes"], "--preset", "draft",
                      "--out", out).returncode == 0

@@ -138,6 +138,30 @@ def test_shader_includes_expand_and_errors_name_the_file():
         preprocess("no_such_shader.comp")
 
 
+def test_a_define_the_shader_never_uses_is_an_error(gpu, tmp_path, monkeypatch):
+    """A misspelt #define would be ignored by GLSL (the #ifdef default wins silently): the
+    preprocessor refuses a define no code of the expanded files names (comments do not count);
+    a render program's defines count as used when either stage names them."""
+    import renderer.gpu as gpu_module
+    source, _ = preprocess("raycast.comp", {"ANY_HIT": 1})   # the real name: accepted
+    assert "#define ANY_HIT 1" in source
+    with pytest.raises(ShaderError, match=r"ANY_HTI .*misspelt"):
+        preprocess("raycast.comp", {"ANY_HTI": 1})
+    with pytest.raises(ShaderError, match="ANY_HTI"):
+        gpu.compute("raycast.comp", ANY_HTI=1)
+    with pytest.raises(ShaderError, match="COLOUR_BY_STATE"):
+        gpu.program("preview_probes.vert", "preview_probes.frag", COLOUR_BY_STATE=1)
+    gpu.program("preview_probes.vert", "preview_probes.frag", COLOR_BY_STATE=1)   # used by one stage
+    (tmp_path / "include").mkdir()
+    (tmp_path / "include" / "lib.glsl").write_text("#ifndef WIDTH\n#define WIDTH 1\n#endif\n")
+    (tmp_path / "a.comp").write_text('#version 450\n// HEIGHT is mentioned in a comment only\n'
+                                     '#include "include/lib.glsl"\nlayout(local_size_x = WIDTH) in;\nvoid main() {}\n')
+    monkeypatch.setattr(gpu_module, "SHADER_ROOT", tmp_path)
+    assert "#define WIDTH 4" in preprocess("a.comp", {"WIDTH": 4})[0]   # named in an included file
+    with pytest.raises(ShaderError, match="HEIGHT"):
+        preprocess("a.comp", {"WIDTH": 4, "HEIGHT": 2})
+
+
 def test_compile_error_names_file_and_line(gpu, tmp_path, monkeypatch):
     import renderer.gpu as gpu_module
     (tmp_path / "include").mkdir()

@@ -142,7 +142,8 @@ def test_an_unusable_data_folder_is_one_line(tmp_path):
 
 def test_healthz_reports_a_database_that_breaks_while_running(make_client_for_health):
     client, db = make_client_for_health
-    assert client.get("/healthz").status_code in (200, 503)
+    first = client.get("/healthz")   # the database is fine; no worker runs (workers=0, none external)
+    assert first.status_code == 503 and first.json()["detail"]["code"] == "worker_down", first.text
     client.app.state.ctx.store.engine.dispose()
     db.unlink()
     db.write_bytes(b"garbage" * 1000)

@@ -1,5 +1,6 @@
-"""The preview renderer (renderer/preview.py): furnace uniformity, 64 volumes = 1 volume,
-the lighting pass against the numpy sampling twin, golden images, cameras, tonemap, grid.
+"""The preview renderer (renderer/preview/): furnace uniformity, 64 volumes = 1 volume,
+the lighting pass against the numpy sampling twin, the punctual lights' falloff against the
+transport's, golden images, cameras, tonemap, grid.
 
 Golden images live in tests/golden/*.png. Regenerate them with PROBEBAKE_REGENERATE_GOLDEN=1
 (or `--regenerate-golden` once tests/conftest.py registers that option); a failing comparison
@@ -135,6 +136,52 @@ def test_lighting_pass_equals_the_numpy_sampler(gpu, tmp_path):
     e_ref = sample_irradiance_blended(bake, pos, nrm, view)
     err = np.abs(e_gpu - e_ref).max(axis=1) / np.maximum(e_ref.max(axis=1), 1e-3)
     assert np.percentile(err, 99) < 1e-3 and np.median(err) < 1e-4, (np.percentile(err, 99), np.median(err))
+
+
+# ---- punctual lights: the preview's GLSL falloff is the transport's numpy one ---------------------
+
+def _random_light(kind: str, rng) -> Light:
+    color = rng.uniform(0.3, 1.0, 3)
+    if kind == "directional":
+        d = np.array([rng.uniform(-0.6, 0.6), -1.0, rng.uniform(-0.6, 0.6)])
+        return Light("directional", color, float(rng.uniform(1, 5)), direction=d / np.linalg.norm(d))
+    position = np.array([rng.uniform(-1, 1), rng.uniform(0.4, 1.2), rng.uniform(-1, 1)])
+    if kind == "point":   # a finite range ending inside the view: the smooth window goes to 0 on the floor
+        return Light("point", color, float(rng.uniform(1, 5)), position=position, range=float(rng.uniform(1.5, 2.5)))
+    d = np.array([rng.uniform(-0.5, 0.5), -1.0, rng.uniform(-0.5, 0.5)])
+    inner = float(rng.uniform(0.15, 0.35))
+    return Light("spot", color, float(rng.uniform(1, 5)), position=position, direction=d / np.linalg.norm(d),
+                 range=float("inf"), inner_cone=inner, outer_cone=inner + float(rng.uniform(0.2, 0.4)))
+
+
+@pytest.mark.parametrize("kind", ["point", "spot", "directional"])
+def test_preview_punctual_light_equals_the_transport(gpu, rng, kind):
+    """preview_lighting.frag's punctual_irradiance_shadowed (inverse square, KHR range window,
+    spot cone) against renderer/transport.py's numpy punctual_irradiance, on a floor lit by one
+    random light, at every pixel: black probes, so the lit image is albedo / pi x the light."""
+    from renderer.raycast import RayCaster
+    from renderer.transport import punctual_irradiance
+
+    floor = scenes.quad_triangles(np.array([[-3, 0, -3], [-3, 0, 3], [3, 0, 3], [3, 0, -3]], float))  # faces +Y
+    light = _random_light(kind, rng)
+    scene = scenes.make_scene([(floor, Material("floor", base_color=np.full(3, 0.6)))], lights=[light])
+    bake = BakeData([_volume([-3, 0, -3], [3, 1, 3], (2, 2, 2))], depth_mode="none")   # zero SH: black probes
+    renderer = PreviewRenderer(gpu, scene, bake)
+    try:
+        frame = renderer.render({"eye": [0.0, 3.0, 1.0], "target": [0.0, 0.0, -0.2], "fov_y": 75}, (64, 64))
+    finally:
+        renderer.release()
+    m = frame.mask
+    assert m.mean() > 0.8
+    e_gpu = frame.radiance[m].astype(np.float64) * np.pi / frame.albedo[m]
+    origin = (scene.bounds[0] + scene.bounds[1]) / 2   # the preview's frame (and the bake's)
+    eps = 2e-5 * float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    e_ref = punctual_irradiance(frame.position[m].astype(np.float64) - origin, frame.normal[m].astype(np.float64),
+                                [light], origin, RayCaster(gpu, scene.triangles - origin), eps)
+    lit = e_ref.max(axis=1) > 0
+    assert lit.any() and (kind == "directional" or not lit.all())   # range / cone edges fall in the view
+    err = np.abs(e_gpu - e_ref).max() / e_ref.max()
+    assert err < 1e-4, err
 
 
 def _triangle_lookup(scene, frame):

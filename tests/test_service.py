@@ -399,14 +399,15 @@ def test_bake_lifecycle_outputs_and_cache_hit(client):
     assert run_worker_once(client)
     done = client.get(f"/v1/bakes/{bid}").json()
     assert done["status"] == "succeeded" and done["progress"] == 1.0 and done["error"] is None
-    assert done["stats"]["probe_counts"]["valid"] == 8
+    probes = int(np.prod(SMALL_VOLUME["resolution"]))   # the request's volume reached the bake
+    assert sum(done["stats"]["probe_states"].values()) == probes
     assert done["started_at"] and done["finished_at"] and done["attempts"] == 1
 
     manifest = client.get(f"/v1/bakes/{bid}/manifest.json")
     assert manifest.status_code == 200 and manifest.json()["preset"] == "draft"
     assert client.get(f"/v1/bakes/{bid}/probes.bin").content
     npz = np.load(io.BytesIO(client.get(f"/v1/bakes/{bid}/probes.npz").content))
-    assert npz["v0_sh"].shape == (8, 9, 3)
+    assert npz["v0_sh"].shape == (probes, 9, 3)
     png = client.get(f"/v1/bakes/{bid}/previews/0.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     assert png.content.startswith(b"\x89PNG")
@@ -424,7 +425,7 @@ def test_bake_lifecycle_outputs_and_cache_hit(client):
         bad = client.get(f"/v1/bakes/{bid}/previews/0.png", params=query)
         assert_error(bad, 422, code)
         assert word in bad.json()["detail"]["message"]
-    assert client.get(f"/v1/bakes/{bid}/stats.json").json()["bounces"] == 3
+    assert client.get(f"/v1/bakes/{bid}/stats.json").json() == done["stats"]   # the record holds the bake's stats
     assert not list((ctx_of(client).data_dir / "bakes" / ".tmp").iterdir())
 
     t0 = time.perf_counter()
@@ -743,7 +744,8 @@ def test_api_keys_isolate_owners(make_client):
     assert_error(r, 401, "unauthorized")
     assert r.headers["www-authenticate"] == "Bearer"
     assert_error(c.get("/v1/bakes/x", headers={"Authorization": "Basic a2V5LWE="}), 401)
-    assert c.get("/healthz").status_code in (200, 503)  # not behind keys
+    health = c.get("/healthz")   # not behind keys: no worker runs here (workers=0), so 503 worker_down, not 401
+    assert health.status_code == 503 and health.json()["detail"]["code"] == "worker_down", health.text
 
     sid = scene_id(c, headers={**GLB, **a})
     assert c.get(f"/v1/scenes/{sid}", headers=a).status_code == 200

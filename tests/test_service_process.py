@@ -37,13 +37,6 @@ TINY_VOLUME = {"name": "tiny", "min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8],
 SLOW_VOLUME = {"name": "slow", "min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [6, 6, 6]}
 
 
-def renderer_bake_or_skip():
-    try:
-        import renderer.bake  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"renderer.bake is not importable yet ({exc}): the end-to-end service tests need it")
-
-
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -169,7 +162,6 @@ def follow_events(base: str, bake_id: str, timeout: float = BAKE_TIMEOUT_S) -> l
 
 
 def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tmp_path):
-    renderer_bake_or_skip()
     server = server_factory()
     base = server.base
     r = httpx.post(f"{base}/v1/scenes", content=room_glb(), headers={"Content-Type": "model/gltf-binary"}, timeout=60)
@@ -248,7 +240,6 @@ def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tm
 
 
 def test_serve_stays_healthy_on_malformed_uploads(server_factory):
-    renderer_bake_or_skip()
     root = os.environ.get("PROBEBAKE_SCENES")
     if not root or not (Path(root) / "malformed").is_dir():
         pytest.skip("PROBEBAKE_SCENES is not set: the shared malformed scenes are not available")

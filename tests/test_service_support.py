@@ -88,7 +88,9 @@ def room_glb(size: float = 2.0, panel_radiance: float = 4.0, tag: float = 0.0) -
 
 def fake_bake(scene, volumes, out_dir: Path, preset: str = "default", settings=None, cameras=None,
               progress=None, should_cancel=None) -> dict:
-    """Writes manifest.json, probes.bin, probes.npz, stats.json and preview-K.png like the renderer."""
+    """Writes manifest.json, probes.bin, probes.npz, stats.json and the previews like the renderer,
+    with only keys the real bake writes (a subset of them): one volume of the first volume's
+    resolution (8 probes for "auto"), all valid."""
     out_dir = Path(out_dir)
     names = [v.get("name", "") for v in volumes] if isinstance(volumes, list) else ["auto"]
     steps = int(os.environ.get("PROBEBAKE_FAKE_STEPS", "4"))
@@ -103,19 +105,24 @@ def fake_bake(scene, volumes, out_dir: Path, preset: str = "default", settings=N
         if "explode" in names and i == steps // 2:
             raise RuntimeError("the fake renderer exploded")
         time.sleep(step_s)
-    n = 8
+    first = volumes[0] if isinstance(volumes, list) and volumes else {}
+    resolution = [int(r) for r in first.get("resolution", [2, 2, 2])]
+    n = int(np.prod(resolution))
     sh = np.zeros((n, 9, 3), np.float32)
     sh[:, 0, :] = 1.0
-    arrays = {"volume_count": np.array(1), "v0_resolution": np.array([2, 2, 2]),
+    arrays = {"volume_count": np.array(1), "v0_resolution": np.array(resolution),
               "v0_grid_positions": np.zeros((n, 3), np.float32), "v0_positions": np.zeros((n, 3), np.float32),
               "v0_sh": sh, "v0_state": np.zeros(n, np.uint8)}
     np.savez(out_dir / "probes.npz", **arrays)
     (out_dir / "probes.bin").write_bytes(sh.tobytes())
-    manifest = {"format_version": 1, "renderer_version": RENDERER_VERSION, "preset": preset,
-                "volumes": volumes if isinstance(volumes, list) else "auto"}
+    from renderer.formats import FORMAT_VERSION
+
+    manifest = {"asset": {"generator": f"probebake fake bake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
+                "preset": preset, "volumes": volumes if isinstance(volumes, list) else "auto"}
     (out_dir / "manifest.json").write_text(json.dumps(manifest))
-    stats = {"probe_counts": {"valid": n, "relocated": 0, "inactive": 0, "invalid": 0},
-             "timings": {"total": steps * step_s}, "bounces": 3}
+    stats = {"renderer_version": RENDERER_VERSION, "preset": preset,
+             "probe_states": {"valid": n, "relocated": 0, "inactive": 0, "invalid": 0},
+             "timings": {"total": steps * step_s}}
     (out_dir / "stats.json").write_text(json.dumps(stats))
     from renderer.preview.views import VIEWS, preview_file_name
 
