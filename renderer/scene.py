@@ -50,14 +50,14 @@ def load_scene(path: str | Path, *, max_triangles: int = 5_000_000) -> Scene:
     """Load a .glb or .gltf file into a world-space `Scene`.
 
     Raises SceneError (message starts with the file name) for anything that is
-    missing, malformed, unsupported, or larger than `max_triangles` triangles."""
+    missing, malformed or unsupported; TooManyTriangles (a SceneError) past `max_triangles`."""
     path = Path(path)
     try:
         scene = load_gltf(path, max_triangles)
         scene.source_dir = str(path.resolve().parent)   # environment image names resolve here
         return scene
-    except SceneError as exc:
-        raise SceneError(f"{path.name}: {exc}") from None
+    except SceneError as exc:   # the same kind (and code: TooManyTriangles, ...), the file named
+        raise type(exc)(f"{path.name}: {exc}") from None
     except MemoryError:
         raise SceneError(f"{path.name}: scene too large to load into memory") from None
     except RecursionError:

@@ -23,6 +23,12 @@ class SceneError(ValueError):
     code = "scene_invalid"
 
 
+class TooManyTriangles(SceneError):
+    """The scene has more triangles than the loader's `max_triangles`."""
+
+    code = "too_many_triangles"
+
+
 @dataclass
 class Texture:
     """image : (H, W, 4) float32, linear (sRGB decoded for colour textures).

@@ -20,38 +20,10 @@ from pathlib import Path
 from typing import Any
 
 from service.context import ServiceContext
+from service.errors import Conflict, Invalid, NotFound, QueueFull
 from service.limits import check_bake_memory
 from service.models import BakeCreate, BakeLinks, BakePublic, BakeStatus, ErrorInfo, RelightCreate
 from service.tables import BakeRecord, SceneRecord
-
-
-class BakeError(Exception):
-    """A request the service refuses: `code` (machine-readable) and `message` (for a person)."""
-
-    def __init__(self, code: str, message: str):
-        super().__init__(message)
-        self.code = code
-        self.message = message
-
-
-class NotFound(BakeError):
-    """No such scene or bake (or not the caller's)."""
-
-
-class Invalid(BakeError):
-    """The request cannot be baked as asked (a setting, a volume, too many probes)."""
-
-
-class Conflict(BakeError):
-    """The bake is in a state that does not allow this (finished, not ready)."""
-
-
-class QueueFull(BakeError):
-    """Too many queued bakes; `retry_after_s` is the expected wait."""
-
-    def __init__(self, code: str, message: str, retry_after_s: int):
-        super().__init__(code, message)
-        self.retry_after_s = retry_after_s
 
 
 def _ts(t: float | None) -> datetime | None:

@@ -1,7 +1,8 @@
 """One error shape everywhere: `{"detail": {"code": "...", "message": "..."}}`.
 
-Routes raise `ApiError`; service.bakes raises `BakeError`s, which carry no HTTP status: the handler
-maps their kind (NotFound 404, Invalid 422, Conflict 409, QueueFull 429 with Retry-After). The
+Routes raise `ApiError`; service.bakes and service.limits raise `BakeError`s (defined here), which
+carry no HTTP status: the handler maps their kind (`BAKE_ERROR_STATUS`: NotFound 404, Invalid 422,
+Conflict 409, TooLarge 413, QueueFull 429 with Retry-After). The
 handlers installed by `install_error_handlers` turn these, FastAPI's HTTPException, request
 validation errors (422) and any unexpected exception (500, which is a bug) into that body.
 """
@@ -33,6 +34,44 @@ _DEFAULT_CODES = {
     501: "not_implemented",
     503: "unavailable",
 }
+
+
+class BakeError(Exception):
+    """A request the service refuses: `code` (machine-readable) and `message` (for a person)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class NotFound(BakeError):
+    """No such scene or bake (or not the caller's)."""
+
+
+class Invalid(BakeError):
+    """The request cannot be baked as asked (a setting, a volume, too many probes)."""
+
+
+class Conflict(BakeError):
+    """The bake is in a state that does not allow this (finished, not ready)."""
+
+
+class QueueFull(BakeError):
+    """Too many queued bakes; `retry_after_s` is the expected wait."""
+
+    def __init__(self, code: str, message: str, retry_after_s: int):
+        super().__init__(code, message)
+        self.retry_after_s = retry_after_s
+
+
+class TooLarge(BakeError):
+    """The bake would pass a resource budget (its estimated peak memory)."""
+
+
+# the HTTP status of each kind of BakeError (the one place it is decided)
+BAKE_ERROR_STATUS: dict[type[BakeError], int] = {NotFound: 404, Invalid: 422, Conflict: 409, TooLarge: 413,
+                                                 QueueFull: 429}
 
 
 class ApiError(Exception):
@@ -121,13 +160,9 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse(error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers)
 
-    from service.bakes import BakeError, Conflict, Invalid, NotFound, QueueFull
-
-    statuses = {NotFound: 404, Invalid: 422, Conflict: 409, QueueFull: 429}
-
     @app.exception_handler(BakeError)
     async def _bake_error(_request: Request, exc: BakeError) -> JSONResponse:
-        status = next((code for kind, code in statuses.items() if isinstance(exc, kind)), 400)
+        status = next((code for kind, code in BAKE_ERROR_STATUS.items() if isinstance(exc, kind)), 400)
         headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, QueueFull) else None
         return JSONResponse(error_body(exc.code, exc.message), status_code=status, headers=headers)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from service.errors import ApiError
+from service.errors import ApiError, TooLarge
 
 
 def planned_probe_count(plan: dict[str, Any], bounds: Any) -> int:
@@ -32,8 +32,8 @@ def planned_probe_count(plan: dict[str, Any], bounds: Any) -> int:
 
 
 def check_bake_memory(plan: dict[str, Any], summary: dict[str, Any], limit: int) -> int:
-    """The estimated peak bytes of a planned bake (`plan_bake`'s normalised request); ApiError 413
-    when it passes `limit`."""
+    """The estimated peak bytes of a planned bake (`plan_bake`'s normalised request); TooLarge
+    `bake_memory` (413) when it passes `limit`."""
     from renderer.memory import BakeTooLarge, estimate_bake_memory
     from renderer.memory import check_bake_memory as check
     from renderer.settings import BakeSettings
@@ -44,7 +44,7 @@ def check_bake_memory(plan: dict[str, Any], summary: dict[str, Any], limit: int)
     try:
         check(estimate, limit)
     except BakeTooLarge as exc:
-        raise ApiError(413, "bake_memory", str(exc)) from None
+        raise TooLarge("bake_memory", str(exc)) from None
     return estimate.bytes
 
 

@@ -37,7 +37,7 @@ from renderer.gltf.container import (
     relative_file_name,
     resolve_in_folder,
 )
-from renderer.scene_types import SceneError
+from renderer.scene_types import SceneError, TooManyTriangles
 from service.errors import ApiError
 from service.settings import Settings
 
@@ -526,11 +526,11 @@ def load_and_summarize(prepared: PreparedScene, scene_id: str, size: int, settin
         raise scene_invalid("the scene's node hierarchy is too deep or cyclic") from None
     except Exception as exc:  # SceneError, or a loader bug: either way the user gets a 4xx, not a crash
         message = str(exc) or type(exc).__name__
-        if type(exc).__name__ == "SceneError":
-            if "limit max_triangles" in message:
-                raise ApiError(
-                    413, "too_many_triangles", f"{message} (PROBEBAKE_MAX_TRIANGLES={settings.max_triangles})"
-                ) from None
+        if isinstance(exc, TooManyTriangles):
+            raise ApiError(
+                413, exc.code, f"{message} (PROBEBAKE_MAX_TRIANGLES={settings.max_triangles})"
+            ) from None
+        if isinstance(exc, SceneError):
             raise scene_invalid(message) from None
         log.exception("scene loader failed on %s", scene_id)
         raise ApiError(422, "scene_unreadable", f"the scene could not be read ({type(exc).__name__}: {exc})") from None

@@ -409,11 +409,11 @@ class _Failure(Exception):
         self.message = message
 
 
-# renderer errors carry a `code` (SceneError: scene_invalid, EnvironmentImageError:
-# environment_invalid, VolumeError: volume_invalid or too_many_probes, BakeCanceled: canceled); the
-# service reports those codes as they are
-_CODED = ("scene_invalid", "volume_invalid", "too_many_probes", "settings_invalid", "bake_invalid",
-          "environment_invalid", "bake_memory")
+# renderer errors carry a `code` (SceneError: scene_invalid, TooManyTriangles: too_many_triangles,
+# EnvironmentImageError: environment_invalid, VolumeError: volume_invalid or too_many_probes,
+# BakeCanceled: canceled); the service reports those codes as they are
+_CODED = ("scene_invalid", "too_many_triangles", "volume_invalid", "too_many_probes", "settings_invalid",
+          "bake_invalid", "environment_invalid", "bake_memory")
 
 
 def failure_code(exc: BaseException) -> tuple[str, str]:

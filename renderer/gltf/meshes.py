@@ -17,7 +17,7 @@ import numpy as np
 from renderer.gltf.accessors import INDEX_COMPONENT_TYPES, AccessorReader
 from renderer.gltf.checks import as_dict, as_float, as_int, as_list, as_str, entry
 from renderer.gltf.extensions import COMPRESSION_EXTENSIONS
-from renderer.scene_types import Camera, Light, Material, Scene, SceneError
+from renderer.scene_types import Camera, Light, Material, Scene, SceneError, TooManyTriangles
 
 MODE_NAMES = {0: "POINTS", 1: "LINES", 2: "LINE_LOOP", 3: "LINE_STRIP",
               4: "TRIANGLES", 5: "TRIANGLE_STRIP", 6: "TRIANGLE_FAN"}
@@ -130,7 +130,7 @@ class MeshReader:
             count = len(tri_idx) * len(matrices)
             self._triangle_total += count
             if self._triangle_total > self.max_triangles:
-                raise SceneError(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
+                raise TooManyTriangles(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
             if not len(tri_idx):
                 continue
             pos = prim["positions"]  # (V, 3)
@@ -193,7 +193,7 @@ class MeshReader:
                 indices = np.arange(n_vertices, dtype=np.int64)
             estimate = _triangle_count(len(indices), mode)
             if self._triangle_total + estimate > self.max_triangles:
-                raise SceneError(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
+                raise TooManyTriangles(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
             if mode == 4 and len(indices) % 3:
                 self.warnings.append(f"{label}: {len(indices)} indices is not a multiple of 3; "
                                      "the trailing ones are ignored")

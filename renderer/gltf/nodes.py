@@ -18,7 +18,7 @@ import numpy as np
 
 from renderer.gltf.accessors import AccessorReader
 from renderer.gltf.checks import as_dict, as_floats, as_int, as_list, entry, section
-from renderer.scene_types import SceneError
+from renderer.scene_types import SceneError, TooManyTriangles
 
 MAX_NODE_VISITS = 1_000_000       # node instances reached from the scene roots
 
@@ -184,7 +184,7 @@ def check_instance_budget(graph: NodeGraph, roots: Sequence[int], triangles_per_
     if instanced_total(graph, roots, [1] * len(graph.children), MAX_NODE_VISITS) > MAX_NODE_VISITS:
         raise SceneError(f"the node tree instantiates more than {MAX_NODE_VISITS} nodes")
     if instanced_total(graph, roots, triangles_per_node, max_triangles) > max_triangles:
-        raise SceneError(f"scene has more than {max_triangles} triangles (limit max_triangles)")
+        raise TooManyTriangles(f"scene has more than {max_triangles} triangles (limit max_triangles)")
 
 
 def walk_nodes(gltf: dict, graph: NodeGraph, roots: Sequence[int]) -> Iterator[tuple[int, dict, np.ndarray, str]]:
