@@ -3,9 +3,12 @@ uncommitted changes) and the machine, recorded in every bench/results/*.json tha
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import platform
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,3 +34,18 @@ def provenance() -> dict:
     """git_commit() plus python, machine and CPU count."""
     return {**git_commit(), "python": platform.python_version(), "machine": platform.machine(),
             "cpus": os.cpu_count()}
+
+
+def quick_bench_main(argv: list[str] | None, doc: str, run: Callable[[bool], dict],
+                     format_table: Callable[[dict], str], default_out: Path, quick_help: str) -> int:
+    """The `main` of a bench whose one switch is `--quick`: run it, write the result JSON to
+    `--out` (default `default_out`), print its README table."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help=quick_help)
+    parser.add_argument("--out", default=str(default_out))
+    args = parser.parse_args(argv)
+    result = run(args.quick)
+    Path(args.out).write_text(json.dumps(result, indent=1))
+    print(format_table(result))
+    return 0
+

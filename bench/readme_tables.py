@@ -10,6 +10,7 @@ that is missing or records no commit gives a line saying so instead of figures.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import re
 import sys
@@ -37,18 +38,6 @@ def _source(name: str, data: dict) -> str | None:
         return None
     dirty = " (the tree had uncommitted code changes)" if data.get("dirty") else ""
     return f"From `bench/results/{name}.json`, commit `{commit[:10]}`{dirty}."
-
-
-def receivers(data: dict) -> str:
-    from bench.receivers import format_table
-
-    return format_table(data)
-
-
-def auto_budget(data: dict) -> str:
-    from bench.auto_budget import format_table
-
-    return format_table(data)
 
 
 def quick(data: dict) -> str:
@@ -125,18 +114,6 @@ def preview_volumes(data: dict) -> str:
     return "\n".join(lines)
 
 
-def stability(data: dict) -> str:
-    from bench.stability import format_table
-
-    return format_table(data)
-
-
-def farm(data: dict) -> str:
-    from bench.farm import format_table
-
-    return format_table(data)
-
-
 def rays(data: dict) -> str:
     lines = ["| scene | triangles | GL compute (M rays/s) | Embree (M rays/s) | same closest hit |",
              "|---|---|---|---|---|"]
@@ -171,10 +148,6 @@ def presets(data: dict) -> str:
     return "\n".join(lines)
 
 
-def sky(data: dict) -> str:
-    from bench.sky import format_table
-
-    return format_table(data)
 def transport_cost(data: dict) -> str:
     lines = ["| scene | triangles | cache points (before / after) | transport s (before / after) | "
              "us per point (before / after) | us per triangle (before / after) | bake CPU s (before / after) | "
@@ -213,32 +186,18 @@ def relight(data: dict) -> str:
 
 
 
-def memory_estimate(data: dict) -> str:
-    from bench.memory_estimate import format_table
-
-    return format_table(data)
-
-
-def load(data: dict) -> str:
-    from bench.load import format_table
-
-    return format_table(data)
+def _own_table(name: str):
+    """The builder of a result whose bench module formats its own table (`bench.NAME.format_table`)."""
+    def build(data: dict) -> str:
+        return importlib.import_module(f"bench.{name}").format_table(data)
+    return build
 
 
-TABLES = {"capture": capture, "presets": presets, "memory_estimate": memory_estimate, "load": load,
-          "receivers": receivers, "auto_budget": auto_budget, "quick": quick, "scaling": scaling, "leak": leak,
+TABLES = {"capture": capture, "presets": presets, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
-          "rays": rays, "stability": stability, "sky": sky, "transport_cost": transport_cost, "relight": relight,
-          "farm": farm}
-
-
-def viewer_exports(data: dict) -> str:
-    from bench.viewer_exports import format_table
-
-    return format_table(data)
-
-
-TABLES["viewer_exports"] = viewer_exports
+          "rays": rays, "transport_cost": transport_cost, "relight": relight}
+TABLES.update({name: _own_table(name) for name in ("receivers", "auto_budget", "stability", "farm", "sky",
+                                                   "memory_estimate", "load", "viewer_exports")})
 
 
 def render_block(name: str) -> str:

@@ -20,9 +20,7 @@ Writes bench/results/receivers.json (with bench/provenance.py's header) and prin
 
 from __future__ import annotations
 
-import argparse
 import hashlib
-import json
 import sys
 import tempfile
 import time
@@ -30,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.provenance import provenance
+from bench.provenance import provenance, quick_bench_main
 from renderer.bake import bake_scene
 from renderer.sampling import load_bake, sample_irradiance
 from tests import scenes
@@ -106,10 +104,12 @@ def errors(e, e_ref, e_l2, normals, inside_box) -> dict:
     return out
 
 
-def _bake(scene, volumes, preset: str, work: Path, settings: dict | None = None) -> tuple[Path, dict, float]:
+def timed_bake(scene, volumes, work: Path, preset: str = "default", settings: dict | None = None,
+               asset_dir: Path | None = None) -> tuple[Path, dict, float]:
+    """Bake into a fresh folder under `work`: (that folder, stats, seconds)."""
     out = Path(tempfile.mkdtemp(dir=work))
     t = time.perf_counter()
-    stats = bake_scene(scene, volumes, out, preset=preset, settings=settings)
+    stats = bake_scene(scene, volumes, out, preset=preset, settings=settings, asset_dir=asset_dir)
     return out, stats, time.perf_counter() - t
 
 
@@ -127,7 +127,7 @@ def receiver_case(name, scene, volumes, region, preset, rays, count, work, rng, 
     # the probes do (DESIGN.md conventions), and keeps its bounced light
     hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
     pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
-    out, stats, seconds = _bake(scene, volumes, preset, work, settings)
+    out, stats, seconds = timed_bake(scene, volumes, work, preset, settings)
     bake = load_bake(out)
     e = sample_irradiance(bake, pts, nrm)
     row = {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
@@ -151,7 +151,7 @@ def shell_ratio(name, scene, volumes, lo, hi, preset, work, rng) -> dict:
             nrm_o.append(n)
             pts_i.append(p - OFFSET * n)
             nrm_i.append(-n)
-    out, stats, seconds = _bake(scene, volumes, preset, work)
+    out, stats, seconds = timed_bake(scene, volumes, work, preset)
     e_out = sample_irradiance(out, np.concatenate(pts_o), np.concatenate(nrm_o))
     e_in = sample_irradiance(out, np.concatenate(pts_i), np.concatenate(nrm_i))
     return {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
@@ -164,7 +164,7 @@ def sun_case(preset, work, rng) -> dict:
     pts, nrm = surface_receivers(dark, 300, ([-0.999, 0.001, -0.999], [0.999, 1.999, 0.999]), rng)
     e = {}
     for label, scene in (("sun", lit), ("no_sun", dark)):
-        out, _, _ = _bake(scene, "auto", preset, work)
+        out, _, _ = timed_bake(scene, "auto", work, preset)
         e[label] = sample_irradiance(out, pts, nrm)
     added = float((e["sun"] - e["no_sun"]).mean() / e["no_sun"].mean())
     roof = nrm[:, 1] < -0.7
@@ -198,7 +198,7 @@ def visibility_sweep(rays: int, count: int, work: Path, rng) -> list[dict]:
     vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [8, 6, 8]}]
     rows = []
     for depth_res in (8, 16, 32):
-        out, _, seconds = _bake_with(scene, vol, {"depth_resolution": depth_res}, work)
+        out, _, seconds = timed_bake(scene, vol, work, settings={"depth_resolution": depth_res})
         bake = load_bake(out)
         biases = (0.05, 0.1, 0.2) if depth_res == 16 else (0.2,)
         for bias in biases:
@@ -210,13 +210,6 @@ def visibility_sweep(rays: int, count: int, work: Path, rng) -> list[dict]:
                          "bias": float(np.mean(e - e_ref) / np.mean(e_ref)), "outside_over_inside": float(ratio),
                          "bake_seconds": round(seconds, 2)})
     return rows
-
-
-def _bake_with(scene, volumes, settings: dict, work: Path) -> tuple[Path, dict, float]:
-    out = Path(tempfile.mkdtemp(dir=work))
-    t = time.perf_counter()
-    stats = bake_scene(scene, volumes, out, preset="default", settings=settings)
-    return out, stats, time.perf_counter() - t
 
 
 def run(quick: bool) -> dict:
@@ -285,14 +278,8 @@ def format_table(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer receivers and rays, default preset only")
-    parser.add_argument("--out", default=str(RESULTS / "receivers.json"))
-    args = parser.parse_args(argv)
-    result = run(args.quick)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(format_table(result))
-    return 0
+    return quick_bench_main(argv, __doc__, run, format_table, RESULTS / "receivers.json",
+                            "fewer receivers and rays, default preset only")
 
 
 if __name__ == "__main__":

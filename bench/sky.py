@@ -26,19 +26,16 @@ Writes bench/results/sky.json (bench/provenance.py's header) and prints a table.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from bench.metrics import irr_rel_rms, max_probe_err, sh_rel_err
-from bench.provenance import provenance
-from bench.receivers import HIDDEN_FRACTION, reference_at, rel_rms, surface_receivers
-from renderer.bake import bake_scene
+from bench.provenance import provenance, quick_bench_main
+from bench.receivers import HIDDEN_FRACTION, reference_at, rel_rms, surface_receivers, timed_bake
 from renderer.environment import Environment, read_environment_image, relight_constant_sky, write_hdr
 from renderer.sampling import load_bake, sample_irradiance
 from tests import scenes
@@ -48,13 +45,6 @@ Y00 = 0.28209479177387814
 ROOM_VOLUME = {"min": [0.35, 0.35, 0.35], "max": [3.65, 2.65, 3.65], "resolution": [4, 3, 4]}
 ROOM_REGION = ([0.0, 0.0, 0.0], [4.0, 3.0, 4.0])
 SKY_COLOR = [0.8, 0.9, 1.1]
-
-
-def _bake(scene, volumes, settings, work: Path, preset: str = "default", asset_dir=None):
-    out = Path(tempfile.mkdtemp(dir=work))
-    t = time.perf_counter()
-    stats = bake_scene(scene, volumes, out, preset=preset, settings=settings, asset_dir=asset_dir)
-    return out, stats, time.perf_counter() - t
 
 
 def _captured(out: Path):
@@ -75,7 +65,7 @@ def open_field(work: Path, preset: str, gt_rays: int) -> list[dict]:
     rows = []
     vol = [{"min": [-2, 0.25, -2], "max": [2, 2.25, 2], "resolution": [4, 3, 4]}]
     black = scenes.open_field(half=20.0, ground_albedo=0.0, sky=SKY_COLOR)
-    out, stats, seconds = _bake(black, vol, {"environment": {"color": SKY_COLOR}}, work, preset)
+    out, stats, seconds = timed_bake(black, vol, work, preset, {"environment": {"color": SKY_COLOR}})
     data, keep = _captured(out)
     pos = data["v0_positions"][keep]
     omega = 4 * np.pi - _rect_solid_angle(-20 - pos[:, 0], 20 - pos[:, 0], -20 - pos[:, 2], 20 - pos[:, 2], pos[:, 1])
@@ -88,7 +78,7 @@ def open_field(work: Path, preset: str, gt_rays: int) -> list[dict]:
                  "visibility_max_rel_err": float(np.abs(vis0 / (omega * Y00) - 1).max()),
                  "higher_bands_over_band0": float(np.abs(data["v0_sh"][keep][:, 1:]).max() / np.abs(band0).max())})
     grey = scenes.open_field(half=20.0, ground_albedo=0.5, block=True, sky=SKY_COLOR)
-    out, stats, seconds = _bake(grey, vol, {"environment": {"color": SKY_COLOR}}, work, preset)
+    out, stats, seconds = timed_bake(grey, vol, work, preset, {"environment": {"color": SKY_COLOR}})
     data, keep = _captured(out)
     gt = ground_truth_sh(grey, data["v0_positions"][keep], gt_rays)
     sh = data["v0_sh"][keep]
@@ -114,8 +104,8 @@ def window_room(name: str, env_settings: dict, env: Environment, work: Path, pre
 
     scene = scenes.window_room(ground=True)
     scene.environment_map = env          # what the reference renders (the bake reads the settings)
-    out, stats, seconds = _bake(scene, [volume], {"environment": env_settings, **(extra or {})}, work, preset,
-                                asset_dir)
+    out, stats, seconds = timed_bake(scene, [volume], work, preset,
+                                     {"environment": env_settings, **(extra or {})}, asset_dir)
     data, keep = _captured(out)
     pos = data["v0_positions"][keep]
     sh = data["v0_sh"][keep]
@@ -158,8 +148,9 @@ def image_based_light(work: Path, preset: str) -> dict:
         "irradianceCoefficients": (radiance_sh * lam).tolist(), "rotation": quat, "intensity": 1.5}))
     write_exr(glb.parent / "l2.exr", sh_sky_image(radiance_sh * 1.5, np.eye(3), width=256))
     scene = load_scene(glb)
-    a, _, sa = _bake(scene, [ROOM_VOLUME], {"environment": {"from_scene": True}}, work, preset)
-    b, _, sb = _bake(scene, [ROOM_VOLUME], {"environment": {"image": "l2.exr", "rotation_deg": angle}}, work, preset)
+    a, _, sa = timed_bake(scene, [ROOM_VOLUME], work, preset, {"environment": {"from_scene": True}})
+    b, _, sb = timed_bake(scene, [ROOM_VOLUME], work, preset,
+                         {"environment": {"image": "l2.exr", "rotation_deg": angle}})
     da, keep = _captured(a)
     db, _ = _captured(b)
     return {"case": "window room, EXT_lights_image_based vs the explicit image", "preset": preset,
@@ -173,8 +164,8 @@ def relight(work: Path, preset: str) -> list[dict]:
     first, second = [1.0, 1.0, 1.0], [0.4, 0.7, 1.3]
     for label, sun in (("sky only", 0.0), ("sky and a 30 lux sun", 30.0)):
         scene = scenes.window_room(ground=True, sun=sun)
-        a, _, _ = _bake(scene, vol, {"environment": {"color": first}}, work, preset)
-        b, _, _ = _bake(scene, vol, {"environment": {"color": second}, "seed": 1}, work, preset)
+        a, _, _ = timed_bake(scene, vol, work, preset, {"environment": {"color": first}})
+        b, _, _ = timed_bake(scene, vol, work, preset, {"environment": {"color": second}, "seed": 1})
         da, keep = _captured(a)
         db, _ = _captured(b)
         sky_only = json.loads((a / "manifest.json").read_text())["environment"]["sky_only_light"]
@@ -198,7 +189,7 @@ def timing(env_settings_image: dict, work: Path, preset: str, asset_dir, volume:
     seconds, stages = {}, {}
     for _ in range(2):
         for name, settings in cases.items():
-            _, stats, s = _bake(scene, vol, settings, work, preset, asset_dir)
+            _, stats, s = timed_bake(scene, vol, work, preset, settings, asset_dir)
             if s < seconds.get(name, np.inf):
                 seconds[name], stages[name] = s, stats["timings"]
     base = seconds["sun only"]
@@ -272,14 +263,8 @@ def format_table(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer reference rays and receivers")
-    parser.add_argument("--out", default=str(RESULTS / "sky.json"))
-    args = parser.parse_args(argv)
-    result = run(args.quick)
-    Path(args.out).write_text(json.dumps(result, indent=1))
-    print(format_table(result))
-    return 0
+    return quick_bench_main(argv, __doc__, run, format_table, RESULTS / "sky.json",
+                            "fewer reference rays and receivers")
 
 
 if __name__ == "__main__":

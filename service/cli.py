@@ -163,10 +163,8 @@ class Progress:
 # ---- commands ------------------------------------------------------------------------------------
 
 
-def cmd_bake(args: argparse.Namespace) -> int:
-    volumes = read_volumes(args.volumes)
-    settings = read_settings(args.settings)
-    cameras = [read_camera(c) for c in args.camera or []]
+def _scene_and_out(args: argparse.Namespace) -> tuple[Path, Path]:
+    """The SCENE (.glb / .gltf, must exist) and --out (a folder, or nothing yet) of bake and relight."""
     scene_path = Path(args.scene)
     if not scene_path.is_file():
         raise InputError(f"scene file not found: {args.scene}")
@@ -175,6 +173,22 @@ def cmd_bake(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--out {args.out} exists and is not a directory")
+    return scene_path, out_dir
+
+
+def _report(stats: Any, scene: Any, out_dir: Path, t0: float, cameras: int, verb: str = "baked") -> int:
+    """The summary line and the warnings of a finished bake or relight; exit code 0."""
+    print(summary_line(stats, scene, out_dir, time.monotonic() - t0, cameras).replace("baked", verb, 1))
+    for line in warning_lines(stats):
+        print(line)
+    return 0
+
+
+def cmd_bake(args: argparse.Namespace) -> int:
+    volumes = read_volumes(args.volumes)
+    settings = read_settings(args.settings)
+    cameras = [read_camera(c) for c in args.camera or []]
+    scene_path, out_dir = _scene_and_out(args)
     asset_dir = None
     if args.environment is not None:
         settings, asset_dir = environment_setting(args.environment, settings)
@@ -223,10 +237,7 @@ def cmd_bake(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGINT, previous)
         progress.close()
-    print(summary_line(stats, scene, out_dir, time.monotonic() - t0, len(cameras)))
-    for line in warning_lines(stats):
-        print(line)
-    return 0
+    return _report(stats, scene, out_dir, t0, len(cameras))
 
 
 def environment_setting(arg: str, settings: dict[str, Any] | None) -> tuple[dict[str, Any], Path | None]:
@@ -263,18 +274,13 @@ def cmd_relight(args: argparse.Namespace) -> int:
     earlier = _bake_dir(args.dir)
     settings = read_settings(args.settings)
     cameras = [read_camera(c) for c in args.camera or []]
-    scene_path = Path(args.scene)
-    if not scene_path.is_file():
-        raise InputError(f"scene file not found: {args.scene}")
-    if scene_path.suffix.lower() not in (".glb", ".gltf"):
-        raise InputError(f"scene must be a .glb or .gltf file (got {scene_path.name})")
-    out_dir = Path(args.out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"--out {args.out} exists and is not a directory")
+    scene_path, out_dir = _scene_and_out(args)
     if out_dir.resolve() == earlier.resolve():
         raise InputError("--out must be another folder than the earlier bake's")
     from renderer.relight import relight_bake
     from renderer.scene import load_scene
+    from renderer.scene_types import SceneError
+    from renderer.volumes import VolumeError
 
     t0 = time.monotonic()
     scene = load_scene(scene_path)
@@ -284,15 +290,12 @@ def cmd_relight(args: argparse.Namespace) -> int:
         stats = relight_bake(scene, earlier, out_dir, cameras=cameras or None, settings=settings,
                              progress=progress)
     except ValueError as exc:
-        if type(exc).__name__ in ("SceneError", "VolumeError"):
+        if isinstance(exc, SceneError | VolumeError):
             raise
         raise InputError(f"settings: {exc}") from None
     finally:
         progress.close()
-    print(summary_line(stats, scene, out_dir, time.monotonic() - t0, len(cameras)).replace("baked", "relit", 1))
-    for line in warning_lines(stats):
-        print(line)
-    return 0
+    return _report(stats, scene, out_dir, t0, len(cameras), "relit")
 
 
 def warning_lines(stats: Any) -> list[str]:

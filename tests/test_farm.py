@@ -26,23 +26,13 @@ from service.settings import Settings
 from service.store import JobStore
 from tests.farm_servers import farm_servers, postgres_database  # noqa: F401  (fixtures)
 from tests.test_migrations import schema_diff
-from tests.test_service_support import FAKE_CALLABLE, room_glb
+from tests.test_service_support import FAKE_CALLABLE, room_glb, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 GLB = {"Content-Type": "model/gltf-binary"}
 VOLUME = {"name": "v", "min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [2, 2, 2]}
 START_S = 90.0
 FINISHED = ("succeeded", "failed", "canceled")
-
-
-def wait_for(predicate, what: str, timeout: float, interval: float = 0.05):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 class Farm:
@@ -100,7 +90,7 @@ class Farm:
         return self.client.get(f"/v1/bakes/{bid}").json()
 
     def finished(self, bid: str, timeout: float = START_S) -> dict:
-        return wait_for(lambda: (b := self.get(bid))["status"] in FINISHED and b, f"bake {bid}", timeout)
+        return wait_until(lambda: (b := self.get(bid))["status"] in FINISHED and b, f"bake {bid}", timeout)
 
     def close(self) -> None:
         for p in self.workers:
@@ -172,7 +162,7 @@ def test_two_celery_workers_run_the_queue_once_and_survive_kill9(farm):
     client = farm.start_api()
     for _ in range(2):
         farm.start_worker()
-    wait_for(lambda: len(farm.live_worker_pids()) == 2, "two workers to register", START_S)
+    wait_until(lambda: len(farm.live_worker_pids()) == 2, "two workers to register", START_S)
     sid = client.post("/v1/scenes", content=room_glb(), headers=GLB).json()["id"]
     assert (farm.tmp / "shared" / "scenes" / sid).is_dir()  # the upload went to the shared storage
     ids = [farm.bake(sid, settings={"seed": i}) for i in range(6)]
@@ -191,9 +181,9 @@ def test_two_celery_workers_run_the_queue_once_and_survive_kill9(farm):
     farm.workers.clear()
     for _ in range(2):
         farm.start_worker()
-    wait_for(lambda: len(farm.live_worker_pids()) == 2, "two new workers", START_S)
+    wait_until(lambda: len(farm.live_worker_pids()) == 2, "two new workers", START_S)
     victim_bake = farm.bake(sid, settings={"seed": 100})
-    wait_for(lambda: farm.get(victim_bake)["progress"] > 0.1, "the slow bake to start", START_S)
+    wait_until(lambda: farm.get(victim_bake)["progress"] > 0.1, "the slow bake to start", START_S)
     health = client.get("/healthz").json()
     (pid,) = [w["pid"] for w in health["workers"] if w["job"] == victim_bake]
     os.kill(pid, signal.SIGKILL)
@@ -212,11 +202,11 @@ def test_cancel_revokes_a_queued_task_and_stops_a_running_bake(farm):
     farm.env["PROBEBAKE_FAKE_STEP_S"] = "0.5"
     client = farm.start_api()
     farm.start_worker()
-    wait_for(lambda: len(farm.live_worker_pids()) == 1, "the worker", START_S)
+    wait_until(lambda: len(farm.live_worker_pids()) == 1, "the worker", START_S)
     sid = client.post("/v1/scenes", content=room_glb(), headers=GLB).json()["id"]
     running = farm.bake(sid, settings={"seed": 1})
     queued = farm.bake(sid, settings={"seed": 2})
-    wait_for(lambda: farm.get(running)["status"] == "running", "the first bake to run", START_S)
+    wait_until(lambda: farm.get(running)["status"] == "running", "the first bake to run", START_S)
     r = client.delete(f"/v1/bakes/{queued}")
     assert r.status_code == 200 and r.json()["status"] == "canceled"
     r = client.delete(f"/v1/bakes/{running}")
@@ -229,7 +219,7 @@ def test_cancel_revokes_a_queued_task_and_stops_a_running_bake(farm):
 def test_an_api_restart_mid_run_loses_nothing(farm):
     client = farm.start_api()
     farm.start_worker()
-    wait_for(lambda: len(farm.live_worker_pids()) == 1, "the worker", START_S)
+    wait_until(lambda: len(farm.live_worker_pids()) == 1, "the worker", START_S)
     sid = client.post("/v1/scenes", content=room_glb(), headers=GLB).json()["id"]
     ids = [farm.bake(sid, settings={"seed": i}) for i in range(4)]
     farm.stop_api()

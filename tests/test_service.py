@@ -28,7 +28,7 @@ from service.app import create_app
 from service.settings import Settings
 from service.store import BakeRecord
 from service.worker import Worker
-from tests.test_service_support import FAKE_CALLABLE, glb_bytes, room_glb
+from tests.test_service_support import FAKE_CALLABLE, glb_bytes, room_glb, wait_until
 
 GLB = {"Content-Type": "model/gltf-binary"}
 ZIP = {"Content-Type": "application/zip"}
@@ -97,16 +97,6 @@ def live_worker(client):
     wait_until(lambda: client.get("/healthz").status_code == 200, "the worker to register")
     yield w
     w.stop()
-
-
-def wait_until(predicate, what: str, timeout: float = WAIT_S, interval: float = 0.02):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def assert_error(response, status: int, code: str | None = None) -> dict:

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from functools import partial
 from pathlib import Path
 
 import httpx
@@ -27,7 +28,7 @@ from fastapi.testclient import TestClient
 from bench.loadcheck import cache_hit_latency, poll_latency
 from service.app import create_app
 from service.settings import Settings
-from tests.test_service_support import FAKE_CALLABLE, room_glb
+from tests.test_service_support import FAKE_CALLABLE, room_glb, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 90.0
@@ -131,14 +132,8 @@ def pid_alive(pid: int) -> bool:
         return True
 
 
-def wait_for(predicate, what: str, timeout: float):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+# the shared poll, every 0.1 s (each try here is an HTTP request to another process, or a /proc read)
+wait_for = partial(wait_until, interval=0.1)
 
 
 def follow_events(base: str, bake_id: str, timeout: float = BAKE_TIMEOUT_S) -> list[tuple[str, dict]]:

@@ -1,5 +1,6 @@
 """Helpers shared by the service tests (no tests here): a hand-written GLB writer, a closed room
-scene as GLB bytes, and a fake bake function that writes CONTRACT.md's files without rendering.
+scene as GLB bytes, a fake bake function that writes CONTRACT.md's files without rendering, and
+`wait_until` (poll a condition with a deadline).
 
 The fake is addressed by dotted path (`tests.test_service_support:fake_bake`) through the setting
 `bake_callable`, so that a spawned worker process can import it too. Its speed comes from
@@ -133,3 +134,14 @@ def fake_bake(scene, volumes, out_dir: Path, preset: str = "default", settings=N
     if progress is not None:
         progress(1.0, "done")
     return stats
+
+
+def wait_until(predicate, what: str, timeout: float = 20.0, interval: float = 0.02):
+    """predicate()'s first truthy value, polled every `interval` s; AssertionError after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

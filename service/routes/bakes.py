@@ -36,12 +36,7 @@ router = APIRouter(prefix="/v1", tags=["bakes"])
     },
 )
 def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) -> BakePublic:
-    done = bakes.submit_bake(ctx, body, owner)
-    if done.outcome == "cached":
-        response.status_code = 200
-        return bakes.bake_public(done.record, cached=True)
-    response.headers["Location"] = f"/v1/bakes/{done.record.id}"
-    return bakes.bake_public(done.record)
+    return _submitted(bakes.submit_bake(ctx, body, owner), response)
 
 
 @router.post(
@@ -54,7 +49,11 @@ def create_bake(body: BakeCreate, response: Response, ctx: Ctx, owner: Owner) ->
                422: {"model": ErrorBody}},
 )
 def relight_bake(bake_id: BakeId, body: RelightCreate, response: Response, ctx: Ctx, owner: Owner) -> BakePublic:
-    done = bakes.submit_relight(ctx, bake_id, body, owner)
+    return _submitted(bakes.submit_relight(ctx, bake_id, body, owner), response)
+
+
+def _submitted(done: bakes.Submitted, response: Response) -> BakePublic:
+    """A submitted bake or relight: 200 and the cached bake on a cache hit, else 202 with its Location."""
     if done.outcome == "cached":
         response.status_code = 200
         return bakes.bake_public(done.record, cached=True)
