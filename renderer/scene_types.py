@@ -9,14 +9,24 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .environment import Environment
 
 
 class SceneError(ValueError):
     """Bad scene input, with a message a person can act on."""
 
     code = "scene_invalid"
+
+
+class TooManyTriangles(SceneError):
+    """The scene has more triangles than the loader's `max_triangles`."""
+
+    code = "too_many_triangles"
 
 
 @dataclass
@@ -94,7 +104,7 @@ class Scene:
     cameras: list[Camera] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     source_hash: str = ""
-    environment_map: object | None = None
+    environment_map: Environment | None = None
     source_dir: str = ""
 
     def __post_init__(self) -> None:

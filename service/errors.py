@@ -1,7 +1,8 @@
 """One error shape everywhere: `{"detail": {"code": "...", "message": "..."}}`.
 
-Routes raise `ApiError`; service.bakes raises `BakeError`s, which carry no HTTP status: the handler
-maps their kind (NotFound 404, Invalid 422, Conflict 409, QueueFull 429 with Retry-After). The
+Routes raise `ApiError`; service.bakes and service.limits raise `BakeError`s (defined here), which
+carry no HTTP status: the handler maps their kind (`BAKE_ERROR_STATUS`: NotFound 404, Invalid 422,
+Conflict 409, TooLarge 413, QueueFull 429 with Retry-After). The
 handlers installed by `install_error_handlers` turn these, FastAPI's HTTPException, request
 validation errors (422) and any unexpected exception (500, which is a bug) into that body.
 """
@@ -9,6 +10,8 @@ validation errors (422) and any unexpected exception (500, which is a bug) into 
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, MutableMapping, Sequence
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -31,6 +34,44 @@ _DEFAULT_CODES = {
     501: "not_implemented",
     503: "unavailable",
 }
+
+
+class BakeError(Exception):
+    """A request the service refuses: `code` (machine-readable) and `message` (for a person)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class NotFound(BakeError):
+    """No such scene or bake (or not the caller's)."""
+
+
+class Invalid(BakeError):
+    """The request cannot be baked as asked (a setting, a volume, too many probes)."""
+
+
+class Conflict(BakeError):
+    """The bake is in a state that does not allow this (finished, not ready)."""
+
+
+class QueueFull(BakeError):
+    """Too many queued bakes; `retry_after_s` is the expected wait."""
+
+    def __init__(self, code: str, message: str, retry_after_s: int):
+        super().__init__(code, message)
+        self.retry_after_s = retry_after_s
+
+
+class TooLarge(BakeError):
+    """The bake would pass a resource budget (its estimated peak memory)."""
+
+
+# the HTTP status of each kind of BakeError (the one place it is decided)
+BAKE_ERROR_STATUS: dict[type[BakeError], int] = {NotFound: 404, Invalid: 422, Conflict: 409, TooLarge: 413,
+                                                 QueueFull: 429}
 
 
 class ApiError(Exception):
@@ -65,7 +106,7 @@ def _location(loc: tuple | list) -> str:
     return out or "body"
 
 
-def clean_errors(errors: list[dict]) -> list[dict]:
+def clean_errors(errors: Sequence[Mapping[str, Any]]) -> list[dict]:
     """Drop the 'should be auto' branch of a failed `"auto" | [VolumeSpec]` union when the list branch
     has a more useful error, and give every error a readable location."""
     has_detail = {_location(e.get("loc", ())) for e in errors if e.get("type") != "literal_error"}
@@ -80,7 +121,7 @@ def clean_errors(errors: list[dict]) -> list[dict]:
     return out or [{"loc": "body", "msg": "invalid request", "type": "value_error"}]
 
 
-def validation_message(errors: list[dict]) -> str:
+def validation_message(errors: Sequence[Mapping[str, Any]]) -> str:
     """A one-paragraph summary of pydantic errors, e.g. `volumes[0]: resolution must be >= 2 ...`."""
     cleaned = clean_errors(errors)
     lines = [f"{e['loc']}: {e['msg']}" for e in cleaned[:5]]
@@ -92,7 +133,7 @@ def validation_message(errors: list[dict]) -> str:
 _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE")
 
 
-def allowed_methods(app: FastAPI, scope: dict) -> list[str]:
+def allowed_methods(app: FastAPI, scope: MutableMapping[str, Any]) -> list[str]:
     """Every method some route of `app` answers at this request's path (Starlette's 405 names only
     the first matching route's)."""
     from starlette.routing import Match
@@ -119,13 +160,9 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _api_error(_request: Request, exc: ApiError) -> JSONResponse:
         return JSONResponse(error_body(exc.code, exc.message), status_code=exc.status_code, headers=exc.headers)
 
-    from service.bakes import BakeError, Conflict, Invalid, NotFound, QueueFull
-
-    statuses = {NotFound: 404, Invalid: 422, Conflict: 409, QueueFull: 429}
-
     @app.exception_handler(BakeError)
     async def _bake_error(_request: Request, exc: BakeError) -> JSONResponse:
-        status = next((code for kind, code in statuses.items() if isinstance(exc, kind)), 400)
+        status = next((code for kind, code in BAKE_ERROR_STATUS.items() if isinstance(exc, kind)), 400)
         headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, QueueFull) else None
         return JSONResponse(error_body(exc.code, exc.message), status_code=status, headers=headers)
 

@@ -101,13 +101,6 @@ class VolumeSpec(BaseModel):
         assert self.half_extents is not None
         return tuple(2 * h for h in self.half_extents)  # type: ignore[return-value]
 
-    def probe_count(self) -> int:
-        """Probes this volume asks for (for spacing: an upper bound, ceil(extent / spacing) + 1 per axis)."""
-        if self.resolution is not None:
-            return math.prod(self.resolution)
-        assert self.spacing is not None
-        return math.prod(max(2, math.ceil(e / self.spacing - 1e-9) + 1) for e in self.extent)
-
     def to_spec(self) -> dict[str, Any]:
         """The plain CONTRACT.md dict the renderer takes (absent fields left out)."""
         return self.model_dump(mode="json", exclude_none=True)
@@ -140,7 +133,7 @@ class BakeCreate(BaseModel):
     scene_id: SceneId
     volumes: Literal["auto"] | Annotated[list[VolumeSpec], Field(min_length=1)] = "auto"
     preset: Preset = "default"
-    settings: BakeSettingsOverrides = Field(  # type: ignore[valid-type]
+    settings: BakeSettingsOverrides = Field(
         default_factory=BakeSettingsOverrides,
         description="overrides of the preset's renderer settings, each bounded (renderer/settings.py)",
     )
@@ -165,7 +158,7 @@ class RelightCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     scene_id: SceneId
-    settings: BakeSettingsOverrides = Field(  # type: ignore[valid-type]
+    settings: BakeSettingsOverrides = Field(
         default_factory=BakeSettingsOverrides, description="light-only setting overrides (renderer/relight.py)")
     cameras: list[CameraSpec] = Field(default_factory=list, description="one preview image per camera")
 

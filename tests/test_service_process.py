@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from functools import partial
 from pathlib import Path
 
 import httpx
@@ -24,10 +25,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from bench.loadcheck import cache_hit_latency, poll_latency
 from service.app import create_app
-from service.loadcheck import cache_hit_latency, poll_latency
 from service.settings import Settings
-from tests.test_service_support import FAKE_CALLABLE, room_glb
+from tests.test_service_support import FAKE_CALLABLE, room_glb, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 90.0
@@ -35,13 +36,6 @@ BAKE_TIMEOUT_S = 240.0
 TINY_VOLUME = {"name": "tiny", "min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [2, 2, 2]}
 # big enough that a kill -9 lands while it runs (a few seconds on llvmpipe), small enough for CI
 SLOW_VOLUME = {"name": "slow", "min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [6, 6, 6]}
-
-
-def renderer_bake_or_skip():
-    try:
-        import renderer.bake  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"renderer.bake is not importable yet ({exc}): the end-to-end service tests need it")
 
 
 def free_port() -> int:
@@ -138,14 +132,8 @@ def pid_alive(pid: int) -> bool:
         return True
 
 
-def wait_for(predicate, what: str, timeout: float):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+# the shared poll, every 0.1 s (each try here is an HTTP request to another process, or a /proc read)
+wait_for = partial(wait_until, interval=0.1)
 
 
 def follow_events(base: str, bake_id: str, timeout: float = BAKE_TIMEOUT_S) -> list[tuple[str, dict]]:
@@ -169,7 +157,6 @@ def follow_events(base: str, bake_id: str, timeout: float = BAKE_TIMEOUT_S) -> l
 
 
 def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tmp_path):
-    renderer_bake_or_skip()
     server = server_factory()
     base = server.base
     r = httpx.post(f"{base}/v1/scenes", content=room_glb(), headers={"Content-Type": "model/gltf-binary"}, timeout=60)
@@ -248,7 +235,6 @@ def test_serve_upload_bake_follow_download_then_survive_kill9(server_factory, tm
 
 
 def test_serve_stays_healthy_on_malformed_uploads(server_factory):
-    renderer_bake_or_skip()
     root = os.environ.get("PROBEBAKE_SCENES")
     if not root or not (Path(root) / "malformed").is_dir():
         pytest.skip("PROBEBAKE_SCENES is not set: the shared malformed scenes are not available")

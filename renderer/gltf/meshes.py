@@ -17,7 +17,7 @@ import numpy as np
 from renderer.gltf.accessors import INDEX_COMPONENT_TYPES, AccessorReader
 from renderer.gltf.checks import as_dict, as_float, as_int, as_list, as_str, entry
 from renderer.gltf.extensions import COMPRESSION_EXTENSIONS
-from renderer.scene_types import Camera, Light, Material, Scene, SceneError
+from renderer.scene_types import Camera, Light, Material, Scene, SceneError, TooManyTriangles
 
 MODE_NAMES = {0: "POINTS", 1: "LINES", 2: "LINE_LOOP", 3: "LINE_STRIP",
               4: "TRIANGLES", 5: "TRIANGLE_STRIP", 6: "TRIANGLE_FAN"}
@@ -50,13 +50,17 @@ def _triangle_count(index_count: int, mode: int) -> int:
     return max(index_count - 2, 0) if mode in (5, 6) else 0
 
 
+def _list_or_empty(value: Any) -> list:
+    return value if isinstance(value, list) else []
+
+
 def node_triangle_estimates(gltf: dict) -> list[int]:
     """(n_nodes,) triangles each node's own mesh adds per instance of the node, its
     EXT_mesh_gpu_instancing count included, from the JSON's counts alone (no buffer is
     read). Exact for a valid file; whatever is malformed counts 0 here and is reported
     by the walk."""
-    accessors = gltf.get("accessors") if isinstance(gltf.get("accessors"), list) else []
-    meshes = gltf.get("meshes") if isinstance(gltf.get("meshes"), list) else []
+    accessors = _list_or_empty(gltf.get("accessors"))
+    meshes = _list_or_empty(gltf.get("meshes"))
 
     def count_of(ref: Any) -> int:
         if isinstance(ref, int) and not isinstance(ref, bool) and 0 <= ref < len(accessors):
@@ -79,7 +83,7 @@ def node_triangle_estimates(gltf: dict) -> list[int]:
             total += _triangle_count(count_of(ref), int(mode))
         per_mesh[m] = total
     out = []
-    nodes = gltf.get("nodes") if isinstance(gltf.get("nodes"), list) else []
+    nodes = _list_or_empty(gltf.get("nodes"))
     for node in nodes:
         mesh = node.get("mesh") if isinstance(node, dict) else None
         own = per_mesh.get(mesh, 0) if isinstance(mesh, int) and not isinstance(mesh, bool) else 0
@@ -126,7 +130,7 @@ class MeshReader:
             count = len(tri_idx) * len(matrices)
             self._triangle_total += count
             if self._triangle_total > self.max_triangles:
-                raise SceneError(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
+                raise TooManyTriangles(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
             if not len(tri_idx):
                 continue
             pos = prim["positions"]  # (V, 3)
@@ -189,7 +193,7 @@ class MeshReader:
                 indices = np.arange(n_vertices, dtype=np.int64)
             estimate = _triangle_count(len(indices), mode)
             if self._triangle_total + estimate > self.max_triangles:
-                raise SceneError(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
+                raise TooManyTriangles(f"scene has more than {self.max_triangles} triangles (limit max_triangles)")
             if mode == 4 and len(indices) % 3:
                 self.warnings.append(f"{label}: {len(indices)} indices is not a multiple of 3; "
                                      "the trailing ones are ignored")
