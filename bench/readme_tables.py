@@ -183,9 +183,6 @@ def relight(data: dict) -> str:
     return "\n".join(lines)
 
 
-
-
-
 def _own_table(name: str):
     """The builder of a result whose bench module formats its own table (`bench.NAME.format_table`)."""
     def build(data: dict) -> str:
@@ -197,16 +194,8 @@ TABLES = {"capture": capture, "presets": presets, "quick": quick, "scaling": sca
           "preview_error": preview_error, "large_scene": large_scene, "preview_volumes": preview_volumes,
           "rays": rays, "transport_cost": transport_cost, "relight": relight}
 TABLES.update({name: _own_table(name) for name in ("receivers", "auto_budget", "stability", "farm", "sky",
-                                                   "memory_estimate", "load", "viewer_exports")})
-
-
-def target_error(data: dict) -> str:
-    from bench.target_error import format_table
-
-    return format_table(data)
-
-
-TABLES["target_error"] = target_error
+                                                   "memory_estimate", "load", "viewer_exports",
+                                                   "target_error")})
 
 
 def render_block(name: str) -> str:

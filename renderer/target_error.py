@@ -94,8 +94,8 @@ def bake_to_target(bake_level: BakeLevel, out_dir: Path, preset: str, overrides:
     work = out_dir / ".levels"
     work.mkdir(parents=True, exist_ok=True)
     record: list[dict] = []
-    chosen = None
-    estimate = None
+    chosen: tuple[str, dict] | None = None
+    estimate: float | None = None
     try:
         for k, level in enumerate(LEVELS):
             folder = work / level
@@ -111,6 +111,7 @@ def bake_to_target(bake_level: BakeLevel, out_dir: Path, preset: str, overrides:
             chosen = (level, stats)
             if estimate is not None and estimate <= target:
                 break
+        assert chosen is not None   # LEVELS is not empty
         level, stats = chosen
         for item in (work / level).iterdir():
             shutil.move(str(item), out_dir / item.name)
