@@ -14,8 +14,10 @@ receivers mapped by the same transform) and compares each transformed bake with 
 - `nan`: non-finite values in the SH and the sampled irradiance.
 
 Scenes: `room_with_blocks` (tests/scenes.py cornell_room: two blocks on the floor, a panel and a
-point light), `two_rooms` (the leak scene), and godot_zdm2 (58,772 triangles, from
-$PROBEBAKE_SCENES) with a point light added (godot_occlusion_room when zdm2 is missing). Sweep:
+point light), `two_rooms` (the leak scene), `panel_room` (the Cornell room turned about Y with a
+panel of two single-sided faces back to back: the root cause of godot_zdm2's difference, small),
+and godot_zdm2 (58,772 triangles, from $PROBEBAKE_SCENES) with a point light added
+(godot_occlusion_room when zdm2 is missing). Sweep:
 scale 1e-4..1e5 at the origin, offsets up to 1e5 m at scale 1, and scale 1e3 at 1e5 m.
 
 Writes bench/results/stability.json (bench/provenance.py header) and prints a table.
@@ -175,6 +177,23 @@ def two_rooms_case(resolution=(6, 3, 3)) -> Case:
                 [{"min": [-1.8, 0.2, -0.8], "max": [1.8, 1.8, 0.8], "resolution": list(resolution)}], receivers)
 
 
+def panel_room_case(resolution=(4, 3, 4), angle: float = 0.37) -> Case:
+    """panel_room (tests/scenes.py): the Cornell room turned by `angle` about Y holding a panel
+    modelled as two single-sided faces back to back, the root cause of godot_zdm2's scale
+    difference (which face a ray reported was rounding: 4e-2 SH and a state flip before the fix);
+    receivers on the floor and on both sides of the panel (turned with the scene)."""
+    c, s_ = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, 0.0, s_], [0.0, 1.0, 0.0], [-s_, 0.0, c]])
+    pts, nrm = _stack([
+        _grid_receivers((-0.65, -0.65), (0.65, 0.65), 1, 0.0, (0, 1, 0)),    # floor
+        _grid_receivers((0.2, -0.8), (1.35, 0.0), 0, 0.31, (1, 0, 0)),       # the panel's +X face
+        _grid_receivers((0.2, -0.8), (1.35, 0.0), 0, 0.31, (-1, 0, 0)),      # its -X face
+    ])
+    return Case("panel_room", scenes.panel_room(angle),
+                [{"min": [-0.7, 0.2, -0.7], "max": [0.7, 1.8, 0.7], "resolution": list(resolution)}],
+                (pts @ rot.T, nrm @ rot.T))
+
+
 def large_scene_case(root: str | None) -> Case | None:
     """godot_zdm2 (or godot_occlusion_room) with a point light, a 5 x 3 x 5 lattice over 70% of its
     bounds and receivers on its surfaces (bench.receivers' sampler)."""
@@ -236,7 +255,7 @@ def run_case(case: Case, sweep: list[tuple[float, tuple]], tmp: Path, log=print)
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="scale 1e-3, 1e3 and offset 1e4 m only")
-    parser.add_argument("--scenes", default="room_with_blocks,two_rooms,large")
+    parser.add_argument("--scenes", default="room_with_blocks,two_rooms,panel_room,large")
     parser.add_argument("--out", default=str(RESULTS / "stability.json"))
     args = parser.parse_args(argv)
     if args.quick:
@@ -249,6 +268,8 @@ def main(argv=None) -> int:
         cases.append(room_with_blocks_case())
     if "two_rooms" in wanted:
         cases.append(two_rooms_case())
+    if "panel_room" in wanted:
+        cases.append(panel_room_case())
     if "large" in wanted:
         large = large_scene_case(os.environ.get("PROBEBAKE_SCENES"))
         if large is None:

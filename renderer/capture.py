@@ -184,6 +184,7 @@ class ProbeCapture:
         self.program["face_matrix"].write(np.ascontiguousarray(
             face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
         self.program["tiles"] = self.atlas.tiles
+        self.program["resolution"] = int(resolution)
         self.near = 1e-6 * self.depth_far
         self.program["near_plane"] = self.near
         self.program["depth_far"] = self.depth_far

@@ -111,6 +111,7 @@ class RayCapture:
             self.caster.nodes.bind_to_storage_buffer(8)
             self.caster.tris.bind_to_storage_buffer(9)
             prog["bvh_leaf_count"] = self.caster.leaf_count
+            prog["bvh_tie"] = self.caster.tie
             self.caster.rays_traced += count * len(self.directions)
         else:
             self.hits.write(self.trace_texels(positions).tobytes())

@@ -18,6 +18,13 @@ from .bvh import build_bvh
 from .gpu import GpuContext
 
 _CHUNK = 1 << 20
+# Coincident faces facing apart (a block standing on a floor, two touching brushes, a panel
+# modelled as two single-sided faces back to back) tie: which one a ray reports was decided by
+# float rounding, so by the scene's scale and position (issue 15). A front face up to this
+# fraction of the scene's extent (its largest side) behind a back-face hit wins, as the
+# rasteriser lets back faces lose depth ties: ~30 float32 steps of the local frame's largest
+# coordinate, far below the ray offset (2e-5 x the diagonal) and any cell or cache spacing.
+TIE_FRACTION = 1e-6
 _LOCAL_SIZE = 64
 
 
@@ -37,6 +44,14 @@ class RayHits:
         return self.triangle >= 0
 
 
+def tie_distance(triangles: np.ndarray) -> float:
+    """TIE_FRACTION x the largest side of the triangles' bounding box (local frame)."""
+    if not len(triangles):
+        return 0.0
+    pts = np.asarray(triangles, np.float64).reshape(-1, 3)
+    return float(TIE_FRACTION * (pts.max(axis=0) - pts.min(axis=0)).max())
+
+
 class RayCaster:
     """Holds the scene's BVH on the GPU of a GpuContext."""
 
@@ -48,6 +63,7 @@ class RayCaster:
         self.tris = gpu.buffer(np.ascontiguousarray(bvh.leaf_triangles))
         self.rays = gpu.buffer(reserve=_CHUNK * 32)
         self.hits = gpu.buffer(reserve=_CHUNK * 16)
+        self.tie = tie_distance(triangles)
         self.rays_traced = 0
 
     def trace(self, origins: np.ndarray, directions: np.ndarray, t_min: float | np.ndarray = 0.0,
@@ -61,6 +77,8 @@ class RayCaster:
         out = np.empty((n, 4), np.float32)
         program = self.gpu.compute("raycast.comp", ANY_HIT=int(any_hit))
         program["bvh_leaf_count"] = self.leaf_count
+        if "bvh_tie" in program:
+            program["bvh_tie"] = self.tie
         self.nodes.bind_to_storage_buffer(0)
         self.tris.bind_to_storage_buffer(1)
         self.rays.bind_to_storage_buffer(2)
@@ -84,7 +102,10 @@ class RayCaster:
 
 
 class EmbreeRayCaster:
-    """The same queries through Embree on the CPU (closest hit and occlusion)."""
+    """The same queries through Embree on the CPU (closest hit and occlusion). Closest hits
+    break ties between coincident faces the way the GL caster does (`TIE_FRACTION`): a back
+    face hit is re-traced in a copy of the scene with every triangle moved `tie` along its
+    normal, and a front face found there up to the hit replaces it."""
 
     def __init__(self, triangles: np.ndarray) -> None:
         from embreex import rtcore_scene
@@ -95,6 +116,14 @@ class EmbreeRayCaster:
         self.mesh = TriangleMesh(self.scene, tris) if len(tris) else None
         n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]).astype(np.float64)
         self.normals = n
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        self.unit_normals = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+        self.tie = tie_distance(tris)
+        self.front_scene = None
+        if len(tris):
+            self.front_scene = rtcore_scene.EmbreeScene()
+            shifted = (tris.astype(np.float64) + self.unit_normals[:, None, :] * self.tie).astype(np.float32)
+            self.front_mesh = TriangleMesh(self.front_scene, np.ascontiguousarray(shifted))
         self.rays_traced = 0
 
     def trace(self, origins: np.ndarray, directions: np.ndarray, t_min: float | np.ndarray = 0.0,
@@ -130,7 +159,30 @@ class EmbreeRayCaster:
         back = np.zeros(n, bool)
         if not any_hit:
             back[hit] = np.einsum("ij,ij->i", directions[hit], self.normals[triangle[hit]]) > 0
+            self._front_wins_ties(start, dirs32, directions, t_min, triangle, back, t, u, v)
         return RayHits(triangle, back, t, u, v)
+
+    def _front_wins_ties(self, start, dirs32, directions, t_min, triangle, back, t, u, v) -> None:
+        """Back-face hits: a front face within `tie` (along its normal) behind the hit wins
+        (coincident opposite faces: which one Embree reports is decided by rounding)."""
+        rows = np.nonzero(back)[0]
+        if not len(rows) or self.front_scene is None:
+            return
+        span = np.maximum(t[rows].astype(np.float64) - t_min[rows], 0.0).astype(np.float32)
+        for lo in range(0, len(rows), _CHUNK * 4):
+            r = rows[lo:lo + _CHUNK * 4]
+            res = self.front_scene.run(start[r], dirs32[r], dists=span[lo:lo + _CHUNK * 4].copy(), output=1)
+            prim = np.asarray(res["primID"], np.int64)
+            found = (np.asarray(res["geomID"]) >= 0) & (prim >= 0)
+            cos = np.zeros(len(r))
+            cos[found] = np.einsum("ij,ij->i", directions[r[found]], self.unit_normals[prim[found]])
+            front = found & (cos < 0)
+            k = r[front]
+            triangle[k] = prim[front]
+            back[k] = False
+            # the distance to the face itself (the copy sits `tie` nearer along its normal)
+            t[k] = (np.asarray(res["tfar"])[front] + t_min[k] + self.tie / -cos[front]).astype(np.float32)
+            u[k], v[k] = np.asarray(res["u"])[front], np.asarray(res["v"])[front]
 
 
 def make_ray_caster(gpu: GpuContext, triangles: np.ndarray, backend: str = "auto"):

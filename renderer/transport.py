@@ -315,8 +315,8 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1) if t_count else np.zeros(0)
     wanted = diagonal / settings.cache_density
     spacing = wanted
-    buried = _buried_sides(tris, normals, areas, double, emissive, caster, eps, settings.seed) \
-        if caster is not None and t_count else None
+    buried = _buried_sides(tris, normals, areas, double, emissive, caster, eps, settings.seed,
+                           min_area=_DEGENERATE_AREA * wanted * wanted) if caster is not None and t_count else None
     needed = None
     warnings: list[dict] = []
     while True:
@@ -432,6 +432,8 @@ def refresh_cache_emission(scene: Scene, triangles_local: np.ndarray, cache: Sur
 
 
 CUT_LIFT = 0.02   # x cache spacing: the edge rays of `lattice_cuts` run this far above the surface
+CUT_SNAP = 1e-3   # x cache spacing: the edge rays skip this much at either end; cell vertices this
+                  # close to a cut's plane count on its + side (a wall through a vertex: rounding decided)
 CUT_SLOTS = 6     # cut planes per lattice cell: each of its 3 edges traced from both ends
 
 
@@ -449,6 +451,7 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
     rows_total = 0
     cut_cells = 0
     lift = CUT_LIFT * cache.spacing
+    snap = CUT_SNAP * cache.spacing
     face_n = np.cross(triangles_local[:, 1] - triangles_local[:, 0], triangles_local[:, 2] - triangles_local[:, 0])
     face_n /= np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
     for level in np.unique(cache.tri_level):
@@ -472,7 +475,6 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                 length = np.linalg.norm(step, axis=1)
                 ok = np.repeat(np.broadcast_to(used[None], (len(group), len(cells))).ravel(), CUT_SLOTS) & (length > 0)
                 hit_tri = np.full(len(step), -1, np.int64)
-                hit_pos = np.zeros((len(step), 3))
                 if ok.any():
                     d = step[ok] / length[ok, None]
                     origin_pts = start_pts.reshape(-1, 3)[ok]
@@ -485,26 +487,25 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                     side_dir *= (0.01 * length[ok] / np.maximum(np.linalg.norm(side_dir, axis=1), 1e-300))[:, None]
                     for shift in (side_dir, -side_dir):
                         o = origin_pts + shift
-                        hits = caster.trace(o, d, t_min=0.0, t_max=length[ok])
+                        hits = caster.trace(o, d, t_min=snap, t_max=length[ok] - snap)
                         new = hits.hit & (hit_tri[ok] < 0)
                         where = np.nonzero(ok)[0][new]
                         hit_tri[where] = hits.triangle[new]
-                        hit_pos[where] = o[new] + d[new] * hits.t[new, None]
                 hit_tri = hit_tri.reshape(len(group), len(cells), CUT_SLOTS)
-                hit_pos = hit_pos.reshape(len(group), len(cells), CUT_SLOTS, 3)
                 is_cut = (hit_tri >= 0).any(axis=2)
                 sides_cut = is_cut.any(axis=1)
                 if not sides_cut.any():
                     continue
                 g_idx = np.nonzero(sides_cut)[0]
                 gi, ci, ei = np.nonzero(hit_tri[g_idx] >= 0)             # every cut: its own plane
-                n = face_n[hit_tri[g_idx[gi], ci, ei]]
-                point = hit_pos[g_idx[gi], ci, ei]
+                cutter = hit_tri[g_idx[gi], ci, ei]
+                n = face_n[cutter]
                 plane = np.zeros((len(g_idx), len(cells), CUT_SLOTS, 4))
                 plane[gi, ci, ei, :3] = n
-                plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, point)
+                # the hit triangle's own plane (float64), not the float32 hit point's
+                plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, triangles_local[cutter, 0])
                 x = cache.position[vert[g_idx[gi], ci]]                # (K, 3, 3) the cell's vertices
-                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > 0
+                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > -snap
                 mask = np.zeros((len(g_idx), len(cells), CUT_SLOTS), np.int64)
                 mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1)
                 offsets[group[g_idx], side] = rows_total + np.arange(len(g_idx)) * len(cells)
@@ -520,13 +521,15 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
 
 
 def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps: float, seed: int,
-                  rays: int = _BURIED_RAYS) -> np.ndarray:
+                  rays: int = _BURIED_RAYS, min_area: float = 0.0) -> np.ndarray:
     """(T, 2) bool: the side's centroid sees mostly back faces (it lies inside other geometry:
     Sponza's overlapping solids hold half of its surface), by `rays` cosine rays; such sides
-    cluster apart from visible ones, whose mean they would otherwise darken."""
+    cluster apart from visible ones, whose mean they would otherwise darken. Triangles of at
+    most `min_area` (degenerate at the requested spacing: `_DEGENERATE_AREA`) are left out: their
+    normal is rounding noise."""
     t_count = len(tris)
     out = np.zeros((t_count, 2), bool)
-    rows = np.nonzero((areas > 0) & ~emissive)[0]
+    rows = np.nonzero((areas > min_area) & ~emissive)[0]
     sides = [(rows, 0), (rows[double[rows]], 1)]
     local = cosine_directions(rays)
     # one angle per (triangle, side) drawn for every triangle, so that a side's rays do not depend

@@ -14,6 +14,7 @@ out vec3 v_position;
 out vec2 v_bary;
 flat out int v_probe;
 flat out int v_triangle;     // from gl_VertexID: gl_PrimitiveID is unreliable on some drivers
+flat out int v_tile;         // this instance's atlas tile (probe - probe_base) * 6 + face
 out float gl_ClipDistance[4];
 
 void main() {
@@ -39,4 +40,5 @@ void main() {
     v_bary = vec2(corner == 1 ? 1.0 : 0.0, corner == 2 ? 1.0 : 0.0);
     v_probe = probe;
     v_triangle = gl_VertexID / 3;
+    v_tile = tile;
 }

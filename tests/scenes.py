@@ -97,6 +97,29 @@ def cornell_room(point_light: bool = True, panel_radiance: float = 10.0) -> Scen
     return make_scene(parts, lights)
 
 
+def back_to_back_panel(x: float = 0.31, y=(0.13, 1.41), z=(-0.83, 0.03)) -> tuple[np.ndarray, np.ndarray]:
+    """A panel in the plane X = x modelled as two single-sided quads back to back (as level
+    editors leave touching brushes): (2, 3, 3) facing +X and (2, 3, 3) facing -X, split along
+    the other diagonal, so that the two coincide everywhere but share no triangle."""
+    q = np.array([[x, y[0], z[0]], [x, y[1], z[0]], [x, y[1], z[1]], [x, y[0], z[1]]], float)
+    plus = quad_triangles(q)
+    minus = quad_triangles(q[[1, 2, 3, 0]])[:, ::-1]
+    return plus, minus
+
+
+def panel_room(angle: float = 0.37) -> Scene:
+    """cornell_room with a back_to_back_panel standing in it (clear of the blocks), the whole
+    scene turned by `angle` about Y so that the panel's plane is not axis-aligned: which of its
+    two coincident faces a ray reports was then float rounding, so the scene's scale (issue 15)."""
+    base = cornell_room()
+    white = Material("white", base_color=np.full(3, 0.73))
+    plus, minus = back_to_back_panel()
+    parts = [(base.triangles[base.material_index == i], m) for i, m in enumerate(base.materials)]
+    scene = make_scene(parts + [(plus, white), (minus, white)], lights=base.lights)
+    c, s = np.cos(angle), np.sin(angle)
+    return transform_scene(scene, rotation=np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]))
+
+
 def two_rooms(wall_thickness: float = 0.02, lit: str = "left") -> Scene:
     """Two sealed 2 x 2 x 2 m rooms side by side along X, separated by a wall of the given
     thickness (0: one double-sided quad). Only one room has a ceiling panel."""

@@ -8,6 +8,7 @@ from renderer.capture import CubeAtlas, CubeProjector
 from renderer.gpu import ShaderError, preprocess
 from renderer.lattice import lattice_barycentrics, lattice_index, lattice_size, lattice_weights
 from renderer.raycast import RayCaster
+from renderer.scene_types import Material
 from renderer.settings import BakeSettings
 from renderer.sh import cube_directions, project_cube_numpy
 
@@ -173,6 +174,73 @@ def test_embree_and_gl_ray_queries_agree(gpu, rng):
     # bounded and any-hit queries
     a, b = gl.trace(origins, dirs, 1e-3, 0.5, any_hit=True), cpu.trace(origins, dirs, 1e-3, 0.5, any_hit=True)
     assert (a.hit == b.hit).mean() > 0.999
+
+
+@pytest.mark.parametrize("scale,offset", [(1.0, 0.0), (1e-3, 0.0), (1e3, 0.0), (7.3, 0.0), (1.0, 1e4), (1e3, 1e5)])
+def test_coincident_faces_facing_apart_the_front_face_wins(gpu, rng, scale, offset):
+    """A panel of two single-sided faces back to back (scenes.back_to_back_panel, turned so its
+    plane is not axis-aligned): both ray casters report the face that faces the ray, from either
+    side, at any scale and offset (issue 15: Embree reported the back face for 96% of the rays
+    and which ones depended on rounding); a back face with no twin is still reported."""
+    from renderer.raycast import EmbreeRayCaster
+    from tests import scenes
+
+    plus, minus = scenes.back_to_back_panel(x=0.0, y=(-0.6, 0.7), z=(-0.45, 0.5))
+    lone = scenes.quad_triangles(np.array([[0.5, -0.5, 1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, 1.0],
+                                           [-0.5, -0.5, 1.0]]))   # faces +Z, nothing behind it
+    c, s = np.cos(0.37), np.sin(0.37)
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    tris = np.concatenate([plus, minus, lone]) @ rot.T * scale
+    n = 1000
+    target = np.stack([np.zeros(n), rng.uniform(-0.5, 0.6, n), rng.uniform(-0.35, 0.4, n)], axis=1)
+    side = np.where(np.arange(n) < n // 2, -1.0, 1.0)          # rays from -X, then from +X
+    start = target + side[:, None] * rng.uniform([0.2, -0.3, -0.3], [0.8, 0.3, 0.3], (n, 3)) * [1, 0.2, 0.2]
+    start, target = start @ rot.T * scale, target @ rot.T * scale
+    d = (target - start) / np.linalg.norm(target - start, axis=1, keepdims=True)
+    # far from the origin the bake traces in its local frame (world - the scene's centre, in float64)
+    local = (tris + offset).reshape(-1, 3).mean(axis=0) - offset
+    casters = [RayCaster(gpu, tris - local)]
+    try:
+        casters.append(EmbreeRayCaster(tris - local))
+    except ImportError:   # embreex is optional: the GL caster alone
+        pass
+    for caster in casters:
+        hits = caster.trace(start - local, d)
+        assert hits.hit.all()
+        facing = np.where(side < 0, 2, 0)                   # -X rays see the -X face (triangles 2, 3)
+        assert ((hits.triangle == facing) | (hits.triangle == facing + 1)).all(), type(caster).__name__
+        assert not hits.back.any()
+        np.testing.assert_allclose(hits.t, np.linalg.norm(target - start, axis=1), rtol=1e-4)
+        # the lone quad seen from behind is a back face
+        back = caster.trace(np.array([[0.3, 0.0, 0.6]]) @ rot.T * scale - local, np.array([[0.0, 0.0, 1.0]]) @ rot.T)
+        assert back.triangle[0] in (4, 5) and back.back[0], type(caster).__name__
+
+
+def test_rasterised_capture_back_faces_lose_ties_in_a_large_atlas(gpu, rng):
+    """The back-to-back panel rasterised into a 128-probe atlas: every texel that sees the panel
+    shows the face that faces the probe (its cache value), none the other's black back face. The
+    interpolated distance erred by ~3e-5 of itself over a large atlas on llvmpipe, more than the
+    back faces' depth bias; the texel ray's distance to the triangle's plane does not."""
+    from renderer.capture import ProbeCapture
+    from renderer.transport import build_surface_cache
+    from tests import scenes
+
+    plus, minus = scenes.back_to_back_panel(x=0.0, y=(-0.6, 0.7), z=(-0.45, 0.5))
+    c, s = np.cos(0.37), np.sin(0.37)
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    scene = scenes.make_scene([(np.concatenate([plus, minus]) @ rot.T, Material("white"))])
+    cache = build_surface_cache(scene, scene.triangles, BakeSettings.from_preset("draft"), diagonal=1.6)
+    res, batch = 16, 128
+    capture = ProbeCapture(gpu, scene.triangles, cache, res, batch, 8, 8.0, np.zeros(3))
+    capture.set_cache_radiance(np.ones((cache.size, 3)))     # front faces 1; the single-sided backs 0
+    side = np.where(np.arange(batch) % 2 == 0, -1.0, 1.0)
+    probes = np.stack([side * rng.uniform(0.2, 0.6, batch), rng.uniform(-0.3, 0.3, batch),
+                       rng.uniform(-0.3, 0.3, batch)], axis=1) @ rot.T
+    capture.render(probes)
+    cubes = capture.atlas.read_cubes(batch)
+    seen = cubes[..., 3] > 0
+    assert seen.sum() > 1000
+    assert (cubes[..., 0][seen] > 0.5).all(), int((cubes[..., 0][seen] <= 0.5).sum())
 
 
 def test_context_owner_releases_every_resource_kind(new_gpu_context):

@@ -4,9 +4,12 @@ the world origin (a small case of bench/stability.py's sweep, through the same f
 import numpy as np
 import pytest
 
-from bench.stability import bake_case, compare, room_with_blocks_case, two_rooms_case
+from bench.stability import bake_case, compare, panel_room_case, room_with_blocks_case, two_rooms_case
 
-CASES = {"room_with_blocks": room_with_blocks_case, "two_rooms": two_rooms_case}
+# panel_room reproduces godot_zdm2's root cause: coincident faces facing apart, of which the ray
+# tracer reported one or the other by rounding (before the fix: 4.4e-2 SH, 8e-2 irradiance and a
+# state flip at 1e-3x and at 1e3x)
+CASES = {"room_with_blocks": room_with_blocks_case, "two_rooms": two_rooms_case, "panel_room": panel_room_case}
 TRANSFORMS = [(1e-3, (0.0, 0.0, 0.0)), (1e3, (0.0, 0.0, 0.0)), (1.0, (8e3, -2e3, 6e3)), (1.0, (1e4, -3e3, 7e3))]
 
 

@@ -6,6 +6,13 @@ layout(std430, binding = BVH_TRIS_BINDING) readonly buffer BvhTris { vec4 bvh_tr
 
 uniform int bvh_leaf_count;   // power of two
 const int BVH_LEAF_SIZE = 4;
+// Closest hits: coincident faces facing apart tie (which one wins was float rounding, so the
+// scene's scale and position: issue 15). A front face up to bvh_tie (along its normal; the
+// caster's tie_distance, relative to the scene's extent) behind a back-face hit wins, as in
+// renderer/raycast.py's Embree caster; grazing faces count at most BVH_TIE_GRAZING x bvh_tie
+// along the ray.
+uniform float bvh_tie;
+const float BVH_TIE_GRAZING = 20.0;
 
 struct Hit {
     float t;
@@ -43,7 +50,8 @@ bool ray_triangle(vec3 origin, vec3 dir, vec3 v0, vec3 e1, vec3 e2, float t_min,
     return t > t_min && t < t_max;
 }
 
-// any_hit: stop at the first hit (shadow rays); otherwise the closest hit.
+// any_hit: stop at the first hit (shadow rays); otherwise the closest hit, ordered by
+// t less (front faces only) bvh_tie / |dir . n| (see bvh_tie).
 // Stackless traversal of the complete heap-layout tree: after a node is done (missed, or a
 // leaf tested) go to its right sibling, or up until a left child is found.
 Hit trace_ray(vec3 origin, vec3 dir, float t_min, float t_max, bool any_hit) {
@@ -52,9 +60,13 @@ Hit trace_ray(vec3 origin, vec3 dir, float t_min, float t_max, bool any_hit) {
     int first_leaf = bvh_leaf_count - 1;
     int node = 0;
     float t_near;
+    float dir_length = length(dir);
+    float slack = any_hit ? 0.0 : BVH_TIE_GRAZING * bvh_tie / max(dir_length, 1e-30);
+    float key = t_max;          // the best hit's order key
+    float limit = t_max;        // no candidate beyond this can win
     while (true) {
         bool descend = bvh_slab(bvh_nodes[2 * node].xyz, bvh_nodes[2 * node + 1].xyz, origin, inv_dir,
-                                hit.t, t_near);
+                                limit, t_near);
         if (descend && node < first_leaf) {
             node = 2 * node + 1;
             continue;
@@ -66,10 +78,20 @@ Hit trace_ray(vec3 origin, vec3 dir, float t_min, float t_max, bool any_hit) {
                 if (a.w < 0.0) continue;
                 float t, u, v;
                 bool back;
-                if (ray_triangle(origin, dir, a.xyz, bvh_tris[3 * (base + k) + 1].xyz,
-                                 bvh_tris[3 * (base + k) + 2].xyz, t_min, hit.t, t, u, v, back)) {
-                    hit = Hit(t, u, v, int(a.w), back);
-                    if (any_hit) return hit;
+                vec3 e1 = bvh_tris[3 * (base + k) + 1].xyz;
+                vec3 e2 = bvh_tris[3 * (base + k) + 2].xyz;
+                if (ray_triangle(origin, dir, a.xyz, e1, e2, t_min, limit, t, u, v, back)) {
+                    if (any_hit) return Hit(t, u, v, int(a.w), back);
+                    float order = t;
+                    if (!back) {
+                        float c = abs(dot(dir, normalize(cross(e1, e2))));
+                        order -= bvh_tie / max(c, dir_length / BVH_TIE_GRAZING);
+                    }
+                    if (order < key) {
+                        hit = Hit(t, u, v, int(a.w), back);
+                        key = order;
+                        limit = min(t_max, key + slack);
+                    }
                 }
             }
         }
