@@ -115,7 +115,7 @@ def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_t
         p = pts[start:start + chunk]
         o = np.repeat(p, ENCLOSURE_RAYS, axis=0)
         d = np.tile(dirs, (len(p), 1))
-        hits = caster.trace(o, d, t_min=0.0, t_max=reach)
+        hits = caster.trace(o, d, t_min=0.0, t_max=reach, ties="back")   # an inside test (renderer/raycast.py)
         h = hits.hit.reshape(len(p), ENCLOSURE_RAYS)
         b = (hits.hit & hits.back).reshape(len(p), ENCLOSURE_RAYS)
         hit[start:start + len(p)] = h.mean(axis=1)

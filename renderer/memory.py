@@ -20,7 +20,8 @@ from .settings import BakeSettings
 MIB = 1 << 20
 BASE_BYTES = 480 * MIB             # interpreter, numpy/scipy, GL context, Embree, shaders, and what glibc's
 #   per-thread malloc arenas keep after frees (the same small bake peaked at 390-880 MiB from run to run)
-PER_TRIANGLE_BYTES = 2_600         # scene arrays, local copies, BVH / Embree, GL buffers, per-triangle tables
+PER_TRIANGLE_BYTES = 3_000         # scene arrays, local copies, BVH / Embree (+ its two tie copies, ~180 B each:
+#   renderer/raycast.py), GL buffers, per-triangle tables
 PER_CACHE_POINT_BYTES = 600        # position, normal, albedo, emission, radiance, lookups, bounce vectors
 GATHER_BYTES_PER_RAY = 80          # per cache point and gather ray: compact records + CSR blocks + the stacked matrix
 CHUNK_TRANSIENT_BYTES = 300 * MIB  # one chunk of ~1-2M rays (origins, directions, hits, lookups), any stage

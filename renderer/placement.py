@@ -36,7 +36,9 @@ down reports the block's bottom (a back face) at one scale and the floor (a fron
 another. Escaping through that bottom lands under the floor and fails the neighbour test, so
 a single "nearest back face" made the probe relocated at one scale and invalid at another.
 Trying the next nearest faces of other orientations (RELOCATION_TRIES) makes the state depend
-on whether an escape exists, not on which of two coincident faces a ray reports.
+on whether an escape exists, not on which of two coincident faces a ray reports. The inside
+test's rays also break such ties one way at every scale: the back face wins (ties="back",
+renderer/raycast.py), so a probe inside a cabinet standing against a wall is inside the cabinet.
 """
 
 from __future__ import annotations
@@ -153,7 +155,8 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
 
     def test_chunk(points_local: np.ndarray, generator: np.random.Generator, keep: bool):
         o, d = probe_rays(points_local, rays, generator)
-        hits = caster.trace(o, d, t_min=eps)
+        # an inside test: a back face wins a tie with a coincident front face (renderer/raycast.py)
+        hits = caster.trace(o, d, t_min=eps, ties="back")
         hit_tri = np.where(hits.hit, hits.triangle, 0)
         back = (hits.hit & hits.back).reshape(-1, rays)
         back_single = (hits.hit & hits.back & ~two_sided[hit_tri]).reshape(-1, rays)

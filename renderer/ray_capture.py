@@ -112,6 +112,7 @@ class RayCapture:
             self.caster.tris.bind_to_storage_buffer(9)
             prog["bvh_leaf_count"] = self.caster.leaf_count
             prog["bvh_tie"] = self.caster.tie
+            prog["bvh_tie_back"] = 0     # what a texel sees: the front face wins ties
             self.caster.rays_traced += count * len(self.directions)
         else:
             self.hits.write(self.trace_texels(positions).tobytes())

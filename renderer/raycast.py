@@ -18,13 +18,18 @@ from .bvh import build_bvh
 from .gpu import GpuContext
 
 _CHUNK = 1 << 20
-# Coincident faces facing apart (a block standing on a floor, two touching brushes, a panel
-# modelled as two single-sided faces back to back) tie: which one a ray reports was decided by
-# float rounding, so by the scene's scale and position (issue 15). A front face up to this
-# fraction of the scene's extent (its largest side) behind a back-face hit wins, as the
-# rasteriser lets back faces lose depth ties: ~30 float32 steps of the local frame's largest
+# Coincident faces facing apart (a block standing on a floor, a cabinet against a wall, two
+# touching brushes, a panel modelled as two single-sided faces back to back) tie: which one a
+# ray reported was decided by float rounding, so by the scene's scale and position (issue 15).
+# Closest hits break the tie by facing, within this fraction of the scene's extent (its largest
+# side) along the winning face's normal: ~30 float32 steps of the local frame's largest
 # coordinate, far below the ray offset (2e-5 x the diagonal) and any cell or cache spacing.
+# ties="front" (what a ray sees: the gather, the capture; as the rasteriser lets back faces
+# lose depth ties): the front face wins. ties="back" (inside tests: classification, buried
+# sides, enclosures; a ray from inside a cabinet standing against a wall is inside the cabinet,
+# although the wall's front face lies on the cabinet's back face): the back face wins.
 TIE_FRACTION = 1e-6
+TIES = ("front", "back")
 _LOCAL_SIZE = 64
 
 
@@ -52,6 +57,11 @@ def tie_distance(triangles: np.ndarray) -> float:
     return float(TIE_FRACTION * (pts.max(axis=0) - pts.min(axis=0)).max())
 
 
+def _check_ties(ties: str) -> None:
+    if ties not in TIES:
+        raise ValueError(f"ties must be one of {', '.join(TIES)}, got {ties!r}")
+
+
 class RayCaster:
     """Holds the scene's BVH on the GPU of a GpuContext."""
 
@@ -67,8 +77,10 @@ class RayCaster:
         self.rays_traced = 0
 
     def trace(self, origins: np.ndarray, directions: np.ndarray, t_min: float | np.ndarray = 0.0,
-              t_max: float | np.ndarray = 3e38, any_hit: bool = False) -> RayHits:
-        """origins, directions : (N, 3); directions need not be unit (t is then in their units)."""
+              t_max: float | np.ndarray = 3e38, any_hit: bool = False, ties: str = "front") -> RayHits:
+        """origins, directions : (N, 3); directions need not be unit (t is then in their units).
+        ties: which of two coincident faces facing apart a closest hit reports (TIE_FRACTION)."""
+        _check_ties(ties)
         origins = np.asarray(origins, np.float32).reshape(-1, 3)
         directions = np.asarray(directions, np.float32).reshape(-1, 3)
         n = len(origins)
@@ -77,8 +89,9 @@ class RayCaster:
         out = np.empty((n, 4), np.float32)
         program = self.gpu.compute("raycast.comp", ANY_HIT=int(any_hit))
         program["bvh_leaf_count"] = self.leaf_count
-        if "bvh_tie" in program:
+        if not any_hit:
             program["bvh_tie"] = self.tie
+            program["bvh_tie_back"] = int(ties == "back")
         self.nodes.bind_to_storage_buffer(0)
         self.tris.bind_to_storage_buffer(1)
         self.rays.bind_to_storage_buffer(2)
@@ -102,10 +115,11 @@ class RayCaster:
 
 
 class EmbreeRayCaster:
-    """The same queries through Embree on the CPU (closest hit and occlusion). Closest hits
-    break ties between coincident faces the way the GL caster does (`TIE_FRACTION`): a back
-    face hit is re-traced in a copy of the scene with every triangle moved `tie` along its
-    normal, and a front face found there up to the hit replaces it."""
+    """The same queries through Embree on the CPU (closest hit and occlusion). Ties between
+    coincident faces facing apart (TIE_FRACTION): a hit of the losing facing is traced again,
+    up to the hit, in a copy of the scene with every triangle moved `tie` along (ties="front")
+    or against ("back") its normal, where faces of the winning facing come nearer; what it
+    finds there of that facing replaces the hit (each copy is built on first use)."""
 
     def __init__(self, triangles: np.ndarray) -> None:
         from embreex import rtcore_scene
@@ -119,15 +133,26 @@ class EmbreeRayCaster:
         length = np.linalg.norm(n, axis=1, keepdims=True)
         self.unit_normals = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
         self.tie = tie_distance(tris)
-        self.front_scene = None
-        if len(tris):
-            self.front_scene = rtcore_scene.EmbreeScene()
-            shifted = (tris.astype(np.float64) + self.unit_normals[:, None, :] * self.tie).astype(np.float32)
-            self.front_mesh = TriangleMesh(self.front_scene, np.ascontiguousarray(shifted))
+        self._triangles = tris
+        self._moved: dict[float, tuple] = {}
         self.rays_traced = 0
 
+    def _moved_scene(self, sign: float):
+        """The Embree scene of the triangles moved sign x tie along their unit normals."""
+        if sign not in self._moved:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            scene = rtcore_scene.EmbreeScene()
+            moved = self._triangles.astype(np.float64) + sign * self.tie * self.unit_normals[:, None, :]
+            self._moved[sign] = (scene, TriangleMesh(scene, np.ascontiguousarray(moved.astype(np.float32))))
+        return self._moved[sign][0]
+
     def trace(self, origins: np.ndarray, directions: np.ndarray, t_min: float | np.ndarray = 0.0,
-              t_max: float | np.ndarray = 3e38, any_hit: bool = False) -> RayHits:
+              t_max: float | np.ndarray = 3e38, any_hit: bool = False, ties: str = "front") -> RayHits:
+        """origins, directions : (N, 3); directions need not be unit (t is then in their units).
+        ties: which of two coincident faces facing apart a closest hit reports (TIE_FRACTION)."""
+        _check_ties(ties)
         directions = np.asarray(directions, np.float64).reshape(-1, 3)
         n = len(directions)
         t_min = np.broadcast_to(np.asarray(t_min, np.float64), (n,))
@@ -159,30 +184,31 @@ class EmbreeRayCaster:
         back = np.zeros(n, bool)
         if not any_hit:
             back[hit] = np.einsum("ij,ij->i", directions[hit], self.normals[triangle[hit]]) > 0
-            self._front_wins_ties(start, dirs32, directions, t_min, triangle, back, t, u, v)
+            self._break_ties(ties == "back", start, dirs32, directions, t_min, triangle, back, t, u, v)
         return RayHits(triangle, back, t, u, v)
 
-    def _front_wins_ties(self, start, dirs32, directions, t_min, triangle, back, t, u, v) -> None:
-        """Back-face hits: a front face within `tie` (along its normal) behind the hit wins
-        (coincident opposite faces: which one Embree reports is decided by rounding)."""
-        rows = np.nonzero(back)[0]
-        if not len(rows) or self.front_scene is None:
+    def _break_ties(self, prefer_back: bool, start, dirs32, directions, t_min, triangle, back, t, u, v) -> None:
+        """Hits of the losing facing: a face of the winning facing within `tie` (along its normal)
+        behind the hit replaces it (the arrays are updated in place)."""
+        rows = np.nonzero((triangle >= 0) & (back != prefer_back))[0]
+        if not len(rows):
             return
+        scene = self._moved_scene(-1.0 if prefer_back else 1.0)
         span = np.maximum(t[rows].astype(np.float64) - t_min[rows], 0.0).astype(np.float32)
         for lo in range(0, len(rows), _CHUNK * 4):
             r = rows[lo:lo + _CHUNK * 4]
-            res = self.front_scene.run(start[r], dirs32[r], dists=span[lo:lo + _CHUNK * 4].copy(), output=1)
+            res = scene.run(start[r], dirs32[r], dists=span[lo:lo + _CHUNK * 4].copy(), output=1)
             prim = np.asarray(res["primID"], np.int64)
             found = (np.asarray(res["geomID"]) >= 0) & (prim >= 0)
             cos = np.zeros(len(r))
             cos[found] = np.einsum("ij,ij->i", directions[r[found]], self.unit_normals[prim[found]])
-            front = found & (cos < 0)
-            k = r[front]
-            triangle[k] = prim[front]
-            back[k] = False
-            # the distance to the face itself (the copy sits `tie` nearer along its normal)
-            t[k] = (np.asarray(res["tfar"])[front] + t_min[k] + self.tie / -cos[front]).astype(np.float32)
-            u[k], v[k] = np.asarray(res["u"])[front], np.asarray(res["v"])[front]
+            wins = found & ((cos > 0) if prefer_back else (cos < 0))
+            k = r[wins]
+            triangle[k] = prim[wins]
+            back[k] = prefer_back
+            # the distance to the face itself (its copy sits `tie` along the normal nearer)
+            t[k] = (np.asarray(res["tfar"])[wins] + t_min[k] + self.tie / np.abs(cos[wins])).astype(np.float32)
+            u[k], v[k] = np.asarray(res["u"])[wins], np.asarray(res["v"])[wins]
 
 
 def make_ray_caster(gpu: GpuContext, triangles: np.ndarray, backend: str = "auto"):

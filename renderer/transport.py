@@ -18,11 +18,14 @@ the probes add exactly (renderer/emitters.py); dimmer emitters beyond the budget
 "gathered": their emission is part of X and is found by rays and rasterisation.
 
 Tolerances (issue 15): lengths are relative to the cache spacing (scene diagonal /
-cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, cluster cells, which are counted from the
-scene's centre, not the world origin) or to the scene (`eps`, the caller's ray offset: 2e-5 x the
-diagonal); _SHRINK is barycentric; shadow rays stop 1e-4 (emitters) or 1e-6 (lights) of their
-length short of the target; positions are in the local frame (world - the scene's centre).
-Random numbers come from the stage's generator or from hashes of indices, never coordinates.
+cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, CUT_SNAP, cluster cells, which are counted
+from the scene's centre, not the world origin) or to the scene (`eps`, the caller's ray offset:
+2e-5 x the diagonal; the ray casters' tie distance, renderer/raycast.py); areas to the spacing
+squared (_DEGENERATE_AREA); _SHRINK is barycentric; shadow rays stop 1e-4 (emitters) or 1e-6
+(lights) of their length short of the target; positions are in the local frame (world - the
+scene's centre). Random numbers come from the stage's generator or from hashes of indices,
+never coordinates. Coincident faces facing apart: the gather sees the front face, the buried
+test counts the back face (`ties` in renderer/raycast.py).
 """
 
 from __future__ import annotations
@@ -549,7 +552,8 @@ def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps
         for start in range(0, len(r), step):   # chunked: memory and cancellation
             checkpoint()
             part = slice(start, start + step)
-            hits = caster.trace(np.repeat(o[part], rays, axis=0), d[part].reshape(-1, 3), t_min=eps)
+            # an inside test: a back face wins a tie with a coincident front face (renderer/raycast.py)
+            hits = caster.trace(np.repeat(o[part], rays, axis=0), d[part].reshape(-1, 3), t_min=eps, ties="back")
             out[r[part], side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
     return out
 

@@ -181,7 +181,8 @@ def test_coincident_faces_facing_apart_the_front_face_wins(gpu, rng, scale, offs
     """A panel of two single-sided faces back to back (scenes.back_to_back_panel, turned so its
     plane is not axis-aligned): both ray casters report the face that faces the ray, from either
     side, at any scale and offset (issue 15: Embree reported the back face for 96% of the rays
-    and which ones depended on rounding); a back face with no twin is still reported."""
+    and which ones depended on rounding), and with ties="back" (inside tests) the other one; a
+    back face with no twin is still reported."""
     from renderer.raycast import EmbreeRayCaster
     from tests import scenes
 
@@ -211,6 +212,10 @@ def test_coincident_faces_facing_apart_the_front_face_wins(gpu, rng, scale, offs
         assert ((hits.triangle == facing) | (hits.triangle == facing + 1)).all(), type(caster).__name__
         assert not hits.back.any()
         np.testing.assert_allclose(hits.t, np.linalg.norm(target - start, axis=1), rtol=1e-4)
+        inside = caster.trace(start - local, d, ties="back")
+        assert ((inside.triangle == 2 - facing) | (inside.triangle == 3 - facing)).all(), type(caster).__name__
+        assert inside.back.all()
+        np.testing.assert_allclose(inside.t, hits.t, rtol=1e-4)
         # the lone quad seen from behind is a back face
         back = caster.trace(np.array([[0.3, 0.0, 0.6]]) @ rot.T * scale - local, np.array([[0.0, 0.0, 1.0]]) @ rot.T)
         assert back.triangle[0] in (4, 5) and back.back[0], type(caster).__name__

@@ -6,12 +6,13 @@ layout(std430, binding = BVH_TRIS_BINDING) readonly buffer BvhTris { vec4 bvh_tr
 
 uniform int bvh_leaf_count;   // power of two
 const int BVH_LEAF_SIZE = 4;
-// Closest hits: coincident faces facing apart tie (which one wins was float rounding, so the
-// scene's scale and position: issue 15). A front face up to bvh_tie (along its normal; the
-// caster's tie_distance, relative to the scene's extent) behind a back-face hit wins, as in
-// renderer/raycast.py's Embree caster; grazing faces count at most BVH_TIE_GRAZING x bvh_tie
-// along the ray.
+// Closest hits: coincident faces facing apart tie (which one won was float rounding, so the
+// scene's scale and position: issue 15). A face of the preferred facing (front; back when
+// bvh_tie_back != 0) up to bvh_tie (along its normal; the caster's tie_distance, relative to the
+// scene's extent) behind the nearest hit wins, as renderer/raycast.py's Embree caster breaks
+// ties; grazing faces count at most BVH_TIE_GRAZING x bvh_tie along the ray.
 uniform float bvh_tie;
+uniform int bvh_tie_back;
 const float BVH_TIE_GRAZING = 20.0;
 
 struct Hit {
@@ -51,7 +52,7 @@ bool ray_triangle(vec3 origin, vec3 dir, vec3 v0, vec3 e1, vec3 e2, float t_min,
 }
 
 // any_hit: stop at the first hit (shadow rays); otherwise the closest hit, ordered by
-// t less (front faces only) bvh_tie / |dir . n| (see bvh_tie).
+// t less (preferred facing only) bvh_tie / |dir . n| (see bvh_tie).
 // Stackless traversal of the complete heap-layout tree: after a node is done (missed, or a
 // leaf tested) go to its right sibling, or up until a left child is found.
 Hit trace_ray(vec3 origin, vec3 dir, float t_min, float t_max, bool any_hit) {
@@ -83,7 +84,7 @@ Hit trace_ray(vec3 origin, vec3 dir, float t_min, float t_max, bool any_hit) {
                 if (ray_triangle(origin, dir, a.xyz, e1, e2, t_min, limit, t, u, v, back)) {
                     if (any_hit) return Hit(t, u, v, int(a.w), back);
                     float order = t;
-                    if (!back) {
+                    if (back == (bvh_tie_back != 0)) {
                         float c = abs(dot(dir, normalize(cross(e1, e2))));
                         order -= bvh_tie / max(c, dir_length / BVH_TIE_GRAZING);
                     }
