@@ -435,8 +435,10 @@ def refresh_cache_emission(scene: Scene, triangles_local: np.ndarray, cache: Sur
 
 
 CUT_LIFT = 0.02   # x cache spacing: the edge rays of `lattice_cuts` run this far above the surface
-CUT_SNAP = 1e-3   # x cache spacing: the edge rays skip this much at either end; cell vertices this
-                  # close to a cut's plane count on its + side (a wall through a vertex: rounding decided)
+CUT_SNAP = 1e-3   # x cache spacing: the edge rays skip this much at either end, and a cut's plane is
+                  # stored this much behind the surface, so that cell vertices and hits on the surface
+                  # (a wall through a vertex, a texel ray along a wall's foot) are on its + side, not
+                  # on whichever side rounding put them
 CUT_SLOTS = 6     # cut planes per lattice cell: each of its 3 edges traced from both ends
 
 
@@ -505,10 +507,10 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                 n = face_n[cutter]
                 plane = np.zeros((len(g_idx), len(cells), CUT_SLOTS, 4))
                 plane[gi, ci, ei, :3] = n
-                # the hit triangle's own plane (float64), not the float32 hit point's
-                plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, triangles_local[cutter, 0])
+                # the hit triangle's own plane (float64, not the float32 hit point's), CUT_SNAP behind it
+                plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, triangles_local[cutter, 0]) + snap
                 x = cache.position[vert[g_idx[gi], ci]]                # (K, 3, 3) the cell's vertices
-                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > -snap
+                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > 0
                 mask = np.zeros((len(g_idx), len(cells), CUT_SLOTS), np.int64)
                 mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1)
                 offsets[group[g_idx], side] = rows_total + np.arange(len(g_idx)) * len(cells)
