@@ -278,6 +278,7 @@ def main(argv=None) -> int:
             cases.append(large)
     results = []
     start = time.perf_counter()
+    load_before = os.getloadavg()
     with tempfile.TemporaryDirectory() as tmp:
         for case in cases:
             results.append(run_case(case, sweep, Path(tmp)))
@@ -291,7 +292,10 @@ def main(argv=None) -> int:
            "metrics": {"sh_rel_max": "max |L - L_ref| / max |L_ref| over captured probes, 9 coefficients, RGB",
                        "irr_rel_max": "max |E - E_ref| / max |E_ref| over receivers (sample_irradiance, GPU path)",
                        "position_rel_max": "max capture-point distance (mapped back) / smallest cell"},
-           "worst": worst, "seconds": round(time.perf_counter() - start, 1), "scenes": results}
+           "worst": worst, "seconds": round(time.perf_counter() - start, 1),
+           # the bake seconds are those of a machine shared with other jobs when this is high
+           "load_average_1min": {"start": round(load_before[0], 2), "end": round(os.getloadavg()[0], 2)},
+           "scenes": results}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"worst: {worst}; wrote {args.out}")
