@@ -49,7 +49,9 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport1+capture2"  # capture2: ray-traced capture, preset budgets
+RENDERER_VERSION = f"{__version__}+transport2+capture3"  # capture2: ray-traced capture, preset budgets;
+# transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
+# surface, rasterised texel distances to the plane (issue 15)
 
 ProgressFn = Callable[[float, str], None]
 

@@ -28,7 +28,7 @@ from .settings import BakeSettings
 from .transport import ClusterMembers, SurfaceCache
 
 STATE_FILE = "transport_state.npz"
-STATE_VERSION = 1
+STATE_VERSION = 2   # 2: cut planes stored CUT_SNAP behind the surface, ties broken by facing (issue 15)
 # settings that change only light, never geometry-derived state: they may differ in a relight
 LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analytic_emitters_max",
                        "shadow_ray_budget", "bounce_tolerance", "max_bounces", "include_punctual_direct",
