@@ -112,6 +112,8 @@ class RayCapture:
             caster.nodes.bind_to_storage_buffer(8)
             caster.tris.bind_to_storage_buffer(9)
             prog["bvh_leaf_count"] = caster.leaf_count
+            prog["bvh_tie"] = caster.tie
+            prog["bvh_tie_back"] = 0     # what a texel sees: the front face wins ties
             caster.rays_traced += count * len(self.directions)
         else:
             assert self.hits is not None  # made when rays are traced on the CPU
