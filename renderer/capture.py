@@ -16,9 +16,32 @@ import math
 import moderngl
 import numpy as np
 
+from .cancel import timed_units
 from .gpu import GpuContext
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .transport import SurfaceCache
+
+# bench/capture.py on llvmpipe (2 cores): rasterising costs ~2.8 us per triangle per probe (6 faces,
+# vertex-bound): the first estimate of a draw unit's length (renderer/cancel.py's timed_units)
+RASTER_NS_PER_TRIANGLE = 2800.0
+
+
+def _tile_runs(a: int, b: int, tris: int) -> list[tuple[int, int, int | None]]:
+    """Items [a, b) of the (tile, triangle) sequence [tile * tris + triangle] as draws:
+    (tile, stop_tile, None) for whole tiles [tile, stop_tile), (tile, first, last) for
+    triangles [first, last) of one tile."""
+    runs: list[tuple[int, int, int | None]] = []
+    while a < b:
+        tile, first = divmod(a, tris)
+        if first == 0 and b - a >= tris:
+            whole = (b - a) // tris
+            runs.append((tile, tile + whole, None))
+            a += whole * tris
+        else:
+            last = min(tris, first + b - a)
+            runs.append((tile, first, last))
+            a += last - first
+    return runs
 
 
 def atlas_layout(batch: int, resolution: int) -> tuple[int, int]:
@@ -187,6 +210,7 @@ class ProbeCapture:
         self.near = 1e-6 * self.depth_far
         self.program["near_plane"] = self.near
         self.program["depth_far"] = self.depth_far
+        self.tiles_drawn = 0.0   # (probe, face) tiles rasterised so far, a fraction for a part of one
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -216,8 +240,21 @@ class ProbeCapture:
         self.tri_data.bind_to_storage_buffer(2)
         self.probes.bind_to_storage_buffer(4)
         self.program["probe_base"] = 0
+        # one draw of the batch cannot be interrupted: it is cut into (tile, triangle) units of
+        # about cancel.UNIT_SECONDS, each tile drawn where the whole draw puts it and its
+        # triangles in their order (depth test "<"), so the atlas is the one draw's bit for bit
+        tris = self.vertex_count // 3
         with self.gpu.clip_distances(4):
-            self.vao.render(moderngl.TRIANGLES, vertices=self.vertex_count, instances=count * 6)
+            for a, b in timed_units(count * 6 * tris, RASTER_NS_PER_TRIANGLE * 1e-9 / 6):
+                for tile, first, last in _tile_runs(a, b, tris):
+                    self.program["instance_base"] = tile
+                    if last is None:   # whole tiles [tile, first)
+                        self.vao.render(moderngl.TRIANGLES, vertices=self.vertex_count, instances=first - tile)
+                    else:              # triangles [first, last) of one tile
+                        self.vao.render(moderngl.TRIANGLES, vertices=3 * (last - first), first=3 * first,
+                                        instances=1)
+                ctx.finish()   # GL is asynchronous: the unit's work is done before the next check
+                self.tiles_drawn += (b - a) / tris
         ctx.disable(moderngl.DEPTH_TEST)
 
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

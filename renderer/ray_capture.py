@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .capture import CubeAtlas, CubeProjector, ProbeCapture, SurfaceCacheGpu
+from .cancel import timed_units
+from .capture import RASTER_NS_PER_TRIANGLE, CubeAtlas, CubeProjector, ProbeCapture, SurfaceCacheGpu
 from .gpu import GpuContext
 from .raycast import EmbreeRayCaster, RayCaster
 from .sh import cube_directions
@@ -30,8 +31,8 @@ CAPTURE_METHODS = ("auto", "raster", "rays")
 # bench/capture.py on llvmpipe + Embree (2 cores): rasterising costs ~2.8 us per triangle per
 # probe (6 faces, vertex-bound, whatever the face size) over a fixed cost both methods share
 # (projection, read-back); the texel rays add ~0.6 us per texel (trace, upload, shading). Rays
-# win when triangles x the first exceed 6 R^2 x the second: ~1,300 triangles at R = 32.
-RASTER_NS_PER_TRIANGLE = 2800.0
+# win when triangles x the first exceed 6 R^2 x the second: ~1,300 triangles at R = 32
+# (RASTER_NS_PER_TRIANGLE lives in renderer/capture.py).
 RAY_NS_PER_TEXEL = 600.0
 
 
@@ -78,17 +79,20 @@ class RayCapture:
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=int(self.trace_in_shader))
         # the rasteriser's near plane: nothing closer than this is seen
         self.near = 1e-6 * self.depth_far
+        self.texels_traced = 0   # texel rays traced and shaded so far
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
         self.surface.set_radiance(texel_radiance, valid)
 
-    def trace_texels(self, positions: np.ndarray) -> np.ndarray:
+    def trace_texels(self, positions: np.ndarray, texels: slice | None = None) -> np.ndarray:
         """positions (B, 3) local frame -> (B * 6 R^2, 4) hit records [code, t, u, v] (code int32:
-        triangle, -2 - triangle for a back face, -1 a miss), [probe, face, row, column]."""
+        triangle, -2 - triangle for a back face, -1 a miss), [probe, face, row, column]; `texels`:
+        only those of the B * 6 R^2 (each ray is traced alone: the same records either way)."""
         n_dir = len(self.directions)
-        origins = np.repeat(np.asarray(positions, np.float64), n_dir, axis=0)
-        dirs = np.tile(self.directions, (len(positions), 1))
+        index = np.arange(*(texels or slice(None)).indices(len(positions) * n_dir))
+        origins = np.asarray(positions, np.float64)[index // n_dir]
+        dirs = self.directions[index % n_dir]
         hits = self.caster.trace(origins, dirs, t_min=self.near, t_max=self.depth_far)
         records = np.zeros((len(origins), 4), np.float32)
         code = np.where(hits.hit, np.where(hits.back, -2 - hits.triangle, hits.triangle), -1)
@@ -111,9 +115,7 @@ class RayCapture:
             self.caster.nodes.bind_to_storage_buffer(8)
             self.caster.tris.bind_to_storage_buffer(9)
             prog["bvh_leaf_count"] = self.caster.leaf_count
-            self.caster.rays_traced += count * len(self.directions)
         else:
-            self.hits.write(self.trace_texels(positions).tobytes())
             self.hits.bind_to_storage_buffer(8)
         self.surface.bind()
         self.probes.bind_to_storage_buffer(4)
@@ -125,9 +127,19 @@ class RayCapture:
         for name, value in uniforms.items():
             if name in prog:        # the compiler drops what a variant does not read (near_plane)
                 prog[name] = value
-        groups = (count * len(self.directions) + _LOCAL_SIZE - 1) // _LOCAL_SIZE
-        gx = min(groups, _MAX_GROUPS_X)
-        prog.run(group_x=gx, group_y=(groups + gx - 1) // gx)
+        # one trace + dispatch of the batch cannot be interrupted: texel ranges of about
+        # cancel.UNIT_SECONDS each, every texel traced and shaded alone (the same atlas either way)
+        for a, b in timed_units(count * len(self.directions), RAY_NS_PER_TEXEL * 1e-9):
+            if self.trace_in_shader:
+                self.caster.rays_traced += b - a
+            else:
+                self.hits.write(self.trace_texels(positions, slice(a, b)).tobytes(), offset=a * 16)
+            prog["texel_base"], prog["texel_end"] = a, b
+            groups = (b - a + _LOCAL_SIZE - 1) // _LOCAL_SIZE
+            gx = min(groups, _MAX_GROUPS_X)
+            prog.run(group_x=gx, group_y=(groups + gx - 1) // gx)
+            self.gpu.ctx.finish()   # the unit's work is done before the next check
+            self.texels_traced += b - a
         self.gpu.memory_barrier()
 
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

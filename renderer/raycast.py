@@ -15,9 +15,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bvh import build_bvh
+from .cancel import timed_units
 from .gpu import GpuContext
 
 _CHUNK = 1 << 20
+# first guesses of a ray's cost (2-core CPU; a large scene), for the first of renderer/cancel.py's
+# timed units: every trace is cut into units of about cancel.UNIT_SECONDS, a cancel checked between
+EMBREE_NS_PER_RAY = 1500.0
+GL_NS_PER_RAY = 3000.0
 _LOCAL_SIZE = 64
 
 
@@ -65,8 +70,7 @@ class RayCaster:
         self.tris.bind_to_storage_buffer(1)
         self.rays.bind_to_storage_buffer(2)
         self.hits.bind_to_storage_buffer(3)
-        for start in range(0, n, _CHUNK):
-            stop = min(n, start + _CHUNK)
+        for start, stop in timed_units(n, GL_NS_PER_RAY * 1e-9, most=_CHUNK):
             packed = np.empty((stop - start, 8), np.float32)
             packed[:, 0:3] = origins[start:stop]
             packed[:, 3] = t_min[start:stop]
@@ -114,8 +118,7 @@ class EmbreeRayCaster:
         self.rays_traced += n
         if self.mesh is None or n == 0:
             return RayHits(triangle, np.zeros(n, bool), t, u, v)
-        for lo in range(0, n, _CHUNK * 4):
-            hi = min(n, lo + _CHUNK * 4)
+        for lo, hi in timed_units(n, EMBREE_NS_PER_RAY * 1e-9, most=_CHUNK * 4):   # each ray alone: any cut
             if any_hit:
                 occluded = self.scene.run(start[lo:hi], dirs32[lo:hi], dists=span[lo:hi].copy(), query="OCCLUDED")
                 triangle[lo:hi] = np.where(np.asarray(occluded) >= 0, 0, -1)

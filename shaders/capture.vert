@@ -7,6 +7,7 @@ layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
 
 uniform mat3 face_matrix[6];   // (s_c, t_c, ma) = M_f * r, OpenGL cube-map table (renderer/sh.py)
 uniform int probe_base;        // first probe of this batch
+uniform int instance_base;     // first tile of this draw (a batch may be drawn in several)
 uniform ivec2 tiles;           // atlas tiles per row, rows
 uniform float near_plane;
 
@@ -17,9 +18,9 @@ flat out int v_triangle;     // from gl_VertexID: gl_PrimitiveID is unreliable o
 out float gl_ClipDistance[4];
 
 void main() {
-    int probe = probe_base + gl_InstanceID / 6;
-    int face = gl_InstanceID % 6;
-    int tile = gl_InstanceID;
+    int tile = instance_base + gl_InstanceID;
+    int probe = probe_base + tile / 6;
+    int face = tile % 6;
     vec3 r = in_position - probe_positions[probe].xyz;
     vec3 stm = face_matrix[face] * r;
     float tx = float(tile % tiles.x);

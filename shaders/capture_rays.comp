@@ -27,6 +27,8 @@ layout(rgba32f, binding = 0) writeonly uniform image2D atlas_image;
 uniform int resolution;
 uniform ivec2 tiles;
 uniform int probe_count;
+uniform int texel_base;        // texels [texel_base, texel_end) in this dispatch (a batch may take several)
+uniform int texel_end;
 uniform float near_plane;      // rays start here (the rasteriser's near plane)
 uniform float depth_far;       // nothing is seen beyond (the rasteriser's far plane)
 uniform vec3 environment;      // constant radiance where a texel sees no geometry
@@ -39,8 +41,9 @@ vec4 miss_texel(vec3 direction) {
 
 void main() {
     int per_probe = 6 * resolution * resolution;
-    int texel = int((gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x) * 64u + gl_LocalInvocationID.x);
-    if (texel >= probe_count * per_probe) return;
+    int texel = texel_base + int((gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x) * 64u
+                                 + gl_LocalInvocationID.x);
+    if (texel >= min(texel_end, probe_count * per_probe)) return;
     int probe = texel / per_probe;
     int rem = texel - probe * per_probe;
     int face = rem / (resolution * resolution);
