@@ -34,7 +34,15 @@ from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_capt
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .ray_capture import choose_capture_method, make_probe_capture
 from .raycast import make_ray_caster
-from .relight import TransportState, emitter_key, geometry_key, save_transport_state, state_from_bake
+from .relight import (
+    TransportState,
+    begin_transport_state,
+    discard_transport_state,
+    emitter_key,
+    finish_transport_state,
+    geometry_key,
+    state_from_bake,
+)
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
@@ -138,11 +146,15 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
     stages = _Stages(progress, should_cancel)
     args = (scene, volumes, out_dir, preset, settings, cameras, stages, asset_dir, reuse, max_memory_bytes)
     with cancellation(stages.check):
-        if gpu is not None:
-            with gpu.scope():
-                return _bake_on(gpu, *args)
-        with GpuContext() as own:
-            return _bake_on(own, *args)
+        try:
+            if gpu is not None:
+                with gpu.scope():
+                    return _bake_on(gpu, *args)
+            with GpuContext() as own:
+                return _bake_on(own, *args)
+        except BaseException:
+            discard_transport_state(out_dir)   # a relight state begun after the bounces
+            raise
 
 
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
@@ -275,13 +287,17 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
                                                   s.max_bounces)
             del source
-            if not s.keep_transport_state:   # the gather matrix is the transport's largest allocation;
-                transfer = None              # relight's state keeps it until the write stage
         else:  # nothing emits: every probe is black, skip the gather and the bounces
             gather_rays, radiance = 0, np.zeros((cache.size, 3))
             convergence = {"bounces": 0, "last_relative_change": 0.0, "convergence_ratio": 0.0,
                            "tail_added": False, "converged": True,
                            "skipped": "no light: no emissive material, punctual light or environment"}
+        state_file = None
+        if s.keep_transport_state:   # relight's state, written now: the gather matrix (the transport's
+            #   largest allocation) is freed before the capture; the probes' emitter SH are added at the end
+            state_file = begin_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key,
+                                                                        e_emit, emit_stats))
+        transfer = None
         if lit and not convergence.get("converged", True):
             warnings.append({
                 "setting": "max_bounces", "value": s.max_bounces,
@@ -426,9 +442,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     checkpoint()
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
-    if s.keep_transport_state:
-        save_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key, e_emit, emit_stats,
-                                                      probe_emitter))
+    if state_file is not None:
+        finish_transport_state(state_file, probe_emitter)
     checkpoint()
     save_preview_scene(out_dir, scene)
     checkpoint()

@@ -83,16 +83,12 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
         "write (depth_resolution^2 x probes)": write,
         "ray chunks": CHUNK_TRANSIENT_BYTES,
         "previews": PREVIEW_BYTES if cameras else 0,
-        # relight's transport_state.npz: the gather matrix copied (narrowed) while it is written
-        "relight state (a copy of the gather matrix)": (points * s.gather_rays * GATHER_BYTES_PER_RAY
-                                                       if s.keep_transport_state else 0),
     }
     # stages come one after another: only the largest stage-local term counts, on top of what persists
     # and of one chunk of rays in flight (every stage traces in chunks while it holds its own arrays)
+    # the gather matrix is freed after the bounces (relight's transport_state.npz is written then,
+    # from the matrix's own arrays, without a copy)
     persistent = ("base", "scene", "cache", "probes", "ray chunks")
-    if s.keep_transport_state:   # relight's state keeps the gather matrix until the write stage
-        persistent += ("gather matrix (gather_rays x cache points)",)
-    # otherwise the gather matrix is freed after the bounces
     local = [k for k in parts if k not in persistent]
     total = sum(parts[k] for k in persistent) + max(parts[k] for k in local)
     return MemoryEstimate(int(total), {k: int(v) for k, v in parts.items()})

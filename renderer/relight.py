@@ -16,18 +16,21 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
+from .cancel import checkpoint
 from .placement import ProbePlan
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .transport import ClusterMembers, SurfaceCache
 
 STATE_FILE = "transport_state.npz"
+STATE_TMP_FILE = "transport_state.tmp.npz"   # written after the bounces, renamed when the bake ends
 STATE_VERSION = 1
 # settings that change only light, never geometry-derived state: they may differ in a relight
 LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analytic_emitters_max",
@@ -126,6 +129,13 @@ def _widen(a: np.ndarray | None) -> np.ndarray | None:
 
 def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     """Write `transport_state.npz` into out_dir (no pickled objects)."""
+    return finish_transport_state(begin_transport_state(out_dir, state), state.probe_emitter_sh)
+
+
+def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
+    """Write the state, less its probes' emitter SH, to `transport_state.tmp.npz` in out_dir and
+    return that path: the bake writes it right after the bounces, so that the gather matrix can be
+    freed before the capture (the matrix's arrays are written as they are, without a copy)."""
     arrays: dict[str, np.ndarray] = {}
     c = state.cache
     for name in _CACHE_ARRAYS:
@@ -137,7 +147,8 @@ def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
             arrays[f"members_{name}"] = _narrow(np.asarray(getattr(c.members, name)))
     if state.transfer is not None:
         t = state.transfer.tocsr()
-        arrays.update(transfer_data=t.data.astype(np.float32), transfer_indices=t.indices.astype(np.int32),
+        arrays.update(transfer_data=t.data.astype(np.float32, copy=False),
+                      transfer_indices=t.indices.astype(np.int32, copy=False),
                       transfer_indptr=t.indptr.astype(np.int64), miss=np.asarray(state.miss, np.float64))
     if state.emitter_irradiance is not None:
         arrays["emitter_irradiance"] = np.asarray(state.emitter_irradiance, np.float64)
@@ -145,19 +156,42 @@ def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     for i, p in enumerate(state.plans):
         for name in ("grid_positions", "positions", "state", "backface_ratio"):
             arrays[f"plan{i}_{name}"] = np.asarray(p[name])
-        if state.probe_emitter_sh is not None:
-            arrays[f"plan{i}_emitter_sh"] = np.asarray(state.probe_emitter_sh[i], np.float64)
         plan_meta.append({"skipped_reason": p["skipped_reason"], "reasons": p["reasons"]})
     meta = {"version": STATE_VERSION, "key": state.key, "spacing": c.spacing, "size": c.size,
             "cache_stats": {k: v for k, v in c.stats.items() if k != "warnings"},
             "cache_warnings": c.stats.get("warnings", []), "plans": plan_meta,
             "emitter_key": state.emitter_key, "emitter_stats": state.emitter_stats}
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    path = Path(out_dir) / STATE_FILE
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    tmp = Path(out_dir) / STATE_TMP_FILE
+    with zipfile.ZipFile(tmp, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+        _write_arrays(z, arrays)
+    return tmp
+
+
+def _write_arrays(z: zipfile.ZipFile, arrays: dict[str, np.ndarray]) -> None:
+    """Each array as NAME.npy in z (np.savez's layout, np.load reads it), a cancel checked between."""
+    for name, value in arrays.items():
+        checkpoint()
+        with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+            np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+
+
+def finish_transport_state(tmp: Path, probe_emitter_sh: list | None) -> Path:
+    """Add each volume's probe emitter SH (N, 9, 3) to the state `begin_transport_state` wrote
+    and move it to `transport_state.npz` beside it."""
+    if probe_emitter_sh is not None:
+        with zipfile.ZipFile(tmp, mode="a", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+            _write_arrays(z, {f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64)
+                              for i, e_sh in enumerate(probe_emitter_sh)})
+    path = tmp.with_name(STATE_FILE)
     tmp.replace(path)
     return path
+
+
+def discard_transport_state(out_dir: Path | str) -> None:
+    """Remove a state `begin_transport_state` wrote and no finish followed (a canceled bake)."""
+    (Path(out_dir) / STATE_TMP_FILE).unlink(missing_ok=True)
 
 
 def load_transport_state(bake_dir: Path | str) -> TransportState:
