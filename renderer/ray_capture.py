@@ -34,6 +34,9 @@ CAPTURE_METHODS = ("auto", "raster", "rays")
 # win when triangles x the first exceed 6 R^2 x the second: ~1,300 triangles at R = 32
 # (RASTER_NS_PER_TRIANGLE lives in renderer/capture.py).
 RAY_NS_PER_TEXEL = 600.0
+# the first capture unit's estimate (renderer/cancel.py's timed_units): a large scene's texel ray
+# costs more than the small scenes' 0.6 us (Sponza: 51 ms per probe at R = 32, ~8 us a texel)
+UNIT_NS_PER_TEXEL = 8000.0
 
 
 def choose_capture_method(method: str, software_gl: bool, caster, triangles: int, resolution: int) -> str:
@@ -129,7 +132,7 @@ class RayCapture:
                 prog[name] = value
         # one trace + dispatch of the batch cannot be interrupted: texel ranges of about
         # cancel.UNIT_SECONDS each, every texel traced and shaded alone (the same atlas either way)
-        for a, b in timed_units(count * len(self.directions), RAY_NS_PER_TEXEL * 1e-9):
+        for a, b in timed_units(count * len(self.directions), UNIT_NS_PER_TEXEL * 1e-9):
             if self.trace_in_shader:
                 self.caster.rays_traced += b - a
             else:

@@ -387,7 +387,8 @@ def check_uris(doc: dict[str, Any], base: Path, kind: str) -> None:
 class ParsePool:
     """Uploads are staged and parsed in two lanes of bounded threads, so that slow files cannot
     hold every slot: uploads up to `small_bytes` have a lane of their own (a 12-triangle GLB is
-    answered at once while two large, slow ones are parsing), larger ones queue in theirs.
+    answered at once while two large, slow ones are parsing), larger ones queue in theirs. A
+    parse's size is `parse_weight`: a small file whose node graph instances much geometry is large.
     Each lane runs at most `workers` parses at a time; the rest wait without a thread."""
 
     def __init__(self, small_bytes: int = 1 << 20, small_workers: int = 2, large_workers: int = 2):
@@ -429,6 +430,32 @@ class PreparedScene:
     staging: Path  # folder that becomes scenes/<id>/
     format: str  # glb | gltf
     entry: str  # path of the .glb/.gltf relative to the folder
+    weight: int = 0  # bytes it counts as in the parse pool (parse_weight)
+
+
+BYTES_PER_INSTANCED_TRIANGLE = 36   # 9 float32 per triangle: what expanding the node graph makes
+BYTES_PER_NODE_INSTANCE = 64
+
+
+def parse_weight(doc: dict[str, Any], size: int) -> int:
+    """The bytes an upload counts as when the parse pool picks its lane: its size, or what its
+    node graph expands to (instanced triangles and node instances, counted from the JSON in
+    milliseconds without expanding anything), whichever is larger. A 2 KB file whose node DAG
+    instantiates a mesh 4,096 times parses in the lane of large files, not beside the small ones.
+    A graph the loader will refuse (duplicate children, cycles) counts as its size: it is refused
+    at once."""
+    from renderer.gltf.meshes import node_triangle_estimates
+    from renderer.gltf.nodes import MAX_NODE_VISITS, check_node_graph, instanced_total, scene_roots
+
+    try:
+        warnings: list[str] = []
+        roots = scene_roots(doc, warnings)
+        graph = check_node_graph(doc, warnings)
+        nodes = instanced_total(graph, roots, [1] * len(graph.children), MAX_NODE_VISITS)
+        triangles = instanced_total(graph, roots, node_triangle_estimates(doc), 1 << 40)
+    except (SceneError, TypeError, ValueError, KeyError, IndexError, RecursionError):
+        return size
+    return max(size, triangles * BYTES_PER_INSTANCED_TRIANGLE + nodes * BYTES_PER_NODE_INSTANCE)
 
 
 def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> PreparedScene:
@@ -464,7 +491,7 @@ def prepare_upload(upload: Upload, tmp_dir: Path, settings: Settings) -> Prepare
         doc = read_gltf_document(entry_path, fmt, settings.max_gltf_json_bytes)
         check_uris(doc, entry_path.parent, kind)
         os.replace(upload.path, staging / "upload.bin")
-        return PreparedScene(staging, fmt, entry)
+        return PreparedScene(staging, fmt, entry, parse_weight(doc, upload.size))
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise

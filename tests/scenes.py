@@ -297,3 +297,31 @@ def scene_glb(scene: Scene, image_based: dict | None = None) -> bytes:
         raw += b" "
     body = struct.pack("<II", len(raw), 0x4E4F534A) + raw + blob_chunk
     return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def sphere_triangles(center, radius: float, rings: int = 32, segments: int = 32) -> np.ndarray:
+    """(2 * rings * segments, 3, 3) outward triangles of a UV sphere (degenerate caps included)."""
+    theta = np.linspace(0, np.pi, rings + 1)
+    phi = np.linspace(0, 2 * np.pi, segments + 1)
+    p = np.stack([np.sin(theta)[:, None] * np.cos(phi)[None], np.cos(theta)[:, None] * np.ones_like(phi)[None],
+                  np.sin(theta)[:, None] * np.sin(phi)[None]], axis=-1) * radius + np.asarray(center, float)
+    a, b, c, d = p[:-1, :-1], p[1:, :-1], p[1:, 1:], p[:-1, 1:]
+    return np.concatenate([np.stack([a, d, c], axis=2).reshape(-1, 3, 3),
+                           np.stack([a, c, b], axis=2).reshape(-1, 3, 3)])
+
+
+def cornell_with_spheres(spheres: int, rings: int = 32) -> Scene:
+    """The Cornell room with `spheres` grey spheres (2 x rings^2 triangles each) on a grid under
+    the ceiling: a scene whose triangle count (vertex work) is set at will."""
+    room = cornell_room()
+    k = int(np.ceil(np.sqrt(max(spheres, 1))))
+    balls = [sphere_triangles(((i % k + 0.5) / k * 1.6 - 0.8, 1.55, (i // k + 0.5) / k * 1.6 - 0.8), 0.35 / k,
+                              rings, rings) for i in range(spheres)]
+    if not balls:
+        return room
+    balls_tris = np.concatenate(balls)
+    return Scene(triangles=np.concatenate([room.triangles, balls_tris]),
+                 material_index=np.concatenate([room.material_index,
+                                                np.full(len(balls_tris), len(room.materials), np.int32)]),
+                 materials=[*room.materials, Material("spheres", base_color=np.array([0.5, 0.5, 0.5]))],
+                 lights=room.lights, environment=room.environment)

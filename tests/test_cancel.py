@@ -208,3 +208,131 @@ def test_worker_memory_returns_to_its_baseline_after_a_bake():
     out = subprocess.run([sys.executable, "-c", TRIM_CHILD], capture_output=True, text=True, check=True, timeout=600)
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got["after"] <= got["baseline"] + 64 * 2**20, got
+
+
+# ---- uninterruptible work in timed units (renderer/cancel.py's timed_units) -------------------------------
+
+
+def test_timed_units_cover_the_range_in_order_and_check_before_each(monkeypatch):
+    from renderer import cancel
+
+    checks = []
+    with cancel.cancellation(lambda: checks.append(1)):
+        units = list(cancel.timed_units(1000, 1e-12, most=64))
+    assert units[0] == (0, 64) and units[-1][1] == 1000
+    assert all(a[1] == b[0] for a, b in zip(units, units[1:], strict=False))
+    assert all(0 < b - a <= 64 for a, b in units) and len(checks) == len(units)
+    # the first unit from the cost model; a unit that ran 10x too long makes the next 10x shorter; a
+    # fast one lets the next grow, by at most 4x
+    clock = iter([0.0, 10.0, 10.0, 10.1, 10.1, 10.2])
+    monkeypatch.setattr(cancel.time, "perf_counter", lambda: next(clock))
+    sizes = []
+    for a, b in cancel.timed_units(100_000, 1e-4, target=1.0):
+        sizes.append(b - a)
+        if len(sizes) == 3:
+            break
+    assert sizes == [10_000, 1_000, 4_000], sizes
+
+
+def _cut_every(sizes):
+    """A timed_units stand-in cutting [0, total) into the given unit sizes, cycled (no clock)."""
+    def units(total, _seconds_per_item, most=None, target=None):
+        start, k = 0, 0
+        while start < total:
+            stop = min(total, start + sizes[k % len(sizes)])
+            yield start, stop
+            start, k = stop, k + 1
+    return units
+
+
+@pytest.mark.parametrize("backend", ["embree", "gl"])
+def test_a_capture_in_any_units_is_the_one_draw_bit_for_bit(gpu, rng, monkeypatch, backend):
+    """The raster capture drawn in (tile, triangle) units that split tiles mid-triangle-list, and
+    the ray capture traced and shaded in texel ranges, give the atlas, SH and moments of one draw."""
+    from renderer import capture as capture_module
+    from renderer import ray_capture
+    from renderer.capture import ProbeCapture
+    from renderer.ray_capture import RayCapture
+    from renderer.raycast import EmbreeRayCaster, RayCaster
+    from renderer.settings import BakeSettings
+    from renderer.transport import build_surface_cache
+
+    if backend == "embree":
+        pytest.importorskip("embreex")
+    scene = scenes.cornell_with_spheres(2, rings=8)
+    origin = scene.bounds.mean(axis=0)
+    tris = scene.triangles - origin
+    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    cache = build_surface_cache(scene, tris, BakeSettings.from_preset("draft"), diagonal=diag)
+    field = cache.albedo * rng.uniform(0.2, 1.0, (cache.size, 1))
+    probes = rng.uniform([-0.9, 0.1, -0.9], [0.9, 1.9, 0.9], (5, 3))
+    caster = EmbreeRayCaster(tris) if backend == "embree" else RayCaster(gpu, tris)
+    results = []
+    for sizes in (None, [1, len(tris) - 1, 3 * len(tris) + 7, 5], [13]):
+        for module in (capture_module, ray_capture):
+            if sizes is None:
+                monkeypatch.setattr(module, "timed_units", lambda total, *_a, **_k: iter([(0, total)]))
+            else:
+                monkeypatch.setattr(module, "timed_units", _cut_every(sizes))
+        got = []
+        for cap in (ProbeCapture(gpu, tris, cache, 12, 8, 6, 40.0, np.zeros(3)),
+                    RayCapture(gpu, tris, cache, 12, 8, 6, 40.0, np.zeros(3), caster)):
+            cap.set_cache_radiance(field, cache.valid)
+            sh, dist_sh, moments = cap.capture(probes)
+            got.append((sh, dist_sh, moments, cap.atlas.read_cubes(len(probes))))
+        results.append(got)
+    for other in results[1:]:
+        for one, cut in zip(results[0], other, strict=True):
+            for a, b in zip(one, cut, strict=True):
+                assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("method", ["raster", "rays"])
+def test_adaptive_units_give_the_fixed_batch_bake_bit_for_bit(tmp_path, monkeypatch, method):
+    """A bake whose units are as short as the clock allows (every trace, draw and dispatch cut
+    into many) writes the probes of a bake done in whole batches, bit for bit."""
+    from renderer import cancel
+
+    scene = scenes.cornell_room()
+    out = {}
+    for unit in (1e9, 2e-4):
+        monkeypatch.setattr(cancel, "UNIT_SECONDS", unit)
+        bake_scene(scene, _room_volume(scene, (3, 3, 3)), tmp_path / str(unit), preset="draft",
+                   settings={"capture_method": method})
+        with np.load(tmp_path / str(unit) / "probes.npz") as z:
+            out[unit] = {k: z[k] for k in z.files}
+    a, b = out.values()
+    assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("method", ["raster", "rays"])
+def test_cancel_inside_a_long_capture_batch_stops_after_a_few_probes(tmp_path, monkeypatch, method):
+    """A 16k-triangle scene and one 128-probe batch: drawn in one go it could not stop before all
+    128 probes were captured. The cancel is requested as soon as the capture has done any work;
+    the bake stops having captured at most a few probes' worth (a count, not seconds)."""
+    from renderer import bake as bake_module
+
+    scene = scenes.cornell_with_spheres(8)
+    made = []
+    real = bake_module.make_probe_capture
+
+    def spy(*args, **kwargs):
+        made.append(real(*args, **kwargs))
+        return made[-1]
+
+    monkeypatch.setattr(bake_module, "make_probe_capture", spy)
+    r = 32
+
+    def probes_done() -> float:
+        if not made:
+            return 0.0
+        cap = made[0]
+        return cap.tiles_drawn / 6 if method == "raster" else cap.texels_traced / (6 * r * r)
+
+    with pytest.raises(BakeCanceled):
+        bake_scene(scene, _room_volume(scene, (8, 4, 8)), tmp_path, preset="draft",
+                   settings={"capture_method": method, "batch_probes": 128, "cube_resolution": r},
+                   should_cancel=lambda: probes_done() > 0)
+    assert made and made[0].batch == 128
+    assert 0 < probes_done() <= 8, probes_done()
+    assert not (tmp_path / "stats.json").exists() and not list(tmp_path.glob("transport_state*"))

@@ -229,6 +229,58 @@ def test_small_upload_answers_while_two_slow_ones_parse(make_client):
     assert results == [201, 201]
 
 
+def _binary_dag(levels: int) -> bytes:
+    """2 * levels + 1 nodes, each level's two listing both of the next: 2^levels room instances
+    (14 triangles each), under every limit: a small file the loader really expands."""
+    nodes = [{"children": [1, 2]}]
+    for level in range(levels):
+        first = 1 + 2 * level
+        nxt = [first + 2, first + 3] if level < levels - 1 else []
+        for _ in range(2):
+            nodes.append({"children": nxt} if nxt else {"mesh": 0})
+    return _glb_with_nodes(nodes, [0])
+
+
+def test_a_small_file_that_instances_much_geometry_parses_in_the_large_lane():
+    from service.scenes import ParsePool, parse_weight
+
+    pool = ParsePool()
+    try:
+        hostile = _binary_dag(13)
+        doc = json.loads(hostile[20:20 + struct.unpack_from("<I", hostile, 12)[0]])
+        assert len(hostile) < 4_000
+        assert parse_weight(doc, len(hostile)) >= 14 * 2**13 * 36
+        assert pool.lane(parse_weight(doc, len(hostile))) == "large"
+        room = room_glb()
+        room_doc = json.loads(room[20:20 + struct.unpack_from("<I", room, 12)[0]])
+        assert pool.lane(parse_weight(room_doc, len(room))) == "small"
+    finally:
+        pool.shutdown()
+
+
+def test_small_upload_answers_while_two_real_hostile_uploads_parse(make_client):
+    """Two 3 KB uploads whose node DAG expands to 2^13 instances of the room (115k triangles:
+    seconds of CPU each) and then the 14-triangle room: the room is answered first (the lane is
+    chosen by what a file expands to, not by its bytes). bench/hardening.py times it."""
+    c = make_client()
+    results = []
+
+    def hostile(levels):
+        results.append(upload(c, _binary_dag(levels)).status_code)
+
+    threads = [threading.Thread(target=hostile, args=(n,)) for n in (13, 13)]
+    for t in threads:
+        t.start()
+    time.sleep(0.3)   # both are parsing now
+    r = upload(c, room_glb(tag=0.04))
+    finished_before_small = list(results)
+    for t in threads:
+        t.join(120)
+    assert r.status_code == 201, r.text
+    assert finished_before_small == [], "the small upload waited for the hostile ones"
+    assert all(code in (200, 201) for code in results) and len(results) == 2   # the same file twice
+
+
 # ---- data: URIs and sample bodies: bounded before they are materialised -----------------------------------
 
 

@@ -77,7 +77,8 @@ async def upload_scene(request: Request, response: Response, ctx: Ctx, owner: Ow
         # back small ones)
         prepared = await ctx.parse_pool.run(upload.size, prepare_upload, upload, tmp_dir, settings)
         try:
-            fut = ctx.parse_pool.run(upload.size, load_and_summarize, prepared, scene_id, upload.size, settings)
+            # the lane by what the file expands to (parse_weight), not only by its bytes
+            fut = ctx.parse_pool.run(prepared.weight, load_and_summarize, prepared, scene_id, upload.size, settings)
             try:
                 summary = await asyncio.wait_for(fut, settings.scene_load_timeout_s)
             except TimeoutError:
