@@ -94,6 +94,7 @@ bench: bench-deps web-deps browser-deps
 	$(BIN)/python -m bench.viewer_exports
 	$(BIN)/python -m bench.memory_estimate
 	$(BIN)/python -m bench.load
+	$(BIN)/python -m bench.hardening
 	$(BIN)/python -m bench.readme_tables
 
 clean:

@@ -10,9 +10,9 @@
 (b) The issue's hostile node graph (41 nodes, each listing its child 10 times: 58-70 s of CPU
     before the fix), refused by the loader: seconds, and the refusal's message.
 (c) API responsiveness: a real `probebake serve` on loopback; two hostile uploads in flight (a
-    2 KB GLB whose node DAG instantiates a 14-triangle room 2^18 times: 3.7M triangles, under the
-    limits, so it is really expanded), then the 14-triangle room: seconds until it is answered,
-    and what the hostile ones got, and when.
+    2 KB GLB whose node DAG instantiates a 14-triangle room 2^levels times, 2^14 by default:
+    229k triangles, under the limits, so it is really expanded: seconds of CPU each), then the
+    14-triangle room: seconds until it is answered, and what the hostile ones got, and when.
 (d) The same server's worker process: resident memory before (after a warm-up bake), peak while
     it bakes a larger bake (sampled every 20 ms from /proc), and after the bake (the worker gives
     freed heap back after each bake).
@@ -375,6 +375,68 @@ def _worker_memory(client, base: str, server_pid: int, resolution: list[int], ro
             "samples": len(samples)}
 
 
+def format_table(data: dict) -> str:
+    """README tables (bench/readme_tables.py): cancel latency per stage and method, then the rest."""
+    lines = []
+    cl = data.get("cancel_latency")
+    if cl:
+        methods = list(cl["methods"])
+        lines += [f"Cancel latency on {cl['scene']}, {cl['triangles']:,} triangles, preset {cl['preset']} + "
+                  f"{json.dumps(cl['settings'])}; the cancel requested {cl['delay_s']:g} s into each stage (or at "
+                  "40% of a shorter one) from another thread; seconds from the request to the bake stopping, and "
+                  "the longest gap between two cancel checks in an uncanceled bake of the same lattice.", "",
+                  "| stage | " + " | ".join(f"{m}: stage s | {m}: latency s | {m}: longest gap s" for m in methods)
+                  + " |", "|---|" + "---|---|---|" * len(methods)]
+        first = cl["methods"][methods[0]]
+        for stage in first["stage_seconds"]:
+            row = [stage]
+            for m in methods:
+                e = cl["methods"][m]
+                c = e["cancel"].get(stage) or first["cancel"].get(stage) or {}
+                row += [f"{e['stage_seconds'].get(stage, 0):.2f}",
+                        f"{c['latency_s']:.3f}" if "latency_s" in c else "-",
+                        f"{e['max_check_gap_s'].get(stage, 0):.3f}"]
+            lines.append("| " + " | ".join(row) + " |")
+        lines.append("")
+        latencies = [c["latency_s"] for e in cl["methods"].values() for c in e["cancel"].values() if "latency_s" in c]
+        lines.append("Lattices: " + ", ".join(f"{m} {'x'.join(map(str, cl['methods'][m]['lattice']))} "
+                                              f"({sum(cl['methods'][m]['probe_states'].values()):,} probes)"
+                                              for m in methods)
+                     + f"; a stage before the capture is measured once ({methods[0]}). Worst latency: "
+                     + f"{max(latencies, default=float('nan')):.3f} s.")
+        lines.append("")
+    rows = ["| figure | value |", "|---|---|"]
+    dag = data.get("dag_refusal")
+    if dag:
+        rows.append(f"| the issue's node DAG ({dag['file_bytes']:,} B, 41 nodes x 10 children) refused by the loader "
+                    f"| {dag['seconds_max'] * 1e3:.1f} ms (max of {dag['repeats']}; 58-70 s before) |")
+    up = data.get("dag_upload")
+    if up:
+        rows.append(f"| the same file uploaded to `probebake serve` | HTTP {up['status']} in "
+                    f"{up['seconds'] * 1e3:.0f} ms |")
+    api = data.get("api")
+    if api:
+        h = api["hostile"]
+        rows.append(f"| one hostile upload alone ({api['one_hostile_alone']['instances']:,} instances of the room) "
+                    f"| {api['one_hostile_alone']['seconds']:.2f} s |")
+        rows.append(f"| two hostile uploads at once ({api['hostile_file_bytes']:,} B each, "
+                    f"{api['hostile_instances']:,} instances, {api['hostile_triangles']:,} triangles) "
+                    f"| HTTP {h[0]['status']}/{h[1]['status']} in "
+                    f"{h[0]['seconds']:.2f} / {h[1]['seconds']:.2f} s |")
+        rows.append(f"| the 14-triangle room uploaded while both are in flight "
+                    f"| HTTP {api['small_upload']['status']} in {api['small_upload']['seconds'] * 1e3:.0f} ms "
+                    f"({api['small_upload']['hostile_still_in_flight']} still in flight when it was answered) |")
+    mem = data.get("worker_memory")
+    if mem:
+        b = mem["bake"]
+        rows.append(f"| worker RSS: baseline / peak during a {'x'.join(map(str, b['lattice']))} draft bake "
+                    f"({b['seconds']:.1f} s) / 2 s after | {mem['baseline_mib']:.0f} / {mem['peak_mib']:.0f} / "
+                    f"{mem['after_mib']:.0f} MiB ({mem['after_minus_baseline_mib']:+.0f} MiB) |")
+    if len(rows) > 2:
+        lines += rows
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--spheres", type=int, default=32)
@@ -384,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--settings", default='{"cache_density": 128.0}', help="JSON, on top of the preset")
     ap.add_argument("--delay", type=float, default=1.0)
     ap.add_argument("--methods", nargs="+", default=["rays", "raster"])
-    ap.add_argument("--levels", type=int, default=18, help="the hostile DAG upload's 2^levels instances")
+    ap.add_argument("--levels", type=int, default=14, help="the hostile DAG upload's 2^levels instances")
     ap.add_argument("--bake-lattice", type=int, nargs=3, default=[12, 12, 12])
     ap.add_argument("--parts", nargs="+", default=["a", "b", "cd"])
     ap.add_argument("--out", default=str(RESULTS / "hardening.json"))

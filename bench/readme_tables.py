@@ -241,6 +241,15 @@ def viewer_exports(data: dict) -> str:
 TABLES["viewer_exports"] = viewer_exports
 
 
+def hardening(data: dict) -> str:
+    from bench.hardening import format_table
+
+    return format_table(data)
+
+
+TABLES["hardening"] = hardening
+
+
 def render_block(name: str) -> str:
     path = RESULTS / f"{name}.json"
     if name not in TABLES:
