@@ -169,12 +169,21 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     return tmp
 
 
+_WRITE_BYTES = 64 << 20   # written between two cancel checks (the gather matrix's arrays reach GBs)
+
+
 def _write_arrays(z: zipfile.ZipFile, arrays: dict[str, np.ndarray]) -> None:
-    """Each array as NAME.npy in z (np.savez's layout, np.load reads it), a cancel checked between."""
+    """Each array as NAME.npy in z (np.savez's layout, np.load reads it), its bytes in slices of
+    _WRITE_BYTES without a copy, a cancel checked before each."""
     for name, value in arrays.items():
+        a = np.ascontiguousarray(value)
         checkpoint()
         with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-            np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+            np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(a))
+            raw = memoryview(a.reshape(-1).view(np.uint8)) if a.size else memoryview(b"")
+            for start in range(0, len(raw), _WRITE_BYTES):
+                checkpoint()
+                f.write(raw[start:start + _WRITE_BYTES])
 
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None) -> Path:

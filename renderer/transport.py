@@ -52,6 +52,9 @@ _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area w
 
 
 _FRAME_BRANCH = -0.3141592653589793   # orthonormal_frames switches branch below this n_z (see there)
+# gather rays per chunk: its post-processing (lookups, records) is one uninterruptible numpy run of
+# ~0.4 s per 1M rays on the 2-core CPU (bench/hardening.py), so a cancel is checked twice a second
+GATHER_CHUNK_RAYS = 1 << 20
 
 
 def orthonormal_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -816,7 +819,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     miss = np.zeros(m)
     back_fraction = np.zeros(m)
     traced_total = 0
-    chunk = max(1, (1 << 21) // rays)
+    chunk = max(1, GATHER_CHUNK_RAYS // rays)
     for start in range(0, m, chunk):
         checkpoint()
         stop = min(m, start + chunk)
