@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from .cancel import checkpoint
 
 FORMAT_VERSION = "1.0"
 
@@ -64,15 +67,35 @@ def write_json_atomic(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+WRITE_SLICE_BYTES = 64 << 20   # bytes written between two cancel checks (a 200k-probe bake writes GBs)
+
+
+def write_npz(path: Path, arrays: dict[str, np.ndarray], mode: str = "w") -> None:
+    """np.savez's layout (NAME.npy entries, stored; np.load reads it), each array's bytes written
+    in slices of WRITE_SLICE_BYTES without a copy, a cancel checked before each. mode "a" adds
+    entries to an existing file."""
+    with zipfile.ZipFile(path, mode=mode, compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+        for name, value in arrays.items():
+            a = np.asarray(value, order="C")   # (ascontiguousarray would make a 0-d array 1-d)
+            checkpoint()
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(a))
+                raw = memoryview(a.reshape(-1).view(np.uint8)) if a.size else memoryview(b"")
+                for start in range(0, len(raw), WRITE_SLICE_BYTES):
+                    checkpoint()
+                    f.write(raw[start:start + WRITE_SLICE_BYTES])
+
+
 def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: dict) -> None:
     """Write probes.npz, probes.bin and manifest.json (with the glTF-style layout) into out_dir.
     Every float array must be finite (checked)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     for key, value in arrays.items():
+        checkpoint()
         if value.dtype.kind == "f" and not np.isfinite(value).all():
             raise ValueError(f"refusing to write non-finite values in {key}")
     tmp_npz = out_dir / "probes.tmp.npz"
-    np.savez(tmp_npz, **arrays)
+    write_npz(tmp_npz, arrays)
     os.replace(tmp_npz, out_dir / "probes.npz")
 
     views, accessors, chunks = [], [], []
@@ -80,6 +103,7 @@ def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: di
     for key, value in arrays.items():
         if value.ndim == 0:
             continue
+        checkpoint()
         data = np.ascontiguousarray(value.astype(np.uint32) if value.dtype.kind in "iu" and value.dtype
                                     != np.uint8 else value)
         if data.dtype == np.float64:
@@ -95,12 +119,15 @@ def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: di
         accessors.append(acc)
         chunks.append(raw)
         offset += len(raw)
-    blob = b"".join(chunks)
     tmp_bin = out_dir / "probes.bin.tmp"
-    tmp_bin.write_bytes(blob)
+    with open(tmp_bin, "wb") as f:   # the chunks one after another (no joined copy), a cancel checked between
+        for chunk in chunks:
+            for start in range(0, len(chunk), WRITE_SLICE_BYTES):
+                checkpoint()
+                f.write(chunk[start:start + WRITE_SLICE_BYTES])
     os.replace(tmp_bin, out_dir / "probes.bin")
     manifest = dict(manifest)
-    manifest["buffers"] = [{"uri": "probes.bin", "byteLength": len(blob)}]
+    manifest["buffers"] = [{"uri": "probes.bin", "byteLength": offset}]
     manifest["bufferViews"] = views
     manifest["accessors"] = accessors
     manifest["layout_note"] = ("accessors follow glTF (componentType 5126 float32, 5121 uint8, 5125 uint32); "

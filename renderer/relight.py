@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
-from .cancel import checkpoint
+from .formats import write_npz
 from .placement import ProbePlan
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
@@ -164,35 +163,16 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     tmp = Path(out_dir) / STATE_TMP_FILE
-    with zipfile.ZipFile(tmp, mode="w", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
-        _write_arrays(z, arrays)
+    write_npz(tmp, arrays)
     return tmp
-
-
-_WRITE_BYTES = 64 << 20   # written between two cancel checks (the gather matrix's arrays reach GBs)
-
-
-def _write_arrays(z: zipfile.ZipFile, arrays: dict[str, np.ndarray]) -> None:
-    """Each array as NAME.npy in z (np.savez's layout, np.load reads it), its bytes in slices of
-    _WRITE_BYTES without a copy, a cancel checked before each."""
-    for name, value in arrays.items():
-        a = np.ascontiguousarray(value)
-        checkpoint()
-        with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-            np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(a))
-            raw = memoryview(a.reshape(-1).view(np.uint8)) if a.size else memoryview(b"")
-            for start in range(0, len(raw), _WRITE_BYTES):
-                checkpoint()
-                f.write(raw[start:start + _WRITE_BYTES])
 
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None) -> Path:
     """Add each volume's probe emitter SH (N, 9, 3) to the state `begin_transport_state` wrote
     and move it to `transport_state.npz` beside it."""
     if probe_emitter_sh is not None:
-        with zipfile.ZipFile(tmp, mode="a", compression=zipfile.ZIP_STORED, allowZip64=True) as z:
-            _write_arrays(z, {f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64)
-                              for i, e_sh in enumerate(probe_emitter_sh)})
+        write_npz(tmp, {f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)},
+                  mode="a")
     path = tmp.with_name(STATE_FILE)
     tmp.replace(path)
     return path
