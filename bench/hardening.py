@@ -4,7 +4,9 @@
     field of tessellated spheres, `--spheres`, ~2k triangles each) runs on this thread; a watcher
     thread requests the cancel `--delay` seconds after the bake entered a stage (or at 40% of that
     stage's length in an uncanceled bake of the same scene, when shorter), and the figure is the
-    seconds from the request to `bake_scene` raising BakeCanceled. Both capture methods (the
+    seconds from that moment to `bake_scene` raising BakeCanceled (from the moment scheduled, as
+    a DELETE from another process would set it: the timer thread may run later, held off by
+    the GIL, and its lag is recorded beside). Both capture methods (the
     stages before capture are the same bake, run once). The uncanceled bakes also give each
     stage's length and its longest gap between two cancel checks (the latency's bound).
 (b) The issue's hostile node graph (41 nodes, each listing its child 10 times: 58-70 s of CPU
@@ -143,10 +145,14 @@ def cancel_latency(spheres: int, lattices: dict[str, list[int]], delay: float, m
             if not got["canceled"] or watch.requested_at is None:
                 entry["cancel"][stage] = {"stopped": False, "note": "the bake ended before the request"}
                 continue
-            latency = got["stopped_at"] - watch.requested_at
-            entry["cancel"][stage] = {"latency_s": round(latency, 3), "requested_after_s": round(wait, 3),
-                                      "requested_in": watch.requested_in, "stopped_in": watch.stage_now,
-                                      "files_left": got["left_files"]}
+            # the request's moment is the one scheduled (the service's DELETE comes from another process);
+            # the timer thread itself may run later, when this thread lets the GIL go
+            scheduled = watch.began[stage] + wait
+            running = max((t, name) for name, t in watch.began.items() if t <= scheduled)[1]
+            entry["cancel"][stage] = {"latency_s": round(got["stopped_at"] - scheduled, 3),
+                                      "requested_after_s": round(wait, 3), "requested_in": running,
+                                      "stopped_in": watch.stage_now,
+                                      "timer_thread_lag_s": round(watch.requested_at - scheduled, 3)}
             print(f"[a] {method} {stage}: {entry['cancel'][stage]}", flush=True)
         out["methods"][method] = entry
     return out
