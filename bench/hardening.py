@@ -398,9 +398,10 @@ def format_table(data: dict) -> str:
             row = [stage]
             for m in methods:
                 e = cl["methods"][m]
-                c = e["cancel"].get(stage) or first["cancel"].get(stage) or {}
+                c = e["cancel"].get(stage) or {}
+                shared = m != methods[0] and stage in first["cancel"] and not c   # measured once, before capture
                 row += [f"{e['stage_seconds'].get(stage, 0):.2f}",
-                        f"{c['latency_s']:.3f}" if "latency_s" in c else "-",
+                        f"{c['latency_s']:.3f}" if "latency_s" in c else f"(= {methods[0]})" if shared else "-",
                         f"{e['max_check_gap_s'].get(stage, 0):.3f}"]
             lines.append("| " + " | ".join(row) + " |")
         lines.append("")
