@@ -453,7 +453,7 @@ def parse_weight(doc: dict[str, Any], size: int) -> int:
         graph = check_node_graph(doc, warnings)
         nodes = instanced_total(graph, roots, [1] * len(graph.children), MAX_NODE_VISITS)
         triangles = instanced_total(graph, roots, node_triangle_estimates(doc), 1 << 40)
-    except (SceneError, TypeError, ValueError, KeyError, IndexError, RecursionError):
+    except Exception:   # a routing hint only: whatever is malformed, the loader itself reports (a 422)
         return size
     return max(size, triangles * BYTES_PER_INSTANCED_TRIANGLE + nodes * BYTES_PER_NODE_INSTANCE)
 
