@@ -1,7 +1,8 @@
 """Issue 13's hardening, measured (python -m bench.hardening).
 
 (a) Cancel latency per stage: a real bake of a large procedural scene (the Cornell room with a
-    field of tessellated spheres, `--spheres`, ~2k triangles each) runs on this thread; a watcher
+    field of tessellated spheres, `--spheres`, ~2k triangles each; a constant sky with the
+    stratified cache sky, so that the sky stage runs) runs on this thread; a watcher
     thread requests the cancel `--delay` seconds after the bake entered a stage (or at 40% of that
     stage's length in an uncanceled bake of the same scene, when shorter), and the figure is the
     seconds from that moment to `bake_scene` raising BakeCanceled (from the moment scheduled, as
@@ -41,7 +42,7 @@ from bench.provenance import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
-STAGES = ("plan", "cache", "direct", "transport", "capture", "write", "preview")
+STAGES = ("plan", "cache", "direct", "sky", "transport", "capture", "write", "preview")
 CAMERA = {"eye": [0.0, 1.0, 1.8], "target": [0.0, 1.0, 0.0]}
 
 
@@ -450,7 +451,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lattice-rays", type=int, nargs=3, default=[20, 16, 20])
     ap.add_argument("--lattice-raster", type=int, nargs=3, default=[4, 4, 4], help="~80 ms a probe at 65k triangles")
     ap.add_argument("--preset", default="default")
-    ap.add_argument("--settings", default='{"cache_density": 128.0}', help="JSON, on top of the preset")
+    sky = {"environment": {"color": [0.5, 0.6, 0.8]}, "sky_cache": "strata"}
+    ap.add_argument("--settings", help="JSON, on top of the preset",
+                    default=json.dumps({"cache_density": 128.0, **sky}))
     ap.add_argument("--delay", type=float, default=1.0)
     ap.add_argument("--methods", nargs="+", default=["rays", "raster"])
     ap.add_argument("--levels", type=int, default=14, help="the hostile DAG upload's 2^levels instances")

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cancel import checkpoint
 from .scene_types import SceneError
 from .sh import sh_basis
 
@@ -429,6 +430,7 @@ def sky_strata(env: Environment, count: int, sub: int | None = None) -> SkyStrat
     lg = np.zeros((s, 3, 3))
     stride = max(1, (1 << 18) // len(jit))
     for start in range(0, s, stride):
+        checkpoint()
         ids = np.arange(start, min(s, start + stride))
         sid = np.repeat(ids, len(jit))
         grid = SkyStrata(rows, cols, y, ly, g, lg)
@@ -531,6 +533,7 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
             vis_w = np.repeat(vis[:, :, None], 3, axis=2)
         chunk = max(1, (1 << 21) // (k * k))
         for start in range(0, len(ep), chunk):
+            checkpoint()
             rows = slice(start, min(len(ep), start + chunk))
             n = rows.stop - rows.start
             d = fine[es[rows], epick[rows]].reshape(-1, 3)
@@ -572,6 +575,7 @@ def cache_sky_irradiance(env: Environment, strata: SkyStrata, positions: np.ndar
     lg = strata.lg.transpose(1, 0, 2).reshape(3, s * 3)                     # [d, s * 3 + c]
     chunk = max(1, (1 << 20) // s)
     for start in range(0, m, chunk):
+        checkpoint()
         rows = np.arange(start, min(m, start + chunk))
         n = normals[rows]
         active = (n @ strata.g.T) > 0                                       # (R, S)
@@ -658,6 +662,7 @@ def cache_sky_extra_rays(env: Environment, positions: np.ndarray, normals: np.nd
     tangent, bitangent = orthonormal_frames(normals)
     chunk = max(1, (1 << 20) // rays)
     for start in range(0, m, chunk):
+        checkpoint()
         rows = np.arange(start, min(m, start + chunk))
         phi = 2 * np.pi * _hash_unit(rows.astype(np.int64) + np.int64(seed) * np.int64(7_919), 5)
         c, s = np.cos(phi)[:, None], np.sin(phi)[:, None]
