@@ -251,6 +251,103 @@ def _rotate_y(d: np.ndarray, degrees: float) -> np.ndarray:
     return np.stack([c * x + s * z, y, -s * x + c * z], axis=-1)
 
 
+# ------------------------------------------------------------------------------ cube maps -> equirect
+
+CUBE_RESAMPLE_MAX_FACE = 512    # larger faces are 2 x 2 box-averaged down to this before resampling
+
+
+def cube_face_coordinates(directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(M, 3) directions -> face (M,) int in OpenGL order +X -X +Y -Y +Z -Z, and s, t (M,) in
+    [0, 1] by the OpenGL cube-map table (renderer/sh.py `face_matrices`): column = s x N,
+    row = t x N, row 0 the image's first (top) row."""
+    from .sh import face_matrices
+
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    axis = np.argmax(np.abs(d), axis=1)
+    face = 2 * axis + (d[np.arange(len(d)), axis] < 0)
+    sc_tc_ma = np.einsum("mij,mj->mi", face_matrices()[face], d)
+    ma = np.maximum(sc_tc_ma[:, 2], 1e-300)
+    s = np.clip((sc_tc_ma[:, 0] / ma + 1.0) / 2.0, 0.0, 1.0)
+    t = np.clip((sc_tc_ma[:, 1] / ma + 1.0) / 2.0, 0.0, 1.0)
+    return face, s, t
+
+
+def _padded_cube(faces: np.ndarray) -> np.ndarray:
+    """(6, N, N, C) -> (6, N + 2, N + 2, C): each face with a 1-texel border taken from its
+    neighbours (the nearest texel in the direction of the border texel's centre), so that
+    bilinear lookups blend across face edges (a seamless cube map)."""
+    from .sh import face_matrices
+
+    n = faces.shape[1]
+    c = (np.arange(-1, n + 1) + 0.5) / n * 2.0 - 1.0
+    tt, ss = np.meshgrid(c, c, indexing="ij")
+    local = np.stack([ss, tt, np.ones_like(ss)], axis=-1).reshape(-1, 3)        # (sc, tc, ma)
+    out = np.empty((6, n + 2, n + 2, faces.shape[3]), faces.dtype)
+    for f, m in enumerate(face_matrices()):
+        face, s, t = cube_face_coordinates(local @ m)                             # M^T (sc, tc, 1)
+        i = np.minimum((s * n).astype(np.int64), n - 1)
+        j = np.minimum((t * n).astype(np.int64), n - 1)
+        out[f] = faces[face, j, i].reshape(n + 2, n + 2, -1)
+    return out
+
+
+def cube_radiance(faces: np.ndarray, directions: np.ndarray, padded: np.ndarray | None = None) -> np.ndarray:
+    """(6, N, N, C) cube map (OpenGL face order and orientation, row 0 at t = 0) looked up at
+    (M, 3) directions: bilinear between texel centres, seamless across face edges -> (M, C)
+    float64."""
+    n = faces.shape[1]
+    p = _padded_cube(faces) if padded is None else padded
+    face, s, t = cube_face_coordinates(directions)
+    x = s * n + 0.5                       # padded texel coordinates: texel i's centre is at i + 1
+    y = t * n + 0.5
+    x0 = np.minimum(np.floor(x).astype(np.int64), n)
+    y0 = np.minimum(np.floor(y).astype(np.int64), n)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    top = p[face, y0, x0] * (1 - fx) + p[face, y0, x0 + 1] * fx
+    bottom = p[face, y0 + 1, x0] * (1 - fx) + p[face, y0 + 1, x0 + 1] * fx
+    return (top * (1 - fy) + bottom * fy).astype(np.float64)
+
+
+def cube_to_equirect(faces: np.ndarray, rotation: np.ndarray | None = None, width: int | None = None,
+                     sub: int = 2) -> np.ndarray:
+    """(6, N, N, 3) cube map on axes that `rotation` (3, 3) turns into the world's -> (W / 2,
+    W, 3) float32 equirect image in this module's mapping (world axes, rotation_deg 0): each
+    pixel the mean of sub x sub lookups (`cube_radiance`) spread evenly over its solid angle
+    (uniform in u and in z), at world direction d reading the cube at R^T d. Default width 4 N
+    (the cube's resolution at the equator), clamped to 64..2048 (the strata's sub-grids resolve
+    at most 16 samples per stratum column, 2048 across at the high preset's 128 columns); faces
+    over CUBE_RESAMPLE_MAX_FACE are 2 x 2 box-averaged first (energy kept)."""
+    faces = np.asarray(faces, np.float32)
+    if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
+        raise ValueError(f"a cube map is (6, N, N, C), got {faces.shape}")
+    while faces.shape[1] > CUBE_RESAMPLE_MAX_FACE and faces.shape[1] % 2 == 0:
+        n2 = faces.shape[1] // 2
+        faces = faces.reshape(6, n2, 2, n2, 2, -1).mean(axis=(2, 4))
+    n = faces.shape[1]
+    if width is None:
+        width = int(np.clip(4 * n, 64, 2048))
+    width += width % 2
+    h = width // 2
+    rot = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
+    padded = _padded_cube(faces)
+    k = (np.arange(sub) + 0.5) / sub
+    uu = ((np.arange(width)[:, None] + k[None, :]) / width).ravel()                # (W * sub,)
+    edges = np.cos(np.pi * np.arange(h + 1) / h)
+    out = np.zeros((h, width, faces.shape[3]), np.float32)
+    rows_per_chunk = max(1, (1 << 20) // (width * sub * sub))
+    for start in range(0, h, rows_per_chunk):
+        rows = np.arange(start, min(h, start + rows_per_chunk))
+        zz = (edges[rows][:, None] + (edges[rows + 1] - edges[rows])[:, None] * k[None, :])   # (R, sub)
+        z = np.repeat(zz.reshape(len(rows), sub, 1), len(uu), axis=2)                     # (R, sub, W sub)
+        u = np.broadcast_to(uu, z.shape)
+        d = equirect_directions(u.ravel(), z.ravel())
+        values = cube_radiance(faces, d @ rot, padded)                                     # R^T d, rows
+        values = values.reshape(len(rows), sub, width, sub, -1).mean(axis=(1, 3))
+        out[rows] = values
+    return out
+
+
 @dataclass
 class Environment:
     """The sky. color : (3,) constant radiance (used where image is None);

@@ -268,10 +268,12 @@ def window_room(window: tuple[float, float, float, float] = (1.4, 2.6, 1.0, 2.0)
 
 
 def procedural_sky(width: int = 256, sun_dir=(0.55, 0.45, 0.2), sun_radiance: float = 40.0,
-                   sun_radius_deg: float = 6.0) -> np.ndarray:
+                   sun_radius_deg: float = 6.0, horizon_deg: float = 0.0) -> np.ndarray:
     """(width / 2, width, 3) float32 equirectangular sky (renderer/environment.py's mapping): a
     blue gradient brighter at the horizon, a dim brown lower half and a smooth sun lobe around
-    sun_dir (a few degrees wide, so that the reference's and our bilinear lookups agree)."""
+    sun_dir (a few degrees wide, so that the reference's and our bilinear lookups agree).
+    horizon_deg > 0 blends sky and lower half smoothly over about that many degrees (tanh)
+    instead of the hard edge at the horizon (which any resampling blurs by a pixel)."""
     from renderer.environment import equirect_directions
 
     h = width // 2
@@ -284,17 +286,64 @@ def procedural_sky(width: int = 256, sun_dir=(0.55, 0.45, 0.2), sun_radiance: fl
     up = np.clip(y, 0, 1)
     sky = horizon + (zenith - horizon) * np.sqrt(up)
     lower = np.array([0.25, 0.2, 0.15]) * (1 - 0.5 * np.clip(-y, 0, 1))
-    img = np.where(y >= 0, sky, lower)
+    if horizon_deg > 0:
+        blend = 0.5 * (1 + np.tanh(y / np.sin(np.radians(horizon_deg))))
+        img = blend * sky + (1 - blend) * lower
+    else:
+        img = np.where(y >= 0, sky, lower)
     s = np.asarray(sun_dir, float) / np.linalg.norm(sun_dir)
     ang = np.degrees(np.arccos(np.clip(d @ s, -1, 1)))
     img = img + sun_radiance * np.exp(-0.5 * (ang / (sun_radius_deg / 2)) ** 2)[..., None] * np.array([1, 0.9, 0.75])
     return img.astype(np.float32)
 
 
-def scene_glb(scene: Scene, image_based: dict | None = None) -> bytes:
+# The OpenGL cube-map table written out from the spec (not renderer/sh.py's copy): for each face
+# +X -X +Y -Y +Z -Z, the texel at (s, t) in [-1, 1]^2 (s with the column, t with the row, row 0
+# the image's top) looks along major + s * s_axis + t * t_axis.
+CUBE_FACES_GL = [((1, 0, 0), (0, 0, -1), (0, -1, 0)), ((-1, 0, 0), (0, 0, 1), (0, -1, 0)),
+                 ((0, 1, 0), (1, 0, 0), (0, 0, 1)), ((0, -1, 0), (1, 0, 0), (0, 0, -1)),
+                 ((0, 0, 1), (1, 0, 0), (0, -1, 0)), ((0, 0, -1), (-1, 0, 0), (0, -1, 0))]
+
+
+def cube_texel_directions(n: int) -> np.ndarray:
+    """(6, n, n, 3) unit directions of the texel centres of an n x n cube map [face, row, column]."""
+    c = (np.arange(n) + 0.5) / n * 2 - 1
+    t, s = np.meshgrid(c, c, indexing="ij")
+    out = []
+    for major, s_axis, t_axis in CUBE_FACES_GL:
+        m, sa, ta = (np.asarray(a, float) for a in (major, s_axis, t_axis))
+        d = m + s[..., None] * sa + t[..., None] * ta
+        out.append(d / np.linalg.norm(d, axis=-1, keepdims=True))
+    return np.stack(out)
+
+
+def rgbd_encode(linear: np.ndarray) -> np.ndarray:
+    """(H, W, 3) linear radiance -> (H, W, 4) uint8 RGBD as Babylon.js writes it: D = floor(255 /
+    max(rgb)) / 255 clamped to [1/255, 1], rgb = (linear x D) ^ (1 / 2.2); decoded as rgb^2.2 / D."""
+    x = np.asarray(linear, np.float64)
+    peak = np.maximum(x.max(axis=-1, keepdims=True), 1e-7)
+    d = np.clip(np.floor(np.maximum(255.0 / peak, 1.0)) / 255.0, 1 / 255, 1.0)
+    rgb = np.clip(x * d, 0, 1) ** (1 / 2.2)
+    return np.round(np.concatenate([rgb, d], axis=-1) * 255).astype(np.uint8)
+
+
+def png_bytes(pixels: np.ndarray) -> bytes:
+    """(H, W, 3 or 4) uint8 -> PNG bytes (RGB or RGBA)."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(pixels, np.uint8), "RGBA" if pixels.shape[2] == 4 else "RGB").save(buf, "PNG")
+    return buf.getvalue()
+
+
+def scene_glb(scene: Scene, image_based: dict | None = None, images: list[bytes] | None = None) -> bytes:
     """`scene` (triangles, base colours, doubleSided) as GLB bytes, with an optional
-    EXT_lights_image_based light dict (irradianceCoefficients, rotation, intensity) that the
-    default scene names."""
+    EXT_lights_image_based light dict (irradianceCoefficients, specularImages, rotation,
+    intensity) that the default scene names; `images` (encoded bytes, PNG unless their
+    signature says JPEG) become images[0..] as data: URIs."""
+    import base64
     import json
     import struct
 
@@ -315,6 +364,9 @@ def scene_glb(scene: Scene, image_based: dict | None = None) -> bytes:
     doc["extensionsUsed"] = ["EXT_lights_image_based"]
     doc["extensions"] = {"EXT_lights_image_based": {"lights": [image_based]}}
     doc["scenes"][0]["extensions"] = {"EXT_lights_image_based": {"light": 0}}
+    for data in images or []:
+        mime = "image/jpeg" if data[:3] == b"\xff\xd8\xff" else "image/png"
+        doc.setdefault("images", []).append({"uri": f"data:{mime};base64," + base64.b64encode(data).decode()})
     raw = json.dumps(doc, separators=(",", ":")).encode()
     while len(raw) % 4:
         raw += b" "

@@ -14,7 +14,7 @@ SUPPORTED_EXTENSIONS = frozenset({
     "EXT_mesh_gpu_instancing",
     "KHR_mesh_quantization",
     "EXT_texture_webp",
-    "EXT_lights_image_based",   # its irradiance SH as an L2 sky (renderer/gltf/image_based.py)
+    "EXT_lights_image_based",   # its specular cube map (else irradiance SH) as the sky (gltf/image_based.py)
 })
 # Extensions that only change shading a Lambert light transport does not model.
 IGNORED_EXTENSIONS = frozenset({

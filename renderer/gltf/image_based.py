@@ -2,31 +2,62 @@
 
 Read: the light the default scene names (scenes[s].extensions.EXT_lights_image_based.light,
 else the only light), its `rotation` (quaternion x y z w, default identity: it turns the light's
-frame into the world), `intensity` (default 1) and `irradianceCoefficients` (9 x 3): irradiance
-SH E_lm in DESIGN.md's basis and order on the light's axes, so the radiance sky is
-L_lm = E_lm / A_l (A_0 = pi, A_1 = 2 pi / 3, A_2 = pi / 4). The specular cube map
-(`specularImages`) is not decoded: the sky is that L2 radiance, sampled into a 64 x 32
-equirectangular image (clamped at 0) so that transport treats it like any image sky; a warning
-says so. Bake with settings.environment {"from_scene": true} to use it.
+frame into the world: world direction d sees the light at R^T d) and `intensity` (default 1).
+The sky is, in this order of preference:
+
+- `specularImages` (the specular cube map): mip level 0's six faces, images in the order
+  +X -X +Y -Y +Z -Z with the OpenGL cube-map orientation (renderer/sh.py `face_matrices`):
+  column = s N, row = t N with the image's first (top) row at t = 0, which is glTF's texture
+  space (v = 0 at the top; the spec's "flipped" note is against the figure's upward v). The
+  lower mips are prefiltered for rough specular and not used. Pixels are decoded as the
+  extension's reference runtime (Babylon.js) decodes them: a PNG with alpha is RGBD,
+  linear = (rgb ^ 2.2) / alpha; a PNG without alpha or a JPEG is LDR, linear = rgb ^ 2.2.
+  Other encodings (KTX2, WebP, .hdr, .exr, ...) are refused with their name. The faces are
+  resampled into an equirect image (renderer/environment.py `cube_to_equirect`).
+- else `irradianceCoefficients` (9 x 3): irradiance SH E_lm in DESIGN.md's basis and order on
+  the light's axes, so the radiance sky is L_lm = E_lm / A_l (A_0 = pi, A_1 = 2 pi / 3,
+  A_2 = pi / 4), sampled into a 64 x 32 equirect image (clamped at 0).
+
+Either way the image (light intensity applied) is an Environment of source 'scene' whose
+name says which part was used (`EXT_lights_image_based[i].specularImages` or
+`.irradianceCoefficients`; the manifest's environment.image). Bake with
+settings.environment {"from_scene": true} to use it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from renderer.environment import Environment, equirect_directions
-from renderer.gltf.checks import as_dict, as_float, as_floats, as_int, as_list
+from renderer.environment import (
+    MAX_RADIANCE,
+    Environment,
+    check_pixels,
+    cube_to_equirect,
+    equirect_directions,
+)
+from renderer.gltf.checks import as_dict, as_float, as_floats, as_int, as_list, section
+from renderer.gltf.container import GltfFile
+from renderer.gltf.materials import decode_image
 from renderer.scene_types import SceneError
-from renderer.sh import sh_basis
+from renderer.sh import sh_basis, texel_solid_angles
 from renderer.volumes import quaternion_matrix
 
 NAME = "EXT_lights_image_based"
 _LAMBERT = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)
 _WIDTH = 64
+GAMMA = 2.2                    # Babylon.js toLinearSpace, applied to RGBD and LDR faces alike
+MAX_FACE_SIZE = 4096           # larger faces are refused (6 faces of 4096^2: 400 M float values)
+FACE_ORDER = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
+_MAGIC = [(b"\x89PNG\r\n\x1a\n", "PNG"), (b"\xff\xd8\xff", "JPEG"), (b"\xabKTX 20\xbb", "KTX2"),
+          (b"\xabKTX 11\xbb", "KTX"), (b"DDS ", "DDS"), (b"#?RADIANCE", "Radiance HDR"), (b"#?RGBE", "Radiance HDR"),
+          (b"\x76\x2f\x31\x01", "OpenEXR"), (b"GIF8", "GIF"), (b"BM", "BMP")]
 
 
-def read_image_based_light(gltf: dict, warnings: list[str]) -> Environment | None:
-    """The document's image-based light as an Environment (source 'scene'), or None."""
+def read_image_based_light(gltf: dict, warnings: list[str], image_bytes: list[bytes | None] | None = None,
+                           file: GltfFile | None = None) -> Environment | None:
+    """The document's image-based light as an Environment (source 'scene'), or None.
+    image_bytes : every image's encoded bytes in document order (renderer/gltf/materials.py
+    `read_image_bytes`; None for a missing file, which `file` then names)."""
     ext = as_dict(gltf.get("extensions", {}), "extensions").get(NAME)
     if ext is None:
         return None
@@ -47,25 +78,138 @@ def read_image_based_light(gltf: dict, warnings: list[str]) -> Environment | Non
         index = 0
     where = f"extensions.{NAME}.lights[{index}]"
     light = as_dict(lights[index], where)
-    if "irradianceCoefficients" not in light:
-        raise SceneError(f"{where}: no irradianceCoefficients (the specular cube map alone is not read)")
-    rows = as_list(light["irradianceCoefficients"], f"{where}.irradianceCoefficients")
-    if len(rows) != 9:
-        raise SceneError(f"{where}.irradianceCoefficients: expected 9 rows of [r, g, b], got {len(rows)}")
-    irradiance = np.stack([as_floats(r, 3, f"{where}.irradianceCoefficients[{k}]") for k, r in enumerate(rows)])
     intensity = as_float(light.get("intensity", 1.0), f"{where}.intensity")
-    if not np.isfinite(irradiance).all() or not np.isfinite(intensity) or intensity < 0:
-        raise SceneError(f"{where}: irradianceCoefficients and intensity must be finite (intensity >= 0)")
+    if intensity < 0:
+        raise SceneError(f"{where}.intensity must be >= 0, got {intensity!r}")
     quat = as_floats(light.get("rotation", [0, 0, 0, 1]), 4, f"{where}.rotation")
     if not np.linalg.norm(quat) > 0:
         raise SceneError(f"{where}.rotation: a zero quaternion")
     rotation = quaternion_matrix(quat / np.linalg.norm(quat))
-    radiance_sh = irradiance / _LAMBERT[:, None] * intensity
+    radiance_sh = None
+    if "irradianceCoefficients" in light:
+        radiance_sh = _irradiance_coefficients(light["irradianceCoefficients"], where) / _LAMBERT[:, None]
     if "specularImages" in light:
-        warnings.append(f"{where}: the specular cube map is not read; the sky is the L2 radiance of its "
-                        "irradianceCoefficients")
-    return Environment(image=sh_sky_image(radiance_sh, rotation), source="scene", name=f"{NAME}[{index}]",
-                       intensity=float(intensity))
+        faces = read_specular_cube(gltf, light, where, image_bytes, file, warnings)
+        if radiance_sh is not None:
+            _compare_means(faces, radiance_sh, where, warnings)
+        image = cube_to_equirect(faces, rotation) * np.float32(intensity)
+        label = f"{NAME}[{index}].specularImages"
+    elif radiance_sh is not None:
+        image = sh_sky_image(radiance_sh * intensity, rotation)
+        label = f"{NAME}[{index}].irradianceCoefficients"
+    else:
+        raise SceneError(f"{where}: neither specularImages nor irradianceCoefficients")
+    check_pixels(image, label)
+    return Environment(image=image, source="scene", name=label, intensity=float(intensity))
+
+
+def _irradiance_coefficients(value, where: str) -> np.ndarray:
+    rows = as_list(value, f"{where}.irradianceCoefficients")
+    if len(rows) != 9:
+        raise SceneError(f"{where}.irradianceCoefficients: expected 9 rows of [r, g, b], got {len(rows)}")
+    return np.stack([as_floats(r, 3, f"{where}.irradianceCoefficients[{k}]") for k, r in enumerate(rows)])
+
+
+def image_format(data: bytes) -> str:
+    """The encoding of image bytes by their signature ('PNG', 'JPEG', 'KTX2', ...; 'WebP';
+    'unknown')."""
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "WebP"
+    for magic, name in _MAGIC:
+        if data.startswith(magic):
+            return name
+    return "unknown"
+
+
+def decode_face(data: bytes, where: str) -> np.ndarray:
+    """A PNG / JPEG face -> (H, W, 3) float32 linear radiance: rgb ^ 2.2 / alpha (RGBD when
+    the PNG has alpha; alpha 1 otherwise). Refuses other encodings and alpha-0 texels."""
+    fmt = image_format(data)
+    if fmt not in ("PNG", "JPEG"):
+        raise SceneError(f"{where} is {'an image of unknown encoding' if fmt == 'unknown' else fmt}: "
+                         f"{NAME} faces are PNG (RGBD, or LDR without alpha) or JPEG (LDR); {fmt} is not decoded")
+    rgba = decode_image(data, where).astype(np.float64)
+    alpha = rgba[..., 3]
+    if (alpha <= 0).any():
+        j, i = np.argwhere(alpha <= 0)[0]
+        raise SceneError(f"{where}: {int((alpha <= 0).sum())} RGBD texels have alpha 0 (first at row {j}, "
+                         f"column {i}): RGBD divides by alpha")
+    return (rgba[..., :3] ** GAMMA / alpha[..., None]).astype(np.float32)
+
+
+def read_specular_cube(gltf: dict, light: dict, where: str, image_bytes: list[bytes | None] | None,
+                       file: GltfFile | None, warnings: list[str]) -> np.ndarray:
+    """(6, N, N, 3) float32 linear radiance of mip level 0 of a light's specularImages, faces
+    +X -X +Y -Y +Z -Z, rows top to bottom. Refuses, naming it: no mip level, a level without
+    6 valid image indices, a missing or undecodable image, a non-square face, faces of
+    different sizes, a size other than specularImageSize."""
+    key = f"{where}.specularImages"
+    levels = as_list(light["specularImages"], key)
+    if not levels:
+        raise SceneError(f"{key}: no mip level")
+    images = section(gltf, "images")
+    for m, level in enumerate(levels):
+        level = as_list(level, f"{key}[{m}]")
+        if len(level) != 6:
+            raise SceneError(f"{key}[{m}]: a mip level is 6 cube faces (+X -X +Y -Y +Z -Z), got {len(level)}")
+        for f, idx in enumerate(level):
+            if not images:
+                raise SceneError(f"{key}[{m}][{f}] = {idx!r} refers to `images`, which is empty or missing")
+            as_int(idx, f"{key}[{m}][{f}]", 0, len(images))
+    if image_bytes is None:
+        raise SceneError(f"{key}: the images were not read")   # a caller error, not the file's
+    faces = []
+    for f, idx in enumerate(levels[0]):
+        idx = int(idx)
+        what = f"{key}[0][{f}] ({FACE_ORDER[f]} face, images[{idx}])"
+        data = image_bytes[idx]
+        if data is None:
+            try:
+                if file is not None:   # names the file
+                    file.read_uri(as_dict(images[idx], f"images[{idx}]").get("uri"), f"images[{idx}]")
+            except SceneError as exc:
+                raise SceneError(f"{what}: {exc}") from None
+            raise SceneError(f"{what}: the image is missing")
+        face = decode_face(data, what)
+        h, w = face.shape[:2]
+        if h != w:
+            raise SceneError(f"{what} is {w} x {h}: cube faces must be square")
+        if w > MAX_FACE_SIZE:
+            raise SceneError(f"{what} is {w} x {h}, over the {MAX_FACE_SIZE} pixel face limit")
+        if faces and w != faces[0].shape[1]:
+            raise SceneError(f"{what} is {w} x {h} but the +X face is {faces[0].shape[1]} x {faces[0].shape[0]}: "
+                             "the 6 faces of a mip level must have one size")
+        faces.append(face)
+    n = faces[0].shape[0]
+    if "specularImageSize" in light:
+        size = as_int(light["specularImageSize"], f"{where}.specularImageSize", 1)
+        if size != n:
+            raise SceneError(f"{where}.specularImageSize is {size} but mip level 0's faces are {n} x {n}")
+    else:
+        warnings.append(f"{where}: no specularImageSize (required by {NAME}); mip level 0's faces are {n} x {n}")
+    if n & (n - 1):
+        warnings.append(f"{key}[0]: faces of {n} x {n} are not a power of two (the extension requires one); "
+                        "used as they are")
+    cube = np.stack(faces)
+    if not np.isfinite(cube).all() or cube.max() > MAX_RADIANCE:
+        raise SceneError(f"{key}[0]: texels beyond {MAX_RADIANCE:g}")
+    return cube
+
+
+def cube_mean_radiance(faces: np.ndarray) -> np.ndarray:
+    """(3,) mean radiance over the sphere of a (6, N, N, 3) cube map (exact texel solid angles)."""
+    omega = texel_solid_angles(faces.shape[1])
+    return np.einsum("ij,fijc->c", omega, np.asarray(faces, np.float64)) / (4 * np.pi)
+
+
+def _compare_means(faces: np.ndarray, radiance_sh: np.ndarray, where: str, warnings: list[str]) -> None:
+    """Warn when the cube map and irradianceCoefficients disagree on the mean radiance (by more
+    than 25%): the file's two parts describe different skies (or different encodings)."""
+    cube = float(cube_mean_radiance(faces).sum())
+    sh = float(radiance_sh[0].sum()) / np.sqrt(4 * np.pi)          # L_00 Y_00
+    if max(cube, sh) > 0 and abs(cube - sh) > 0.25 * max(cube, sh):
+        warnings.append(f"{where}: the specular cube map's mean radiance ({cube:.4g}, summed over r g b) and that "
+                        f"of irradianceCoefficients ({sh:.4g}) differ by more than 25%; the cube map is used")
 
 
 def sh_sky_image(radiance_sh: np.ndarray, rotation: np.ndarray, width: int = _WIDTH) -> np.ndarray:

@@ -54,7 +54,7 @@ def load_gltf(path: Path, max_triangles: int) -> Scene:
             camera = read_camera(gltf, node["camera"], world, where, warnings)
             if camera is not None:
                 cameras.append(camera)
-    image_based = read_image_based_light(gltf, warnings)   # EXT_lights_image_based (issue 11)
+    image_based = read_image_based_light(gltf, warnings, image_bytes, file)   # EXT_lights_image_based (issue 11)
     scene = assemble_scene(parts, materials, lights, cameras, warnings, meshes.skipped_modes,
                            file.hash.hexdigest())
     scene.environment_map = image_based
