@@ -158,6 +158,36 @@ def image_based_light(work: Path, preset: str) -> dict:
             "bake_seconds": [round(sa, 2), round(sb, 2)]}
 
 
+def image_based_cube_light(work: Path, preset: str) -> dict:
+    """glTF EXT_lights_image_based with a specular cube map (64 x 64 RGBD PNG faces sampled from
+    an .hdr sky with a soft horizon, a 30 degree turn, intensity 1.5) with from_scene against
+    the same .hdr as the explicit image with rotation_deg 30 (tests/test_image_based.py does
+    the same at the draft preset)."""
+    from renderer.environment import read_environment_image, write_hdr
+    from renderer.scene import load_scene
+
+    folder = work / "ibl_cube"
+    folder.mkdir(exist_ok=True)
+    write_hdr(folder / "sky.hdr", scenes.procedural_sky(256, sun_radiance=3.0, sun_radius_deg=30.0, horizon_deg=8.0))
+    sky = Environment(image=read_environment_image(folder / "sky.hdr"), source="image")
+    n, angle = 64, 30.0
+    faces = sky.radiance(scenes.cube_texel_directions(n).reshape(-1, 3)).reshape(6, n, n, 3)
+    quat = [0.0, float(np.sin(np.radians(angle) / 2)), 0.0, float(np.cos(np.radians(angle) / 2))]
+    glb = folder / "room.glb"
+    glb.write_bytes(scenes.scene_glb(scenes.window_room(ground=True), {
+        "specularImages": [list(range(6))], "specularImageSize": n, "rotation": quat, "intensity": 1.5},
+        images=[scenes.png_bytes(scenes.rgbd_encode(f)) for f in faces]))
+    scene = load_scene(glb)
+    a, _, sa = timed_bake(scene, [ROOM_VOLUME], work, preset, {"environment": {"from_scene": True}})
+    b, _, sb = timed_bake(scene, [ROOM_VOLUME], work, preset,
+                         {"environment": {"image": "sky.hdr", "rotation_deg": angle, "intensity": 1.5}}, folder)
+    da, keep = _captured(a)
+    db, _ = _captured(b)
+    return {"case": "window room, EXT_lights_image_based cube map vs the explicit .hdr", "preset": preset,
+            "probes": int(keep.sum()), "sh_rel_diff": sh_rel_err(da["v0_sh"][keep], db["v0_sh"][keep]),
+            "bake_seconds": [round(sa, 2), round(sb, 2)]}
+
+
 def relight(work: Path, preset: str) -> list[dict]:
     rows = []
     vol = [ROOM_VOLUME]
@@ -226,10 +256,11 @@ def run(quick: bool) -> dict:
                                 Environment.constant(SKY_COLOR), work, preset, 0, receiver_rays, receivers, rng,
                                 volume=dense))
         ibl = image_based_light(work, preset)
+        ibl_cube = image_based_cube_light(work, preset)
         relit = relight(work, preset)
         timed = [timing(image_settings, work, preset, hdr_path.parent, v) for v in (ROOM_VOLUME, dense)]
     return {"script": "bench/sky.py", **provenance(), "quick": quick, "rows": rows, "image_based": ibl,
-            "relight": relit, "time": timed}
+            "image_based_cube": ibl_cube, "relight": relit, "time": timed}
 
 
 def format_table(result: dict) -> str:
@@ -248,9 +279,9 @@ def format_table(result: dict) -> str:
         probe = (f"{100 * r['sh_rel_err']:.2f}% | {100 * r['irr_rel_rms']:.2f}% | {100 * r['max_probe_err']:.1f}% | "
                  f"{100 * r['gt_rel_noise']:.2f}%" if "sh_rel_err" in r else "- | - | - | -")
         lines.append(f"| {r['case']} | {r['preset']} | {r['probes']} | {r['bake_seconds']} | {probe} | {rec} |")
-    ibl = result.get("image_based")
-    if ibl:
-        notes.append(f"- {ibl['case']} ({ibl['preset']}): probe SH differ by {100 * ibl['sh_rel_diff']:.2f}%")
+    for ibl in (result.get("image_based"), result.get("image_based_cube")):
+        if ibl:
+            notes.append(f"- {ibl['case']} ({ibl['preset']}): probe SH differ by {100 * ibl['sh_rel_diff']:.2f}%")
     for r in result["relight"]:
         notes.append(f"- relight, {r['case']}: directly seen sky vs re-bake {100 * r['direct_sky_rel_err']:.2f}%, "
                      f"whole probe {100 * r['whole_probe_rel_err']:.2f}% (bounced light is "
