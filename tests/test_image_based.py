@@ -187,7 +187,7 @@ def test_cube_map_is_preferred_over_sh_and_sh_is_the_fallback(tmp_path):
     env = scene.environment_map
     assert env.name.endswith(".specularImages")
     np.testing.assert_allclose(env.radiance(np.array([[1.0, 0, 0]]))[0], cube[0, 0, 0], rtol=1e-5)
-    assert not any("differ" in w for w in scene.warnings)
+    assert not any("differ" in w or "apart" in w for w in scene.warnings)
     # the same light without its cube map: the L2 sky of the coefficients
     sh_only = load_scene(_write_light(tmp_path, {"irradianceCoefficients": light["irradianceCoefficients"]}, [],
                                       "sh.glb")).environment_map
@@ -199,6 +199,13 @@ def test_cube_map_is_preferred_over_sh_and_sh_is_the_fallback(tmp_path):
     scene = load_scene(_write_light(tmp_path, light, images, "disagree.glb"))
     assert scene.environment_map.name.endswith(".specularImages")
     assert any("differ by more than 25%" in w for w in scene.warnings)
+    # coefficients of the sky turned inside out (band 1 negated): a warning on the direction
+    flipped = radiance_sh.copy()
+    flipped[1:4] *= -1
+    light["irradianceCoefficients"] = (flipped * LAMBERT).tolist()
+    scene = load_scene(_write_light(tmp_path, light, images, "flipped.glb"))
+    assert scene.environment_map.name.endswith(".specularImages")
+    assert any("180 degrees apart" in w for w in scene.warnings), scene.warnings
 
 
 @pytest.mark.parametrize("case, words", [

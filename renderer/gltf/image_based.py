@@ -91,7 +91,7 @@ def read_image_based_light(gltf: dict, warnings: list[str], image_bytes: list[by
     if "specularImages" in light:
         faces = read_specular_cube(gltf, light, where, image_bytes, file, warnings)
         if radiance_sh is not None:
-            _compare_means(faces, radiance_sh, where, warnings)
+            _compare_with_sh(faces, radiance_sh, where, warnings)
         image = cube_to_equirect(faces, rotation) * np.float32(intensity)
         label = f"{NAME}[{index}].specularImages"
     elif radiance_sh is not None:
@@ -202,14 +202,27 @@ def cube_mean_radiance(faces: np.ndarray) -> np.ndarray:
     return np.einsum("ij,fijc->c", omega, np.asarray(faces, np.float64)) / (4 * np.pi)
 
 
-def _compare_means(faces: np.ndarray, radiance_sh: np.ndarray, where: str, warnings: list[str]) -> None:
-    """Warn when the cube map and irradianceCoefficients disagree on the mean radiance (by more
-    than 25%): the file's two parts describe different skies (or different encodings)."""
+def _compare_with_sh(faces: np.ndarray, radiance_sh: np.ndarray, where: str, warnings: list[str]) -> None:
+    """Warn when the cube map and irradianceCoefficients disagree (the file's two parts then
+    describe different skies, or use another encoding or orientation than read here): on the
+    mean radiance by more than 25%, or on the direction of the band-1 (linear) part, summed
+    over r g b, by more than 60 degrees where both have one (|L1| >= 10% of L0)."""
+    from renderer.sh import project_cube_numpy
+
     cube = float(cube_mean_radiance(faces).sum())
     sh = float(radiance_sh[0].sum()) / np.sqrt(4 * np.pi)          # L_00 Y_00
     if max(cube, sh) > 0 and abs(cube - sh) > 0.25 * max(cube, sh):
         warnings.append(f"{where}: the specular cube map's mean radiance ({cube:.4g}, summed over r g b) and that "
                         f"of irradianceCoefficients ({sh:.4g}) differ by more than 25%; the cube map is used")
+        return
+    cube_sh = project_cube_numpy(np.asarray(faces, np.float64)[None])[0]
+    a, b = cube_sh[1:4].sum(axis=1), radiance_sh[1:4].sum(axis=1)
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na >= 0.1 * abs(cube_sh[0].sum()) and nb >= 0.1 * abs(radiance_sh[0].sum()):
+        angle = float(np.degrees(np.arccos(np.clip(a @ b / (na * nb), -1.0, 1.0))))
+        if angle > 60:
+            warnings.append(f"{where}: the specular cube map's brightest side and that of irradianceCoefficients "
+                            f"are {angle:.0f} degrees apart (band 1 of their SH); the cube map is used")
 
 
 def sh_sky_image(radiance_sh: np.ndarray, rotation: np.ndarray, width: int = _WIDTH) -> np.ndarray:
