@@ -27,6 +27,12 @@ from renderer.scene import load_scene
 from renderer.scene_types import SceneError
 from renderer.volumes import quaternion_matrix
 from tests import scenes
+from tests.test_service import (  # noqa: F401 (fixtures)
+    assert_error,
+    client,
+    make_client,
+    upload,
+)
 
 LAMBERT = np.array([np.pi] + [2 * np.pi / 3] * 3 + [np.pi / 4] * 5)[:, None]
 # six distinct linear colours, +X "red", +Y "green", +Z "blue", -X, -Y, -Z their dimmer mixes
@@ -315,3 +321,15 @@ def test_cube_map_bake_equals_the_explicit_hdr_image(tmp_path):
     manifest = json.loads((tmp_path / "cube" / "manifest.json").read_text())
     assert manifest["environment"]["source"] == "scene"
     assert manifest["environment"]["image"] == "EXT_lights_image_based[0].specularImages"
+
+
+def test_http_upload_of_a_malformed_cube_map_is_a_422_naming_it(client):  # noqa: F811 (the fixture)
+    """The service runs the loader on upload: a cube map of 5 faces is refused there, named."""
+    light, images = _cube_light(_solid_faces(8))
+    light["specularImages"] = [[0, 1, 2, 3, 4]]
+    data = scenes.scene_glb(scenes.window_room(ground=False), light, images=images)
+    detail = assert_error(upload(client, data), 422, "scene_invalid")
+    assert "specularImages[0]" in detail["message"] and "6 cube faces" in detail["message"]
+    light["specularImages"] = [list(range(6))]
+    ok = upload(client, scenes.scene_glb(scenes.window_room(ground=False), light, images=images))
+    assert ok.status_code in (200, 201), ok.text
