@@ -94,8 +94,14 @@ def test_every_texel_is_seen_where_the_opengl_table_puts_it(tmp_path):
     np.testing.assert_allclose(cube, expected, rtol=1e-6)
     got = cube_radiance(cube, dirs.reshape(-1, 3)).reshape(expected.shape)
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-12)
-    # spelled out for the +Z face: its top-right texel looks towards +x, +y; bottom-left -x, -y
-    assert (dirs[4, 0, n - 1] > 0).all() and dirs[4, n - 1, 0][0] < 0 and dirs[4, n - 1, 0][1] < 0
+    # spelled out: the four side faces' first (top) row looks up; +Z's top-right texel looks
+    # towards +x +y, -Z's towards -x +y; +X's left column towards +z, -X's towards -z; the top
+    # face +Y's first row borders -Z, the bottom face -Y's first row +Z
+    for f in (0, 1, 4, 5):
+        assert (dirs[f, 0, :, 1] > 0).all() and (dirs[f, -1, :, 1] < 0).all()
+    assert (dirs[4, 0, n - 1] > 0).all() and dirs[5, 0, n - 1][0] < 0 and dirs[5, 0, n - 1][2] < 0
+    assert (dirs[0, :, 0, 2] > 0).all() and (dirs[1, :, 0, 2] < 0).all()
+    assert (dirs[2, 0, :, 2] < 0).all() and (dirs[3, 0, :, 2] > 0).all()
 
 
 @pytest.mark.parametrize("rotation", [None, ("y", 90.0), ("oblique", 70.0)])
