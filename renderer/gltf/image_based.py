@@ -158,7 +158,7 @@ def read_specular_cube(gltf: dict, light: dict, where: str, image_bytes: list[by
             as_int(idx, f"{key}[{m}][{f}]", 0, len(images))
     if image_bytes is None:
         raise SceneError(f"{key}: the images were not read")   # a caller error, not the file's
-    faces = []
+    faces: list[np.ndarray] = []
     for f, idx in enumerate(levels[0]):
         idx = int(idx)
         what = f"{key}[0][{f}] ({FACE_ORDER[f]} face, images[{idx}])"
