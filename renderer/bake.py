@@ -38,6 +38,7 @@ from .relight import TransportState, emitter_key, geometry_key, save_transport_s
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
+from .texel_light import TexelPunctualLight
 from .transport import (
     build_surface_cache,
     cache_punctual_irradiance,
@@ -289,11 +290,12 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                            f"{convergence['last_relative_change']:.2g} (tolerance {s.bounce_tolerance:g}); "
                            f"the missing bounces are estimated by the geometric tail only: raise max_bounces"})
         cache.radiance = radiance
-        # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact)
+        # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact),
+        # less the punctual lights' direct term, which the capture adds per texel (renderer/texel_light.py)
         analytic_index = np.full(scene.triangle_count, -1)
         analytic_index[emitters.ids] = np.arange(emitters.count)
         ai = analytic_index[cache.triangle]
-        texel = radiance.copy()
+        texel = np.maximum(radiance - cache.albedo / np.pi * e_punct, 0.0) if lit else radiance.copy()
         has = ai >= 0
         texel[has] += cache.emission[has] - emitters.radiance[ai[has]]
 
@@ -308,6 +310,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                                      s.depth_resolution, depth_far, np.zeros(3), caster)
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
+        if lit and scene.lights:
+            capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
+                                                     s.cube_resolution)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -342,6 +347,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis))
             probe_emitter.append(e_sh)
         stats["rays_traced"] = int(caster.rays_traced)
+        # punctual lights' direct light: added per capture texel, not interpolated from the cache
+        stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
+            capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
 
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),

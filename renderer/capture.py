@@ -35,7 +35,9 @@ def projection_weights(resolution: int) -> np.ndarray:
 
 
 class CubeAtlas:
-    """The atlas texture (RGBA32F) and its framebuffer for `batch` probes at face size R."""
+    """The atlas texture (RGBA32F: radiance, radial distance), its second target `aux` (RGBA32F:
+    albedo, the hit's code as int32 bits: triangle, -2 - triangle for a back face) and their
+    framebuffer, for `batch` probes at face size R."""
 
     def __init__(self, gpu: GpuContext, batch: int, resolution: int) -> None:
         self.gpu = gpu
@@ -45,12 +47,15 @@ class CubeAtlas:
         size = (self.tiles[0] * resolution, self.tiles[1] * resolution)
         self.color = gpu.texture(size, 4, dtype="f4")
         self.color.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.aux = gpu.texture(size, 4, dtype="f4")
+        self.aux.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.depth = gpu.depth_texture(size)
-        self.fbo = gpu.framebuffer([self.color], self.depth)
+        self.fbo = gpu.framebuffer([self.color, self.aux], self.depth)
         self.size = size
 
     def write_cubes(self, cubes: np.ndarray) -> None:
-        """cubes : (B, 6, R, R, 4) float32 [probe, face, row, column] -> atlas (for tests)."""
+        """cubes : (B, 6, R, R, 4) float32 [probe, face, row, column] -> the atlas's colour
+        (tests; renderer/texel_light.py writes the lit tiles back)."""
         r = self.resolution
         tx, ty = self.tiles
         image = np.zeros((ty * r, tx * r, 4), np.float32)
@@ -60,11 +65,12 @@ class CubeAtlas:
             image[y:y + r, x:x + r] = cubes[p, f]
         self.color.write(image.tobytes())
 
-    def read_cubes(self, count: int) -> np.ndarray:
-        """The atlas as (count, 6, R, R, 4) float32 cube maps [probe, face, row, column]."""
+    def read_cubes(self, count: int, texture: moderngl.Texture | None = None) -> np.ndarray:
+        """The atlas (or `texture`, e.g. `aux`) as (count, 6, R, R, 4) float32 cube maps
+        [probe, face, row, column]."""
         r = self.resolution
         tx, _ = self.tiles
-        image = np.frombuffer(self.color.read(), np.float32).reshape(self.size[1], self.size[0], 4)
+        image = np.frombuffer((texture or self.color).read(), np.float32).reshape(self.size[1], self.size[0], 4)
         out = np.empty((count, 6, r, r, 4), np.float32)
         for tile in range(count * 6):
             p, f = divmod(tile, 6)
@@ -139,6 +145,9 @@ class SurfaceCacheGpu:
         self.cut_index = gpu.buffer(np.ascontiguousarray(cut_index))
         self.cuts = gpu.buffer(np.ascontiguousarray(cuts))
         self.radiance = gpu.buffer(reserve=max(cache.size, 1) * 16)
+        albedo = np.zeros((max(cache.size, 1), 4), np.float32)
+        albedo[:cache.size, :3] = cache.albedo
+        self.albedo = gpu.buffer(np.ascontiguousarray(albedo))
 
     def set_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -148,9 +157,10 @@ class SurfaceCacheGpu:
         self.radiance.write(data.tobytes())
 
     def bind(self) -> None:
-        """Bind to the surface_cache.glsl bindings 0, 1, 5, 6."""
+        """Bind to the surface_cache.glsl bindings 0, 1, 3, 5, 6."""
         self.tris.bind_to_storage_buffer(0)
         self.radiance.bind_to_storage_buffer(1)
+        self.albedo.bind_to_storage_buffer(3)
         self.cut_index.bind_to_storage_buffer(5)
         self.cuts.bind_to_storage_buffer(6)
 
@@ -187,6 +197,7 @@ class ProbeCapture:
         self.near = 1e-6 * self.depth_far
         self.program["near_plane"] = self.near
         self.program["depth_far"] = self.depth_far
+        self.texel_light = None   # a renderer.texel_light.TexelPunctualLight, applied before projection
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -223,4 +234,6 @@ class ProbeCapture:
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
         self.render(positions)
+        if self.texel_light is not None:
+            self.texel_light.apply(self.atlas, positions)
         return self.projector.project(len(positions), miss_distance=self.depth_far)

@@ -78,6 +78,7 @@ class RayCapture:
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=int(self.trace_in_shader))
         # the rasteriser's near plane: nothing closer than this is seen
         self.near = 1e-6 * self.depth_far
+        self.texel_light = None   # a renderer.texel_light.TexelPunctualLight, applied before projection
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -119,6 +120,7 @@ class RayCapture:
         self.probes.bind_to_storage_buffer(4)
         self.direction_buffer.bind_to_storage_buffer(7)
         self.atlas.color.bind_to_image(0, read=False, write=True)
+        self.atlas.aux.bind_to_image(1, read=False, write=True)
         uniforms = {"resolution": self.resolution, "tiles": self.atlas.tiles, "probe_count": count,
                     "near_plane": self.near, "depth_far": self.depth_far,
                     "environment": tuple(float(x) for x in self.environment)}
@@ -133,6 +135,8 @@ class RayCapture:
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Trace and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
         self.render(positions)
+        if self.texel_light is not None:
+            self.texel_light.apply(self.atlas, positions)
         return self.projector.project(len(positions), miss_distance=self.depth_far)
 
 

@@ -179,12 +179,18 @@ class SurfaceCache:
         active = np.abs(plane[:, :, :3]).sum(axis=2) > 0              # (R, 6)
         hit_side = (np.einsum("rej,rj->re", plane[:, :, :3], position[rows]) + plane[:, :, 3]) > 0
         vertex_side = ((mask[:, :, None] >> np.arange(3)[None, None]) & 1).astype(bool)   # (R, edge, vertex)
-        same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
-        kept = w[rows] * same.all(axis=1)
+        # per vertex, the cuts it lies across from the hit; keep the vertices across the fewest (none
+        # when some vertex is on the hit's side of every cut). A curved or small cutting surface's
+        # plane can leave no vertex on the hit's side of all its cuts (Sponza's arches: 1.5% of the
+        # texels a probe sees); those cells were black, a 2-point SH loss there (issue 16)
+        across = ((vertex_side != hit_side[:, :, None]) & active[:, :, None]).sum(axis=1)   # (R, vertex)
+        kept = w[rows] * (across == across.min(axis=1, keepdims=True))
         total = kept.sum(axis=1, keepdims=True)
         out = w.copy()
-        # no vertex on the hit's side of every cut (a sliver of a cell in a room's corner): black
-        out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300), 0.0)
+        # the kept vertices hold no weight (the hit sits on the far vertex's corner): their mean
+        out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300),
+                             (across == across.min(axis=1, keepdims=True)) /
+                             (across == across.min(axis=1, keepdims=True)).sum(axis=1, keepdims=True))
         return out
 
 

@@ -2,6 +2,7 @@
 // Shade each cube texel from the surface radiance cache; write radiance and radial distance.
 #define SURFACE_TRIS_BINDING 0
 #define SURFACE_CACHE_BINDING 1
+#define SURFACE_ALBEDO_BINDING 3
 #define SURFACE_CUT_INDEX_BINDING 5
 #define SURFACE_CUTS_BINDING 6
 #include "include/surface_cache.glsl"
@@ -22,7 +23,9 @@ in vec3 v_position;
 in vec2 v_bary;
 flat in int v_probe;
 flat in int v_triangle;
-out vec4 out_radiance_distance;
+layout(location = 0) out vec4 out_radiance_distance;
+// albedo (rgb) and the hit's code as int bits (a): triangle, or -2 - triangle for a back face
+layout(location = 1) out vec4 out_albedo_code;
 
 void main() {
     int tri = v_triangle;
@@ -33,7 +36,9 @@ void main() {
     float dist = length(v_position - probe);
     // a sliver triangle seen edge-on can interpolate to non-finite varyings on some rasterisers
     if (isnan(dist) || isinf(dist) || any(isnan(v_bary)) || any(isinf(v_bary))) discard;
-    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, v_position);
+    vec3 albedo;
+    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, v_position, albedo);
     out_radiance_distance = vec4(radiance, dist);
+    out_albedo_code = vec4(albedo, intBitsToFloat(back ? -2 - tri : tri));
     gl_FragDepth = clamp(dist / depth_far + (back ? BACK_FACE_DEPTH_BIAS : 0.0), 0.0, 1.0);
 }

@@ -2,10 +2,12 @@
 // Ray-traced cube capture: one invocation per (probe, face texel) writes the same atlas texel the
 // rasterised capture (capture.vert/.frag) writes: rgb = the surface cache's radiance of the first
 // surface the texel-centre ray hits, a = its radial distance (-1: a miss, shaded by
-// miss_texel below). TRACE_IN_SHADER=1 traces against the BVH of renderer/bvh.py (a GPU);
-// 0 reads hits traced elsewhere (Embree on the CPU), laid out [probe, face, row, column].
+// miss_texel below); and the same second image (albedo, hit code). TRACE_IN_SHADER=1 traces
+// against the BVH of renderer/bvh.py (a GPU); 0 reads hits traced elsewhere (Embree on the CPU),
+// laid out [probe, face, row, column].
 #define SURFACE_TRIS_BINDING 0
 #define SURFACE_CACHE_BINDING 1
+#define SURFACE_ALBEDO_BINDING 3
 #define SURFACE_CUT_INDEX_BINDING 5
 #define SURFACE_CUTS_BINDING 6
 #include "include/surface_cache.glsl"
@@ -23,6 +25,8 @@ layout(local_size_x = 64) in;
 layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
 layout(std430, binding = 7) readonly buffer Directions { vec4 texel_directions[]; };   // (6, R, R)
 layout(rgba32f, binding = 0) writeonly uniform image2D atlas_image;
+// albedo (rgb) and the hit's code as int bits (a), as capture.frag's second output
+layout(rgba32f, binding = 1) writeonly uniform image2D aux_image;
 
 uniform int resolution;
 uniform ivec2 tiles;
@@ -67,5 +71,7 @@ void main() {
         return;
     }
     vec3 position = origin + t * dir;
-    imageStore(atlas_image, where, vec4(surface_radiance(tri, back, u, v, position), t));
+    vec3 albedo;
+    imageStore(atlas_image, where, vec4(surface_radiance(tri, back, u, v, position, albedo), t));
+    imageStore(aux_image, where, vec4(albedo, intBitsToFloat(back ? -2 - tri : tri)));
 }

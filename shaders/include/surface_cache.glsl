@@ -1,10 +1,13 @@
 // Surface radiance cache lookup: the GLSL twin of renderer/lattice.py and
 // renderer/transport.py SurfaceCache.lookup (buried points and cut cells included).
-// Needs SURFACE_TRIS_BINDING, SURFACE_CACHE_BINDING, SURFACE_CUT_INDEX_BINDING, SURFACE_CUTS_BINDING.
+// Needs SURFACE_TRIS_BINDING, SURFACE_CACHE_BINDING, SURFACE_ALBEDO_BINDING, SURFACE_CUT_INDEX_BINDING,
+// SURFACE_CUTS_BINDING.
 
 // per triangle: x = first cache vertex of the front side, y = of the back side (-1: black), z = level
 layout(std430, binding = SURFACE_TRIS_BINDING) readonly buffer SurfaceTris { ivec4 surface_tris[]; };
 layout(std430, binding = SURFACE_CACHE_BINDING) readonly buffer SurfaceCache { vec4 surface_cache[]; };
+// per cache point: albedo (rgb), interpolated like the radiance (the punctual lights' texel direct term)
+layout(std430, binding = SURFACE_ALBEDO_BINDING) readonly buffer SurfaceAlbedo { vec4 surface_albedo[]; };
 // per triangle: x = first cut row of the front side's cells, y = of the back side's (-1: no cut)
 layout(std430, binding = SURFACE_CUT_INDEX_BINDING) readonly buffer SurfaceCutIndex { ivec2 surface_cut_index[]; };
 // per cell of a cut side, per cell edge and direction e (6): the plane (n, d) of the surface that
@@ -14,14 +17,19 @@ layout(std430, binding = SURFACE_CUTS_BINDING) readonly buffer SurfaceCuts { Sur
 
 int lattice_index(int k, int i, int j) { return j * (k + 1) - (j * (j - 1)) / 2 + i; }
 
-// Radiance leaving triangle `tri` at barycentrics (u, v) on the given side; `position` (local
-// frame) picks the side of a wall that cuts the lattice cell.
-vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position) {
+// Radiance leaving triangle `tri` at barycentrics (u, v) on the given side, and (albedo) the
+// albedo there with the same weights; `position` (local frame) picks the side of a wall that
+// cuts the lattice cell.
+vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out vec3 albedo) {
+    albedo = vec3(0.0);
     ivec4 info = surface_tris[tri];
     int base = back ? info.y : info.x;
     if (base < 0) return vec3(0.0);
     int k = info.z;
-    if (k == 0) return surface_cache[base].rgb;
+    if (k == 0) {
+        albedo = surface_albedo[base].rgb;
+        return surface_cache[base].rgb;
+    }
     float kf = float(k);
     float s = clamp(u, 0.0, 1.0) * kf;
     float t = clamp(v, 0.0, 1.0) * kf;
@@ -44,20 +52,22 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position) {
     int cut_row = back ? surface_cut_index[tri].y : surface_cut_index[tri].x;
     if (cut_row >= 0) {
         SurfaceCut cut = surface_cuts[cut_row + 2 * lattice_index(k - 1, i, j) + (upper ? 1 : 0)];
-        vec3 keep = vec3(1.0);
+        // per vertex, the cuts it lies across from the hit; keep those across the fewest
+        ivec3 across = ivec3(0);
         for (int e = 0; e < 6; ++e) {
             vec4 plane = cut.plane[e];
             if (abs(plane.x) + abs(plane.y) + abs(plane.z) <= 0.0) continue;
             int hit_side = dot(plane.xyz, position) + plane.w > 0.0 ? 1 : 0;
             int m = e < 4 ? cut.mask_lo[e] : cut.mask_hi[e - 4];
             ivec3 vside = ivec3(m & 1, (m >> 1) & 1, (m >> 2) & 1);
-            keep *= vec3(equal(vside, ivec3(hit_side)));
+            across += ivec3(notEqual(vside, ivec3(hit_side)));
         }
+        int fewest = min(across.x, min(across.y, across.z));
+        vec3 keep = vec3(equal(across, ivec3(fewest)));
         vec3 kept = w * keep;
         float kept_total = kept.x + kept.y + kept.z;
-        // no vertex on the hit's side of every cut (a sliver of a cell in a room's corner): black
-        if (kept_total <= 0.0) return vec3(0.0);
-        w = kept / kept_total;
+        // the kept vertices hold no weight (the hit sits on the far vertex's corner): their mean
+        w = kept_total > 0.0 ? kept / kept_total : keep / (keep.x + keep.y + keep.z);
     }
     vec4 a = surface_cache[base + idx.x];
     vec4 b = surface_cache[base + idx.y];
@@ -66,5 +76,7 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position) {
     vec3 wv = w * vec3(a.a, b.a, c.a);
     float total = wv.x + wv.y + wv.z;
     if (total > 0.0) w = wv / total;
+    albedo = w.x * surface_albedo[base + idx.x].rgb + w.y * surface_albedo[base + idx.y].rgb
+           + w.z * surface_albedo[base + idx.z].rgb;
     return w.x * a.rgb + w.y * b.rgb + w.z * c.rgb;
 }

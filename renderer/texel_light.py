@@ -1,0 +1,67 @@
+"""Punctual lights' direct light per capture texel (issue 16), for both captures.
+
+Design note: the surface cache carries the light of point, spot and directional lights at its
+points, and a probe that interpolated it saw their sharp shadows and 1/r^2 falloff smeared
+over the cache spacing (Sponza, 0.58 m: the probe 2 m from the light carried 73% of the SH
+error). The cache still holds that direct term as the source of its bounces, but the capture
+reads the cache without it (bake.py: X - albedo E_punct / pi) and this pass adds it back per
+texel: albedo (the cache's, interpolated with the texel's own lookup weights: `aux.rgb` of
+`CubeAtlas`) / pi x E_punct at the texel's hit point, with one shadow ray per light
+(`transport.punctual_irradiance`, the same formula and glTF range / cone windows as at the
+cache points). The hit point is the probe + the texel's direction x its radial distance (the
+atlas alpha), its normal the hit triangle's, flipped for a back face (`aux` alpha holds the
+hit code as int32 bits), so the rasterised and the ray-traced capture share this pass and the
+bake's one ray caster (Embree or the compute-shader BVH).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .capture import CubeAtlas
+from .raycast import RayCaster
+from .sh import cube_directions
+from .transport import punctual_irradiance
+
+
+class TexelPunctualLight:
+    """Adds sum over `lights` of albedo / pi x E(hit point) to every hit texel of an atlas.
+    face_normals : (T, 3) unit triangle normals (by winding); origin : the local frame's origin
+    (world = local + origin); eps : the bake's ray offset."""
+
+    def __init__(self, lights, origin: np.ndarray, caster: RayCaster, eps: float, face_normals: np.ndarray,
+                 resolution: int) -> None:
+        self.lights = list(lights)
+        self.origin = np.asarray(origin, np.float64)
+        self.caster = caster
+        self.eps = float(eps)
+        self.face_normals = np.asarray(face_normals, np.float64)
+        self.directions = cube_directions(resolution)            # (6, R, R, 3) [face, row, column]
+        self.texels_lit = 0
+
+    def irradiance(self, positions: np.ndarray, color: np.ndarray, aux: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """positions (B, 3) local; color, aux (B, 6, R, R, 4) as read from the atlas -> hit mask
+        (B, 6, R, R) and the irradiance E (H, 3) at the hit texels (mask order)."""
+        hit = color[..., 3] >= 0.0
+        dist = color[..., 3][hit].astype(np.float64)
+        probe = np.broadcast_to(np.asarray(positions, np.float64)[:, None, None, None, :], hit.shape + (3,))[hit]
+        direction = np.broadcast_to(self.directions[None], hit.shape + (3,))[hit]
+        point = probe + direction * dist[:, None]
+        code = np.ascontiguousarray(aux[..., 3]).view(np.int32)[hit].astype(np.int64)
+        back = code <= -2
+        tri = np.where(back, -2 - code, code)
+        normal = self.face_normals[tri] * np.where(back, -1.0, 1.0)[:, None]
+        return hit, punctual_irradiance(point, normal, self.lights, self.origin, self.caster, self.eps)
+
+    def apply(self, atlas: CubeAtlas, positions: np.ndarray) -> None:
+        """Add the direct term to the first len(positions) probes' tiles of `atlas` (in place)."""
+        count = len(positions)
+        if not self.lights or count == 0:
+            return
+        color = atlas.read_cubes(count)
+        aux = atlas.read_cubes(count, atlas.aux)
+        hit, e = self.irradiance(positions, color, aux)
+        rgb = color[..., :3]
+        rgb[hit] += (aux[..., :3][hit].astype(np.float64) / np.pi * e).astype(np.float32)
+        self.texels_lit += int((e.max(axis=1) > 0).sum()) if len(e) else 0
+        atlas.write_cubes(color)
