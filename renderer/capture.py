@@ -36,7 +36,7 @@ def projection_weights(resolution: int) -> np.ndarray:
 
 class CubeAtlas:
     """The atlas texture (RGBA32F: radiance, radial distance), its second target `aux` (RGBA32F:
-    albedo, the hit's code as int32 bits: triangle, -2 - triangle for a back face) and their
+    albedo, the hit's code: triangle, -2 - triangle for a back face, as a float) and their
     framebuffer, for `batch` probes at face size R."""
 
     def __init__(self, gpu: GpuContext, batch: int, resolution: int) -> None:

@@ -10,7 +10,7 @@ texel: albedo (the cache's, interpolated with the texel's own lookup weights: `a
 (`transport.punctual_irradiance`, the same formula and glTF range / cone windows as at the
 cache points). The hit point is the probe + the texel's direction x its radial distance (the
 atlas alpha), its normal the hit triangle's, flipped for a back face (`aux` alpha holds the
-hit code as int32 bits), so the rasterised and the ray-traced capture share this pass and the
+hit code, a float exact below 2^24 triangles), so the rasterised and the ray-traced capture share this pass and the
 bake's one ray caster (Embree or the compute-shader BVH).
 """
 
@@ -23,6 +23,8 @@ from .raycast import RayCaster
 from .sh import cube_directions
 from .transport import punctual_irradiance
 
+MAX_TRIANGLES = 1 << 24   # the hit code travels as a float32 in the atlas's aux target
+
 
 class TexelPunctualLight:
     """Adds sum over `lights` of albedo / pi x E(hit point) to every hit texel of an atlas.
@@ -31,6 +33,9 @@ class TexelPunctualLight:
 
     def __init__(self, lights, origin: np.ndarray, caster: RayCaster, eps: float, face_normals: np.ndarray,
                  resolution: int) -> None:
+        if len(face_normals) >= MAX_TRIANGLES:
+            raise ValueError(f"the texel light's hit codes are exact below {MAX_TRIANGLES} triangles, "
+                             f"the scene has {len(face_normals)}")
         self.lights = list(lights)
         self.origin = np.asarray(origin, np.float64)
         self.caster = caster
@@ -47,7 +52,7 @@ class TexelPunctualLight:
         probe = np.broadcast_to(np.asarray(positions, np.float64)[:, None, None, None, :], hit.shape + (3,))[hit]
         direction = np.broadcast_to(self.directions[None], hit.shape + (3,))[hit]
         point = probe + direction * dist[:, None]
-        code = np.ascontiguousarray(aux[..., 3]).view(np.int32)[hit].astype(np.int64)
+        code = np.rint(aux[..., 3][hit]).astype(np.int64)
         back = code <= -2
         tri = np.where(back, -2 - code, code)
         normal = self.face_normals[tri] * np.where(back, -1.0, 1.0)[:, None]

@@ -24,7 +24,8 @@ in vec2 v_bary;
 flat in int v_probe;
 flat in int v_triangle;
 layout(location = 0) out vec4 out_radiance_distance;
-// albedo (rgb) and the hit's code as int bits (a): triangle, or -2 - triangle for a back face
+// albedo (rgb) and the hit's code (a, exact in float below 2^24 triangles): triangle, or
+// -2 - triangle for a back face (int bits would be NaNs, which a framebuffer need not keep)
 layout(location = 1) out vec4 out_albedo_code;
 
 void main() {
@@ -39,6 +40,6 @@ void main() {
     vec3 albedo;
     vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, v_position, albedo);
     out_radiance_distance = vec4(radiance, dist);
-    out_albedo_code = vec4(albedo, intBitsToFloat(back ? -2 - tri : tri));
+    out_albedo_code = vec4(albedo, float(back ? -2 - tri : tri));
     gl_FragDepth = clamp(dist / depth_far + (back ? BACK_FACE_DEPTH_BIAS : 0.0), 0.0, 1.0);
 }

@@ -25,7 +25,7 @@ layout(local_size_x = 64) in;
 layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
 layout(std430, binding = 7) readonly buffer Directions { vec4 texel_directions[]; };   // (6, R, R)
 layout(rgba32f, binding = 0) writeonly uniform image2D atlas_image;
-// albedo (rgb) and the hit's code as int bits (a), as capture.frag's second output
+// albedo (rgb) and the hit's code (a), as capture.frag's second output
 layout(rgba32f, binding = 1) writeonly uniform image2D aux_image;
 
 uniform int resolution;
@@ -73,5 +73,5 @@ void main() {
     vec3 position = origin + t * dir;
     vec3 albedo;
     imageStore(atlas_image, where, vec4(surface_radiance(tri, back, u, v, position, albedo), t));
-    imageStore(aux_image, where, vec4(albedo, intBitsToFloat(back ? -2 - tri : tri)));
+    imageStore(aux_image, where, vec4(albedo, float(back ? -2 - tri : tri)));
 }

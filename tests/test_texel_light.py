@@ -1,0 +1,113 @@
+"""Punctual lights' direct light per capture texel (issue 16): the GPU's second target holds the
+albedo numpy's lookup interpolates and the hit's code, in both captures; the texel light is the
+analytic point-light term at the texel's hit point with its shadow, whatever the cache spacing;
+raster and ray capture agree with it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from renderer.capture import ProbeCapture
+from renderer.ray_capture import RayCapture
+from renderer.raycast import EmbreeRayCaster, RayCaster
+from renderer.scene_types import Light, Material
+from renderer.settings import BakeSettings
+from renderer.sh import cube_directions
+from renderer.texel_light import TexelPunctualLight
+from renderer.transport import build_surface_cache
+from tests import scenes
+
+
+def _captures(gpu, tris, cache, res, probes, caster):
+    return (ProbeCapture(gpu, tris, cache, res, len(probes), 8, 40.0, np.zeros(3)),
+            RayCapture(gpu, tris, cache, res, len(probes), 8, 40.0, np.zeros(3), caster))
+
+
+@pytest.mark.parametrize("backend", ["embree", "gl"])
+def test_aux_target_holds_the_lookups_albedo_and_hit_code(gpu, rng, backend):
+    """Random per-point albedo: each texel's aux rgb is what its radiance lookup gives for the same
+    field (the same weights), and numpy's lookup of it for the surface the texel-centre ray hits
+    except where that ray and the texel's own hit fall on the two sides of a cut plane; aux alpha
+    names the hit triangle and side, in both captures."""
+    scene = scenes.cornell_room()
+    tris = scene.triangles - np.array([0.0, 1.0, 0.0])
+    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    caster = EmbreeRayCaster(tris) if backend == "embree" else RayCaster(gpu, tris)
+    cache = build_surface_cache(scene, tris, BakeSettings.from_preset("draft"), diag, caster, 1e-5)
+    cache.albedo = rng.uniform(0.1, 0.9, (cache.size, 3))
+    # in the air: a probe inside a block sees its bottom's back face where the floor coincides,
+    # which the rasteriser resolves to the floor (capture.frag's back-face depth bias) and a ray need not
+    probes = rng.uniform([-0.9, 0.3, -0.9], [0.9, 0.9, 0.9], (4, 3))
+    res = 16
+    dirs = cube_directions(res).reshape(-1, 3)
+    for cap in _captures(gpu, tris, cache, res, probes, caster):
+        cap.set_cache_radiance(cache.albedo)
+        cap.render(probes)
+        aux = cap.atlas.read_cubes(len(probes), cap.atlas.aux).reshape(len(probes), -1, 4)
+        color = cap.atlas.read_cubes(len(probes)).reshape(len(probes), -1, 4)
+        agree, code_ok = [], []
+        for p, a, c in zip(probes, aux, color, strict=True):
+            hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
+            where = p[None] + dirs * hits.t[:, None]
+            idx, w = cache.lookup(hits.triangle, hits.back, hits.u, hits.v, where)
+            expect = (cache.albedo[idx] * w[..., None]).sum(axis=1)
+            interior = hits.hit & (np.minimum(np.minimum(hits.u, hits.v), 1 - hits.u - hits.v) > 0.02)
+            agree.append((np.abs(a[:, :3] - expect).max(axis=1) < 1e-3)[interior])
+            seen = c[:, 3] >= 0
+            np.testing.assert_allclose(a[seen, :3], c[seen, :3], rtol=1e-6, atol=1e-7)
+            code = np.rint(a[:, 3]).astype(np.int64)
+            want = np.where(hits.back, -2 - hits.triangle, hits.triangle)
+            code_ok.append((code == want)[interior & (c[:, 3] >= 0)])
+        assert np.concatenate(agree).mean() > 0.98, (cap.method, np.concatenate(agree).mean())
+        assert np.concatenate(code_ok).mean() > 0.99, cap.method
+
+
+def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
+    """A floor of two large triangles (one cache lattice cell per spacing of 1 m), a point light
+    0.5 m above it and a small block casting a shadow: each lit texel's added radiance is
+    albedo / pi x I cos / r^2 at its own hit point (the cache could only interpolate it over 1 m),
+    zero in the block's shadow; raster and rays give the same."""
+    floor = scenes.quad_triangles(np.array([[-2, 0, -2], [-2, 0, 2], [2, 0, 2], [2, 0, -2]], float))
+    block = scenes.box_triangles([0.4, 0.0, -0.1], [0.6, 0.2, 0.1])
+    light = Light("point", color=np.ones(3), intensity=2.0, position=np.array([0.0, 0.5, 0.0]))
+    scene = scenes.make_scene([(floor, Material("floor", base_color=np.full(3, 0.5))),
+                               (block, Material("block", base_color=np.full(3, 0.5)))], lights=[light])
+    tris = scene.triangles
+    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    caster = EmbreeRayCaster(tris)
+    s = BakeSettings.from_preset("draft", {"cache_density": diag / 1.0})
+    cache = build_surface_cache(scene, tris, s, diag, caster, 1e-5)
+    probes = np.array([[1.3, 0.5, 0.6], [-0.5, 0.8, 0.4]])
+    res = 32
+    dirs = cube_directions(res).reshape(-1, 3)
+    lit_all, shadowed = [], []
+    for cap in _captures(gpu, tris, cache, res, probes, caster):
+        cap.set_cache_radiance(np.zeros((cache.size, 3)))
+        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res)
+        cap.render(probes)
+        cap.texel_light.apply(cap.atlas, probes)
+        lit = cap.atlas.read_cubes(len(probes)).reshape(len(probes), -1, 4)
+        lit_all.append(lit[..., :3])
+        for p, got in zip(probes, lit, strict=True):
+            hits = caster.trace(np.repeat(p[None], len(dirs), axis=0), dirs, t_min=1e-6)
+            on_floor = hits.hit & (hits.triangle < 2) & ~hits.back
+            x = p[None] + dirs * hits.t[:, None].astype(np.float64)
+            d = light.position - x
+            r = np.linalg.norm(d, axis=1)
+            expect = 0.5 / np.pi * 2.0 * (d[:, 1] / r) / r**2
+            # the block's shadow on the floor: the segment to the light crosses the block
+            s_t = (0.2 - x[:, 1]) / (0.5 - x[:, 1])
+            q = x + (light.position - x) * s_t[:, None]
+            shadow = (np.abs(q[:, 0] - 0.5) < 0.1) & (np.abs(q[:, 2]) < 0.1) | (
+                (x[:, 0] > 0.4) & (x[:, 0] < 0.6) & (np.abs(x[:, 2]) < 0.1))
+            expect = np.where(shadow, 0.0, expect)
+            sure = on_floor & (np.abs(np.abs(q[:, 0] - 0.5) - 0.1) > 0.01) & (np.abs(np.abs(q[:, 2]) - 0.1) > 0.01)
+            rel = np.abs(got[:, 0] - expect) / np.maximum(expect, 1e-3)
+            assert sure.sum() > 500
+            assert (rel[sure] < 1e-3).mean() > 0.995, (cap.method, (rel[sure] < 1e-3).mean())
+            assert np.all(got[shadow & sure, 0] == 0.0), (cap.method, got[shadow & sure, 0].max())
+            shadowed.append(int((shadow & sure).sum()))
+    assert min(shadowed[0::2]) > 5, shadowed        # the first probe, beside the block, sees its shadow
+    same = np.abs(lit_all[0] - lit_all[1]).max(axis=-1) < 1e-3 * max(float(lit_all[0].max()), 1.0)
+    assert same.mean() > 0.995
