@@ -41,6 +41,7 @@ from .sh import dering_irradiance
 from .texel_light import TexelPunctualLight
 from .transport import (
     build_surface_cache,
+    buried_dilation,
     cache_punctual_irradiance,
     direct_emitter_irradiance,
     gather_matrix,
@@ -296,6 +297,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         analytic_index[emitters.ids] = np.arange(emitters.count)
         ai = analytic_index[cache.triangle]
         texel = np.maximum(radiance - cache.albedo / np.pi * e_punct, 0.0) if lit else radiance.copy()
+        if lit:   # buried points show their visible neighbours' light (the gather reads them so too)
+            texel = (cache.dilation if cache.dilation is not None else buried_dilation(cache)) @ texel
         has = ai >= 0
         texel[has] += cache.emission[has] - emitters.radiance[ai[has]]
 

@@ -33,7 +33,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from .cancel import checkpoint
-from .lattice import lattice_barycentrics, lattice_cell_vertices, lattice_cells, lattice_size, lattice_weights
+from .lattice import (
+    lattice_barycentrics,
+    lattice_cell_vertices,
+    lattice_cells,
+    lattice_index,
+    lattice_size,
+    lattice_weights,
+)
 from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
 from .scene_types import Scene
@@ -124,6 +131,7 @@ class SurfaceCache:
     cut_offset: np.ndarray | None = None   # (T, 2) first row of a side's cells in cut_plane (-1: no cut)
     cut_plane: np.ndarray | None = None    # (P, 6, 4) per cell edge and direction, the plane (n, d) of what cuts it
     cut_mask: np.ndarray | None = None     # (P, 6) int: bit v set when cell vertex v lies on that plane's + side
+    dilation: sp.csr_matrix | None = None  # (M, M) `buried_dilation`, set by gather_matrix
 
     def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
         """values (M, C) at the cache points with each cluster point's row replaced by the
@@ -867,6 +875,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
+    cache.dilation = dilation = buried_dilation(cache)
     blocks = []
     for k, (start, stop, point, idx, w, scale) in enumerate(records):
         checkpoint()
@@ -876,10 +885,75 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         block = sp.csr_matrix((w.ravel()[keep].astype(np.float32), (np.repeat(point, 3)[keep], idx.ravel()[keep])),
                               shape=(stop - start, m), dtype=np.float32)
         block.sum_duplicates()
+        # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
+        # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead
+        block = (block @ dilation).astype(np.float32).tocsr()
         blocks.append(block)
         records[k] = None
     matrix = sp.vstack(blocks, format="csr", dtype=np.float32) if blocks else sp.csr_matrix((m, m), dtype=np.float32)
     return matrix, miss, traced_total
+
+
+def lattice_neighbours(cache: SurfaceCache) -> sp.csr_matrix:
+    """(M, M) 0/1 adjacency of the cache's lattice points: the six neighbours of (i, j) within the
+    same triangle side's lattice (cluster points have none)."""
+    m = cache.size
+    rows, cols = [], []
+    for k in np.unique(cache.tri_level):
+        k = int(k)
+        if k < 1:
+            continue
+        jj, ii = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        inside = ii + jj <= k
+        i, j = ii[inside], jj[inside]
+        a, b = [], []
+        for di, dj in ((1, 0), (0, 1), (-1, 1)):
+            i2, j2 = i + di, j + dj
+            ok = (i2 >= 0) & (i2 + j2 <= k)
+            a.append(lattice_index(k, i[ok], j[ok]))
+            b.append(lattice_index(k, i2[ok], j2[ok]))
+        a, b = np.concatenate(a), np.concatenate(b)
+        for side in (0, 1):
+            base = cache.tri_base[(cache.tri_level == k) & (cache.tri_base[:, side] >= 0), side]
+            rows.append((base[:, None] + a[None]).ravel())
+            cols.append((base[:, None] + b[None]).ravel())
+    r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    adj = sp.csr_matrix((np.ones(2 * len(r)), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(m, m))
+    adj.data[:] = 1.0
+    return adj
+
+
+def buried_dilation(cache: SurfaceCache) -> sp.csr_matrix:
+    """(M, M) P: the identity on valid points; a buried (invalid) point's row is the mean of its
+    nearest valid points on its own lattice, ring by ring (a lightmapper's dilation), so that
+    X[buried] := (P X)[buried] is what its visible neighbours hold. Buried points with no valid
+    point on their lattice (a side wholly inside a solid, a buried cluster) keep their own row.
+    Lookups renormalise over valid points (`renormalise_valid`) and read buried ones only where
+    all three are buried: there P gives them their neighbours' light instead of the dark value
+    of a point inside geometry."""
+    m = cache.size
+    if cache.valid is None or not m:
+        return sp.identity(m, format="csr", dtype=np.float64)
+    defined = cache.valid > 0
+    adj = lattice_neighbours(cache)
+    dil = sp.diags(defined.astype(np.float64), format="csr")
+    while True:
+        checkpoint()
+        todo = np.flatnonzero(~defined)
+        near = adj[todo].multiply(defined[None, :].astype(np.float64)).tocsr()
+        count = np.asarray(near.sum(axis=1)).ravel()
+        new = count > 0
+        if not new.any():
+            break
+        rows = sp.diags(1.0 / count[new]) @ near[new] @ dil                   # (n_new, M)
+        keep = np.ones(m)
+        keep[todo[new]] = 0.0
+        place = sp.csr_matrix((np.ones(int(new.sum())), (todo[new], np.arange(int(new.sum())))),
+                              shape=(m, int(new.sum())))
+        dil = (sp.diags(keep) @ dil + place @ rows).tocsr()
+        defined[todo[new]] = True
+    return (dil + sp.diags((~defined).astype(np.float64))).tocsr()
 
 
 def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, dirs: np.ndarray, eps: float) -> dict:

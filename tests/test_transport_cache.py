@@ -276,3 +276,51 @@ def test_two_pass_gather_keeps_visible_rows_and_stops_early_on_buried_points(gpu
     np.testing.assert_allclose(miss2[visible], miss1[visible])
     # the buried points the first pass found keep that pass's rays only (rows of 16 rays' weights)
     assert (two.valid[buried] == 0).all()
+
+
+def test_buried_points_take_their_visible_neighbours_light(gpu):
+    """A block sunk into a floor buries the floor's lattice points under it. `buried_dilation` is
+    the identity on visible points and gives each buried one a mean of visible points of its own
+    lattice (rows sum to 1, only visible columns); the gather's columns of buried points are
+    replaced so (no gathered light reads a point inside geometry), and a lookup whose three
+    points are buried reads its neighbours' value, not the dark one."""
+    from renderer.transport import buried_dilation
+
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    block = scenes.box_triangles([-1.0, -0.5, -1.0], [0.6, 0.8, 0.6])
+    light = Light("point", color=np.ones(3), intensity=10.0, position=np.array([0.0, 2.7, 0.0]))
+    scene = scenes.make_scene([(room, WHITE), (block, WHITE)], lights=[light])
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    caster = make_ray_caster(gpu, scene.triangles, "embree")
+    cache = build_surface_cache(scene, scene.triangles, s, diagonal)
+    transfer, _, _ = gather_matrix(cache, caster, 64, np.random.default_rng(5), 1e-4)
+    p = buried_dilation(cache)
+    assert (p != cache.dilation).nnz == 0
+    valid = cache.valid > 0
+    buried = np.flatnonzero(~valid)
+    assert len(buried) > 20
+    np.testing.assert_array_equal(p[valid][:, valid].toarray(), np.eye(int(valid.sum())))
+    taken = np.asarray(p[buried][:, valid].sum(axis=1)).ravel()
+    kept = np.asarray(p[buried][:, ~valid].sum(axis=1)).ravel()
+    # each buried point either has visible lattice neighbours somewhere on its side (row over them)
+    # or none (an all-buried side, e.g. the block's bottom inside the floor slab: its own row)
+    assert np.all(np.isclose(taken, 1.0) & np.isclose(kept, 0.0) | np.isclose(taken, 0.0) & np.isclose(kept, 1.0))
+    floor_tris = np.flatnonzero(np.all(np.abs(scene.triangles[:, :, 1]) < 1e-9, axis=1)
+                                & (scene.face_normals[:, 1] > 0.5))
+    on_floor = np.isin(cache.triangle[buried], floor_tris)
+    assert on_floor.sum() > 10 and np.isclose(taken[on_floor], 1.0).all()   # the floor under the block
+    # rows of visible points read no buried point: light they gather comes from visible surfaces
+    visible_rows = transfer[np.flatnonzero(valid)]
+    assert abs(visible_rows[:, taken_cols := buried[np.isclose(taken, 1.0)]]).sum() == 0, taken_cols.size
+    # a lookup into an all-buried floor cell reads the visible floor's value (here 1 everywhere visible)
+    values = np.where(valid, 1.0, 0.0)[:, None]
+    dilated = p @ values
+    rng = np.random.default_rng(1)
+    tri = rng.choice(floor_tris, 4000)
+    u, v = rng.uniform(size=(2, 4000))
+    u, v = np.where(u + v > 1, 1 - u, u), np.where(u + v > 1, 1 - v, v)
+    idx, w = cache.lookup(tri, np.zeros(len(tri), bool), u, v)
+    sealed = (cache.valid[idx] == 0).all(axis=1)
+    assert sealed.sum() > 20
+    np.testing.assert_allclose((dilated[idx[sealed], 0] * w[sealed]).sum(axis=1), 1.0)
