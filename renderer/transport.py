@@ -18,7 +18,7 @@ the probes add exactly (renderer/emitters.py); dimmer emitters beyond the budget
 "gathered": their emission is part of X and is found by rays and rasterisation.
 
 Tolerances (issue 15): lengths are relative to the cache spacing (scene diagonal /
-cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, cluster cells, which are counted from the
+cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, CUT_NEAR, cluster cells, which are counted from the
 scene's centre, not the world origin) or to the scene (`eps`, the caller's ray offset: 2e-5 x the
 diagonal); _SHRINK is barycentric; shadow rays stop 1e-4 (emitters) or 1e-6 (lights) of their
 length short of the target; positions are in the local frame (world - the scene's centre).
@@ -130,7 +130,8 @@ class SurfaceCache:
     members: ClusterMembers | None = None  # the triangle sides that share cluster points
     cut_offset: np.ndarray | None = None   # (T, 2) first row of a side's cells in cut_plane (-1: no cut)
     cut_plane: np.ndarray | None = None    # (P, 6, 4) per cell edge and direction, the plane (n, d) of what cuts it
-    cut_mask: np.ndarray | None = None     # (P, 6) int: bit v set when cell vertex v lies on that plane's + side
+    # (P, 6) int: bit v set when cell vertex v lies on that plane's + side, bit 3 + v when within CUT_NEAR of it
+    cut_mask: np.ndarray | None = None
     dilation: sp.csr_matrix | None = None  # (M, M) `buried_dilation`, set by gather_matrix
 
     def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
@@ -187,18 +188,21 @@ class SurfaceCache:
         active = np.abs(plane[:, :, :3]).sum(axis=2) > 0              # (R, 6)
         hit_side = (np.einsum("rej,rj->re", plane[:, :, :3], position[rows]) + plane[:, :, 3]) > 0
         vertex_side = ((mask[:, :, None] >> np.arange(3)[None, None]) & 1).astype(bool)   # (R, edge, vertex)
-        # per vertex, the cuts it lies across from the hit; keep the vertices across the fewest (none
-        # when some vertex is on the hit's side of every cut). A curved or small cutting surface's
-        # plane can leave no vertex on the hit's side of all its cuts (Sponza's arches: 1.5% of the
-        # texels a probe sees); those cells were black, a 2-point SH loss there (issue 16)
-        across = ((vertex_side != hit_side[:, :, None]) & active[:, :, None]).sum(axis=1)   # (R, vertex)
-        kept = w[rows] * (across == across.min(axis=1, keepdims=True))
+        same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
+        kept = w[rows] * same.all(axis=1)
         total = kept.sum(axis=1, keepdims=True)
+        # no vertex on the hit's side of every cut: then a vertex within CUT_NEAR spacings of a plane
+        # counts on both of its sides (a curved or small cutting surface's plane passes next to
+        # vertices on the hit's side of the real surface: Sponza's arches, where 1.5% of the texels
+        # a probe sees went black)
+        near = ((mask[:, :, None] >> (3 + np.arange(3))[None, None]) & 1).astype(bool)
+        loose = w[rows] * (same | near).all(axis=1)
+        none = total[:, 0] <= 0
+        kept[none] = loose[none]
+        total[none] = loose[none].sum(axis=1, keepdims=True)
         out = w.copy()
-        # the kept vertices hold no weight (the hit sits on the far vertex's corner): their mean
-        out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300),
-                             (across == across.min(axis=1, keepdims=True)) /
-                             (across == across.min(axis=1, keepdims=True)).sum(axis=1, keepdims=True))
+        # still none (a sliver of a cell in a room's corner): black
+        out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300), 0.0)
         return out
 
 
@@ -447,6 +451,7 @@ def refresh_cache_emission(scene: Scene, triangles_local: np.ndarray, cache: Sur
 
 CUT_LIFT = 0.02   # x cache spacing: the edge rays of `lattice_cuts` run this far above the surface
 CUT_SLOTS = 6     # cut planes per lattice cell: each of its 3 edges traced from both ends
+CUT_NEAR = 0.05   # x spacing: where no cell vertex is on a hit's side of all cuts, one this near a plane is on both
 
 
 def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCaster) -> int:
@@ -518,9 +523,11 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                 plane[gi, ci, ei, :3] = n
                 plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, point)
                 x = cache.position[vert[g_idx[gi], ci]]                # (K, 3, 3) the cell's vertices
-                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > 0
+                offset = np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]
+                above = offset > 0
+                near = np.abs(offset) < CUT_NEAR * cache.spacing
                 mask = np.zeros((len(g_idx), len(cells), CUT_SLOTS), np.int64)
-                mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1)
+                mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1) + (near * (8 << np.arange(3))).sum(axis=1)
                 offsets[group[g_idx], side] = rows_total + np.arange(len(g_idx)) * len(cells)
                 rows_total += len(g_idx) * len(cells)
                 planes.append(plane.reshape(-1, CUT_SLOTS, 4))

@@ -11,7 +11,8 @@ layout(std430, binding = SURFACE_ALBEDO_BINDING) readonly buffer SurfaceAlbedo {
 // per triangle: x = first cut row of the front side's cells, y = of the back side's (-1: no cut)
 layout(std430, binding = SURFACE_CUT_INDEX_BINDING) readonly buffer SurfaceCutIndex { ivec2 surface_cut_index[]; };
 // per cell of a cut side, per cell edge and direction e (6): the plane (n, d) of the surface that
-// cuts it (n = 0: none) and in mask[e] bit v set when the cell's vertex v lies on its + side
+// cuts it (n = 0: none) and in mask[e] bit v set when the cell's vertex v lies on its + side,
+// bit 3 + v when it lies within CUT_NEAR spacings of the plane (then on both sides)
 struct SurfaceCut { vec4 plane[6]; ivec4 mask_lo; ivec4 mask_hi; };
 layout(std430, binding = SURFACE_CUTS_BINDING) readonly buffer SurfaceCuts { SurfaceCut surface_cuts[]; };
 
@@ -52,22 +53,27 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
     int cut_row = back ? surface_cut_index[tri].y : surface_cut_index[tri].x;
     if (cut_row >= 0) {
         SurfaceCut cut = surface_cuts[cut_row + 2 * lattice_index(k - 1, i, j) + (upper ? 1 : 0)];
-        // per vertex, the cuts it lies across from the hit; keep those across the fewest
-        ivec3 across = ivec3(0);
+        vec3 keep = vec3(1.0);
+        vec3 loose = vec3(1.0);   // bits 3..5: the vertex lies within CUT_NEAR spacings of the plane
         for (int e = 0; e < 6; ++e) {
             vec4 plane = cut.plane[e];
             if (abs(plane.x) + abs(plane.y) + abs(plane.z) <= 0.0) continue;
             int hit_side = dot(plane.xyz, position) + plane.w > 0.0 ? 1 : 0;
             int m = e < 4 ? cut.mask_lo[e] : cut.mask_hi[e - 4];
-            ivec3 vside = ivec3(m & 1, (m >> 1) & 1, (m >> 2) & 1);
-            across += ivec3(notEqual(vside, ivec3(hit_side)));
+            vec3 same = vec3(equal(ivec3(m & 1, (m >> 1) & 1, (m >> 2) & 1), ivec3(hit_side)));
+            keep *= same;
+            loose *= max(same, vec3(ivec3((m >> 3) & 1, (m >> 4) & 1, (m >> 5) & 1)));
         }
-        int fewest = min(across.x, min(across.y, across.z));
-        vec3 keep = vec3(equal(across, ivec3(fewest)));
+        // no vertex on the hit's side of every cut: one near a plane counts on both of its sides
+        if (dot(w, keep) <= 0.0) keep = loose;
         vec3 kept = w * keep;
         float kept_total = kept.x + kept.y + kept.z;
-        // the kept vertices hold no weight (the hit sits on the far vertex's corner): their mean
-        w = kept_total > 0.0 ? kept / kept_total : keep / (keep.x + keep.y + keep.z);
+        // still none (a sliver of a cell in a room's corner): black
+        if (kept_total <= 0.0) {
+            albedo = vec3(0.0);
+            return vec3(0.0);
+        }
+        w = kept / kept_total;
     }
     vec4 a = surface_cache[base + idx.x];
     vec4 b = surface_cache[base + idx.y];
