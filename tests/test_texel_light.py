@@ -102,7 +102,11 @@ def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
             shadow = (np.abs(q[:, 0] - 0.5) < 0.1) & (np.abs(q[:, 2]) < 0.1) | (
                 (x[:, 0] > 0.4) & (x[:, 0] < 0.6) & (np.abs(x[:, 2]) < 0.1))
             expect = np.where(shadow, 0.0, expect)
-            sure = on_floor & (np.abs(np.abs(q[:, 0] - 0.5) - 0.1) > 0.01) & (np.abs(np.abs(q[:, 2]) - 0.1) > 0.01)
+            # away from shadow edges and from the lattice cells the block's cut planes leave black (no
+            # cell vertex on the texel's side of every plane, transport.SurfaceCache._apply_cuts)
+            idx, w = cache.lookup(hits.triangle, hits.back, hits.u, hits.v, x)
+            sure = on_floor & (w.sum(axis=1) > 0) & (np.abs(np.abs(q[:, 0] - 0.5) - 0.1) > 0.01) & (
+                np.abs(np.abs(q[:, 2]) - 0.1) > 0.01)
             rel = np.abs(got[:, 0] - expect) / np.maximum(expect, 1e-3)
             assert sure.sum() > 500
             assert (rel[sure] < 1e-3).mean() > 0.995, (cap.method, (rel[sure] < 1e-3).mean())
