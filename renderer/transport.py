@@ -191,15 +191,17 @@ class SurfaceCache:
         same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
         kept = w[rows] * same.all(axis=1)
         total = kept.sum(axis=1, keepdims=True)
-        # no vertex on the hit's side of every cut: then a vertex within CUT_NEAR spacings of a plane
-        # counts on both of its sides (a curved or small cutting surface's plane passes next to
-        # vertices on the hit's side of the real surface: Sponza's arches, where 1.5% of the texels
-        # a probe sees went black)
+        # no vertex on the hit's side of every cut (1.5% of the texels a probe sees in Sponza went
+        # black): first only the cuts the hit lies in front of count (a visible hit behind a cutting
+        # surface's plane is not inside that solid: the plane runs on past the surface, e.g. a
+        # block's side across the floor beside it), then a vertex within CUT_NEAR spacings of a
+        # plane counts on both of its sides (a curved or small cutting surface's plane passes next
+        # to vertices on the hit's side of the real surface: Sponza's arches)
         near = ((mask[:, :, None] >> (3 + np.arange(3))[None, None]) & 1).astype(bool)
-        loose = w[rows] * (same | near).all(axis=1)
-        none = total[:, 0] <= 0
-        kept[none] = loose[none]
-        total[none] = loose[none].sum(axis=1, keepdims=True)
+        for loose in ((same | ~hit_side[:, :, None]).all(axis=1), (same | near).all(axis=1)):
+            none = total[:, 0] <= 0
+            kept[none] = (w[rows] * loose)[none]
+            total[none] = kept[none].sum(axis=1, keepdims=True)
         out = w.copy()
         # still none (a sliver of a cell in a room's corner): black
         out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300), 0.0)

@@ -54,6 +54,7 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
     if (cut_row >= 0) {
         SurfaceCut cut = surface_cuts[cut_row + 2 * lattice_index(k - 1, i, j) + (upper ? 1 : 0)];
         vec3 keep = vec3(1.0);
+        vec3 front = vec3(1.0);   // only the cuts the hit lies in front of
         vec3 loose = vec3(1.0);   // bits 3..5: the vertex lies within CUT_NEAR spacings of the plane
         for (int e = 0; e < 6; ++e) {
             vec4 plane = cut.plane[e];
@@ -62,9 +63,12 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
             int m = e < 4 ? cut.mask_lo[e] : cut.mask_hi[e - 4];
             vec3 same = vec3(equal(ivec3(m & 1, (m >> 1) & 1, (m >> 2) & 1), ivec3(hit_side)));
             keep *= same;
+            if (hit_side == 1) front *= same;
             loose *= max(same, vec3(ivec3((m >> 3) & 1, (m >> 4) & 1, (m >> 5) & 1)));
         }
-        // no vertex on the hit's side of every cut: one near a plane counts on both of its sides
+        // no vertex on the hit's side of every cut: the cuts the hit is in front of, then a vertex
+        // near a plane counts on both of its sides (renderer/transport.py SurfaceCache._apply_cuts)
+        if (dot(w, keep) <= 0.0) keep = front;
         if (dot(w, keep) <= 0.0) keep = loose;
         vec3 kept = w * keep;
         float kept_total = kept.x + kept.y + kept.z;
