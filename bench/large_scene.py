@@ -10,7 +10,9 @@ positions the bake captured them; Mitsuba at 16k rays/probe is scored beside it 
 
 Writes bench/results/large_scene.json (commit, machine, time, peak RSS, cache points, warnings,
 sh_rel_err, band-0 ratios) and prints a summary. Options: --preset, --gt-rays, --sample,
---settings '{"cache_max_points": 400000}', --out.
+--settings '{"cache_max_points": 400000}', --out, --variants '[{"cache_density": 96}]' (each
+variant baked and scored the same way in its own process, so that its peak RSS is its own, and
+summarised under `variants`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import dataclasses
 import json
 import os
 import resource
+import subprocess
 import sys
 import tempfile
 import time
@@ -68,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gt-rays", type=int, default=1 << 18, help="reference rays per probe")
     parser.add_argument("--sample", type=int, default=16, help="probes scored against the reference")
     parser.add_argument("--out", default=str(RESULTS / "large_scene.json"))
+    parser.add_argument("--variants", default="[]", help="JSON list of setting overrides, each run in its own process")
     args = parser.parse_args(argv)
     root = os.environ.get("PROBEBAKE_SCENES", "")
     if not root or not (Path(root) / SPONZA).is_file():
@@ -136,11 +140,31 @@ def main(argv: list[str] | None = None) -> int:
           f"max_probe_err {result['max_probe_err']:.4f}, band 0 ratio {band0.min():.3f}..{band0.max():.3f}; "
           f"{len(black)} probe(s) black in the reference, without them {result['sh_rel_err_lit_probes']}",
           flush=True)
+    result["variants"] = run_variants(json.loads(args.variants), args)
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=2))
     print(f"wrote {out_path}")
     return 0
+
+
+def run_variants(variants: list[dict], args) -> list[dict]:
+    """Each settings dict baked and scored by this script in a child process (its own peak RSS);
+    their headline figures."""
+    rows = []
+    for overrides in variants:
+        with tempfile.TemporaryDirectory(prefix="probebake-large-variant-") as tmp:
+            out = Path(tmp) / "variant.json"
+            cmd = [sys.executable, "-m", "bench.large_scene", "--preset", args.preset, "--gt-rays", str(args.gt_rays),
+                   "--sample", str(args.sample), "--settings", json.dumps(overrides), "--out", str(out)]
+            subprocess.run(cmd, check=True)
+            data = json.loads(out.read_text())
+        rows.append({k: data.get(k) for k in ("settings", "seconds", "peak_rss_bytes", "bake_peak_rss_bytes",
+                                             "cache_points", "timings", "sh_rel_err", "irr_rel_rms",
+                                             "max_probe_err", "band0_ratio", "warnings")})
+        print(f"variant {overrides}: sh_rel_err {data['sh_rel_err']:.4f}, {data['seconds']:.0f} s, "
+              f"peak RSS {data['peak_rss_bytes'] / 2**30:.2f} GiB", flush=True)
+    return rows
 
 
 if __name__ == "__main__":

@@ -114,6 +114,12 @@ def large_scene(data: dict) -> str:
                  f"{data.get('probes_captured', '-')} | {data.get('seconds', 0):.0f} | {split} | "
                  f"{rss / 2**30:.2f} GiB | {data.get('cache_points', '-')} | "
                  f"{_pct(err) if err is not None else '-'} | {_pct(mitsuba) if mitsuba is not None else '-'} |")
+    for v in data.get("variants") or []:   # the same bake with settings overridden, each in its own process
+        t = v.get("timings") or {}
+        split = f"{t.get('cache', 0) + t.get('direct', 0) + t.get('transport', 0):.0f} / {t.get('capture', 0):.0f}"
+        rss = v.get("bake_peak_rss_bytes") or v.get("peak_rss_bytes") or 0
+        lines.append(f"| + {json.dumps(v.get('settings') or {})} | | | {v.get('seconds', 0):.0f} | {split} | "
+                     f"{rss / 2**30:.2f} GiB | {v.get('cache_points', '-')} | {_pct(v['sh_rel_err'])} | |")
     return "\n".join(lines)
 
 
