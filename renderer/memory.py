@@ -26,7 +26,9 @@ GATHER_BYTES_PER_RAY = 80          # per cache point and gather ray: compact rec
 CHUNK_TRANSIENT_BYTES = 300 * MIB  # one chunk of ~1-2M rays (origins, directions, hits, lookups), any stage
 PER_PROBE_BYTES = 1_500            # lattice, positions, states, ratios, SH, per-probe stats
 CLASSIFY_BYTES_PER_RAY = 48        # per probe and classify ray, kept for the inside probes (relocation)
-ATLAS_BYTES_PER_TEXEL = 64         # capture atlas: GL targets (3 RGBA32F + depth) and their float readbacks
+# capture atlas: GL targets (radiance and aux RGBA32F + depth), their float readbacks, and the texel
+# light's per-texel arrays (hit points, directions, normals, codes: ~120 B; renderer/texel_light.py)
+ATLAS_BYTES_PER_TEXEL = 224
 PREVIEW_BYTES = 200 * MIB          # 512 x 512 G-buffers, candidate grid, images
 
 
