@@ -51,7 +51,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport1+capture2"  # capture2: ray-traced capture, preset budgets
+RENDERER_VERSION = f"{__version__}+transport2+capture3"  # capture3: punctual direct light per texel (issue 16)
 
 ProgressFn = Callable[[float, str], None]
 
