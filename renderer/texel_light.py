@@ -24,6 +24,7 @@ from .sh import cube_directions
 from .transport import punctual_irradiance
 
 MAX_TRIANGLES = 1 << 24   # the hit code travels as a float32 in the atlas's aux target
+PROBES_PER_CHUNK = 16     # probes whose texels are lit at once (bounds the float64 working arrays)
 
 
 class TexelPunctualLight:
@@ -65,8 +66,10 @@ class TexelPunctualLight:
             return
         color = atlas.read_cubes(count)
         aux = atlas.read_cubes(count, atlas.aux)
-        hit, e = self.irradiance(positions, color, aux)
-        rgb = color[..., :3]
-        rgb[hit] += (aux[..., :3][hit].astype(np.float64) / np.pi * e).astype(np.float32)
-        self.texels_lit += int((e.max(axis=1) > 0).sum()) if len(e) else 0
+        for lo in range(0, count, PROBES_PER_CHUNK):   # float64 working arrays for a few probes at a time
+            sl = slice(lo, min(count, lo + PROBES_PER_CHUNK))
+            hit, e = self.irradiance(np.asarray(positions)[sl], color[sl], aux[sl])
+            rgb = color[sl, ..., :3]
+            rgb[hit] += (aux[sl, ..., :3][hit].astype(np.float64) / np.pi * e).astype(np.float32)
+            self.texels_lit += int((e.max(axis=1) > 0).sum()) if len(e) else 0
         atlas.write_cubes(color)
