@@ -48,8 +48,10 @@ from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
 from .target_error import bake_to_target
+from .texel_light import TexelPunctualLight
 from .transport import (
     build_surface_cache,
+    buried_dilation,
     cache_punctual_irradiance,
     direct_emitter_irradiance,
     gather_matrix,
@@ -59,9 +61,10 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport2+capture3"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport3+capture4"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
-# surface, rasterised texel distances to the plane (issue 15)
+# surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
+# light per texel, buried points dilated, cut fallbacks (issue 16)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -336,11 +339,14 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                            f"{convergence['last_relative_change']:.2g} (tolerance {s.bounce_tolerance:g}); "
                            f"the missing bounces are estimated by the geometric tail only: raise max_bounces"})
         cache.radiance = radiance
-        # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact)
+        # what the capture shows: X plus the texture detail of analytic emitters (their mean is exact),
+        # less the punctual lights' direct term, which the capture adds per texel (renderer/texel_light.py)
         analytic_index = np.full(scene.triangle_count, -1)
         analytic_index[emitters.ids] = np.arange(emitters.count)
         ai = analytic_index[cache.triangle]
-        texel = radiance.copy()
+        texel = np.maximum(radiance - cache.albedo / np.pi * e_punct, 0.0) if lit else radiance.copy()
+        if lit:   # buried points show their visible neighbours' light (the gather reads them so too)
+            texel = (cache.dilation if cache.dilation is not None else buried_dilation(cache)) @ texel
         has = ai >= 0
         texel[has] += cache.emission[has] - emitters.radiance[ai[has]]
 
@@ -355,6 +361,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                                      s.depth_resolution, depth_far, np.zeros(3), caster)
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
+        if lit and scene.lights:
+            capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
+                                                     s.cube_resolution)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -390,6 +399,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis))
             probe_emitter.append(e_sh)
         stats["rays_traced"] = int(caster.rays_traced)
+        # punctual lights' direct light: added per capture texel, not interpolated from the cache
+        stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
+            capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
 
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),

@@ -12,6 +12,7 @@ weights, and `shaders/depth_octahedral.comp` builds the distance moments.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import moderngl
 import numpy as np
@@ -20,6 +21,9 @@ from .cancel import timed_units
 from .gpu import GpuContext, uniform
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .transport import SurfaceCache
+
+if TYPE_CHECKING:   # texel_light imports this module
+    from .texel_light import TexelPunctualLight
 
 # bench/capture.py on llvmpipe (2 cores): rasterising costs ~2.8 us per triangle per probe (6 faces,
 # vertex-bound): the first estimate of a draw unit's length (renderer/cancel.py's timed_units)
@@ -58,7 +62,9 @@ def projection_weights(resolution: int) -> np.ndarray:
 
 
 class CubeAtlas:
-    """The atlas texture (RGBA32F) and its framebuffer for `batch` probes at face size R."""
+    """The atlas texture (RGBA32F: radiance, radial distance), its second target `aux` (RGBA32F:
+    albedo, the hit's code: triangle, -2 - triangle for a back face, as a float) and their
+    framebuffer, for `batch` probes at face size R."""
 
     def __init__(self, gpu: GpuContext, batch: int, resolution: int) -> None:
         self.gpu = gpu
@@ -68,12 +74,15 @@ class CubeAtlas:
         size = (self.tiles[0] * resolution, self.tiles[1] * resolution)
         self.color = gpu.texture(size, 4, dtype="f4")
         self.color.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        self.aux = gpu.texture(size, 4, dtype="f4")
+        self.aux.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.depth = gpu.depth_texture(size)
-        self.fbo = gpu.framebuffer([self.color], self.depth)
+        self.fbo = gpu.framebuffer([self.color, self.aux], self.depth)
         self.size = size
 
     def write_cubes(self, cubes: np.ndarray) -> None:
-        """cubes : (B, 6, R, R, 4) float32 [probe, face, row, column] -> atlas (for tests)."""
+        """cubes : (B, 6, R, R, 4) float32 [probe, face, row, column] -> the atlas's colour
+        (tests; renderer/texel_light.py writes the lit tiles back)."""
         r = self.resolution
         tx, ty = self.tiles
         image = np.zeros((ty * r, tx * r, 4), np.float32)
@@ -83,11 +92,12 @@ class CubeAtlas:
             image[y:y + r, x:x + r] = cubes[p, f]
         self.color.write(image.tobytes())
 
-    def read_cubes(self, count: int) -> np.ndarray:
-        """The atlas as (count, 6, R, R, 4) float32 cube maps [probe, face, row, column]."""
+    def read_cubes(self, count: int, texture: moderngl.Texture | None = None) -> np.ndarray:
+        """The atlas (or `texture`, e.g. `aux`) as (count, 6, R, R, 4) float32 cube maps
+        [probe, face, row, column]."""
         r = self.resolution
         tx, _ = self.tiles
-        image = np.frombuffer(self.color.read(), np.float32).reshape(self.size[1], self.size[0], 4)
+        image = np.frombuffer((texture or self.color).read(), np.float32).reshape(self.size[1], self.size[0], 4)
         out = np.empty((count, 6, r, r, 4), np.float32)
         for tile in range(count * 6):
             p, f = divmod(tile, 6)
@@ -163,6 +173,9 @@ class SurfaceCacheGpu:
         self.cut_index = gpu.buffer(np.ascontiguousarray(cut_index))
         self.cuts = gpu.buffer(np.ascontiguousarray(cuts))
         self.radiance = gpu.buffer(reserve=max(cache.size, 1) * 16)
+        albedo = np.zeros((max(cache.size, 1), 4), np.float32)
+        albedo[:cache.size, :3] = cache.albedo
+        self.albedo = gpu.buffer(np.ascontiguousarray(albedo))
 
     def set_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -172,9 +185,10 @@ class SurfaceCacheGpu:
         self.radiance.write(data.tobytes())
 
     def bind(self) -> None:
-        """Bind to the surface_cache.glsl bindings 0, 1, 5, 6."""
+        """Bind to the surface_cache.glsl bindings 0, 1, 3, 5, 6."""
         self.tris.bind_to_storage_buffer(0)
         self.radiance.bind_to_storage_buffer(1)
+        self.albedo.bind_to_storage_buffer(3)
         self.cut_index.bind_to_storage_buffer(5)
         self.cuts.bind_to_storage_buffer(6)
 
@@ -213,6 +227,7 @@ class ProbeCapture:
         self.program["near_plane"] = self.near
         self.program["depth_far"] = self.depth_far
         self.tiles_drawn = 0.0   # (probe, face) tiles rasterised so far, a fraction for a part of one
+        self.texel_light: TexelPunctualLight | None = None   # applied before projection
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -263,4 +278,6 @@ class ProbeCapture:
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
         self.render(positions)
+        if self.texel_light is not None:
+            self.texel_light.apply(self.atlas, positions)
         return self.projector.project(len(positions), miss_distance=self.depth_far)

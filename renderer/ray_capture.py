@@ -14,6 +14,8 @@ scene size (the `capture_method` setting forces either); bench/capture.py measur
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .cancel import timed_units
@@ -22,6 +24,9 @@ from .gpu import GpuContext
 from .raycast import EmbreeRayCaster, RayCaster
 from .sh import cube_directions
 from .transport import SurfaceCache
+
+if TYPE_CHECKING:   # texel_light imports this module
+    from .texel_light import TexelPunctualLight
 
 _LOCAL_SIZE = 64
 _MAX_GROUPS_X = 65535
@@ -83,6 +88,7 @@ class RayCapture:
         # the rasteriser's near plane: nothing closer than this is seen
         self.near = 1e-6 * self.depth_far
         self.texels_traced = 0   # texel rays traced and shaded so far
+        self.texel_light: TexelPunctualLight | None = None   # applied before projection
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -128,6 +134,7 @@ class RayCapture:
         self.probes.bind_to_storage_buffer(4)
         self.direction_buffer.bind_to_storage_buffer(7)
         self.atlas.color.bind_to_image(0, read=False, write=True)
+        self.atlas.aux.bind_to_image(1, read=False, write=True)
         uniforms = {"resolution": self.resolution, "tiles": self.atlas.tiles, "probe_count": count,
                     "near_plane": self.near, "depth_far": self.depth_far,
                     "environment": tuple(float(x) for x in self.environment)}
@@ -153,6 +160,8 @@ class RayCapture:
     def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Trace and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
         self.render(positions)
+        if self.texel_light is not None:
+            self.texel_light.apply(self.atlas, positions)
         return self.projector.project(len(positions), miss_distance=self.depth_far)
 
 

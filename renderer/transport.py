@@ -18,7 +18,7 @@ the probes add exactly (renderer/emitters.py); dimmer emitters beyond the budget
 "gathered": their emission is part of X and is found by rays and rasterisation.
 
 Tolerances (issue 15): lengths are relative to the cache spacing (scene diagonal /
-cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, CUT_SNAP, cluster cells, which are counted
+cache_density: _CLUSTER_EDGE, _LAYER_GAP, CUT_LIFT, CUT_SNAP, CUT_NEAR, cluster cells, which are counted
 from the scene's centre, not the world origin) or to the scene (`eps`, the caller's ray offset:
 2e-5 x the diagonal; the ray casters' tie distance, renderer/raycast.py); areas to the spacing
 squared (_DEGENERATE_AREA); _SHRINK is barycentric; shadow rays stop 1e-4 (emitters) or 1e-6
@@ -36,7 +36,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from .cancel import checkpoint
-from .lattice import lattice_barycentrics, lattice_cell_vertices, lattice_cells, lattice_size, lattice_weights
+from .lattice import (
+    lattice_barycentrics,
+    lattice_cell_vertices,
+    lattice_cells,
+    lattice_index,
+    lattice_size,
+    lattice_weights,
+)
 from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
 from .scene_types import Scene
@@ -129,7 +136,9 @@ class SurfaceCache:
     members: ClusterMembers | None = None  # the triangle sides that share cluster points
     cut_offset: np.ndarray | None = None   # (T, 2) first row of a side's cells in cut_plane (-1: no cut)
     cut_plane: np.ndarray | None = None    # (P, 6, 4) per cell edge and direction, the plane (n, d) of what cuts it
-    cut_mask: np.ndarray | None = None     # (P, 6) int: bit v set when cell vertex v lies on that plane's + side
+    # (P, 6) int: bit v set when cell vertex v lies on that plane's + side, bit 3 + v when within CUT_NEAR of it
+    cut_mask: np.ndarray | None = None
+    dilation: sp.csr_matrix | None = None  # (M, M) `buried_dilation`, set by gather_matrix
 
     def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
         """values (M, C) at the cache points with each cluster point's row replaced by the
@@ -188,8 +197,19 @@ class SurfaceCache:
         same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
         kept = w[rows] * same.all(axis=1)
         total = kept.sum(axis=1, keepdims=True)
+        # no vertex on the hit's side of every cut (1.5% of the texels a probe sees in Sponza went
+        # black): first only the cuts the hit lies in front of count (a visible hit behind a cutting
+        # surface's plane is not inside that solid: the plane runs on past the surface, e.g. a
+        # block's side across the floor beside it), then a vertex within CUT_NEAR spacings of a
+        # plane counts on both of its sides (a curved or small cutting surface's plane passes next
+        # to vertices on the hit's side of the real surface: Sponza's arches)
+        near = ((mask[:, :, None] >> (3 + np.arange(3))[None, None]) & 1).astype(bool)
+        for loose in ((same | ~hit_side[:, :, None]).all(axis=1), (same | near).all(axis=1)):
+            none = total[:, 0] <= 0
+            kept[none] = (w[rows] * loose)[none]
+            total[none] = kept[none].sum(axis=1, keepdims=True)
         out = w.copy()
-        # no vertex on the hit's side of every cut (a sliver of a cell in a room's corner): black
+        # still none (a sliver of a cell in a room's corner): black
         out[rows] = np.where(total > 0, kept / np.maximum(total, 1e-300), 0.0)
         return out
 
@@ -445,6 +465,7 @@ CUT_SNAP = 1e-3   # x cache spacing: the edge rays skip this much at either end,
                   # (a wall through a vertex, a texel ray along a wall's foot) are on its + side, not
                   # on whichever side rounding put them
 CUT_SLOTS = 6     # cut planes per lattice cell: each of its 3 edges traced from both ends
+CUT_NEAR = 0.05   # x spacing: where no cell vertex is on a hit's side of all cuts, one this near a plane is on both
 
 
 def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCaster) -> int:
@@ -515,9 +536,11 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
                 # the hit triangle's own plane (float64, not the float32 hit point's), CUT_SNAP behind it
                 plane[gi, ci, ei, 3] = -np.einsum("ij,ij->i", n, triangles_local[cutter, 0]) + snap
                 x = cache.position[vert[g_idx[gi], ci]]                # (K, 3, 3) the cell's vertices
-                above = (np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]) > 0
+                offset = np.einsum("kvj,kj->kv", x, n) + plane[gi, ci, ei, 3][:, None]
+                above = offset > 0
+                near = np.abs(offset) < CUT_NEAR * cache.spacing
                 mask = np.zeros((len(g_idx), len(cells), CUT_SLOTS), np.int64)
-                mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1)
+                mask[gi, ci, ei] = (above * (1 << np.arange(3))).sum(axis=1) + (near * (8 << np.arange(3))).sum(axis=1)
                 offsets[group[g_idx], side] = rows_total + np.arange(len(g_idx)) * len(cells)
                 rows_total += len(g_idx) * len(cells)
                 planes.append(plane.reshape(-1, CUT_SLOTS, 4))
@@ -875,6 +898,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
+    cache.dilation = dilation = buried_dilation(cache)
     blocks = []
     for k, (start, stop, point, idx, w, scale) in enumerate(records):
         checkpoint()
@@ -884,10 +908,76 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         block = sp.csr_matrix((w.ravel()[keep].astype(np.float32), (np.repeat(point, 3)[keep], idx.ravel()[keep])),
                               shape=(stop - start, m), dtype=np.float32)
         block.sum_duplicates()
+        # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
+        # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead
+        block = (block @ dilation).astype(np.float32).tocsr()
         blocks.append(block)
         records[k] = None
     matrix = sp.vstack(blocks, format="csr", dtype=np.float32) if blocks else sp.csr_matrix((m, m), dtype=np.float32)
     return matrix, miss, traced_total
+
+
+def lattice_neighbours(cache: SurfaceCache) -> sp.csr_matrix:
+    """(M, M) 0/1 adjacency of the cache's lattice points: the six neighbours of (i, j) within the
+    same triangle side's lattice (cluster points have none)."""
+    m = cache.size
+    rows, cols = [], []
+    for k in np.unique(cache.tri_level):
+        k = int(k)
+        if k < 1:
+            continue
+        jj, ii = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        inside = ii + jj <= k
+        i, j = ii[inside], jj[inside]
+        pairs_a: list[np.ndarray] = []
+        pairs_b: list[np.ndarray] = []
+        for di, dj in ((1, 0), (0, 1), (-1, 1)):
+            i2, j2 = i + di, j + dj
+            ok = (i2 >= 0) & (i2 + j2 <= k)
+            pairs_a.append(lattice_index(k, i[ok], j[ok]))
+            pairs_b.append(lattice_index(k, i2[ok], j2[ok]))
+        a, b = np.concatenate(pairs_a), np.concatenate(pairs_b)
+        for side in (0, 1):
+            base = cache.tri_base[(cache.tri_level == k) & (cache.tri_base[:, side] >= 0), side]
+            rows.append((base[:, None] + a[None]).ravel())
+            cols.append((base[:, None] + b[None]).ravel())
+    r = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    c = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    adj = sp.csr_matrix((np.ones(2 * len(r)), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(m, m))
+    adj.data[:] = 1.0
+    return adj
+
+
+def buried_dilation(cache: SurfaceCache) -> sp.csr_matrix:
+    """(M, M) P: the identity on valid points; a buried (invalid) point's row is the mean of its
+    nearest valid points on its own lattice, ring by ring (a lightmapper's dilation), so that
+    X[buried] := (P X)[buried] is what its visible neighbours hold. Buried points with no valid
+    point on their lattice (a side wholly inside a solid, a buried cluster) keep their own row.
+    Lookups renormalise over valid points (`renormalise_valid`) and read buried ones only where
+    all three are buried: there P gives them their neighbours' light instead of the dark value
+    of a point inside geometry."""
+    m = cache.size
+    if cache.valid is None or not m:
+        return sp.identity(m, format="csr", dtype=np.float64)
+    defined = cache.valid > 0
+    adj = lattice_neighbours(cache)
+    dil = sp.diags(defined.astype(np.float64), format="csr")
+    while True:
+        checkpoint()
+        todo = np.flatnonzero(~defined)
+        near = adj[todo].multiply(defined[None, :].astype(np.float64)).tocsr()
+        count = np.asarray(near.sum(axis=1)).ravel()
+        new = count > 0
+        if not new.any():
+            break
+        rows = sp.diags(1.0 / count[new]) @ near[new] @ dil                   # (n_new, M)
+        keep = np.ones(m)
+        keep[todo[new]] = 0.0
+        place = sp.csr_matrix((np.ones(int(new.sum())), (todo[new], np.arange(int(new.sum())))),
+                              shape=(m, int(new.sum())))
+        dil = (sp.diags(keep) @ dil + place @ rows).tocsr()
+        defined[todo[new]] = True
+    return (dil + sp.diags((~defined).astype(np.float64))).tocsr()
 
 
 def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, dirs: np.ndarray, eps: float) -> dict:

@@ -2,6 +2,7 @@
 // Shade each cube texel from the surface radiance cache; write radiance and radial distance.
 #define SURFACE_TRIS_BINDING 0
 #define SURFACE_CACHE_BINDING 1
+#define SURFACE_ALBEDO_BINDING 3
 #define SURFACE_CUT_INDEX_BINDING 5
 #define SURFACE_CUTS_BINDING 6
 #include "include/surface_cache.glsl"
@@ -29,7 +30,10 @@ in vec2 v_bary;
 flat in int v_probe;
 flat in int v_triangle;
 flat in int v_tile;
-out vec4 out_radiance_distance;
+layout(location = 0) out vec4 out_radiance_distance;
+// albedo (rgb) and the hit's code (a, exact in float below 2^24 triangles): triangle, or
+// -2 - triangle for a back face (int bits would be NaNs, which a framebuffer need not keep)
+layout(location = 1) out vec4 out_albedo_code;
 
 void main() {
     int tri = v_triangle;
@@ -49,7 +53,9 @@ void main() {
     // edge-on (the division is ill-conditioned there): the interpolated distance stays
     if (abs(facing) > 1e-3 * length(n) && abs(exact - dist) < 1e-2 * dist) dist = exact;
     vec3 position = probe + dist * dir;
-    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, position);
+    vec3 albedo;
+    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, position, albedo);
     out_radiance_distance = vec4(radiance, dist);
+    out_albedo_code = vec4(albedo, float(back ? -2 - tri : tri));
     gl_FragDepth = clamp(dist / depth_far + (back ? BACK_FACE_DEPTH_BIAS : 0.0), 0.0, 1.0);
 }
