@@ -12,8 +12,11 @@ bilinear lookup is ours):
 - `window room`: a closed 4 x 3 x 4 m room with one 1.2 x 1 m window and a grass ground outside,
   under a constant sky and under a procedural HDR image (a blue gradient and a sun lobe, written
   to a .hdr file and read back, as a user's image would be): sh_rel_err of the probes at the
-  default preset against 2^18-ray reference SH; receiver irradiance (bench/receivers.py's
-  receivers, 2 mm off the room's surfaces) against path-traced irradiance, beside the L2 floor;
+  default preset against 2^20-ray reference SH, split into the directly seen sky (v0_sky_sh
+  against Mitsuba at max_depth 1) and the rest (bounced light); variants that show what the
+  rest is made of (sky_guide_rays 0, more sky or gather rays, a finer cache, a finer cube);
+  receiver irradiance (bench/receivers.py's receivers, 2 mm off the room's surfaces) against
+  path-traced irradiance, beside the L2 floor;
 - `relight`: the sky occlusion output (v{i}_sky_visibility) relit with a second constant sky
   against a full re-bake with that sky (another seed, so independent rays): the directly seen
   sky, and the whole probe (the sky is the only light there, so bounces scale with it), and in a
@@ -113,10 +116,16 @@ def window_room(name: str, env_settings: dict, env: Environment, work: Path, pre
            "timings": stats["timings"]}
     if gt_rays:
         gt = ground_truth_sh(scene, pos, gt_rays)
+        # the reference's directly seen sky (Mitsuba max_depth 1: camera rays that reach the emitter)
+        gt_direct = ground_truth_sh(scene, pos, min(gt_rays, 1 << 18), max_depth=1)
         direct = data["v0_sky_sh"][keep]
+        norm = np.linalg.norm(gt.sh)
         row.update({"sh_rel_err": sh_rel_err(sh, gt.sh), "irr_rel_rms": irr_rel_rms(sh, gt.sh),
                     "max_probe_err": max_probe_err(sh, gt.sh), "gt_rel_noise": gt.rel_noise, "gt_rays": gt_rays,
-                    "direct_sky_share": float(np.linalg.norm(direct) / np.linalg.norm(sh))})
+                    "direct_sky_share": float(np.linalg.norm(direct) / np.linalg.norm(sh)),
+                    # the error split: directly seen sky (v0_sky_sh) and the rest (bounced light), over ||gt||
+                    "direct_sky_err": float(np.linalg.norm(direct - gt_direct.sh) / norm),
+                    "bounced_err": float(np.linalg.norm((sh - direct) - (gt.sh - gt_direct.sh)) / norm)})
     if not receivers:
         return row
     pts, nrm = surface_receivers(scene, receivers, ROOM_REGION, rng)
@@ -202,6 +211,7 @@ def timing(env_settings_image: dict, work: Path, preset: str, asset_dir, volume:
 def run(quick: bool) -> dict:
     rng = np.random.default_rng(11)
     gt_rays = 1 << 16 if quick else 1 << 18
+    room_gt_rays = 1 << 16 if quick else 1 << 20   # the window room: reference noise 0.32% (0.70% at 2^18)
     receiver_rays = 1 << 13 if quick else 1 << 15
     receivers = 96 if quick else 256
     preset = "default"
@@ -212,15 +222,24 @@ def run(quick: bool) -> dict:
         image_env = Environment(image=image, rotation_deg=25.0, source="image", name=hdr_path.name)
         rows = open_field(work, preset, gt_rays)
         rows.append(window_room("window room, constant sky", {"color": SKY_COLOR}, Environment.constant(SKY_COLOR),
-                                work, preset, gt_rays, receiver_rays, receivers, rng))
-        rows.append(window_room("window room, HDR image sky", image_settings, image_env, work, preset, gt_rays,
+                                work, preset, room_gt_rays, receiver_rays, receivers, rng))
+        rows.append(window_room("window room, HDR image sky", image_settings, image_env, work, preset, room_gt_rays,
                                 receiver_rays, receivers, rng, asset_dir=hdr_path.parent))
-        # what the remaining probe error is made of: more samples of the cache's sky and bounces
-        for label, extra in (("sky_cache_rays 192", {"sky_cache_rays": 192}), ("gather_rays 256", {"gather_rays": 256}),
+        rows.append(window_room("window room, HDR image sky, sky_guide_rays 0", image_settings, image_env, work,
+                                preset, room_gt_rays, 0, 0, rng, asset_dir=hdr_path.parent,
+                                extra={"sky_guide_rays": 0}))
+        # what the remaining probe error is made of: the cache's sky noise (guided or not, more rays,
+        # strata), bounce noise, the cache's spacing across the sky-lit patch, the cube's resolution
+        for label, extra in (("sky_guide_rays 0", {"sky_guide_rays": 0}),
+                             ("sky_cache_rays 192", {"sky_cache_rays": 192}),
+                             ("gather_rays 256", {"gather_rays": 256}),
                              ("sky_cache strata 2048", {"sky_cache": "strata", "sky_cache_strata": 2048}),
-                             ("sky_probe_strata 8192", {"sky_probe_strata": 8192})):
+                             ("sky_probe_strata 8192", {"sky_probe_strata": 8192}),
+                             ("cache_density 256", {"cache_density": 256}),
+                             ("cache_density 256, cube_resolution 64", {"cache_density": 256, "cube_resolution": 64})):
             rows.append(window_room(f"window room, constant sky, {label}", {"color": SKY_COLOR},
-                                    Environment.constant(SKY_COLOR), work, preset, gt_rays, 0, 0, rng, extra=extra))
+                                    Environment.constant(SKY_COLOR), work, preset, room_gt_rays, 0, 0, rng,
+                                    extra=extra))
         dense = {**ROOM_VOLUME, "resolution": [8, 6, 8]}
         rows.append(window_room("window room, constant sky, 8x6x8 (receivers only)", {"color": SKY_COLOR},
                                 Environment.constant(SKY_COLOR), work, preset, 0, receiver_rays, receivers, rng,
@@ -233,9 +252,9 @@ def run(quick: bool) -> dict:
 
 
 def format_table(result: dict) -> str:
-    lines = ["| case | preset | probes | bake s | probe sh_rel_err | irr_rel_rms | max probe | reference noise |"
-             " receivers rel_rms | bias | L2 floor |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | preset | probes | bake s | probe sh_rel_err | direct sky / bounced part | irr_rel_rms |"
+             " max probe | reference noise | receivers rel_rms | bias | L2 floor |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     notes = []
     for r in result["rows"]:
         if "band0_max_rel_err" in r:
@@ -245,8 +264,10 @@ def format_table(result: dict) -> str:
             continue
         rec = (f"{100 * r['receiver_rel_rms']:.1f}% | {100 * r['receiver_bias']:+.1f}% | "
                f"{100 * r['receiver_l2_floor']:.1f}%" if "receiver_rel_rms" in r else "- | - | -")
-        probe = (f"{100 * r['sh_rel_err']:.2f}% | {100 * r['irr_rel_rms']:.2f}% | {100 * r['max_probe_err']:.1f}% | "
-                 f"{100 * r['gt_rel_noise']:.2f}%" if "sh_rel_err" in r else "- | - | - | -")
+        split = (f"{100 * r['direct_sky_err']:.2f}% / {100 * r['bounced_err']:.2f}%" if "bounced_err" in r else "-")
+        probe = (f"{100 * r['sh_rel_err']:.2f}% | {split} | {100 * r['irr_rel_rms']:.2f}% | "
+                 f"{100 * r['max_probe_err']:.1f}% | {100 * r['gt_rel_noise']:.2f}%" if "sh_rel_err" in r
+                 else "- | - | - | - | -")
         lines.append(f"| {r['case']} | {r['preset']} | {r['probes']} | {r['bake_seconds']} | {probe} | {rec} |")
     ibl = result.get("image_based")
     if ibl:

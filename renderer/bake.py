@@ -23,6 +23,7 @@ from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
     cache_sky_extra_rays,
     cache_sky_irradiance,
+    guide_cache_sky,
     probe_sky_sh,
     resolve_environment,
     save_bake_environment,
@@ -280,17 +281,26 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # sky_cache "gather": the gather's own cosine rays that escape see the sky (unbiased, no extra rays)
         by_gather = sky and s.sky_cache == "gather"
         sky_mean = np.zeros((cache.size, 3))
+        escapes: list | None = [] if by_gather and s.sky_guide_rays else None   # the guide's input
         transfer = miss = None
         if lit and reuse is not None and reuse.transfer is not None:
             transfer, miss, gather_rays = reuse.transfer, reuse.miss, 0
             if by_gather:   # the kept matrix holds no escaping directions: fresh cosine sky rays instead
-                sky_mean = cache_sky_extra_rays(env, cache.position, cache.normal, caster, s.gather_rays, eps, s.seed)
+                sky_mean = cache_sky_extra_rays(env, cache.position, cache.normal, caster, s.gather_rays, eps, s.seed,
+                                                escapes=escapes)
         elif lit:
             transfer, miss, gather_rays = gather_matrix(
                 cache, caster, s.gather_rays, rng_gather, eps, sky=env.radiance if by_gather else None,
-                sky_out=sky_mean, progress=lambda f: stages.report(0.20 + 0.08 * f, "transport: gather rays"))
+                sky_out=sky_mean, progress=lambda f: stages.report(0.20 + 0.08 * f, "transport: gather rays"),
+                sky_escapes=escapes)
         if lit:
             stages.report(0.28, "transport: bounces")
+            if by_gather and escapes is not None:   # guided sky rays towards the openings the neighbours found
+                stages.begin("sky", 0.25)
+                sky_mean, guided = guide_cache_sky(env, cache, escapes, caster, s.sky_guide_rays, eps, s.seed,
+                                                   sky_mean)
+                del escapes
+                stages.begin("transport", 0.28)
             if by_gather:
                 if s.sky_cache_rays:   # more sky samples than the gather's: any-hit cosine rays, pooled
                     stages.begin("sky", 0.25)

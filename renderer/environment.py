@@ -645,10 +645,11 @@ def camera_view_directions(camera: dict, width: int, height: int) -> np.ndarray:
 
 
 def cache_sky_extra_rays(env: Environment, positions: np.ndarray, normals: np.ndarray, caster, rays: int,
-                         eps: float, seed: int) -> np.ndarray:
+                         eps: float, seed: int, escapes: list | None = None) -> np.ndarray:
     """(M, 3) mean of V x L_sky over `rays` extra cosine-distributed any-hit rays per surface point
     (a spiral set spun per point by a hash of its index): E_sky / pi, unbiased, added to what the
-    gather's own escaping rays found (sky_cache "gather")."""
+    gather's own escaping rays found (sky_cache "gather"). escapes, when given, receives per chunk
+    (rows, directions, rays per row) of the rays that escaped, as gather_matrix's sky_escapes."""
     from .transport import cosine_directions, orthonormal_frames
 
     m = len(positions)
@@ -671,4 +672,204 @@ def cache_sky_extra_rays(env: Environment, positions: np.ndarray, normals: np.nd
         rad = np.zeros((len(d), 3))
         rad[~hit] = env.radiance(d[~hit])
         out[rows] = rad.reshape(len(rows), rays, 3).mean(axis=1)
+        if escapes is not None:
+            esc = np.nonzero(~hit)[0]
+            escapes.append((rows[esc // rays], d[esc].astype(np.float32), np.full(len(rows), rays),
+                            rad[esc].astype(np.float32)))
     return out
+
+
+# ------------------------------------------------------------------------------ guided cache sky
+
+GUIDE_ROWS = 16          # the guide's direction grid: 16 x 32 equal-area strata (~9 degrees)
+_GUIDE_RECORDS = 16      # escapes per point that enter its neighbours' guide (the first in ray order)
+_GUIDE_CELL = 2.0        # the guide's world cells, in cache spacings
+_GUIDE_OPEN = 0.5        # constant sky: no guide where more than this fraction of the cell's other rays escaped
+
+
+def _normal_bucket(normals: np.ndarray) -> np.ndarray:
+    """(M, 3) unit normals -> (M,) 0..5: the dominant axis and its sign (points on one plane share)."""
+    axis = np.argmax(np.abs(normals), axis=1)
+    return 2 * axis + (normals[np.arange(len(normals)), axis] < 0)
+
+
+def _guide_stratum(d: np.ndarray, rows: int) -> np.ndarray:
+    """(N, 3) unit directions -> (N,) ids of the equal-area grid of SkyStrata(rows, 2 rows)."""
+    cols = 2 * rows
+    r = np.clip(np.floor((1.0 - d[:, 1]) / 2.0 * rows), 0, rows - 1).astype(np.int64)
+    u = (np.arctan2(d[:, 0], -d[:, 2]) / (2 * np.pi)) % 1.0
+    c = np.clip(np.floor(u * cols), 0, cols - 1).astype(np.int64)
+    return r * cols + c
+
+
+def _spread(stratum: np.ndarray, rows: int) -> np.ndarray:
+    """(N,) stratum ids -> (N, 9) the 3 x 3 block of strata around each (rows clamped, azimuth wraps)."""
+    cols = 2 * rows
+    r, c = np.divmod(stratum, cols)
+    dr = np.repeat(np.arange(-1, 2), 3)
+    dc = np.tile(np.arange(-1, 2), 3)
+    rr = np.clip(r[:, None] + dr[None], 0, rows - 1)
+    cc = (c[:, None] + dc[None]) % cols
+    return rr * cols + cc
+
+
+def _sparse_sum(keys: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    uk, inv = np.unique(keys, return_inverse=True)
+    return uk, np.bincount(inv, weights=weights, minlength=len(uk))
+
+
+def _sparse_get(uk: np.ndarray, uw: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    if not len(uk):
+        return np.zeros(len(keys))
+    i = np.minimum(np.searchsorted(uk, keys), len(uk) - 1)
+    return np.where(uk[i] == keys, uw[i], 0.0)
+
+
+def _add_rows(out: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
+    """out[rows] += values with repeated rows summed (bincount per channel, faster than np.add.at)."""
+    for c in range(out.shape[1]):
+        out[:, c] += np.bincount(rows, weights=values[:, c], minlength=len(out))
+
+
+def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarray, spacing: float,
+                     guided: np.ndarray, traced: np.ndarray, esc_rows: np.ndarray, esc_dirs: np.ndarray,
+                     caster, rays: int, eps: float, seed: int,
+                     esc_radiance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 3) E_sky / pi at cache points (local frame) from the gather's N_i cosine rays that
+    escaped (esc_rows (E,) point, esc_dirs (E, 3) unit direction, esc_radiance (E, 3) the sky
+    there when known; traced (M,) N_i) and `rays`
+    guided any-hit rays per point, combined by the balance heuristic (Veach's multi-sample MIS):
+
+        E_sky = sum over all of a point's rays that escape of L cos / (N_i cos / pi + K q_i),
+
+    unbiased for any guide q_i that does not depend on the point's own rays. q_i is built from
+    the escapes of the OTHER points that share its world cell (_GUIDE_CELL spacings) and normal
+    bucket (leave-one-out): a histogram over a GUIDE_ROWS x 2 GUIDE_ROWS equal-area direction
+    grid, each escape weighted by the sky's luminance there (a sun is sampled where it was
+    seen) and spread over its 3 x 3 block of strata (the opening's border). A point whose
+    neighbours saw no sky, or not in `guided` (cluster points, whose rays leave from members),
+    keeps the cosine estimate mean(V L) over its own rays. Rays of the guide that fall below a
+    point's horizon add nothing (f = 0), so the estimate stays unbiased. Returns that and
+    (M,) bool, the points it applies to (elsewhere the value is 0: keep the cosine mean)."""
+    m = len(positions)
+    n_cos = np.maximum(np.asarray(traced, np.float64), 1.0)
+    esc_rows = np.asarray(esc_rows, np.int64)
+    esc_dirs = np.asarray(esc_dirs).reshape(-1, 3)      # float32 from the gather: converted per chunk
+    if not len(esc_rows) or not rays:
+        return np.zeros((m, 3)), np.zeros(m, bool)
+    esc_l = np.asarray(esc_radiance) if esc_radiance is not None else None
+    rows_g, cols_g = GUIDE_ROWS, 2 * GUIDE_ROWS
+    s_count = rows_g * cols_g
+    cell_omega = 4 * np.pi / s_count
+    lum_w = np.array([0.2126, 0.7152, 0.0722])
+    # cells: world grid of _GUIDE_CELL spacings x normal bucket
+    h = _GUIDE_CELL * max(spacing, 1e-12)
+    ijk = np.floor(positions / h).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    span = ijk.max(axis=0) + 1
+    cell = ((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]) * 6 + _normal_bucket(normals)
+    guided = np.asarray(guided, bool).copy()
+    if env.is_constant:   # open cells (the others' rays mostly escaped): cosine rays are near-optimal there
+        cell_id = np.unique(cell, return_inverse=True)[1]
+        own_esc = np.bincount(esc_rows, minlength=m).astype(np.float64)
+        cell_esc = np.bincount(cell_id, weights=own_esc)[cell_id] - own_esc
+        cell_rays = np.bincount(cell_id, weights=n_cos)[cell_id] - n_cos
+        guided &= ~(cell_esc > _GUIDE_OPEN * cell_rays)
+    # the guide's records: each point's first _GUIDE_RECORDS escapes
+    order = np.argsort(esc_rows, kind="stable")
+    er = esc_rows[order]
+    first = np.searchsorted(er, np.arange(m), side="left")
+    keep = ((np.arange(len(er)) - first[er]) < _GUIDE_RECORDS) & guided[er]
+    rec = order[keep]
+    del order, er, keep
+    rec_point, rec_dir = esc_rows[rec], esc_dirs[rec].astype(np.float64)
+    rec_l = (env.radiance(rec_dir) if esc_l is None else esc_l[rec].astype(np.float64)) @ lum_w
+    rec_s = _guide_stratum(rec_dir, rows_g)
+    # records sorted by (cell, point): a point's own records are one run inside its cell's run
+    rc = cell[rec_point]
+    o = np.lexsort((rec_point, rc))
+    rec_point, rec_s, rec_l, rc = rec_point[o], rec_s[o], rec_l[o], rc[o]
+    cum = np.cumsum(rec_l)
+    spread = _spread(rec_s, rows_g)                                              # (R, 9)
+    w9 = np.repeat(rec_l / 9.0, 9)
+    cell_k, cell_w = _sparse_sum(np.repeat(rc, 9) * s_count + spread.ravel(), w9)
+    own_k, own_w = _sparse_sum(np.repeat(rec_point, 9) * s_count + spread.ravel(), w9)
+    cells_u, cell_tot = _sparse_sum(rc, rec_l)
+    own_tot = np.bincount(rec_point, weights=rec_l, minlength=m)
+    c_tot = _sparse_get(cells_u, cell_tot, cell)
+    w_out = c_tot - own_tot                                                      # (M,) the guide's mass
+    use = guided & (w_out > 1e-9 * np.maximum(c_tot, 1e-300))
+
+    def q(point: np.ndarray, d: np.ndarray) -> np.ndarray:
+        s = _guide_stratum(d, rows_g)
+        g = _sparse_get(cell_k, cell_w, cell[point] * s_count + s) - _sparse_get(own_k, own_w, point * s_count + s)
+        return np.maximum(g, 0.0) / np.maximum(w_out[point], 1e-300) / cell_omega
+
+    def contribution(point: np.ndarray, d: np.ndarray, radiance: np.ndarray) -> np.ndarray:
+        cos = np.einsum("ij,ij->i", d, normals[point])
+        k = np.where(use[point], float(rays), 0.0)
+        den = n_cos[point] * np.maximum(cos, 0.0) / np.pi + k * q(point, d)
+        f = np.where(cos > 0, cos, 0.0)
+        return radiance * np.divide(f, den, out=np.zeros_like(f), where=den > 0)[:, None]
+
+    out = np.zeros((m, 3))
+    # the gather's escapes, re-weighted (where a point has no guide this is pi L / N_i: the cosine mean)
+    mine = np.nonzero(use[esc_rows])[0]
+    for start in range(0, len(mine), 1 << 20):
+        sl = mine[start:start + (1 << 20)]
+        d = esc_dirs[sl].astype(np.float64)
+        _add_rows(out, esc_rows[sl], contribution(esc_rows[sl], d, env.radiance(d) if esc_l is None
+                                                  else esc_l[sl].astype(np.float64)))
+    # the guided rays: a record of the cell outside the point's own run (by weight), one of its
+    # 9 strata, a uniform direction inside that stratum
+    pts = np.nonzero(use)[0]
+    if len(pts):
+        rng = np.random.default_rng([int(seed), 0x6D15])
+        grid = SkyStrata(rows_g, cols_g, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+        cell_start = np.searchsorted(rc, cell, side="left")
+        # records are sorted by (cell, point): a point's own run, found by its (cell, point) key
+        key = rc * (m + 1) + rec_point
+        own_start = np.searchsorted(key, cell * (m + 1) + np.arange(m), side="left")
+        before_cell = np.where(cell_start > 0, cum[np.maximum(cell_start - 1, 0)], 0.0)
+        before_own = np.where(own_start > 0, cum[np.maximum(own_start - 1, 0)], 0.0)
+        chunk = max(1, (1 << 20) // rays)
+        for start in range(0, len(pts), chunk):
+            p = np.repeat(pts[start:start + chunk], rays)
+            t = rng.random(len(p)) * w_out[p]
+            lead = before_own[p] - before_cell[p]           # the cell's weight before the point's own run
+            t = before_cell[p] + np.where(t < lead, t, t + own_tot[p])
+            r = np.clip(np.searchsorted(cum, t, side="right"), 0, len(cum) - 1)
+            s = spread[r, rng.integers(0, 9, len(p))]
+            d = grid.directions(s, rng.random((len(p), 2)))
+            hit = caster.trace(positions[p] + normals[p] * eps, d, t_min=eps, any_hit=True).hit
+            esc = ~hit
+            _add_rows(out, p[esc], contribution(p[esc], d[esc], env.radiance(d[esc])))
+    return out / np.pi, use
+
+
+def guide_cache_sky(env: Environment, cache, escapes: list, caster, rays: int, eps: float, seed: int,
+                    sky_mean: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """sky_mean (M, 3) (the cosine mean E_sky / pi of the gather) with `guided_cache_sky`'s
+    estimate where it applies: lattice points (cluster points' rays leave from their members, so
+    their cosine mean stays). escapes: what gather_matrix's sky_escapes (or
+    cache_sky_extra_rays' escapes) collected. Returns (M, 3) and (M,) bool where guided."""
+    m = cache.size
+    if not escapes or not rays:
+        return sky_mean, np.zeros(m, bool)
+    rows = np.concatenate([e[0] for e in escapes]).astype(np.int64)
+    dirs = np.concatenate([e[1] for e in escapes])
+    radiance = np.concatenate([e[3] for e in escapes])
+    traced = np.zeros(m)
+    at = 0
+    for e in escapes:   # chunks cover consecutive rows (gather_matrix, cache_sky_extra_rays)
+        traced[at:at + len(e[2])] = e[2]
+        at += len(e[2])
+    guided = np.ones(m, bool)
+    mem = cache.members
+    if mem is not None and len(mem.point):
+        guided[np.unique(mem.point)] = False
+    value, use = guided_cache_sky(env, cache.position, cache.normal, cache.spacing, guided, traced, rows, dirs,
+                                  caster, rays, eps, seed, radiance)
+    out = sky_mean.copy()
+    out[use] = value[use]
+    return out, use

@@ -24,6 +24,7 @@ BASE_BYTES = 480 * MIB             # interpreter, numpy/scipy, GL context, Embre
 PER_TRIANGLE_BYTES = 2_600         # scene arrays, local copies, BVH / Embree, GL buffers, per-triangle tables
 PER_CACHE_POINT_BYTES = 600        # position, normal, albedo, emission, radiance, lookups, bounce vectors
 GATHER_BYTES_PER_RAY = 80          # per cache point and gather ray: compact records + CSR blocks + the stacked matrix
+SKY_ESCAPE_BYTES_PER_RAY = 80      # sky_guide_rays: per escaped gather ray its row, direction, radiance, order
 CHUNK_TRANSIENT_BYTES = 300 * MIB  # one chunk of ~1-2M rays (origins, directions, hits, lookups), any stage
 PER_PROBE_BYTES = 1_500            # lattice, positions, states, ratios, SH, per-probe stats
 CLASSIFY_BYTES_PER_RAY = 48        # per probe and classify ray, kept for the inside probes (relocation)
@@ -79,6 +80,9 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
         "scene": triangles * PER_TRIANGLE_BYTES,
         "cache": points * PER_CACHE_POINT_BYTES,
         "gather matrix (gather_rays x cache points)": points * s.gather_rays * GATHER_BYTES_PER_RAY,
+        # a sky's guide keeps the gather's escaped rays (at most all of them) beside the matrix
+        "sky guide (escaped gather rays)": (points * s.gather_rays * SKY_ESCAPE_BYTES_PER_RAY
+                                            if s.environment and s.sky_cache == "gather" and s.sky_guide_rays else 0),
         "probes": probes * (PER_PROBE_BYTES + per_probe_out),
         "classification (classify_rays x probes)": probes * s.classify_rays * CLASSIFY_BYTES_PER_RAY,
         "capture atlas (batch_probes x cube_resolution^2)": atlas,
@@ -92,11 +96,15 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
     # stages come one after another: only the largest stage-local term counts, on top of what persists
     # and of one chunk of rays in flight (every stage traces in chunks while it holds its own arrays)
     persistent: tuple[str, ...] = ("base", "scene", "cache", "probes", "ray chunks")
+    # the sky guide's escapes live with the gather matrix (built during the gather, freed after the guide)
+    coexist = {"gather matrix (gather_rays x cache points)": "sky guide (escaped gather rays)"}
     if s.keep_transport_state:   # relight's state keeps the gather matrix until the write stage
         persistent += ("gather matrix (gather_rays x cache points)",)
     # otherwise the gather matrix is freed after the bounces
-    local = [k for k in parts if k not in persistent]
-    total = sum(parts[k] for k in persistent) + max(parts[k] for k in local)
+    coexist = {k: v for k, v in coexist.items() if k not in persistent}   # else the guide is a stage of its own
+    local = [k for k in parts if k not in persistent and k not in coexist.values()]
+    stage = {k: parts[k] + (parts[coexist[k]] if k in coexist else 0) for k in local}
+    total = sum(parts[k] for k in persistent) + max(stage.values())
     return MemoryEstimate(int(total), {k: int(v) for k, v in parts.items()})
 
 

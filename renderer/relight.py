@@ -34,7 +34,7 @@ STATE_VERSION = 1
 LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analytic_emitters_max",
                        "shadow_ray_budget", "bounce_tolerance", "max_bounces", "include_punctual_direct",
                        "sh_windowing", "environment", "sky_probe_strata", "sky_cache", "sky_cache_rays",
-                       "sky_cache_strata", "sky_edge_rays")
+                       "sky_cache_strata", "sky_edge_rays", "sky_guide_rays")
 
 
 def geometry_key(scene: Scene, volume_specs: list[dict], settings: BakeSettings) -> str:

@@ -96,6 +96,7 @@ class BakeSettings(BaseModel):
     sky_probe_strata: Int = Field(2048, ge=64, le=65_536, description="sky strata per probe (one ray each, edges refined)")  # noqa: E501
     sky_cache: Literal["gather", "strata"] = Field("gather", description="cache sky: the gather's escaping rays, or strata")  # noqa: E501
     sky_cache_rays: Int = Field(0, ge=0, le=4096, description="sky_cache gather: extra any-hit cosine rays per cache point (pooled)")  # noqa: E501
+    sky_guide_rays: Int = Field(32, ge=0, le=4096, description="sky_cache gather: guided any-hit rays per cache point towards the sky its neighbours saw (0: none)")  # noqa: E501
     sky_cache_strata: Int = Field(128, ge=32, le=16_384, description="sky_cache strata: strata per cache point")
     sky_edge_rays: Int = Field(16, ge=1, le=256, description="sub-stratum rays in a stratum at a visibility edge")
     keep_transport_state: Bool = Field(True, description="write transport_state.npz: what relight reuses")
@@ -174,7 +175,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
-                  sky_cache_strata=64, sky_edge_rays=9),
+                  sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16),
     "default": {},
     # high's lattice-level cap grows with its density (default's 64 at 64 per diagonal): capped at 64,
     # cornellbox_vinc3r's 4 m walls got a lattice coarser than the spacing and high baked 5.2% SH
@@ -184,7 +185,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                  emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
-                 sky_cache_strata=512, sky_edge_rays=64),
+                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64),
 }
 
 

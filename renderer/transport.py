@@ -794,12 +794,16 @@ def cache_punctual_irradiance(cache: SurfaceCache, light, origin: np.ndarray, ca
 
 def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.random.Generator,
                   eps: float, invalid_backface: float = 0.5, sky=None,
-                  sky_out: np.ndarray | None = None, progress=None) -> tuple[sp.csr_matrix, np.ndarray, int]:
+                  sky_out: np.ndarray | None = None, progress=None,
+                  sky_escapes: list | None = None) -> tuple[sp.csr_matrix, np.ndarray, int]:
     """Trace `rays` cosine rays per cache point. Returns T (M x M float32 CSR, rows sum to the hit
     fraction), the miss fraction (M,) and the number of rays traced; marks `cache.valid`. With
     `sky` (a function of (N, 3) directions -> (N, 3) radiance, renderer/environment.py) the rays
     that escape look it up: sky_out (M, 3) receives the mean over each point's traced rays of
-    V x L_sky, i.e. E_sky / pi (the rays are cosine-distributed). progress(f), when given, is
+    V x L_sky, i.e. E_sky / pi (the rays are cosine-distributed); sky_escapes, when given, receives
+    per chunk (rows (E,) int64, directions (E, 3) float32, traced (n,) rays per point of the
+    chunk, radiance (E, 3) float32) of the rays that escaped (environment.guide_cache_sky).
+    progress(f), when given, is
     called with the fraction of points traced after each chunk.
 
     Two passes per chunk: every `_EARLY_STRIDE`-th ray of the shared set first; a point more than
@@ -853,10 +857,16 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         if sky is not None and sky_out is not None:   # escaped rays see the environment (issue 11)
             seen = np.zeros((n, 3))
             rows1, cols1 = np.nonzero(~first["hit"])
-            np.add.at(seen, rows1, sky(dirs[:, early][rows1, cols1].astype(np.float64)))
             rows2, cols2 = np.nonzero(~second["hit"])
-            np.add.at(seen, rest[rows2], sky(dirs[rest][:, later][rows2, cols2].astype(np.float64)))
+            d1 = dirs[:, early][rows1, cols1]
+            d2 = dirs[rest][:, later][rows2, cols2]
+            l1, l2 = sky(d1.astype(np.float64)), sky(d2.astype(np.float64))
+            np.add.at(seen, rows1, l1)
+            np.add.at(seen, rest[rows2], l2)
             sky_out[start:stop] = seen / traced[:, None]
+            if sky_escapes is not None:
+                sky_escapes.append((np.concatenate([rows1, rest[rows2]]) + start, np.concatenate([d1, d2]), traced,
+                                    np.concatenate([l1, l2]).astype(np.float32)))
         del first, second, origin, dirs
         if progress is not None:
             progress(stop / m)

@@ -277,3 +277,50 @@ def test_cache_sky_variants_agree_on_open_ground(tmp_path):
     ref = np.abs(a["v0_sh"]).max()
     for other in (b, c):
         np.testing.assert_allclose(other["v0_sh"], a["v0_sh"], rtol=0, atol=0.01 * ref)
+
+
+def _window_floor_case():
+    """The window room's floor points (normal +Y) and their exact sky irradiance under a unit
+    constant sky: all that they see through the window is sky, so E = the Lambert polygon
+    integral over the window (renderer.sh, exact)."""
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.sh import lambert_polygon_irradiance
+
+    scene = scenes.window_room(ground=True)
+    caster = EmbreeRayCaster(scene.triangles)
+    g = np.arange(0.1, 4.0, 0.2)
+    x, z = np.meshgrid(g, g, indexing="ij")
+    pos = np.stack([x.ravel(), np.zeros(x.size), z.ravel()], axis=1)
+    nrm = np.tile([0.0, 1.0, 0.0], (len(pos), 1))
+    quad = np.array([[4.0, 1.0, 1.4], [4.0, 2.0, 1.4], [4.0, 2.0, 2.6], [4.0, 1.0, 2.6]])
+    tris = quad[[[0, 1, 2], [0, 2, 3]]]
+    exact = sum(lambert_polygon_irradiance(tris[k][None] - pos[:, None], nrm) for k in range(2))
+    return caster, pos, nrm, exact
+
+
+def test_guided_cache_sky_is_unbiased_and_less_noisy():
+    """guided_cache_sky (balance-heuristic MIS of the gather's cosine rays and rays guided by the
+    neighbours' escapes) against the exact irradiance through the window: the mean over seeds
+    stays on the exact value, and each point's noise is lower than the cosine rays' alone."""
+    from renderer.environment import cache_sky_extra_rays, guided_cache_sky
+
+    caster, pos, nrm, exact = _window_floor_case()
+    env = Environment.constant([1.0, 1.0, 1.0])
+    eps = 1e-4
+    seen = exact > 0.02 * exact.max()
+    cos_runs, guided_runs = [], []
+    for seed in range(8):
+        esc: list = []
+        cos = cache_sky_extra_rays(env, pos, nrm, caster, 64, eps, seed, escapes=esc)
+        rows = np.concatenate([e[0] for e in esc])
+        dirs = np.concatenate([e[1] for e in esc])
+        value, use = guided_cache_sky(env, pos, nrm, 0.4, np.ones(len(pos), bool), np.full(len(pos), 64), rows, dirs,
+                                      caster, 32, eps, seed)
+        assert use[seen].mean() > 0.9
+        cos_runs.append(np.pi * cos[:, 1])
+        guided_runs.append(np.pi * np.where(use, value[:, 1], cos[:, 1]))
+    cos_runs, guided_runs = np.array(cos_runs), np.array(guided_runs)
+    for runs in (cos_runs, guided_runs):   # unbiased: the mean over points and seeds
+        assert abs(runs.mean() / exact.mean() - 1) < 0.02
+    rms = [np.sqrt(np.mean((r - exact) ** 2, axis=0))[seen].mean() for r in (cos_runs, guided_runs)]
+    assert rms[1] < 0.6 * rms[0]
