@@ -324,3 +324,20 @@ def test_guided_cache_sky_is_unbiased_and_less_noisy():
         assert abs(runs.mean() / exact.mean() - 1) < 0.02
     rms = [np.sqrt(np.mean((r - exact) ** 2, axis=0))[seen].mean() for r in (cos_runs, guided_runs)]
     assert rms[1] < 0.6 * rms[0]
+
+
+def test_memory_estimate_counts_the_sky_guide():
+    """The guide keeps the gather's escaped rays beside the gather matrix: a sky bake's estimate
+    holds that term (at most every gather ray escapes), a bake without a sky none; it adds to the
+    gather stage (without relight's state, where the matrix is freed after the bounces)."""
+    from renderer.memory import SKY_ESCAPE_BYTES_PER_RAY, estimate_bake_memory
+
+    sky_on = {"environment": {"color": [1.0, 1.0, 1.0]}}
+    plain = BakeSettings.from_preset("default", {"keep_transport_state": False})
+    sky = BakeSettings.from_preset("default", {**sky_on, "keep_transport_state": False})
+    unguided = BakeSettings.from_preset("default", {**sky_on, "keep_transport_state": False, "sky_guide_rays": 0})
+    a, b, c = (estimate_bake_memory(1000, 64, s, cache_points=50_000) for s in (plain, sky, unguided))
+    term = "sky guide (escaped gather rays)"
+    assert a.parts[term] == 0 and c.parts[term] == 0
+    assert b.parts[term] == 50_000 * sky.gather_rays * SKY_ESCAPE_BYTES_PER_RAY
+    assert b.bytes - a.bytes == b.parts[term] and c.bytes == a.bytes
