@@ -486,6 +486,65 @@ def _direction_tables(strata: SkyStrata, k: int, seed: int) -> tuple[np.ndarray,
     return coarse, fine
 
 
+_BRIGHT = 4.0    # an image's stratum this many times the mean stratum's luminance integral is bright
+_BRIGHT_K = 4    # ... its edge sub-grid is this many times finer per side (16x the rays), at most 16 x 16
+
+
+def _bright_tables(strata: SkyStrata, k: int, seed: int):
+    """The bright strata of an image sky (ids (B,)) and, for them only, jittered k x k sub-grids
+    (B, J2, k^2, 3) with the sky's radiance there (B, J2, k^2, 3). Cached on the strata."""
+    key = ("bright", strata.rows, k, seed)
+    cache = strata.__dict__.setdefault("_bright", {})
+    if key in cache:
+        return cache[key]
+    lum = strata.ly[:, 0] @ np.array([0.2126, 0.7152, 0.0722])
+    ids = np.nonzero(lum > _BRIGHT * max(float(lum.mean()), 1e-300))[0]
+    rng = np.random.default_rng([seed, strata.rows, k, 0xB41])
+    a = np.arange(k)
+    gz, gu = np.meshgrid(a, a, indexing="ij")
+    cells = np.stack([gz.ravel(), gu.ravel()], axis=1).astype(np.float64)
+    jit = (cells[None] + rng.random((len(ids) * _FINE_SETS, k * k, 2))) / k
+    sid = np.repeat(np.repeat(ids, _FINE_SETS), k * k)
+    fine = strata.directions(sid, jit.reshape(-1, 2)).reshape(len(ids), _FINE_SETS, k * k, 3)
+    assert strata.env is not None   # bright strata exist only for an image sky
+    rad = strata.env.radiance(fine.reshape(-1, 3)).reshape(len(ids), _FINE_SETS, k * k, 3)
+    cache[key] = (ids, fine.astype(np.float32), rad)
+    return cache[key]
+
+
+def _refine_bright(strata: SkyStrata, origins, keys, ep, es, k: int, vis, vis_w, caster, eps: float,
+                   seed: int) -> None:
+    """Edge strata of an image sky that hold a bright part of it (a sun: its share of the
+    integral is large, so the error of its visible fraction is too) are measured again with a
+    sub-grid _BRIGHT_K times finer per side (rays spent where the error is: the optimal count
+    grows with the stratum's integral). Overwrites vis and vis_w (P, S[, 3]) there."""
+    kb = min(16, _BRIGHT_K * k)
+    if kb <= k:
+        return
+    ids, fine, rad = _bright_tables(strata, kb, seed)
+    if not len(ids):
+        return
+    slot = np.full(strata.count, -1)
+    slot[ids] = np.arange(len(ids))
+    sel = np.nonzero(slot[es] >= 0)[0]
+    if not len(sel):
+        return
+    bp, bs = ep[sel], es[sel]
+    pick = (keys[bp] * 5 + bs * 11 + 1) % _FINE_SETS
+    n2 = kb * kb
+    chunk = max(1, (1 << 21) // n2)
+    for start in range(0, len(bp), chunk):
+        r = slice(start, min(len(bp), start + chunk))
+        d = fine[slot[bs[r]], pick[r]].reshape(-1, 3)
+        h = caster.trace(np.repeat(origins[bp[r]], n2, axis=0), d, t_min=eps, any_hit=True)
+        seen = (~h.hit).reshape(-1, n2)
+        lum = rad[slot[bs[r]], pick[r]]                                              # (n, kb^2, 3)
+        total = lum.sum(axis=1)
+        vis[bp[r], bs[r]] = seen.mean(axis=1)
+        vis_w[bp[r], bs[r]] = np.divide((lum * seen[:, :, None]).sum(axis=1), total,
+                                        out=np.repeat(seen.mean(axis=1)[:, None], 3, axis=1), where=total > 0)
+
+
 def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray, active: np.ndarray,
                        caster, eps: float, edge_rays: int, seed: int, weighted: bool = False):
     """Visible fraction (P, S) of each active stratum from each origin (local frame): one
@@ -493,7 +552,8 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
     stratified sub-rays in every stratum whose coarse answer differs from one of its 4
     neighbours' (azimuth wraps, only active neighbours count). keys (P,) int64 pick each
     origin's jitter sets (repeatable, independent of batching). weighted: also return (P, S, 3)
-    the fraction weighted by the sky's radiance at the sub-rays (an image sky; else the same)."""
+    the fraction weighted by the sky's radiance at the sub-rays (an image sky; else the same);
+    there, edge strata that hold a bright part of the image get a finer sub-grid (_refine_bright)."""
     p, s = active.shape
     vis = np.zeros((p, s))
     pi, si = np.nonzero(active)
@@ -545,6 +605,7 @@ def stratum_visibility(strata: SkyStrata, origins: np.ndarray, keys: np.ndarray,
                                  out=np.repeat(seen.mean(axis=1)[:, None], 3, axis=1), where=total > 0)
                 vis_w[ep[rows], es[rows]] = frac
         if weighted and fine_l is not None:
+            _refine_bright(strata, origins, keys, ep, es, k, vis, vis_w, caster, eps, seed)
             return vis, vis_w
     if weighted:
         return vis, np.repeat(vis[:, :, None], 3, axis=2)

@@ -341,3 +341,34 @@ def test_memory_estimate_counts_the_sky_guide():
     assert a.parts[term] == 0 and c.parts[term] == 0
     assert b.parts[term] == 50_000 * sky.gather_rays * SKY_ESCAPE_BYTES_PER_RAY
     assert b.bytes - a.bytes == b.parts[term] and c.bytes == a.bytes
+
+
+def test_bright_edge_strata_are_refined(monkeypatch):
+    """Probes that see a sun through the window's edge: the directly seen sky (probe_sky_sh)
+    against brute force (400k traced directions per probe). Bright edge strata get a finer
+    sub-grid, which lowers the error against the uniform sub-grid."""
+    import renderer.environment as env_mod
+    from renderer.environment import probe_sky_sh
+    from renderer.raycast import EmbreeRayCaster
+
+    scene = scenes.window_room(ground=True)
+    caster = EmbreeRayCaster(scene.triangles)
+    sun = np.array([0.55, 0.45, 0.2]) / np.linalg.norm([0.55, 0.45, 0.2])
+    env = Environment(image=scenes.procedural_sky(256, sun_radiance=30.0, sun_radius_deg=8.0), source="image")
+    rng = np.random.default_rng(3)
+    edge = np.array([[4.0, 1.5, 1.4], [4.0, 1.0, 2.0], [4.0, 2.0, 2.2], [4.0, 1.3, 2.6]])
+    pos = np.concatenate([e - np.outer(rng.uniform(1.0, 2.5, 3), sun) + rng.normal(0, 0.02, (3, 3)) for e in edge])
+    d = fibonacci_sphere(400_000)
+    basis, rad = sh_basis(d), env.radiance(d)
+    brute = np.zeros((len(pos), 9, 3))
+    for i, p in enumerate(pos):
+        seen = ~caster.trace(np.repeat(p[None], len(d), axis=0), d, t_min=1e-4, any_hit=True).hit
+        brute[i] = basis[seen].T @ rad[seen] * (4 * np.pi / len(d))
+    strata = sky_strata(env, 2048)
+    errs = {}
+    for kb in (1, env_mod._BRIGHT_K):
+        monkeypatch.setattr(env_mod, "_BRIGHT_K", kb)
+        sh, _ = probe_sky_sh(env, strata, pos, np.arange(len(pos)), caster, 1e-4, 16, 0)
+        errs[kb] = float(np.linalg.norm(sh - brute) / np.linalg.norm(brute))
+    assert errs[env_mod._BRIGHT_K] < 0.7 * errs[1]
+    assert errs[env_mod._BRIGHT_K] < 0.01
