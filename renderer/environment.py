@@ -774,16 +774,27 @@ def _spread(stratum: np.ndarray, rows: int) -> np.ndarray:
     return rr * cols + cc
 
 
-def _sparse_sum(keys: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    uk, inv = np.unique(keys, return_inverse=True)
-    return uk, np.bincount(inv, weights=weights, minlength=len(uk))
+_DENSE_MAX = 1 << 22   # histograms with up to this many bins are dense arrays, larger ones sorted keys
 
 
-def _sparse_get(uk: np.ndarray, uw: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    if not len(uk):
-        return np.zeros(len(keys))
-    i = np.minimum(np.searchsorted(uk, keys), len(uk) - 1)
-    return np.where(uk[i] == keys, uw[i], 0.0)
+class _Histogram:
+    """Sums of weights per integer key in [0, size): dense (bincount) when small, else sparse."""
+
+    def __init__(self, keys: np.ndarray, weights: np.ndarray, size: int) -> None:
+        self.dense = size <= _DENSE_MAX
+        if self.dense:
+            self.values = np.bincount(keys, weights=weights, minlength=size)
+        else:
+            self.keys, inv = np.unique(keys, return_inverse=True)
+            self.values = np.bincount(inv, weights=weights, minlength=len(self.keys))
+
+    def get(self, keys: np.ndarray) -> np.ndarray:
+        if self.dense:
+            return self.values[keys]
+        if not len(self.keys):
+            return np.zeros(len(keys))
+        i = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        return np.where(self.keys[i] == keys, self.values[i], 0.0)
 
 
 def _add_rows(out: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
@@ -829,9 +840,10 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
     ijk -= ijk.min(axis=0)
     span = ijk.max(axis=0) + 1
     cell = ((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]) * 6 + _normal_bucket(normals)
+    cell = np.unique(cell, return_inverse=True)[1].reshape(-1)        # compact ids, same order
     guided = np.asarray(guided, bool).copy()
     if env.is_constant:   # open cells (the others' rays mostly escaped): cosine rays are near-optimal there
-        cell_id = np.unique(cell, return_inverse=True)[1]
+        cell_id = cell
         own_esc = np.bincount(esc_rows, minlength=m).astype(np.float64)
         cell_esc = np.bincount(cell_id, weights=own_esc)[cell_id] - own_esc
         cell_rays = np.bincount(cell_id, weights=n_cos)[cell_id] - n_cos
@@ -853,17 +865,17 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
     cum = np.cumsum(rec_l)
     spread = _spread(rec_s, rows_g)                                              # (R, 9)
     w9 = np.repeat(rec_l / 9.0, 9)
-    cell_k, cell_w = _sparse_sum(np.repeat(rc, 9) * s_count + spread.ravel(), w9)
-    own_k, own_w = _sparse_sum(np.repeat(rec_point, 9) * s_count + spread.ravel(), w9)
-    cells_u, cell_tot = _sparse_sum(rc, rec_l)
+    n_cells = int(cell.max()) + 1
+    cell_hist = _Histogram(np.repeat(rc, 9) * s_count + spread.ravel(), w9, n_cells * s_count)
+    own_hist = _Histogram(np.repeat(rec_point, 9) * s_count + spread.ravel(), w9, m * s_count)
     own_tot = np.bincount(rec_point, weights=rec_l, minlength=m)
-    c_tot = _sparse_get(cells_u, cell_tot, cell)
+    c_tot = np.bincount(rc, weights=rec_l, minlength=n_cells)[cell]
     w_out = c_tot - own_tot                                                      # (M,) the guide's mass
     use = guided & (w_out > 1e-9 * np.maximum(c_tot, 1e-300))
 
     def q(point: np.ndarray, d: np.ndarray) -> np.ndarray:
         s = _guide_stratum(d, rows_g)
-        g = _sparse_get(cell_k, cell_w, cell[point] * s_count + s) - _sparse_get(own_k, own_w, point * s_count + s)
+        g = cell_hist.get(cell[point] * s_count + s) - own_hist.get(point * s_count + s)
         return np.maximum(g, 0.0) / np.maximum(w_out[point], 1e-300) / cell_omega
 
     def contribution(point: np.ndarray, d: np.ndarray, radiance: np.ndarray) -> np.ndarray:
