@@ -277,3 +277,98 @@ def test_cache_sky_variants_agree_on_open_ground(tmp_path):
     ref = np.abs(a["v0_sh"]).max()
     for other in (b, c):
         np.testing.assert_allclose(other["v0_sh"], a["v0_sh"], rtol=0, atol=0.01 * ref)
+
+
+def _window_floor_case():
+    """The window room's floor points (normal +Y) and their exact sky irradiance under a unit
+    constant sky: all that they see through the window is sky, so E = the Lambert polygon
+    integral over the window (renderer.sh, exact)."""
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.sh import lambert_polygon_irradiance
+
+    scene = scenes.window_room(ground=True)
+    caster = EmbreeRayCaster(scene.triangles)
+    g = np.arange(0.1, 4.0, 0.2)
+    x, z = np.meshgrid(g, g, indexing="ij")
+    pos = np.stack([x.ravel(), np.zeros(x.size), z.ravel()], axis=1)
+    nrm = np.tile([0.0, 1.0, 0.0], (len(pos), 1))
+    quad = np.array([[4.0, 1.0, 1.4], [4.0, 2.0, 1.4], [4.0, 2.0, 2.6], [4.0, 1.0, 2.6]])
+    tris = quad[[[0, 1, 2], [0, 2, 3]]]
+    exact = sum(lambert_polygon_irradiance(tris[k][None] - pos[:, None], nrm) for k in range(2))
+    return caster, pos, nrm, exact
+
+
+def test_guided_cache_sky_is_unbiased_and_less_noisy():
+    """guided_cache_sky (balance-heuristic MIS of the gather's cosine rays and rays guided by the
+    neighbours' escapes) against the exact irradiance through the window: the mean over seeds
+    stays on the exact value, and each point's noise is lower than the cosine rays' alone."""
+    from renderer.environment import cache_sky_extra_rays, guided_cache_sky
+
+    caster, pos, nrm, exact = _window_floor_case()
+    env = Environment.constant([1.0, 1.0, 1.0])
+    eps = 1e-4
+    seen = exact > 0.02 * exact.max()
+    cos_runs, guided_runs = [], []
+    for seed in range(8):
+        esc: list = []
+        cos = cache_sky_extra_rays(env, pos, nrm, caster, 64, eps, seed, escapes=esc)
+        rows = np.concatenate([e[0] for e in esc])
+        dirs = np.concatenate([e[1] for e in esc])
+        value, use = guided_cache_sky(env, pos, nrm, 0.4, np.ones(len(pos), bool), np.full(len(pos), 64), rows, dirs,
+                                      caster, 32, eps, seed)
+        assert use[seen].mean() > 0.9
+        cos_runs.append(np.pi * cos[:, 1])
+        guided_runs.append(np.pi * np.where(use, value[:, 1], cos[:, 1]))
+    cos_runs, guided_runs = np.array(cos_runs), np.array(guided_runs)
+    for runs in (cos_runs, guided_runs):   # unbiased: the mean over points and seeds
+        assert abs(runs.mean() / exact.mean() - 1) < 0.02
+    rms = [np.sqrt(np.mean((r - exact) ** 2, axis=0))[seen].mean() for r in (cos_runs, guided_runs)]
+    assert rms[1] < 0.6 * rms[0]
+
+
+def test_memory_estimate_counts_the_sky_guide():
+    """The guide keeps the gather's escaped rays beside the gather matrix: a sky bake's estimate
+    holds that term (at most every gather ray escapes), a bake without a sky none; it adds to the
+    gather stage (without relight's state, where the matrix is freed after the bounces)."""
+    from renderer.memory import SKY_ESCAPE_BYTES_PER_RAY, estimate_bake_memory
+
+    sky_on = {"environment": {"color": [1.0, 1.0, 1.0]}}
+    plain = BakeSettings.from_preset("default", {"keep_transport_state": False})
+    sky = BakeSettings.from_preset("default", {**sky_on, "keep_transport_state": False})
+    unguided = BakeSettings.from_preset("default", {**sky_on, "keep_transport_state": False, "sky_guide_rays": 0})
+    a, b, c = (estimate_bake_memory(1000, 64, s, cache_points=50_000) for s in (plain, sky, unguided))
+    term = "sky guide (escaped gather rays)"
+    assert a.parts[term] == 0 and c.parts[term] == 0
+    assert b.parts[term] == 50_000 * sky.gather_rays * SKY_ESCAPE_BYTES_PER_RAY
+    assert b.bytes - a.bytes == b.parts[term] and c.bytes == a.bytes
+
+
+def test_bright_edge_strata_are_refined(monkeypatch):
+    """Probes that see a sun through the window's edge: the directly seen sky (probe_sky_sh)
+    against brute force (400k traced directions per probe). Bright edge strata get a finer
+    sub-grid, which lowers the error against the uniform sub-grid."""
+    import renderer.environment as env_mod
+    from renderer.environment import probe_sky_sh
+    from renderer.raycast import EmbreeRayCaster
+
+    scene = scenes.window_room(ground=True)
+    caster = EmbreeRayCaster(scene.triangles)
+    sun = np.array([0.55, 0.45, 0.2]) / np.linalg.norm([0.55, 0.45, 0.2])
+    env = Environment(image=scenes.procedural_sky(256, sun_radiance=30.0, sun_radius_deg=8.0), source="image")
+    rng = np.random.default_rng(3)
+    edge = np.array([[4.0, 1.5, 1.4], [4.0, 1.0, 2.0], [4.0, 2.0, 2.2], [4.0, 1.3, 2.6]])
+    pos = np.concatenate([e - np.outer(rng.uniform(1.0, 2.5, 3), sun) + rng.normal(0, 0.02, (3, 3)) for e in edge])
+    d = fibonacci_sphere(400_000)
+    basis, rad = sh_basis(d), env.radiance(d)
+    brute = np.zeros((len(pos), 9, 3))
+    for i, p in enumerate(pos):
+        seen = ~caster.trace(np.repeat(p[None], len(d), axis=0), d, t_min=1e-4, any_hit=True).hit
+        brute[i] = basis[seen].T @ rad[seen] * (4 * np.pi / len(d))
+    strata = sky_strata(env, 2048)
+    errs = {}
+    for kb in (1, env_mod._BRIGHT_K):
+        monkeypatch.setattr(env_mod, "_BRIGHT_K", kb)
+        sh, _ = probe_sky_sh(env, strata, pos, np.arange(len(pos)), caster, 1e-4, 16, 0)
+        errs[kb] = float(np.linalg.norm(sh - brute) / np.linalg.norm(brute))
+    assert errs[env_mod._BRIGHT_K] < 0.7 * errs[1]
+    assert errs[env_mod._BRIGHT_K] < 0.01
