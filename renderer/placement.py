@@ -9,7 +9,12 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
 - a probe (almost) on a surface (a triangle crosses one of three short axis segments around
   it: rays from it miss the surface it sits on, and its capture would see both sides; one
   on a block's face even looks "inside") is pushed off the surface by a small margin, to
-  the front side if that passes the inside test, else to the back; neither -> invalid. This
+  the front side if that passes the inside test, else to the back; neither -> invalid. Such a
+  probe that looks inside is not relocated through a back face first when one side of its
+  surface is free: its rays miss the plane it sits on, so the nearest back face they report
+  is another one (a lattice point on a block's top went out through the block's side, below
+  the top whose receivers it serves; bench.receivers: Cornell 8x6x8 5.9% -> 11.0% when the
+  relocation limit rose from half a cell to a whole one, 5.7% with this rule). This
   test also runs on probes that look inactive: one exactly on the line where two walls meet
   starts its rays on both planes, which they then miss;
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
@@ -190,7 +195,24 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     rows = np.nonzero(inside)[0]
     if len(rows):
         tries = _escape_candidates(t_back, tri_hit, tris_local, RELOCATION_TRIES, check)   # (R, tries)
+        retry_rng_free = rng.spawn(1)[0]
+        # a point (almost) on a surface is left to the push-off below, which moves it to that
+        # surface's free side: its rays miss the plane it sits on, so the nearest back face they
+        # report is another one (a block's side instead of the top the point lies on)
         pending = np.ones(len(rows), bool)
+        if margin > 0 and len(tris_local):
+            on_tri, _ = _surface_within(caster, local[rows], 0.5 * margin, len(tris_local))
+            on = np.nonzero(on_tri >= 0)[0]
+            if len(on):   # ... where that free side exists (one side of it passes the inside test)
+                v = tris_local[on_tri[on]]
+                nrm = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+                nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+                signed = np.einsum("ij,ij->i", local[rows[on]] - v[:, 0], nrm)
+                free = np.zeros(len(on), bool)
+                for side in (1.0, -1.0):
+                    q = local[rows[on]] + nrm * (side * margin - signed)[:, None]
+                    free |= ~test(q, retry_rng_free)[0]
+                pending[on[free]] = False
         retry_rng = rng.spawn(1)[0]   # later tries draw apart: the first try's draws stay as they were
         for attempt in range(tries.shape[1]):
             k = tries[:, attempt]

@@ -77,7 +77,7 @@ class BakeSettings(BaseModel):
     max_bounces: Int = Field(200, ge=0, le=10_000, description="most bounce iterations")
     classify_rays: Int = Field(64, ge=8, le=1024, description="rays per lattice point for inside/empty tests")
     backface_threshold: Float = Field(0.25, gt=0, le=1, description="fraction of back-face hits that marks 'inside'")
-    relocation_max_fraction: Float = Field(0.5, ge=0, le=1, description="farthest relocation, of the smallest cell size")  # noqa: E501
+    relocation_max_fraction: Float = Field(1.0, ge=0, le=1, description="farthest relocation, of the smallest cell size")  # noqa: E501
     reach_cells: Float = Field(2.0, gt=0, le=64, description="'no geometry within reach': nothing within this many cells")  # noqa: E501
     include_punctual_direct: Bool = Field(False, description="store punctual lights' direct light in the SH too")
     capture_empty_probes: Bool = Field(False, description="capture probes with no geometry within reach")
