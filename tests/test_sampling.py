@@ -428,7 +428,8 @@ def _inside(points, lo, hi):
 def test_probe_inside_double_sided_box_relocated_or_invalid_and_dilated(tmp_path):
     scene = _double_sided_blocks()
     vol = {"min": [-1, 0.5, -1], "max": [1, 1.5, 1], "resolution": [3, 3, 3]}
-    stats = bake_scene(scene, [vol], tmp_path / "b", preset="draft")
+    # half a cell: the big block's probes (0.4 m deep, cell 0.5 m) cannot leave it
+    stats = bake_scene(scene, [vol], tmp_path / "b", preset="draft", settings={"relocation_max_fraction": 0.5})
     data = np.load(tmp_path / "b" / "probes.npz")
     grid, pos, state = data["v0_grid_positions"], data["v0_positions"], data["v0_state"]
     sh = data["v0_sh"].astype(np.float64)
@@ -484,6 +485,27 @@ def test_classification_by_winding_and_probes_on_surfaces(gpu, rng):
     moved = plan.positions[at_wall, 0]
     assert (moved > 1e-3).all() and (moved < 0.5 * 0.5).all()  # to the front (+X) side, within the cell
     assert plan.reasons["on_surface_relocated"] == 4
+
+
+def test_probe_on_a_blocks_top_goes_up_not_out_of_its_side(gpu):
+    """A lattice point lying on a block's top looks inside (its rays miss the plane it sits on),
+    and its nearest reported back face is the block's side: with relocation up to a whole cell it
+    must still go to the top's free side, above the top, not beside the block below it."""
+    white = Material("white", base_color=np.full(3, 0.7))
+    scene = scenes.make_scene([
+        (scenes.box_triangles([-1, 0, -1], [1, 2, 1], inward=True), white),
+        (scenes.box_triangles([-0.6, 0, -0.3], [0.0, 1.2, 0.3]), white),   # top at y = 1.2, side at x = 0
+    ])
+    caster = RayCaster(gpu, scene.triangles)
+    # x = -0.1 (0.1 m inside the side), y = 1.2 (on the top); cell 0.4 m
+    vol = parse_volume({"min": [-0.5, 0.8, -0.2], "max": [-0.1, 1.6, 0.2], "resolution": [2, 3, 2]})
+    settings = BakeSettings(classify_rays=64, backface_threshold=0.25, relocation_max_fraction=1.0, reach_cells=2.0)
+    plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, settings, 1e-5, np.random.default_rng(3))
+    on_top = np.isclose(plan.grid_positions[:, 1], 1.2)
+    assert on_top.sum() == 4
+    assert (plan.state[on_top] == RELOCATED).all()
+    assert (plan.positions[on_top, 1] > 1.2).all() and (plan.positions[on_top, 1] < 1.25).all()
+    np.testing.assert_allclose(plan.positions[on_top][:, [0, 2]], plan.grid_positions[on_top][:, [0, 2]])
 
 
 def test_probes_on_a_rooms_edges_and_corners_are_captured(gpu):
