@@ -356,9 +356,20 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         capture_method = choose_capture_method(s.capture_method, gpu.software, caster, scene.triangle_count,
                                                s.cube_resolution)
         stats["capture_method"] = capture_method
+        # a relight reshades the earlier capture's hit records (geometry only) instead of tracing or
+        # rasterising again, when that capture used the same method
+        kept_hits = reuse.capture_hits if reuse is not None and reuse.capture_method == capture_method else None
+        if kept_hits is not None and [len(h) for h in kept_hits] != [int(p.captured.sum()) for p in plans]:
+            kept_hits = None
         # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh
         capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, s.batch_probes,
-                                     s.depth_resolution, depth_far, np.zeros(3), caster)
+                                     s.depth_resolution, depth_far, np.zeros(3), caster,
+                                     reshade=kept_hits is not None)
+        # the GPU's in-shader trace leaves no hit records on the CPU: its relight traces again
+        keep_hits = bool(s.keep_transport_state) and not getattr(capture, "trace_in_shader", False)
+        capture.keep_hits = keep_hits and kept_hits is None
+        texels = 6 * s.cube_resolution ** 2
+        capture_hits: list[np.ndarray] | None = [] if keep_hits else None
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
         if lit and scene.lights:
@@ -379,10 +390,16 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             e_sh = np.zeros((n, 9, 3))
             reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse is not None \
                 and reuse.probe_emitter_sh is not None else None
+            vol_hits = kept_hits[vi] if kept_hits is not None else \
+                np.empty((len(rows), texels, 4), np.float32) if keep_hits else None
             for start in range(0, len(rows), s.batch_probes):
                 batch = rows[start:start + s.batch_probes]
                 local = plan.positions[batch] - origin
-                b_sh, b_dsh, b_mom = capture.capture(local)
+                b_hits = kept_hits[vi][start:start + len(batch)].reshape(-1, 4) if kept_hits is not None else None
+                b_sh, b_dsh, b_mom = capture.capture(local, b_hits)
+                if kept_hits is None and vol_hits is not None:
+                    assert capture.last_hits is not None   # keep_hits was set
+                    vol_hits[start:start + len(batch)] = capture.last_hits.reshape(len(batch), texels, 4)
                 e_sh[batch] = reuse_sh[batch] if reuse_sh is not None else \
                     probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
                 b_sh += e_sh[batch]
@@ -398,7 +415,16 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 stages.report(0.30 + 0.65 * done / total_captured, "capture")
             results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis))
             probe_emitter.append(e_sh)
+            if capture_hits is not None:
+                assert vol_hits is not None   # made when capture_hits is
+                capture_hits.append(vol_hits)
         stats["rays_traced"] = int(caster.rays_traced)
+        # primary visibility: traced / rasterised in a bake, reshaded from the kept hits in a relight
+        stats["capture"] = {"method": capture_method, "reshaded_from_kept_hits": kept_hits is not None,
+                            "primary_rays_traced": int(capture.texels_traced),
+                            "tiles_rasterised": float(getattr(capture, "tiles_drawn", 0.0)),
+                            "texels_reshaded": int(getattr(capture, "texels_reshaded", 0)),
+                            "kept_hits_bytes": int(sum(h.nbytes for h in capture_hits)) if capture_hits else 0}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
@@ -487,7 +513,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
     if state_file is not None:
-        finish_transport_state(state_file, probe_emitter)
+        finish_transport_state(state_file, probe_emitter, capture_method, capture_hits)
     checkpoint()
     save_preview_scene(out_dir, scene)
     checkpoint()

@@ -76,8 +76,12 @@ class CubeAtlas:
         self.color.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.aux = gpu.texture(size, 4, dtype="f4")
         self.aux.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        # the rasterised hit's barycentrics (rg; ba unused), so that a relight reshades the texels
+        # without rasterising (`hit_records`); the ray capture keeps its own hit records
+        self.bary = gpu.texture(size, 4, dtype="f4")
+        self.bary.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self.depth = gpu.depth_texture(size)
-        self.fbo = gpu.framebuffer([self.color, self.aux], self.depth)
+        self.fbo = gpu.framebuffer([self.color, self.aux, self.bary], self.depth)
         self.size = size
 
     def write_cubes(self, cubes: np.ndarray) -> None:
@@ -104,6 +108,21 @@ class CubeAtlas:
             x, y = (tile % tx) * r, (tile // tx) * r
             out[p, f] = image[y:y + r, x:x + r]
         return out
+
+
+def hit_records(atlas: CubeAtlas, count: int) -> np.ndarray:
+    """The rasterised atlas's geometry-only part as (count * 6 R^2, 4) float32 hit records
+    [code (int32 bits): triangle, -2 - triangle for a back face, -1 a miss; radial distance;
+    barycentrics u, v], [probe, face, row, column]: what `RayCapture` reshades from."""
+    color = atlas.read_cubes(count)
+    aux = atlas.read_cubes(count, atlas.aux)
+    bary = atlas.read_cubes(count, atlas.bary)
+    hit = color[..., 3] >= 0.0
+    records = np.zeros(color.shape[:4] + (4,), np.float32)
+    records.view(np.int32)[..., 0] = np.where(hit, np.rint(aux[..., 3]), -1).astype(np.int32)
+    records[..., 1] = np.where(hit, color[..., 3], -1.0)
+    records[..., 2:] = bary[..., :2]
+    return records.reshape(-1, 4)
 
 
 class CubeProjector:
@@ -227,6 +246,9 @@ class ProbeCapture:
         self.program["near_plane"] = self.near
         self.program["depth_far"] = self.depth_far
         self.tiles_drawn = 0.0   # (probe, face) tiles rasterised so far, a fraction for a part of one
+        self.keep_hits = False   # keep each batch's hit records in `last_hits` (a relight's state)
+        self.last_hits: np.ndarray | None = None
+        self.texels_traced = 0   # no texel rays here (the ray capture's counter)
         self.texel_light: TexelPunctualLight | None = None   # applied before projection
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
@@ -275,9 +297,14 @@ class ProbeCapture:
                 self.tiles_drawn += (b - a) / tris
         ctx.disable(moderngl.DEPTH_TEST)
 
-    def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Render and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
+    def capture(self, positions: np.ndarray, hits: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                      np.ndarray]:
+        """Render and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2) (hits: None; a
+        relight reshades kept records with ray_capture.RayCapture instead)."""
+        if hits is not None:
+            raise ValueError("ProbeCapture rasterises: reshade hit records with RayCapture(reshade='raster')")
         self.render(positions)
+        self.last_hits = hit_records(self.atlas, len(positions)) if self.keep_hits and len(positions) else None
         if self.texel_light is not None:
             self.texel_light.apply(self.atlas, positions)
         return self.projector.project(len(positions), miss_distance=self.depth_far)

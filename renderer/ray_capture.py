@@ -20,9 +20,9 @@ import numpy as np
 
 from .cancel import timed_units
 from .capture import RASTER_NS_PER_TRIANGLE, CubeAtlas, CubeProjector, ProbeCapture, SurfaceCacheGpu
-from .gpu import GpuContext
+from .gpu import GpuContext, uniform
 from .raycast import EmbreeRayCaster, RayCaster
-from .sh import cube_directions
+from .sh import cube_directions, face_matrices
 from .transport import SurfaceCache
 
 if TYPE_CHECKING:   # texel_light imports this module
@@ -66,7 +66,9 @@ class RayCapture:
 
     def __init__(self, gpu: GpuContext, triangles_local: np.ndarray, cache: SurfaceCache,
                  resolution: int, batch: int, depth_size: int, depth_far: float,
-                 environment: np.ndarray, caster: EmbreeRayCaster | RayCaster) -> None:
+                 environment: np.ndarray, caster: EmbreeRayCaster | RayCaster, reshade: str | None = None) -> None:
+        """reshade: None traces the texels' rays; 'rays' or 'raster' reshades the hit records an
+        earlier capture of that method kept (`capture(positions, hits)`: a relight), tracing nothing."""
         self.gpu = gpu
         self.batch = batch
         self.resolution = resolution
@@ -82,9 +84,19 @@ class RayCapture:
         packed[:, :3] = dirs
         self.direction_buffer = gpu.buffer(np.ascontiguousarray(packed))
         self.probes = gpu.buffer(reserve=batch * 16)
-        self.trace_in_shader = isinstance(caster, RayCaster)
+        if reshade not in (None, "rays", "raster"):
+            raise ValueError(f"reshade must be None, 'rays' or 'raster', got {reshade!r}")
+        self.reshade = reshade
+        self.trace_in_shader = isinstance(caster, RayCaster) and reshade is None
         self.hits = None if self.trace_in_shader else gpu.buffer(reserve=batch * len(dirs) * 16)
-        self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=int(self.trace_in_shader))
+        self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=int(self.trace_in_shader),
+                                   RASTER_DIRECTIONS=int(reshade == "raster"))
+        if reshade == "raster":
+            uniform(self.program, "face_matrix").write(np.ascontiguousarray(
+                face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
+        self.keep_hits = False   # keep each batch's hit records in `last_hits` (a relight's state)
+        self.last_hits: np.ndarray | None = None
+        self.texels_reshaded = 0   # texels shaded from kept hit records, no ray traced
         # the rasteriser's near plane: nothing closer than this is seen
         self.near = 1e-6 * self.depth_far
         self.texels_traced = 0   # texel rays traced and shaded so far
@@ -111,11 +123,18 @@ class RayCapture:
         records[:, 3] = hits.v
         return records
 
-    def render(self, positions: np.ndarray) -> None:
-        """positions : (B, 3) local frame, B <= batch -> atlas filled (every texel of B probes)."""
+    def render(self, positions: np.ndarray, hits: np.ndarray | None = None) -> None:
+        """positions : (B, 3) local frame, B <= batch -> atlas filled (every texel of B probes);
+        hits : (B * 6 R^2, 4) kept hit records (`trace_texels`' or capture.hit_records') to reshade."""
         count = len(positions)
+        self.last_hits = None
         if count == 0:
             return
+        if (hits is None) != (self.reshade is None):
+            raise ValueError("a reshading RayCapture takes hit records, a tracing one none")
+        if hits is not None and hits.shape != (count * len(self.directions), 4):
+            raise ValueError(f"hit records of shape {hits.shape}, expected {(count * len(self.directions), 4)}")
+        kept = np.empty((count * len(self.directions), 4), np.float32) if self.keep_hits and hits is None else None
         data = np.zeros((self.batch, 4), np.float32)
         data[:count, :3] = positions
         self.probes.write(data.tobytes())
@@ -144,22 +163,33 @@ class RayCapture:
         # one trace + dispatch of the batch cannot be interrupted: texel ranges of about
         # cancel.UNIT_SECONDS each, every texel traced and shaded alone (the same atlas either way)
         for a, b in timed_units(count * len(self.directions), UNIT_NS_PER_TEXEL * 1e-9):
-            if isinstance(caster, RayCaster):
+            assert self.hits is not None or self.trace_in_shader
+            if hits is not None:
+                assert self.hits is not None
+                self.hits.write(np.ascontiguousarray(hits[a:b], np.float32).tobytes(), offset=a * 16)
+                self.texels_reshaded += b - a
+            elif self.trace_in_shader:
                 caster.rays_traced += b - a
             else:
                 assert self.hits is not None
-                self.hits.write(self.trace_texels(positions, slice(a, b)).tobytes(), offset=a * 16)
+                records = self.trace_texels(positions, slice(a, b))
+                if kept is not None:
+                    kept[a:b] = records
+                self.hits.write(records.tobytes(), offset=a * 16)
             prog["texel_base"], prog["texel_end"] = a, b
             groups = (b - a + _LOCAL_SIZE - 1) // _LOCAL_SIZE
             gx = min(groups, _MAX_GROUPS_X)
             prog.run(group_x=gx, group_y=(groups + gx - 1) // gx)
             self.gpu.ctx.finish()   # the unit's work is done before the next check
-            self.texels_traced += b - a
+            if hits is None:
+                self.texels_traced += b - a
         self.gpu.memory_barrier()
+        self.last_hits = kept
 
-    def capture(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Trace and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
-        self.render(positions)
+    def capture(self, positions: np.ndarray, hits: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                                      np.ndarray]:
+        """Trace (or reshade `hits`) and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
+        self.render(positions, hits)
         if self.texel_light is not None:
             self.texel_light.apply(self.atlas, positions)
         return self.projector.project(len(positions), miss_distance=self.depth_far)
@@ -167,8 +197,14 @@ class RayCapture:
 
 def make_probe_capture(gpu: GpuContext, method: str, triangles_local: np.ndarray, cache: SurfaceCache,
                        resolution: int, batch: int, depth_size: int, depth_far: float,
-                       environment: np.ndarray, caster) -> ProbeCapture | RayCapture:
-    """The capture `method` ('raster' or 'rays', as `choose_capture_method` resolved it) names."""
+                       environment: np.ndarray, caster, reshade: bool = False) -> ProbeCapture | RayCapture:
+    """The capture `method` ('raster' or 'rays', as `choose_capture_method` resolved it) names;
+    reshade: a `RayCapture` that reshades hit records that method kept (a relight, no primary rays)."""
+    if reshade:
+        if method not in ("rays", "raster"):
+            raise ValueError(f"unknown capture method {method!r}")
+        return RayCapture(gpu, triangles_local, cache, resolution, batch, depth_size, depth_far,
+                          environment, caster, reshade=method)
     if method == "rays":
         return RayCapture(gpu, triangles_local, cache, resolution, batch, depth_size, depth_far,
                           environment, caster)

@@ -5,7 +5,12 @@ Design note: a bake's probe classification (positions and states), surface-cache
 reflectance and sidedness, which triangles emit, the volumes and the settings, never on the
 lights, the emission strengths or the sky. `TransportState` holds them with a `geometry_key`
 over exactly those inputs; `bake_scene(..., reuse=state)` takes them as they are and recomputes
-direct light, bounces, capture and projection. The random numbers of the recomputed stages do
+direct light, bounces, capture shading and projection. The capture's hits (each texel's
+triangle, side, distance and barycentrics) are geometry too: the first bake keeps them
+(`capture_hits`, probes x 6 R^2 x 16 bytes) and a relight reshades them through
+`RayCapture(reshade=method)` (the raster's texel directions for a rasterised bake), tracing
+and rasterising nothing; the punctual lights' texel shadow rays are redone. The random numbers
+of the recomputed stages do
 not depend on the skipped ones (one generator per stage), so a relight equals a full bake of the
 relit scene bit for bit on the same machine. Every bake writes the state to
 `transport_state.npz` (npz without pickles: safe to load from a folder a user hands us) unless
@@ -80,6 +85,11 @@ class TransportState:
     emitter_irradiance: np.ndarray | None = None
     emitter_stats: dict | None = None
     probe_emitter_sh: list | None = None
+    # the capture's geometry-only part: per volume, the captured probes' texel hit records
+    # (n_captured, 6 R^2, 4) float32 [code, distance, u, v] of `capture_method` ('raster', 'rays'),
+    # so that a relight reshades them (surface cache + texel light) instead of rasterising or tracing
+    capture_method: str = ""
+    capture_hits: list | None = None
 
     def apply_plans(self, volumes) -> list[ProbePlan]:
         """ProbePlans for `volumes` (the parsed specs the key was made from)."""
@@ -172,12 +182,18 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
     return tmp
 
 
-def finish_transport_state(tmp: Path, probe_emitter_sh: list | None) -> Path:
-    """Add each volume's probe emitter SH (N, 9, 3) to the state `begin_transport_state` wrote
-    and move it to `transport_state.npz` beside it."""
+def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_method: str = "",
+                           capture_hits: list | None = None) -> Path:
+    """Add each volume's probe emitter SH (N, 9, 3) and capture hit records (n_captured, 6 R^2, 4)
+    to the state `begin_transport_state` wrote and move it to `transport_state.npz` beside it."""
+    arrays: dict[str, np.ndarray] = {}
     if probe_emitter_sh is not None:
-        write_npz(tmp, {f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)},
-                  mode="a")
+        arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})
+    if capture_hits is not None and capture_method:
+        arrays.update({f"plan{i}_capture_hits": np.asarray(h, np.float32) for i, h in enumerate(capture_hits)})
+        arrays["capture_method_json"] = np.frombuffer(json.dumps(capture_method).encode(), np.uint8)
+    if arrays:
+        write_npz(tmp, arrays, mode="a")
     path = tmp.with_name(STATE_FILE)
     tmp.replace(path)
     return path
@@ -223,8 +239,12 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
                                                            "backface_ratio")}, **p})
     emitter_sh = [data[f"plan{i}_emitter_sh"] for i in range(len(plans))] \
         if plans and all(f"plan{i}_emitter_sh" in data for i in range(len(plans))) else None
+    method, hits = "", None
+    if "capture_method_json" in data and all(f"plan{i}_capture_hits" in data for i in range(len(plans))):
+        method = json.loads(bytes(data["capture_method_json"]).decode())
+        hits = [data[f"plan{i}_capture_hits"] for i in range(len(plans))]
     return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
-                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh)
+                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,

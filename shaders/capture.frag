@@ -34,6 +34,8 @@ layout(location = 0) out vec4 out_radiance_distance;
 // albedo (rgb) and the hit's code (a, exact in float below 2^24 triangles): triangle, or
 // -2 - triangle for a back face (int bits would be NaNs, which a framebuffer need not keep)
 layout(location = 1) out vec4 out_albedo_code;
+// the barycentrics (rg): with the distance and the code, what a relight reshades from
+layout(location = 2) out vec4 out_bary;
 
 void main() {
     int tri = v_triangle;
@@ -57,5 +59,6 @@ void main() {
     vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, position, albedo);
     out_radiance_distance = vec4(radiance, dist);
     out_albedo_code = vec4(albedo, float(back ? -2 - tri : tri));
+    out_bary = vec4(v_bary, 0.0, 0.0);
     gl_FragDepth = clamp(dist / depth_far + (back ? BACK_FACE_DEPTH_BIAS : 0.0), 0.0, 1.0);
 }

@@ -36,6 +36,11 @@ uniform int texel_end;
 uniform float near_plane;      // rays start here (the rasteriser's near plane)
 uniform float depth_far;       // nothing is seen beyond (the rasteriser's far plane)
 uniform vec3 environment;      // constant radiance where a texel sees no geometry
+#if RASTER_DIRECTIONS
+// reshading a rasterised capture's hit records (a relight): the texel's direction as
+// capture.frag computes it from gl_FragCoord (the pixel centre), so the atlas is the raster's
+uniform mat3 face_matrix[6];
+#endif
 
 // The one place a ray capture texel that sees no geometry gets its value (the rasterised
 // capture's counterpart is ProbeCapture.clear_to_misses).
@@ -56,7 +61,13 @@ void main() {
     int col = pix - row * resolution;
     int tile = probe * 6 + face;
     ivec2 where = ivec2(tile % tiles.x, tile / tiles.x) * resolution + ivec2(col, row);
+#if RASTER_DIRECTIONS
+    vec2 corner = vec2(tile % tiles.x, tile / tiles.x) * float(resolution);
+    vec2 st = 2.0 * (vec2(where) + 0.5 - corner) / float(resolution) - 1.0;
+    vec3 dir = normalize(transpose(face_matrix[face]) * vec3(st, 1.0));
+#else
     vec3 dir = texel_directions[rem].xyz;
+#endif
     vec3 origin = probe_positions[probe].xyz;
 #if TRACE_IN_SHADER
     Hit h = trace_ray(origin, dir, near_plane, depth_far, false);
