@@ -1043,6 +1043,17 @@ class _MemberSampler:
         return dirs, o.reshape(-1, 3)
 
 
+def transfer_matvec(transfer: sp.csr_matrix, x: np.ndarray) -> np.ndarray:
+    """transfer (M, M) CSR @ x (M, C) as one CSR matvec per column: the same per-row sums in the
+    same order as scipy's multi-vector product (bit-identical), ~1.5x faster at C = 3."""
+    if x.ndim == 1:
+        return transfer @ x
+    out = np.empty((transfer.shape[0], x.shape[1]), np.result_type(transfer.dtype, x.dtype))
+    for c in range(x.shape[1]):
+        out[:, c] = transfer @ np.ascontiguousarray(x[:, c])
+    return out
+
+
 def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matrix, tolerance: float,
                   max_bounces: int) -> tuple[np.ndarray, dict]:
     """Iterate X = source + albedo * (T X) from X0 = source until the largest relative change
@@ -1057,7 +1068,7 @@ def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matri
     vector_dtype = np.float32 if transfer.dtype == np.float32 else np.float64   # no per-bounce upcast copy
     while bounces < max_bounces:
         checkpoint()
-        delta = albedo * (transfer @ delta.astype(vector_dtype))
+        delta = albedo * transfer_matvec(transfer, delta.astype(vector_dtype))
         x = x + delta
         bounces += 1
         norm = float(np.abs(delta).max())
