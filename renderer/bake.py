@@ -30,6 +30,7 @@ from .environment import (
 )
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
+from .krylov import RELIGHT_TOLERANCE_FACTOR, solve_bounces_gmres
 from .memory import BakeTooLarge, check_bake_memory, estimate_bake_memory
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
@@ -318,8 +319,13 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                     stages.begin("transport", 0.28)
                 e_sky = np.pi * sky_mean
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
-            radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
-                                                  s.max_bounces)
+            if reuse is not None:   # a relight: GMRES, fewer matvecs at the full bake's accuracy
+                radiance, convergence = solve_bounces_gmres(source, cache.albedo, transfer,
+                                                            s.bounce_tolerance * RELIGHT_TOLERANCE_FACTOR,
+                                                            s.max_bounces)
+            else:
+                radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
+                                                      s.max_bounces)
             del source
         else:  # nothing emits: every probe is black, skip the gather and the bounces
             gather_rays, radiance = 0, np.zeros((cache.size, 3))

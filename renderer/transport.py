@@ -1083,7 +1083,7 @@ def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matri
     if 0.0 < ratio < 0.999 and bounces > 2:
         x = x + delta * (ratio / (1.0 - ratio))
         tail_added = True
-    stats = {"bounces": bounces, "last_relative_change": history[-1] if history else 0.0,
+    stats = {"bounces": bounces, "solver": "jacobi", "last_relative_change": history[-1] if history else 0.0,
              "convergence_ratio": ratio, "tail_added": tail_added,
              "converged": bool(history and history[-1] < tolerance) or not history or bounces == 0}
     return x, stats

@@ -66,7 +66,8 @@ def test_relight_of_an_unlit_bake_gathers_then(tmp_path):
     bake_scene(lit, VOLUME, tmp_path / "full", preset="draft")
     stats = relight_bake(lit, tmp_path / "a", tmp_path / "relit")
     assert stats["transport"]["gather_rays"] > 0
-    np.testing.assert_allclose(_sh(tmp_path / "relit"), _sh(tmp_path / "full"), rtol=0, atol=1e-6)
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")   # the relight's GMRES against Jacobi
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
 
 
 def test_relight_refuses_other_geometry_or_geometric_settings(tmp_path):
@@ -146,3 +147,51 @@ def test_http_relight_reuses_the_earlier_bake(tmp_path):
         assert Worker(ctx.settings, store=ctx.store).run_once()
         failed = client.get(f"/v1/bakes/{r.json()['id']}").json()
         assert failed["status"] == "failed" and "bake again" in failed["error"]["message"]
+
+
+@pytest.mark.parametrize("method", ["raster", "rays"])
+@pytest.mark.parametrize("change", ["moved_light", "emission"])
+def test_relight_reshades_the_kept_capture_hits(tmp_path, method, change):
+    """The relight traces and rasterises no primary visibility: it reshades the first bake's texel
+    hits (both capture methods) and still equals a full bake of the relit scene within 1e-4."""
+    settings = {"capture_method": method}
+    if change == "moved_light":
+        first = scenes.cornell_room()
+        relit_scene = _moved_light(first, [-0.5, 1.5, 0.4])
+    else:
+        first = scenes.cornell_room(panel_radiance=10.0)
+        relit_scene = scenes.cornell_room(panel_radiance=3.0)
+    stats_a = bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings=settings)
+    r = json.loads((tmp_path / "a" / "manifest.json").read_text())["settings"]["cube_resolution"]
+    assert stats_a["capture"]["method"] == method and not stats_a["capture"]["reshaded_from_kept_hits"]
+    assert stats_a["capture"]["kept_hits_bytes"] == 27 * 6 * r * r * 16
+    state = load_transport_state(tmp_path / "a")
+    assert state.capture_method == method and state.capture_hits is not None
+    assert state.capture_hits[0].shape == (27, 6 * r * r, 4)
+    bake_scene(relit_scene, VOLUME, tmp_path / "full", preset="draft", settings=settings)
+    stats = relight_bake(relit_scene, tmp_path / "a", tmp_path / "relit")
+    c = stats["capture"]
+    assert c["reshaded_from_kept_hits"] and c["primary_rays_traced"] == 0 and c["tiles_rasterised"] == 0
+    assert c["texels_reshaded"] == 27 * 6 * r * r
+    assert stats["transport"]["solver"] == "gmres"
+    full, relit, before = _sh(tmp_path / "full"), _sh(tmp_path / "relit"), _sh(tmp_path / "a")
+    assert np.linalg.norm(full - before) > 0.05 * np.linalg.norm(full)
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+    # a relight of the relight reshades the same hits again
+    again = relight_bake(relit_scene, tmp_path / "relit", tmp_path / "again")
+    assert again["capture"]["reshaded_from_kept_hits"] and again["capture"]["primary_rays_traced"] == 0
+    np.testing.assert_array_equal(load_transport_state(tmp_path / "relit").capture_hits[0], state.capture_hits[0])
+
+
+def test_relight_with_another_capture_method_captures_again(tmp_path):
+    first = scenes.cornell_room()
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings={"capture_method": "raster"})
+    state = load_transport_state(tmp_path / "a")
+    state.capture_method = "rays"   # as if the earlier bake had ray-traced its capture
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    stats = bake_scene(moved, [{"name": v["name"], "center": v["center"], "half_extents": v["half_extents"],
+                                "rotation": v["rotation"], "resolution": v["resolution"], "priority": v["priority"],
+                                "blend_distance": v["blend_distance"]}
+                               for v in json.loads((tmp_path / "a" / "manifest.json").read_text())["volumes"]],
+                       tmp_path / "b", preset="draft", settings={"capture_method": "raster"}, reuse=state)
+    assert not stats["capture"]["reshaded_from_kept_hits"] and stats["capture"]["tiles_rasterised"] == 27 * 6

@@ -1,0 +1,108 @@
+"""GMRES for the bounce equation X = S + albedo * (T X): the relight's solve (issue 12).
+
+Design note: a full bake iterates Jacobi bounces (`transport.solve_bounces`, ~20-40 CSR matvecs
+at tolerance 1e-4) and adds a geometric tail; its outputs stay as they were. A relight has the
+same gather matrix and a new source, and solves (I - diag(albedo) T) X = S by restarted GMRES
+over the three colour channels at once (one Krylov vector of M x 3 values; each operator
+application is one `transfer_matvec`), about half the matvecs. The stopping rule keeps the
+tolerance's meaning: the largest relative change one more bounce would make, max_i |r_i| /
+max(|X_i|, floor) with r = S + albedo T X - X (exactly the next Jacobi delta), checked on the
+true residual (one extra matvec) before it stops; the relight passes a tenth of the bake's
+tolerance (`RELIGHT_TOLERANCE_FACTOR`). `x0` warm-starts from an earlier solution (measured: it
+saves 1-2 matvecs of 12-21 after a moved light, so the relight does not keep one).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .cancel import checkpoint
+from .transport import transfer_matvec
+
+RESTART = 40   # Krylov vectors kept before a restart (M x 3 float64 each)
+# Jacobi's geometric tail leaves an error ~1e-2 of its tolerance (bench scenes at 1e-4: 7e-7 cornell_room,
+# 7e-8 godot_occlusion_room), GMRES stops without one at ~its tolerance: the relight solves to a tenth
+# of bounce_tolerance so as to be as accurate as the full bake it stands in for (cornell_room: 14
+# matvecs, error 2e-7, against Jacobi's 22; godot_occlusion_room 24 against 40; bevy_pccm_room 9 / 10)
+RELIGHT_TOLERANCE_FACTOR = 0.1
+
+
+def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matrix, tolerance: float,
+                        max_matvecs: int, x0: np.ndarray | None = None,
+                        restart: int = RESTART) -> tuple[np.ndarray, dict]:
+    """source, albedo (M, 3), transfer (M, M) CSR -> X (M, 3) with the largest relative change of
+    one more bounce below `tolerance` (or `max_matvecs` spent), and stats: bounces (= matvecs,
+    the Jacobi solve's unit of cost), last_relative_change, converged, restarts, warm_start."""
+    vector_dtype = np.float32 if transfer.dtype == np.float32 else np.float64
+    shape = source.shape
+    b = np.asarray(source, np.float64)
+    floor = 1e-3 * max(float(np.abs(b).mean()), 1e-300) if b.size else 1.0
+    matvecs = 0
+
+    def apply(v: np.ndarray) -> np.ndarray:   # (I - albedo T) v, v (M, 3)
+        nonlocal matvecs
+        matvecs += 1
+        return v - albedo * transfer_matvec(transfer, v.astype(vector_dtype))
+
+    def change(x: np.ndarray, r: np.ndarray) -> float:
+        return float((np.abs(r) / np.maximum(np.abs(x), floor)).max()) if r.size else 0.0
+
+    x = b.copy() if x0 is None else np.asarray(x0, np.float64).copy()
+    rel, restarts = 0.0, 0
+    while True:
+        checkpoint()
+        r = b - apply(x)
+        rel = change(x, r)
+        beta = float(np.linalg.norm(r))
+        if rel < tolerance or beta == 0.0 or matvecs >= max_matvecs:
+            break
+        restarts += 1
+        m = max(1, min(restart, max_matvecs - matvecs))
+        basis = [r / beta]
+        h = np.zeros((m + 1, m))          # the Hessenberg matrix as built (for the explicit residual)
+        rot = np.zeros((m + 1, m))        # ... and Givens-rotated to upper triangular
+        cs, sn = np.zeros(m), np.zeros(m)
+        g = np.zeros(m + 1)
+        g[0] = beta
+        x_norm = float(np.linalg.norm(x))
+        k_used = 0
+        for k in range(m):
+            checkpoint()
+            w = apply(basis[k])
+            for j in range(k + 1):        # modified Gram-Schmidt
+                h[j, k] = float(np.vdot(w, basis[j]))
+                w = w - h[j, k] * basis[j]
+            h[k + 1, k] = float(np.linalg.norm(w))
+            col = h[:k + 2, k].copy()
+            for j in range(k):
+                col[j], col[j + 1] = cs[j] * col[j] + sn[j] * col[j + 1], -sn[j] * col[j] + cs[j] * col[j + 1]
+            denom = float(np.hypot(col[k], col[k + 1]))
+            cs[k], sn[k] = (col[k] / denom, col[k + 1] / denom) if denom > 0 else (1.0, 0.0)
+            col[k], col[k + 1] = denom, 0.0
+            rot[:k + 2, k] = col
+            g[k + 1] = -sn[k] * g[k]
+            g[k] = cs[k] * g[k]
+            k_used = k + 1
+            breakdown = h[k + 1, k] <= 1e-14 * beta
+            if not breakdown:
+                basis.append(w / h[k + 1, k])
+            # max_i |r_i| < tol max(|x_i|, floor) needs ||r|| < tol ||max(|x|, floor)||: test the cheap
+            # 2-norm first, then the explicit residual r = V (beta e1 - H y) of the Arnoldi relation
+            if abs(g[k + 1]) < tolerance * (x_norm + floor * np.sqrt(b.size)) or breakdown:
+                y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
+                xk = x + sum(yi * v for yi, v in zip(y, basis[:k_used], strict=False))
+                coef = -h[:k_used + 1, :k_used] @ y
+                coef[0] += beta
+                rk = sum(ci * v for ci, v in zip(coef, basis[:k_used + 1], strict=False))
+                x_norm = float(np.linalg.norm(xk))
+                if breakdown or change(xk, rk) < tolerance:
+                    break
+            if matvecs >= max_matvecs:
+                break
+        y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
+        x = x + sum(yi * v for yi, v in zip(y, basis[:k_used], strict=False))
+    stats = {"bounces": matvecs, "solver": "gmres", "last_relative_change": rel, "convergence_ratio": 0.0,
+             "tail_added": False, "converged": bool(rel < tolerance or not b.size), "restarts": restarts,
+             "warm_start": x0 is not None}
+    return x.reshape(shape), stats
