@@ -20,7 +20,7 @@ import scipy.sparse as sp
 from .cancel import checkpoint
 from .transport import transfer_matvec
 
-RESTART = 40   # Krylov vectors kept before a restart (M x 3 float64 each)
+RESTART = 30   # Krylov vectors kept before a restart (M x 3 float64 each: 30 x 24 MB at a million points)
 # Jacobi's geometric tail leaves an error ~1e-2 of its tolerance (bench scenes at 1e-4: 7e-7 cornell_room,
 # 7e-8 godot_occlusion_room), GMRES stops without one at ~its tolerance: the relight solves to a tenth
 # of bounce_tolerance so as to be as accurate as the full bake it stands in for (cornell_room: 14
@@ -49,6 +49,7 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
         return float((np.abs(r) / np.maximum(np.abs(x), floor)).max()) if r.size else 0.0
 
     x = b.copy() if x0 is None else np.asarray(x0, np.float64).copy()
+    n = b.size
     rel, restarts = 0.0, 0
     while True:
         checkpoint()
@@ -59,20 +60,24 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
             break
         restarts += 1
         m = max(1, min(restart, max_matvecs - matvecs))
-        basis = [r / beta]
+        basis = np.empty((m + 1, n))      # Krylov vectors, rows
+        basis[0] = (r / beta).ravel()
         h = np.zeros((m + 1, m))          # the Hessenberg matrix as built (for the explicit residual)
         rot = np.zeros((m + 1, m))        # ... and Givens-rotated to upper triangular
         cs, sn = np.zeros(m), np.zeros(m)
         g = np.zeros(m + 1)
         g[0] = beta
-        x_norm = float(np.linalg.norm(x))
+        # when to form the residual explicitly: its 2-norm |g| must fall below the last check's
+        # |g| x tolerance / the relative change found then (first: tolerance x |x|)
+        check_below = tolerance * (float(np.linalg.norm(x)) + floor * np.sqrt(n))
         k_used = 0
         for k in range(m):
             checkpoint()
-            w = apply(basis[k])
-            for j in range(k + 1):        # modified Gram-Schmidt
-                h[j, k] = float(np.vdot(w, basis[j]))
-                w = w - h[j, k] * basis[j]
+            w = apply(basis[k].reshape(shape)).ravel()
+            for _ in range(2):            # classical Gram-Schmidt, twice (BLAS, as stable as modified)
+                c = basis[:k + 1] @ w
+                w -= c @ basis[:k + 1]
+                h[:k + 1, k] += c
             h[k + 1, k] = float(np.linalg.norm(w))
             col = h[:k + 2, k].copy()
             for j in range(k):
@@ -86,22 +91,20 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
             k_used = k + 1
             breakdown = h[k + 1, k] <= 1e-14 * beta
             if not breakdown:
-                basis.append(w / h[k + 1, k])
-            # max_i |r_i| < tol max(|x_i|, floor) needs ||r|| < tol ||max(|x|, floor)||: test the cheap
-            # 2-norm first, then the explicit residual r = V (beta e1 - H y) of the Arnoldi relation
-            if abs(g[k + 1]) < tolerance * (x_norm + floor * np.sqrt(b.size)) or breakdown:
+                basis[k + 1] = w / h[k + 1, k]
+            if abs(g[k + 1]) < check_below or breakdown:   # r = V (beta e1 - H y), the Arnoldi relation
                 y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
-                xk = x + sum(yi * v for yi, v in zip(y, basis[:k_used], strict=False))
                 coef = -h[:k_used + 1, :k_used] @ y
                 coef[0] += beta
-                rk = sum(ci * v for ci, v in zip(coef, basis[:k_used + 1], strict=False))
-                x_norm = float(np.linalg.norm(xk))
-                if breakdown or change(xk, rk) < tolerance:
+                found = change((x.ravel() + y @ basis[:k_used]).reshape(shape),
+                               (coef[:k_used + 1] @ basis[:k_used + 1]).reshape(shape)) if not breakdown else 0.0
+                if found < tolerance:
                     break
+                check_below = abs(g[k + 1]) * tolerance / found
             if matvecs >= max_matvecs:
                 break
         y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
-        x = x + sum(yi * v for yi, v in zip(y, basis[:k_used], strict=False))
+        x = x + (y @ basis[:k_used]).reshape(shape)
     stats = {"bounces": matvecs, "solver": "gmres", "last_relative_change": rel, "convergence_ratio": 0.0,
              "tail_added": False, "converged": bool(rel < tolerance or not b.size), "restarts": restarts,
              "warm_start": x0 is not None}
