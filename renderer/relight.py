@@ -10,9 +10,9 @@ triangle, side, distance and barycentrics) are geometry too: the first bake keep
 (`capture_hits`, probes x 6 R^2 x 16 bytes) and a relight reshades them through
 `RayCapture(reshade=method)` (the raster's texel directions for a rasterised bake), tracing
 and rasterising nothing; the punctual lights' texel shadow rays are redone. The random numbers
-of the recomputed stages do
-not depend on the skipped ones (one generator per stage), so a relight equals a full bake of the
-relit scene bit for bit on the same machine. Every bake writes the state to
+of the recomputed stages do not depend on the skipped ones (one generator per stage), and the
+bounces are solved by GMRES (renderer/krylov.py) to a tenth of the tolerance, so a relight
+equals a full bake of the relit scene to ~1e-6 relative (tests: within 1e-4). Every bake writes the state to
 `transport_state.npz` (npz without pickles: safe to load from a folder a user hands us) unless
 `keep_transport_state` is false; `relight_bake` reads it from an earlier bake's folder.
 """
