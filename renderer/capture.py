@@ -94,7 +94,7 @@ class CubeAtlas:
             p, f = divmod(tile, 6)
             x, y = (tile % tx) * r, (tile // tx) * r
             image[y:y + r, x:x + r] = cubes[p, f]
-        self.color.write(image.tobytes())
+        self.color.write(image)   # the buffer as it is, no bytes copy
 
     def read_cubes(self, count: int, texture: moderngl.Texture | None = None) -> np.ndarray:
         """The atlas (or `texture`, e.g. `aux`) as (count, 6, R, R, 4) float32 cube maps

@@ -166,7 +166,7 @@ class RayCapture:
             assert self.hits is not None or self.trace_in_shader
             if hits is not None:
                 assert self.hits is not None
-                self.hits.write(np.ascontiguousarray(hits[a:b], np.float32).tobytes(), offset=a * 16)
+                self.hits.write(np.ascontiguousarray(hits[a:b], np.float32), offset=a * 16)
                 self.texels_reshaded += b - a
             elif self.trace_in_shader:
                 caster.rays_traced += b - a
@@ -175,7 +175,7 @@ class RayCapture:
                 records = self.trace_texels(positions, slice(a, b))
                 if kept is not None:
                     kept[a:b] = records
-                self.hits.write(records.tobytes(), offset=a * 16)
+                self.hits.write(records, offset=a * 16)
             prog["texel_base"], prog["texel_end"] = a, b
             groups = (b - a + _LOCAL_SIZE - 1) // _LOCAL_SIZE
             gx = min(groups, _MAX_GROUPS_X)
