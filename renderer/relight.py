@@ -164,6 +164,10 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
         arrays.update(transfer_data=t.data.astype(np.float32, copy=False),
                       transfer_indices=t.indices.astype(np.int32, copy=False),
                       transfer_indptr=t.indptr.astype(np.int64), miss=np.asarray(state.miss, np.float64))
+    if c.dilation is not None:   # `buried_dilation`, geometry only: the relight does not rebuild it
+        d = c.dilation.tocsr()
+        arrays.update(dilation_data=np.asarray(d.data, np.float64), dilation_indices=d.indices.astype(np.int32),
+                      dilation_indptr=d.indptr.astype(np.int64))
     if state.emitter_irradiance is not None:
         arrays["emitter_irradiance"] = np.asarray(state.emitter_irradiance, np.float64)
     plan_meta = []
@@ -227,6 +231,9 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     cache.stats = {**meta["cache_stats"], "warnings": meta["cache_warnings"]}
     if "members_point" in data:
         cache.members = ClusterMembers(*(_widen(data[f"members_{n}"]) for n in _MEMBER_ARRAYS))
+    if "dilation_data" in data:
+        cache.dilation = sp.csr_matrix((data["dilation_data"], data["dilation_indices"], data["dilation_indptr"]),
+                                       shape=(cache.size, cache.size))
     transfer = miss = None
     if "transfer_data" in data:
         m = cache.size
