@@ -178,14 +178,19 @@ def transport_cost(data: dict) -> str:
 
 def relight(data: dict) -> str:
     lines = ["| scene | triangles | probes | full bake s | relight s | speed-up (wall / CPU) | relight vs full | "
-             "sh_rel_err full / relight (reference noise) | light move changed probes by |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "sh_rel_err full / relight (reference noise) | light move changed probes by | "
+             "bounce matvecs full / relight | capture: kept hits, relight primary rays |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
+        solve = (f"{r['full_matvecs']} ({r['full_solver']}) / {r['relight_matvecs']} ({r['relight_solver']})"
+                 if "full_matvecs" in r else "-")
+        hits = (f"{r['capture_method']}: {r['kept_hits_bytes'] / 2**20:.1f} MiB, {r['relight_primary_rays']}"
+                if "kept_hits_bytes" in r else "-")
         lines.append(f"| {r['scene']} | {r['triangles']:,} | {r['probes']} | {r['full_bake_seconds']:.2f} | "
                      f"{r['relight_seconds']:.2f} | {r['speedup']:.1f}x / {r.get('cpu_speedup', 0):.1f}x | "
                      f"{r['relight_vs_full']:.1e} | "
                      f"{_pct(r['sh_rel_err_full'])} / {_pct(r['sh_rel_err_relight'])} ({_pct(r['gt_rel_noise'])}) | "
-                     f"{_pct(r['moved_vs_first'])} |")
+                     f"{_pct(r['moved_vs_first'])} | {solve} | {hits} |")
     return "\n".join(lines)
 
 

@@ -3,7 +3,9 @@
 Per scene: a full bake (default preset, bench.run's quick 3^3 lattice) writes its transport state;
 one point light is then moved and the moved scene is baked twice: in full, and as a relight of the
 first bake (renderer/relight.py). Reported: both times and their ratio, the relight's difference to
-the full bake (relative, over all probes' SH), and both against the bench reference (sh_rel_err at
+the full bake (relative, over all probes' SH), the bounce solves' matvecs (full: Jacobi; relight:
+GMRES), the capture's kept hit records and the relight's primary rays (none: reshaded),
+and both against the bench reference (sh_rel_err at
 --gt-rays per probe), so that speed and error come from one run. Writes bench/results/relight.json.
 """
 
@@ -87,7 +89,19 @@ def main(argv: list[str] | None = None) -> int:
                "moved_vs_first": float(np.linalg.norm(sh_full - sh_first) / max(np.linalg.norm(sh_full), 1e-300)),
                "sh_rel_err_full": metrics.sh_rel_err(sh_full, gt.sh),
                "sh_rel_err_relight": metrics.sh_rel_err(sh_relit, gt.sh), "gt_rel_noise": gt.rel_noise,
-               "state_bytes": int(state_bytes), "full_timings": full_stats["timings"],
+               "state_bytes": int(state_bytes),
+               # the bounce solve: Jacobi (full) against the relight's GMRES, matvecs of the gather matrix
+               "full_solver": full_stats["transport"].get("solver", "jacobi"),
+               "full_matvecs": int(full_stats["transport"]["bounces"]),
+               "relight_solver": relit_stats["transport"].get("solver", "jacobi"),
+               "relight_matvecs": int(relit_stats["transport"]["bounces"]),
+               # primary visibility: the relight reshades the first bake's kept texel hits
+               "capture_method": full_stats.get("capture", {}).get("method", full_stats.get("capture_method")),
+               "kept_hits_bytes": int(full_stats.get("capture", {}).get("kept_hits_bytes", 0)),
+               "relight_primary_rays": int(relit_stats.get("capture", {}).get("primary_rays_traced", -1)),
+               "relight_tiles_rasterised": float(relit_stats.get("capture", {}).get("tiles_rasterised", -1)),
+               "relight_reshaded_texels": int(relit_stats.get("capture", {}).get("texels_reshaded", 0)),
+               "full_timings": full_stats["timings"],
                "relight_timings": relit_stats["timings"]}
         rows.append(row)
         print(f"{case.name:22s} full {full_s:6.2f} s  relight {relit_s:6.2f} s  x{row['speedup']:.1f} "
