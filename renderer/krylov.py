@@ -28,6 +28,23 @@ RESTART = 30   # Krylov vectors kept before a restart (M x 3 float64 each: 30 x 
 RELIGHT_TOLERANCE_FACTOR = 0.1
 
 
+def _rows_dot(rows: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """rows (k, n) . w (n,) -> (k,), in numpy's own single-threaded loops: BLAS gemv's threads
+    stall beside Embree's and llvmpipe's in a bake (measured 5 ms a product there, 0.3 ms alone)."""
+    return np.einsum("ij,j->i", rows, w)
+
+
+def _norm(v: np.ndarray) -> float:
+    """The 2-norm, single-threaded as `_rows_dot` (np.linalg.norm calls BLAS dot)."""
+    flat = v.ravel()
+    return float(np.sqrt(np.einsum("i,i->", flat, flat)))
+
+
+def _combine(coef: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """sum_i coef[i] rows[i] (n,), single-threaded as `_rows_dot`."""
+    return np.einsum("i,ij->j", coef, rows)
+
+
 def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matrix, tolerance: float,
                         max_matvecs: int, x0: np.ndarray | None = None,
                         restart: int = RESTART) -> tuple[np.ndarray, dict]:
@@ -55,7 +72,7 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
         checkpoint()
         r = b - apply(x)
         rel = change(x, r)
-        beta = float(np.linalg.norm(r))
+        beta = float(_norm(r))
         if rel < tolerance or beta == 0.0 or matvecs >= max_matvecs:
             break
         restarts += 1
@@ -69,16 +86,16 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
         g[0] = beta
         # when to form the residual explicitly: its 2-norm |g| must fall below the last check's
         # |g| x tolerance / the relative change found then (first: tolerance x |x|)
-        check_below = tolerance * (float(np.linalg.norm(x)) + floor * np.sqrt(n))
+        check_below = tolerance * (float(_norm(x)) + floor * np.sqrt(n))
         k_used = 0
         for k in range(m):
             checkpoint()
             w = apply(basis[k].reshape(shape)).ravel()
             for _ in range(2):            # classical Gram-Schmidt, twice (BLAS, as stable as modified)
-                c = basis[:k + 1] @ w
-                w -= c @ basis[:k + 1]
+                c = _rows_dot(basis[:k + 1], w)
+                w -= _combine(c, basis[:k + 1])
                 h[:k + 1, k] += c
-            h[k + 1, k] = float(np.linalg.norm(w))
+            h[k + 1, k] = float(_norm(w))
             col = h[:k + 2, k].copy()
             for j in range(k):
                 col[j], col[j + 1] = cs[j] * col[j] + sn[j] * col[j + 1], -sn[j] * col[j] + cs[j] * col[j + 1]
@@ -96,15 +113,15 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
                 y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
                 coef = -h[:k_used + 1, :k_used] @ y
                 coef[0] += beta
-                found = change((x.ravel() + y @ basis[:k_used]).reshape(shape),
-                               (coef[:k_used + 1] @ basis[:k_used + 1]).reshape(shape)) if not breakdown else 0.0
+                found = change((x.ravel() + _combine(y, basis[:k_used])).reshape(shape),
+                               _combine(coef[:k_used + 1], basis[:k_used + 1]).reshape(shape)) if not breakdown else 0.0
                 if found < tolerance:
                     break
                 check_below = abs(g[k + 1]) * tolerance / found
             if matvecs >= max_matvecs:
                 break
         y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
-        x = x + (y @ basis[:k_used]).reshape(shape)
+        x = x + _combine(y, basis[:k_used]).reshape(shape)
     stats = {"bounces": matvecs, "solver": "gmres", "last_relative_change": rel, "convergence_ratio": 0.0,
              "tail_added": False, "converged": bool(rel < tolerance or not b.size), "restarts": restarts,
              "warm_start": x0 is not None}
