@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="default")
     parser.add_argument("--gt-rays", type=int, default=1 << 17)
     parser.add_argument("--out", default=str(RESULTS / "relight.json"))
+    parser.add_argument("--note", default="", help="recorded in the result (e.g. how loaded the machine was)")
     args = parser.parse_args(argv)
     from bench import metrics
     from bench import reference as R
@@ -109,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
               f"relight vs full {row['relight_vs_full']:.1e}  sh_rel_err {row['sh_rel_err_relight']:.4f} "
               f"(moving the light changed the probes by {row['moved_vs_first']:.1%})", flush=True)
     result = {**git_commit(), "machine": machine_info(), "preset": args.preset, "gt_rays": args.gt_rays,
+              "note": args.note,
               "rows": rows}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
