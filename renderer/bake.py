@@ -31,7 +31,7 @@ from .environment import (
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .krylov import RELIGHT_TOLERANCE_FACTOR, solve_bounces_gmres
-from .memory import BakeTooLarge, check_bake_memory, estimate_bake_memory
+from .memory import HIT_RECORD_BYTES, KEEP_HITS_MAX_BYTES, BakeTooLarge, check_bake_memory, estimate_bake_memory
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .ray_capture import choose_capture_method, make_probe_capture
@@ -372,9 +372,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                                      s.depth_resolution, depth_far, np.zeros(3), caster,
                                      reshade=kept_hits is not None)
         # the GPU's in-shader trace leaves no hit records on the CPU: its relight traces again
-        keep_hits = bool(s.keep_transport_state) and not getattr(capture, "trace_in_shader", False)
-        capture.keep_hits = keep_hits and kept_hits is None
         texels = 6 * s.cube_resolution ** 2
+        hit_bytes = sum(int(p.captured.sum()) for p in plans) * texels * HIT_RECORD_BYTES
+        keep_hits = bool(s.keep_transport_state) and not getattr(capture, "trace_in_shader", False) \
+            and (kept_hits is not None or hit_bytes <= KEEP_HITS_MAX_BYTES)
+        capture.keep_hits = keep_hits and kept_hits is None
         capture_hits: list[np.ndarray] | None = [] if keep_hits else None
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
@@ -430,7 +432,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "primary_rays_traced": int(capture.texels_traced),
                             "tiles_rasterised": float(getattr(capture, "tiles_drawn", 0.0)),
                             "texels_reshaded": int(getattr(capture, "texels_reshaded", 0)),
-                            "kept_hits_bytes": int(sum(h.nbytes for h in capture_hits)) if capture_hits else 0}
+                            "kept_hits_bytes": int(sum(h.nbytes for h in capture_hits)) if capture_hits else 0,
+                            "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}

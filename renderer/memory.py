@@ -28,9 +28,11 @@ GATHER_BYTES_PER_RAY = 80          # per cache point and gather ray: compact rec
 CHUNK_TRANSIENT_BYTES = 300 * MIB  # one chunk of ~1-2M rays (origins, directions, hits, lookups), any stage
 PER_PROBE_BYTES = 1_500            # lattice, positions, states, ratios, SH, per-probe stats
 CLASSIFY_BYTES_PER_RAY = 48        # per probe and classify ray, kept for the inside probes (relocation)
-# capture atlas: GL targets (radiance and aux RGBA32F + depth), their float readbacks, and the texel
-# light's per-texel arrays (hit points, directions, normals, codes: ~120 B; renderer/texel_light.py)
-ATLAS_BYTES_PER_TEXEL = 224
+# capture atlas: GL targets (radiance, aux and barycentrics RGBA32F + depth), their float readbacks, and
+# the texel light's per-texel arrays (hit points, directions, normals, codes: ~120 B; renderer/texel_light.py)
+ATLAS_BYTES_PER_TEXEL = 256
+HIT_RECORD_BYTES = 16              # per captured texel kept for a relight (renderer/relight.py's capture_hits)
+KEEP_HITS_MAX_BYTES = 512 * MIB    # ... up to this much (renderer/bake.py; beyond it a relight captures again)
 PREVIEW_BYTES = 200 * MIB          # 512 x 512 G-buffers, candidate grid, images
 
 
@@ -85,6 +87,10 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
         "probes": probes * (PER_PROBE_BYTES + per_probe_out),
         "classification (classify_rays x probes)": probes * s.classify_rays * CLASSIFY_BYTES_PER_RAY,
         "capture atlas (batch_probes x cube_resolution^2)": atlas,
+        # kept from the capture to the state's end (keep_transport_state): probes x 6 R^2 hit records
+        "capture hit records (probes x cube_resolution^2)":
+            min(probes * 6 * s.cube_resolution ** 2 * HIT_RECORD_BYTES, KEEP_HITS_MAX_BYTES)
+            if s.keep_transport_state else 0,
         "write (depth_resolution^2 x probes)": write,
         "ray chunks": CHUNK_TRANSIENT_BYTES,
         "previews": PREVIEW_BYTES if cameras else 0,
@@ -93,7 +99,8 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
     # and of one chunk of rays in flight (every stage traces in chunks while it holds its own arrays)
     # the gather matrix is freed after the bounces (relight's transport_state.npz is written then,
     # from the matrix's own arrays, without a copy)
-    persistent: tuple[str, ...] = ("base", "scene", "cache", "probes", "ray chunks")
+    persistent: tuple[str, ...] = ("base", "scene", "cache", "probes", "ray chunks",
+                                   "capture hit records (probes x cube_resolution^2)")
     local = [k for k in parts if k not in persistent]
     total = sum(parts[k] for k in persistent) + max(parts[k] for k in local)
     return MemoryEstimate(int(total), {k: int(v) for k, v in parts.items()})

@@ -195,3 +195,17 @@ def test_relight_with_another_capture_method_captures_again(tmp_path):
                                for v in json.loads((tmp_path / "a" / "manifest.json").read_text())["volumes"]],
                        tmp_path / "b", preset="draft", settings={"capture_method": "raster"}, reuse=state)
     assert not stats["capture"]["reshaded_from_kept_hits"] and stats["capture"]["tiles_rasterised"] == 27 * 6
+
+
+def test_capture_hits_past_their_budget_are_not_kept(tmp_path, monkeypatch):
+    import renderer.bake as bake_module
+    monkeypatch.setattr(bake_module, "KEEP_HITS_MAX_BYTES", 1000)
+    first = scenes.cornell_room()
+    stats_a = bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings={"capture_method": "rays"})
+    assert stats_a["capture"]["kept_hits_bytes"] == 0 and load_transport_state(tmp_path / "a").capture_hits is None
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    bake_scene(moved, VOLUME, tmp_path / "full", preset="draft", settings={"capture_method": "rays"})
+    stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit")
+    assert not stats["capture"]["reshaded_from_kept_hits"] and stats["capture"]["primary_rays_traced"] > 0
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
