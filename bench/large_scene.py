@@ -21,7 +21,6 @@ import argparse
 import dataclasses
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -61,7 +60,9 @@ def git_commit() -> dict:
 
 
 def peak_rss_bytes() -> int:
-    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024  # Linux: KiB
+    from renderer.memory import peak_rss_bytes as own_peak  # VmHWM: not the spawning parent's ru_maxrss
+
+    return own_peak()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,6 @@
 """The memory estimate (renderer/memory.py) against real peak RSS, bake by bake.
 
-Each case bakes in a fresh process (so its ru_maxrss is that bake's peak alone) and records
+Each case bakes in a fresh process (its VmHWM is that bake's own peak; ru_maxrss would carry the parent's) and records
 the measured peak RSS, the worker-side estimate (with the surface cache's real size, from
 stats.json's `memory_estimate_bytes`), the service-side estimate (before the bake: the
 cache's size bounded by `cache_max_points`), their ratios to the measured peak, and the
@@ -36,10 +36,11 @@ CASES = [
 ]
 
 CHILD = r"""
-import json, resource, sys, tempfile
+import json, sys, tempfile
 from pathlib import Path
 spec = json.loads(sys.argv[1])
 from renderer.bake import bake_scene
+from renderer.memory import peak_rss_bytes
 if spec["scene"].endswith(".glb"):
     from renderer.scene import load_scene
     scene = load_scene(Path(spec["scenes_dir"]) / spec["scene"])
@@ -54,7 +55,7 @@ if vols != "auto":
 with tempfile.TemporaryDirectory() as out:
     stats = bake_scene(scene, vols, out, preset=spec["preset"], settings=spec["settings"])
 probes = sum(v["probe_count"] for v in stats["volumes"])
-print(json.dumps({"peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+print(json.dumps({"peak_rss_bytes": peak_rss_bytes(),
                   "estimate_bytes": stats["memory_estimate_bytes"], "probes": probes,
                   "triangles": scene.triangle_count, "cache_points": stats["surface_cache"]["points"]}))
 """

@@ -7,7 +7,6 @@ arguments. It owns one GpuContext for the whole bake and releases it at the end.
 from __future__ import annotations
 
 import json
-import resource
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,7 +31,14 @@ from .environment import (
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .krylov import RELIGHT_TOLERANCE_FACTOR, solve_bounces_gmres
-from .memory import HIT_RECORD_BYTES, KEEP_HITS_MAX_BYTES, BakeTooLarge, check_bake_memory, estimate_bake_memory
+from .memory import (
+    HIT_RECORD_BYTES,
+    KEEP_HITS_MAX_BYTES,
+    BakeTooLarge,
+    check_bake_memory,
+    estimate_bake_memory,
+    peak_rss_bytes,
+)
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .ray_capture import choose_capture_method, make_probe_capture
@@ -542,8 +548,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     stages.end()
     stats["timings"] = {k: round(v, 4) for k, v in stages.seconds.items()}
     stats["timings"]["total"] = round(sum(stages.seconds.values()), 4)
-    # the process's high-water mark (a worker that baked before reports the larger of both)
-    stats["peak_rss_bytes"] = int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+    # the process's own high-water mark (VmHWM; a worker that baked before reports the larger of both)
+    stats["peak_rss_bytes"] = peak_rss_bytes()
     written = json.loads((out_dir / "manifest.json").read_text())
     write_json_atomic(out_dir / "manifest.json", {**written, "timings": stats["timings"]})
     write_json_atomic(out_dir / "stats.json", stats)

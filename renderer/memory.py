@@ -61,6 +61,23 @@ class BakeTooLarge(ValueError):
             "use fewer probes, a smaller preset, or lower the setting named")
 
 
+def peak_rss_bytes() -> int:
+    """This process's own peak resident memory: /proc/self/status VmHWM (the address space's
+    high-water mark, new with every exec). Not getrusage's ru_maxrss: Linux keeps that across
+    execve, so a process spawned by a 1.5 GB parent reports the parent's 1.5 GB. Elsewhere
+    (no /proc) ru_maxrss is all there is."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
 def cache_points_bound(triangles: int, settings: BakeSettings) -> int:
     """The most surface-cache points a scene of `triangles` can get: two sides per triangle at
     the largest lattice level, capped by `cache_max_points` (the layout lowers its density to fit)."""

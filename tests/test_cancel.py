@@ -145,8 +145,9 @@ def test_classification_in_chunks_gives_the_same_states(monkeypatch, rng):
 
 
 CHILD = r"""
-import json, resource, sys, tempfile
+import json, sys, tempfile
 from renderer.bake import bake_scene
+from renderer.memory import peak_rss_bytes
 from tests import scenes
 scene = scenes.cornell_room()
 lo, hi = scene.bounds
@@ -154,14 +155,16 @@ pad = (hi - lo) * 0.05
 vols = [{"min": (lo + pad).tolist(), "max": (hi - pad).tolist(), "resolution": [10, 8, 10]}]
 with tempfile.TemporaryDirectory() as out:
     stats = bake_scene(scene, vols, out, preset="draft", settings=json.loads(sys.argv[1]))
-print(json.dumps({"peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+print(json.dumps({"peak": peak_rss_bytes(),
                   "estimate": stats["memory_estimate_bytes"]}))
 """
 
 
 @pytest.mark.parametrize("settings", [{"gather_rays": 1024}, {"classify_rays": 1024, "depth_resolution": 64}])
 def test_peak_rss_of_a_bake_stays_under_its_estimate(settings):
-    """The bake runs in a fresh process, whose ru_maxrss is that bake's own peak."""
+    """The bake runs in a fresh process, whose VmHWM is that bake's own peak (its ru_maxrss would be
+    pytest's, which Linux keeps across execve: this test failed whenever pytest had grown past the
+    estimate)."""
     out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(settings)], capture_output=True, text=True,
                          check=True, timeout=600)
     got = json.loads(out.stdout.strip().splitlines()[-1])
