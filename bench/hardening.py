@@ -175,14 +175,10 @@ def duplicate_children_glb() -> bytes:
 
 def binary_dag_glb(levels: int) -> bytes:
     """2 * levels + 1 nodes, each level's two nodes listing both of the next: 2^levels instances of the
-    room mesh, accepted when under the limits (a real, slow, hostile upload)."""
-    nodes = [{"children": [1, 2]}]
-    for level in range(levels):
-        first = 1 + 2 * level
-        nxt = [first + 2, first + 3] if level < levels - 1 else []
-        for _ in range(2):
-            nodes.append({"children": nxt} if nxt else {"mesh": 0})
-    return _glb_with_nodes(nodes, [0])
+    room mesh, accepted when under the limits (a real, slow, hostile upload; the tests' own file)."""
+    from tests.test_hardening import _binary_dag
+
+    return _binary_dag(levels)
 
 
 def dag_refusal(repeats: int = 5) -> dict:
