@@ -362,6 +362,8 @@ class Environment:
     name: str = ""
     intensity: float = 1.0
     _sh: np.ndarray | None = field(default=None, repr=False)
+    _padded: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _padded_of: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def constant(cls, color) -> Environment:
@@ -391,15 +393,26 @@ class Environment:
         y = np.clip(v * h - 0.5, 0.0, h - 1.0)
         x0 = np.floor(x)
         fx = (x - x0)[:, None]
-        i0 = x0.astype(np.int64) % w
-        i1 = (i0 + 1) % w
         j0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
-        j1 = np.minimum(j0 + 1, h - 1)
         fy = (y - j0)[:, None]
+        # flat taps into the padded image (column 0 repeated after the last, the last row twice):
+        # the wrap in u and the clamp in v without per-tap modulo, one gather per tap
+        k = j0 * (w + 1) + x0.astype(np.int64) % w
+        flat = self._padded_image()
+        top = np.take(flat, k, axis=0) * (1 - fx) + np.take(flat, k + 1, axis=0) * fx
+        bottom = np.take(flat, k + (w + 1), axis=0) * (1 - fx) + np.take(flat, k + (w + 2), axis=0) * fx
+        return top * (1 - fy) + bottom * fy
+
+    def _padded_image(self) -> np.ndarray:
+        """((H + 1) (W + 1), 3) float32: the image with its first column repeated after the last and
+        its last row twice, flattened (built once; `radiance`'s bilinear taps)."""
         img = self.image
-        top = img[j0, i0] * (1 - fx) + img[j0, i1] * fx
-        bottom = img[j1, i0] * (1 - fx) + img[j1, i1] * fx
-        return (top * (1 - fy) + bottom * fy).astype(np.float64)
+        assert img is not None
+        if self._padded is None or self._padded_of is not img:
+            p = np.concatenate([img, img[:, :1]], axis=1)
+            self._padded = np.ascontiguousarray(np.concatenate([p, p[-1:]], axis=0).reshape(-1, 3))
+            self._padded_of = img
+        return self._padded
 
     def sh(self) -> np.ndarray:
         """(9, 3) float64 L2 radiance SH of the sky (DESIGN.md's basis): a sum over pixel centres
