@@ -15,8 +15,13 @@ bilinear lookup is ours):
   default preset against 2^20-ray reference SH, split into the directly seen sky (v0_sky_sh
   against Mitsuba at max_depth 1) and the rest (bounced light); variants that show what the
   rest is made of (sky_guide_rays 0, more sky or gather rays, a finer cache, a finer cube);
-  receiver irradiance (bench/receivers.py's receivers, 2 mm off the room's surfaces) against
-  path-traced irradiance, beside the L2 floor;
+  receiver irradiance (bench/receivers.py's receivers, 2 mm off the room's surfaces, one set
+  per sky shared by its cases) against path-traced irradiance, beside the L2 floor, on
+  lattices that cover the room (4 x 3 x 4 and 8 x 6 x 8, as bench/receivers.py's rooms), and
+  on the probe cases' inset lattice, whose box every receiver lies outside (its figure is the
+  nearest probe plane's extrapolation, not the lattice's interpolation); under the image sky
+  split into receivers the image's sun lobe reaches through the window (a ray to the sun's
+  centre escapes) and the rest: a sun patch is sharper than any lattice resolves;
 - `relight`: the sky occlusion output (v{i}_sky_visibility) relit with a second constant sky
   against a full re-bake with that sky (another seed, so independent rays): the directly seen
   sky, and the whole probe (the sky is the only light there, so bounces scale with it), and in a
@@ -38,8 +43,8 @@ import numpy as np
 
 from bench.metrics import irr_rel_rms, max_probe_err, sh_rel_err
 from bench.provenance import provenance, quick_bench_main
-from bench.receivers import HIDDEN_FRACTION, reference_at, rel_rms, surface_receivers, timed_bake
-from renderer.environment import Environment, read_environment_image, relight_constant_sky, write_hdr
+from bench.receivers import HIDDEN_FRACTION, _in_lattice, covered, reference_at, rel_rms, surface_receivers, timed_bake
+from renderer.environment import Environment, _rotate_y, read_environment_image, relight_constant_sky, write_hdr
 from renderer.sampling import load_bake, sample_irradiance
 from tests import scenes
 
@@ -47,6 +52,11 @@ RESULTS = Path(__file__).resolve().parent / "results"
 Y00 = 0.28209479177387814
 ROOM_VOLUME = {"min": [0.35, 0.35, 0.35], "max": [3.65, 2.65, 3.65], "resolution": [4, 3, 4]}
 ROOM_REGION = ([0.0, 0.0, 0.0], [4.0, 3.0, 4.0])
+# the receivers' lattices cover the room, walls included (bench/receivers.py's rooms do the same):
+# ROOM_VOLUME's box stops 0.35 m short of every wall, so every receiver (2 mm off a wall, the
+# floor or the ceiling) lies outside it and its irradiance is the nearest probe plane's, extrapolated
+ROOM_BOX = {"min": [0.0, 0.0, 0.0], "max": [4.0, 3.0, 4.0]}
+SKY_SUN = (0.55, 0.45, 0.2)          # scenes.procedural_sky's default sun direction (image frame)
 SKY_COLOR = [0.8, 0.9, 1.1]
 
 
@@ -101,8 +111,8 @@ def _sky_image(work: Path) -> tuple[Path, np.ndarray]:
 
 
 def window_room(name: str, env_settings: dict, env: Environment, work: Path, preset: str, gt_rays: int,
-                receiver_rays: int, receivers: int, rng, asset_dir=None, volume: dict = ROOM_VOLUME,
-                extra: dict | None = None) -> dict:
+                receivers: tuple | None = None, asset_dir=None, volume: dict = ROOM_VOLUME,
+                extra: dict | None = None, sun_dir=None) -> dict:
     from bench.reference import ground_truth_sh
 
     scene = scenes.window_room(ground=True)
@@ -126,17 +136,59 @@ def window_room(name: str, env_settings: dict, env: Environment, work: Path, pre
                     # the error split: directly seen sky (v0_sky_sh) and the rest (bounced light), over ||gt||
                     "direct_sky_err": float(np.linalg.norm(direct - gt_direct.sh) / norm),
                     "bounced_err": float(np.linalg.norm((sh - direct) - (gt.sh - gt_direct.sh)) / norm)})
-    if not receivers:
+    if receivers is None:
         return row
-    pts, nrm = surface_receivers(scene, receivers, ROOM_REGION, rng)
-    e_ref, e_l2 = reference_at(scene, pts, nrm, receiver_rays)
-    hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
-    pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
-    e = sample_irradiance(load_bake(out), pts, nrm)
-    row.update({"receivers": int(len(pts)), "hidden_receivers": int(hidden.sum()),
+    pts, nrm, e_ref, e_l2, hidden = receivers
+    bake = load_bake(out)
+    e = sample_irradiance(bake, pts, nrm)
+    inside = _in_lattice(bake, pts)
+    row.update({"receivers": int(len(pts)), "hidden_receivers": hidden,
+                "receivers_inside_lattice_box": int(inside.sum()),
                 "receiver_rel_rms": rel_rms(e, e_ref), "receiver_bias": float(np.mean(e - e_ref) / np.mean(e_ref)),
                 "receiver_l2_floor": rel_rms(e_l2, e_ref), "receiver_min": float(e.min())})
+    if sun_dir is not None:   # the image's sun lobe seen through the window: a sharp patch no lattice resolves
+        lit = sun_share(scene, pts, nrm, sun_dir) > SUNLIT_SHARE
+        for label, m in (("sunlit", lit), ("not_sunlit", ~lit)):
+            if m.sum() >= 4:
+                row[f"receivers_{label}"] = int(m.sum())
+                row[f"receiver_rel_rms_{label}"] = rel_rms(e[m], e_ref[m])
+                row[f"receiver_l2_floor_{label}"] = rel_rms(e_l2[m], e_ref[m])
     return row
+
+
+SUN_LOBE_DEG = 4.0       # procedural_sky's sun: radiance ~ exp(-0.5 (angle / 4 deg)^2) at sun_radius_deg 8
+SUNLIT_SHARE = 0.01      # receivers that see more than this share of the sun lobe count as in its patch
+
+
+def sun_share(scene, points: np.ndarray, normals: np.ndarray, sun_dir, count: int = 64) -> np.ndarray:
+    """(P,) the lobe-weighted share of the image's sun (a Gaussian of SUN_LOBE_DEG around the unit
+    sun_dir) that each receiver sees above its horizon: `count` fixed directions drawn from the lobe,
+    each tested for an occluder (bench.receivers.covered, 50 m)."""
+    rng = np.random.default_rng(5)
+    s = np.asarray(sun_dir, float)
+    t = np.cross(s, [0.0, 1.0, 0.0] if abs(s[1]) < 0.9 else [1.0, 0.0, 0.0])
+    t /= np.linalg.norm(t)
+    b = np.cross(s, t)
+    ang = np.radians(SUN_LOBE_DEG) * rng.standard_normal((count, 2))
+    dirs = s + ang[:, :1] * t + ang[:, 1:] * b
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    seen = np.zeros(len(points))
+    for d in dirs:
+        up = normals @ d > 0
+        seen += up & ~covered(scene.triangles, points, np.broadcast_to(d, points.shape), 50.0)
+    return seen / count
+
+
+def room_receivers(env: Environment, receiver_rays: int, count: int, rng) -> tuple:
+    """The window room's receivers under `env`, drawn once per sky and shared by its cases (so
+    that cases differ by the bake alone): (points, normals, E_ref, E_L2, hidden), those under
+    furniture (reference below HIDDEN_FRACTION of the mean) left out and counted in hidden."""
+    scene = scenes.window_room(ground=True)
+    scene.environment_map = env
+    pts, nrm = surface_receivers(scene, count, ROOM_REGION, rng)
+    e_ref, e_l2 = reference_at(scene, pts, nrm, receiver_rays)
+    hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
+    return pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden], int(hidden.sum())
 
 
 def image_based_light(work: Path, preset: str) -> dict:
@@ -251,12 +303,13 @@ def run(quick: bool) -> dict:
         image_settings = {"image": hdr_path.name, "intensity": 1.0, "rotation_deg": 25.0}
         image_env = Environment(image=image, rotation_deg=25.0, source="image", name=hdr_path.name)
         rows = open_field(work, preset, gt_rays)
-        rows.append(window_room("window room, constant sky", {"color": SKY_COLOR}, Environment.constant(SKY_COLOR),
-                                work, preset, room_gt_rays, receiver_rays, receivers, rng))
+        constant = Environment.constant(SKY_COLOR)
+        rows.append(window_room("window room, constant sky", {"color": SKY_COLOR}, constant,
+                                work, preset, room_gt_rays))
         rows.append(window_room("window room, HDR image sky", image_settings, image_env, work, preset, room_gt_rays,
-                                receiver_rays, receivers, rng, asset_dir=hdr_path.parent))
+                                asset_dir=hdr_path.parent))
         rows.append(window_room("window room, HDR image sky, sky_guide_rays 0", image_settings, image_env, work,
-                                preset, room_gt_rays, 0, 0, rng, asset_dir=hdr_path.parent,
+                                preset, room_gt_rays, asset_dir=hdr_path.parent,
                                 extra={"sky_guide_rays": 0}))
         # what the remaining probe error is made of: the cache's sky noise (guided or not, more rays,
         # strata), bounce noise, the cache's spacing across the sky-lit patch, the cube's resolution
@@ -268,12 +321,24 @@ def run(quick: bool) -> dict:
                              ("cache_density 256", {"cache_density": 256}),
                              ("cache_density 256, cube_resolution 64", {"cache_density": 256, "cube_resolution": 64})):
             rows.append(window_room(f"window room, constant sky, {label}", {"color": SKY_COLOR},
-                                    Environment.constant(SKY_COLOR), work, preset, room_gt_rays, 0, 0, rng,
-                                    extra=extra))
+                                    constant, work, preset, room_gt_rays, extra=extra))
+        # receivers: what a player sees, on lattices over the whole room (one receiver set per sky)
+        sun = _rotate_y(np.asarray(SKY_SUN, float) / np.linalg.norm(SKY_SUN), 25.0)
+        at_constant = room_receivers(constant, receiver_rays, receivers, rng)
+        at_image = room_receivers(image_env, receiver_rays, receivers, rng)
+        for res in ([4, 3, 4], [8, 6, 8]):
+            box = {**ROOM_BOX, "resolution": res}
+            label = f"room lattice {res[0]}x{res[1]}x{res[2]} (receivers)"
+            rows.append(window_room(f"window room, constant sky, {label}", {"color": SKY_COLOR}, constant, work,
+                                    preset, 0, at_constant, volume=box))
+            rows.append(window_room(f"window room, HDR image sky, {label}", image_settings, image_env, work,
+                                    preset, 0, at_image, asset_dir=hdr_path.parent, volume=box, sun_dir=sun))
+        # the probe cases' inset lattice: every receiver lies outside its box (extrapolated)
+        for res in ([4, 3, 4], [8, 6, 8]):
+            rows.append(window_room(f"window room, constant sky, inset lattice {res[0]}x{res[1]}x{res[2]} (receivers)",
+                                    {"color": SKY_COLOR}, constant, work, preset, 0, at_constant,
+                                    volume={**ROOM_VOLUME, "resolution": res}))
         dense = {**ROOM_VOLUME, "resolution": [8, 6, 8]}
-        rows.append(window_room("window room, constant sky, 8x6x8 (receivers only)", {"color": SKY_COLOR},
-                                Environment.constant(SKY_COLOR), work, preset, 0, receiver_rays, receivers, rng,
-                                volume=dense))
         ibl = image_based_light(work, preset)
         ibl_cube = image_based_cube_light(work, preset)
         relit = relight(work, preset)
@@ -300,6 +365,12 @@ def format_table(result: dict) -> str:
                  f"{100 * r['max_probe_err']:.1f}% | {100 * r['gt_rel_noise']:.2f}%" if "sh_rel_err" in r
                  else "- | - | - | - | -")
         lines.append(f"| {r['case']} | {r['preset']} | {r['probes']} | {r['bake_seconds']} | {probe} | {rec} |")
+        if "receiver_rel_rms_sunlit" in r:
+            notes.append(f"- {r['case']}: {r['receivers_sunlit']} receivers in the image's sun patch "
+                         f"{100 * r['receiver_rel_rms_sunlit']:.1f}% (L2 floor "
+                         f"{100 * r['receiver_l2_floor_sunlit']:.1f}%), the other {r['receivers_not_sunlit']} "
+                         f"{100 * r['receiver_rel_rms_not_sunlit']:.1f}% (L2 floor "
+                         f"{100 * r['receiver_l2_floor_not_sunlit']:.1f}%)")
     for ibl in (result.get("image_based"), result.get("image_based_cube")):
         if ibl:
             notes.append(f"- {ibl['case']} ({ibl['preset']}): probe SH differ by {100 * ibl['sh_rel_diff']:.2f}%")
