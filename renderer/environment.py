@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -310,6 +311,17 @@ def cube_radiance(faces: np.ndarray, directions: np.ndarray, padded: np.ndarray 
     return (top * (1 - fy) + bottom * fy).astype(np.float64)
 
 
+def reduce_cube(faces: np.ndarray) -> np.ndarray:
+    """(6, N, N, C) float32 faces 2 x 2 box-averaged while over CUBE_RESAMPLE_MAX_FACE (and even)."""
+    faces = np.asarray(faces, np.float32)
+    if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
+        raise ValueError(f"a cube map is (6, N, N, C), got {faces.shape}")
+    while faces.shape[1] > CUBE_RESAMPLE_MAX_FACE and faces.shape[1] % 2 == 0:
+        n2 = faces.shape[1] // 2
+        faces = faces.reshape(6, n2, 2, n2, 2, -1).mean(axis=(2, 4))
+    return faces
+
+
 def cube_to_equirect(faces: np.ndarray, rotation: np.ndarray | None = None, width: int | None = None,
                      sub: int = 2) -> np.ndarray:
     """(6, N, N, 3) cube map on axes that `rotation` (3, 3) turns into the world's -> (W / 2,
@@ -319,12 +331,7 @@ def cube_to_equirect(faces: np.ndarray, rotation: np.ndarray | None = None, widt
     (the cube's resolution at the equator), clamped to 64..2048 (the strata's sub-grids resolve
     at most 16 samples per stratum column, 2048 across at the high preset's 128 columns); faces
     over CUBE_RESAMPLE_MAX_FACE are 2 x 2 box-averaged first (energy kept)."""
-    faces = np.asarray(faces, np.float32)
-    if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
-        raise ValueError(f"a cube map is (6, N, N, C), got {faces.shape}")
-    while faces.shape[1] > CUBE_RESAMPLE_MAX_FACE and faces.shape[1] % 2 == 0:
-        n2 = faces.shape[1] // 2
-        faces = faces.reshape(6, n2, 2, n2, 2, -1).mean(axis=(2, 4))
+    faces = reduce_cube(faces)
     n = faces.shape[1]
     if width is None:
         width = int(np.clip(4 * n, 64, 2048))
@@ -399,9 +406,9 @@ class Environment:
         # the wrap in u and the clamp in v without per-tap modulo, one gather per tap
         k = j0 * (w + 1) + x0.astype(np.int64) % w
         flat = self._padded_image()
-        top = np.take(flat, k, axis=0) * (1 - fx) + np.take(flat, k + 1, axis=0) * fx
-        bottom = np.take(flat, k + (w + 1), axis=0) * (1 - fx) + np.take(flat, k + (w + 2), axis=0) * fx
-        return top * (1 - fy) + bottom * fy
+        gx, gy = 1 - fx, 1 - fy
+        return (np.take(flat, k, axis=0) * (gx * gy) + np.take(flat, k + 1, axis=0) * (fx * gy)
+                + np.take(flat, k + (w + 1), axis=0) * (gx * fy) + np.take(flat, k + (w + 2), axis=0) * (fx * fy))
 
     def _padded_image(self) -> np.ndarray:
         """((H + 1) (W + 1), 3) float32: the image with its first column repeated after the last and
@@ -450,6 +457,37 @@ class Environment:
         if self.image is None:
             return np.asarray(self.color, np.float64).tobytes()
         return np.ascontiguousarray(self.image).tobytes() + np.float64(self.rotation_deg).tobytes()
+
+
+class DeferredEnvironment(Environment):
+    """An Environment whose image is made on first use: `make_image()` -> (H, W, 3) float32
+    (EXT_lights_image_based's cube map, resampled only when a bake or preview reads it; loading a
+    scene does not). key : bytes that identify the image (hash_bytes, without making it)."""
+
+    def __init__(self, make_image: Callable[[], np.ndarray], key: bytes, **fields) -> None:
+        self._make: Callable[[], np.ndarray] | None = make_image
+        self._made: np.ndarray | None = None
+        self._key = key
+        super().__init__(**fields)
+
+    @property
+    def image(self) -> np.ndarray | None:
+        if self._made is None and self._make is not None:
+            self._made, self._make = self._make(), None
+        return self._made
+
+    @image.setter
+    def image(self, value: np.ndarray | None) -> None:
+        if value is not None:
+            self._made, self._make = value, None
+
+    @property
+    def is_made(self) -> bool:
+        """Whether the image exists yet."""
+        return self._make is None
+
+    def hash_bytes(self) -> bytes:
+        return self._key + np.float64(self.rotation_deg).tobytes()
 
 
 def resolve_environment(spec: dict | None, scene, asset_dir: Path | str | None = None,
@@ -860,7 +898,8 @@ def cache_sky_extra_rays(env: Environment, positions: np.ndarray, normals: np.nd
 GUIDE_ROWS = 16          # the guide's direction grid: 16 x 32 equal-area strata (~9 degrees)
 _GUIDE_RECORDS = 16      # escapes per point that enter its neighbours' guide (the first in ray order)
 _GUIDE_CELL = 2.0        # the guide's world cells, in cache spacings
-_GUIDE_OPEN = 0.5        # constant sky: no guide where more than this fraction of the cell's other rays escaped
+_GUIDE_OPEN = 0.5        # an open cell: more than this fraction of the cell's other rays escaped
+_GUIDE_OPEN_DIVISOR = 4  # image sky: guided rays in an open cell are sky_guide_rays / this (constant sky: none)
 
 
 def _normal_bucket(normals: np.ndarray) -> np.ndarray:
@@ -924,8 +963,10 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
                      esc_radiance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) E_sky / pi at cache points (local frame) from the gather's N_i cosine rays that
     escaped (esc_rows (E,) point, esc_dirs (E, 3) unit direction, esc_radiance (E, 3) the sky
-    there when known; traced (M,) N_i) and `rays`
-    guided any-hit rays per point, combined by the balance heuristic (Veach's multi-sample MIS):
+    there when known; traced (M,) N_i) and K guided any-hit rays per point (K = `rays`; in an
+    open cell, where most of the neighbours' rays escaped, none under a constant sky and
+    rays / _GUIDE_OPEN_DIVISOR under an image, whose guide there is its bright part, a sun),
+    combined by the balance heuristic (Veach's multi-sample MIS):
 
         E_sky = sum over all of a point's rays that escape of L cos / (N_i cos / pi + K q_i),
 
@@ -957,12 +998,17 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
     cell = ((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]) * 6 + _normal_bucket(normals)
     cell = np.unique(cell, return_inverse=True)[1].reshape(-1)        # compact ids, same order
     guided = np.asarray(guided, bool).copy()
-    if env.is_constant:   # open cells (the others' rays mostly escaped): cosine rays are near-optimal there
-        cell_id = cell
-        own_esc = np.bincount(esc_rows, minlength=m).astype(np.float64)
-        cell_esc = np.bincount(cell_id, weights=own_esc)[cell_id] - own_esc
-        cell_rays = np.bincount(cell_id, weights=n_cos)[cell_id] - n_cos
-        guided &= ~(cell_esc > _GUIDE_OPEN * cell_rays)
+    # open cells (the others' rays mostly escaped): under a constant sky cosine rays are near-optimal
+    # there (no guide); under an image only its bright part (a sun) needs the guide: fewer rays
+    own_esc = np.bincount(esc_rows, minlength=m).astype(np.float64)
+    cell_esc = np.bincount(cell, weights=own_esc)[cell] - own_esc
+    cell_rays = np.bincount(cell, weights=n_cos)[cell] - n_cos
+    open_cell = cell_esc > _GUIDE_OPEN * cell_rays
+    k_point = np.full(m, int(rays), np.int64)
+    if env.is_constant:
+        guided &= ~open_cell
+    else:
+        k_point[open_cell] = max(1, int(rays) // _GUIDE_OPEN_DIVISOR)
     # the guide's records: each point's first _GUIDE_RECORDS escapes
     order = np.argsort(esc_rows, kind="stable")
     er = esc_rows[order]
@@ -995,7 +1041,7 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
 
     def contribution(point: np.ndarray, d: np.ndarray, radiance: np.ndarray) -> np.ndarray:
         cos = np.einsum("ij,ij->i", d, normals[point])
-        k = np.where(use[point], float(rays), 0.0)
+        k = np.where(use[point], k_point[point], 0).astype(np.float64)
         den = n_cos[point] * np.maximum(cos, 0.0) / np.pi + k * q(point, d)
         f = np.where(cos > 0, cos, 0.0)
         return radiance * np.divide(f, den, out=np.zeros_like(f), where=den > 0)[:, None]
@@ -1022,7 +1068,7 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
         before_own = np.where(own_start > 0, cum[np.maximum(own_start - 1, 0)], 0.0)
         chunk = max(1, (1 << 20) // rays)
         for start in range(0, len(pts), chunk):
-            p = np.repeat(pts[start:start + chunk], rays)
+            p = np.repeat(pts[start:start + chunk], k_point[pts[start:start + chunk]])
             t = rng.random(len(p)) * w_out[p]
             lead = before_own[p] - before_cell[p]           # the cell's weight before the point's own run
             t = before_cell[p] + np.where(t < lead, t, t + own_tot[p])

@@ -339,3 +339,34 @@ def test_http_upload_of_a_malformed_cube_map_is_a_422_naming_it(client):  # noqa
     light["specularImages"] = [list(range(6))]
     ok = upload(client, scenes.scene_glb(scenes.window_room(ground=False), light, images=images))
     assert ok.status_code in (200, 201), ok.text
+
+
+def test_loading_a_cube_map_defers_its_resampling_until_a_bake_reads_it(tmp_path, monkeypatch):
+    """load_scene checks the faces but does not resample them (the costly part); the image made
+    on first use is cube_to_equirect of the faces, rotation and intensity, made once; the
+    scene's content hash needs no image; a huge intensity is still refused at load."""
+    import renderer.gltf.image_based as ib
+
+    calls = []
+    real = ib.cube_to_equirect
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+    monkeypatch.setattr(ib, "cube_to_equirect", counted)
+    q = _quat([0.0, 1.0, 0.0], 30.0)
+    light, images = _cube_light(_solid_faces(8), rotation=q, intensity=1.5)
+    path = _write_light(tmp_path, light, images)
+    scene = load_scene(path)
+    env = scene.environment_map
+    assert not env.is_made and not calls
+    first_hash = scene.content_hash()
+    assert not env.is_made and load_scene(path).content_hash() == first_hash
+    expected = real(_read_cube(path), quaternion_matrix(np.asarray(q))) * np.float32(1.5)
+    np.testing.assert_array_equal(env.image, expected)
+    assert env.is_made and len(calls) == 1
+    env.radiance(np.array([[0.0, 1.0, 0.0]]))
+    assert len(calls) == 1 and scene.content_hash() == first_hash
+    light["intensity"] = 1e12
+    with pytest.raises(SceneError, match="larger than"):
+        load_scene(_write_light(tmp_path, light, images, name="bright.glb"))

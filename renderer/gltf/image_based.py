@@ -26,14 +26,18 @@ settings.environment {"from_scene": true} to use it.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 from renderer.environment import (
     MAX_RADIANCE,
+    DeferredEnvironment,
     Environment,
     check_pixels,
     cube_to_equirect,
     equirect_directions,
+    reduce_cube,
 )
 from renderer.gltf.checks import as_dict, as_float, as_floats, as_int, as_list, section
 from renderer.gltf.container import GltfFile
@@ -92,8 +96,15 @@ def read_image_based_light(gltf: dict, warnings: list[str], image_bytes: list[by
         faces = read_specular_cube(gltf, light, where, image_bytes, file, warnings)
         if radiance_sh is not None:
             _compare_with_sh(faces, radiance_sh, where, warnings)
-        image = cube_to_equirect(faces, rotation) * np.float32(intensity)
+        faces = reduce_cube(faces)
         label = f"{NAME}[{index}].specularImages"
+        # resampling is the costly part of loading (seconds for 512^2 faces): done when a bake reads the
+        # image. Its pixels are means of texels, so the texels' check here is at least as strict.
+        check_pixels(faces.reshape(-1, faces.shape[2], 3) * np.float32(intensity), label)
+        key = hashlib.sha256(np.ascontiguousarray(faces).tobytes() + rotation.tobytes()
+                             + np.float64(intensity).tobytes()).digest()
+        return DeferredEnvironment(lambda: cube_to_equirect(faces, rotation) * np.float32(intensity), key,
+                                   source="scene", name=label, intensity=float(intensity))
     elif radiance_sh is not None:
         image = sh_sky_image(radiance_sh * intensity, rotation)
         label = f"{NAME}[{index}].irradianceCoefficients"
