@@ -1005,7 +1005,7 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
     cell_rays = np.bincount(cell, weights=n_cos)[cell] - n_cos
     open_cell = cell_esc > _GUIDE_OPEN * cell_rays
     k_point = np.full(m, int(rays), np.int64)
-    if env.is_constant:
+    if env.is_constant or not _GUIDE_OPEN_DIVISOR:
         guided &= ~open_cell
     else:
         k_point[open_cell] = max(1, int(rays) // _GUIDE_OPEN_DIVISOR)

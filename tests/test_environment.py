@@ -326,6 +326,52 @@ def test_guided_cache_sky_is_unbiased_and_less_noisy():
     assert rms[1] < 0.6 * rms[0]
 
 
+def test_open_ground_under_an_image_sky_traces_a_quarter_of_the_guided_rays_unbiased(monkeypatch):
+    """An open ground (every cell open) under an image sky with a sun: guided_cache_sky traces
+    sky_guide_rays / _GUIDE_OPEN_DIVISOR rays per point (not sky_guide_rays), stays unbiased
+    against the image's exact irradiance on the ground, and is no noisier than with every guided
+    ray (in the open the neighbours' guide is broad, the cosine rays near-optimal)."""
+    from renderer import environment as envmod
+    from renderer.environment import cache_sky_extra_rays, guided_cache_sky
+    from renderer.raycast import EmbreeRayCaster
+
+    ground = scenes.make_scene([(scenes.quad_triangles(np.array(
+        [[-20, 0, -20], [-20, 0, 20], [20, 0, 20], [20, 0, -20]], float)), scenes.Material("grey"))])
+    caster = EmbreeRayCaster(ground.triangles)
+    traced = []
+
+    class Counting:
+        def trace(self, origins, dirs, **kw):
+            traced.append(len(dirs))
+            return caster.trace(origins, dirs, **kw)
+    g = np.arange(-1.9, 2.0, 0.2)
+    x, z = np.meshgrid(g, g, indexing="ij")
+    pos = np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], axis=1)
+    nrm = np.tile([0.0, 1.0, 0.0], (len(pos), 1))
+    env = Environment(image=scenes.procedural_sky(256, sun_radiance=20.0, sun_radius_deg=12.0),
+                      rotation_deg=20.0, source="image")
+    d = fibonacci_sphere(1 << 19)
+    up = d[:, 1] > 0
+    exact = ((env.radiance(d[up]) * d[up, 1:2]).sum(axis=0) * 4 * np.pi / len(d))[1]   # E on the ground
+    rms = {}
+    for divisor in (1, envmod._GUIDE_OPEN_DIVISOR):
+        monkeypatch.setattr(envmod, "_GUIDE_OPEN_DIVISOR", divisor)
+        runs = []
+        for seed in range(8):
+            esc: list = []
+            cache_sky_extra_rays(env, pos, nrm, caster, 64, 1e-4, seed, escapes=esc)
+            traced.clear()
+            value, use = guided_cache_sky(env, pos, nrm, 0.4, np.ones(len(pos), bool), np.full(len(pos), 64),
+                                          np.concatenate([e[0] for e in esc]), np.concatenate([e[1] for e in esc]),
+                                          Counting(), 32, 1e-4, seed)
+            assert use.all() and sum(traced) == len(pos) * (32 // divisor)
+            runs.append(np.pi * value[:, 1])
+        runs = np.array(runs)
+        assert abs(runs.mean() / exact - 1) < 0.01
+        rms[divisor] = np.sqrt(np.mean((runs - exact) ** 2))
+    assert envmod._GUIDE_OPEN_DIVISOR > 1 and rms[envmod._GUIDE_OPEN_DIVISOR] <= 1.02 * rms[1]
+
+
 def test_memory_estimate_counts_the_sky_guide():
     """The guide keeps the gather's escaped rays beside the gather matrix: a sky bake's estimate
     holds that term (at most every gather ray escapes), a bake without a sky none; it adds to the
