@@ -36,7 +36,7 @@ import numpy as np
 
 from .cancel import checkpoint
 from .scene_types import SceneError
-from .sh import sh_basis
+from .sh import _C0, _C1, _C2, _C20, _C22, sh_basis
 
 MAX_IMAGE_PIXELS = 16 * 1024 * 1024      # 8192 x 2048 or 5792 x 2896: the largest image read
 MAX_IMAGE_BYTES = 512 * 1024 * 1024
@@ -424,23 +424,36 @@ class Environment:
     def sh(self) -> np.ndarray:
         """(9, 3) float64 L2 radiance SH of the sky (DESIGN.md's basis): a sum over pixel centres
         with each pixel's exact solid angle (exact for a constant; for the bilinear image the
-        midpoint rule, error O(pixel^2))."""
+        midpoint rule, error O(pixel^2)), summed separably: each basis function is a polynomial in
+        the height y and (x, z) = sin(theta) (sin, -cos) of the turned azimuth."""
         if self._sh is None:
             out = np.zeros((9, 3))
             if self.image is None:
                 out[0] = self.color * np.sqrt(4 * np.pi)
-            else:
-                h, w = self.image.shape[:2]
+            else:   # separable: per row, column sums of L times the azimuth's monomials (same midpoint sum)
+                img = self.image
+                h, w = img.shape[:2]
                 u = (np.arange(w) + 0.5) / w
-                edges = np.cos(np.pi * np.arange(h + 1) / h)
-                omega = (edges[:-1] - edges[1:]) * 2 * np.pi / w          # (H,) per pixel of each row
+                a = 2 * np.pi * u - math.radians(self.rotation_deg)   # R_y(rotation) turns the azimuth
+                cx, cz = np.sin(a), -np.cos(a)                      # (x, z) / sin(theta) per column
+                mono = np.stack([np.ones(w), cx, cz, cx * cx, cz * cz, cx * cz], axis=1)     # (W, 6)
+                sums = np.zeros((h, 6, 3))
                 for start in range(0, h, 128):
-                    rows = np.arange(start, min(h, start + 128))
-                    z = np.cos(np.pi * (rows + 0.5) / h)
-                    uu, zz = np.meshgrid(u, z)
-                    d = _rotate_y(equirect_directions(uu.ravel(), zz.ravel()), self.rotation_deg)
-                    weight = np.repeat(omega[rows], w)[:, None]
-                    out += (sh_basis(d) * weight).T @ self.image[rows].reshape(-1, 3).astype(np.float64)
+                    sums[start:start + 128] = mono.T @ img[start:start + 128].astype(np.float64)   # (R, 6, 3)
+                edges = np.cos(np.pi * np.arange(h + 1) / h)
+                omega = (edges[:-1] - edges[1:]) * 2 * np.pi / w                  # (H,) per pixel of each row
+                y = np.cos(np.pi * (np.arange(h) + 0.5) / h)
+                st = np.sqrt(np.maximum(0.0, 1.0 - y * y))
+                m1, mx, mz, mxx, mzz, mxz = (sums[:, k] * omega[:, None] for k in range(6))
+                out[0] = _C0 * m1.sum(0)
+                out[1] = _C1 * (y[:, None] * m1).sum(0)
+                out[2] = _C1 * (st[:, None] * mz).sum(0)
+                out[3] = _C1 * (st[:, None] * mx).sum(0)
+                out[4] = _C2 * ((st * y)[:, None] * mx).sum(0)
+                out[5] = _C2 * ((st * y)[:, None] * mz).sum(0)
+                out[6] = _C20 * (3.0 * (st * st)[:, None] * mzz - m1).sum(0)
+                out[7] = _C2 * ((st * st)[:, None] * mxz).sum(0)
+                out[8] = _C22 * ((st * st)[:, None] * mxx - (y * y)[:, None] * m1).sum(0)
             self._sh = out
         return self._sh
 

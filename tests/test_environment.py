@@ -12,6 +12,7 @@ from renderer.environment import (
     Environment,
     EnvironmentImageError,
     environment_spec,
+    equirect_directions,
     read_environment_image,
     relight_constant_sky,
     resolve_environment,
@@ -129,6 +130,20 @@ def test_sky_sh_constant_and_image_against_brute_force():
     d = fibonacci_sphere(400_000)
     brute = sh_basis(d).T @ env.radiance(d) * (4 * np.pi / len(d))
     np.testing.assert_allclose(env.sh(), brute, rtol=0, atol=2e-3 * np.abs(brute).max())
+    # the separable sum is the per-pixel midpoint sum (each pixel's centre, turned, x its solid angle)
+    for width, turn in ((64, 30.0), (16, -200.0)):
+        img = scenes.procedural_sky(width, sun_radiance=5.0, sun_radius_deg=20.0)
+        h = width // 2
+        uu, zz = np.meshgrid((np.arange(width) + 0.5) / width, np.cos(np.pi * (np.arange(h) + 0.5) / h))
+        a = np.radians(turn)
+        e = equirect_directions(uu.ravel(), zz.ravel())
+        c, s = np.cos(a), np.sin(a)
+        d = np.stack([c * e[:, 0] + s * e[:, 2], e[:, 1], -s * e[:, 0] + c * e[:, 2]], axis=1)
+        edges = np.cos(np.pi * np.arange(h + 1) / h)
+        omega = np.repeat((edges[:-1] - edges[1:]) * 2 * np.pi / width, width)
+        pixel_sum = (sh_basis(d) * omega[:, None]).T @ img.reshape(-1, 3).astype(np.float64)
+        got = Environment(image=img, rotation_deg=turn, source="image").sh()
+        np.testing.assert_allclose(got, pixel_sum, rtol=0, atol=1e-12 * np.abs(pixel_sum).max())
     # the strata's exact integrals add up to the same SH and to the sky's vector irradiance
     strata = sky_strata(env, 512)
     np.testing.assert_allclose(strata.ly.sum(axis=0), brute, atol=3e-3 * np.abs(brute).max())
