@@ -139,7 +139,6 @@ def test_sky_sh_constant_and_image_against_brute_force():
         e = equirect_directions(uu.ravel(), zz.ravel())
         c, s = np.cos(a), np.sin(a)
         d = np.stack([c * e[:, 0] + s * e[:, 2], e[:, 1], -s * e[:, 0] + c * e[:, 2]], axis=1)
-        d = np.stack([c * e[:, 0] + s * e[:, 2], e[:, 1], -s * e[:, 0] + c * e[:, 2]], axis=1)
         edges = np.cos(np.pi * np.arange(h + 1) / h)
         omega = np.repeat((edges[:-1] - edges[1:]) * 2 * np.pi / width, width)
         pixel_sum = (sh_basis(d) * omega[:, None]).T @ img.reshape(-1, 3).astype(np.float64)
