@@ -370,3 +370,7 @@ def test_loading_a_cube_map_defers_its_resampling_until_a_bake_reads_it(tmp_path
     light["intensity"] = 1e12
     with pytest.raises(SceneError, match="larger than"):
         load_scene(_write_light(tmp_path, light, images, name="bright.glb"))
+    import pickle
+
+    again = pickle.loads(pickle.dumps(load_scene(path).environment_map))   # a scene can cross processes
+    np.testing.assert_array_equal(again.image, expected)

@@ -27,6 +27,7 @@ settings.environment {"from_scene": true} to use it.
 from __future__ import annotations
 
 import hashlib
+from functools import partial
 
 import numpy as np
 
@@ -103,7 +104,7 @@ def read_image_based_light(gltf: dict, warnings: list[str], image_bytes: list[by
         check_pixels(faces.reshape(-1, faces.shape[2], 3) * np.float32(intensity), label)
         key = hashlib.sha256(np.ascontiguousarray(faces).tobytes() + rotation.tobytes()
                              + np.float64(intensity).tobytes()).digest()
-        return DeferredEnvironment(lambda: cube_to_equirect(faces, rotation) * np.float32(intensity), key,
+        return DeferredEnvironment(partial(_resampled, faces, rotation, float(intensity)), key,
                                    source="scene", name=label, intensity=float(intensity))
     elif radiance_sh is not None:
         image = sh_sky_image(radiance_sh * intensity, rotation)
@@ -112,6 +113,11 @@ def read_image_based_light(gltf: dict, warnings: list[str], image_bytes: list[by
         raise SceneError(f"{where}: neither specularImages nor irradianceCoefficients")
     check_pixels(image, label)
     return Environment(image=image, source="scene", name=label, intensity=float(intensity))
+
+
+def _resampled(faces: np.ndarray, rotation: np.ndarray, intensity: float) -> np.ndarray:
+    """The deferred sky of a cube-map light: its faces resampled to equirect, times intensity."""
+    return cube_to_equirect(faces, rotation) * np.float32(intensity)
 
 
 def _irradiance_coefficients(value, where: str) -> np.ndarray:
