@@ -27,7 +27,8 @@ bilinear lookup is ours):
   sky, and the whole probe (the sky is the only light there, so bounces scale with it), and in a
   room with a sun as well, where relighting keeps the bounced light as baked;
 - `time`: the window room lit by a sun alone, by the sun and a constant sky, and by the sun and
-  the image sky, each baked twice (best of two), same preset: seconds and their ratio.
+  the image sky, each baked three times (best of three), same preset: wall and CPU seconds
+  (all threads) and their ratios.
 
 Writes bench/results/sky.json (bench/provenance.py's header) and prints a table.
 """
@@ -35,6 +36,7 @@ Writes bench/results/sky.json (bench/provenance.py's header) and prints a table.
 from __future__ import annotations
 
 import json
+import resource
 import sys
 import tempfile
 from pathlib import Path
@@ -272,22 +274,35 @@ def relight(work: Path, preset: str) -> list[dict]:
     return rows
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process, all threads (llvmpipe's, Embree's) included."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def timing(env_settings_image: dict, work: Path, preset: str, asset_dir, volume: dict) -> dict:
+    """Wall and CPU seconds, best of 3 each: on a shared machine the CPU seconds move less with
+    the other processes' load than the wall seconds do."""
     scene = scenes.window_room(ground=True, sun=30.0)
     vol = [volume]
     cases = {"sun only": {}, "sun + constant sky": {"environment": {"color": SKY_COLOR}},
              "sun + image sky": {"environment": env_settings_image}}
-    seconds, stages = {}, {}
-    for _ in range(2):
+    seconds, cpu, stages = {}, {}, {}
+    for _ in range(3):
         for name, settings in cases.items():
+            c = _cpu_seconds()
             _, stats, s = timed_bake(scene, vol, work, preset, settings, asset_dir)
+            c = _cpu_seconds() - c
             if s < seconds.get(name, np.inf):
                 seconds[name], stages[name] = s, stats["timings"]
-    base = seconds["sun only"]
+            cpu[name] = min(c, cpu.get(name, np.inf))
+    base, cpu_base = seconds["sun only"], cpu["sun only"]
     res = volume["resolution"]
     return {"case": f"window room with a sun, {res[0]}x{res[1]}x{res[2]} probes", "preset": preset,
             "seconds": {k: round(v, 3) for k, v in seconds.items()},
-            "ratio": {k: round(v / base, 3) for k, v in seconds.items()}, "timings": stages}
+            "ratio": {k: round(v / base, 3) for k, v in seconds.items()},
+            "cpu_seconds": {k: round(v, 3) for k, v in cpu.items()},
+            "cpu_ratio": {k: round(v / cpu_base, 3) for k, v in cpu.items()}, "timings": stages}
 
 
 def run(quick: bool) -> dict:
@@ -380,8 +395,9 @@ def format_table(result: dict) -> str:
                      f"{100 * r['bounced_share_of_rebake']:.0f}% of the probe; "
                      + ("scaled with the sky, the only light)" if r["sky_only_light"] else "kept as baked)"))
     for t in result["time"]:
-        notes.append(f"- time, {t['case']} ({t['preset']}, best of 2): " + ", ".join(
-            f"{k} {v:.2f} s ({t['ratio'][k]:.2f}x)" for k, v in t["seconds"].items()))
+        notes.append(f"- time, {t['case']} ({t['preset']}, best of 3): " + ", ".join(
+            f"{k} {v:.2f} s ({t['ratio'][k]:.2f}x" + (f", CPU {t['cpu_ratio'][k]:.2f}x)" if "cpu_ratio" in t else ")")
+            for k, v in t["seconds"].items()))
     return "\n".join(lines + [""] + notes)
 
 
