@@ -12,6 +12,7 @@ from renderer.environment import (
     Environment,
     EnvironmentImageError,
     environment_spec,
+    equirect_directions,
     read_environment_image,
     relight_constant_sky,
     resolve_environment,
@@ -129,6 +130,20 @@ def test_sky_sh_constant_and_image_against_brute_force():
     d = fibonacci_sphere(400_000)
     brute = sh_basis(d).T @ env.radiance(d) * (4 * np.pi / len(d))
     np.testing.assert_allclose(env.sh(), brute, rtol=0, atol=2e-3 * np.abs(brute).max())
+    # the separable sum is the per-pixel midpoint sum (each pixel's centre, turned, x its solid angle)
+    for width, turn in ((64, 30.0), (16, -200.0)):
+        img = scenes.procedural_sky(width, sun_radiance=5.0, sun_radius_deg=20.0)
+        h = width // 2
+        uu, zz = np.meshgrid((np.arange(width) + 0.5) / width, np.cos(np.pi * (np.arange(h) + 0.5) / h))
+        a = np.radians(turn)
+        e = equirect_directions(uu.ravel(), zz.ravel())
+        c, s = np.cos(a), np.sin(a)
+        d = np.stack([c * e[:, 0] + s * e[:, 2], e[:, 1], -s * e[:, 0] + c * e[:, 2]], axis=1)
+        edges = np.cos(np.pi * np.arange(h + 1) / h)
+        omega = np.repeat((edges[:-1] - edges[1:]) * 2 * np.pi / width, width)
+        pixel_sum = (sh_basis(d) * omega[:, None]).T @ img.reshape(-1, 3).astype(np.float64)
+        got = Environment(image=img, rotation_deg=turn, source="image").sh()
+        np.testing.assert_allclose(got, pixel_sum, rtol=0, atol=1e-12 * np.abs(pixel_sum).max())
     # the strata's exact integrals add up to the same SH and to the sky's vector irradiance
     strata = sky_strata(env, 512)
     np.testing.assert_allclose(strata.ly.sum(axis=0), brute, atol=3e-3 * np.abs(brute).max())
@@ -324,6 +339,52 @@ def test_guided_cache_sky_is_unbiased_and_less_noisy():
         assert abs(runs.mean() / exact.mean() - 1) < 0.02
     rms = [np.sqrt(np.mean((r - exact) ** 2, axis=0))[seen].mean() for r in (cos_runs, guided_runs)]
     assert rms[1] < 0.6 * rms[0]
+
+
+def test_open_ground_under_an_image_sky_traces_a_quarter_of_the_guided_rays_unbiased(monkeypatch):
+    """An open ground (every cell open) under an image sky with a sun: guided_cache_sky traces
+    sky_guide_rays / _GUIDE_OPEN_DIVISOR rays per point (not sky_guide_rays), stays unbiased
+    against the image's exact irradiance on the ground, and is no noisier than with every guided
+    ray (in the open the neighbours' guide is broad, the cosine rays near-optimal)."""
+    from renderer import environment as envmod
+    from renderer.environment import cache_sky_extra_rays, guided_cache_sky
+    from renderer.raycast import EmbreeRayCaster
+
+    ground = scenes.make_scene([(scenes.quad_triangles(np.array(
+        [[-20, 0, -20], [-20, 0, 20], [20, 0, 20], [20, 0, -20]], float)), scenes.Material("grey"))])
+    caster = EmbreeRayCaster(ground.triangles)
+    traced = []
+
+    class Counting:
+        def trace(self, origins, dirs, **kw):
+            traced.append(len(dirs))
+            return caster.trace(origins, dirs, **kw)
+    g = np.arange(-1.9, 2.0, 0.2)
+    x, z = np.meshgrid(g, g, indexing="ij")
+    pos = np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], axis=1)
+    nrm = np.tile([0.0, 1.0, 0.0], (len(pos), 1))
+    env = Environment(image=scenes.procedural_sky(256, sun_radiance=20.0, sun_radius_deg=12.0),
+                      rotation_deg=20.0, source="image")
+    d = fibonacci_sphere(1 << 19)
+    up = d[:, 1] > 0
+    exact = ((env.radiance(d[up]) * d[up, 1:2]).sum(axis=0) * 4 * np.pi / len(d))[1]   # E on the ground
+    rms = {}
+    for divisor in (1, envmod._GUIDE_OPEN_DIVISOR):
+        monkeypatch.setattr(envmod, "_GUIDE_OPEN_DIVISOR", divisor)
+        runs = []
+        for seed in range(8):
+            esc: list = []
+            cache_sky_extra_rays(env, pos, nrm, caster, 64, 1e-4, seed, escapes=esc)
+            traced.clear()
+            value, use = guided_cache_sky(env, pos, nrm, 0.4, np.ones(len(pos), bool), np.full(len(pos), 64),
+                                          np.concatenate([e[0] for e in esc]), np.concatenate([e[1] for e in esc]),
+                                          Counting(), 32, 1e-4, seed)
+            assert use.all() and sum(traced) == len(pos) * (32 // divisor)
+            runs.append(np.pi * value[:, 1])
+        runs = np.array(runs)
+        assert abs(runs.mean() / exact - 1) < 0.01
+        rms[divisor] = np.sqrt(np.mean((runs - exact) ** 2))
+    assert envmod._GUIDE_OPEN_DIVISOR > 1 and rms[envmod._GUIDE_OPEN_DIVISOR] <= 1.02 * rms[1]
 
 
 def test_memory_estimate_counts_the_sky_guide():
