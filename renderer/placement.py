@@ -194,7 +194,12 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # next nearest face of another orientation (see the module note on coincident surfaces)
     rows = np.nonzero(inside)[0]
     if len(rows):
-        tries = _escape_candidates(t_back, tri_hit, tris_local, RELOCATION_TRIES, check)   # (R, tries)
+        # faces ordered by distance in the lattice's metric (cells, not metres; the limit stays in
+        # metres): in a lattice of tall cells a probe just under a block's top leaves through the
+        # top, whose receivers its cells serve, not through a side a little nearer in metres
+        # (bench.receivers: Cornell 16x12x16 4.7% -> 4.5%, 8x6x8 5.7% -> 5.5%)
+        in_cells = t_back * np.linalg.norm(np.einsum("rnk,kj->rnj", dirs, volume.rotation) / cell, axis=2)
+        tries = _escape_candidates(in_cells, tri_hit, tris_local, RELOCATION_TRIES, check)   # (R, tries)
         retry_rng_free = rng.spawn(1)[0]
         # a point (almost) on a surface is left to the push-off below, which moves it to that
         # surface's free side: its rays miss the plane it sits on, so the nearest back face they

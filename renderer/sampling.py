@@ -40,6 +40,8 @@ CELL_CONFIDENCE_FRACTION = 0.5  # PROBE_CELL_CONFIDENCE_FRACTION: visible share 
 CONFIDENCE_FLOOR = 0.05      # PROBE_CONFIDENCE_FLOOR: say of a probe behind the surface (it sees none of it)
 REACH_CELLS = 1.0            # PROBE_REACH_CELLS: full reach beyond the box, in the volume's largest cell side
 SKIN_CELLS = 0.05            # PROBE_SKIN_CELLS: full weight this far outside the box (x smallest cell)
+OFFSET_EPS_CELLS = 0.05      # PROBE_OFFSET_EPS_CELLS: distance floor of the relocation factor (x smallest cell)
+OFFSET_FACTOR_MAX = 4.0      # PROBE_OFFSET_FACTOR_MAX: the relocation factor's ratio lies in [1/this, this]
 TIE_FRACTION = 1e-5          # PROBE_TIE_FRACTION: box distances this close tie (the first candidate wins)
 HEADER_VEC4S = 8             # vec4s per ProbeVolume in the GLSL struct
 _CHUNK = 1 << 18             # points per compute dispatch
@@ -255,6 +257,16 @@ def crush(w: np.ndarray) -> np.ndarray:
     return np.where(w < CRUSH_THRESHOLD, w * w * w / CRUSH_THRESHOLD**2, w)
 
 
+def relocation_factor(d_grid: np.ndarray, d_capture: np.ndarray, cell_min: float) -> np.ndarray:
+    """(N,) factor on a probe's trilinear weight: ((d_grid + eps) / (d_capture + eps))^2 clamped to
+    [1 / OFFSET_FACTOR_MAX^2, OFFSET_FACTOR_MAX^2], d_grid / d_capture (N,) the point's distances from
+    the probe's lattice point and from its capture point, eps = OFFSET_EPS_CELLS x cell_min. 1 for a
+    probe that did not move; continuous (the trilinear weight still vanishes at the cell's border)."""
+    eps = OFFSET_EPS_CELLS * cell_min
+    ratio = np.clip((d_grid + eps) / (d_capture + eps), 1.0 / OFFSET_FACTOR_MAX, OFFSET_FACTOR_MAX)
+    return ratio * ratio
+
+
 def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, normals: np.ndarray,
                              view_dirs: np.ndarray | None = None, depth: str | None = None,
                              params: SamplingParams | None = None,
@@ -276,6 +288,7 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     alpha = g - base
     biased = pos + n * k["normal_bias"] + view * k["view_bias"]
     y_n = sh_basis(n) * LAMBERT
+    cell_min = float(vol.cell_size.min())
 
     total = np.zeros((len(pos), 3))
     wsum = np.zeros(len(pos))
@@ -294,7 +307,10 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         captured = vol.state[probe] <= 1
 
         x = vol.positions[probe]
-        dir_to_probe, _ = _normalize(x - pos, n)
+        dir_to_probe, d_capture = _normalize(x - pos, n)
+        # relocation factor: a probe captured nearer the point than its lattice point counts more
+        grid = vol.center + (idx * vol.cell_size - vol.half_extents) @ vol.rotation.T
+        tri = tri * relocation_factor(np.linalg.norm(grid - pos, axis=1), d_capture, cell_min)
         wrap = (np.einsum("ij,ij->i", dir_to_probe, n) + 1.0) * 0.5
         w = wrap * wrap + BACKFACE_FLOOR
         wsum_open += np.where(captured, crush(w) * tri, 0.0)

@@ -22,7 +22,12 @@
 //   outside the box use the nearest face's probes); base = min(floor(g), r - 2), a = g - base.
 //   Biased point  b = p + n * normal_bias + v * view_bias            (metres, per volume)
 //   For each of the 8 lattice probes i around g (capture position x_i, after relocation):
-//     trilinear   t_i = prod_k (off_k ? a_k : 1 - a_k)
+//     trilinear   t_i = prod_k (off_k ? a_k : 1 - a_k), times the relocation factor
+//                 clamp((|g_i - p| + e) / (|x_i - p| + e), 1/4, 4)^2 with g_i the probe's lattice
+//                 point and e = PROBE_OFFSET_EPS_CELLS (0.05) smallest cells: 1 for a probe that did
+//                 not move; one relocated to the block top beside the point counts up to 16x more
+//                 than the probes a cell above it (bench.receivers: Cornell 16^3 4.5% -> 4.0%); t_i
+//                 with the factor is used everywhere below (weights, confidences)
 //     backface    w_i = ((dot(normalize(x_i - p), n) + 1) / 2)^2 + 0.2         (DDGI)
 //     visibility  d = |b - x_i|, u = (b - x_i) / d; with moments (m1, m2) of the probe's radial
 //                 distance, chebyshev(m) = 1 if d <= m1, else (s / (s + (d - m1)^2))^3, with
@@ -122,6 +127,8 @@ const float PROBE_CELL_CONFIDENCE_FRACTION = 0.5;  // c_cell saturates at this v
 const float PROBE_CONFIDENCE_FLOOR = 0.05;
 const float PROBE_REACH_CELLS = 1.0;
 const float PROBE_SKIN_CELLS = 0.05;   // full weight this far outside the box (x smallest cell)
+const float PROBE_OFFSET_EPS_CELLS = 0.05;   // distance floor of the relocation factor (x smallest cell)
+const float PROBE_OFFSET_FACTOR_MAX = 4.0;   // the relocation factor's ratio lies in [1/this, this]
 const float PROBE_TIE_FRACTION = 1e-5;  // boxes this close in distance tie: the first candidate wins
 const int PROBE_DEPTH_NONE = 0;
 const int PROBE_DEPTH_OCTAHEDRAL = 1;
@@ -271,6 +278,7 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
     ivec3 base = clamp(ivec3(floor(g)), ivec3(0), res - 2);
     vec3 alpha = g - vec3(base);
     vec3 biased = world_pos + normal * v.axis_x.w + view_dir * v.axis_y.w;
+    float cell_min = min(v.cell_params.x, min(v.cell_params.y, v.cell_params.z));
     float y_n[9];
     probe_sh_basis(normal, y_n);
 
@@ -291,6 +299,14 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
 
         vec3 to_probe = ps.xyz - world_pos;
         float len = length(to_probe);
+        // relocation factor: a probe captured nearer the point than its lattice point counts more
+        vec3 grid_local = vec3(idx) * v.cell_params.xyz - v.half_priority.xyz;
+        vec3 grid_pos = v.center_blend.xyz + v.axis_x.xyz * grid_local.x + v.axis_y.xyz * grid_local.y
+                        + v.axis_z.xyz * grid_local.z;
+        float offset_eps = PROBE_OFFSET_EPS_CELLS * cell_min;
+        float ratio = clamp((length(grid_pos - world_pos) + offset_eps) / (len + offset_eps),
+                            1.0 / PROBE_OFFSET_FACTOR_MAX, PROBE_OFFSET_FACTOR_MAX);
+        tri *= ratio * ratio;
         vec3 dir_to_probe = len > 0.0 ? to_probe / len : normal;
         float wrap = (dot(dir_to_probe, normal) + 1.0) * 0.5;
         float w = wrap * wrap + PROBE_BACKFACE_FLOOR;
