@@ -508,6 +508,44 @@ def test_probe_on_a_blocks_top_goes_up_not_out_of_its_side(gpu):
     np.testing.assert_allclose(plan.positions[on_top][:, [0, 2]], plan.grid_positions[on_top][:, [0, 2]])
 
 
+def test_relocation_leaves_by_the_face_nearest_in_cells(gpu):
+    """In a lattice of tall cells (0.2 m wide, 0.5 m high) a probe 0.1 m inside a block's side and
+    0.12 m under its top is nearer the side in metres but nearer the top in cells: it must leave
+    through the top, beside the top's receivers that its cells serve (out of the side, the block's
+    top had only the probes a cell above it: bench.receivers Cornell 16x12x16 4.7% -> 4.5%)."""
+    white = Material("white", base_color=np.full(3, 0.7))
+    scene = scenes.make_scene([
+        (scenes.box_triangles([-1, 0, -1], [1, 2, 1], inward=True), white),
+        (scenes.box_triangles([-0.6, 0, -0.3], [0.0, 1.2, 0.3]), white),   # top at y = 1.2, side at x = 0
+    ])
+    caster = RayCaster(gpu, scene.triangles)
+    # the lattice goes on past the side (x = 0.1), so an exit through it would see a neighbour
+    vol = parse_volume({"min": [-0.5, 0.58, -0.1], "max": [0.1, 1.58, 0.1], "resolution": [4, 3, 2]})
+    settings = BakeSettings(classify_rays=64, backface_threshold=0.25, relocation_max_fraction=1.0, reach_cells=2.0)
+    plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, settings, 1e-5, np.random.default_rng(3))
+    under_top = np.isclose(plan.grid_positions[:, 1], 1.08) & (plan.grid_positions[:, 0] < 0)
+    assert under_top.sum() == 6
+    assert (plan.state[under_top] == RELOCATED).all()
+    assert (plan.positions[under_top, 1] > 1.2).all() and (plan.positions[under_top, 1] < 1.25).all()
+    # along the ray nearest the top's normal in cells: beside its lattice point, over the block
+    drift = np.abs(plan.positions[under_top][:, [0, 2]] - plan.grid_positions[under_top][:, [0, 2]])
+    assert (drift < 0.05).all() and (plan.positions[under_top, 0] < 0).all()
+
+
+def test_relocation_factor_favours_a_probe_moved_towards_the_point():
+    """The factor on a probe's trilinear weight: 1 for a probe at its lattice point, larger when
+    its capture point is nearer the sampled point than its lattice point, smaller when farther,
+    bounded, and continuous in the distances."""
+    cell = 0.5
+    d_grid = np.array([0.3, 0.3, 0.3, 0.3, 0.0, 0.3])
+    d_cap = np.array([0.3, 0.1, 0.6, 0.0, 0.3, 0.1 + 1e-9])
+    f = sampling.relocation_factor(d_grid, d_cap, cell)
+    assert f[0] == 1.0
+    assert f[1] > 1.0 > f[2]
+    assert f[3] == sampling.OFFSET_FACTOR_MAX ** 2 and f[4] == sampling.OFFSET_FACTOR_MAX ** -2
+    assert abs(f[5] - f[1]) < 1e-6
+
+
 def test_probes_on_a_rooms_edges_and_corners_are_captured(gpu):
     """A lattice whose box is the room's inner box puts probes on the lines where two walls meet
     and on the corners. Rays from such a probe start on both planes and miss them, and the far
