@@ -59,6 +59,7 @@ from __future__ import annotations
 import numpy as np
 
 from .cancel import checkpoint
+from .placement import INACTIVE, RELOCATED, VALID
 from .sh import fibonacci_sphere
 
 ENCLOSURE_SAMPLES = 32          # sample cells on the bounds' longest axis
@@ -80,6 +81,31 @@ def auto_probe_bound(bounds_probes: int, probes_per_axis: int, detail: bool) -> 
     detail, MAX_DETAIL_PROBE_FACTOR x that cap (the service checks it before queueing)."""
     enclosures = MAX_ENCLOSURE_PROBE_FACTOR * probes_per_axis ** 3
     return int(bounds_probes + enclosures * (1 + (MAX_DETAIL_PROBE_FACTOR if detail else 0)))
+
+
+def retire_outdoor_probes(plans: list) -> int:
+    """Probes of `auto`'s outdoor lattice (priority 0) whose lattice point lies inside an
+    enclosure's box (priority 1 volumes named auto_enclosure*) become inactive (state 2, reason
+    `inside_enclosure`), in place on the ProbePlans; returns how many. The enclosure's own lattice
+    covers its box; an outdoor probe there, three metres of cell away with biases and octahedral
+    texels to match, saw into gaps no enclosure probe sees (behind a sofa 5 cm off its wall) and
+    lit them: bench.receivers, furnished house auto 8.8% -> 6.9%. Outdoor probes outside the
+    boxes still light the walls' outer faces and everything else."""
+    boxes = [(p.volume.center, p.volume.rotation, p.volume.half_extents) for p in plans
+             if p.volume.name.startswith("auto_enclosure")]
+    retired = 0
+    for plan in plans:
+        if plan.volume.name != "auto" or not boxes:
+            continue
+        inside = np.zeros(len(plan.grid_positions), bool)
+        for center, rotation, half in boxes:
+            inside |= (np.abs((plan.grid_positions - center) @ rotation) < half).all(axis=1)
+        hit = inside & ((plan.state == VALID) | (plan.state == RELOCATED))
+        plan.state[hit] = INACTIVE
+        plan.positions[hit] = plan.grid_positions[hit]
+        plan.reasons["inside_enclosure"] = int(hit.sum())
+        retired += int(hit.sum())
+    return retired
 
 
 def bounds_volume(bounds: np.ndarray, probes_per_axis: int, name: str = "auto") -> dict:

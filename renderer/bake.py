@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .auto_volumes import auto_volume_specs
+from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
@@ -251,6 +251,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
         for vol in vols if reuse is None else []:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
+        if auto and reuse is None:
+            retire_outdoor_probes(plans)
         stages.begin("cache", 0.05)
         if reuse is not None:
             cache = reuse.cache

@@ -40,6 +40,7 @@ CELL_CONFIDENCE_FRACTION = 0.5  # PROBE_CELL_CONFIDENCE_FRACTION: visible share 
 CONFIDENCE_FLOOR = 0.05      # PROBE_CONFIDENCE_FLOOR: say of a probe behind the surface (it sees none of it)
 REACH_CELLS = 1.0            # PROBE_REACH_CELLS: full reach beyond the box, in the volume's largest cell side
 SKIN_CELLS = 0.05            # PROBE_SKIN_CELLS: full weight this far outside the box (x smallest cell)
+BIAS_REACH = 0.5             # PROBE_BIAS_REACH: the biases move the point at most this share of the way to a probe
 OFFSET_EPS_CELLS = 0.05      # PROBE_OFFSET_EPS_CELLS: distance floor of the relocation factor (x smallest cell)
 OFFSET_FACTOR_MAX = 4.0      # PROBE_OFFSET_FACTOR_MAX: the relocation factor's ratio lies in [1/this, this]
 TIE_FRACTION = 1e-5          # PROBE_TIE_FRACTION: box distances this close tie (the first candidate wins)
@@ -286,7 +287,8 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     g = np.clip((vol.to_local(pos) + vol.half_extents) / vol.cell_size, 0, res - 1)
     base = np.clip(np.floor(g).astype(np.int64), 0, res - 2)
     alpha = g - base
-    biased = pos + n * k["normal_bias"] + view * k["view_bias"]
+    bias = n * k["normal_bias"] + view * k["view_bias"]
+    bias_length = np.linalg.norm(bias, axis=1)
     y_n = sh_basis(n) * LAMBERT
     cell_min = float(vol.cell_size.min())
 
@@ -316,7 +318,10 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         wsum_open += np.where(captured, crush(w) * tri, 0.0)
         visible = np.ones(len(pos))
         if mode:
-            u, dist = _normalize(biased - x, n)
+            # the biases move the point at most BIAS_REACH of the way to the probe: a probe 5 cm away
+            # in the gap behind a sofa sees the gap's wall, not the sofa 11 cm out along the normal
+            scale = np.minimum(1.0, BIAS_REACH * d_capture / np.maximum(bias_length, 1e-30))
+            u, dist = _normalize(pos + bias * scale[:, None] - x, n)
             if mode == DEPTH_MODES["sh"]:
                 assert vol.depth_sh is not None  # _resolve_depth checked the mode's maps exist
                 m = depth_moments_sh(vol.depth_sh, probe, u)

@@ -20,7 +20,7 @@
 // sample_volume_irradiance(volume, p, n, v, out W):
 //   local q = R^T (p - c); lattice coordinate g = clamp((q + h) / cell, 0, r - 1) (points
 //   outside the box use the nearest face's probes); base = min(floor(g), r - 2), a = g - base.
-//   Biased point  b = p + n * normal_bias + v * view_bias            (metres, per volume)
+//   Bias          o = n * normal_bias + v * view_bias                  (metres, per volume)
 //   For each of the 8 lattice probes i around g (capture position x_i, after relocation):
 //     trilinear   t_i = prod_k (off_k ? a_k : 1 - a_k), times the relocation factor
 //                 clamp((|g_i - p| + e) / (|x_i - p| + e), 1/4, 4)^2 with g_i the probe's lattice
@@ -29,7 +29,12 @@
 //                 than the probes a cell above it (bench.receivers: Cornell 16^3 4.5% -> 4.0%); t_i
 //                 with the factor is used everywhere below (weights, confidences)
 //     backface    w_i = ((dot(normalize(x_i - p), n) + 1) / 2)^2 + 0.2         (DDGI)
-//     visibility  d = |b - x_i|, u = (b - x_i) / d; with moments (m1, m2) of the probe's radial
+//     visibility  biased point b_i = p + o * min(1, PROBE_BIAS_REACH (0.5) |x_i - p| / |o|): the
+//                 biases move the point at most half way to the probe (a probe 5 cm away in the
+//                 gap behind a sofa sees the gap's wall, not the sofa 11 cm out along the normal;
+//                 bench.receivers: furnished house auto 7.0% -> 5.7%, the closed room's outside
+//                 still ~1e-13 of its inside);
+//                 d = |b_i - x_i|, u = (b_i - x_i) / d; with moments (m1, m2) of the probe's radial
 //                 distance, chebyshev(m) = 1 if d <= m1, else (s / (s + (d - m1)^2))^3, with
 //                 s = max(m2 - m1^2, variance_floor)                             (DDGI);
 //                 octahedral maps: the bilinear mix of the 4 nearest texels' chebyshev (bordered
@@ -127,6 +132,7 @@ const float PROBE_CELL_CONFIDENCE_FRACTION = 0.5;  // c_cell saturates at this v
 const float PROBE_CONFIDENCE_FLOOR = 0.05;
 const float PROBE_REACH_CELLS = 1.0;
 const float PROBE_SKIN_CELLS = 0.05;   // full weight this far outside the box (x smallest cell)
+const float PROBE_BIAS_REACH = 0.5;   // the biases move the point at most this share of the way to a probe
 const float PROBE_OFFSET_EPS_CELLS = 0.05;   // distance floor of the relocation factor (x smallest cell)
 const float PROBE_OFFSET_FACTOR_MAX = 4.0;   // the relocation factor's ratio lies in [1/this, this]
 const float PROBE_TIE_FRACTION = 1e-5;  // boxes this close in distance tie: the first candidate wins
@@ -277,7 +283,8 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
                    vec3(0.0), vec3(res - 1));
     ivec3 base = clamp(ivec3(floor(g)), ivec3(0), res - 2);
     vec3 alpha = g - vec3(base);
-    vec3 biased = world_pos + normal * v.axis_x.w + view_dir * v.axis_y.w;
+    vec3 bias = normal * v.axis_x.w + view_dir * v.axis_y.w;
+    float bias_length = length(bias);
     float cell_min = min(v.cell_params.x, min(v.cell_params.y, v.cell_params.z));
     float y_n[9];
     probe_sh_basis(normal, y_n);
@@ -313,7 +320,9 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
         wsum_open += probe_crush(w) * tri;
         float visible = 1.0;
         if (mode != PROBE_DEPTH_NONE) {
-            vec3 probe_to_point = biased - ps.xyz;
+            // the biases move the point at most PROBE_BIAS_REACH of the way to the probe
+            float bias_scale = min(1.0, PROBE_BIAS_REACH * len / max(bias_length, 1e-30));
+            vec3 probe_to_point = world_pos + bias * bias_scale - ps.xyz;
             float dist = length(probe_to_point);
             vec3 dir = dist > 0.0 ? probe_to_point / dist : normal;
             visible = mode == PROBE_DEPTH_SH
