@@ -89,7 +89,7 @@ def retire_outdoor_probes(plans: list) -> int:
     `inside_enclosure`), in place on the ProbePlans; returns how many. The enclosure's own lattice
     covers its box; an outdoor probe there, three metres of cell away with biases and octahedral
     texels to match, saw into gaps no enclosure probe sees (behind a sofa 5 cm off its wall) and
-    lit them: bench.receivers, furnished house auto 8.8% -> 6.9%. Outdoor probes outside the
+    lit them: bench.receivers, furnished house auto 8.9% -> 7.0%. Outdoor probes outside the
     boxes still light the walls' outer faces and everything else."""
     boxes = [(p.volume.center, p.volume.rotation, p.volume.half_extents) for p in plans
              if p.volume.name.startswith("auto_enclosure")]
@@ -102,7 +102,6 @@ def retire_outdoor_probes(plans: list) -> int:
             inside |= (np.abs((plan.grid_positions - center) @ rotation) < half).all(axis=1)
         hit = inside & ((plan.state == VALID) | (plan.state == RELOCATED))
         plan.state[hit] = INACTIVE
-        plan.positions[hit] = plan.grid_positions[hit]
         plan.reasons["inside_enclosure"] = int(hit.sum())
         retired += int(hit.sum())
     return retired

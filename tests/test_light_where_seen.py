@@ -4,6 +4,8 @@ negative; numpy twin and GLSL alike, on real bakes of procedural scenes."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -178,7 +180,8 @@ def test_auto_puts_no_captured_probe_in_the_foundation_walls_or_furniture(tmp_pa
     from renderer.placement import INVALID
 
     scene = scenes.furnished_house()
-    stats = bake_scene(scene, "auto", tmp_path, preset="draft")
+    # 8 outdoor probes on the longest axis (the default preset's): some of its lattice points fall in the room
+    stats = bake_scene(scene, "auto", tmp_path, preset="draft", settings={"auto_probes_per_axis": 8})
     enclosures = stats["auto_volumes"]["enclosures"]
     assert len(enclosures) == 1
     lo, hi = np.array(enclosures[0]["min"]), np.array(enclosures[0]["max"])
@@ -199,6 +202,17 @@ def test_auto_puts_no_captured_probe_in_the_foundation_walls_or_furniture(tmp_pa
     assert not in_furniture.any(), captured[in_furniture][:5]
     inside_room = ((captured > [0, 0, 0]) & (captured < [6, 3, 5])).all(axis=1)
     assert inside_room.sum() >= 0.5 * 4 ** 3     # the room holds most of its enclosure's budget
+    # the outdoor lattice captures nothing inside the enclosure's box (its probes there, a cell of
+    # metres away, lit the gap behind the sofa that no room probe sees)
+    names = [v["name"] for v in json.loads((tmp_path / "manifest.json").read_text())["volumes"]]
+    outdoor = names.index("auto")
+    with np.load(tmp_path / "probes.npz") as z:
+        o_grid, o_state = z[f"v{outdoor}_grid_positions"], z[f"v{outdoor}_state"]
+    in_box = ((o_grid > lo) & (o_grid < hi)).all(axis=1)
+    assert in_box.any() and (o_state[in_box] == 2).all()
+    assert (o_state[~in_box] <= 1).any()
+    reasons = next(v for v in stats["volumes"] if v["name"] == "auto")["reasons"]
+    assert 1 <= reasons["inside_enclosure"] <= int(in_box.sum())
 
 
 def test_auto_adds_finer_lattices_around_furniture(gpu):
