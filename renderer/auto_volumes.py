@@ -40,7 +40,10 @@ So `auto` looks at the geometry first:
 4. Geometry outside every enclosure (a yard, outer walls, an open courtyard) gets the old
    `auto` volume over the whole bounds (auto_probes_per_axis on the longest axis), priority 0,
    so enclosures win inside their box and the outdoor lattice lights everything else. A scene
-   with no enclosure (open to the sky everywhere) gets only that volume, as before.
+   with no enclosure (open to the sky everywhere) gets only that volume, as before. After the
+   classification its lattice points inside an enclosure's box are not captured
+   (`retire_outdoor_probes`: inactive, reason `inside_enclosure`): a probe there, metres of
+   cell away and with biases and depth texels to match, lit gaps that no enclosure probe sees.
 
 With the rounding to whole probes (at least 2 per axis) the enclosures' total is capped at
 MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 (their spacing grows uniformly past it).
