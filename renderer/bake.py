@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .auto_volumes import auto_volume_specs
+from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
@@ -69,11 +69,12 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport3+capture4+sky2"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport3+capture4+sky2+place2"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
 # light per texel, buried points dilated, cut fallbacks (issue 16); sky2: an image sky's guided cache
-# rays in open cells cut to a quarter (issue 11)
+# rays in open cells cut to a quarter (issue 11); place2: relocation faces ordered in cells, not metres
+# (issue 9)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -251,6 +252,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
         for vol in vols if reuse is None else []:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
+        if auto and reuse is None:
+            retire_outdoor_probes(plans)
         stages.begin("cache", 0.05)
         if reuse is not None:
             cache = reuse.cache
