@@ -113,13 +113,13 @@ def _sky_image(work: Path) -> tuple[Path, np.ndarray]:
 
 
 def window_room(name: str, env_settings: dict, env: Environment, work: Path, preset: str, gt_rays: int,
-                receivers: tuple | None = None, asset_dir=None, volume: dict = ROOM_VOLUME,
+                receivers: tuple | None = None, asset_dir=None, volume: dict | str = ROOM_VOLUME,
                 extra: dict | None = None, sun_dir=None) -> dict:
     from bench.reference import ground_truth_sh
 
     scene = scenes.window_room(ground=True)
     scene.environment_map = env          # what the reference renders (the bake reads the settings)
-    out, stats, seconds = timed_bake(scene, [volume], work, preset,
+    out, stats, seconds = timed_bake(scene, volume if isinstance(volume, str) else [volume], work, preset,
                                      {"environment": env_settings, **(extra or {})}, asset_dir)
     data, keep = _captured(out)
     pos = data["v0_positions"][keep]

@@ -65,7 +65,8 @@ from .cancel import checkpoint
 from .placement import INACTIVE, RELOCATED, VALID
 from .sh import fibonacci_sphere
 
-ENCLOSURE_SAMPLES = 32          # sample cells on the bounds' longest axis
+ENCLOSURE_SAMPLES = 32          # sample cells per axis of a cube of the bounds' volume
+MAX_SAMPLE_REFINE = 4           # flat scenes: at most 4 x ENCLOSURE_SAMPLES on the longest axis
 ENCLOSURE_RAYS = 48             # rays per sample point
 ENCLOSED_HIT_FRACTION = 0.97    # share of rays that must hit a surface for "enclosed"
 MIN_ENCLOSURE_CELLS = 64        # smaller enclosed pockets (under a sofa, behind a block) get none
@@ -124,10 +125,21 @@ def bounds_volume(bounds: np.ndarray, probes_per_axis: int, name: str = "auto") 
             "resolution": resolution.tolist()}
 
 
+def sample_cell(size: np.ndarray) -> float:
+    """The enclosure sample cell for bounds of `size` (3,): ENCLOSURE_SAMPLES^3 cells over the
+    bounds' volume (each side counted as at least 1/ENCLOSURE_SAMPLES of the longest), so a flat,
+    wide scene (a 4 x 3 x 4 m room in a 30 x 30 m yard) samples its rooms as finely as a cubic
+    one; at most MAX_SAMPLE_REFINE x finer than ENCLOSURE_SAMPLES on the longest axis."""
+    longest = float(np.max(size))
+    sides = np.maximum(np.asarray(size, float), longest / ENCLOSURE_SAMPLES)
+    cell = float(np.cbrt(np.prod(sides))) / ENCLOSURE_SAMPLES
+    return max(cell, longest / (MAX_SAMPLE_REFINE * ENCLOSURE_SAMPLES))
+
+
 def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_threshold: float):
     """Sample grid over the box lo_local + [0, size]: -> (dims (3,) int, cell (float), enclosed
     (nz, ny, nx) bool, centres (nz, ny, nx, 3) local)."""
-    cell = float(size.max()) / ENCLOSURE_SAMPLES
+    cell = sample_cell(size)
     dims = np.maximum(np.ceil(size / cell - 1e-9).astype(np.int64), 1)
     axes = [lo_local[k] + (np.arange(dims[k]) + 0.5) * (size[k] / dims[k]) for k in range(3)]
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
