@@ -8,7 +8,7 @@ lo, hi = tri.reshape(-1,3).min(0), tri.reshape(-1,3).max(0)
 origin = (lo+hi)/2
 tl = tri - origin
 c = EmbreeRayCaster(tl)
-dims, cell, enc, centres = av.enclosure_samples(c, lo-origin, hi-lo, 0.25)
+dims, cell, enc, mostly, centres = av.enclosure_samples(c, lo-origin, hi-lo, 0.25)
 print(dims, cell, enc.sum())
 specs, rep = av.auto_volume_specs(tl, np.array([lo,hi]), origin, c, 8)
 for s in specs: print(s)

@@ -69,6 +69,7 @@ ENCLOSURE_SAMPLES = 32          # sample cells per axis of a cube of the bounds'
 MAX_SAMPLE_REFINE = 4           # flat scenes: at most 4 x ENCLOSURE_SAMPLES on the longest axis
 ENCLOSURE_RAYS = 48             # rays per sample point
 ENCLOSED_HIT_FRACTION = 0.97    # share of rays that must hit a surface for "enclosed"
+MOSTLY_ENCLOSED_HIT_FRACTION = 0.85  # cells joined to an enclosure (near its windows) hit this share
 MIN_ENCLOSURE_CELLS = 64        # smaller enclosed pockets (under a sofa, behind a block) get none
 MIN_ENCLOSURE_SHARE = 0.01      # nor do pockets under this share of the sampled cells
 MAX_ENCLOSURE_PROBE_FACTOR = 2  # all enclosures together: at most this many x auto_probes_per_axis^3 probes
@@ -161,8 +162,23 @@ def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_t
         hit[start:start + len(p)] = h.mean(axis=1)
         back[start:start + len(p)] = b.mean(axis=1)
     inside = back > backface_threshold
-    enclosed = (~inside) & (hit >= ENCLOSED_HIT_FRACTION)
-    return dims, cell, enclosed.reshape(tuple(dims[::-1])), centres
+    shape = tuple(dims[::-1])
+    enclosed = ((~inside) & (hit >= ENCLOSED_HIT_FRACTION)).reshape(shape)
+    mostly = ((~inside) & (hit >= MOSTLY_ENCLOSED_HIT_FRACTION)).reshape(shape)
+    return dims, cell, enclosed, mostly, centres
+
+
+def grown_enclosures(caster, enclosed: np.ndarray, mostly: np.ndarray,
+                     centres: np.ndarray) -> tuple[np.ndarray, int]:
+    """Enclosures with their mostly-enclosed cells (nz, ny, nx) bool each: the connected groups
+    of `mostly` cells (enclosure_labels) that hold at least one `enclosed` cell, so a room
+    with a wide window keeps the cells near it (a few per cent of their rays leave through it)
+    and an open yard, which has no enclosed cell, stays out. -> labels (-1 outside), count."""
+    labels, count = enclosure_labels(caster, mostly, centres)
+    seeded = np.unique(labels[enclosed & (labels >= 0)])
+    remap = np.full(count + 1, -1, np.int64)
+    remap[seeded] = np.arange(len(seeded))
+    return np.where(labels >= 0, remap[labels], -1), int(len(seeded))
 
 
 def enclosure_labels(caster, enclosed: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, int]:
@@ -233,8 +249,8 @@ def auto_volume_specs(triangles_local: np.ndarray, bounds: np.ndarray, origin: n
     RayCaster over triangles_local."""
     lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
     size = hi - lo
-    dims, cell, enclosed, centres = enclosure_samples(caster, lo - origin, size, backface_threshold)
-    labels, count = enclosure_labels(caster, enclosed, centres)
+    dims, cell, enclosed, mostly, centres = enclosure_samples(caster, lo - origin, size, backface_threshold)
+    labels, count = grown_enclosures(caster, enclosed, mostly, centres)
     boxes = []
     smallest = max(MIN_ENCLOSURE_CELLS, MIN_ENCLOSURE_SHARE * labels.size)
     for k in range(count):
