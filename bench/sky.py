@@ -18,6 +18,7 @@ bilinear lookup is ours):
   receiver irradiance (bench/receivers.py's receivers, 2 mm off the room's surfaces, one set
   per sky shared by its cases) against path-traced irradiance, beside the L2 floor, on
   lattices that cover the room (4 x 3 x 4 and 8 x 6 x 8, as bench/receivers.py's rooms), and
+  with `auto` (no volume given: the room's own lattice and the yard's), and
   on the probe cases' inset lattice, whose box every receiver lies outside (its figure is the
   nearest probe plane's extrapolation, not the lattice's interpolation); under the image sky
   split into receivers the image's sun lobe reaches through the window (a ray to the sun's
@@ -348,6 +349,11 @@ def run(quick: bool) -> dict:
                                     preset, 0, at_constant, volume=box))
             rows.append(window_room(f"window room, HDR image sky, {label}", image_settings, image_env, work,
                                     preset, 0, at_image, asset_dir=hdr_path.parent, volume=box, sun_dir=sun))
+        # what a user gets without placing a volume: `auto` finds the room (renderer/auto_volumes.py)
+        rows.append(window_room("window room, constant sky, auto (receivers)", {"color": SKY_COLOR}, constant, work,
+                                preset, 0, at_constant, volume="auto"))
+        rows.append(window_room("window room, HDR image sky, auto (receivers)", image_settings, image_env, work,
+                                preset, 0, at_image, asset_dir=hdr_path.parent, volume="auto", sun_dir=sun))
         # the probe cases' inset lattice: every receiver lies outside its box (extrapolated)
         for res in ([4, 3, 4], [8, 6, 8]):
             rows.append(window_room(f"window room, constant sky, inset lattice {res[0]}x{res[1]}x{res[2]} (receivers)",

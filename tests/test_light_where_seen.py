@@ -267,3 +267,27 @@ def test_connected_groups_join_diagonal_neighbours_only():
     assert count == 3
     assert labels[0, 0, 0] == labels[1, 1, 1] != labels[3, 4, 5] == labels[3, 4, 4] != labels[0, 4, 5]
     assert (labels[~grid] == -1).all()
+
+
+@pytest.mark.parametrize("window", [(1.4, 2.6, 1.0, 2.0), (0.5, 3.5, 0.5, 2.5)])
+def test_auto_finds_a_room_with_a_window_in_a_wide_yard(gpu, window):
+    """A 4 x 3 x 4 m room with a window (1.2 x 1 m, or half its wall) on a 30 x 30 m ground
+    (bench.sky's window room): `auto` gives the room its own lattice over the whole room, as
+    fine as the budget over the room allows, not just the yard's 3.75 m cells (old code: the
+    sample grid's 0.94 m cells gave the room 55 enclosed cells, under the minimum, and no
+    enclosure; the wide window let a further 40% of its cells see the sky)."""
+    from renderer.auto_volumes import auto_volume_specs
+    from renderer.raycast import RayCaster
+
+    scene = scenes.window_room(window=window, ground=True)
+    tris = scene.triangles
+    bounds = np.stack([tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)])
+    origin = bounds.mean(axis=0)
+    specs, report = auto_volume_specs(tris - origin, bounds, origin, RayCaster(gpu, tris - origin), 8)
+    rooms = [s for s in specs if s["name"].startswith("auto_enclosure")]
+    assert len(rooms) == 1
+    lo, hi = np.array(rooms[0]["min"]), np.array(rooms[0]["max"])
+    assert np.allclose(lo, 0.0, atol=0.05) and np.allclose(hi, [4.0, 3.0, 4.0], atol=0.05)
+    spacing = (hi - lo) / (np.array(rooms[0]["resolution"]) - 1)
+    assert (spacing < 0.7).all()            # 8^3 probes over the room: ~0.5 m
+    assert any(s["name"] == "auto" for s in specs)   # the ground outside keeps the outdoor lattice
