@@ -66,6 +66,7 @@ SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pus
 RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest first, to relocate a probe
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
+NARROW_GAP = 0.1         # x smallest cell: a probe with surfaces this near on both sides of an axis is in a slot
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
@@ -288,7 +289,29 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             reasons["on_surface_not_relocatable"] += int((~moved & (was != INVALID)).sum())
             state[rows[moved]] = RELOCATED
             state[rows[~moved]] = INVALID
+    if NARROW_GAP > 0 and len(tris_local):
+        live = np.nonzero(state <= RELOCATED)[0]
+        gap = _in_narrow_gap(caster, positions[live] - origin, volume.rotation, NARROW_GAP * float(cell.min()), eps)
+        state[live[gap]] = INVALID
+        reasons["in_narrow_gap"] = int(gap.sum())
     return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
+
+
+def _in_narrow_gap(caster: RayCaster, points_local: np.ndarray, rotation: np.ndarray, limit: float,
+                   eps: float) -> np.ndarray:
+    """(P,) True where a point (P, 3) has surfaces within `limit` on both sides along one of the
+    volume's axes (columns of rotation): it sits in a slot (the 2 cm behind a shelf), whose dark
+    capture receivers on the wall above it see through the slot's mouth."""
+    out = np.zeros(len(points_local), bool)
+    if not len(points_local):
+        return out
+    for axis in range(3):
+        both = np.ones(len(points_local), bool)
+        for sign in (1.0, -1.0):
+            d = np.broadcast_to(sign * rotation[:, axis], points_local.shape)
+            both &= caster.trace(points_local, d, t_min=eps, t_max=limit, any_hit=True).hit
+        out |= both
+    return out
 
 
 def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndarray, volume: ProbeVolume,
