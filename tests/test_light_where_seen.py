@@ -291,3 +291,28 @@ def test_auto_finds_a_room_with_a_window_in_a_wide_yard(gpu, window):
     spacing = (hi - lo) / (np.array(rooms[0]["resolution"]) - 1)
     assert (spacing < 0.7).all()            # 8^3 probes over the room: ~0.5 m
     assert any(s["name"] == "auto" for s in specs)   # the ground outside keeps the outdoor lattice
+
+
+def test_a_probe_in_the_slot_behind_a_shelf_is_not_captured():
+    """A lattice point in the 4 cm slot between a closed room's wall and a shelf's back (cells
+    0.5 m): surfaces 2 cm off on both sides along x, so it is invalid (reason in_narrow_gap,
+    not captured: its dark capture lit nothing but was seen through the slot's mouth by the
+    wall above); the same lattice's points in the open room stay captured (old code: valid)."""
+    pytest.importorskip("embreex")
+    from renderer import placement
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.volumes import parse_volumes
+
+    white = scenes.Material("white", base_color=np.array([0.7, 0.7, 0.7]))
+    scene = scenes.make_scene([(scenes.box_triangles([-0.5, 0.0, -1.0], [2.0, 2.0, 2.0], inward=True), white),
+                               (scenes.box_triangles([-0.46, 0.0, 0.0], [-0.1, 1.5, 1.0]), white)])
+    origin = scene.bounds.mean(axis=0)
+    vol = parse_volumes([{"min": [-0.48, 0.25, 0.25], "max": [1.02, 0.75, 0.75], "resolution": [4, 2, 2]}],
+                        scene.bounds)[0]
+    plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(scene.triangles - origin),
+                                     BakeSettings(classify_rays=32), 1e-5, np.random.default_rng(7))
+    in_slot = np.isclose(plan.grid_positions[:, 0], -0.48)
+    assert in_slot.sum() == 4
+    assert (plan.state[in_slot] == placement.INVALID).all() and plan.reasons["in_narrow_gap"] == 4
+    assert (plan.state[~in_slot] <= placement.RELOCATED).all()
