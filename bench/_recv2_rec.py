@@ -15,8 +15,9 @@ print("refs", round(time.time() - t, 1), flush=True)
 with tempfile.TemporaryDirectory() as tmp:
     work = Path(tmp)
     for c in cases:
-        if c == "c8":
-            row = R.receiver_case(c, cornell, [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [8, 6, 8]}], cr, "default", work)
+        if c[0] == "c" and c[1:].isdigit():
+            k = int(c[1:])
+            row = R.receiver_case(c, cornell, [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": [k, 3 * k // 4, k]}], cr, "default", work)
         elif c == "cauto":
             row = R.receiver_case(c, cornell, "auto", cr, "default", work)
         elif c == "hauto":

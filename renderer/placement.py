@@ -66,6 +66,7 @@ SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pus
 RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest first, to relocate a probe
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
+UP_EXIT_PREFERENCE = 2.0  # a buried probe's up-facing exit counts this many times nearer (in cells)
 NARROW_GAP = 0.1         # x smallest cell: a probe with surfaces this near on both sides of an axis is in a slot
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
@@ -200,6 +201,13 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
         # top, whose receivers its cells serve, not through a side a little nearer in metres
         # (bench.receivers: Cornell 16x12x16 4.7% -> 4.5%, 8x6x8 5.7% -> 5.5%)
         in_cells = t_back * np.linalg.norm(np.einsum("rnk,kj->rnj", dirs, volume.rotation) / cell, axis=2)
+        # an up-facing exit (a block's top) counts UP_EXIT_PREFERENCE x nearer: the top's receivers
+        # have only the layer above them otherwise, the side's have free probes beside the block
+        # (bench.receivers: Cornell auto 6.1% -> 5.8%, 16x12x16 4.0% -> 3.7%, 8x6x8 unchanged)
+        v = tris_local[tri_hit]
+        face = np.cross(v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :])
+        up = face[..., 1] > 0.7 * np.linalg.norm(face, axis=-1)   # world +Y (the local frame is a shift)
+        in_cells = np.where(up, in_cells / UP_EXIT_PREFERENCE, in_cells)
         tries = _escape_candidates(in_cells, tri_hit, tris_local, RELOCATION_TRIES, check)   # (R, tries)
         retry_rng_free = rng.spawn(1)[0]
         # a point (almost) on a surface is left to the push-off below, which moves it to that
