@@ -316,3 +316,27 @@ def test_a_probe_in_the_slot_behind_a_shelf_is_not_captured():
     assert in_slot.sum() == 4
     assert (plan.state[in_slot] == placement.INVALID).all() and plan.reasons["in_narrow_gap"] == 4
     assert (plan.state[~in_slot] <= placement.RELOCATED).all()
+
+
+
+def test_a_probe_buried_under_a_blocks_top_leaves_through_the_top():
+    """A lattice point inside a block 0.1 m under its top and 0.07 m from its side (cubic 0.5 m
+    cells): the top is under UP_EXIT_PREFERENCE x farther, so the probe leaves through the top,
+    whose receivers have only the layer above them otherwise (old code: through the side)."""
+    pytest.importorskip("embreex")
+    from renderer import placement
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.volumes import parse_volumes
+
+    white = scenes.Material("white", base_color=np.array([0.7, 0.7, 0.7]))
+    scene = scenes.make_scene([(scenes.box_triangles([-1.0, 0.0, -1.0], [2.0, 2.0, 2.0], inward=True), white),
+                               (scenes.box_triangles([-0.3, 0.0, -0.3], [0.57, 0.6, 0.3]), white)])
+    origin = scene.bounds.mean(axis=0)
+    vol = parse_volumes([{"min": [-0.5, 0.0, -0.5], "max": [1.0, 1.5, 1.0], "resolution": [4, 4, 4]}],
+                        scene.bounds)[0]
+    plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(scene.triangles - origin),
+                                     BakeSettings(classify_rays=64), 1e-5, np.random.default_rng(7))
+    k = int(np.nonzero(np.all(np.isclose(plan.grid_positions, [0.5, 0.5, 0.0]), axis=1))[0][0])
+    assert plan.state[k] == placement.RELOCATED
+    assert plan.positions[k, 1] > 0.6 and abs(plan.positions[k, 0] - 0.5) < 0.02
