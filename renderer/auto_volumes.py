@@ -5,12 +5,18 @@ spends most probes on the yard and inside the foundation, and a lattice that str
 walls puts probes outside it (in sunlight above the roof) into the cells of receivers inside.
 So `auto` looks at the geometry first:
 
-1. Sample the scene's bounds on a grid (ENCLOSURE_SAMPLES cells on the longest axis) and cast
+1. Sample the scene's bounds on a grid (ENCLOSURE_SAMPLES^3 cells over the bounds' volume,
+   `sample_cell`: a 4 x 3 x 4 m room in a 30 x 30 m yard gets 0.44 m cells, not the 0.94 m
+   of 32 on the longest axis, under which it had 55 enclosed cells, too few to count, and no
+   lattice of its own: bench.sky's window room with `auto`, receivers 48% -> 5.9%) and cast
    ENCLOSURE_RAYS rays from every cell centre. A point whose rays mostly hit back faces is
    inside geometry (the classification's rule); one whose rays hit a surface in at least
-   ENCLOSED_HIT_FRACTION of directions is *enclosed* (a room: it sees no sky).
-2. Enclosed cells joined to their 6-neighbours where no surface lies between them form
-   enclosures (two rooms either side of a thin wall are two); each one larger than
+   ENCLOSED_HIT_FRACTION of directions is *enclosed* (a room: it sees no sky), one with at
+   least MOSTLY_ENCLOSED_HIT_FRACTION *mostly enclosed* (near a room's window or door).
+2. Mostly enclosed cells joined to their 6-neighbours where no surface lies between them form
+   enclosures when they hold an enclosed cell (`grown_enclosures`: a room whose window is half
+   its wall keeps the cells near the window; a yard has no enclosed cell; two rooms either
+   side of a thin wall are two); each one larger than
    MIN_ENCLOSURE_CELLS gets a volume: the box of its cells' centres, each face then moved out to
    the wall (rays from the face along its normal; capped at one sample cell), stopping just
    short of it: the border probes sit on the walls' inner side (placement pushes them off the
@@ -50,8 +56,8 @@ MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 (their spacing grows uniform
 Everything is deterministic (fixed directions, no random numbers), in the scene's local frame
 (triangles_local = world - origin).
 
-Tolerances (issue 15): every length is relative to the sample cell (the bounds' longest side /
-ENCLOSURE_SAMPLES): the wall search (1.5 cells), WALL_INSET, the outdoor test (one cell); the ray
+Tolerances (issue 15): every length is relative to the sample cell (`sample_cell`, a fraction
+of the bounds' volume's cube root): the wall search (1.5 cells), WALL_INSET, the outdoor test (one cell); the ray
 reach is 2 x the bounds' diagonal; thresholds are fractions of rays or of sampled cells. So the
 same volumes come out (mapped by the transform) at any scale and offset: checked at 1e-4..1e5 and
 1e5 m on cornell_room, two_rooms and furnished_house.

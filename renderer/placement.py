@@ -17,6 +17,13 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   relocation limit rose from half a cell to a whole one, 5.7% with this rule). This
   test also runs on probes that look inactive: one exactly on the line where two walls meet
   starts its rays on both planes, which they then miss;
+- a buried probe's exits are ordered by distance in cells, an up-facing one (a block's top)
+  counted UP_EXIT_PREFERENCE x nearer: the top's receivers have only the layer above them
+  otherwise, a side's have the free probes beside the block;
+- a probe with surfaces within NARROW_GAP cells on both sides of one of the volume's axes
+  (the 2 cm slot behind a shelf) -> invalid (reason in_narrow_gap): its dark capture was
+  seen through the slot's mouth by receivers on the wall above (bench.receivers: house auto
+  5.7% -> 5.4%; 0.15 or 0.2 cell: 6.3%, they catch the 5 cm gap behind the sofa too);
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
