@@ -20,10 +20,12 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
 - a buried probe's exits are ordered by distance in cells, an up-facing one (a block's top)
   counted UP_EXIT_PREFERENCE x nearer: the top's receivers have only the layer above them
   otherwise, a side's have the free probes beside the block;
-- a probe with surfaces within NARROW_GAP cells on both sides of one of the volume's axes
-  (the 2 cm slot behind a shelf) -> invalid (reason in_narrow_gap): its dark capture was
-  seen through the slot's mouth by receivers on the wall above (bench.receivers: house auto
-  5.7% -> 5.4%; 0.15 or 0.2 cell: 6.3%, they catch the 5 cm gap behind the sofa too);
+- with NARROW_GAP > 0 (off by default), a probe with surfaces within NARROW_GAP cells on
+  both sides of one of the volume's axes (the 2 cm slot behind a shelf) -> invalid (reason
+  in_narrow_gap): its dark capture is seen through the slot's mouth by receivers on the wall
+  above. bench.receivers at 0.1 cell: house auto 5.7% -> 5.4%, but the house's 0.5 m room
+  volume 6.8% -> 7.9% (its 5 cm cells' limit takes the probes in the 5 cm gap behind the
+  sofa, whose receivers need them; 0.15 or 0.2 cell do that in auto too: 6.3%), so it is off;
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
@@ -74,7 +76,7 @@ RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest fir
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
 UP_EXIT_PREFERENCE = 2.0  # a buried probe's up-facing exit counts this many times nearer (in cells)
-NARROW_GAP = 0.1         # x smallest cell: a probe with surfaces this near on both sides of an axis is in a slot
+NARROW_GAP = 0.0         # x smallest cell: surfaces this near on both sides of an axis: a slot (0: off)
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
