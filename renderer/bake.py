@@ -75,7 +75,7 @@ RENDERER_VERSION = f"{__version__}+transport3+capture4+sky2+place3+auto3"
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
 # light per texel, buried points dilated, cut fallbacks (issue 16); sky2: an image sky's guided cache
 # rays in open cells cut to a quarter (issue 11); place2: relocation faces ordered in cells, not metres
-# (issue 9); place3: up-facing exits preferred 2x, probes in narrow gaps invalid; auto3: enclosure
+# (issue 9); place3: up-facing exits preferred 2x, probes in slots under 0.09 cell invalid; auto3: enclosure
 # samples by the bounds' volume, mostly-enclosed cells join (rooms with windows)
 
 ProgressFn = Callable[[float, str], None]

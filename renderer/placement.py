@@ -20,12 +20,13 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
 - a buried probe's exits are ordered by distance in cells, an up-facing one (a block's top)
   counted UP_EXIT_PREFERENCE x nearer: the top's receivers have only the layer above them
   otherwise, a side's have the free probes beside the block;
-- with NARROW_GAP > 0 (off by default), a probe with surfaces within NARROW_GAP cells on
-  both sides of one of the volume's axes (the 2 cm slot behind a shelf) -> invalid (reason
-  in_narrow_gap): its dark capture is seen through the slot's mouth by receivers on the wall
-  above. bench.receivers at 0.1 cell: house auto 5.7% -> 5.4%, but the house's 0.5 m room
-  volume 6.8% -> 7.9% (its 5 cm cells' limit takes the probes in the 5 cm gap behind the
-  sofa, whose receivers need them; 0.15 or 0.2 cell do that in auto too: 6.3%), so it is off;
+- a probe in a slot narrower than NARROW_GAP cells along one of the volume's axes (the 2 cm
+  behind a shelf; surfaces on both sides, the two distances summed) -> invalid (reason
+  in_narrow_gap): its dark capture was seen through the slot's mouth by receivers on the wall
+  above. 0.09 cell: under two push-off margins, so no probe there keeps its margin from both
+  sides (bench.receivers: house auto 5.7% -> 5.4%, its 0.5 m room volume 6.8% unchanged; a
+  rule of 0.1 cell to each side took the 5 cm gap behind the sofa at 0.5 m cells, whose
+  receivers need those probes: 7.9%);
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
@@ -76,7 +77,7 @@ RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest fir
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
 UP_EXIT_PREFERENCE = 2.0  # a buried probe's up-facing exit counts this many times nearer (in cells)
-NARROW_GAP = 0.0         # x smallest cell: surfaces this near on both sides of an axis: a slot (0: off)
+NARROW_GAP = 0.09        # x smallest cell: a slot narrower than this along an axis (under 2 push-off margins)
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
@@ -316,18 +317,19 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
 
 def _in_narrow_gap(caster: RayCaster, points_local: np.ndarray, rotation: np.ndarray, limit: float,
                    eps: float) -> np.ndarray:
-    """(P,) True where a point (P, 3) has surfaces within `limit` on both sides along one of the
-    volume's axes (columns of rotation): it sits in a slot (the 2 cm behind a shelf), whose dark
-    capture receivers on the wall above it see through the slot's mouth."""
+    """(P,) True where a point (P, 3) lies in a slot narrower than `limit` along one of the
+    volume's axes (columns of rotation): the nearest surfaces either way, summed (the 2 cm
+    behind a shelf), whose dark capture receivers on the wall above see through its mouth."""
     out = np.zeros(len(points_local), bool)
     if not len(points_local):
         return out
     for axis in range(3):
-        both = np.ones(len(points_local), bool)
+        width = np.zeros(len(points_local))
         for sign in (1.0, -1.0):
             d = np.broadcast_to(sign * rotation[:, axis], points_local.shape)
-            both &= caster.trace(points_local, d, t_min=eps, t_max=limit, any_hit=True).hit
-        out |= both
+            hits = caster.trace(points_local, d, t_min=eps, t_max=limit)
+            width += np.where(hits.hit, hits.t, np.inf)
+        out |= width < limit
     return out
 
 

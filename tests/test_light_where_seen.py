@@ -293,15 +293,12 @@ def test_auto_finds_a_room_with_a_window_in_a_wide_yard(gpu, window):
     assert any(s["name"] == "auto" for s in specs)   # the ground outside keeps the outdoor lattice
 
 
-def test_a_probe_in_the_slot_behind_a_shelf_is_not_captured(monkeypatch):
-    """With the narrow-gap rule on (placement.NARROW_GAP, off by default: measured, see its
-    note), a lattice point in the 4 cm slot between a closed room's wall and a shelf's back
-    (cells 0.5 m, surfaces 2 cm off on both sides along x) is invalid (reason in_narrow_gap);
+def test_a_probe_in_the_slot_behind_a_shelf_is_not_captured():
+    """A lattice point in the 4 cm slot between a closed room's wall and a shelf's back (cells
+    0.5 m: the slot is under NARROW_GAP x 0.5 m = 4.5 cm) is invalid (reason in_narrow_gap);
     the same lattice's points in the open room stay captured (old code: valid)."""
     pytest.importorskip("embreex")
     from renderer import placement
-
-    monkeypatch.setattr(placement, "NARROW_GAP", 0.1)
     from renderer.raycast import EmbreeRayCaster
     from renderer.settings import BakeSettings
     from renderer.volumes import parse_volumes
