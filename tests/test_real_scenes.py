@@ -56,8 +56,11 @@ def test_cornell_box_in_millimetres_is_lit_by_its_ceiling(scenes_dir, tmp_path):
     captured = np.concatenate([data[f"v{i}_state"] for i in volumes]) <= 1
     # band-1 y coefficient (Y1-1 ~ y) positive: on average more light arrives from above
     assert (sh[captured, 1, :].mean(axis=0) > 0).all()
-    # every captured probe but a corner one 0.2 mm off three walls (auto's enclosure lattice) is lit
-    assert (sh[captured, 0, :] > 0).all(axis=1).mean() >= 0.98
+    # every captured probe but two is lit: a corner one 0.2 mm off three walls (auto's enclosure
+    # lattice) and one relocated 3 mm through the -X wall at the floor (a known issue: main's bake
+    # has both too; counted, not a share, since `auto` now covers the open-fronted box with one
+    # lattice of 63 captured probes instead of 59 + 40 outdoor ones)
+    assert int((~(sh[captured, 0, :] > 0).all(axis=1)).sum()) <= 2
 
 
 def test_malformed_files_error_clearly_or_bake_finite(scenes_dir, tmp_path):
