@@ -69,11 +69,12 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport3+capture4+sky2"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport4+capture4+sky2"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
 # light per texel, buried points dilated, cut fallbacks (issue 16); sky2: an image sky's guided cache
-# rays in open cells cut to a quarter (issue 11)
+# rays in open cells cut to a quarter (issue 11); transport4: the cache spacing
+# from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -200,6 +201,24 @@ def _bake_to_target(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, ou
     return stats
 
 
+FOCUS_MARGIN = 0.5   # x the volumes' box extent, added on each side: the region whose size sets the cache spacing
+
+
+def probe_focus_diagonal(vols: list, bounds: np.ndarray) -> float:
+    """The diagonal of the region the probes see up close: the world box around every volume,
+    grown by FOCUS_MARGIN of its extent on each side and clipped to the scene's bounds (2, 3).
+    The surface cache's spacing is this / cache_density (not the whole scene's diagonal), so a
+    room with a window onto a 30 m ground gets the room's resolution, not the ground's."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for v in vols:
+        reach = np.abs(v.rotation) @ v.half_extents
+        lo, hi = np.minimum(lo, v.center - reach), np.maximum(hi, v.center + reach)
+    grow = FOCUS_MARGIN * (hi - lo)
+    lo = np.maximum(lo - grow, bounds[0])
+    hi = np.minimum(hi + grow, bounds[1])
+    return float(np.linalg.norm(np.maximum(hi - lo, 0.0)))
+
+
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
              settings: dict | None, cameras: list[dict] | None, stages: _Stages,
              asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None) -> dict:
@@ -256,7 +275,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             cache = reuse.cache
             refresh_cache_emission(scene, tris_local, cache)   # emission strengths may have changed
         else:
-            cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
+            cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps,
+                                        focus_diagonal=probe_focus_diagonal(vols, bounds))
         # the cache's real size is known now: estimate the peak before the gather allocates
         memory = estimate_bake_memory(scene.triangle_count, sum(len(p.grid_positions) for p in plans), s,
                                       len(cameras or []), cache.size)

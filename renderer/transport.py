@@ -272,7 +272,8 @@ class _Layout:
 
 
 def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.ndarray, double: np.ndarray,
-            emissive: np.ndarray, spacing: float, max_level: int, buried: np.ndarray | None = None) -> _Layout:
+            emissive: np.ndarray, spacing: float, max_level: int, buried: np.ndarray | None = None,
+            warn_spacing: float | None = None) -> _Layout:
     """Points spent by area: a triangle at least `_CLUSTER_EDGE` spacings long keeps its own
     lattice (about area / spacing^2 points); smaller ones, which would each own a point however
     little area they hold, share: their sides are grouped into world-space cells of one spacing,
@@ -290,7 +291,8 @@ def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.n
     by_area = np.ceil(_AREA_LEVEL * np.sqrt(2.0 * _LATTICE_DENSITY * areas) / spacing)  # k^2 / 2 points
     raw = np.where(edge < 0.5 * spacing, 0, np.minimum(np.ceil(edge / spacing), np.maximum(by_area, 1)))
     raw = raw.astype(np.int64)
-    capped = int((raw > max_level).sum())
+    # capped: the triangles whose capped lattice is coarser than warn_spacing (default: spacing)
+    capped = int(((raw > max_level) & (np.ceil(edge / (warn_spacing or spacing)) > max_level)).sum())
     level = np.minimum(raw, max_level)
     level[degenerate | small] = 0
     owns = ~small & ~degenerate
@@ -326,11 +328,16 @@ def _layout(tris: np.ndarray, normals: np.ndarray, areas: np.ndarray, edge: np.n
 
 
 def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: BakeSettings,
-                        diagonal: float, caster: RayCaster | None = None, eps: float = 0.0) -> SurfaceCache:
+                        diagonal: float, caster: RayCaster | None = None, eps: float = 0.0,
+                        focus_diagonal: float | None = None) -> SurfaceCache:
     """Lay out the cache on every reflecting or emitting triangle side: lattices on triangles
     of at least `_CLUSTER_EDGE` spacings, shared cluster points on the smaller ones (see
-    `_layout`). If the points needed exceed `cache_max_points` the spacing grows until they fit,
-    and the cache's stats carry a warning that says so."""
+    `_layout`). The spacing is min(diagonal, focus_diagonal) / cache_density: focus_diagonal
+    is the size of the region the probes see up close (renderer.bake.probe_focus_diagonal).
+    If the points needed exceed `cache_max_points` the spacing grows until they fit,
+    and the cache's stats carry a warning that says so. Triangles longer than cache_max_level
+    steps keep that many (a far ground); the warning names those whose lattice is coarser than
+    the whole scene's diagonal / cache_density."""
     tris = triangles_local
     t_count = len(tris)
     areas = scene.triangle_areas
@@ -339,14 +346,16 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     emissive_mats = np.array([float(np.max(m.emissive)) > 0 for m in scene.materials], bool)
     emissive = emissive_mats[scene.material_index] if t_count else np.zeros(0, bool)
     edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1) if t_count else np.zeros(0)
-    wanted = diagonal / settings.cache_density
+    scene_spacing = diagonal / settings.cache_density
+    wanted = min(diagonal, focus_diagonal or diagonal) / settings.cache_density
     spacing = wanted
     buried = _buried_sides(tris, normals, areas, double, emissive, caster, eps, settings.seed,
                            min_area=_DEGENERATE_AREA * wanted * wanted) if caster is not None and t_count else None
     needed = None
     warnings: list[dict] = []
     while True:
-        lay = _layout(tris, normals, areas, edge, double, emissive, spacing, settings.cache_max_level, buried)
+        lay = _layout(tris, normals, areas, edge, double, emissive, spacing, settings.cache_max_level, buried,
+                      max(spacing, scene_spacing))
         if needed is None:
             needed = lay.total
         if lay.total <= settings.cache_max_points or spacing > diagonal:
