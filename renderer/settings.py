@@ -93,7 +93,7 @@ class BakeSettings(BaseModel):
     # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
     environment: dict | None = Field(None, description="the sky: {color: [r, g, b]}, {image: NAME, intensity, rotation_deg} or {from_scene: true}")  # noqa: E501
-    sky_probe_strata: Int = Field(2048, ge=64, le=65_536, description="sky strata per probe (one ray each, edges refined)")  # noqa: E501
+    sky_probe_strata: Int = Field(4096, ge=64, le=65_536, description="sky strata per probe (one ray each, edges refined)")  # noqa: E501
     sky_cache: Literal["gather", "strata"] = Field("gather", description="cache sky: the gather's escaping rays, or strata")  # noqa: E501
     sky_cache_rays: Int = Field(0, ge=0, le=4096, description="sky_cache gather: extra any-hit cosine rays per cache point (pooled)")  # noqa: E501
     sky_guide_rays: Int = Field(32, ge=0, le=4096, description="sky_cache gather: guided any-hit rays per cache point towards the sky its neighbours saw (0: none)")  # noqa: E501

@@ -324,3 +324,34 @@ def test_buried_points_take_their_visible_neighbours_light(gpu):
     sealed = (cache.valid[idx] == 0).all(axis=1)
     assert sealed.sum() > 20
     np.testing.assert_allclose((dilated[idx[sealed], 0] * w[sealed]).sum(axis=1), 1.0)
+
+
+def test_cache_spacing_follows_the_probes_region_not_a_far_ground(tmp_path):
+    """The window room's 30 m ground made the cache spacing 42 m / 64 = 0.66 m, six points
+    across the room the probes see (bench.sky: 1.7% bounced probe error under a constant sky,
+    0.97% at the room's spacing). The spacing comes from the volumes' box grown by half its
+    extent, clipped to the scene: the room, 0.15 m; a volume over the whole scene keeps the
+    scene's spacing; the ground's capped lattice is no coarser than the scene spacing: no warning."""
+    from renderer.bake import probe_focus_diagonal
+    from renderer.volumes import parse_volumes
+
+    scene = scenes.window_room(ground=True)
+    bounds = scene.bounds
+    diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
+    room = [{"min": [0.35, 0.35, 0.35], "max": [3.65, 2.65, 3.65], "resolution": [2, 2, 2]}]
+    focus = probe_focus_diagonal(parse_volumes(room, bounds), bounds)
+    lo, hi = np.array([-1.3, -0.02, -1.3]), np.array([5.3, 3.0, 5.3])
+    assert focus == pytest.approx(float(np.linalg.norm(hi - lo)))
+    whole = [{"min": bounds[0].tolist(), "max": bounds[1].tolist(), "resolution": [2, 2, 2]}]
+    assert probe_focus_diagonal(parse_volumes(whole, bounds), bounds) == pytest.approx(diagonal)
+    stats = bake_scene(scene, room, tmp_path / "a", preset="draft",
+                       settings={"environment": {"color": [1.0, 1.0, 1.0]}})
+    assert stats["surface_cache"]["spacing"] == pytest.approx(focus / 24.0)   # draft: cache_density 24
+    assert not [w for w in stats["warnings"] if w.get("setting") == "cache_max_level"]
+    s = BakeSettings.from_preset("draft")
+    tris = scene.triangles - (bounds[0] + bounds[1]) / 2
+    old = build_surface_cache(scene, tris, s, diagonal)
+    new = build_surface_cache(scene, tris, s, diagonal, focus_diagonal=focus)
+    assert new.spacing == pytest.approx(old.spacing * focus / diagonal)
+    room_points = lambda c: int((np.abs(c.position[:, 1] + (bounds[0][1] + bounds[1][1]) / 2) > 0.01).sum())  # noqa: E731
+    assert room_points(new) > 5 * room_points(old)   # the room (0.15 m vs 0.66 m at default); the ground capped
