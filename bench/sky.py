@@ -14,7 +14,7 @@ bilinear lookup is ours):
   to a .hdr file and read back, as a user's image would be): sh_rel_err of the probes at the
   default preset against 2^20-ray reference SH, split into the directly seen sky (v0_sky_sh
   against Mitsuba at max_depth 1) and the rest (bounced light); variants that show what the
-  rest is made of (sky_guide_rays 0, more sky or gather rays, a finer cache, a finer cube);
+  rest is made of (sky_guide_rays 0, more sky or gather rays, another seed, a finer cache, a finer cube);
   receiver irradiance (bench/receivers.py's receivers, 2 mm off the room's surfaces, one set
   per sky shared by its cases) against path-traced irradiance, beside the L2 floor, on
   lattices that cover the room (4 x 3 x 4 and 8 x 6 x 8, as bench/receivers.py's rooms), and
@@ -327,14 +327,18 @@ def run(quick: bool) -> dict:
                                 preset, room_gt_rays, asset_dir=hdr_path.parent,
                                 extra={"sky_guide_rays": 0}))
         # what the remaining probe error is made of: the cache's sky noise (guided or not, more rays,
-        # strata), bounce noise, the cache's spacing across the sky-lit patch, the cube's resolution
+        # strata), bounce noise, another seed, the cache's spacing (the room's, from the probes' focus
+        # region: renderer.bake.probe_focus_diagonal), the cube's resolution (the bounced part's floor)
         for label, extra in (("sky_guide_rays 0", {"sky_guide_rays": 0}),
                              ("sky_cache_rays 192", {"sky_cache_rays": 192}),
                              ("gather_rays 256", {"gather_rays": 256}),
                              ("sky_cache strata 2048", {"sky_cache": "strata", "sky_cache_strata": 2048}),
                              ("sky_probe_strata 8192", {"sky_probe_strata": 8192}),
-                             ("cache_density 256", {"cache_density": 256}),
-                             ("cache_density 256, cube_resolution 64", {"cache_density": 256, "cube_resolution": 64})):
+                             ("sky_probe_strata 2048", {"sky_probe_strata": 2048}),
+                             ("seed 1", {"seed": 1}),
+                             ("cache_density 128", {"cache_density": 128}),
+                             ("cube_resolution 48", {"cube_resolution": 48}),
+                             ("cube_resolution 64", {"cube_resolution": 64})):
             rows.append(window_room(f"window room, constant sky, {label}", {"color": SKY_COLOR},
                                     constant, work, preset, room_gt_rays, extra=extra))
         # receivers: what a player sees, on lattices over the whole room (one receiver set per sky)
