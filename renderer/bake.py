@@ -201,19 +201,19 @@ def _bake_to_target(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, ou
     return stats
 
 
-FOCUS_MARGIN = 0.5   # x the volumes' box extent, added on each side: the region whose size sets the cache spacing
+FOCUS_MARGIN = 0.5   # x the volumes' box's largest extent, added on each side: the region that sets the cache spacing
 
 
 def probe_focus_diagonal(vols: list, bounds: np.ndarray) -> float:
     """The diagonal of the region the probes see up close: the world box around every volume,
-    grown by FOCUS_MARGIN of its extent on each side and clipped to the scene's bounds (2, 3).
+    grown by FOCUS_MARGIN of its largest extent on each side and clipped to the scene's bounds (2, 3).
     The surface cache's spacing is this / cache_density (not the whole scene's diagonal), so a
     room with a window onto a 30 m ground gets the room's resolution, not the ground's."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for v in vols:
         reach = np.abs(v.rotation) @ v.half_extents
         lo, hi = np.minimum(lo, v.center - reach), np.maximum(hi, v.center + reach)
-    grow = FOCUS_MARGIN * (hi - lo)
+    grow = FOCUS_MARGIN * float((hi - lo).max())   # the same on every axis (a flat volume sees the room)
     lo = np.maximum(lo - grow, bounds[0])
     hi = np.minimum(hi + grow, bounds[1])
     return float(np.linalg.norm(np.maximum(hi - lo, 0.0)))

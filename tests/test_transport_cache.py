@@ -329,7 +329,7 @@ def test_buried_points_take_their_visible_neighbours_light(gpu):
 def test_cache_spacing_follows_the_probes_region_not_a_far_ground(tmp_path):
     """The window room's 30 m ground made the cache spacing 42 m / 64 = 0.66 m, six points
     across the room the probes see (bench.sky: 1.7% bounced probe error under a constant sky,
-    0.97% at the room's spacing). The spacing comes from the volumes' box grown by half its
+    0.97% at the room's spacing). The spacing comes from the volumes' box grown by half its largest
     extent, clipped to the scene: the room, 0.15 m; a volume over the whole scene keeps the
     scene's spacing; the ground's capped lattice is no coarser than the scene spacing: no warning."""
     from renderer.bake import probe_focus_diagonal
@@ -344,6 +344,10 @@ def test_cache_spacing_follows_the_probes_region_not_a_far_ground(tmp_path):
     assert focus == pytest.approx(float(np.linalg.norm(hi - lo)))
     whole = [{"min": bounds[0].tolist(), "max": bounds[1].tolist(), "resolution": [2, 2, 2]}]
     assert probe_focus_diagonal(parse_volumes(whole, bounds), bounds) == pytest.approx(diagonal)
+    flat = [{"min": [0.35, 0.5, 0.35], "max": [3.65, 0.5001, 3.65], "resolution": [2, 2, 2]}]   # a floor-level sheet
+    flat_hi = np.array([5.3, 0.5001 + 1.65, 5.3])   # grown by half its largest extent on every axis
+    flat_diagonal = probe_focus_diagonal(parse_volumes(flat, bounds), bounds)
+    assert flat_diagonal == pytest.approx(float(np.linalg.norm(flat_hi - lo)))
     stats = bake_scene(scene, room, tmp_path / "a", preset="draft",
                        settings={"environment": {"color": [1.0, 1.0, 1.0]}})
     assert stats["surface_cache"]["spacing"] == pytest.approx(focus / 24.0)   # draft: cache_density 24
