@@ -46,18 +46,28 @@ def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
     """Interpolation at barycentrics (u, v) : (N,) on triangles of `level` : (N,) ->
     local vertex indices (N, 3) int64 and weights (N, 3) float64 (sum 1, non-negative)."""
     k, i, j, fs, ft, upper = _lattice_cell(level, u, v)
-    # lower sub-triangle (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j)
-    a_i, a_j = np.where(upper, i + 1, i), np.where(upper, j + 1, j)
-    b_i, b_j = np.where(upper, i, i + 1), np.where(upper, j + 1, j)
-    c_i, c_j = np.where(upper, i + 1, i), np.where(upper, j, j + 1)
-    idx = np.stack([lattice_index(k, a_i, a_j), lattice_index(k, b_i, b_j), lattice_index(k, c_i, c_j)], axis=1)
-    w = np.where(upper[:, None], np.stack([fs + ft - 1.0, 1.0 - fs, 1.0 - ft], axis=1),
-                 np.stack([1.0 - fs - ft, fs, ft], axis=1))
-    w = np.clip(w, 0.0, None)
-    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    # lower sub-triangle (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j): vertices a and b
+    # share row j + up, a and c column i + up
+    up = upper.astype(np.int64)
+    ja, jc = j + up, j + 1 - up
+    row_a = ja * (k + 1) - (ja * (ja - 1)) // 2     # lattice_index(k, 0, row)
+    row_c = jc * (k + 1) - (jc * (jc - 1)) // 2
+    ia = i + up
+    idx = np.empty((len(k), 3), np.int64)
+    idx[:, 0] = row_a + ia
+    idx[:, 1] = row_a + (i + 1 - up)
+    idx[:, 2] = row_c + ia
+    w = np.empty((len(k), 3))
+    w[:, 0] = np.where(upper, fs + ft - 1.0, 1.0 - fs - ft)
+    w[:, 1] = np.where(upper, 1.0 - fs, fs)
+    w[:, 2] = np.where(upper, 1.0 - ft, ft)
+    np.maximum(w, 0.0, out=w)
+    total = w[:, 0] + w[:, 1] + w[:, 2]
+    w /= np.maximum(total, 1e-300)[:, None]
     flat = k == 0
-    idx[flat] = 0
-    w[flat] = np.array([1.0, 0.0, 0.0])
+    if flat.any():
+        idx[flat] = 0
+        w[flat] = np.array([1.0, 0.0, 0.0])
     return idx, w
 
 

@@ -139,6 +139,7 @@ class SurfaceCache:
     # (P, 6) int: bit v set when cell vertex v lies on that plane's + side, bit 3 + v when within CUT_NEAR of it
     cut_mask: np.ndarray | None = None
     dilation: sp.csr_matrix | None = None  # (M, M) `buried_dilation`, set by gather_matrix
+    cut_active: np.ndarray | None = None   # (P, 6) bool: the slot holds a cut (derived from cut_plane, on first use)
 
     def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
         """values (M, C) at the cache points with each cluster point's row replaced by the
@@ -184,18 +185,31 @@ class SurfaceCache:
         return idx, w
 
     def _apply_cuts(self, tri, side, u, v, position, w):
+        assert self.cut_offset is not None and self.cut_plane is not None and self.cut_mask is not None
         off = self.cut_offset[tri, side]
         rows = np.nonzero(off >= 0)[0]
         if not len(rows):
             return w
+        if self.cut_active is None or len(self.cut_active) != len(self.cut_plane):
+            self.cut_active = np.abs(self.cut_plane[:, :, :3]).sum(axis=2) > 0     # (P, 6) the slot holds a cut
         cell = off[rows] + lattice_cells(self.tri_level[tri[rows]], u[rows], v[rows])
         plane = self.cut_plane[cell]                                  # (R, 6, 4) one per cut
         mask = self.cut_mask[cell]                                    # (R, 6)
-        active = np.abs(plane[:, :, :3]).sum(axis=2) > 0              # (R, 6)
-        hit_side = (np.einsum("rej,rj->re", plane[:, :, :3], position[rows]) + plane[:, :, 3]) > 0
-        vertex_side = ((mask[:, :, None] >> np.arange(3)[None, None]) & 1).astype(bool)   # (R, edge, vertex)
-        same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
-        kept = w[rows] * same.all(axis=1)
+        active = self.cut_active[cell]                                # (R, 6)
+        p = position[rows]
+        hit_side = (plane[:, :, 0] * p[:, 0, None] + plane[:, :, 1] * p[:, 1, None] + plane[:, :, 2] * p[:, 2, None]
+                    + plane[:, :, 3]) > 0                             # (R, 6)
+        # 3-bit sets over the cell's vertices, per cut: bit v set when vertex v is on the hit's side
+        # (an empty slot: every vertex), then intersected over the cuts
+        hit_bits = np.where(hit_side, 7, 0)
+        agree = np.where(active, ~(mask ^ hit_bits) & 7, 7)
+        vertex_bits = (1 << np.arange(3))[None, :]
+
+        def keep_weights(bits_per_cut: np.ndarray, sel) -> np.ndarray:
+            bits = np.bitwise_and.reduce(bits_per_cut, axis=1)        # (R,)
+            return w[rows[sel]] * ((bits[:, None] & vertex_bits) != 0)
+
+        kept = keep_weights(agree, slice(None))
         total = kept.sum(axis=1, keepdims=True)
         # no vertex on the hit's side of every cut (1.5% of the texels a probe sees in Sponza went
         # black): first only the cuts the hit lies in front of count (a visible hit behind a cutting
@@ -203,10 +217,12 @@ class SurfaceCache:
         # block's side across the floor beside it), then a vertex within CUT_NEAR spacings of a
         # plane counts on both of its sides (a curved or small cutting surface's plane passes next
         # to vertices on the hit's side of the real surface: Sponza's arches)
-        near = ((mask[:, :, None] >> (3 + np.arange(3))[None, None]) & 1).astype(bool)
-        for loose in ((same | ~hit_side[:, :, None]).all(axis=1), (same | near).all(axis=1)):
-            none = total[:, 0] <= 0
-            kept[none] = (w[rows] * loose)[none]
+        near_bits = np.where(active, (mask >> 3) & 7, 0)
+        for loose in (lambda s: agree[s] | np.where(hit_side[s], 0, 7), lambda s: agree[s] | near_bits[s]):
+            none = np.nonzero(total[:, 0] <= 0)[0]
+            if not len(none):
+                break
+            kept[none] = keep_weights(loose(none), none)
             total[none] = kept[none].sum(axis=1, keepdims=True)
         out = w.copy()
         # still none (a sliver of a cell in a room's corner): black
@@ -709,18 +725,16 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
     tri = emitters.triangles[pair_emitter]                                      # (n, 3, 3)
     # rotate the sample set per pair (cyclic shift of barycentrics) to decorrelate neighbours
     shift = (pair_point.astype(np.int64) * 2654435761 + pair_emitter.astype(np.int64) * 40503 + seed) % 3
-    targets = np.einsum("sk,nkj->nsj", bary, tri)
-    targets = np.where((shift == 1)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [1, 2, 0]], tri), targets)
-    targets = np.where((shift == 2)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [2, 0, 1]], tri), targets)
+    rotated = np.stack([bary, bary[:, [1, 2, 0]], bary[:, [2, 0, 1]]])          # (3, S, 3)
     origin = points[pair_point]                                             # (n, 3)
-    delta = targets - origin[:, None, :]
-    dist = np.linalg.norm(delta, axis=2)
+    delta = np.matmul(rotated[shift], tri) - origin[:, None, :]             # (n, S, 3) target - origin
+    dist = np.sqrt(np.square(delta).sum(axis=2))
     dirs = delta / np.maximum(dist[..., None], 1e-30)
-    n_e = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n_e = np.cross(emitters.triangles[:, 1] - emitters.triangles[:, 0], emitters.triangles[:, 2] - emitters.triangles[:, 0])
     n_e /= np.maximum(np.linalg.norm(n_e, axis=1, keepdims=True), 1e-300)
-    w = np.abs(np.einsum("nsj,nj->ns", dirs, n_e)) / np.maximum(dist, 1e-30) ** 2
+    w = np.abs(np.matmul(dirs, n_e[pair_emitter, :, None])[..., 0]) / np.maximum(dist, 1e-30) ** 2
     if weights_normal is not None:
-        w *= np.maximum(np.einsum("nsj,nj->ns", dirs, weights_normal[pair_point]), 0.0)
+        w *= np.maximum(np.matmul(dirs, weights_normal[pair_point, :, None])[..., 0], 0.0)
     t_max = dist * (1.0 - 1e-4) - eps
     # Adaptive: a first quarter of the (stratified, shuffled) samples; pairs on which they all
     # agree (fully visible or fully blocked: most pairs) stop there, the rest trace them all.
@@ -754,6 +768,22 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         return irradiance, {"emitter_pairs": 0}
     origins = cache.position + cache.normal * eps
     chunk = max(1, budget_rays // max(samples, 1) // 4)
+    # pairs (point, emitter) of every emitter are traced together, `chunk` at a time (a pair's shadow
+    # rays depend on its own indices only); each point sums its emitters in index order
+    pending: list[tuple[np.ndarray, int, np.ndarray]] = []
+    held = 0
+
+    def flush() -> None:
+        rows = np.concatenate([r for r, _, _ in pending])
+        js = np.concatenate([np.full(len(r), j) for r, j, _ in pending])
+        e_geo = np.concatenate([e for _, _, e in pending])
+        pending.clear()
+        for start in range(0, len(rows), chunk):
+            checkpoint()
+            r, j = rows[start:start + chunk], js[start:start + chunk]
+            vis = emitter_visibility(caster, origins, cache.normal, emitters, r, j, samples, seed, eps)
+            np.add.at(irradiance, r, (e_geo[start:start + chunk] * vis)[:, None] * emitters.radiance[j])
+
     for j in range(emitters.count):
         tri = emitters.triangles[j]
         n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
@@ -763,16 +793,17 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         rows = np.nonzero(facing)[0]
         if not len(rows):
             continue
+        checkpoint()
         e_geo = lambert_polygon_irradiance(tri[None] - cache.position[rows, None, :], cache.normal[rows])
         lit = e_geo > 0
-        rows, e_geo = rows[lit], e_geo[lit]
-        for start in range(0, len(rows), chunk):
-            checkpoint()
-            r = rows[start:start + chunk]
-            vis = emitter_visibility(caster, origins, cache.normal, emitters, r, np.full(len(r), j),
-                                     samples, seed, eps)
-            irradiance[r] += (e_geo[start:start + chunk] * vis)[:, None] * emitters.radiance[j]
-        pairs += len(rows)
+        pending.append((rows[lit], j, e_geo[lit]))
+        held += int(lit.sum())
+        pairs += int(lit.sum())
+        if held >= chunk:
+            flush()
+            held = 0
+    if pending:
+        flush()
     return irradiance, {"emitter_pairs": int(pairs)}
 
 
