@@ -383,8 +383,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         kept_hits = reuse.capture_hits if reuse is not None and reuse.capture_method == capture_method else None
         if kept_hits is not None and [len(h) for h in kept_hits] != [int(p.captured.sum()) for p in plans]:
             kept_hits = None
-        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh
-        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, s.batch_probes,
+        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh.
+        # The atlas holds the largest batch the loop below draws, not batch_probes when fewer probes
+        # are captured (27 probes in a 128-probe atlas cleared, read back and projected 4.7x the texels)
+        atlas_batch = max(1, min(s.batch_probes, max(int(p.captured.sum()) for p in plans)))
+        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, atlas_batch,
                                      s.depth_resolution, depth_far, np.zeros(3), caster,
                                      reshade=kept_hits is not None)
         # the GPU's in-shader trace leaves no hit records on the CPU: its relight traces again

@@ -8,6 +8,8 @@ the whole triangle (at its centroid). `shaders/include/surface_cache.glsl` is th
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 
@@ -22,11 +24,15 @@ def lattice_index(level, i, j):
     return j * (level + 1) - (j * (j - 1)) // 2 + i
 
 
+@lru_cache(maxsize=256)
 def lattice_barycentrics(level: int) -> np.ndarray:
-    """(n, 2) float64 (u, v) of a level's vertices in local-index order."""
+    """(n, 2) float64 (u, v) of a level's vertices in local-index order (read-only: cached per level)."""
     if level == 0:
-        return np.array([[1.0 / 3.0, 1.0 / 3.0]])
-    return np.array([(i / level, j / level) for j in range(level + 1) for i in range(level + 1 - j)])
+        out = np.array([[1.0 / 3.0, 1.0 / 3.0]])
+    else:
+        out = np.array([(i / level, j / level) for j in range(level + 1) for i in range(level + 1 - j)])
+    out.setflags(write=False)
+    return out
 
 
 def _lattice_cell(level: np.ndarray, u: np.ndarray, v: np.ndarray):
@@ -79,6 +85,7 @@ def lattice_cells(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     return np.where(k > 0, 2 * lattice_index(np.maximum(k - 1, 0), i, j) + upper, 0)
 
 
+@lru_cache(maxsize=256)
 def lattice_cell_vertices(level: int) -> np.ndarray:
     """(level (level + 1), 3) local vertex indices of every cell of a level >= 1 lattice, in
     `lattice_weights` order (lower (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j));
@@ -91,4 +98,5 @@ def lattice_cell_vertices(level: int) -> np.ndarray:
             out[c] = [lattice_index(k, i, j), lattice_index(k, i + 1, j), lattice_index(k, i, j + 1)]
             if i + j <= k - 2:
                 out[c + 1] = [lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1), lattice_index(k, i + 1, j)]
+    out.setflags(write=False)   # cached per level
     return out

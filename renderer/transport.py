@@ -232,7 +232,7 @@ class SurfaceCache:
 
 def renormalise_valid(idx: np.ndarray, w: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
     """Weights (N, 3) with invalid points' weight moved onto the valid ones of the same lookup."""
-    if valid is None or not len(idx):
+    if valid is None or not len(idx) or bool(valid.all()):   # nothing buried: the weights as they are
         return w
     wv = w * valid[idx]
     total = wv.sum(axis=1, keepdims=True)
@@ -940,6 +940,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
     cache.dilation = dilation = buried_dilation(cache)
+    buried_any = not bool(cache.valid.all())   # else the dilation is the identity
     blocks = []
     for k, (start, stop, point, idx, w, scale) in enumerate(records):
         checkpoint()
@@ -951,7 +952,8 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         block.sum_duplicates()
         # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
         # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead
-        block = (block @ dilation).astype(np.float32).tocsr()
+        if buried_any:
+            block = (block @ dilation).astype(np.float32).tocsr()
         blocks.append(block)
         records[k] = None
     matrix = sp.vstack(blocks, format="csr", dtype=np.float32) if blocks else sp.csr_matrix((m, m), dtype=np.float32)
@@ -1001,6 +1003,8 @@ def buried_dilation(cache: SurfaceCache) -> sp.csr_matrix:
     if cache.valid is None or not m:
         return sp.identity(m, format="csr", dtype=np.float64)
     defined = cache.valid > 0
+    if defined.all():
+        return sp.identity(m, format="csr", dtype=np.float64)
     adj = lattice_neighbours(cache)
     dil = sp.diags(defined.astype(np.float64), format="csr")
     while True:
