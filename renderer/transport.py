@@ -727,33 +727,47 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
     shift = (pair_point.astype(np.int64) * 2654435761 + pair_emitter.astype(np.int64) * 40503 + seed) % 3
     rotated = np.stack([bary, bary[:, [1, 2, 0]], bary[:, [2, 0, 1]]])          # (3, S, 3)
     origin = points[pair_point]                                             # (n, 3)
-    delta = np.matmul(rotated[shift], tri) - origin[:, None, :]             # (n, S, 3) target - origin
-    dist = np.sqrt(np.square(delta).sum(axis=2))
-    dirs = delta / np.maximum(dist[..., None], 1e-30)
     n_e = np.cross(emitters.triangles[:, 1] - emitters.triangles[:, 0], emitters.triangles[:, 2] - emitters.triangles[:, 0])
     n_e /= np.maximum(np.linalg.norm(n_e, axis=1, keepdims=True), 1e-300)
-    w = np.abs(np.matmul(dirs, n_e[pair_emitter, :, None])[..., 0]) / np.maximum(dist, 1e-30) ** 2
-    if weights_normal is not None:
-        w *= np.maximum(np.matmul(dirs, weights_normal[pair_point, :, None])[..., 0], 0.0)
-    t_max = dist * (1.0 - 1e-4) - eps
+
+    def rays(rows: np.ndarray | slice, cols: slice) -> tuple[np.ndarray, np.ndarray]:
+        """Unit directions (r, s, 3) and distances (r, s) to samples `cols` of pairs `rows`."""
+        delta = np.matmul(rotated[shift[rows]][:, cols], tri[rows]) - origin[rows, None, :]
+        dist = np.sqrt(np.square(delta).sum(axis=2))
+        return delta / np.maximum(dist[..., None], 1e-30), dist
+
+    def weights(rows: np.ndarray | slice, dirs: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        w = np.abs(np.matmul(dirs, n_e[pair_emitter[rows], :, None])[..., 0]) / np.maximum(dist, 1e-30) ** 2
+        if weights_normal is not None:
+            w *= np.maximum(np.matmul(dirs, weights_normal[pair_point[rows], :, None])[..., 0], 0.0)
+        return w
+
     # Adaptive: a first quarter of the (stratified, shuffled) samples; pairs on which they all
-    # agree (fully visible or fully blocked: most pairs) stop there, the rest trace them all.
+    # agree (fully visible or fully blocked: most pairs) stop there (their ratio estimate is exactly
+    # 1 or 0, so their other samples' weights are never formed), the rest trace them all.
     first = samples if samples <= 8 else max(4, samples // 4)
     n = len(pair_point)
-    hits = caster.trace(np.repeat(origin, first, axis=0), dirs[:, :first].reshape(-1, 3), t_min=eps,
-                        t_max=t_max[:, :first].reshape(-1), any_hit=True)
-    visible = np.zeros((n, samples), bool)
-    visible[:, :first] = (~hits.hit).reshape(n, first)
-    unanimous = visible[:, :first].all(axis=1) | ~visible[:, :first].any(axis=1)
+    dirs, dist = rays(slice(None), slice(0, first))
+    hits = caster.trace(np.repeat(origin, first, axis=0), dirs.reshape(-1, 3), t_min=eps,
+                        t_max=(dist * (1.0 - 1e-4) - eps).reshape(-1), any_hit=True)
+    seen = (~hits.hit).reshape(n, first)
+    unanimous = seen.all(axis=1) | ~seen.any(axis=1)
+    frac = seen[:, 0].astype(float)
     rest = np.nonzero(~unanimous)[0]
-    visible[unanimous, first:] = visible[unanimous, :1]
-    if len(rest) and first < samples:
-        more = caster.trace(np.repeat(origin[rest], samples - first, axis=0), dirs[rest, first:].reshape(-1, 3),
-                            t_min=eps, t_max=t_max[rest, first:].reshape(-1), any_hit=True)
-        visible[rest, first:] = (~more.hit).reshape(len(rest), samples - first)
-    total = w.sum(axis=1)
-    frac = np.divide((w * visible).sum(axis=1), total, out=visible.mean(axis=1).astype(float),
-                     where=total > 0)
+    if len(rest):
+        visible = np.zeros((len(rest), samples), bool)
+        visible[:, :first] = seen[rest]
+        w = np.zeros((len(rest), samples))
+        w[:, :first] = weights(rest, dirs[rest], dist[rest])
+        if first < samples:
+            more_dirs, more_dist = rays(rest, slice(first, samples))
+            more = caster.trace(np.repeat(origin[rest], samples - first, axis=0), more_dirs.reshape(-1, 3),
+                                t_min=eps, t_max=(more_dist * (1.0 - 1e-4) - eps).reshape(-1), any_hit=True)
+            visible[:, first:] = (~more.hit).reshape(len(rest), samples - first)
+            w[:, first:] = weights(rest, more_dirs, more_dist)
+        total = w.sum(axis=1)
+        frac[rest] = np.divide((w * visible).sum(axis=1), total, out=visible.mean(axis=1).astype(float),
+                               where=total > 0)
     return frac
 
 
