@@ -7,7 +7,9 @@ presets (and, in the full run, single-setting variations) baked with
 `renderer.bake.bake_scene` and timed whole; the Mitsuba reference at 4k..256k rays per
 probe, timed; both scored against the reference's ground truth (>= 1M rays per probe in
 the full run, fewer in --quick) on the SAME probe positions: the ones the bake wrote in
-`v0_positions`, valid and relocated probes only. Rows:
+`v0_positions`, valid and relocated probes only. Both methods are timed warm: probebake bakes on one
+GpuContext kept across bakes after an untimed warm-up bake (`load_bake_api`), the reference after an
+untimed JIT warm-up; each still pays its own scene build per scene. Rows:
 `scene, method, setting, seconds, sh_rel_err, irr_rel_rms, max_probe_err` (+ irr_true_rms,
 probes). Writes bench/results/{quick,full}.json and one time-vs-error chart per scene
 (bench/results/{quick,full}_<scene>.png).
@@ -64,7 +66,9 @@ class Mode:
         return "quick" if self.quick else "full"
 
 
-QUICK = Mode(True, 3, 1 << 19, 1 << 11, (1 << 12, 1 << 14, 1 << 16),
+# the quick sweep starts at 1k rays so that the reference's time at 2% SH error (the small scenes reach it
+# below 4k rays) is interpolated, not the 4k point's upper bound
+QUICK = Mode(True, 3, 1 << 19, 1 << 11, (1 << 10, 1 << 12, 1 << 14, 1 << 16),
              (("draft", {}), ("default", {})),  # "high" alone takes ~30 s on the Cornell room
              (("default", {}),))  # ~70 s for godot_occlusion_room (63k triangles) at 3^3 probes
 FULL = Mode(False, 4, 1 << 21, 1 << 12, (1 << 12, 1 << 14, 1 << 16, 1 << 18),
@@ -145,11 +149,29 @@ def build_cases(mode: Mode, only: set[str] | None) -> list[Case]:
 
 # --------------------------------------------------------------------------- probebake
 
-def load_bake_api():
-    """renderer.bake.bake_scene (imported only when probebake rows are wanted)."""
+def load_bake_api(warm: bool = True):
+    """renderer.bake.bake_scene (imported only when probebake rows are wanted). warm: as a service
+    worker bakes (service/worker.py): on one GpuContext kept across bakes (its compiled programs
+    cached), after one untimed warm-up bake of a 12-triangle box in this process (imports, the GL
+    driver's first context and its shader compiles), as the reference gets an untimed JIT warm-up.
+    Every cost a warm worker pays per bake stays timed: the bake's ray-caster build, its cache, its
+    GPU objects (made and released per bake), its files."""
     from renderer.bake import bake_scene
 
-    return bake_scene
+    if not warm:
+        return bake_scene
+    from renderer.gpu import GpuContext
+    from tests.scenes import furnace_box
+
+    gpu = GpuContext()
+    box = furnace_box(albedo=0.5)
+    with tempfile.TemporaryDirectory(prefix="probebake-bench-warmup-") as out:
+        bake_scene(box, [lattice_volume(box.bounds, (2, 2, 2))], out, preset="draft", gpu=gpu)
+
+    def warm_bake(*args, **kwargs):
+        return bake_scene(*args, gpu=gpu, **kwargs)
+
+    return warm_bake
 
 
 def run_bake(bake_scene, case: Case, preset: str, settings: dict) -> dict:
@@ -319,39 +341,47 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
                          "rays_per_probe": rays, "mrays_per_s": rays * len(pos) / seconds / 1e6})
     for row in rows:
         print("   " + format_row(row), flush=True)
-    summary.update(time_at_target(rows))
-    if "time_ratio_at_1pct" in summary:
-        print(f"   at sh_rel_err 1%: probebake {summary['probebake_seconds_at_1pct']:.2f} s, "
-              f"mitsuba {summary['mitsuba_seconds_at_1pct']:.2f} s (interpolated): "
-              f"ratio {summary['time_ratio_at_1pct']:.2f}", flush=True)
+    for target in TARGETS:
+        summary.update(time_at_target(rows, target))
+    for target in TARGETS:
+        pct = f"{target * 100:g}"
+        if f"time_ratio_at_{pct}pct" in summary:
+            print(f"   at sh_rel_err {pct}%: probebake {summary[f'probebake_seconds_at_{pct}pct']:.2f} s "
+                  f"({summary[f'probebake_setting_at_{pct}pct']}), mitsuba {summary[f'mitsuba_seconds_at_{pct}pct']:.2f}"
+                  f" s (interpolated): ratio {summary[f'time_ratio_at_{pct}pct']:.2f}", flush=True)
     return rows, summary
+
+
+TARGETS = (0.01, 0.02)   # sh_rel_err levels the summaries compare the methods' times at (issue 12: <= 2%)
 
 
 def time_at_target(rows: list[dict], target: float = 0.01) -> dict:
     """Seconds each method needs to reach sh_rel_err <= target: probebake's fastest setting that
-    does, the reference's by log-log interpolation between the sweep points around it."""
+    does, the reference's by log-log interpolation between the sweep points around it. Keys end
+    in `_at_<target in %>pct` (`time_ratio_at_1pct`, `time_ratio_at_2pct`)."""
     out: dict = {}
+    pct = f"{target * 100:g}"
     pb = [r for r in rows if r["method"] == "probebake" and r["sh_rel_err"] <= target]
     if pb:
         best = min(pb, key=lambda r: r["seconds"])
-        out["probebake_seconds_at_1pct"], out["probebake_setting_at_1pct"] = best["seconds"], best["setting"]
+        out[f"probebake_seconds_at_{pct}pct"], out[f"probebake_setting_at_{pct}pct"] = best["seconds"], best["setting"]
     mt = sorted((r["seconds"], r["sh_rel_err"]) for r in rows if r["method"] == "mitsuba")
     for (t0, e0), (t1, e1) in zip(mt[:-1], mt[1:], strict=True):
         if e0 > target >= e1 and e0 > 0 and e1 > 0:
             f = np.log(target / e0) / np.log(e1 / e0)
-            out["mitsuba_seconds_at_1pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
+            out[f"mitsuba_seconds_at_{pct}pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
             break
     else:
         if mt and mt[0][1] <= target:
-            out["mitsuba_seconds_at_1pct"] = mt[0][0]  # an upper bound: its cheapest point already does
+            out[f"mitsuba_seconds_at_{pct}pct"] = mt[0][0]  # an upper bound: its cheapest point already does
         elif len(mt) >= 2 and mt[-1][1] < mt[-2][1]:
             # beyond the sweep: extend the last segment's power law (marked as extrapolated)
             (t0, e0), (t1, e1) = mt[-2], mt[-1]
             f = np.log(target / e0) / np.log(e1 / e0)
-            out["mitsuba_seconds_at_1pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
-            out["mitsuba_at_1pct_extrapolated"] = True
-    if "probebake_seconds_at_1pct" in out and "mitsuba_seconds_at_1pct" in out:
-        out["time_ratio_at_1pct"] = out["probebake_seconds_at_1pct"] / out["mitsuba_seconds_at_1pct"]
+            out[f"mitsuba_seconds_at_{pct}pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
+            out[f"mitsuba_at_{pct}pct_extrapolated"] = True
+    if f"probebake_seconds_at_{pct}pct" in out and f"mitsuba_seconds_at_{pct}pct" in out:
+        out[f"time_ratio_at_{pct}pct"] = out[f"probebake_seconds_at_{pct}pct"] / out[f"mitsuba_seconds_at_{pct}pct"]
     return out
 
 
@@ -474,12 +504,14 @@ def main(argv: list[str] | None = None) -> int:
     }
     path = RESULTS / f"{mode.label}.json"
     path.write_text(json.dumps({**SOURCE, **out}, indent=1, default=_json_default))
-    print("\nscene: default sh_rel_err, time ratio probebake / mitsuba at 1%, reference Mrays/s")
+    print("\nscene: default sh_rel_err, time ratio probebake / mitsuba at 1% and 2%, reference Mrays/s")
     for name, summ in summaries.items():
         default = next((r for r in rows if r["scene"] == name and r["setting"] == "default"), None)
         speeds = [r["mrays_per_s"] for r in rows if r["scene"] == name and r["method"] == "mitsuba"]
         print(f"  {name}: {default['sh_rel_err']:.2e}" if default else f"  {name}: -", end="")
-        print(f", ratio {summ['time_ratio_at_1pct']:.2f}" if "time_ratio_at_1pct" in summ else ", ratio -", end="")
+        for pct in ("1", "2"):
+            key = f"time_ratio_at_{pct}pct"
+            print(f", ratio at {pct}% {summ[key]:.2f}" if key in summ else f", ratio at {pct}% -", end="")
         print(f", {max(speeds):.2f} Mrays/s" if speeds else "")
     print(f"\nwrote {path} and {len(charts)} charts in {total:.0f} s")
     return 0
