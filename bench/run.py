@@ -346,9 +346,9 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
     for target in TARGETS:
         pct = f"{target * 100:g}"
         if f"time_ratio_at_{pct}pct" in summary:
-            print(f"   at sh_rel_err {pct}%: probebake {summary[f'probebake_seconds_at_{pct}pct']:.2f} s "
-                  f"({summary[f'probebake_setting_at_{pct}pct']}), mitsuba {summary[f'mitsuba_seconds_at_{pct}pct']:.2f}"
-                  f" s (interpolated): ratio {summary[f'time_ratio_at_{pct}pct']:.2f}", flush=True)
+            pb, mt = summary[f"probebake_seconds_at_{pct}pct"], summary[f"mitsuba_seconds_at_{pct}pct"]
+            print(f"   at sh_rel_err {pct}%: probebake {pb:.2f} s ({summary[f'probebake_setting_at_{pct}pct']}), "
+                  f"mitsuba {mt:.2f} s (interpolated): ratio {summary[f'time_ratio_at_{pct}pct']:.2f}", flush=True)
     return rows, summary
 
 
@@ -364,8 +364,14 @@ def time_at_target(rows: list[dict], target: float = 0.01) -> dict:
     pb = [r for r in rows if r["method"] == "probebake" and r["sh_rel_err"] <= target]
     if pb:
         best = min(pb, key=lambda r: r["seconds"])
-        out[f"probebake_seconds_at_{pct}pct"], out[f"probebake_setting_at_{pct}pct"] = best["seconds"], best["setting"]
-    mt = sorted((r["seconds"], r["sh_rel_err"]) for r in rows if r["method"] == "mitsuba")
+        out[f"probebake_seconds_at_{pct}pct"] = best["seconds"]
+        out[f"probebake_setting_at_{pct}pct"] = best["setting"]
+    # the sweep in the order of its rays (its seconds on a shared CPU need not grow with them); a
+    # measured point that reaches the target bounds the interpolated time from above
+    sweep = [r for r in rows if r["method"] == "mitsuba"]
+    mt = [(r["seconds"], r["sh_rel_err"]) for r in sorted(sweep, key=lambda r: (r.get("rays_per_probe", 0),
+                                                                                  r["seconds"]))]
+    reached = [t for t, e in mt if e <= target]
     for (t0, e0), (t1, e1) in zip(mt[:-1], mt[1:], strict=True):
         if e0 > target >= e1 and e0 > 0 and e1 > 0:
             f = np.log(target / e0) / np.log(e1 / e0)
@@ -380,6 +386,10 @@ def time_at_target(rows: list[dict], target: float = 0.01) -> dict:
             f = np.log(target / e0) / np.log(e1 / e0)
             out[f"mitsuba_seconds_at_{pct}pct"] = float(np.exp(np.log(t0) + f * np.log(t1 / t0)))
             out[f"mitsuba_at_{pct}pct_extrapolated"] = True
+    key = f"mitsuba_seconds_at_{pct}pct"
+    if reached and (key not in out or min(reached) < out[key]):
+        out[key] = min(reached)
+        out.pop(f"mitsuba_at_{pct}pct_extrapolated", None)
     if f"probebake_seconds_at_{pct}pct" in out and f"mitsuba_seconds_at_{pct}pct" in out:
         out[f"time_ratio_at_{pct}pct"] = out[f"probebake_seconds_at_{pct}pct"] / out[f"mitsuba_seconds_at_{pct}pct"]
     return out

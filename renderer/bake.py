@@ -69,10 +69,11 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport3+capture4"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport3+capture5"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
-# light per texel, buried points dilated, cut fallbacks (issue 16)
+# light per texel, buried points dilated, cut fallbacks (issue 16); capture5: the atlas sized to the largest
+# batch (rasterised tiles elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12)
 
 ProgressFn = Callable[[float, str], None]
 

@@ -727,7 +727,8 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
     shift = (pair_point.astype(np.int64) * 2654435761 + pair_emitter.astype(np.int64) * 40503 + seed) % 3
     rotated = np.stack([bary, bary[:, [1, 2, 0]], bary[:, [2, 0, 1]]])          # (3, S, 3)
     origin = points[pair_point]                                             # (n, 3)
-    n_e = np.cross(emitters.triangles[:, 1] - emitters.triangles[:, 0], emitters.triangles[:, 2] - emitters.triangles[:, 0])
+    et = emitters.triangles
+    n_e = np.cross(et[:, 1] - et[:, 0], et[:, 2] - et[:, 0])
     n_e /= np.maximum(np.linalg.norm(n_e, axis=1, keepdims=True), 1e-300)
 
     def rays(rows: np.ndarray | slice, cols: slice) -> tuple[np.ndarray, np.ndarray]:

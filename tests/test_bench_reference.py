@@ -116,3 +116,18 @@ def test_time_at_target_interpolates_the_reference_sweep():
     assert out["probebake_setting_at_1pct"] == "default" and np.isclose(out["time_ratio_at_1pct"], 3 / 16)
     rows[1]["sh_rel_err"] = 0.005
     assert np.isclose(time_at_target(rows)["mitsuba_seconds_at_1pct"], 4.0 ** (2 / 3))
+
+
+def test_time_at_target_follows_the_rays_and_never_exceeds_a_point_that_reaches_it():
+    from bench.run import time_at_target
+
+    # a shared CPU: the 1k point took longer than the 4k one, which already reaches 2%
+    rows = [{"method": "mitsuba", "seconds": 0.48, "sh_rel_err": 0.021, "rays_per_probe": 1024},
+            {"method": "mitsuba", "seconds": 0.22, "sh_rel_err": 0.0096, "rays_per_probe": 4096},
+            {"method": "mitsuba", "seconds": 1.1, "sh_rel_err": 0.0045, "rays_per_probe": 16384},
+            {"method": "probebake", "seconds": 0.11, "sh_rel_err": 0.001, "setting": "draft"}]
+    out = time_at_target(rows, 0.02)
+    assert np.isclose(out["mitsuba_seconds_at_2pct"], 0.22) and np.isclose(out["time_ratio_at_2pct"], 0.5)
+    assert "mitsuba_seconds_at_1pct" not in out and "time_ratio_at_2pct" in out
+    out = time_at_target(rows, 0.005)   # between 4k and 16k, in the order of the rays
+    assert 0.22 < out["mitsuba_seconds_at_0.5pct"] < 1.1
