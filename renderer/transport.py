@@ -234,9 +234,16 @@ def renormalise_valid(idx: np.ndarray, w: np.ndarray, valid: np.ndarray | None) 
     """Weights (N, 3) with invalid points' weight moved onto the valid ones of the same lookup."""
     if valid is None or not len(idx) or bool(valid.all()):   # nothing buried: the weights as they are
         return w
-    wv = w * valid[idx]
+    vi = valid[idx]
+    rows = np.flatnonzero((vi < 1).any(axis=1))   # lookups with a buried point; the others stay as they are
+    if not len(rows):
+        return w
+    w_r = w[rows]
+    wv = w_r * vi[rows]
     total = wv.sum(axis=1, keepdims=True)
-    return np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w.sum(axis=1, keepdims=True), w)
+    out = w.copy()
+    out[rows] = np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w_r.sum(axis=1, keepdims=True), w_r)
+    return out
 
 
 def normal_buckets(normals: np.ndarray, sub: int = _BUCKET_SUB) -> np.ndarray:
@@ -961,18 +968,37 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         checkpoint()
         w = renormalise_valid(idx, w.astype(np.float64), cache.valid) * scale[point, None]
         keep = (w > 0).ravel()
-        # float32 weights (a ray's weight is 1/rays; rounding ~6e-8 of it): half the memory of float64
-        block = sp.csr_matrix((w.ravel()[keep].astype(np.float32), (np.repeat(point, 3)[keep], idx.ravel()[keep])),
-                              shape=(stop - start, m), dtype=np.float32)
-        block.sum_duplicates()
-        # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
-        # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead
+        data, row, col = w.ravel()[keep], np.repeat(point, 3)[keep], idx.ravel()[keep].astype(np.int64)
         if buried_any:
-            block = (block @ dilation).astype(np.float32).tocsr()
+            # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
+            # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead: the
+            # entries of buried columns are replaced by their rows of the dilation (block @ dilation,
+            # without multiplying the whole block)
+            data, row, col = _dilate_entries(data, row, col, cache.valid, dilation)
+        # float32 weights (a ray's weight is 1/rays; rounding ~6e-8 of it): half the memory of float64
+        block = sp.csr_matrix((data.astype(np.float32), (row, col)), shape=(stop - start, m), dtype=np.float32)
+        block.sum_duplicates()
         blocks.append(block)
         records[k] = None
     matrix = sp.vstack(blocks, format="csr", dtype=np.float32) if blocks else sp.csr_matrix((m, m), dtype=np.float32)
     return matrix, miss, traced_total
+
+
+def _dilate_entries(data: np.ndarray, row: np.ndarray, col: np.ndarray, valid: np.ndarray,
+                    dilation: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matrix entries (E,) as triplets -> the triplets of (that matrix) @ dilation: an entry in a
+    buried column c becomes one entry per stored value of the dilation's row c, the others stay."""
+    buried = valid[col] < 1
+    if not buried.any():
+        return data, row, col
+    sel = np.flatnonzero(buried)
+    c = col[sel]
+    first, count = dilation.indptr[c], np.diff(dilation.indptr)[c]
+    k = np.repeat(np.arange(len(sel)), count)
+    pos = np.repeat(first - np.concatenate([[0], np.cumsum(count)[:-1]]), count) + np.arange(int(count.sum()))
+    stay = ~buried
+    return (np.concatenate([data[stay], data[sel][k] * dilation.data[pos]]),
+            np.concatenate([row[stay], row[sel][k]]), np.concatenate([col[stay], dilation.indices[pos]]))
 
 
 def lattice_neighbours(cache: SurfaceCache) -> sp.csr_matrix:
