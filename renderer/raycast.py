@@ -157,16 +157,25 @@ class EmbreeRayCaster:
         """origins, directions : (N, 3); directions need not be unit (t is then in their units).
         ties: which of two coincident faces facing apart a closest hit reports (TIE_FRACTION)."""
         _check_ties(ties)
-        directions = np.asarray(directions, np.float64).reshape(-1, 3)
+        given = np.asarray(directions).reshape(-1, 3)
+        directions = given.astype(np.float64, copy=False)
         n = len(directions)
+        scalar_min, scalar_max = np.ndim(t_min) == 0, np.ndim(t_max) == 0
         t_min = np.broadcast_to(np.asarray(t_min, np.float64), (n,))
         t_max = np.broadcast_to(np.asarray(t_max, np.float64), (n,))
-        # Embree has no t_min here: start the rays t_min further along instead
-        start = (np.asarray(origins, np.float64).reshape(-1, 3) + directions * t_min[:, None]).astype(np.float32)
-        span = np.maximum(t_max - t_min, 0.0).astype(np.float32)
-        dirs32 = directions.astype(np.float32)
+        # Embree has no t_min here: start the rays t_min further along instead (float64, then float32)
+        start = np.asarray(origins, np.float64).reshape(-1, 3) + directions * (float(t_min[0]) if scalar_min and n
+                                                                              else t_min[:, None])
+        start = start.astype(np.float32)
+        if scalar_min and scalar_max and n:   # one span for every ray: formed once
+            span = np.full(n, np.float32(max(float(t_max[0]) - float(t_min[0]), 0.0)), np.float32)
+            t = np.full(n, span[0] + np.float32(t_min[0]), np.float32)
+        else:
+            span = np.maximum(t_max - t_min, 0.0).astype(np.float32)
+            t = span.astype(np.float32) + t_min.astype(np.float32)
+        # float32 directions as given (float32 -> float64 -> float32 is exact)
+        dirs32 = np.ascontiguousarray(given) if given.dtype == np.float32 else directions.astype(np.float32)
         triangle = np.full(n, -1, np.int64)
-        t = span.astype(np.float32) + t_min.astype(np.float32)
         u = np.zeros(n, np.float32)
         v = np.zeros(n, np.float32)
         self.rays_traced += n
