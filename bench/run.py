@@ -70,7 +70,7 @@ class Mode:
 # below 4k rays) is interpolated, not the 4k point's upper bound
 QUICK = Mode(True, 3, 1 << 19, 1 << 11, (1 << 10, 1 << 12, 1 << 14, 1 << 16),
              (("draft", {}), ("default", {})),  # "high" alone takes ~30 s on the Cornell room
-             (("default", {}),))  # ~70 s for godot_occlusion_room (63k triangles) at 3^3 probes
+             (("draft", {}), ("default", {})))  # godot_occlusion_room (63k triangles): ~1.5 + 3.5 s at 3^3 probes
 FULL = Mode(False, 4, 1 << 21, 1 << 12, (1 << 12, 1 << 14, 1 << 16, 1 << 18),
             (("draft", {}), ("default", {}), ("high", {}),
              ("default", {"cube_resolution": 16}), ("default", {"cube_resolution": 64}),

@@ -922,14 +922,22 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         spin[:, 0] = c[:, None] * frames[start:stop, 0] + s[:, None] * frames[start:stop, 1]
         spin[:, 1] = -s[:, None] * frames[start:stop, 0] + c[:, None] * frames[start:stop, 1]
         dirs = np.matmul(local[None], spin)        # (n, rays, 3): the local set in each spun frame
-        origin = np.repeat(cache.position[start:stop] + cache.normal[start:stop] * eps, rays, axis=0)
-        if sampler is not None:   # a cluster's rays leave from its members, by area, each in its own frame
-            dirs, origin = sampler.rays(start, stop, local, phi, dirs, origin, eps)
-        origin = origin.reshape(n, rays, 3)
-        first = _trace_gather(caster, cache, origin[:, early], dirs[:, early], eps)
+        lifted = cache.position[start:stop] + cache.normal[start:stop] * eps    # (n, 3) every ray's origin
+        origin = None                              # (n, rays, 3) per ray, only where cluster members differ
+        if sampler is not None and sampler.has[start:stop].any():
+            # a cluster's rays leave from its members, by area, each in its own frame
+            dirs, origin = sampler.rays(start, stop, local, phi, dirs, np.repeat(lifted, rays, axis=0), eps)
+            origin = origin.reshape(n, rays, 3)
+
+        def ray_origins(rows: np.ndarray | slice, cols: np.ndarray) -> np.ndarray:
+            if origin is None:
+                return np.broadcast_to(lifted[rows][:, None], (len(lifted[rows]), len(cols), 3))
+            return origin[rows][:, cols]
+
+        first = _trace_gather(caster, cache, ray_origins(slice(None), early), dirs[:, early], eps)
         buried = first["back"].mean(axis=1) > _EARLY_BURIED if len(later) else np.zeros(n, bool)
         rest = np.nonzero(~buried)[0]
-        second = _trace_gather(caster, cache, origin[rest][:, later], dirs[rest][:, later], eps)
+        second = _trace_gather(caster, cache, ray_origins(rest, later), dirs[rest[:, None], later[None, :]], eps)
         traced = np.where(buried, len(early), rays)
         traced_total += int(traced.sum())
         miss_count = (~first["hit"]).sum(axis=1).astype(np.float64)
@@ -955,7 +963,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
             if sky_escapes is not None:
                 sky_escapes.append((np.concatenate([rows1, rest[rows2]]) + start, np.concatenate([d1, d2]), traced,
                                     np.concatenate([l1, l2]).astype(np.float32)))
-        del first, second, origin, dirs
+        del first, second, origin, dirs, lifted
         if progress is not None:
             progress(stop / m)
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
