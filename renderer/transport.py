@@ -928,16 +928,11 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
             # a cluster's rays leave from its members, by area, each in its own frame
             dirs, origin = sampler.rays(start, stop, local, phi, dirs, np.repeat(lifted, rays, axis=0), eps)
             origin = origin.reshape(n, rays, 3)
-
-        def ray_origins(rows: np.ndarray | slice, cols: np.ndarray) -> np.ndarray:
-            if origin is None:
-                return np.broadcast_to(lifted[rows][:, None], (len(lifted[rows]), len(cols), 3))
-            return origin[rows][:, cols]
-
-        first = _trace_gather(caster, cache, ray_origins(slice(None), early), dirs[:, early], eps)
+        first = _trace_gather(caster, cache, _ray_origins(lifted, origin, slice(None), early), dirs[:, early], eps)
         buried = first["back"].mean(axis=1) > _EARLY_BURIED if len(later) else np.zeros(n, bool)
         rest = np.nonzero(~buried)[0]
-        second = _trace_gather(caster, cache, ray_origins(rest, later), dirs[rest[:, None], later[None, :]], eps)
+        second = _trace_gather(caster, cache, _ray_origins(lifted, origin, rest, later),
+                               dirs[rest[:, None], later[None, :]], eps)
         traced = np.where(buried, len(early), rays)
         traced_total += int(traced.sum())
         miss_count = (~first["hit"]).sum(axis=1).astype(np.float64)
@@ -1072,6 +1067,16 @@ def buried_dilation(cache: SurfaceCache) -> sp.csr_matrix:
         dil = (sp.diags(keep) @ dil + place @ rows).tocsr()
         defined[todo[new]] = True
     return (dil + sp.diags((~defined).astype(np.float64))).tocsr()
+
+
+def _ray_origins(lifted: np.ndarray, origin: np.ndarray | None, rows: np.ndarray | slice,
+                 cols: np.ndarray) -> np.ndarray:
+    """(r, c, 3) origins of rays `cols` of points `rows`: each point's one lifted origin (n, 3), or
+    the per-ray origins (n, rays, 3) where cluster members send the rays."""
+    if origin is None:
+        picked = lifted[rows]
+        return np.broadcast_to(picked[:, None], (len(picked), len(cols), 3))
+    return origin[rows][:, cols]
 
 
 def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, dirs: np.ndarray, eps: float) -> dict:
