@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,7 @@ import numpy as np
 
 from .cancel import checkpoint
 from .scene_types import SceneError
-from .sh import sh_basis
+from .sh import _C0, _C1, _C2, _C20, _C22, sh_basis
 
 MAX_IMAGE_PIXELS = 16 * 1024 * 1024      # 8192 x 2048 or 5792 x 2896: the largest image read
 MAX_IMAGE_BYTES = 512 * 1024 * 1024
@@ -310,6 +311,17 @@ def cube_radiance(faces: np.ndarray, directions: np.ndarray, padded: np.ndarray 
     return (top * (1 - fy) + bottom * fy).astype(np.float64)
 
 
+def reduce_cube(faces: np.ndarray) -> np.ndarray:
+    """(6, N, N, C) float32 faces 2 x 2 box-averaged while over CUBE_RESAMPLE_MAX_FACE (and even)."""
+    faces = np.asarray(faces, np.float32)
+    if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
+        raise ValueError(f"a cube map is (6, N, N, C), got {faces.shape}")
+    while faces.shape[1] > CUBE_RESAMPLE_MAX_FACE and faces.shape[1] % 2 == 0:
+        n2 = faces.shape[1] // 2
+        faces = faces.reshape(6, n2, 2, n2, 2, -1).mean(axis=(2, 4))
+    return faces
+
+
 def cube_to_equirect(faces: np.ndarray, rotation: np.ndarray | None = None, width: int | None = None,
                      sub: int = 2) -> np.ndarray:
     """(6, N, N, 3) cube map on axes that `rotation` (3, 3) turns into the world's -> (W / 2,
@@ -319,12 +331,7 @@ def cube_to_equirect(faces: np.ndarray, rotation: np.ndarray | None = None, widt
     (the cube's resolution at the equator), clamped to 64..2048 (the strata's sub-grids resolve
     at most 16 samples per stratum column, 2048 across at the high preset's 128 columns); faces
     over CUBE_RESAMPLE_MAX_FACE are 2 x 2 box-averaged first (energy kept)."""
-    faces = np.asarray(faces, np.float32)
-    if faces.ndim != 4 or faces.shape[0] != 6 or faces.shape[1] != faces.shape[2]:
-        raise ValueError(f"a cube map is (6, N, N, C), got {faces.shape}")
-    while faces.shape[1] > CUBE_RESAMPLE_MAX_FACE and faces.shape[1] % 2 == 0:
-        n2 = faces.shape[1] // 2
-        faces = faces.reshape(6, n2, 2, n2, 2, -1).mean(axis=(2, 4))
+    faces = reduce_cube(faces)
     n = faces.shape[1]
     if width is None:
         width = int(np.clip(4 * n, 64, 2048))
@@ -362,6 +369,8 @@ class Environment:
     name: str = ""
     intensity: float = 1.0
     _sh: np.ndarray | None = field(default=None, repr=False)
+    _padded: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _padded_of: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @classmethod
     def constant(cls, color) -> Environment:
@@ -391,36 +400,60 @@ class Environment:
         y = np.clip(v * h - 0.5, 0.0, h - 1.0)
         x0 = np.floor(x)
         fx = (x - x0)[:, None]
-        i0 = x0.astype(np.int64) % w
-        i1 = (i0 + 1) % w
         j0 = np.minimum(np.floor(y).astype(np.int64), h - 1)
-        j1 = np.minimum(j0 + 1, h - 1)
         fy = (y - j0)[:, None]
+        # flat taps into the padded image (column 0 repeated after the last, the last row twice):
+        # the wrap in u and the clamp in v without per-tap modulo, one gather per tap
+        k = j0 * (w + 1) + x0.astype(np.int64) % w
+        flat = self._padded_image()
+        gx, gy = 1 - fx, 1 - fy
+        return (np.take(flat, k, axis=0) * (gx * gy) + np.take(flat, k + 1, axis=0) * (fx * gy)
+                + np.take(flat, k + (w + 1), axis=0) * (gx * fy) + np.take(flat, k + (w + 2), axis=0) * (fx * fy))
+
+    def _padded_image(self) -> np.ndarray:
+        """((H + 1) (W + 1), 3) float32: the image with its first column repeated after the last and
+        its last row twice, flattened (built once; `radiance`'s bilinear taps)."""
         img = self.image
-        top = img[j0, i0] * (1 - fx) + img[j0, i1] * fx
-        bottom = img[j1, i0] * (1 - fx) + img[j1, i1] * fx
-        return (top * (1 - fy) + bottom * fy).astype(np.float64)
+        assert img is not None
+        if self._padded is None or self._padded_of is not img:
+            p = np.concatenate([img, img[:, :1]], axis=1)
+            self._padded = np.ascontiguousarray(np.concatenate([p, p[-1:]], axis=0).reshape(-1, 3))
+            self._padded_of = img
+        return self._padded
 
     def sh(self) -> np.ndarray:
         """(9, 3) float64 L2 radiance SH of the sky (DESIGN.md's basis): a sum over pixel centres
         with each pixel's exact solid angle (exact for a constant; for the bilinear image the
-        midpoint rule, error O(pixel^2))."""
+        midpoint rule, error O(pixel^2)), summed separably: each basis function is a polynomial in
+        the height y and (x, z) = sin(theta) (sin, -cos) of the turned azimuth."""
         if self._sh is None:
             out = np.zeros((9, 3))
             if self.image is None:
                 out[0] = self.color * np.sqrt(4 * np.pi)
-            else:
-                h, w = self.image.shape[:2]
+            else:   # separable: per row, column sums of L times the azimuth's monomials (same midpoint sum)
+                img = self.image
+                h, w = img.shape[:2]
                 u = (np.arange(w) + 0.5) / w
-                edges = np.cos(np.pi * np.arange(h + 1) / h)
-                omega = (edges[:-1] - edges[1:]) * 2 * np.pi / w          # (H,) per pixel of each row
+                a = 2 * np.pi * u - math.radians(self.rotation_deg)   # R_y(rotation) turns the azimuth
+                cx, cz = np.sin(a), -np.cos(a)                      # (x, z) / sin(theta) per column
+                mono = np.stack([np.ones(w), cx, cz, cx * cx, cz * cz, cx * cz], axis=1)     # (W, 6)
+                sums = np.zeros((h, 6, 3))
                 for start in range(0, h, 128):
-                    rows = np.arange(start, min(h, start + 128))
-                    z = np.cos(np.pi * (rows + 0.5) / h)
-                    uu, zz = np.meshgrid(u, z)
-                    d = _rotate_y(equirect_directions(uu.ravel(), zz.ravel()), self.rotation_deg)
-                    weight = np.repeat(omega[rows], w)[:, None]
-                    out += (sh_basis(d) * weight).T @ self.image[rows].reshape(-1, 3).astype(np.float64)
+                    sums[start:start + 128] = mono.T @ img[start:start + 128].astype(np.float64)   # (R, 6, 3)
+                edges = np.cos(np.pi * np.arange(h + 1) / h)
+                omega = (edges[:-1] - edges[1:]) * 2 * np.pi / w                  # (H,) per pixel of each row
+                y = np.cos(np.pi * (np.arange(h) + 0.5) / h)
+                st = np.sqrt(np.maximum(0.0, 1.0 - y * y))
+                m1, mx, mz, mxx, mzz, mxz = (sums[:, k] * omega[:, None] for k in range(6))
+                out[0] = _C0 * m1.sum(0)
+                out[1] = _C1 * (y[:, None] * m1).sum(0)
+                out[2] = _C1 * (st[:, None] * mz).sum(0)
+                out[3] = _C1 * (st[:, None] * mx).sum(0)
+                out[4] = _C2 * ((st * y)[:, None] * mx).sum(0)
+                out[5] = _C2 * ((st * y)[:, None] * mz).sum(0)
+                out[6] = _C20 * (3.0 * (st * st)[:, None] * mzz - m1).sum(0)
+                out[7] = _C2 * ((st * st)[:, None] * mxz).sum(0)
+                out[8] = _C22 * ((st * st)[:, None] * mxx - (y * y)[:, None] * m1).sum(0)
             self._sh = out
         return self._sh
 
@@ -437,6 +470,37 @@ class Environment:
         if self.image is None:
             return np.asarray(self.color, np.float64).tobytes()
         return np.ascontiguousarray(self.image).tobytes() + np.float64(self.rotation_deg).tobytes()
+
+
+class DeferredEnvironment(Environment):
+    """An Environment whose image is made on first use: `make_image()` -> (H, W, 3) float32
+    (EXT_lights_image_based's cube map, resampled only when a bake or preview reads it; loading a
+    scene does not). key : bytes that identify the image (hash_bytes, without making it)."""
+
+    def __init__(self, make_image: Callable[[], np.ndarray], key: bytes, **fields) -> None:
+        self._make: Callable[[], np.ndarray] | None = make_image
+        self._made: np.ndarray | None = None
+        self._key = key
+        super().__init__(**fields)
+
+    @property
+    def image(self) -> np.ndarray | None:
+        if self._made is None and self._make is not None:
+            self._made, self._make = self._make(), None
+        return self._made
+
+    @image.setter
+    def image(self, value: np.ndarray | None) -> None:
+        if value is not None:
+            self._made, self._make = value, None
+
+    @property
+    def is_made(self) -> bool:
+        """Whether the image exists yet."""
+        return self._make is None
+
+    def hash_bytes(self) -> bytes:
+        return self._key + np.float64(self.rotation_deg).tobytes()
 
 
 def resolve_environment(spec: dict | None, scene, asset_dir: Path | str | None = None,
@@ -847,7 +911,8 @@ def cache_sky_extra_rays(env: Environment, positions: np.ndarray, normals: np.nd
 GUIDE_ROWS = 16          # the guide's direction grid: 16 x 32 equal-area strata (~9 degrees)
 _GUIDE_RECORDS = 16      # escapes per point that enter its neighbours' guide (the first in ray order)
 _GUIDE_CELL = 2.0        # the guide's world cells, in cache spacings
-_GUIDE_OPEN = 0.5        # constant sky: no guide where more than this fraction of the cell's other rays escaped
+_GUIDE_OPEN = 0.5        # an open cell: more than this fraction of the cell's other rays escaped
+_GUIDE_OPEN_DIVISOR = 4  # image sky: guided rays in an open cell are sky_guide_rays / this (constant sky: none)
 
 
 def _normal_bucket(normals: np.ndarray) -> np.ndarray:
@@ -911,8 +976,10 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
                      esc_radiance: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(M, 3) E_sky / pi at cache points (local frame) from the gather's N_i cosine rays that
     escaped (esc_rows (E,) point, esc_dirs (E, 3) unit direction, esc_radiance (E, 3) the sky
-    there when known; traced (M,) N_i) and `rays`
-    guided any-hit rays per point, combined by the balance heuristic (Veach's multi-sample MIS):
+    there when known; traced (M,) N_i) and K guided any-hit rays per point (K = `rays`; in an
+    open cell, where most of the neighbours' rays escaped, none under a constant sky and
+    rays / _GUIDE_OPEN_DIVISOR under an image, whose guide there is its bright part, a sun),
+    combined by the balance heuristic (Veach's multi-sample MIS):
 
         E_sky = sum over all of a point's rays that escape of L cos / (N_i cos / pi + K q_i),
 
@@ -944,12 +1011,17 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
     cell = ((ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]) * 6 + _normal_bucket(normals)
     cell = np.unique(cell, return_inverse=True)[1].reshape(-1)        # compact ids, same order
     guided = np.asarray(guided, bool).copy()
-    if env.is_constant:   # open cells (the others' rays mostly escaped): cosine rays are near-optimal there
-        cell_id = cell
-        own_esc = np.bincount(esc_rows, minlength=m).astype(np.float64)
-        cell_esc = np.bincount(cell_id, weights=own_esc)[cell_id] - own_esc
-        cell_rays = np.bincount(cell_id, weights=n_cos)[cell_id] - n_cos
-        guided &= ~(cell_esc > _GUIDE_OPEN * cell_rays)
+    # open cells (the others' rays mostly escaped): under a constant sky cosine rays are near-optimal
+    # there (no guide); under an image only its bright part (a sun) needs the guide: fewer rays
+    own_esc = np.bincount(esc_rows, minlength=m).astype(np.float64)
+    cell_esc = np.bincount(cell, weights=own_esc)[cell] - own_esc
+    cell_rays = np.bincount(cell, weights=n_cos)[cell] - n_cos
+    open_cell = cell_esc > _GUIDE_OPEN * cell_rays
+    k_point = np.full(m, int(rays), np.int64)
+    if env.is_constant or not _GUIDE_OPEN_DIVISOR:
+        guided &= ~open_cell
+    else:
+        k_point[open_cell] = max(1, int(rays) // _GUIDE_OPEN_DIVISOR)
     # the guide's records: each point's first _GUIDE_RECORDS escapes
     order = np.argsort(esc_rows, kind="stable")
     er = esc_rows[order]
@@ -982,7 +1054,7 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
 
     def contribution(point: np.ndarray, d: np.ndarray, radiance: np.ndarray) -> np.ndarray:
         cos = np.einsum("ij,ij->i", d, normals[point])
-        k = np.where(use[point], float(rays), 0.0)
+        k = np.where(use[point], k_point[point], 0).astype(np.float64)
         den = n_cos[point] * np.maximum(cos, 0.0) / np.pi + k * q(point, d)
         f = np.where(cos > 0, cos, 0.0)
         return radiance * np.divide(f, den, out=np.zeros_like(f), where=den > 0)[:, None]
@@ -1009,7 +1081,7 @@ def guided_cache_sky(env: Environment, positions: np.ndarray, normals: np.ndarra
         before_own = np.where(own_start > 0, cum[np.maximum(own_start - 1, 0)], 0.0)
         chunk = max(1, (1 << 20) // rays)
         for start in range(0, len(pts), chunk):
-            p = np.repeat(pts[start:start + chunk], rays)
+            p = np.repeat(pts[start:start + chunk], k_point[pts[start:start + chunk]])
             t = rng.random(len(p)) * w_out[p]
             lead = before_own[p] - before_cell[p]           # the cell's weight before the point's own run
             t = before_cell[p] + np.where(t < lead, t, t + own_tot[p])
