@@ -139,6 +139,7 @@ class SurfaceCache:
     # (P, 6) int: bit v set when cell vertex v lies on that plane's + side, bit 3 + v when within CUT_NEAR of it
     cut_mask: np.ndarray | None = None
     dilation: sp.csr_matrix | None = None  # (M, M) `buried_dilation`, set by gather_matrix
+    cut_active: np.ndarray | None = None   # (P, 6) bool: the slot holds a cut (derived from cut_plane, on first use)
 
     def average_over_members(self, values: np.ndarray, member_values: np.ndarray) -> np.ndarray:
         """values (M, C) at the cache points with each cluster point's row replaced by the
@@ -184,18 +185,31 @@ class SurfaceCache:
         return idx, w
 
     def _apply_cuts(self, tri, side, u, v, position, w):
+        assert self.cut_offset is not None and self.cut_plane is not None and self.cut_mask is not None
         off = self.cut_offset[tri, side]
         rows = np.nonzero(off >= 0)[0]
         if not len(rows):
             return w
+        if self.cut_active is None or len(self.cut_active) != len(self.cut_plane):
+            self.cut_active = np.abs(self.cut_plane[:, :, :3]).sum(axis=2) > 0     # (P, 6) the slot holds a cut
         cell = off[rows] + lattice_cells(self.tri_level[tri[rows]], u[rows], v[rows])
         plane = self.cut_plane[cell]                                  # (R, 6, 4) one per cut
         mask = self.cut_mask[cell]                                    # (R, 6)
-        active = np.abs(plane[:, :, :3]).sum(axis=2) > 0              # (R, 6)
-        hit_side = (np.einsum("rej,rj->re", plane[:, :, :3], position[rows]) + plane[:, :, 3]) > 0
-        vertex_side = ((mask[:, :, None] >> np.arange(3)[None, None]) & 1).astype(bool)   # (R, edge, vertex)
-        same = (vertex_side == hit_side[:, :, None]) | ~active[:, :, None]
-        kept = w[rows] * same.all(axis=1)
+        active = self.cut_active[cell]                                # (R, 6)
+        p = position[rows]
+        hit_side = (plane[:, :, 0] * p[:, 0, None] + plane[:, :, 1] * p[:, 1, None] + plane[:, :, 2] * p[:, 2, None]
+                    + plane[:, :, 3]) > 0                             # (R, 6)
+        # 3-bit sets over the cell's vertices, per cut: bit v set when vertex v is on the hit's side
+        # (an empty slot: every vertex), then intersected over the cuts
+        hit_bits = np.where(hit_side, 7, 0)
+        agree = np.where(active, ~(mask ^ hit_bits) & 7, 7)
+        vertex_bits = (1 << np.arange(3))[None, :]
+
+        def keep_weights(bits_per_cut: np.ndarray, sel) -> np.ndarray:
+            bits = np.bitwise_and.reduce(bits_per_cut, axis=1)        # (R,)
+            return w[rows[sel]] * ((bits[:, None] & vertex_bits) != 0)
+
+        kept = keep_weights(agree, slice(None))
         total = kept.sum(axis=1, keepdims=True)
         # no vertex on the hit's side of every cut (1.5% of the texels a probe sees in Sponza went
         # black): first only the cuts the hit lies in front of count (a visible hit behind a cutting
@@ -203,10 +217,12 @@ class SurfaceCache:
         # block's side across the floor beside it), then a vertex within CUT_NEAR spacings of a
         # plane counts on both of its sides (a curved or small cutting surface's plane passes next
         # to vertices on the hit's side of the real surface: Sponza's arches)
-        near = ((mask[:, :, None] >> (3 + np.arange(3))[None, None]) & 1).astype(bool)
-        for loose in ((same | ~hit_side[:, :, None]).all(axis=1), (same | near).all(axis=1)):
-            none = total[:, 0] <= 0
-            kept[none] = (w[rows] * loose)[none]
+        near_bits = np.where(active, (mask >> 3) & 7, 0)
+        for loose in (lambda s: agree[s] | np.where(hit_side[s], 0, 7), lambda s: agree[s] | near_bits[s]):
+            none = np.nonzero(total[:, 0] <= 0)[0]
+            if not len(none):
+                break
+            kept[none] = keep_weights(loose(none), none)
             total[none] = kept[none].sum(axis=1, keepdims=True)
         out = w.copy()
         # still none (a sliver of a cell in a room's corner): black
@@ -216,11 +232,18 @@ class SurfaceCache:
 
 def renormalise_valid(idx: np.ndarray, w: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
     """Weights (N, 3) with invalid points' weight moved onto the valid ones of the same lookup."""
-    if valid is None or not len(idx):
+    if valid is None or not len(idx) or bool(valid.all()):   # nothing buried: the weights as they are
         return w
-    wv = w * valid[idx]
+    vi = valid[idx]
+    rows = np.flatnonzero((vi < 1).any(axis=1))   # lookups with a buried point; the others stay as they are
+    if not len(rows):
+        return w
+    w_r = w[rows]
+    wv = w_r * vi[rows]
     total = wv.sum(axis=1, keepdims=True)
-    return np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w.sum(axis=1, keepdims=True), w)
+    out = w.copy()
+    out[rows] = np.where(total > 0, wv / np.where(total > 0, total, 1.0) * w_r.sum(axis=1, keepdims=True), w_r)
+    return out
 
 
 def normal_buckets(normals: np.ndarray, sub: int = _BUCKET_SUB) -> np.ndarray:
@@ -709,37 +732,50 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
     tri = emitters.triangles[pair_emitter]                                      # (n, 3, 3)
     # rotate the sample set per pair (cyclic shift of barycentrics) to decorrelate neighbours
     shift = (pair_point.astype(np.int64) * 2654435761 + pair_emitter.astype(np.int64) * 40503 + seed) % 3
-    targets = np.einsum("sk,nkj->nsj", bary, tri)
-    targets = np.where((shift == 1)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [1, 2, 0]], tri), targets)
-    targets = np.where((shift == 2)[:, None, None], np.einsum("sk,nkj->nsj", bary[:, [2, 0, 1]], tri), targets)
+    rotated = np.stack([bary, bary[:, [1, 2, 0]], bary[:, [2, 0, 1]]])          # (3, S, 3)
     origin = points[pair_point]                                             # (n, 3)
-    delta = targets - origin[:, None, :]
-    dist = np.linalg.norm(delta, axis=2)
-    dirs = delta / np.maximum(dist[..., None], 1e-30)
-    n_e = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    et = emitters.triangles
+    n_e = np.cross(et[:, 1] - et[:, 0], et[:, 2] - et[:, 0])
     n_e /= np.maximum(np.linalg.norm(n_e, axis=1, keepdims=True), 1e-300)
-    w = np.abs(np.einsum("nsj,nj->ns", dirs, n_e)) / np.maximum(dist, 1e-30) ** 2
-    if weights_normal is not None:
-        w *= np.maximum(np.einsum("nsj,nj->ns", dirs, weights_normal[pair_point]), 0.0)
-    t_max = dist * (1.0 - 1e-4) - eps
+
+    def rays(rows: np.ndarray | slice, cols: slice) -> tuple[np.ndarray, np.ndarray]:
+        """Unit directions (r, s, 3) and distances (r, s) to samples `cols` of pairs `rows`."""
+        delta = np.matmul(rotated[shift[rows]][:, cols], tri[rows]) - origin[rows, None, :]
+        dist = np.sqrt(np.square(delta).sum(axis=2))
+        return delta / np.maximum(dist[..., None], 1e-30), dist
+
+    def weights(rows: np.ndarray | slice, dirs: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        w = np.abs(np.matmul(dirs, n_e[pair_emitter[rows], :, None])[..., 0]) / np.maximum(dist, 1e-30) ** 2
+        if weights_normal is not None:
+            w *= np.maximum(np.matmul(dirs, weights_normal[pair_point[rows], :, None])[..., 0], 0.0)
+        return w
+
     # Adaptive: a first quarter of the (stratified, shuffled) samples; pairs on which they all
-    # agree (fully visible or fully blocked: most pairs) stop there, the rest trace them all.
+    # agree (fully visible or fully blocked: most pairs) stop there (their ratio estimate is exactly
+    # 1 or 0, so their other samples' weights are never formed), the rest trace them all.
     first = samples if samples <= 8 else max(4, samples // 4)
     n = len(pair_point)
-    hits = caster.trace(np.repeat(origin, first, axis=0), dirs[:, :first].reshape(-1, 3), t_min=eps,
-                        t_max=t_max[:, :first].reshape(-1), any_hit=True)
-    visible = np.zeros((n, samples), bool)
-    visible[:, :first] = (~hits.hit).reshape(n, first)
-    unanimous = visible[:, :first].all(axis=1) | ~visible[:, :first].any(axis=1)
+    dirs, dist = rays(slice(None), slice(0, first))
+    hits = caster.trace(np.repeat(origin, first, axis=0), dirs.reshape(-1, 3), t_min=eps,
+                        t_max=(dist * (1.0 - 1e-4) - eps).reshape(-1), any_hit=True)
+    seen = (~hits.hit).reshape(n, first)
+    unanimous = seen.all(axis=1) | ~seen.any(axis=1)
+    frac = seen[:, 0].astype(float)
     rest = np.nonzero(~unanimous)[0]
-    visible[unanimous, first:] = visible[unanimous, :1]
-    if len(rest) and first < samples:
-        more = caster.trace(np.repeat(origin[rest], samples - first, axis=0), dirs[rest, first:].reshape(-1, 3),
-                            t_min=eps, t_max=t_max[rest, first:].reshape(-1), any_hit=True)
-        visible[rest, first:] = (~more.hit).reshape(len(rest), samples - first)
-    total = w.sum(axis=1)
-    frac = np.divide((w * visible).sum(axis=1), total, out=visible.mean(axis=1).astype(float),
-                     where=total > 0)
+    if len(rest):
+        visible = np.zeros((len(rest), samples), bool)
+        visible[:, :first] = seen[rest]
+        w = np.zeros((len(rest), samples))
+        w[:, :first] = weights(rest, dirs[rest], dist[rest])
+        if first < samples:
+            more_dirs, more_dist = rays(rest, slice(first, samples))
+            more = caster.trace(np.repeat(origin[rest], samples - first, axis=0), more_dirs.reshape(-1, 3),
+                                t_min=eps, t_max=(more_dist * (1.0 - 1e-4) - eps).reshape(-1), any_hit=True)
+            visible[:, first:] = (~more.hit).reshape(len(rest), samples - first)
+            w[:, first:] = weights(rest, more_dirs, more_dist)
+        total = w.sum(axis=1)
+        frac[rest] = np.divide((w * visible).sum(axis=1), total, out=visible.mean(axis=1).astype(float),
+                               where=total > 0)
     return frac
 
 
@@ -754,6 +790,22 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         return irradiance, {"emitter_pairs": 0}
     origins = cache.position + cache.normal * eps
     chunk = max(1, budget_rays // max(samples, 1) // 4)
+    # pairs (point, emitter) of every emitter are traced together, `chunk` at a time (a pair's shadow
+    # rays depend on its own indices only); each point sums its emitters in index order
+    pending: list[tuple[np.ndarray, int, np.ndarray]] = []
+    held = 0
+
+    def flush() -> None:
+        rows = np.concatenate([r for r, _, _ in pending])
+        js = np.concatenate([np.full(len(r), j) for r, j, _ in pending])
+        e_geo = np.concatenate([e for _, _, e in pending])
+        pending.clear()
+        for start in range(0, len(rows), chunk):
+            checkpoint()
+            r, j = rows[start:start + chunk], js[start:start + chunk]
+            vis = emitter_visibility(caster, origins, cache.normal, emitters, r, j, samples, seed, eps)
+            np.add.at(irradiance, r, (e_geo[start:start + chunk] * vis)[:, None] * emitters.radiance[j])
+
     for j in range(emitters.count):
         tri = emitters.triangles[j]
         n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
@@ -763,16 +815,17 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         rows = np.nonzero(facing)[0]
         if not len(rows):
             continue
+        checkpoint()
         e_geo = lambert_polygon_irradiance(tri[None] - cache.position[rows, None, :], cache.normal[rows])
         lit = e_geo > 0
-        rows, e_geo = rows[lit], e_geo[lit]
-        for start in range(0, len(rows), chunk):
-            checkpoint()
-            r = rows[start:start + chunk]
-            vis = emitter_visibility(caster, origins, cache.normal, emitters, r, np.full(len(r), j),
-                                     samples, seed, eps)
-            irradiance[r] += (e_geo[start:start + chunk] * vis)[:, None] * emitters.radiance[j]
-        pairs += len(rows)
+        pending.append((rows[lit], j, e_geo[lit]))
+        held += int(lit.sum())
+        pairs += int(lit.sum())
+        if held >= chunk:
+            flush()
+            held = 0
+    if pending:
+        flush()
     return irradiance, {"emitter_pairs": int(pairs)}
 
 
@@ -869,14 +922,17 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         spin[:, 0] = c[:, None] * frames[start:stop, 0] + s[:, None] * frames[start:stop, 1]
         spin[:, 1] = -s[:, None] * frames[start:stop, 0] + c[:, None] * frames[start:stop, 1]
         dirs = np.matmul(local[None], spin)        # (n, rays, 3): the local set in each spun frame
-        origin = np.repeat(cache.position[start:stop] + cache.normal[start:stop] * eps, rays, axis=0)
-        if sampler is not None:   # a cluster's rays leave from its members, by area, each in its own frame
-            dirs, origin = sampler.rays(start, stop, local, phi, dirs, origin, eps)
-        origin = origin.reshape(n, rays, 3)
-        first = _trace_gather(caster, cache, origin[:, early], dirs[:, early], eps)
+        lifted = cache.position[start:stop] + cache.normal[start:stop] * eps    # (n, 3) every ray's origin
+        origin = None                              # (n, rays, 3) per ray, only where cluster members differ
+        if sampler is not None and sampler.has[start:stop].any():
+            # a cluster's rays leave from its members, by area, each in its own frame
+            dirs, origin = sampler.rays(start, stop, local, phi, dirs, np.repeat(lifted, rays, axis=0), eps)
+            origin = origin.reshape(n, rays, 3)
+        first = _trace_gather(caster, cache, _ray_origins(lifted, origin, slice(None), early), dirs[:, early], eps)
         buried = first["back"].mean(axis=1) > _EARLY_BURIED if len(later) else np.zeros(n, bool)
         rest = np.nonzero(~buried)[0]
-        second = _trace_gather(caster, cache, origin[rest][:, later], dirs[rest][:, later], eps)
+        second = _trace_gather(caster, cache, _ray_origins(lifted, origin, rest, later),
+                               dirs[rest[:, None], later[None, :]], eps)
         traced = np.where(buried, len(early), rays)
         traced_total += int(traced.sum())
         miss_count = (~first["hit"]).sum(axis=1).astype(np.float64)
@@ -902,29 +958,50 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
             if sky_escapes is not None:
                 sky_escapes.append((np.concatenate([rows1, rest[rows2]]) + start, np.concatenate([d1, d2]), traced,
                                     np.concatenate([l1, l2]).astype(np.float32)))
-        del first, second, origin, dirs
+        del first, second, origin, dirs, lifted
         if progress is not None:
             progress(stop / m)
     # a point most of whose rays hit back faces is buried (under a block, in a sealed gap):
     # nothing sees it, and its value must not bleed into its neighbours' interpolation
     cache.valid = (back_fraction <= invalid_backface).astype(np.float64)
     cache.dilation = dilation = buried_dilation(cache)
+    buried_any = not bool(cache.valid.all())   # else the dilation is the identity
     blocks = []
     for k, (start, stop, point, idx, w, scale) in enumerate(records):
         checkpoint()
         w = renormalise_valid(idx, w.astype(np.float64), cache.valid) * scale[point, None]
         keep = (w > 0).ravel()
+        data, row, col = w.ravel()[keep], np.repeat(point, 3)[keep], idx.ravel()[keep].astype(np.int64)
+        if buried_any:
+            # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
+            # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead: the
+            # entries of buried columns are replaced by their rows of the dilation (block @ dilation,
+            # without multiplying the whole block)
+            data, row, col = _dilate_entries(data, row, col, cache.valid, dilation)
         # float32 weights (a ray's weight is 1/rays; rounding ~6e-8 of it): half the memory of float64
-        block = sp.csr_matrix((w.ravel()[keep].astype(np.float32), (np.repeat(point, 3)[keep], idx.ravel()[keep])),
-                              shape=(stop - start, m), dtype=np.float32)
+        block = sp.csr_matrix((data.astype(np.float32), (row, col)), shape=(stop - start, m), dtype=np.float32)
         block.sum_duplicates()
-        # a lookup whose three points are all buried (a visible sliver of a cell whose points lie
-        # under a column: 4% of Sponza's gathered light) reads their valid neighbours instead
-        block = (block @ dilation).astype(np.float32).tocsr()
         blocks.append(block)
         records[k] = None
     matrix = sp.vstack(blocks, format="csr", dtype=np.float32) if blocks else sp.csr_matrix((m, m), dtype=np.float32)
     return matrix, miss, traced_total
+
+
+def _dilate_entries(data: np.ndarray, row: np.ndarray, col: np.ndarray, valid: np.ndarray,
+                    dilation: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Matrix entries (E,) as triplets -> the triplets of (that matrix) @ dilation: an entry in a
+    buried column c becomes one entry per stored value of the dilation's row c, the others stay."""
+    buried = valid[col] < 1
+    if not buried.any():
+        return data, row, col
+    sel = np.flatnonzero(buried)
+    c = col[sel]
+    first, count = dilation.indptr[c], np.diff(dilation.indptr)[c]
+    k = np.repeat(np.arange(len(sel)), count)
+    pos = np.repeat(first - np.concatenate([[0], np.cumsum(count)[:-1]]), count) + np.arange(int(count.sum()))
+    stay = ~buried
+    return (np.concatenate([data[stay], data[sel][k] * dilation.data[pos]]),
+            np.concatenate([row[stay], row[sel][k]]), np.concatenate([col[stay], dilation.indices[pos]]))
 
 
 def lattice_neighbours(cache: SurfaceCache) -> sp.csr_matrix:
@@ -970,6 +1047,8 @@ def buried_dilation(cache: SurfaceCache) -> sp.csr_matrix:
     if cache.valid is None or not m:
         return sp.identity(m, format="csr", dtype=np.float64)
     defined = cache.valid > 0
+    if defined.all():
+        return sp.identity(m, format="csr", dtype=np.float64)
     adj = lattice_neighbours(cache)
     dil = sp.diags(defined.astype(np.float64), format="csr")
     while True:
@@ -988,6 +1067,16 @@ def buried_dilation(cache: SurfaceCache) -> sp.csr_matrix:
         dil = (sp.diags(keep) @ dil + place @ rows).tocsr()
         defined[todo[new]] = True
     return (dil + sp.diags((~defined).astype(np.float64))).tocsr()
+
+
+def _ray_origins(lifted: np.ndarray, origin: np.ndarray | None, rows: np.ndarray | slice,
+                 cols: np.ndarray) -> np.ndarray:
+    """(r, c, 3) origins of rays `cols` of points `rows`: each point's one lifted origin (n, 3), or
+    the per-ray origins (n, rays, 3) where cluster members send the rays."""
+    if origin is None:
+        picked = lifted[rows]
+        return np.broadcast_to(picked[:, None], (len(picked), len(cols), 3))
+    return origin[rows][:, cols]
 
 
 def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, dirs: np.ndarray, eps: float) -> dict:
