@@ -59,6 +59,7 @@ _DEGENERATE_AREA = 1e-10  # x spacing^2: slivers this small hold no point (round
 _LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equilateral triangle
 _BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
+_REFINE_ROUNDS = 3    # times a triangle with orphan cut pieces (`orphan_cut_triangles`) may double its level
 
 
 _FRAME_BRANCH = -0.3141592653589793   # orthonormal_frames switches branch below this n_z (see there)
@@ -365,6 +366,62 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
             "message": f"surface cache: {lay.capped_level} triangles are longer than cache_max_level="
                        f"{settings.cache_max_level} lattice steps of {spacing:.3g} m; their lattice is "
                        f"coarser than the spacing: raise cache_max_level"})
+    cache = _assemble_cache(scene, tris, lay, areas, normals, double)
+    cut_cells = lattice_cuts(cache, tris, caster) if caster is not None and t_count else 0
+    refined = np.zeros(t_count, bool)
+    orphan = np.zeros(t_count, bool)
+    sides = 1 + double.astype(np.int64)
+    for _ in range(_REFINE_ROUNDS if cut_cells else 0):
+        # a cell that cuts split into pieces none of whose vertices lies on a piece's side of every
+        # cut (a vault's strip between a wall and the ceiling it pierces, its vertices outside the
+        # wall and inside the roof) has no value of its own there: the lookup's fallbacks read the
+        # vertices across the wall (Sponza's sealed gallery: band 0 4.5x the truth). Such triangles
+        # get a lattice twice as fine, cheapest first, within cache_max_points, in up to
+        # _REFINE_ROUNDS rounds.
+        orphan = orphan_cut_triangles(cache) & lay.owns & (lay.level < settings.cache_max_level)
+        finer = np.minimum(2 * lay.level, settings.cache_max_level)
+        cost = (lattice_size(finer) - lattice_size(lay.level)) * sides
+        rows = np.nonzero(orphan)[0]
+        rows = rows[np.argsort(cost[rows], kind="stable")]
+        rows = rows[np.cumsum(cost[rows]) <= settings.cache_max_points - lay.total]
+        if not len(rows):
+            break
+        lay.level = lay.level.copy()
+        lay.level[rows] = finer[rows]
+        lay.lattice_total += int(cost[rows].sum())
+        refined[rows] = True
+        orphan[rows] = False
+        cache = _assemble_cache(scene, tris, lay, areas, normals, double)
+        cut_cells = lattice_cuts(cache, tris, caster)
+        if not cut_cells:
+            orphan[:] = False
+            break
+    else:
+        if cut_cells:
+            orphan = orphan_cut_triangles(cache) & lay.owns & (lay.level < settings.cache_max_level)
+    if orphan.any():
+        warnings.append({
+            "setting": "cache_max_points", "value": settings.cache_max_points,
+            "message": f"surface cache: {int(orphan.sum())} triangles keep cut cells with pieces that hold no "
+                       f"lattice point of their own (refined {_REFINE_ROUNDS} times at most, within "
+                       f"cache_max_points={settings.cache_max_points}); their lookups there read vertices "
+                       f"across the cut: raise cache_max_points or cache_density"})
+    n_lattice = int(lay.lattice_total)
+    cache.stats = {"spacing_requested": wanted, "lattice_points": n_lattice, "cluster_points": lay.clusters,
+                   "cut_cells": cut_cells, "refined_triangles": int(refined.sum()),
+                   "orphan_triangles": int(orphan.sum()),
+                   "clustered_sides": int(len(lay.cluster_tri)),
+                   "degenerate_triangles": int((areas <= _DEGENERATE_AREA * spacing * spacing).sum()),
+                   "warnings": warnings}
+    return cache
+
+
+def _assemble_cache(scene: Scene, tris: np.ndarray, lay: _Layout, areas: np.ndarray, normals: np.ndarray,
+                    double: np.ndarray) -> SurfaceCache:
+    """The cache's points for layout `lay`: each owning triangle side's lattice (barycentrics
+    shrunk towards the centroid, prefiltered materials), then the cluster points."""
+    t_count = len(tris)
+    spacing = lay.spacing
     level = lay.level
     owns = lay.owns
     counts = np.where(owns, lattice_size(level), 0)
@@ -426,14 +483,7 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
         sign = np.where(lay.cluster_side == 0, 1.0, -1.0)[:, None]
         cache.members = ClusterMembers(n_lattice + lay.cluster_id, lay.cluster_tri, areas[lay.cluster_tri],
                                        tris[lay.cluster_tri].mean(axis=1), normals[lay.cluster_tri] * sign)
-    cut_cells = lattice_cuts(cache, tris, caster) if caster is not None and t_count else 0
-    cache.stats = {"spacing_requested": wanted, "lattice_points": n_lattice, "cluster_points": lay.clusters,
-                   "cut_cells": cut_cells,
-                   "clustered_sides": int(len(lay.cluster_tri)),
-                   "degenerate_triangles": int((areas <= _DEGENERATE_AREA * spacing * spacing).sum()),
-                   "warnings": warnings}
     return cache
-
 
 def refresh_cache_emission(scene: Scene, triangles_local: np.ndarray, cache: SurfaceCache) -> None:
     """Recompute cache.emission (M, 3) from `scene`'s materials on the cache's own layout (a relight:
@@ -551,6 +601,43 @@ def lattice_cuts(cache: SurfaceCache, triangles_local: np.ndarray, caster: RayCa
         cache.cut_plane = np.concatenate(planes)
         cache.cut_mask = np.concatenate(masks)
     return cut_cells
+
+
+# barycentric test points of a cut cell (its centroid and one between each pair of its vertices):
+# each must have a vertex on its side of every cut the cell holds (`orphan_cut_triangles`)
+_ORPHAN_TESTS = np.array([[1 / 3, 1 / 3, 1 / 3], [0.4, 0.4, 0.2], [0.2, 0.4, 0.4], [0.4, 0.2, 0.4]])
+
+
+def orphan_cut_triangles(cache: SurfaceCache) -> np.ndarray:
+    """(T,) bool: triangles with a cut cell (`lattice_cuts`) one of whose `_ORPHAN_TESTS` points
+    has no cell vertex on its side of every cut plane, i.e. a piece of the cell that the lookup
+    cannot interpolate from its own side (`SurfaceCache._apply_cuts` then falls back to vertices
+    across a cut). A finer lattice puts vertices into such pieces."""
+    flag = np.zeros(len(cache.tri_base), bool)
+    if cache.cut_offset is None or cache.cut_plane is None or cache.cut_mask is None:
+        return flag
+    for level in np.unique(cache.tri_level):
+        if level < 1:
+            continue
+        cells = lattice_cell_vertices(int(level))
+        used = cells[:, 0] >= 0
+        step = max(1, 200_000 // len(cells))
+        for side in (0, 1):
+            sides = np.nonzero((cache.tri_level == level) & (cache.cut_offset[:, side] >= 0))[0]
+            for start in range(0, len(sides), step):
+                checkpoint()
+                group = sides[start:start + step]
+                rows = cache.cut_offset[group, side][:, None] + np.arange(len(cells))[None]   # (G, C)
+                plane, mask = cache.cut_plane[rows], cache.cut_mask[rows]                   # (G, C, 6, 4), (G, C, 6)
+                active = np.abs(plane[..., :3]).sum(axis=-1) > 0
+                vert = cache.tri_base[group, side][:, None, None] + np.where(used[None, :, None], cells[None], 0)
+                x = np.einsum("tv,gcvj->gctj", _ORPHAN_TESTS, cache.position[vert])           # (G, C, 4, 3)
+                test_side = np.einsum("gcsj,gctj->gcts", plane[..., :3], x) + plane[..., 3][:, :, None, :] > 0
+                vertex_side = ((mask[..., None] >> np.arange(3)) & 1).astype(bool)             # (G, C, 6, 3)
+                same = (vertex_side[:, :, None] == test_side[..., None]) | ~active[:, :, None, :, None]
+                bad = ~same.all(axis=3).any(axis=3) & (used[None, :, None] & active.any(axis=2)[:, :, None])
+                flag[group[bad.any(axis=(1, 2))]] = True
+    return flag
 
 
 def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps: float, seed: int,
