@@ -612,7 +612,9 @@ def orphan_cut_triangles(cache: SurfaceCache) -> np.ndarray:
     """(T,) bool: triangles with a cut cell (`lattice_cuts`) one of whose `_ORPHAN_TESTS` points
     has no cell vertex on its side of every cut plane, i.e. a piece of the cell that the lookup
     cannot interpolate from its own side (`SurfaceCache._apply_cuts` then falls back to vertices
-    across a cut). A finer lattice puts vertices into such pieces."""
+    across a cut). A finer lattice puts vertices into such pieces. Pieces inside solids (between
+    a thin wall's two faces) count too: the cut planes alone cannot tell them from a corridor
+    between two walls, and leaving them out left Sponza's gallery probe 6x too bright."""
     flag = np.zeros(len(cache.tri_base), bool)
     if cache.cut_offset is None or cache.cut_plane is None or cache.cut_mask is None:
         return flag

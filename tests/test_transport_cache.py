@@ -214,11 +214,15 @@ def test_new_settings_have_bounds():
             BakeSettings.from_preset("default", {key: bad})
 
 
-def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng):
+def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng, monkeypatch):
     """With lattice cuts (blocks on the floor and against a wall cut the floor's and the wall's
     cells), capture texels show what numpy's position-aware lookup gives for the surface a ray
-    through the texel centre hits."""
+    through the texel centre hits. (Without the refinement of cut triangles, whose finer
+    lattices leave fewer texels to the cuts' fallbacks: this checks the lookups, not the layout.)"""
+    import renderer.transport as T
     from renderer.raycast import RayCaster
+
+    monkeypatch.setattr(T, "_REFINE_ROUNDS", 0)
 
     room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
     blocks = [scenes.box_triangles([-0.3, 0.0, -0.3], [0.3, 0.6, 0.3]),
@@ -324,3 +328,56 @@ def test_buried_points_take_their_visible_neighbours_light(gpu):
     sealed = (cache.valid[idx] == 0).all(axis=1)
     assert sealed.sum() > 20
     np.testing.assert_allclose((dilated[idx[sealed], 0] * w[sealed]).sum(axis=1), 1.0)
+
+
+def _corridor_cache(gpu, rounds: int, monkeypatch):
+    """A 3 m room whose floor (two large triangles, lattice step ~0.43 m) runs under the two walls
+    of a corridor 0.3 m wide: the floor's cells across the corridor have vertices on both sides of
+    it and none inside."""
+    import renderer.transport as T
+
+    monkeypatch.setattr(T, "_REFINE_ROUNDS", rounds)
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    walls = []
+    for x, facing in ((-0.15, 1.0), (0.15, -1.0)):      # one-sided walls facing into the corridor
+        quad = scenes.quad_triangles(np.array([[x, 0, -1.5], [x, 1.5, -1.5], [x, 1.5, 1.5], [x, 0, 1.5]]))
+        n = np.cross(quad[0, 1] - quad[0, 0], quad[0, 2] - quad[0, 0])
+        walls.append(quad if n[0] * facing > 0 else quad[:, ::-1])
+    scene = scenes.make_scene([(room, WHITE)] + [(w, WHITE) for w in walls])
+    caster = make_ray_caster(gpu, scene.triangles, "auto")
+    s = BakeSettings.from_preset("draft", {"cache_density": 8.0})
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    return T, scene, build_surface_cache(scene, scene.triangles, s, diagonal, caster, 1e-5)
+
+
+def test_cut_pieces_without_a_vertex_get_a_finer_lattice(gpu, monkeypatch):
+    """Sponza's sealed gallery read the courtyard's light through vault triangles whose lattice
+    had no vertex between the gallery's wall and the ceiling they pierce (the lookup's fallback
+    took the vertices across the wall). In a floor cell across a corridor narrower than the
+    lattice step, every vertex lies behind one of its walls: the triangle is found
+    (`orphan_cut_triangles`) and refined until lookups in the corridor read corridor vertices only."""
+    floor_rows = slice(0, 12)
+    T, scene, coarse = _corridor_cache(gpu, 0, monkeypatch)
+    floor = np.nonzero(np.isclose(scene.triangles[:12, :, 1], 0.0).all(axis=1))[0]
+    assert len(floor) == 2 and T.orphan_cut_triangles(coarse)[floor].any()
+    T, _, fine = _corridor_cache(gpu, 3, monkeypatch)
+    assert fine.stats["refined_triangles"] >= 1 and fine.stats["orphan_triangles"] == 0
+    assert (fine.tri_level[floor_rows][floor] > coarse.tri_level[floor_rows][floor]).all()
+    rng = np.random.default_rng(4)
+    x, z = rng.uniform(-0.12, 0.12, 400), rng.uniform(-1.4, 1.4, 400)
+    points = np.stack([x, np.zeros(400), z], axis=1)
+
+    def corridor_share(cache):
+        shares = []
+        for t in floor:
+            a, b, c = scene.triangles[t]
+            m = np.linalg.lstsq(np.stack([b - a, c - a], axis=1)[[0, 2]], (points - a)[:, [0, 2]].T, rcond=None)[0]
+            u, v = m
+            inside = (u >= 0) & (v >= 0) & (u + v <= 1)
+            idx, w = cache.lookup(np.full(inside.sum(), t), np.zeros(inside.sum(), bool), u[inside], v[inside],
+                                  points[inside])
+            between = np.abs(cache.position[idx][..., 0]) < 0.15
+            shares.append((w * between).sum(axis=1))
+        return np.concatenate(shares)
+    assert corridor_share(coarse).min() < 0.5          # the coarse lattice read vertices behind the walls
+    assert corridor_share(fine).min() > 0.999, corridor_share(fine).min()
