@@ -371,7 +371,8 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     refined = np.zeros(t_count, bool)
     orphan = np.zeros(t_count, bool)
     sides = 1 + double.astype(np.int64)
-    for _ in range(_REFINE_ROUNDS if cut_cells else 0):
+    for _ in range(_REFINE_ROUNDS if cut_cells and caster is not None else 0):
+        assert caster is not None   # cut_cells > 0 needs one
         # a cell that cuts split into pieces none of whose vertices lies on a piece's side of every
         # cut (a vault's strip between a wall and the ceiling it pierces, its vertices outside the
         # wall and inside the roof) has no value of its own there: the lookup's fallbacks read the
