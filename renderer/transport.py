@@ -59,6 +59,7 @@ _DEGENERATE_AREA = 1e-10  # x spacing^2: slivers this small hold no point (round
 _LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equilateral triangle
 _BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
+_OPEN_FLOOR = 0.0625  # a clustered side's weight: area x (this + the share of its rays that reach a spacing)
 _REFINE_ROUNDS = 3    # times a triangle with orphan cut pieces (`orphan_cut_triangles`) may double its level
 
 
@@ -105,7 +106,8 @@ def triangle_samples(count: int, rng: np.random.Generator) -> np.ndarray:
 
 @dataclass
 class ClusterMembers:
-    """Per clustered triangle side (K of them): its cache point, triangle, area, a point on it
+    """Per clustered triangle side (K of them): its cache point, triangle, weight (`area`: its area x
+    how open it is, `_assemble_cache`), a point on it
     (centroid, local frame) and its side's normal. Light that varies within a cluster (shadows,
     1/r^2) is averaged over these, not taken at the cluster's one point."""
 
@@ -342,8 +344,9 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     edge = np.linalg.norm(tris - np.roll(tris, 1, axis=1), axis=2).max(axis=1) if t_count else np.zeros(0)
     wanted = diagonal / settings.cache_density
     spacing = wanted
-    buried = _buried_sides(tris, normals, areas, double, emissive, caster, eps, settings.seed,
-                           min_area=_DEGENERATE_AREA * wanted * wanted) if caster is not None and t_count else None
+    buried, openness = _buried_sides(tris, normals, areas, double, emissive, caster, eps, settings.seed,
+                                     min_area=_DEGENERATE_AREA * wanted * wanted, reach=wanted) \
+        if caster is not None and t_count else (None, None)
     needed = None
     warnings: list[dict] = []
     while True:
@@ -366,7 +369,7 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
             "message": f"surface cache: {lay.capped_level} triangles are longer than cache_max_level="
                        f"{settings.cache_max_level} lattice steps of {spacing:.3g} m; their lattice is "
                        f"coarser than the spacing: raise cache_max_level"})
-    cache = _assemble_cache(scene, tris, lay, areas, normals, double)
+    cache = _assemble_cache(scene, tris, lay, areas, normals, double, openness)
     cut_cells = lattice_cuts(cache, tris, caster) if caster is not None and t_count else 0
     refined = np.zeros(t_count, bool)
     orphan = np.zeros(t_count, bool)
@@ -392,7 +395,7 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
         lay.lattice_total += int(cost[rows].sum())
         refined[rows] = True
         orphan[rows] = False
-        cache = _assemble_cache(scene, tris, lay, areas, normals, double)
+        cache = _assemble_cache(scene, tris, lay, areas, normals, double, openness)
         cut_cells = lattice_cuts(cache, tris, caster)
         if not cut_cells:
             orphan[:] = False
@@ -418,9 +421,10 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
 
 
 def _assemble_cache(scene: Scene, tris: np.ndarray, lay: _Layout, areas: np.ndarray, normals: np.ndarray,
-                    double: np.ndarray) -> SurfaceCache:
+                    double: np.ndarray, openness: np.ndarray | None = None) -> SurfaceCache:
     """The cache's points for layout `lay`: each owning triangle side's lattice (barycentrics
-    shrunk towards the centroid, prefiltered materials), then the cluster points."""
+    shrunk towards the centroid, prefiltered materials), then the cluster points, whose members
+    count with their area x (`_OPEN_FLOOR` + openness) (`_buried_sides`; area alone without it)."""
     t_count = len(tris)
     spacing = lay.spacing
     level = lay.level
@@ -482,7 +486,12 @@ def _assemble_cache(scene: Scene, tris: np.ndarray, lay: _Layout, areas: np.ndar
                          np.maximum(emission, 0.0), spacing)
     if lay.clusters:
         sign = np.where(lay.cluster_side == 0, 1.0, -1.0)[:, None]
-        cache.members = ClusterMembers(n_lattice + lay.cluster_id, lay.cluster_tri, areas[lay.cluster_tri],
+        # a cluster's value is what its members see, weighted as a viewer sees them: by area and by
+        # how open each is (Sponza's clusters of mouldings and capitals averaged the crevices, which
+        # no probe sees, at their area: 5% too dark where probes looked at them)
+        weight = areas[lay.cluster_tri] if openness is None else \
+            areas[lay.cluster_tri] * (_OPEN_FLOOR + openness[lay.cluster_tri, lay.cluster_side])
+        cache.members = ClusterMembers(n_lattice + lay.cluster_id, lay.cluster_tri, weight,
                                        tris[lay.cluster_tri].mean(axis=1), normals[lay.cluster_tri] * sign)
     return cache
 
@@ -644,14 +653,17 @@ def orphan_cut_triangles(cache: SurfaceCache) -> np.ndarray:
 
 
 def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps: float, seed: int,
-                  rays: int = _BURIED_RAYS, min_area: float = 0.0) -> np.ndarray:
+                  rays: int = _BURIED_RAYS, min_area: float = 0.0,
+                  reach: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """(T, 2) bool: the side's centroid sees mostly back faces (it lies inside other geometry:
     Sponza's overlapping solids hold half of its surface), by `rays` cosine rays; such sides
     cluster apart from visible ones, whose mean they would otherwise darken. Triangles of at
     most `min_area` (degenerate at the requested spacing: `_DEGENERATE_AREA`) are left out: their
-    normal is rounding noise."""
+    normal is rounding noise. Also (T, 2) float: the share of those rays that hit nothing within
+    `reach` (how open the side is: 1 where it was not traced)."""
     t_count = len(tris)
     out = np.zeros((t_count, 2), bool)
+    openness = np.ones((t_count, 2))
     rows = np.nonzero((areas > min_area) & ~emissive)[0]
     sides = [(rows, 0), (rows[double[rows]], 1)]
     local = cosine_directions(rays)
@@ -675,7 +687,8 @@ def _buried_sides(tris, normals, areas, double, emissive, caster: RayCaster, eps
             # an inside test: a back face wins a tie with a coincident front face (renderer/raycast.py)
             hits = caster.trace(np.repeat(o[part], rays, axis=0), d[part].reshape(-1, 3), t_min=eps, ties="back")
             out[r[part], side] = (hits.hit & hits.back).reshape(-1, rays).mean(axis=1) > 0.5
-    return out
+            openness[r[part], side] = (~hits.hit | (hits.t > reach)).reshape(-1, rays).mean(axis=1)
+    return out, openness
 
 
 def _fill_clusters(scene: Scene, tris, normals, areas, lay: _Layout, offset: int, position, normal, triangle,
