@@ -381,3 +381,32 @@ def test_cut_pieces_without_a_vertex_get_a_finer_lattice(gpu, monkeypatch):
         return np.concatenate(shares)
     assert corridor_share(coarse).min() < 0.5          # the coarse lattice read vertices behind the walls
     assert corridor_share(fine).min() > 0.999, corridor_share(fine).min()
+
+
+def test_cluster_members_count_by_how_open_they_are(gpu):
+    """A finely tessellated platform (clustered) half under a slab 1 cm above it: the members in
+    that crevice, which no probe sees, weigh far less in their clusters than the open ones (Sponza's
+    clusters of mouldings averaged their crevices at full area and were 5% too dark)."""
+    room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
+    platform = tessellated_quad([-0.5, 0.2, 0.5], [1, 0, 0], [0, 0, -1], 16)          # faces +Y
+    edge = 0.15   # the slab's edge, inside a cluster cell (cells are counted from the scene's centre)
+    slab = scenes.quad_triangles(np.array([[-0.5, 0.21, -0.5], [edge, 0.21, -0.5], [edge, 0.21, 0.5],
+                                           [-0.5, 0.21, 0.5]]))
+    if np.cross(slab[0, 1] - slab[0, 0], slab[0, 2] - slab[0, 0])[1] > 0:
+        slab = slab[:, ::-1]                                                               # faces -Y
+    scene = scenes.make_scene([(room, WHITE), (platform, WHITE), (slab, WHITE)])
+    caster = make_ray_caster(gpu, scene.triangles, "auto")
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    cache = build_surface_cache(scene, scene.triangles, s, diagonal, caster, 1e-5)
+    mem = cache.members
+    assert mem is not None
+    on_platform = (mem.triangle >= 12) & (mem.triangle < 12 + len(platform))
+    weight = mem.area / scene.triangle_areas[mem.triangle]
+    under = on_platform & (mem.position[:, 0] < edge - 0.02)
+    open_ = on_platform & (mem.position[:, 0] > edge + 0.02)
+    assert under.sum() > 100 and open_.sum() > 100
+    assert weight[under].mean() < 0.3 * weight[open_].mean(), (weight[under].mean(), weight[open_].mean())
+    # clusters straddling the slab's edge hold both kinds
+    both = np.intersect1d(mem.point[under], mem.point[open_])
+    assert len(both) > 0
