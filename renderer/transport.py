@@ -59,7 +59,7 @@ _DEGENERATE_AREA = 1e-10  # x spacing^2: slivers this small hold no point (round
 _LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equilateral triangle
 _BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
-_OPEN_FLOOR = 0.0625  # a clustered side's weight: area x (this + the share of its rays that reach a spacing)
+_OPEN_FLOOR = 0.0625  # a clustered side's weight: area x (this + the share of its rays that reach a spacing)^2
 _REFINE_ROUNDS = 3    # times a triangle with orphan cut pieces (`orphan_cut_triangles`) may double its level
 
 
@@ -424,7 +424,7 @@ def _assemble_cache(scene: Scene, tris: np.ndarray, lay: _Layout, areas: np.ndar
                     double: np.ndarray, openness: np.ndarray | None = None) -> SurfaceCache:
     """The cache's points for layout `lay`: each owning triangle side's lattice (barycentrics
     shrunk towards the centroid, prefiltered materials), then the cluster points, whose members
-    count with their area x (`_OPEN_FLOOR` + openness) (`_buried_sides`; area alone without it)."""
+    count with their area x (`_OPEN_FLOOR` + openness)^2 (`_buried_sides`; area alone without it)."""
     t_count = len(tris)
     spacing = lay.spacing
     level = lay.level
@@ -488,9 +488,10 @@ def _assemble_cache(scene: Scene, tris: np.ndarray, lay: _Layout, areas: np.ndar
         sign = np.where(lay.cluster_side == 0, 1.0, -1.0)[:, None]
         # a cluster's value is what its members see, weighted as a viewer sees them: by area and by
         # how open each is (Sponza's clusters of mouldings and capitals averaged the crevices, which
-        # no probe sees, at their area: 5% too dark where probes looked at them)
+        # no probe sees, at their area: 5% too dark where probes looked at them); squared: Sponza's
+        # SH error 2.1% -> 1.8% on the bench's 16 probes, 2.4% -> 2.3% on 32 others
         weight = areas[lay.cluster_tri] if openness is None else \
-            areas[lay.cluster_tri] * (_OPEN_FLOOR + openness[lay.cluster_tri, lay.cluster_side])
+            areas[lay.cluster_tri] * (_OPEN_FLOOR + openness[lay.cluster_tri, lay.cluster_side]) ** 2
         cache.members = ClusterMembers(n_lattice + lay.cluster_id, lay.cluster_tri, weight,
                                        tris[lay.cluster_tri].mean(axis=1), normals[lay.cluster_tri] * sign)
     return cache
