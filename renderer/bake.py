@@ -73,7 +73,7 @@ RENDERER_VERSION = f"{__version__}+transport4+capture4"  # capture2: ray-traced 
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
 # light per texel, buried points dilated, cut fallbacks (issue 16); transport4: triangles whose cut cells
-# hold a piece with no vertex of its own get a finer lattice (issue 16, Sponza's gallery)
+# hold a piece with no vertex of its own get a finer lattice, cluster members weighted by openness (issue 16)
 
 ProgressFn = Callable[[float, str], None]
 
