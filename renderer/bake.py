@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .auto_volumes import auto_volume_specs
+from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
@@ -69,12 +69,15 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport4+capture4+sky2"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place2"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
-# light per texel, buried points dilated, cut fallbacks (issue 16); sky2: an image sky's guided cache
-# rays in open cells cut to a quarter (issue 11); transport4: the cache spacing
-# from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11)
+# light per texel, buried points dilated, cut fallbacks (issue 16); transport4: triangles whose cut cells
+# hold a piece with no vertex of its own get a finer lattice, cluster members weighted by openness (issue
+# 16); sky2: an image sky's guided cache rays in open cells cut to a quarter (issue 11); place2:
+# relocation faces ordered in cells, not metres (issue 9); capture5: the atlas sized to the largest batch
+# (tiles rasterised elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12); transport5: the
+# cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -270,6 +273,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
         for vol in vols if reuse is None else []:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
+        if auto and reuse is None:
+            retire_outdoor_probes(plans)
         stages.begin("cache", 0.05)
         if reuse is not None:
             cache = reuse.cache
@@ -404,8 +409,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         kept_hits = reuse.capture_hits if reuse is not None and reuse.capture_method == capture_method else None
         if kept_hits is not None and [len(h) for h in kept_hits] != [int(p.captured.sum()) for p in plans]:
             kept_hits = None
-        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh
-        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, s.batch_probes,
+        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh.
+        # The atlas holds the largest batch the loop below draws, not batch_probes when fewer probes
+        # are captured (27 probes in a 128-probe atlas cleared, read back and projected 4.7x the texels)
+        atlas_batch = max(1, min(s.batch_probes, max(int(p.captured.sum()) for p in plans)))
+        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, atlas_batch,
                                      s.depth_resolution, depth_far, np.zeros(3), caster,
                                      reshade=kept_hits is not None)
         # the GPU's in-shader trace leaves no hit records on the CPU: its relight traces again

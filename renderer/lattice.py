@@ -8,6 +8,8 @@ the whole triangle (at its centroid). `shaders/include/surface_cache.glsl` is th
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 
@@ -22,11 +24,15 @@ def lattice_index(level, i, j):
     return j * (level + 1) - (j * (j - 1)) // 2 + i
 
 
+@lru_cache(maxsize=256)
 def lattice_barycentrics(level: int) -> np.ndarray:
-    """(n, 2) float64 (u, v) of a level's vertices in local-index order."""
+    """(n, 2) float64 (u, v) of a level's vertices in local-index order (read-only: cached per level)."""
     if level == 0:
-        return np.array([[1.0 / 3.0, 1.0 / 3.0]])
-    return np.array([(i / level, j / level) for j in range(level + 1) for i in range(level + 1 - j)])
+        out = np.array([[1.0 / 3.0, 1.0 / 3.0]])
+    else:
+        out = np.array([(i / level, j / level) for j in range(level + 1) for i in range(level + 1 - j)])
+    out.setflags(write=False)
+    return out
 
 
 def _lattice_cell(level: np.ndarray, u: np.ndarray, v: np.ndarray):
@@ -46,18 +52,28 @@ def lattice_weights(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
     """Interpolation at barycentrics (u, v) : (N,) on triangles of `level` : (N,) ->
     local vertex indices (N, 3) int64 and weights (N, 3) float64 (sum 1, non-negative)."""
     k, i, j, fs, ft, upper = _lattice_cell(level, u, v)
-    # lower sub-triangle (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j)
-    a_i, a_j = np.where(upper, i + 1, i), np.where(upper, j + 1, j)
-    b_i, b_j = np.where(upper, i, i + 1), np.where(upper, j + 1, j)
-    c_i, c_j = np.where(upper, i + 1, i), np.where(upper, j, j + 1)
-    idx = np.stack([lattice_index(k, a_i, a_j), lattice_index(k, b_i, b_j), lattice_index(k, c_i, c_j)], axis=1)
-    w = np.where(upper[:, None], np.stack([fs + ft - 1.0, 1.0 - fs, 1.0 - ft], axis=1),
-                 np.stack([1.0 - fs - ft, fs, ft], axis=1))
-    w = np.clip(w, 0.0, None)
-    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    # lower sub-triangle (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j): vertices a and b
+    # share row j + up, a and c column i + up
+    up = upper.astype(np.int64)
+    ja, jc = j + up, j + 1 - up
+    row_a = ja * (k + 1) - (ja * (ja - 1)) // 2     # lattice_index(k, 0, row)
+    row_c = jc * (k + 1) - (jc * (jc - 1)) // 2
+    ia = i + up
+    idx = np.empty((len(k), 3), np.int64)
+    idx[:, 0] = row_a + ia
+    idx[:, 1] = row_a + (i + 1 - up)
+    idx[:, 2] = row_c + ia
+    w = np.empty((len(k), 3))
+    w[:, 0] = np.where(upper, fs + ft - 1.0, 1.0 - fs - ft)
+    w[:, 1] = np.where(upper, 1.0 - fs, fs)
+    w[:, 2] = np.where(upper, 1.0 - ft, ft)
+    np.maximum(w, 0.0, out=w)
+    total = w[:, 0] + w[:, 1] + w[:, 2]
+    w /= np.maximum(total, 1e-300)[:, None]
     flat = k == 0
-    idx[flat] = 0
-    w[flat] = np.array([1.0, 0.0, 0.0])
+    if flat.any():
+        idx[flat] = 0
+        w[flat] = np.array([1.0, 0.0, 0.0])
     return idx, w
 
 
@@ -69,6 +85,7 @@ def lattice_cells(level: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray
     return np.where(k > 0, 2 * lattice_index(np.maximum(k - 1, 0), i, j) + upper, 0)
 
 
+@lru_cache(maxsize=256)
 def lattice_cell_vertices(level: int) -> np.ndarray:
     """(level (level + 1), 3) local vertex indices of every cell of a level >= 1 lattice, in
     `lattice_weights` order (lower (i,j) (i+1,j) (i,j+1); upper (i+1,j+1) (i,j+1) (i+1,j));
@@ -81,4 +98,5 @@ def lattice_cell_vertices(level: int) -> np.ndarray:
             out[c] = [lattice_index(k, i, j), lattice_index(k, i + 1, j), lattice_index(k, i, j + 1)]
             if i + j <= k - 2:
                 out[c + 1] = [lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1), lattice_index(k, i + 1, j)]
+    out.setflags(write=False)   # cached per level
     return out
