@@ -69,14 +69,18 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport3+capture4+sky2+place3+auto3"
+RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place3+auto3"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
-# light per texel, buried points dilated, cut fallbacks (issue 16); sky2: an image sky's guided cache
-# rays in open cells cut to a quarter (issue 11); place2: relocation faces ordered in cells, not metres
-# (issue 9); place3: up-facing exits preferred 2x, probes in slots under 0.09 cell invalid; auto3: enclosure
-# samples by the bounds' volume, mostly-enclosed cells join (rooms with windows)
+# light per texel, buried points dilated, cut fallbacks (issue 16); transport4: triangles whose cut cells
+# hold a piece with no vertex of its own get a finer lattice, cluster members weighted by openness (issue
+# 16); sky2: an image sky's guided cache rays in open cells cut to a quarter (issue 11); place2:
+# relocation faces ordered in cells, not metres (issue 9); capture5: the atlas sized to the largest batch
+# (tiles rasterised elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12); transport5: the
+# cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11);
+# place3: up-facing exits preferred 2x, probes in slots under 0.09 cell invalid; auto3: enclosure samples
+# by the bounds' volume, mostly-enclosed cells join (rooms with windows) (issue 9)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -203,6 +207,24 @@ def _bake_to_target(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, ou
     return stats
 
 
+FOCUS_MARGIN = 0.5   # x the volumes' box's largest extent, added on each side: the region that sets the cache spacing
+
+
+def probe_focus_diagonal(vols: list, bounds: np.ndarray) -> float:
+    """The diagonal of the region the probes see up close: the world box around every volume,
+    grown by FOCUS_MARGIN of its largest extent on each side and clipped to the scene's bounds (2, 3).
+    The surface cache's spacing is this / cache_density (not the whole scene's diagonal), so a
+    room with a window onto a 30 m ground gets the room's resolution, not the ground's."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for v in vols:
+        reach = np.abs(v.rotation) @ v.half_extents
+        lo, hi = np.minimum(lo, v.center - reach), np.maximum(hi, v.center + reach)
+    grow = FOCUS_MARGIN * float((hi - lo).max())   # the same on every axis (a flat volume sees the room)
+    lo = np.maximum(lo - grow, bounds[0])
+    hi = np.minimum(hi + grow, bounds[1])
+    return float(np.linalg.norm(np.maximum(hi - lo, 0.0)))
+
+
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
              settings: dict | None, cameras: list[dict] | None, stages: _Stages,
              asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None) -> dict:
@@ -261,7 +283,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             cache = reuse.cache
             refresh_cache_emission(scene, tris_local, cache)   # emission strengths may have changed
         else:
-            cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps)
+            cache = build_surface_cache(scene, tris_local, s, diagonal, caster, eps,
+                                        focus_diagonal=probe_focus_diagonal(vols, bounds))
         # the cache's real size is known now: estimate the peak before the gather allocates
         memory = estimate_bake_memory(scene.triangle_count, sum(len(p.grid_positions) for p in plans), s,
                                       len(cameras or []), cache.size)
@@ -389,8 +412,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         kept_hits = reuse.capture_hits if reuse is not None and reuse.capture_method == capture_method else None
         if kept_hits is not None and [len(h) for h in kept_hits] != [int(p.captured.sum()) for p in plans]:
             kept_hits = None
-        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh
-        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, s.batch_probes,
+        # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh.
+        # The atlas holds the largest batch the loop below draws, not batch_probes when fewer probes
+        # are captured (27 probes in a 128-probe atlas cleared, read back and projected 4.7x the texels)
+        atlas_batch = max(1, min(s.batch_probes, max(int(p.captured.sum()) for p in plans)))
+        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, atlas_batch,
                                      s.depth_resolution, depth_far, np.zeros(3), caster,
                                      reshade=kept_hits is not None)
         # the GPU's in-shader trace leaves no hit records on the CPU: its relight traces again
