@@ -17,6 +17,16 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   relocation limit rose from half a cell to a whole one, 5.7% with this rule). This
   test also runs on probes that look inactive: one exactly on the line where two walls meet
   starts its rays on both planes, which they then miss;
+- a buried probe's exits are ordered by distance in cells, an up-facing one (a block's top)
+  counted UP_EXIT_PREFERENCE x nearer: the top's receivers have only the layer above them
+  otherwise, a side's have the free probes beside the block;
+- a probe in a slot narrower than NARROW_GAP cells along one of the volume's axes (the 2 cm
+  behind a shelf; surfaces on both sides, the two distances summed) -> invalid (reason
+  in_narrow_gap): its dark capture was seen through the slot's mouth by receivers on the wall
+  above. 0.09 cell: under two push-off margins, so no probe there keeps its margin from both
+  sides (bench.receivers: house auto 5.7% -> 5.4%, its 0.5 m room volume 6.8% unchanged; a
+  rule of 0.1 cell to each side took the 5 cm gap behind the sofa at 0.5 m cells, whose
+  receivers need those probes: 7.9%);
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
@@ -66,6 +76,8 @@ SURFACE_CLEARANCE = 0.05  # x smallest cell: how far a probe on a surface is pus
 RELOCATION_TRIES = 4     # back faces of distinct orientation tried, nearest first, to relocate a probe
 BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the box still counts as inside
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
+UP_EXIT_PREFERENCE = 2.0  # a buried probe's up-facing exit counts this many times nearer (in cells)
+NARROW_GAP = 0.09        # x smallest cell: a slot narrower than this along an axis (under 2 push-off margins)
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
@@ -199,6 +211,13 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
         # top, whose receivers its cells serve, not through a side a little nearer in metres
         # (bench.receivers: Cornell 16x12x16 4.7% -> 4.5%, 8x6x8 5.7% -> 5.5%)
         in_cells = t_back * np.linalg.norm(np.einsum("rnk,kj->rnj", dirs, volume.rotation) / cell, axis=2)
+        # an up-facing exit (a block's top) counts UP_EXIT_PREFERENCE x nearer: the top's receivers
+        # have only the layer above them otherwise, the side's have free probes beside the block
+        # (bench.receivers: Cornell auto 6.1% -> 5.8%, 16x12x16 4.0% -> 3.7%, 8x6x8 unchanged)
+        v = tris_local[tri_hit]
+        face = np.cross(v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :])
+        up = face[..., 1] > 0.7 * np.linalg.norm(face, axis=-1)   # world +Y (the local frame is a shift)
+        in_cells = np.where(up, in_cells / UP_EXIT_PREFERENCE, in_cells)
         tries = _escape_candidates(in_cells, tri_hit, tris_local, RELOCATION_TRIES, check)   # (R, tries)
         retry_rng_free = rng.spawn(1)[0]
         # a point (almost) on a surface is left to the push-off below, which moves it to that
@@ -288,7 +307,30 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             reasons["on_surface_not_relocatable"] += int((~moved & (was != INVALID)).sum())
             state[rows[moved]] = RELOCATED
             state[rows[~moved]] = INVALID
+    if NARROW_GAP > 0 and len(tris_local):
+        live = np.nonzero(state <= RELOCATED)[0]
+        gap = _in_narrow_gap(caster, positions[live] - origin, volume.rotation, NARROW_GAP * float(cell.min()), eps)
+        state[live[gap]] = INVALID
+        reasons["in_narrow_gap"] = int(gap.sum())
     return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
+
+
+def _in_narrow_gap(caster: RayCaster, points_local: np.ndarray, rotation: np.ndarray, limit: float,
+                   eps: float) -> np.ndarray:
+    """(P,) True where a point (P, 3) lies in a slot narrower than `limit` along one of the
+    volume's axes (columns of rotation): the nearest surfaces either way, summed (the 2 cm
+    behind a shelf), whose dark capture receivers on the wall above see through its mouth."""
+    out = np.zeros(len(points_local), bool)
+    if not len(points_local):
+        return out
+    for axis in range(3):
+        width = np.zeros(len(points_local))
+        for sign in (1.0, -1.0):
+            d = np.broadcast_to(sign * rotation[:, axis], points_local.shape)
+            hits = caster.trace(points_local, d, t_min=eps, t_max=limit)
+            width += np.where(hits.hit, hits.t, np.inf)
+        out |= width < limit
+    return out
 
 
 def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndarray, volume: ProbeVolume,

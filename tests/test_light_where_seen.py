@@ -267,3 +267,75 @@ def test_connected_groups_join_diagonal_neighbours_only():
     assert count == 3
     assert labels[0, 0, 0] == labels[1, 1, 1] != labels[3, 4, 5] == labels[3, 4, 4] != labels[0, 4, 5]
     assert (labels[~grid] == -1).all()
+
+
+@pytest.mark.parametrize("window", [(1.4, 2.6, 1.0, 2.0), (0.5, 3.5, 0.5, 2.5)])
+def test_auto_finds_a_room_with_a_window_in_a_wide_yard(gpu, window):
+    """A 4 x 3 x 4 m room with a window (1.2 x 1 m, or half its wall) on a 30 x 30 m ground
+    (bench.sky's window room): `auto` gives the room its own lattice over the whole room, as
+    fine as the budget over the room allows, not just the yard's 3.75 m cells (old code: the
+    sample grid's 0.94 m cells gave the room 55 enclosed cells, under the minimum, and no
+    enclosure; the wide window let a further 40% of its cells see the sky)."""
+    from renderer.auto_volumes import auto_volume_specs
+    from renderer.raycast import RayCaster
+
+    scene = scenes.window_room(window=window, ground=True)
+    tris = scene.triangles
+    bounds = np.stack([tris.reshape(-1, 3).min(axis=0), tris.reshape(-1, 3).max(axis=0)])
+    origin = bounds.mean(axis=0)
+    specs, report = auto_volume_specs(tris - origin, bounds, origin, RayCaster(gpu, tris - origin), 8)
+    rooms = [s for s in specs if s["name"].startswith("auto_enclosure")]
+    assert len(rooms) == 1
+    lo, hi = np.array(rooms[0]["min"]), np.array(rooms[0]["max"])
+    assert np.allclose(lo, 0.0, atol=0.05) and np.allclose(hi, [4.0, 3.0, 4.0], atol=0.05)
+    spacing = (hi - lo) / (np.array(rooms[0]["resolution"]) - 1)
+    assert (spacing < 0.7).all()            # 8^3 probes over the room: ~0.5 m
+    assert any(s["name"] == "auto" for s in specs)   # the ground outside keeps the outdoor lattice
+
+
+def test_a_probe_in_the_slot_behind_a_shelf_is_not_captured():
+    """A lattice point in the 4 cm slot between a closed room's wall and a shelf's back (cells
+    0.5 m: the slot is under NARROW_GAP x 0.5 m = 4.5 cm) is invalid (reason in_narrow_gap);
+    the same lattice's points in the open room stay captured (old code: valid)."""
+    pytest.importorskip("embreex")
+    from renderer import placement
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.volumes import parse_volumes
+
+    white = scenes.Material("white", base_color=np.array([0.7, 0.7, 0.7]))
+    scene = scenes.make_scene([(scenes.box_triangles([-0.5, 0.0, -1.0], [2.0, 2.0, 2.0], inward=True), white),
+                               (scenes.box_triangles([-0.46, 0.0, 0.0], [-0.1, 1.5, 1.0]), white)])
+    origin = scene.bounds.mean(axis=0)
+    vol = parse_volumes([{"min": [-0.48, 0.25, 0.25], "max": [1.02, 0.75, 0.75], "resolution": [4, 2, 2]}],
+                        scene.bounds)[0]
+    plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(scene.triangles - origin),
+                                     BakeSettings(classify_rays=32), 1e-5, np.random.default_rng(7))
+    in_slot = np.isclose(plan.grid_positions[:, 0], -0.48)
+    assert in_slot.sum() == 4
+    assert (plan.state[in_slot] == placement.INVALID).all() and plan.reasons["in_narrow_gap"] == 4
+    assert (plan.state[~in_slot] <= placement.RELOCATED).all()
+
+
+
+def test_a_probe_buried_under_a_blocks_top_leaves_through_the_top():
+    """A lattice point inside a block 0.1 m under its top and 0.07 m from its side (cubic 0.5 m
+    cells): the top is under UP_EXIT_PREFERENCE x farther, so the probe leaves through the top,
+    whose receivers have only the layer above them otherwise (old code: through the side)."""
+    pytest.importorskip("embreex")
+    from renderer import placement
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.volumes import parse_volumes
+
+    white = scenes.Material("white", base_color=np.array([0.7, 0.7, 0.7]))
+    scene = scenes.make_scene([(scenes.box_triangles([-1.0, 0.0, -1.0], [2.0, 2.0, 2.0], inward=True), white),
+                               (scenes.box_triangles([-0.3, 0.0, -0.3], [0.57, 0.6, 0.3]), white)])
+    origin = scene.bounds.mean(axis=0)
+    vol = parse_volumes([{"min": [-0.5, 0.0, -0.5], "max": [1.0, 1.5, 1.0], "resolution": [4, 4, 4]}],
+                        scene.bounds)[0]
+    plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(scene.triangles - origin),
+                                     BakeSettings(classify_rays=64), 1e-5, np.random.default_rng(7))
+    k = int(np.nonzero(np.all(np.isclose(plan.grid_positions, [0.5, 0.5, 0.0]), axis=1))[0][0])
+    assert plan.state[k] == placement.RELOCATED
+    assert plan.positions[k, 1] > 0.6 and abs(plan.positions[k, 0] - 0.5) < 0.02
