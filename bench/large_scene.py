@@ -8,6 +8,10 @@ deterministic sample of 16 captured probes is scored against the bench's own ref
 (bench/reference.py, 262k rays per probe by default, cached like bench/run.py's ground truth) at the
 positions the bake captured them; Mitsuba at 16k rays/probe is scored beside it for scale.
 
+`--spacing 1` is issue 12's case instead: a lattice of ~1 m cells over the building's interior
+(`interior_volume`, 3,744 lattice points, the ~2,000 outside walls and columns captured), the
+same scoring, written to bench/results/large_scene_1m.json.
+
 Writes bench/results/large_scene.json (commit, machine, time, peak RSS, cache points, warnings,
 sh_rel_err, band-0 ratios) and prints a summary. Options: --preset, --gt-rays, --sample,
 --settings '{"cache_max_points": 400000}', --out, --variants '[{"cache_density": 96}]' (each
@@ -34,6 +38,21 @@ SPONZA = "khronos_sponza/Sponza.gltf"
 LIGHT_POSITION = (0.0, 3.0, 0.0)
 LIGHT_INTENSITY = 400.0
 ATRIUM = {"name": "atrium", "min": [-11.0, 0.5, -3.2], "max": [11.0, 9.0, 3.2], "resolution": [14, 7, 6]}
+# the building's inside (not the file's box, which holds the roof, the eaves and the ground outside):
+# found by rays from the atrium, the arcades and the galleries; the ground floor's walls stand at
+# x -11.4 / 10.4 and z -5.2 / 4.6, the upper floor's at x -12.0 / 11.0 and z -6.3 / 5.4, its ceiling
+# at y 11.0. Lattice points inside walls and columns are classified inside and not captured.
+INTERIOR_MIN = (-12.0, 0.25, -6.2)
+INTERIOR_MAX = (11.0, 10.8, 5.4)
+
+
+def interior_volume(spacing: float) -> dict:
+    """A lattice over the building's inside with cells of about `spacing` metres (issue 12's
+    "1 m lattice over its interior": 24 x 12 x 13 = 3,744 probes at 1 m)."""
+    lo, hi = np.array(INTERIOR_MIN), np.array(INTERIOR_MAX)
+    res = [max(2, int(round(e / spacing)) + 1) for e in hi - lo]
+    return {"name": f"interior_{spacing:g}m", "min": list(INTERIOR_MIN), "max": list(INTERIOR_MAX),
+            "resolution": res}
 
 
 def sponza_scene(root: str | os.PathLike):
@@ -71,9 +90,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settings", default="{}", help="JSON object of setting overrides")
     parser.add_argument("--gt-rays", type=int, default=1 << 18, help="reference rays per probe")
     parser.add_argument("--sample", type=int, default=16, help="probes scored against the reference")
-    parser.add_argument("--out", default=str(RESULTS / "large_scene.json"))
+    parser.add_argument("--spacing", type=float, default=None,
+                        help="a lattice of ~SPACING m cells over the building's interior instead of the atrium's "
+                             "14 x 7 x 6 (default out: bench/results/large_scene_<SPACING>m.json)")
+    parser.add_argument("--out", default=None, help="default bench/results/large_scene.json")
     parser.add_argument("--variants", default="[]", help="JSON list of setting overrides, each run in its own process")
     args = parser.parse_args(argv)
+    if args.spacing is not None and not args.spacing > 0:
+        parser.error(f"--spacing must be > 0 metres, got {args.spacing}")
+    volume = ATRIUM if args.spacing is None else interior_volume(args.spacing)
+    if args.out is None:
+        args.out = str(RESULTS / ("large_scene.json" if args.spacing is None else f"large_scene_{args.spacing:g}m.json"))
     root = os.environ.get("PROBEBAKE_SCENES", "")
     if not root or not (Path(root) / SPONZA).is_file():
         print(f"large_scene skipped: {SPONZA} not under PROBEBAKE_SCENES={root!r}", file=sys.stderr)
@@ -85,10 +112,11 @@ def main(argv: list[str] | None = None) -> int:
 
     overrides = json.loads(args.settings)
     scene = sponza_scene(root)
-    print(f"Sponza: {scene.triangle_count} triangles, preset {args.preset} {overrides or ''}", flush=True)
+    print(f"Sponza: {scene.triangle_count} triangles, volume {volume['name']} {volume['resolution']}, "
+          f"preset {args.preset} {overrides or ''}", flush=True)
     with tempfile.TemporaryDirectory(prefix="probebake-large-") as out:
         t0 = time.perf_counter()
-        stats = bake_scene(scene, [ATRIUM], out, preset=args.preset, settings=overrides)
+        stats = bake_scene(scene, [volume], out, preset=args.preset, settings=overrides)
         seconds = time.perf_counter() - t0
         rss_after_bake = peak_rss_bytes()
         data = np.load(Path(out) / "probes.npz")
@@ -116,14 +144,15 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         **git_commit(), "machine": machine_info(), "scene": SPONZA, "triangles": scene.triangle_count,
         "light": {"kind": "point", "intensity_cd": LIGHT_INTENSITY, "position": list(LIGHT_POSITION)},
-        "volume": ATRIUM, "preset": args.preset, "settings": overrides,
+        "volume": volume, "preset": args.preset, "settings": overrides,
         "seconds": round(seconds, 2), "peak_rss_bytes": rss_after_bake,
         # the machine's load when the bake ended: on a shared machine wall times stretch with it
         "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "bake_peak_rss_bytes": stats.get("peak_rss_bytes"),
         "cache_points": stats["surface_cache"]["points"], "surface_cache": stats["surface_cache"],
         "timings": stats.get("timings"), "warnings": stats.get("warnings", []),
-        "probes_captured": int(len(captured)), "sample": pick.tolist(),
+        "probes_captured": int(len(captured)), "probes_total": int(len(positions)),
+        "capture_method": stats.get("capture_method"), "capture": stats.get("capture"), "sample": pick.tolist(),
         "gt_rays": int(args.gt_rays), "gt_rel_noise": gt.rel_noise, "gt_traced": gt.traced,
         "gt_seconds": round(gt_seconds, 2),
         "sh_rel_err": metrics.sh_rel_err(ours, gt.sh), "irr_rel_rms": metrics.irr_rel_rms(ours, gt.sh),
@@ -157,7 +186,8 @@ def run_variants(variants: list[dict], args) -> list[dict]:
         with tempfile.TemporaryDirectory(prefix="probebake-large-variant-") as tmp:
             out = Path(tmp) / "variant.json"
             cmd = [sys.executable, "-m", "bench.large_scene", "--preset", args.preset, "--gt-rays", str(args.gt_rays),
-                   "--sample", str(args.sample), "--settings", json.dumps(overrides), "--out", str(out)]
+                   "--sample", str(args.sample), *(["--spacing", str(args.spacing)] if args.spacing else []),
+                   "--settings", json.dumps(overrides), "--out", str(out)]
             subprocess.run(cmd, check=True)
             data = json.loads(out.read_text())
         rows.append({k: data.get(k) for k in ("settings", "seconds", "peak_rss_bytes", "bake_peak_rss_bytes",
