@@ -81,7 +81,7 @@ bench-quick: bench-deps
 	$(BIN)/python -m bench.run --quick
 
 # everything: time-vs-error sweeps and charts, the 512-probe scaling run, leaks, preview volumes,
-# Sponza against the reference (bench/results/large_scene.json), scale / offset stability (stability.json)
+# Sponza against the reference (bench/results/large_scene.json, large_scene_1m.json: ~1 m interior lattice), scale / offset stability (stability.json)
 bench: bench-deps web-deps browser-deps
 	$(BIN)/python -m bench.run
 	$(BIN)/python -m bench.scaling
@@ -90,6 +90,7 @@ bench: bench-deps web-deps browser-deps
 	$(BIN)/python -m bench.preview_error
 	$(BIN)/python -m bench.rays
 	$(BIN)/python -m bench.large_scene
+	$(BIN)/python -m bench.large_scene --spacing 1
 	$(BIN)/python -m bench.receivers
 	$(BIN)/python -m bench.auto_budget
 	$(BIN)/python -m bench.stability

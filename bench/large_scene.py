@@ -153,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         "timings": stats.get("timings"), "warnings": stats.get("warnings", []),
         "probes_captured": int(len(captured)), "probes_total": int(len(positions)),
         "capture_method": stats.get("capture_method"), "capture": stats.get("capture"), "sample": pick.tolist(),
+        "sample_positions": np.round(positions[pick], 4).tolist(),
         "gt_rays": int(args.gt_rays), "gt_rel_noise": gt.rel_noise, "gt_traced": gt.traced,
         "gt_seconds": round(gt_seconds, 2),
         "sh_rel_err": metrics.sh_rel_err(ours, gt.sh), "irr_rel_rms": metrics.irr_rel_rms(ours, gt.sh),
