@@ -69,14 +69,15 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport4+capture5+sky2+place2"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport4+capture6+sky2+place2"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
 # light per texel, buried points dilated, cut fallbacks (issue 16); transport4: triangles whose cut cells
 # hold a piece with no vertex of its own get a finer lattice, cluster members weighted by openness (issue
 # 16); sky2: an image sky's guided cache rays in open cells cut to a quarter (issue 11); place2:
 # relocation faces ordered in cells, not metres (issue 9); capture5: the atlas sized to the largest batch
-# (tiles rasterised elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12)
+# (tiles rasterised elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12); capture6: the
+# punctual texel light supersampled at shadow edges and silhouettes (renderer/texel_light.py; issue 12)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -407,7 +408,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         capture.set_cache_radiance(texel, cache.valid)
         if lit and scene.lights:
             capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
-                                                     s.cube_resolution)
+                                                     s.cube_resolution, near=capture.near, far=depth_far)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -461,7 +462,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
-            capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
+            capture.texel_light.texels_lit) if capture.texel_light is not None else 0,
+            "texels_supersampled": int(capture.texel_light.texels_supersampled) if capture.texel_light is not None
+            else 0}
 
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),

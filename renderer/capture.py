@@ -305,6 +305,9 @@ class ProbeCapture:
             raise ValueError("ProbeCapture rasterises: reshade hit records with RayCapture(reshade='raster')")
         self.render(positions)
         self.last_hits = hit_records(self.atlas, len(positions)) if self.keep_hits and len(positions) else None
-        if self.texel_light is not None:
-            self.texel_light.apply(self.atlas, positions)
-        return self.projector.project(len(positions), miss_distance=self.depth_far)
+        if self.texel_light is None:
+            return self.projector.project(len(positions), miss_distance=self.depth_far)
+        self.texel_light.apply(self.atlas, positions)
+        sh, dist_sh, moments = self.projector.project(len(positions), miss_distance=self.depth_far)
+        # the edge texels' sub-texel light (renderer/texel_light.py): the SH only, the atlas keeps centres
+        return sh + self.texel_light.sh_correction(len(positions)).astype(sh.dtype), dist_sh, moments

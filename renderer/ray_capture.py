@@ -190,9 +190,12 @@ class RayCapture:
                                                                                       np.ndarray]:
         """Trace (or reshade `hits`) and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
         self.render(positions, hits)
-        if self.texel_light is not None:
-            self.texel_light.apply(self.atlas, positions)
-        return self.projector.project(len(positions), miss_distance=self.depth_far)
+        if self.texel_light is None:
+            return self.projector.project(len(positions), miss_distance=self.depth_far)
+        self.texel_light.apply(self.atlas, positions)
+        sh, dist_sh, moments = self.projector.project(len(positions), miss_distance=self.depth_far)
+        # the edge texels' sub-texel light (renderer/texel_light.py): the SH only, the atlas keeps centres
+        return sh + self.texel_light.sh_correction(len(positions)).astype(sh.dtype), dist_sh, moments
 
 
 def make_probe_capture(gpu: GpuContext, method: str, triangles_local: np.ndarray, cache: SurfaceCache,

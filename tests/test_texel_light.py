@@ -84,7 +84,8 @@ def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
     lit_all, shadowed = [], []
     for cap in _captures(gpu, tris, cache, res, probes, caster):
         cap.set_cache_radiance(np.zeros((cache.size, 3)))
-        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res)
+        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res,
+                                             supersample=1)   # texel centres: the formula itself
         cap.render(probes)
         cap.texel_light.apply(cap.atlas, probes)
         lit = cap.atlas.read_cubes(len(probes)).reshape(len(probes), -1, 4)
@@ -115,3 +116,37 @@ def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
     assert min(shadowed[0::2]) > 5, shadowed        # the first probe, beside the block, sees its shadow
     same = np.abs(lit_all[0] - lit_all[1]).max(axis=-1) < 1e-3 * max(float(lit_all[0].max()), 1.0)
     assert same.mean() > 0.995
+
+
+def test_edge_texels_are_projected_from_their_sub_texels(gpu):
+    """The block's shadow on the floor and its lit and unlit sides seen from beside it: at R = 16
+    with the edge texels split 3 x 3 the probes' SH of the direct light come most of the way to
+    the capture at R = 48 (whose texels those sub-texels are), from 5% away; only edge texels are
+    split, and the atlas keeps its texel-centre values."""
+    floor = scenes.quad_triangles(np.array([[-2, 0, -2], [-2, 0, 2], [2, 0, 2], [2, 0, -2]], float))
+    block = scenes.box_triangles([0.3, 0.0, -0.3], [0.7, 0.3, 0.3])
+    light = Light("point", color=np.ones(3), intensity=2.0, position=np.array([0.0, 0.6, 0.0]))
+    scene = scenes.make_scene([(floor, Material("floor", base_color=np.full(3, 0.5))),
+                               (block, Material("block", base_color=np.full(3, 0.5)))], lights=[light])
+    tris = scene.triangles
+    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    caster = EmbreeRayCaster(tris)
+    cache = build_surface_cache(scene, tris, BakeSettings.from_preset("draft"), diag, caster, 1e-5)
+    probes = np.array([[1.2, 0.4, 0.5], [1.5, 0.25, -0.4]])
+
+    def direct_sh(res: int, supersample: int) -> tuple[np.ndarray, np.ndarray, int]:
+        cap = RayCapture(gpu, tris, cache, res, len(probes), 8, 40.0, np.zeros(3), caster)
+        cap.set_cache_radiance(np.zeros((cache.size, 3)))
+        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res,
+                                             near=cap.near, far=40.0, supersample=supersample)
+        sh, _, _ = cap.capture(probes)
+        return np.asarray(sh, np.float64), cap.atlas.read_cubes(len(probes)), cap.texel_light.texels_supersampled
+
+    fine, _, _ = direct_sh(48, 1)
+    centres, atlas_centres, none = direct_sh(16, 1)
+    split, atlas_split, some = direct_sh(16, 3)
+    err_centres = np.linalg.norm(centres - fine) / np.linalg.norm(fine)
+    err_split = np.linalg.norm(split - fine) / np.linalg.norm(fine)
+    assert none == 0 and 0 < some < 0.1 * len(probes) * 6 * 16 * 16, some
+    assert err_centres > 0.03 and err_split < 0.4 * err_centres, (err_split, err_centres)
+    np.testing.assert_array_equal(atlas_split, atlas_centres)
