@@ -37,9 +37,9 @@ from .transport import punctual_irradiance
 
 MAX_TRIANGLES = 1 << 24   # the hit code travels as a float32 in the atlas's aux target
 PROBES_PER_CHUNK = 16     # probes whose texels are lit at once (bounds the float64 working arrays)
-SUPERSAMPLE = 3           # an edge texel: SUPERSAMPLE^2 sub-texels (odd: the centre's sample is one of them)
+SUPERSAMPLE = 2           # an edge texel: SUPERSAMPLE^2 sub-texels (odd: the centre's sample is one of them)
 EDGE_CONTRAST = 0.5       # an edge: |D - D_neighbour| > this x max(D, D_neighbour) (D: direct radiance, summed rgb)
-EDGE_FLOOR = 0.05         # ... and max(D, D_neighbour) > this x the probe's mean D over its texels
+EDGE_FLOOR = 1.0          # ... and max(D, D_neighbour) > this x the probe's mean D over its texels
 
 
 class TexelPunctualLight:
@@ -62,14 +62,15 @@ class TexelPunctualLight:
         self.directions = cube_directions(resolution)            # (6, R, R, 3) [face, row, column]
         self.resolution = int(resolution)
         self.near, self.far = float(near), float(far)
-        if supersample < 1 or supersample % 2 == 0:
-            raise ValueError(f"supersample must be an odd number >= 1, got {supersample}")
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.supersample = int(supersample)
         k = np.arange(supersample)
         sub = np.stack(np.meshgrid(k, k, indexing="ij"), axis=-1).reshape(-1, 2)   # (n^2, 2) [row, column]
         self.sub_index = sub
         self.offsets = (sub + 0.5) / supersample - 0.5                            # from the centre, in texels
-        self.centre_sub = int(np.flatnonzero(np.abs(self.offsets).sum(axis=1) < 1e-12)[0])
+        centre = np.flatnonzero(np.abs(self.offsets).sum(axis=1) < 1e-12)   # odd n: the texel's own sample
+        self.centre_sub = int(centre[0]) if len(centre) else -1
         self.sub_solid_angles = texel_solid_angles(supersample * self.resolution)   # (nR, nR)
         self.centre_weights = sh_basis(self.directions) * texel_solid_angles(self.resolution)[None, :, :, None]
         self.texels_lit = 0
@@ -151,7 +152,8 @@ class TexelPunctualLight:
         dirs = cube_subtexel_directions(self.resolution, face[rep], row[rep], col[rep], self.offsets[which])
         traced = which != self.centre_sub             # the centre sub-texel is the texel's own sample
         sub_e = np.zeros((k * n_sub, 3))
-        sub_e[~traced] = e[at]
+        if self.centre_sub >= 0:
+            sub_e[~traced] = e[at]
         origins = positions[probe[rep[traced]]]
         hits = self.caster.trace(origins, dirs[traced], t_min=self.near, t_max=self.far)
         if hits.hit.any():
