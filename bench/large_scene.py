@@ -100,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--spacing must be > 0 metres, got {args.spacing}")
     volume = ATRIUM if args.spacing is None else interior_volume(args.spacing)
     if args.out is None:
-        args.out = str(RESULTS / ("large_scene.json" if args.spacing is None else f"large_scene_{args.spacing:g}m.json"))
+        name = "large_scene.json" if args.spacing is None else f"large_scene_{args.spacing:g}m.json"
+        args.out = str(RESULTS / name)
     root = os.environ.get("PROBEBAKE_SCENES", "")
     if not root or not (Path(root) / SPONZA).is_file():
         print(f"large_scene skipped: {SPONZA} not under PROBEBAKE_SCENES={root!r}", file=sys.stderr)
