@@ -166,8 +166,8 @@ class TexelPunctualLight:
         n = self.supersample
         omega = self.sub_solid_angles[n * row[rep] + self.sub_index[which, 0], n * col[rep] + self.sub_index[which, 1]]
         sub_radiance = albedo[at][rep] / np.pi * sub_e                                  # (k n^2, 3)
-        sub_sh = (sh_basis(dirs) * omega[:, None])[:, :, None] * sub_radiance[:, None, :]   # (k n^2, 9, 3)
-        per_texel = sub_sh.reshape(k, n_sub, 9, 3).sum(axis=1)
+        weights = (sh_basis(dirs) * omega[:, None]).reshape(k, n_sub, 9)
+        per_texel = np.einsum("ksb,ksc->kbc", weights, sub_radiance.reshape(k, n_sub, 3))   # (k, 9, 3)
         per_texel -= self.centre_weights[face, row, col][:, :, None] * (albedo[at] / np.pi * e[at])[:, None, :]
         np.add.at(out, probe, per_texel)
         self.texels_supersampled += k
