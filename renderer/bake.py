@@ -69,7 +69,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place3+auto3"
+RENDERER_VERSION = f"{__version__}+transport5+capture6+sky2+place3+auto3"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -80,7 +80,8 @@ RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place3+auto3"
 # (tiles rasterised elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12); transport5: the
 # cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11);
 # place3: up-facing exits preferred 2x, probes in slots under 0.09 cell invalid; auto3: enclosure samples
-# by the bounds' volume, mostly-enclosed cells join (rooms with windows) (issue 9)
+# by the bounds' volume, mostly-enclosed cells join (rooms with windows) (issue 9); capture6: the
+# punctual texel light supersampled at shadow edges and silhouettes (renderer/texel_light.py; issue 12)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -430,7 +431,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         capture.set_cache_radiance(texel, cache.valid)
         if lit and scene.lights:
             capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
-                                                     s.cube_resolution)
+                                                     s.cube_resolution, near=capture.near, far=depth_far)
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -484,7 +485,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
-            capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
+            capture.texel_light.texels_lit) if capture.texel_light is not None else 0,
+            "texels_supersampled": int(capture.texel_light.texels_supersampled) if capture.texel_light is not None
+            else 0}
 
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),
