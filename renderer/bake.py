@@ -41,6 +41,7 @@ from .memory import (
 )
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
+from .capture_aa import EdgeRefiner
 from .ray_capture import choose_capture_method, make_probe_capture
 from .raycast import make_ray_caster
 from .relight import (
@@ -428,6 +429,10 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         if lit and scene.lights:
             capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
                                                      s.cube_resolution)
+        if s.capture_edge_samples >= 2:   # anti-aliasing: sub-texel rays at the atlas's edges
+            capture.edge_refiner = EdgeRefiner(gpu, capture.surface, caster, s.cube_resolution,
+                                               s.capture_edge_samples, s.capture_edge_contrast, capture.near,
+                                               depth_far, np.zeros(3))
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -478,7 +483,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "tiles_rasterised": float(getattr(capture, "tiles_drawn", 0.0)),
                             "texels_reshaded": int(getattr(capture, "texels_reshaded", 0)),
                             "kept_hits_bytes": int(sum(h.nbytes for h in capture_hits)) if capture_hits else 0,
-                            "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES}
+                            "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES,
+                            "edge_texels_refined": int(capture.edge_refiner.texels_refined)
+                            if capture.edge_refiner is not None else 0,
+                            "edge_rays_traced": int(capture.edge_refiner.rays_traced)
+                            if capture.edge_refiner is not None else 0}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}

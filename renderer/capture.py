@@ -22,7 +22,8 @@ from .gpu import GpuContext, uniform
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .transport import SurfaceCache
 
-if TYPE_CHECKING:   # texel_light imports this module
+if TYPE_CHECKING:   # texel_light and capture_aa import this module
+    from .capture_aa import EdgeRefiner
     from .texel_light import TexelPunctualLight
 
 # bench/capture.py on llvmpipe (2 cores): rasterising costs ~2.8 us per triangle per probe (6 faces,
@@ -250,6 +251,7 @@ class ProbeCapture:
         self.last_hits: np.ndarray | None = None
         self.texels_traced = 0   # no texel rays here (the ray capture's counter)
         self.texel_light: TexelPunctualLight | None = None   # applied before projection
+        self.edge_refiner: EdgeRefiner | None = None          # then this (renderer/capture_aa.py)
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -307,4 +309,6 @@ class ProbeCapture:
         self.last_hits = hit_records(self.atlas, len(positions)) if self.keep_hits and len(positions) else None
         if self.texel_light is not None:
             self.texel_light.apply(self.atlas, positions)
+        if self.edge_refiner is not None:
+            self.edge_refiner.refine(self.atlas, positions, self.texel_light)
         return self.projector.project(len(positions), miss_distance=self.depth_far)

@@ -25,7 +25,8 @@ from .raycast import EmbreeRayCaster, RayCaster
 from .sh import cube_directions, face_matrices
 from .transport import SurfaceCache
 
-if TYPE_CHECKING:   # texel_light imports this module
+if TYPE_CHECKING:   # texel_light and capture_aa import this module
+    from .capture_aa import EdgeRefiner
     from .texel_light import TexelPunctualLight
 
 _LOCAL_SIZE = 64
@@ -90,7 +91,7 @@ class RayCapture:
         self.trace_in_shader = isinstance(caster, RayCaster) and reshade is None
         self.hits = None if self.trace_in_shader else gpu.buffer(reserve=batch * len(dirs) * 16)
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=int(self.trace_in_shader),
-                                   RASTER_DIRECTIONS=int(reshade == "raster"))
+                                   RASTER_DIRECTIONS=int(reshade == "raster"), SAMPLE_LIST=0)
         if reshade == "raster":
             uniform(self.program, "face_matrix").write(np.ascontiguousarray(
                 face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
@@ -101,6 +102,7 @@ class RayCapture:
         self.near = 1e-6 * self.depth_far
         self.texels_traced = 0   # texel rays traced and shaded so far
         self.texel_light: TexelPunctualLight | None = None   # applied before projection
+        self.edge_refiner: EdgeRefiner | None = None          # then this (renderer/capture_aa.py)
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -192,6 +194,8 @@ class RayCapture:
         self.render(positions, hits)
         if self.texel_light is not None:
             self.texel_light.apply(self.atlas, positions)
+        if self.edge_refiner is not None:
+            self.edge_refiner.refine(self.atlas, positions, self.texel_light)
         return self.projector.project(len(positions), miss_distance=self.depth_far)
 
 

@@ -89,6 +89,8 @@ class BakeSettings(BaseModel):
     ray_backend: Literal["auto", "gl", "embree"] = Field("auto", description="gl (compute shader), embree (CPU), auto")  # noqa: E501
     seed: Int = Field(0, ge=0, le=2**63 - 1, description="random seed (a bake is repeatable bit for bit)")
     auto_detail: Bool = Field(True, description="'auto': finer lattices around objects inside enclosures")
+    capture_edge_samples: Int = Field(0, ge=0, le=8, description="sub-texels per side traced in the cube texels at a radiance edge, their mean replacing the centre sample (anti-aliasing; 0 or 1: off)")  # noqa: E501
+    capture_edge_contrast: Float = Field(0.05, gt=0, le=100, description="an edge texel differs from a neighbour by more than this x the probe's mean radiance")  # noqa: E501
     capture_method: Literal["auto", "raster", "rays"] = Field("auto", description="cube capture: raster, rays (texel rays through the ray backend), auto (by device and scene size)")  # noqa: E501
     # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}

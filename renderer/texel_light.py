@@ -53,11 +53,16 @@ class TexelPunctualLight:
         probe = np.broadcast_to(np.asarray(positions, np.float64)[:, None, None, None, :], hit.shape + (3,))[hit]
         direction = np.broadcast_to(self.directions[None], hit.shape + (3,))[hit]
         point = probe + direction * dist[:, None]
-        code = np.rint(aux[..., 3][hit]).astype(np.int64)
+        return hit, self.irradiance_at(point, aux[..., 3][hit])
+
+    def irradiance_at(self, points: np.ndarray, codes: np.ndarray) -> np.ndarray:
+        """points (H, 3) local hit points, codes (H,) their hit codes (as floats, >= 0 or <= -2)
+        -> (H, 3) irradiance E there (renderer/capture_aa.py lights its sub-texel samples so)."""
+        code = np.rint(codes).astype(np.int64)
         back = code <= -2
         tri = np.where(back, -2 - code, code)
         normal = self.face_normals[tri] * np.where(back, -1.0, 1.0)[:, None]
-        return hit, punctual_irradiance(point, normal, self.lights, self.origin, self.caster, self.eps)
+        return punctual_irradiance(points, normal, self.lights, self.origin, self.caster, self.eps)
 
     def apply(self, atlas: CubeAtlas, positions: np.ndarray) -> None:
         """Add the direct term to the first len(positions) probes' tiles of `atlas` (in place)."""

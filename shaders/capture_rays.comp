@@ -4,7 +4,9 @@
 // surface the texel-centre ray hits, a = its radial distance (-1: a miss, shaded by
 // miss_texel below); and the same second image (albedo, hit code). TRACE_IN_SHADER=1 traces
 // against the BVH of renderer/bvh.py (a GPU); 0 reads hits traced elsewhere (Embree on the CPU),
-// laid out [probe, face, row, column].
+// laid out [probe, face, row, column]. SAMPLE_LIST=1 (renderer/capture_aa.py, the sub-texel rays of
+// edge texels): invocation i shades sample i of a list (its direction and probe in `texel_directions`,
+// its hit traced elsewhere) into `sample_out` (radiance, t; albedo, code) instead of the atlas.
 #define SURFACE_TRIS_BINDING 0
 #define SURFACE_CACHE_BINDING 1
 #define SURFACE_ALBEDO_BINDING 3
@@ -24,9 +26,14 @@ layout(local_size_x = 64) in;
 
 layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
 layout(std430, binding = 7) readonly buffer Directions { vec4 texel_directions[]; };   // (6, R, R)
+#if SAMPLE_LIST
+// per sample: radiance (rgb), t (a; -1 a miss), then albedo (rgb), hit code (a)
+layout(std430, binding = 10) writeonly buffer SampleOut { vec4 sample_out[]; };
+#else
 layout(rgba32f, binding = 0) writeonly uniform image2D atlas_image;
 // albedo (rgb) and the hit's code (a), as capture.frag's second output
 layout(rgba32f, binding = 1) writeonly uniform image2D aux_image;
+#endif
 
 uniform int resolution;
 uniform ivec2 tiles;
@@ -48,6 +55,28 @@ vec4 miss_texel(vec3 direction) {
     return vec4(environment, -1.0);
 }
 
+#if SAMPLE_LIST
+void main() {
+    int i = texel_base + int((gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x) * 64u
+                             + gl_LocalInvocationID.x);
+    if (i >= texel_end) return;
+    vec4 entry = texel_directions[i];     // xyz: direction, w: the sample's probe (exact as a float)
+    vec3 dir = entry.xyz;
+    vec3 origin = probe_positions[int(entry.w)].xyz;
+    TexelHit h = texel_hits[i];
+    int tri = h.code >= 0 ? h.code : (h.code <= -2 ? -2 - h.code : -1);
+    bool back = h.code <= -2;
+    if (tri < 0 || !(h.t < depth_far)) {
+        sample_out[2 * i] = miss_texel(dir);
+        sample_out[2 * i + 1] = vec4(0.0, 0.0, 0.0, -1.0);
+        return;
+    }
+    vec3 albedo;
+    vec3 radiance = surface_radiance(tri, back, h.u, h.v, origin + h.t * dir, albedo);
+    sample_out[2 * i] = vec4(radiance, h.t);
+    sample_out[2 * i + 1] = vec4(albedo, float(back ? -2 - tri : tri));
+}
+#else
 void main() {
     int per_probe = 6 * resolution * resolution;
     int texel = texel_base + int((gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x) * 64u
@@ -89,3 +118,4 @@ void main() {
     imageStore(atlas_image, where, vec4(surface_radiance(tri, back, u, v, position, albedo), t));
     imageStore(aux_image, where, vec4(albedo, float(back ? -2 - tri : tri)));
 }
+#endif

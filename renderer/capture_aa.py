@@ -1,0 +1,189 @@
+"""Anti-aliased cube capture: sub-texel rays in the texels at a radiance edge (issues 11, 12).
+
+Design note: a capture texel is one sample (its centre ray or the rasteriser's centre), so an
+edge (a window frame against the lit ground, a block's silhouette, a shadow's border) puts the
+wrong radiance in every texel it crosses; along an edge aligned with the cube's axes the errors
+add up, and at R = 32 they were most of the window room's and cornell_room's SH error. Raising
+R everywhere costs R^2 rays, texel lights and projections; `EdgeRefiner` refines only the texels
+that differ from a 4-neighbour (across face edges too) by more than `contrast` x the probe's
+mean radiance: each is replaced by the solid-angle weighted mean of n x n sub-texel samples at
+the centres of the (n R)-cube's texels inside it, traced by the bake's ray caster (Embree or the
+compute-shader BVH, whichever capture made the atlas), shaded by shaders/capture_rays.comp
+(SAMPLE_LIST: the same `surface_radiance` lookup), lit by the texel light's punctual term, so an
+edge texel holds what the (n R)-cube's texels would project as. Distances (alpha) stay the
+centre's; the projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the reference.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .capture import CubeAtlas, SurfaceCacheGpu
+from .gpu import GpuContext
+from .sh import cube_directions, face_matrices, texel_solid_angles
+
+if TYPE_CHECKING:
+    from .texel_light import TexelPunctualLight
+
+_LOCAL_SIZE = 64
+_MAX_GROUPS_X = 65535
+
+
+def texel_index(directions: np.ndarray, resolution: int) -> np.ndarray:
+    """directions (N, 3) -> (N,) flat index [face, row, column] of the cube texel each falls in."""
+    m = face_matrices()
+    face = np.argmax(directions @ m[:, 2, :].T, axis=1)
+    stm = np.einsum("nji,ni->nj", m[face], directions)
+    s, t = stm[:, 0] / stm[:, 2], stm[:, 1] / stm[:, 2]
+    col = np.clip(np.floor((s + 1.0) * 0.5 * resolution), 0, resolution - 1).astype(np.int64)
+    row = np.clip(np.floor((t + 1.0) * 0.5 * resolution), 0, resolution - 1).astype(np.int64)
+    return (face * resolution + row) * resolution + col
+
+
+def cube_neighbours(resolution: int) -> np.ndarray:
+    """(6 R^2, 4) flat index [face, row, column] of each texel's neighbours one texel along +s, -s,
+    +t, -t on its face's plane (on the adjacent face past an edge)."""
+    r = resolution
+    c = (np.arange(r) + 0.5) / r * 2.0 - 1.0
+    t, s = np.meshgrid(c, c, indexing="ij")
+    step = 2.0 / r
+    m = face_matrices()
+    out = []
+    for ds, dt in ((step, 0.0), (-step, 0.0), (0.0, step), (0.0, -step)):
+        st1 = np.stack([s + ds, t + dt, np.ones_like(s)], axis=-1)          # (R, R, 3)
+        d = np.einsum("fji,rcj->frci", m, st1).reshape(-1, 3)              # M_f^T (s, t, 1)
+        out.append(texel_index(d / np.linalg.norm(d, axis=1, keepdims=True), r))
+    return np.stack(out, axis=1)
+
+
+def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.ndarray:
+    """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose radiance differs from
+    a neighbour's by more than contrast x the probe's solid-angle mean radiance (any channel)."""
+    b, _, r = rgb.shape[:3]
+    flat = rgb.reshape(b, -1, 3)
+    omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
+    level = (flat.astype(np.float64).mean(axis=2) @ omega) / (4.0 * np.pi)          # (B,)
+    diff = np.zeros(flat.shape[:2], np.float32)
+    for k in range(neighbours.shape[1]):
+        np.maximum(diff, np.abs(flat - flat[:, neighbours[:, k]]).max(axis=2), out=diff)
+    return (diff > contrast * level[:, None]).reshape(b, 6, r, r) & (level[:, None, None, None] > 0)
+
+
+def sub_texels(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray]:
+    """-> directions (6, R, R, n^2, 3) of the (n R)-cube's texel centres inside each texel, and
+    weights (R, R, n^2): their solid angles over the texel's (each row sums to 1)."""
+    fine = cube_directions(resolution * sub).reshape(6, resolution, sub, resolution, sub, 3)
+    dirs = fine.transpose(0, 1, 3, 2, 4, 5).reshape(6, resolution, resolution, sub * sub, 3)
+    omega = texel_solid_angles(resolution * sub).reshape(resolution, sub, resolution, sub)
+    omega = omega.transpose(0, 2, 1, 3).reshape(resolution, resolution, sub * sub)
+    return dirs, omega / omega.sum(axis=2, keepdims=True)
+
+
+def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
+                 neighbours: np.ndarray | None = None) -> np.ndarray:
+    """The reference: coarse (B, 6, R, R, 4) atlas, fine (B, 6, n R, n R, 4) the (n R)-cube of the
+    same probes -> the refined coarse atlas (edge texels' rgb = their fine texels' solid-angle mean)."""
+    b, _, r = coarse.shape[:3]
+    nb = cube_neighbours(r) if neighbours is None else neighbours
+    edge = edge_texels(coarse[..., :3], nb, contrast)
+    omega = texel_solid_angles(r * sub).reshape(r, sub, r, sub)
+    blocks = fine[..., :3].astype(np.float64).reshape(b, 6, r, sub, r, sub, 3)
+    mean = np.einsum("pfisjtc,isjt->pfijc", blocks, omega) / omega.sum(axis=(1, 3))[None, None, :, :, None]
+    out = coarse.copy()
+    out[..., :3][edge] = mean[edge].astype(np.float32)
+    return out
+
+
+class EdgeRefiner:
+    """Refines the edge texels of a capture's atlas in place (`refine`), after its texel light."""
+
+    def __init__(self, gpu: GpuContext, surface: SurfaceCacheGpu, caster, resolution: int, sub: int,
+                 contrast: float, near: float, depth_far: float, environment: np.ndarray) -> None:
+        if sub < 2:
+            raise ValueError(f"edge refinement needs >= 2 sub-texels per side, got {sub}")
+        self.gpu = gpu
+        self.surface = surface
+        self.caster = caster
+        self.resolution = int(resolution)
+        self.sub = int(sub)
+        self.contrast = float(contrast)
+        self.near = float(near)
+        self.depth_far = float(depth_far)
+        self.environment = np.asarray(environment, float)
+        self.neighbours = cube_neighbours(self.resolution)
+        self.directions, self.weights = sub_texels(self.resolution, self.sub)
+        self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
+        self.probes = gpu.buffer(reserve=16)
+        self.samples = gpu.buffer(reserve=16)
+        self.hits = gpu.buffer(reserve=16)
+        self.out = gpu.buffer(reserve=32)
+        self.texels_refined = 0   # edge texels replaced by their sub-texel mean
+        self.rays_traced = 0      # sub-texel rays
+
+    def _fit(self, buf, size: int) -> None:
+        if buf.size < size:
+            buf.orphan(size)
+
+    def shade(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Trace and shade samples: probe (S,) index into positions (B, 3), dirs (S, 3) ->
+        (S, 2, 4) float32 [radiance, t (-1 a miss)], [albedo, hit code]."""
+        n = len(dirs)
+        hits = self.caster.trace(np.asarray(positions, np.float64)[probe], dirs, t_min=self.near,
+                                 t_max=self.depth_far)
+        self.rays_traced += n
+        records = np.zeros((n, 4), np.float32)
+        records.view(np.int32)[:, 0] = np.where(hits.hit, np.where(hits.back, -2 - hits.triangle, hits.triangle),
+                                                -1).astype(np.int32)
+        records[:, 1], records[:, 2], records[:, 3] = hits.t, hits.u, hits.v
+        packed = np.zeros((n, 4), np.float32)
+        packed[:, :3] = dirs
+        packed[:, 3] = probe
+        data = np.zeros((len(positions), 4), np.float32)
+        data[:, :3] = positions
+        for buf, arr in ((self.probes, data), (self.samples, packed), (self.hits, records)):
+            self._fit(buf, arr.nbytes)
+            buf.write(np.ascontiguousarray(arr))
+        self._fit(self.out, n * 32)
+        prog = self.program
+        self.surface.bind()
+        self.probes.bind_to_storage_buffer(4)
+        self.samples.bind_to_storage_buffer(7)
+        self.hits.bind_to_storage_buffer(8)
+        self.out.bind_to_storage_buffer(10)
+        for name, value in {"texel_base": 0, "texel_end": n, "depth_far": self.depth_far,
+                            "environment": tuple(float(x) for x in self.environment)}.items():
+            if name in prog:
+                prog[name] = value
+        groups = (n + _LOCAL_SIZE - 1) // _LOCAL_SIZE
+        gx = min(groups, _MAX_GROUPS_X)
+        prog.run(group_x=gx, group_y=(groups + gx - 1) // gx)
+        self.gpu.memory_barrier()
+        return np.frombuffer(self.out.read(size=n * 32), np.float32).reshape(n, 2, 4)
+
+    def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None) -> None:
+        """Replace the edge texels of the first len(positions) probes' tiles of `atlas` by their
+        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits)."""
+        count = len(positions)
+        if count == 0:
+            return
+        color = atlas.read_cubes(count)
+        edge = edge_texels(color[..., :3], self.neighbours, self.contrast)
+        p, f, r, c = np.nonzero(edge)
+        if len(p) == 0:
+            return
+        m = self.sub * self.sub
+        dirs = self.directions[f, r, c].reshape(-1, 3)
+        probe = np.repeat(p, m)
+        out = self.shade(positions, probe, dirs)
+        rad = out[:, 0, :3].astype(np.float64)
+        if texel_light is not None and texel_light.lights:
+            hit = out[:, 0, 3] >= 0.0
+            points = np.asarray(positions, np.float64)[probe[hit]] + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
+            e = texel_light.irradiance_at(points, out[hit, 1, 3])
+            rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
+        value = np.einsum("ksc,ks->kc", rad.reshape(len(p), m, 3), self.weights[r, c])
+        color[p, f, r, c, :3] = value.astype(np.float32)
+        self.texels_refined += len(p)
+        atlas.write_cubes(color)
