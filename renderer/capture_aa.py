@@ -5,8 +5,8 @@ edge (a window frame against the lit ground, a block's silhouette, a shadow's bo
 wrong radiance in every texel it crosses; along an edge aligned with the cube's axes the errors
 add up, and at R = 32 they were most of the window room's and cornell_room's SH error. Raising
 R everywhere costs R^2 rays, texel lights and projections; `EdgeRefiner` refines only the texels
-that differ from a 4-neighbour (across face edges too) by more than `contrast` x the probe's
-mean radiance: each is replaced by the solid-angle weighted mean of n x n sub-texel samples at
+whose second difference along a face axis (a step between neighbours, across face edges too;
+a smooth gradient has none) exceeds `contrast` x the probe's mean radiance: each is replaced by the solid-angle weighted mean of n x n sub-texel samples at
 the centres of the (n R)-cube's texels inside it, traced by the bake's ray caster (Embree or the
 compute-shader BVH, whichever capture made the atlas), shaded by shaders/capture_rays.comp
 (SAMPLE_LIST: the same `surface_radiance` lookup), lit by the texel light's punctual term, so an
@@ -59,15 +59,17 @@ def cube_neighbours(resolution: int) -> np.ndarray:
 
 
 def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.ndarray:
-    """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose radiance differs from
-    a neighbour's by more than contrast x the probe's solid-angle mean radiance (any channel)."""
+    """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose second difference
+    along s or t (L(+) + L(-) - 2 L: a step between neighbours, not a smooth gradient) exceeds
+    contrast x the probe's solid-angle mean radiance (any channel)."""
     b, _, r = rgb.shape[:3]
     flat = rgb.reshape(b, -1, 3)
     omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
     level = (flat.astype(np.float64).mean(axis=2) @ omega) / (4.0 * np.pi)          # (B,)
     diff = np.zeros(flat.shape[:2], np.float32)
-    for k in range(neighbours.shape[1]):
-        np.maximum(diff, np.abs(flat - flat[:, neighbours[:, k]]).max(axis=2), out=diff)
+    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t)
+        second = flat[:, neighbours[:, k]] + flat[:, neighbours[:, k + 1]] - 2.0 * flat
+        np.maximum(diff, np.abs(second).max(axis=2), out=diff)
     return (diff > contrast * level[:, None]).reshape(b, 6, r, r) & (level[:, None, None, None] > 0)
 
 

@@ -1,0 +1,141 @@
+"""Capture anti-aliasing (renderer/capture_aa.py): SH error and bake time, with and without edge
+sub-texel rays, against raising cube_resolution, A/B in one run.
+
+    python -m bench.capture_aa [--only window,cornell_room,two_rooms,bevy_cornell_box] [--edge 2,4]
+
+Cases: the window room of bench/sky.py (48 probes, default preset) under its constant sky and its
+HDR image sky, against 2^20-ray reference SH; bench/run.py's quick scenes (3^3 probes, 2^19-ray
+reference) at draft and default. Per bake: wall and CPU seconds (this process, all threads: the
+machine is shared, so both are noisy), the capture stage's seconds, edge texels refined and their
+rays. Writes bench/results/capture_aa.json and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.metrics import sh_rel_err
+from bench.provenance import provenance
+
+RESULTS = Path(__file__).resolve().parent / "results"
+FINER = [True]   # emptied by --no-finer
+ROOM_GT_RAYS = 1 << 20
+
+
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+CONTRASTS: list[float] = []   # --contrast: capture_edge_contrast values (else the preset's)
+
+
+def _variants(preset: str, edges: list[int], finer: tuple[int, ...]) -> list[tuple[str, dict]]:
+    out: list[tuple[str, dict]] = [(preset, {"capture_edge_samples": 0})]
+    out += [(preset, {"capture_edge_samples": e, **({"capture_edge_contrast": c} if c else {})})
+            for e in edges for c in (CONTRASTS or [0.0])]
+    out += [(preset, {"capture_edge_samples": 0, "cube_resolution": r}) for r in finer]
+    return out
+
+
+def _row(case: str, preset: str, settings: dict, sh, gt, seconds: float, cpu: float, stats: dict) -> dict:
+    cap = stats.get("capture", {})
+    row = {"case": case, "preset": preset, "settings": settings, "sh_rel_err": sh_rel_err(sh, gt),
+           "seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3),
+           "capture_seconds": round(float(stats.get("timings", {}).get("capture", 0.0)), 3),
+           "capture_method": cap.get("method"), "edge_texels": cap.get("edge_texels_refined", 0),
+           "edge_rays": cap.get("edge_rays_traced", 0), "primary_rays": cap.get("primary_rays_traced", 0)}
+    print(f"  {case:28s} {preset:8s} {json.dumps(settings):48s} err {row['sh_rel_err']:.4%}  "
+          f"{seconds:6.2f} s  cpu {cpu:6.2f} s  capture {row['capture_seconds']:.2f} s  "
+          f"edge texels {row['edge_texels']}", flush=True)
+    return row
+
+
+def window_cases(work: Path, edges: list[int]) -> list[dict]:
+    from bench import sky
+    from bench.reference import ground_truth_sh
+    from bench.receivers import timed_bake
+    from renderer.environment import Environment
+    from tests import scenes
+
+    hdr_path, image = sky._sky_image(work)
+    skies = (("window room, constant sky", {"color": sky.SKY_COLOR}, Environment.constant(sky.SKY_COLOR), None),
+             ("window room, HDR image sky", {"image": hdr_path.name, "intensity": 1.0, "rotation_deg": 25.0},
+              Environment(image=image, rotation_deg=25.0, source="image", name=hdr_path.name), hdr_path.parent))
+    rows = []
+    for name, env_settings, env, asset_dir in skies:
+        scene = scenes.window_room(ground=True)
+        scene.environment_map = env
+        gt = None
+        for preset, extra in _variants("default", edges, (48, 64) if FINER else ()) + [("default", {"capture_method": "rays",
+                                                                                     "capture_edge_samples": 0}),
+                                                                        ("default", {"capture_method": "rays",
+                                                                                     "capture_edge_samples": 4})]:
+            c0 = _cpu()
+            out, stats, seconds = timed_bake(scene, [sky.ROOM_VOLUME], work, preset,
+                                             {"environment": env_settings, **extra}, asset_dir)
+            cpu = _cpu() - c0
+            data, keep = sky._captured(out)
+            if gt is None:
+                gt = ground_truth_sh(scene, data["v0_positions"][keep], ROOM_GT_RAYS).sh
+            rows.append(_row(name, preset, extra, data["v0_sh"][keep], gt, seconds, cpu, stats))
+    return rows
+
+
+def run_cases(names: list[str], edges: list[int]) -> list[dict]:
+    from bench import reference as R
+    from bench.run import QUICK, build_cases, load_bake_api, run_bake
+
+    bake = load_bake_api()
+    rows = []
+    for case in build_cases(QUICK, set(names)):
+        gt = None
+        for preset in ("draft", "default"):
+            for _, extra in _variants(preset, edges, (2 * (16 if preset == "draft" else 32),) if FINER else ()):
+                c0 = _cpu()
+                b = run_bake(bake, case, preset, extra)
+                cpu = _cpu() - c0
+                if gt is None:
+                    keep = b["valid"]
+                    gt = R.ground_truth_sh(case.scene, b["positions"][keep], QUICK.gt_rays).sh
+                rows.append(_row(case.name, preset, extra, b["sh"][keep], gt, b["seconds"], cpu, b["stats"]))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", default="window,cornell_room,two_rooms,bevy_cornell_box")
+    parser.add_argument("--edge", default="2,4", help="capture_edge_samples values to compare with 0")
+    parser.add_argument("--contrast", default="", help="capture_edge_contrast values (default: the preset's)")
+    parser.add_argument("--no-finer", action="store_true", help="leave out the finer cube_resolution rows")
+    args = parser.parse_args(argv)
+    CONTRASTS[:] = [float(c) for c in args.contrast.split(",") if c]
+    if args.no_finer:
+        FINER.clear()
+    names = [n for n in args.only.split(",") if n]
+    edges = [int(e) for e in args.edge.split(",") if e]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if "window" in names:
+            rows += window_cases(Path(tmp), edges)
+        others = [n for n in names if n != "window"]
+        if others:
+            rows += run_cases(others, edges)
+    RESULTS.mkdir(exist_ok=True)
+    (RESULTS / "capture_aa.json").write_text(json.dumps({"script": "bench/capture_aa.py", **provenance(),
+                                                         "rows": rows}, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    t = time.perf_counter()
+    code = main()
+    print(f"done in {time.perf_counter() - t:.0f} s")
+    raise SystemExit(code)
