@@ -38,7 +38,7 @@ CONTRASTS: list[float] = []   # --contrast: capture_edge_contrast values (else t
 
 
 def _variants(preset: str, edges: list[int], finer: tuple[int, ...]) -> list[tuple[str, dict]]:
-    out: list[tuple[str, dict]] = [(preset, {"capture_edge_samples": 0})]
+    out: list[tuple[str, dict]] = [(preset, {"capture_edge_samples": 0}), (preset, {})]   # off, the preset's
     out += [(preset, {"capture_edge_samples": e, **({"capture_edge_contrast": c} if c else {})})
             for e in edges for c in (CONTRASTS or [0.0])]
     out += [(preset, {"capture_edge_samples": 0, "cube_resolution": r}) for r in finer]
@@ -76,8 +76,7 @@ def window_cases(work: Path, edges: list[int]) -> list[dict]:
         gt = None
         for preset, extra in _variants("default", edges, (48, 64) if FINER else ()) + [("default", {"capture_method": "rays",
                                                                                      "capture_edge_samples": 0}),
-                                                                        ("default", {"capture_method": "rays",
-                                                                                     "capture_edge_samples": 4})]:
+                                                                        ("default", {"capture_method": "rays"})]:
             c0 = _cpu()
             out, stats, seconds = timed_bake(scene, [sky.ROOM_VOLUME], work, preset,
                                              {"environment": env_settings, **extra}, asset_dir)
@@ -112,7 +111,7 @@ def run_cases(names: list[str], edges: list[int]) -> list[dict]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="window,cornell_room,two_rooms,bevy_cornell_box")
-    parser.add_argument("--edge", default="2,4", help="capture_edge_samples values to compare with 0")
+    parser.add_argument("--edge", default="", help="more capture_edge_samples values (rows: 0, the preset's, these)")
     parser.add_argument("--contrast", default="", help="capture_edge_contrast values (default: the preset's)")
     parser.add_argument("--no-finer", action="store_true", help="leave out the finer cube_resolution rows")
     args = parser.parse_args(argv)

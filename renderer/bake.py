@@ -70,7 +70,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place2"  # capture2: ray-traced capture, preset budgets;
+RENDERER_VERSION = f"{__version__}+transport5+capture6+sky2+place2"  # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
 # light per texel, buried points dilated, cut fallbacks (issue 16); transport4: triangles whose cut cells
@@ -78,7 +78,8 @@ RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place2"  # capture2:
 # 16); sky2: an image sky's guided cache rays in open cells cut to a quarter (issue 11); place2:
 # relocation faces ordered in cells, not metres (issue 9); capture5: the atlas sized to the largest batch
 # (tiles rasterised elsewhere in it: SH differ by <= 3e-5 relative on cornell_room; issue 12); transport5: the
-# cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11)
+# cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11); capture6:
+# edge texels anti-aliased by sub-texel rays (capture_edge_samples, renderer/capture_aa.py; issues 11, 12)
 
 ProgressFn = Callable[[float, str], None]
 

@@ -117,7 +117,8 @@ def test_denser_presets_are_never_worse(tmp_path):
 
 
 @pytest.mark.parametrize("setting,values", [("cube_resolution", [16, 32, 64]),
-                                            ("cache_density", [24.0, 64.0, 128.0])])
+                                            ("cache_density", [24.0, 64.0, 128.0]),
+                                            ("capture_edge_samples", [0, 2, 4])])
 def test_denser_capture_and_cache_alone_are_never_worse(tmp_path, setting, values):
     errors = _errors(tmp_path, {f"{setting}={v}": ("default", {setting: v}) for v in values})
     _assert_monotone(errors, [f"{setting}={v}" for v in values])
