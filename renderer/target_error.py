@@ -35,7 +35,8 @@ LEVELS = ("draft", "default", "high")
 # what a level sets: the accuracy of the light transport and the capture, not the probes' plan
 ACCURACY_FIELDS = ("cube_resolution", "cache_density", "cache_max_level", "gather_rays", "emitter_shadow_samples",
                    "probe_emitter_samples", "shadow_ray_budget", "bounce_tolerance", "max_bounces",
-                   "sky_probe_strata", "sky_cache_strata", "sky_edge_rays", "sky_guide_rays")
+                   "sky_probe_strata", "sky_cache_strata", "sky_edge_rays", "sky_guide_rays",
+                   "capture_edge_samples", "capture_edge_contrast")
 
 # e_level / e_previous level, measured (bench/results/quick.json, 6a74385: default / draft SH error over
 # the six scenes above their reference noise is 0.38-0.56, median 0.46; bench/results/presets.json:
