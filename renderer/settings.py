@@ -90,7 +90,7 @@ class BakeSettings(BaseModel):
     seed: Int = Field(0, ge=0, le=2**63 - 1, description="random seed (a bake is repeatable bit for bit)")
     auto_detail: Bool = Field(True, description="'auto': finer lattices around objects inside enclosures")
     capture_edge_samples: Int = Field(4, ge=0, le=8, description="sub-texels per side traced in the cube texels at a radiance edge, their mean replacing the centre sample (anti-aliasing; 0 or 1: off)")  # noqa: E501
-    capture_edge_contrast: Float = Field(1.0, gt=0, le=100, description="a texel is at an edge when its radiance second difference along s or t exceeds this x the probe's mean radiance")  # noqa: E501
+    capture_edge_contrast: Float = Field(0.5, gt=0, le=100, description="a texel is at an edge when its radiance second difference along s or t exceeds this x the probe's mean radiance")  # noqa: E501
     capture_method: Literal["auto", "raster", "rays"] = Field("auto", description="cube capture: raster, rays (texel rays through the ray backend), auto (by device and scene size)")  # noqa: E501
     # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
@@ -177,8 +177,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
-                  sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16, capture_edge_samples=2,
-                  capture_edge_contrast=0.5),
+                  sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16, capture_edge_samples=2),
     "default": {},
     # high's lattice-level cap grows with its density (default's 64 at 64 per diagonal): capped at 64,
     # cornellbox_vinc3r's 4 m walls got a lattice coarser than the spacing and high baked 5.2% SH
@@ -188,7 +187,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                  emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
-                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64, capture_edge_contrast=0.5),
+                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64, capture_edge_contrast=0.25),
 }
 
 

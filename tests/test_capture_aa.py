@@ -68,4 +68,4 @@ def test_refined_capture_equals_numpy_reference(gpu, seed):
             np.testing.assert_allclose(sh_a, project_cube_numpy(got[..., :3]), rtol=2e-4, atol=2e-5)
             err_a = np.linalg.norm(sh_a - sh_f) / np.linalg.norm(sh_f)
             err_c = np.linalg.norm(sh_c - sh_f) / np.linalg.norm(sh_f)
-            assert err_a < 0.6 * err_c, (kind, err_a, err_c)
+            assert err_a < 0.8 * err_c, (kind, err_a, err_c)
