@@ -21,6 +21,12 @@ VOLUME = [{"min": [-1, 0.4, -1], "max": [1, 1.6, 1], "resolution": [2, 2, 2]}]
 # a denser setting may be this much worse (relative) before the test calls it a regression:
 # the bakes are deterministic, this only absorbs the reference's quadrature error (~1e-5)
 SLACK = 0.02
+# ... plus this much absolute SH error: with the capture anti-aliased (renderer/capture_aa.py) the
+# default bakes ~0.10% here, below this scene's converged error of 0.114-0.118% (cube_resolution
+# 128-256, or R 32-64 with 8 x 8 sub-texel rays at contrast 0.1: the cache and transport's part),
+# because its remaining capture error happens to cancel some of it; the denser presets, converged,
+# then read ~0.02 points "worse". The regressions this test is for were 0.1-5 points.
+ABS_SLACK = 3e-4
 
 
 def panel_over_floor():
@@ -107,7 +113,7 @@ def _errors(tmp_path, variants: dict[str, tuple[str, dict]]) -> dict[str, float]
 
 def _assert_monotone(errors: dict[str, float], order: list[str]) -> None:
     for sparse, dense in zip(order, order[1:], strict=False):
-        assert errors[dense] <= errors[sparse] * (1 + SLACK), (f"{dense} is worse than {sparse}", errors)
+        assert errors[dense] <= errors[sparse] * (1 + SLACK) + ABS_SLACK, (f"{dense} is worse than {sparse}", errors)
 
 
 def test_denser_presets_are_never_worse(tmp_path):
