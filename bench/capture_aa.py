@@ -19,8 +19,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from bench.metrics import sh_rel_err
 from bench.provenance import provenance
 
@@ -60,8 +58,8 @@ def _row(case: str, preset: str, settings: dict, sh, gt, seconds: float, cpu: fl
 
 def window_cases(work: Path, edges: list[int]) -> list[dict]:
     from bench import sky
-    from bench.reference import ground_truth_sh
     from bench.receivers import timed_bake
+    from bench.reference import ground_truth_sh
     from renderer.environment import Environment
     from tests import scenes
 
@@ -74,9 +72,9 @@ def window_cases(work: Path, edges: list[int]) -> list[dict]:
         scene = scenes.window_room(ground=True)
         scene.environment_map = env
         gt = None
-        for preset, extra in _variants("default", edges, (48, 64) if FINER else ()) + [("default", {"capture_method": "rays",
-                                                                                     "capture_edge_samples": 0}),
-                                                                        ("default", {"capture_method": "rays"})]:
+        variants = _variants("default", edges, (48, 64) if FINER else ()) + [
+            ("default", {"capture_method": "rays", "capture_edge_samples": 0}), ("default", {"capture_method": "rays"})]
+        for preset, extra in variants:
             c0 = _cpu()
             out, stats, seconds = timed_bake(scene, [sky.ROOM_VOLUME], work, preset,
                                              {"environment": env_settings, **extra}, asset_dir)

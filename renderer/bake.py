@@ -17,6 +17,7 @@ import numpy as np
 from . import __version__
 from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
+from .capture_aa import EdgeRefiner
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
@@ -41,7 +42,6 @@ from .memory import (
 )
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
-from .capture_aa import EdgeRefiner
 from .ray_capture import choose_capture_method, make_probe_capture
 from .raycast import make_ray_caster
 from .relight import (

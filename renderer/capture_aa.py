@@ -6,12 +6,13 @@ wrong radiance in every texel it crosses; along an edge aligned with the cube's 
 add up, and at R = 32 they were most of the window room's and cornell_room's SH error. Raising
 R everywhere costs R^2 rays, texel lights and projections; `EdgeRefiner` refines only the texels
 whose second difference along a face axis (a step between neighbours, across face edges too;
-a smooth gradient has none) exceeds `contrast` x the probe's mean radiance: each is replaced by the solid-angle weighted mean of n x n sub-texel samples at
-the centres of the (n R)-cube's texels inside it, traced by the bake's ray caster (Embree or the
-compute-shader BVH, whichever capture made the atlas), shaded by shaders/capture_rays.comp
-(SAMPLE_LIST: the same `surface_radiance` lookup), lit by the texel light's punctual term, so an
-edge texel holds what the (n R)-cube's texels would project as. Distances (alpha) stay the
-centre's; the projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the reference.
+a smooth gradient has none) exceeds `contrast` x the probe's mean radiance: each is replaced
+by the solid-angle weighted mean of n x n sub-texel samples at the centres of the (n R)-cube's
+texels inside it, traced by the bake's ray caster (Embree or the compute-shader BVH, whichever
+capture made the atlas), shaded by shaders/capture_rays.comp (SAMPLE_LIST: the same
+`surface_radiance` lookup) and lit by the texel light's punctual term, so that an edge texel
+holds what the (n R)-cube's texels would project as. Distances (alpha) stay the centre's; the
+projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the reference.
 """
 
 from __future__ import annotations
@@ -78,8 +79,8 @@ def sub_texels(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray]:
     weights (R, R, n^2): their solid angles over the texel's (each row sums to 1)."""
     fine = cube_directions(resolution * sub).reshape(6, resolution, sub, resolution, sub, 3)
     dirs = fine.transpose(0, 1, 3, 2, 4, 5).reshape(6, resolution, resolution, sub * sub, 3)
-    omega = texel_solid_angles(resolution * sub).reshape(resolution, sub, resolution, sub)
-    omega = omega.transpose(0, 2, 1, 3).reshape(resolution, resolution, sub * sub)
+    blocks = texel_solid_angles(resolution * sub).reshape(resolution, sub, resolution, sub)
+    omega = blocks.transpose(0, 2, 1, 3).reshape(resolution, resolution, sub * sub)
     return dirs, omega / omega.sum(axis=2, keepdims=True)
 
 
