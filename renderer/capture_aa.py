@@ -21,14 +21,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .cancel import checkpoint
 from .capture import CubeAtlas, SurfaceCacheGpu
 from .gpu import GpuContext
-from .sh import cube_directions, face_matrices, texel_solid_angles
+from .sh import face_matrices, texel_solid_angles
 
 if TYPE_CHECKING:
     from .texel_light import TexelPunctualLight
 
 _LOCAL_SIZE = 64
+SAMPLES_PER_CHUNK = 1 << 18   # sub-texel samples traced and shaded at once
 _MAX_GROUPS_X = 65535
 
 
@@ -74,14 +76,32 @@ def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.
     return (diff > contrast * level[:, None]).reshape(b, 6, r, r) & (level[:, None, None, None] > 0)
 
 
+def sub_texel_samples(face: np.ndarray, row: np.ndarray, col: np.ndarray, resolution: int,
+                      sub: int) -> tuple[np.ndarray, np.ndarray]:
+    """Texels (K,) [face, row, column] of the R-cube -> directions (K, n^2, 3) of the (n R)-cube's
+    texel centres inside each and weights (K, n^2): their exact solid angles over the texel's."""
+    fine = resolution * sub
+    j, i = np.divmod(np.arange(sub * sub), sub)                       # sub-row, sub-column
+    frow = np.asarray(row)[:, None] * sub + j[None, :]                # (K, n^2) fine indices
+    fcol = np.asarray(col)[:, None] * sub + i[None, :]
+    s0, t0 = fcol * 2.0 / fine - 1.0, frow * 2.0 / fine - 1.0
+    h = 2.0 / fine
+    st1 = np.stack([s0 + 0.5 * h, t0 + 0.5 * h, np.ones(s0.shape)], axis=-1)
+    d = np.einsum("kji,ksj->ksi", face_matrices()[np.asarray(face)], st1)   # M_f^T (s, t, 1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def area(x: np.ndarray, y: np.ndarray) -> np.ndarray:   # texel_solid_angles' corner formula
+        return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
+
+    omega = area(s0 + h, t0 + h) - area(s0, t0 + h) - area(s0 + h, t0) + area(s0, t0)
+    return d, omega / omega.sum(axis=1, keepdims=True)
+
+
 def sub_texels(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray]:
-    """-> directions (6, R, R, n^2, 3) of the (n R)-cube's texel centres inside each texel, and
-    weights (R, R, n^2): their solid angles over the texel's (each row sums to 1)."""
-    fine = cube_directions(resolution * sub).reshape(6, resolution, sub, resolution, sub, 3)
-    dirs = fine.transpose(0, 1, 3, 2, 4, 5).reshape(6, resolution, resolution, sub * sub, 3)
-    blocks = texel_solid_angles(resolution * sub).reshape(resolution, sub, resolution, sub)
-    omega = blocks.transpose(0, 2, 1, 3).reshape(resolution, resolution, sub * sub)
-    return dirs, omega / omega.sum(axis=2, keepdims=True)
+    """Every texel's `sub_texel_samples`: directions (6, R, R, n^2, 3), weights (6, R, R, n^2)."""
+    f, r, c = np.meshgrid(np.arange(6), np.arange(resolution), np.arange(resolution), indexing="ij")
+    d, w = sub_texel_samples(f.ravel(), r.ravel(), c.ravel(), resolution, sub)
+    return d.reshape(6, resolution, resolution, sub * sub, 3), w.reshape(6, resolution, resolution, sub * sub)
 
 
 def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
@@ -116,7 +136,6 @@ class EdgeRefiner:
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
         self.neighbours = cube_neighbours(self.resolution)
-        self.directions, self.weights = sub_texels(self.resolution, self.sub)
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
         self.probes = gpu.buffer(reserve=16)
         self.samples = gpu.buffer(reserve=16)
@@ -177,16 +196,22 @@ class EdgeRefiner:
         if len(p) == 0:
             return
         m = self.sub * self.sub
-        dirs = self.directions[f, r, c].reshape(-1, 3)
-        probe = np.repeat(p, m)
-        out = self.shade(positions, probe, dirs)
-        rad = out[:, 0, :3].astype(np.float64)
-        if texel_light is not None and texel_light.lights:
-            hit = out[:, 0, 3] >= 0.0
-            points = np.asarray(positions, np.float64)[probe[hit]] + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
-            e = texel_light.irradiance_at(points, out[hit, 1, 3])
-            rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
-        value = np.einsum("ksc,ks->kc", rad.reshape(len(p), m, 3), self.weights[r, c])
-        color[p, f, r, c, :3] = value.astype(np.float32)
+        step = max(1, SAMPLES_PER_CHUNK // m)   # bounds the working arrays whatever the edge count
+        for lo in range(0, len(p), step):
+            checkpoint()
+            k = slice(lo, lo + step)
+            sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
+            dirs = sub_dirs.reshape(-1, 3)
+            probe = np.repeat(p[k], m)
+            out = self.shade(positions, probe, dirs)
+            rad = out[:, 0, :3].astype(np.float64)
+            if texel_light is not None and texel_light.lights:
+                hit = out[:, 0, 3] >= 0.0
+                points = np.asarray(positions, np.float64)[probe[hit]] \
+                    + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
+                e = texel_light.irradiance_at(points, out[hit, 1, 3])
+                rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
+            value = np.einsum("ksc,ks->kc", rad.reshape(-1, m, 3), weights)
+            color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
         self.texels_refined += len(p)
         atlas.write_cubes(color)

@@ -11,7 +11,7 @@ from renderer.capture import ProbeCapture
 from renderer.capture_aa import EdgeRefiner, cube_neighbours, refine_numpy, sub_texels, texel_index
 from renderer.ray_capture import RayCapture
 from renderer.raycast import EmbreeRayCaster, RayCaster
-from renderer.sh import cube_directions, project_cube_numpy
+from renderer.sh import cube_directions, project_cube_numpy, texel_solid_angles
 from tests.test_ray_capture import _cache_and_field, random_scene
 
 
@@ -27,9 +27,14 @@ def test_neighbours_and_sub_texels():
     pairs = {(i, int(j)) for i in range(len(nb)) for j in nb[i]}
     assert sum((j, i) in pairs for i, j in pairs) / len(pairs) > 0.99
     sub_dirs, w = sub_texels(r, 3)
-    np.testing.assert_allclose(w.sum(axis=2), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(w.sum(axis=-1), 1.0, rtol=1e-12)
     owner = texel_index(sub_dirs.reshape(-1, 3), r).reshape(6 * r * r, 9)
     assert (owner == np.arange(6 * r * r)[:, None]).all()
+    # they are the (3 R)-cube's texel centres, weighted by its exact texel solid angles
+    fine = cube_directions(3 * r).reshape(6, r, 3, r, 3, 3).transpose(0, 1, 3, 2, 4, 5).reshape(6, r, r, 9, 3)
+    np.testing.assert_allclose(sub_dirs, fine, atol=1e-12)
+    omega = texel_solid_angles(3 * r).reshape(r, 3, r, 3).transpose(0, 2, 1, 3).reshape(r, r, 9)
+    np.testing.assert_allclose(w, np.broadcast_to(omega / omega.sum(axis=-1, keepdims=True), w.shape), rtol=1e-9)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
