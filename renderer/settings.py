@@ -187,7 +187,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                  emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
-                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64, capture_edge_contrast=0.25),
+                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64),
 }
 
 
