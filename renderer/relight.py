@@ -41,7 +41,10 @@ STATE_VERSION = 2   # 2: cut planes stored CUT_SNAP behind the surface, ties bro
 LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analytic_emitters_max",
                        "shadow_ray_budget", "bounce_tolerance", "max_bounces", "include_punctual_direct",
                        "sh_windowing", "environment", "sky_probe_strata", "sky_cache", "sky_cache_rays",
-                       "sky_cache_strata", "sky_edge_rays", "sky_guide_rays")
+                       "sky_cache_strata", "sky_edge_rays", "sky_guide_rays",
+                       # the capture's edge texels are re-traced in every bake and relight (the kept
+                       # hit records are the texel centres'): renderer/capture_aa.py
+                       "capture_edge_samples", "capture_edge_contrast")
 
 
 def geometry_key(scene: Scene, volume_specs: list[dict], settings: BakeSettings) -> str:
