@@ -5,12 +5,18 @@ spends most probes on the yard and inside the foundation, and a lattice that str
 walls puts probes outside it (in sunlight above the roof) into the cells of receivers inside.
 So `auto` looks at the geometry first:
 
-1. Sample the scene's bounds on a grid (ENCLOSURE_SAMPLES cells on the longest axis) and cast
+1. Sample the scene's bounds on a grid (ENCLOSURE_SAMPLES^3 cells over the bounds' volume,
+   `sample_cell`: a 4 x 3 x 4 m room in a 30 x 30 m yard gets 0.44 m cells, not the 0.94 m
+   of 32 on the longest axis, under which it had 55 enclosed cells, too few to count, and no
+   lattice of its own: bench.sky's window room with `auto`, receivers 48% -> 5.9%) and cast
    ENCLOSURE_RAYS rays from every cell centre. A point whose rays mostly hit back faces is
    inside geometry (the classification's rule); one whose rays hit a surface in at least
-   ENCLOSED_HIT_FRACTION of directions is *enclosed* (a room: it sees no sky).
-2. Enclosed cells joined to their 6-neighbours where no surface lies between them form
-   enclosures (two rooms either side of a thin wall are two); each one larger than
+   ENCLOSED_HIT_FRACTION of directions is *enclosed* (a room: it sees no sky), one with at
+   least MOSTLY_ENCLOSED_HIT_FRACTION *mostly enclosed* (near a room's window or door).
+2. Mostly enclosed cells joined to their 6-neighbours where no surface lies between them form
+   enclosures when they hold an enclosed cell (`grown_enclosures`: a room whose window is half
+   its wall keeps the cells near the window; a yard has no enclosed cell; two rooms either
+   side of a thin wall are two); each one larger than
    MIN_ENCLOSURE_CELLS gets a volume: the box of its cells' centres, each face then moved out to
    the wall (rays from the face along its normal; capped at one sample cell), stopping just
    short of it: the border probes sit on the walls' inner side (placement pushes them off the
@@ -50,8 +56,8 @@ MAX_ENCLOSURE_PROBE_FACTOR x auto_probes_per_axis^3 (their spacing grows uniform
 Everything is deterministic (fixed directions, no random numbers), in the scene's local frame
 (triangles_local = world - origin).
 
-Tolerances (issue 15): every length is relative to the sample cell (the bounds' longest side /
-ENCLOSURE_SAMPLES): the wall search (1.5 cells), WALL_INSET, the outdoor test (one cell); the ray
+Tolerances (issue 15): every length is relative to the sample cell (`sample_cell`, a fraction
+of the bounds' volume's cube root): the wall search (1.5 cells), WALL_INSET, the outdoor test (one cell); the ray
 reach is 2 x the bounds' diagonal; thresholds are fractions of rays or of sampled cells. So the
 same volumes come out (mapped by the transform) at any scale and offset: checked at 1e-4..1e5 and
 1e5 m on cornell_room, two_rooms and furnished_house.
@@ -65,9 +71,11 @@ from .cancel import checkpoint
 from .placement import INACTIVE, RELOCATED, VALID
 from .sh import fibonacci_sphere
 
-ENCLOSURE_SAMPLES = 32          # sample cells on the bounds' longest axis
+ENCLOSURE_SAMPLES = 32          # sample cells per axis of a cube of the bounds' volume
+MAX_SAMPLE_REFINE = 4           # flat scenes: at most 4 x ENCLOSURE_SAMPLES on the longest axis
 ENCLOSURE_RAYS = 48             # rays per sample point
 ENCLOSED_HIT_FRACTION = 0.97    # share of rays that must hit a surface for "enclosed"
+MOSTLY_ENCLOSED_HIT_FRACTION = 0.85  # cells joined to an enclosure (near its windows) hit this share
 MIN_ENCLOSURE_CELLS = 64        # smaller enclosed pockets (under a sofa, behind a block) get none
 MIN_ENCLOSURE_SHARE = 0.01      # nor do pockets under this share of the sampled cells
 MAX_ENCLOSURE_PROBE_FACTOR = 2  # all enclosures together: at most this many x auto_probes_per_axis^3 probes
@@ -124,10 +132,21 @@ def bounds_volume(bounds: np.ndarray, probes_per_axis: int, name: str = "auto") 
             "resolution": resolution.tolist()}
 
 
+def sample_cell(size: np.ndarray) -> float:
+    """The enclosure sample cell for bounds of `size` (3,): ENCLOSURE_SAMPLES^3 cells over the
+    bounds' volume (each side counted as at least 1/ENCLOSURE_SAMPLES of the longest), so a flat,
+    wide scene (a 4 x 3 x 4 m room in a 30 x 30 m yard) samples its rooms as finely as a cubic
+    one; at most MAX_SAMPLE_REFINE x finer than ENCLOSURE_SAMPLES on the longest axis."""
+    longest = float(np.max(size))
+    sides = np.maximum(np.asarray(size, float), longest / ENCLOSURE_SAMPLES)
+    cell = float(np.cbrt(np.prod(sides))) / ENCLOSURE_SAMPLES
+    return max(cell, longest / (MAX_SAMPLE_REFINE * ENCLOSURE_SAMPLES))
+
+
 def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_threshold: float):
     """Sample grid over the box lo_local + [0, size]: -> (dims (3,) int, cell (float), enclosed
     (nz, ny, nx) bool, centres (nz, ny, nx, 3) local)."""
-    cell = float(size.max()) / ENCLOSURE_SAMPLES
+    cell = sample_cell(size)
     dims = np.maximum(np.ceil(size / cell - 1e-9).astype(np.int64), 1)
     axes = [lo_local[k] + (np.arange(dims[k]) + 0.5) * (size[k] / dims[k]) for k in range(3)]
     z, y, x = np.meshgrid(axes[2], axes[1], axes[0], indexing="ij")
@@ -149,8 +168,23 @@ def enclosure_samples(caster, lo_local: np.ndarray, size: np.ndarray, backface_t
         hit[start:start + len(p)] = h.mean(axis=1)
         back[start:start + len(p)] = b.mean(axis=1)
     inside = back > backface_threshold
-    enclosed = (~inside) & (hit >= ENCLOSED_HIT_FRACTION)
-    return dims, cell, enclosed.reshape(tuple(dims[::-1])), centres
+    shape = tuple(dims[::-1])
+    enclosed = ((~inside) & (hit >= ENCLOSED_HIT_FRACTION)).reshape(shape)
+    mostly = ((~inside) & (hit >= MOSTLY_ENCLOSED_HIT_FRACTION)).reshape(shape)
+    return dims, cell, enclosed, mostly, centres
+
+
+def grown_enclosures(caster, enclosed: np.ndarray, mostly: np.ndarray,
+                     centres: np.ndarray) -> tuple[np.ndarray, int]:
+    """Enclosures with their mostly-enclosed cells (nz, ny, nx) bool each: the connected groups
+    of `mostly` cells (enclosure_labels) that hold at least one `enclosed` cell, so a room
+    with a wide window keeps the cells near it (a few per cent of their rays leave through it)
+    and an open yard, which has no enclosed cell, stays out. -> labels (-1 outside), count."""
+    labels, count = enclosure_labels(caster, mostly, centres)
+    seeded = np.unique(labels[enclosed & (labels >= 0)])
+    remap = np.full(count + 1, -1, np.int64)
+    remap[seeded] = np.arange(len(seeded))
+    return np.where(labels >= 0, remap[labels], -1), int(len(seeded))
 
 
 def enclosure_labels(caster, enclosed: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, int]:
@@ -221,8 +255,8 @@ def auto_volume_specs(triangles_local: np.ndarray, bounds: np.ndarray, origin: n
     RayCaster over triangles_local."""
     lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
     size = hi - lo
-    dims, cell, enclosed, centres = enclosure_samples(caster, lo - origin, size, backface_threshold)
-    labels, count = enclosure_labels(caster, enclosed, centres)
+    dims, cell, enclosed, mostly, centres = enclosure_samples(caster, lo - origin, size, backface_threshold)
+    labels, count = grown_enclosures(caster, enclosed, mostly, centres)
     boxes = []
     smallest = max(MIN_ENCLOSURE_CELLS, MIN_ENCLOSURE_SHARE * labels.size)
     for k in range(count):
