@@ -17,6 +17,7 @@ import numpy as np
 from . import __version__
 from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
+from .capture_aa import EdgeRefiner
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
@@ -56,7 +57,7 @@ from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
 from .target_error import bake_to_target
-from .texel_light import TexelPunctualLight
+from .texel_light import SUPERSAMPLE, TexelPunctualLight
 from .transport import (
     build_surface_cache,
     buried_dilation,
@@ -69,7 +70,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport5+capture6+sky2+place3+auto3"
+RENDERER_VERSION = f"{__version__}+transport5+capture7+sky2+place3+auto3"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -81,7 +82,9 @@ RENDERER_VERSION = f"{__version__}+transport5+capture6+sky2+place3+auto3"
 # cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11);
 # place3: up-facing exits preferred 2x, probes in slots under 0.09 cell invalid; auto3: enclosure samples
 # by the bounds' volume, mostly-enclosed cells join (rooms with windows) (issue 9); capture6: the
-# punctual texel light supersampled at shadow edges and silhouettes (renderer/texel_light.py; issue 12)
+# punctual texel light supersampled at shadow edges and silhouettes (renderer/texel_light.py; issue 12);
+# capture7: edge texels anti-aliased by sub-texel rays (capture_edge_samples, renderer/capture_aa.py;
+# issues 11, 12), which then also carry the punctual light's edges (the texel light's own split is off)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -430,8 +433,15 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
         if lit and scene.lights:
+            # with the edge refiner on, its sub-texel rays carry the punctual light's edges too: the
+            # texel light's own edge split would count them twice
             capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
-                                                     s.cube_resolution, near=capture.near, far=depth_far)
+                                                     s.cube_resolution, near=capture.near, far=depth_far,
+                                                     supersample=1 if s.capture_edge_samples >= 2 else SUPERSAMPLE)
+        if s.capture_edge_samples >= 2:   # anti-aliasing: sub-texel rays at the atlas's edges
+            capture.edge_refiner = EdgeRefiner(gpu, capture.surface, caster, s.cube_resolution,
+                                               s.capture_edge_samples, s.capture_edge_contrast, capture.near,
+                                               depth_far, np.zeros(3))
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -482,7 +492,11 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "tiles_rasterised": float(getattr(capture, "tiles_drawn", 0.0)),
                             "texels_reshaded": int(getattr(capture, "texels_reshaded", 0)),
                             "kept_hits_bytes": int(sum(h.nbytes for h in capture_hits)) if capture_hits else 0,
-                            "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES}
+                            "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES,
+                            "edge_texels_refined": int(capture.edge_refiner.texels_refined)
+                            if capture.edge_refiner is not None else 0,
+                            "edge_rays_traced": int(capture.edge_refiner.rays_traced)
+                            if capture.edge_refiner is not None else 0}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0,

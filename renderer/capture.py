@@ -22,7 +22,8 @@ from .gpu import GpuContext, uniform
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .transport import SurfaceCache
 
-if TYPE_CHECKING:   # texel_light imports this module
+if TYPE_CHECKING:   # texel_light and capture_aa import this module
+    from .capture_aa import EdgeRefiner
     from .texel_light import TexelPunctualLight
 
 # bench/capture.py on llvmpipe (2 cores): rasterising costs ~2.8 us per triangle per probe (6 faces,
@@ -250,6 +251,7 @@ class ProbeCapture:
         self.last_hits: np.ndarray | None = None
         self.texels_traced = 0   # no texel rays here (the ray capture's counter)
         self.texel_light: TexelPunctualLight | None = None   # applied before projection
+        self.edge_refiner: EdgeRefiner | None = None          # then this (renderer/capture_aa.py)
 
     def set_cache_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance the capture shows for each cache point; valid (M,) 1/0 (alpha)."""
@@ -305,9 +307,13 @@ class ProbeCapture:
             raise ValueError("ProbeCapture rasterises: reshade hit records with RayCapture(reshade='raster')")
         self.render(positions)
         self.last_hits = hit_records(self.atlas, len(positions)) if self.keep_hits and len(positions) else None
-        if self.texel_light is None:
-            return self.projector.project(len(positions), miss_distance=self.depth_far)
-        self.texel_light.apply(self.atlas, positions)
+        if self.texel_light is not None:
+            self.texel_light.apply(self.atlas, positions)
+        if self.edge_refiner is not None:
+            self.edge_refiner.refine(self.atlas, positions, self.texel_light)
         sh, dist_sh, moments = self.projector.project(len(positions), miss_distance=self.depth_far)
-        # the edge texels' sub-texel light (renderer/texel_light.py): the SH only, the atlas keeps centres
+        if self.texel_light is None or self.texel_light.supersample == 1:
+            return sh, dist_sh, moments
+        # the edge texels' sub-texel light (renderer/texel_light.py, when no edge refiner runs): the SH
+        # only, the atlas keeps centres
         return sh + self.texel_light.sh_correction(len(positions)).astype(sh.dtype), dist_sh, moments
