@@ -99,6 +99,12 @@ bench: bench-deps web-deps browser-deps
 	$(BIN)/python -m bench.load
 	$(BIN)/python -m bench.target_error
 	$(BIN)/python -m bench.hardening
+	$(BIN)/python -m bench.sky
+	$(BIN)/python -m bench.presets
+	$(BIN)/python -m bench.capture
+	$(BIN)/python -m bench.capture_aa
+	$(BIN)/python -m bench.relight
+	$(BIN)/python -m bench.farm
 	$(BIN)/python -m bench.readme_tables
 
 clean:
