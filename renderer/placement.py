@@ -261,6 +261,16 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
     # probes (almost) on a surface: rays from them miss the surface they sit on, and a capture
     # from there sees both of its sides (a zero-thickness wall). Push them off it by `margin`,
     # to the side that passes the inside test (the front side when both do).
+    def place(rows: np.ndarray, best: np.ndarray, best_ratio: np.ndarray, cands: list[np.ndarray]) -> None:
+        """Move rows (R,) to their chosen candidate (best (R,), -1: none; cands: (R, 3) local each)
+        and mark them relocated, or invalid where none was chosen."""
+        for c, q in enumerate(cands):
+            sel = best == c
+            positions[rows[sel]] = q[sel] + origin
+            ratio[rows[sel]] = best_ratio[sel]
+        state[rows[best >= 0]] = RELOCATED
+        state[rows[best < 0]] = INVALID
+
     if margin > 0 and len(tris_local):
         for attempt in range(3):   # a probe in a room's corner sits on three walls
             check()
@@ -283,6 +293,8 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             best = np.full(len(rows), -1)
             best_ratio = np.zeros(len(rows))
             cands: list[np.ndarray] = []
+            free_side: list[np.ndarray] = []   # per side: passes all but the neighbour test
+            ratios: list[np.ndarray] = []
             for side in (1.0, -1.0):  # the front side first
                 q = p + normal * (side * margin - signed)[:, None]
                 inside2, ratio2, near2, _ = test(q)
@@ -290,23 +302,36 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
                 # the front side and let the next pass push it off that surface too
                 on_next = (_surface_within(caster, q, 0.5 * margin, len(tris_local))[0] >= 0) \
                     if side > 0 and attempt < 2 else np.zeros(len(q), bool)
-                ok = (~inside2 | on_next) & (near2 | capture_empty) & (best < 0)
-                ok &= _sees_a_neighbour(caster, q, grid[rows] - origin, volume, origin, eps)
+                free_here = (~inside2 | on_next) & (near2 | capture_empty)
+                ok = free_here & (best < 0) & _sees_a_neighbour(caster, q, grid[rows] - origin, volume, origin, eps)
                 best = np.where(ok, len(cands), best)
                 best_ratio = np.where(ok, ratio2, best_ratio)
                 cands.append(q)
-            moved = best >= 0
+                free_side.append(free_here)
+                ratios.append(ratio2)
+            was = state[rows].copy()
+            place(rows, best, best_ratio, cands)
+            # a side that failed only the neighbour test is tried again against the neighbours'
+            # capture points as this pass left them: on a lattice face lying just behind a wall
+            # (auto's box around a Cornell box whose walls lean 0.6 degrees), every in-plane
+            # neighbour is behind the wall too until it is pushed off it, and the one inward may
+            # be inside a block; the probe went out through the floor's edge instead (captured
+            # black) or was invalid, leaving the receivers in its corner without it
             for c, q in enumerate(cands):
-                sel = best == c
-                positions[rows[sel]] = q[sel] + origin
-                ratio[rows[sel]] = best_ratio[sel]
-            was = state[rows]
+                retry = np.nonzero(free_side[c] & ((best < 0) | (best > c)))[0]
+                if not len(retry):
+                    continue
+                sees = _sees_a_neighbour(caster, q[retry], grid[rows[retry]] - origin, volume, origin, eps,
+                                         current=(positions - origin, state <= RELOCATED, rows[retry]))
+                retry = retry[sees]
+                best[retry] = c
+                best_ratio[retry] = ratios[c][retry]
+                place(rows[retry], best[retry], best_ratio[retry], [cq[retry] for cq in cands])
+            moved = best >= 0
             reasons["no_geometry_within_reach"] -= int((was == INACTIVE).sum())
             reasons["on_surface_relocated"] += int((moved & (was != RELOCATED)).sum())
             reasons["inside_not_relocatable"] -= int((moved & (was == INVALID)).sum())
             reasons["on_surface_not_relocatable"] += int((~moved & (was != INVALID)).sum())
-            state[rows[moved]] = RELOCATED
-            state[rows[~moved]] = INVALID
     if NARROW_GAP > 0 and len(tris_local):
         live = np.nonzero(state <= RELOCATED)[0]
         gap = _in_narrow_gap(caster, positions[live] - origin, volume.rotation, NARROW_GAP * float(cell.min()), eps)
@@ -334,14 +359,29 @@ def _in_narrow_gap(caster: RayCaster, points_local: np.ndarray, rotation: np.nda
 
 
 def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndarray, volume: ProbeVolume,
-                      origin: np.ndarray, eps: float) -> np.ndarray:
+                      origin: np.ndarray, eps: float,
+                      current: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(P,) True where a relocated point (P, 3) sees, unobstructed, at least one of the lattice
     points one cell from its own grid point (P, 3) along the volume's axes (local frame = world
-    - origin), or where its grid point has no neighbour inside the volume (a 2-probe axis)."""
+    - origin), or where its grid point has no neighbour inside the volume (a 2-probe axis).
+    With `current` = (positions (N, 3) local, live (N,) bool, lattice index (P,)), the targets
+    are those neighbours' present capture points instead, live (captured) ones only."""
     offsets = np.concatenate([volume.rotation * volume.cell_size, -(volume.rotation * volume.cell_size)], axis=1).T
     targets = grid_points[:, None, :] + offsets[None]                       # (P, 6, 3)
     inside = np.abs(volume.to_local(targets.reshape(-1, 3) + origin)) <= volume.half_extents * (1 + BOX_TOLERANCE)
     inside = inside.all(axis=1).reshape(-1, 6)
+    if current is not None:
+        now, live, index = current
+        neighbour = _neighbour_indices(index, volume.resolution)          # (P, 6), -1 outside
+        ok = neighbour >= 0
+        ok[ok] = live[neighbour[ok]]
+        targets = np.where(ok[..., None], now[np.maximum(neighbour, 0)], targets)
+        start = np.repeat(moved, 6, axis=0)
+        step = targets.reshape(-1, 3) - start
+        length = np.linalg.norm(step, axis=1)
+        hits = caster.trace(start, step / np.maximum(length, 1e-300)[:, None], t_min=eps,
+                            t_max=np.maximum(length - eps, eps), any_hit=True)
+        return ((~hits.hit).reshape(-1, 6) & ok & (length.reshape(-1, 6) > eps)).any(axis=1)
     start = np.repeat(moved, 6, axis=0)
     step = targets.reshape(-1, 3) - start
     length = np.linalg.norm(step, axis=1)
@@ -349,6 +389,18 @@ def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndar
                         t_max=np.maximum(length - eps, eps), any_hit=True)
     free = (~hits.hit).reshape(-1, 6) & inside
     return free.any(axis=1) | ~inside.any(axis=1)
+
+
+def _neighbour_indices(index: np.ndarray, resolution: np.ndarray) -> np.ndarray:
+    """(P,) flat lattice indices (x fastest) -> (P, 6) indices one step along +x, +y, +z, -x,
+    -y, -z (the order of `_sees_a_neighbour`'s offsets); -1 where that step leaves the lattice."""
+    nx, ny, nz = (int(v) for v in resolution)
+    ijk = np.stack([index % nx, (index // nx) % ny, index // (nx * ny)], axis=1)
+    steps = np.concatenate([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)])
+    at = ijk[:, None, :] + steps[None]                                           # (P, 6, 3)
+    ok = ((at >= 0) & (at < np.array([nx, ny, nz]))).all(axis=2)
+    flat = (at[..., 2] * ny + at[..., 1]) * nx + at[..., 0]
+    return np.where(ok, flat, -1)
 
 
 def _escape_candidates(t_back: np.ndarray, tri_hit: np.ndarray, triangles_local: np.ndarray,

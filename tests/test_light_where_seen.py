@@ -339,3 +339,31 @@ def test_a_probe_buried_under_a_blocks_top_leaves_through_the_top():
     k = int(np.nonzero(np.all(np.isclose(plan.grid_positions, [0.5, 0.5, 0.0]), axis=1))[0][0])
     assert plan.state[k] == placement.RELOCATED
     assert plan.positions[k, 1] > 0.6 and abs(plan.positions[k, 0] - 0.5) < 0.02
+
+
+def test_a_lattice_face_just_behind_a_wall_is_pushed_in_beside_a_block():
+    """A lattice whose -X face lies 1 cm behind a closed room's wall (0.5 m cells: inside the
+    push-off's reach), with a floating block around the inward neighbour of one face point: every
+    face point is pushed into the room, that one too, although its grid neighbours are all
+    behind the wall or in the block until they are pushed themselves (old code: invalid; in the
+    Cornell box the same probe went out through the floor's edge and was captured black)."""
+    pytest.importorskip("embreex")
+    from renderer import placement
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.volumes import parse_volumes
+
+    white = scenes.Material("white", base_color=np.array([0.7, 0.7, 0.7]))
+    scene = scenes.make_scene([(scenes.box_triangles([-1.0, 0.0, -1.0], [2.0, 2.0, 2.0], inward=True), white),
+                               (scenes.box_triangles([-0.7, 0.5, -0.2], [-0.3, 1.0, 0.2]), white)])
+    origin = scene.bounds.mean(axis=0)
+    vol = parse_volumes([{"min": [-1.01, 0.25, -0.5], "max": [0.49, 1.75, 1.0], "resolution": [4, 4, 4]}],
+                        scene.bounds)[0]
+    plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(scene.triangles - origin),
+                                     BakeSettings(classify_rays=32), 1e-5, np.random.default_rng(7))
+    face = np.isclose(plan.grid_positions[:, 0], -1.01)
+    assert face.sum() == 16
+    assert (plan.state[face] == placement.RELOCATED).all()
+    assert (plan.positions[face, 0] > -1.0).all()                      # in the room, in front of its wall
+    k = int(np.nonzero(np.all(np.isclose(plan.grid_positions, [-1.01, 0.75, 0.0]), axis=1))[0][0])
+    assert abs(plan.positions[k, 0] - (-1.0 + 0.05 * 0.5)) < 1e-6     # pushed off by the margin

@@ -56,11 +56,20 @@ def test_cornell_box_in_millimetres_is_lit_by_its_ceiling(scenes_dir, tmp_path):
     captured = np.concatenate([data[f"v{i}_state"] for i in volumes]) <= 1
     # band-1 y coefficient (Y1-1 ~ y) positive: on average more light arrives from above
     assert (sh[captured, 1, :].mean(axis=0) > 0).all()
-    # every captured probe but two is lit: a corner one 0.2 mm off three walls (auto's enclosure
-    # lattice) and one relocated 3 mm through the -X wall at the floor (a known issue: main's bake
-    # has both too; counted, not a share, since `auto` now covers the open-fronted box with one
-    # lattice of 63 captured probes instead of 59 + 40 outdoor ones)
-    assert int((~(sh[captured, 0, :] > 0).all(axis=1)).sum()) <= 2
+    # every captured probe in the box is lit. The box's -X wall leans (x = -552.8..-549.6 mm at the
+    # floor, -556 at the ceiling), so auto's lattice face there lies up to 4.7 mm behind it near
+    # the floor: those points are pushed in (once one went out through the floor's edge and was
+    # captured black); only the corner one, 4.7 mm out (past the push-off's reach), stays outside,
+    # where black is right. "Outside": a ray towards the box's centre meets a back face first.
+    from renderer.raycast import EmbreeRayCaster
+
+    positions = np.concatenate([data[f"v{i}_positions"] for i in volumes])[captured]
+    to_centre = np.array([-278.0, 274.4, -279.6]) - positions
+    hits = EmbreeRayCaster(scene.triangles).trace(positions, to_centre / np.linalg.norm(to_centre, axis=1)[:, None],
+                                                  t_min=1e-3)
+    outside = hits.hit & hits.back
+    assert int(outside.sum()) <= 1
+    assert (sh[captured][~outside, 0, :] > 0).all()
 
 
 def test_malformed_files_error_clearly_or_bake_finite(scenes_dir, tmp_path):
