@@ -17,6 +17,15 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   relocation limit rose from half a cell to a whole one, 5.7% with this rule). This
   test also runs on probes that look inactive: one exactly on the line where two walls meet
   starts its rays on both planes, which they then miss;
+- a push-off (or a relocation) that goes in through another surface's front within the margin
+  (the point would sit behind a sheet, which the inside test misses where the sheet is narrow
+  or ends) is refused (`_crosses_another`); going out through a back face is allowed;
+- a push-off side that fails only the neighbour test is tried again against the neighbours'
+  capture points as the pass left them: a lattice face lying just behind a wall (auto's box
+  around the Cornell box, whose walls lean 0.6 degrees: up to 4.7 mm behind at the floor) has
+  every in-plane neighbour behind the wall until it is pushed in itself, and the inward one may
+  be inside a block; such a probe went out through the wall's bottom edge (captured black) or
+  was invalid;
 - a buried probe's exits are ordered by distance in cells, an up-facing one (a block's top)
   counted UP_EXIT_PREFERENCE x nearer: the top's receivers have only the layer above them
   otherwise, a side's have the free probes beside the block;
@@ -252,6 +261,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             # block through its bottom, which lies on the floor, lands under the floor, outside
             ok = ~inside2 & (near2 | capture_empty) & _sees_a_neighbour(caster, moved, local[cand], volume,
                                                                         origin, eps)
+            ok &= ~_crosses_another(caster, moved, -dirs[np.nonzero(movable)[0], k[movable]], margin, eps)
             positions[cand[ok]] = moved[ok] + origin
             state[cand[ok]] = RELOCATED
             ratio[cand[ok]] = ratio2[ok]
@@ -303,6 +313,7 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
                 on_next = (_surface_within(caster, q, 0.5 * margin, len(tris_local))[0] >= 0) \
                     if side > 0 and attempt < 2 else np.zeros(len(q), bool)
                 free_here = (~inside2 | on_next) & (near2 | capture_empty)
+                free_here &= ~_crosses_another(caster, q, -side * normal, margin, eps)
                 ok = free_here & (best < 0) & _sees_a_neighbour(caster, q, grid[rows] - origin, volume, origin, eps)
                 best = np.where(ok, len(cands), best)
                 best_ratio = np.where(ok, ratio2, best_ratio)
@@ -389,6 +400,20 @@ def _sees_a_neighbour(caster: RayCaster, moved: np.ndarray, grid_points: np.ndar
                         t_max=np.maximum(length - eps, eps), any_hit=True)
     free = (~hits.hit).reshape(-1, 6) & inside
     return free.any(axis=1) | ~inside.any(axis=1)
+
+
+def _crosses_another(caster: RayCaster, moved: np.ndarray, back: np.ndarray, margin: float, eps: float) -> np.ndarray:
+    """(P,) True where a point moved `margin` past the surface it left ((P, 3) points, (P, 3) unit
+    directions back towards that surface) went in through another surface's front on the way: the
+    nearest hit looking back is a back face short of the surface left, so the point now sits
+    behind a sheet (or a second wall) within the margin, seeing its unlit back, which the inside
+    test misses where the sheet is narrow or ends. Going out through a back face (from under a
+    rug to its top) is allowed; a surface coincident with the one left (a block's bottom on a
+    floor) is not counted here, the neighbour test catches that."""
+    if not len(moved):
+        return np.zeros(0, bool)
+    hits = caster.trace(moved, back, t_min=eps, t_max=max(margin * (1.0 - 1e-3) - eps, eps))
+    return np.asarray(hits.hit & hits.back, bool)
 
 
 def _neighbour_indices(index: np.ndarray, resolution: np.ndarray) -> np.ndarray:

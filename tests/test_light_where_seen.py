@@ -367,3 +367,32 @@ def test_a_lattice_face_just_behind_a_wall_is_pushed_in_beside_a_block():
     assert (plan.positions[face, 0] > -1.0).all()                      # in the room, in front of its wall
     k = int(np.nonzero(np.all(np.isclose(plan.grid_positions, [-1.01, 0.75, 0.0]), axis=1))[0][0])
     assert abs(plan.positions[k, 0] - (-1.0 + 0.05 * 0.5)) < 1e-6     # pushed off by the margin
+
+
+def test_a_push_off_does_not_go_in_through_a_sheets_front():
+    """Lattice points 2.5 mm above a floor (0.5 m cells: on it, pushed 2.5 cm up) under a 4 mm wide
+    strip facing the floor 1.8 cm up: the push goes in through the strip's front and the point
+    would sit behind it (the inside test misses a strip that narrow; old code: relocated onto the
+    strip's unlit back); it is invalid instead, and the points beside the strip are pushed up."""
+    pytest.importorskip("embreex")
+    from renderer import placement
+    from renderer.raycast import EmbreeRayCaster
+    from renderer.settings import BakeSettings
+    from renderer.volumes import parse_volumes
+
+    white = scenes.Material("white", base_color=np.array([0.7, 0.7, 0.7]))
+    strip = scenes.quad_triangles(np.array([[-0.002, 0.018, -0.5], [0.002, 0.018, -0.5], [0.002, 0.018, 0.5],
+                                            [-0.002, 0.018, 0.5]]))               # facing down
+    scene = scenes.make_scene([(scenes.box_triangles([-1.0, 0.0, -1.0], [1.0, 2.0, 1.0], inward=True), white),
+                               (strip, white)])
+    origin = scene.bounds.mean(axis=0)
+    vol = parse_volumes([{"min": [-0.5, 0.0025, -0.5], "max": [0.5, 1.0025, 0.5], "resolution": [3, 3, 3]}],
+                        scene.bounds)[0]
+    plan = placement.classify_probes(vol, scene.triangles, origin, EmbreeRayCaster(scene.triangles - origin),
+                                     BakeSettings(classify_rays=32), 1e-5, np.random.default_rng(7))
+    low = np.isclose(plan.grid_positions[:, 1], 0.0025)
+    under = low & np.isclose(plan.grid_positions[:, 0], 0.0)
+    assert under.sum() == 3 and (plan.state[under] == placement.INVALID).all()
+    assert (plan.state[low & ~under] == placement.RELOCATED).all()
+    assert np.allclose(plan.positions[low & ~under, 1], 0.025)
+    assert plan.reasons["on_surface_not_relocatable"] == 3
