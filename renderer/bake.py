@@ -81,6 +81,8 @@ RENDERER_VERSION = f"{__version__}+transport5+capture5+sky2+place4+auto3"
 # cache spacing from the probes' focus region, not the whole scene (probe_focus_diagonal, issue 11);
 # place3: up-facing exits preferred 2x, probes in slots under 0.09 cell invalid; auto3: enclosure samples
 # by the bounds' volume, mostly-enclosed cells join (rooms with windows) (issue 9)
+# place4: a push-off failing only the neighbour test retried against the neighbours' pushed points;
+# no move in through another surface's front (issue 9)
 
 ProgressFn = Callable[[float, str], None]
 
