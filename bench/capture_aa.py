@@ -106,6 +106,24 @@ def run_cases(names: list[str], edges: list[int]) -> list[dict]:
     return rows
 
 
+def _setting_label(preset: str, settings: dict) -> str:
+    if not settings:
+        return f"{preset} (its anti-aliasing)"
+    return f"{preset}, " + ", ".join(f"{k} {v}" for k, v in settings.items())
+
+
+def format_table(data: dict) -> str:
+    """The README's table (bench/readme_tables.py): one row per bake, in the order run."""
+    lines = ["| case | setting | sh_rel_err | bake s | CPU s | capture s | edge texels | edge rays / primary rays |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in data["rows"]:
+        share = f"{r['edge_rays'] / r['primary_rays']:.2f}" if r.get("primary_rays") else "-"
+        lines.append(f"| {r['case']} | {_setting_label(r['preset'], r['settings'])} | {r['sh_rel_err']:.2%} | "
+                     f"{r['seconds']:.2f} | {r['cpu_seconds']:.2f} | {r['capture_seconds']:.2f} | "
+                     f"{r['edge_texels']:,} | {share} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="window,cornell_room,two_rooms,bevy_cornell_box")

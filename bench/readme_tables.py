@@ -207,7 +207,7 @@ TABLES = {"capture": capture, "presets": presets, "quick": quick, "scaling": sca
           "rays": rays, "transport_cost": transport_cost, "relight": relight}
 TABLES.update({name: _own_table(name) for name in ("receivers", "auto_budget", "stability", "farm", "sky",
                                                    "memory_estimate", "load", "viewer_exports",
-                                                   "target_error", "hardening")})
+                                                   "target_error", "hardening", "capture_aa")})
 
 
 def render_block(name: str) -> str:
