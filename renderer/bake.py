@@ -70,7 +70,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport5+capture7+sky2+place4+auto3"
+RENDERER_VERSION = f"{__version__}+transport5+capture8+sky2+place4+auto3"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -86,7 +86,8 @@ RENDERER_VERSION = f"{__version__}+transport5+capture7+sky2+place4+auto3"
 # capture7: edge texels anti-aliased by sub-texel rays (capture_edge_samples, renderer/capture_aa.py;
 # issues 11, 12), which then also carry the punctual light's edges (the texel light's own split is off);
 # place4: a push-off failing only the neighbour test retried against the neighbours' pushed points;
-# no move in through another surface's front (issue 9)
+# no move in through another surface's front (issue 9); capture8: edge texels chosen per channel
+# against that channel's mean (a sky of another colour refines the same texels: sky relight exact)
 
 ProgressFn = Callable[[float, str], None]
 

@@ -64,16 +64,19 @@ def cube_neighbours(resolution: int) -> np.ndarray:
 def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.ndarray:
     """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose second difference
     along s or t (L(+) + L(-) - 2 L: a step between neighbours, not a smooth gradient) exceeds
-    contrast x the probe's solid-angle mean radiance (any channel)."""
+    contrast x the probe's solid-angle mean radiance, in any channel against that channel's mean.
+    Per channel, so that scaling a channel (a sky of another colour lighting the same scene)
+    selects the same texels: relighting from stored sky occlusion stays exact."""
     b, _, r = rgb.shape[:3]
     flat = rgb.reshape(b, -1, 3)
     omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
-    level = (flat.astype(np.float64).mean(axis=2) @ omega) / (4.0 * np.pi)          # (B,)
+    level = np.einsum("btc,t->bc", flat.astype(np.float64), omega) / (4.0 * np.pi)     # (B, 3)
+    scale = np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)   # dark channels: never
     diff = np.zeros(flat.shape[:2], np.float32)
     for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t)
         second = flat[:, neighbours[:, k]] + flat[:, neighbours[:, k + 1]] - 2.0 * flat
-        np.maximum(diff, np.abs(second).max(axis=2), out=diff)
-    return (diff > contrast * level[:, None]).reshape(b, 6, r, r) & (level[:, None, None, None] > 0)
+        np.maximum(diff, (np.abs(second) * scale[:, None, :]).max(axis=2), out=diff)
+    return (diff > contrast).reshape(b, 6, r, r)
 
 
 def sub_texel_samples(face: np.ndarray, row: np.ndarray, col: np.ndarray, resolution: int,
