@@ -60,7 +60,6 @@ _LATTICE_DENSITY = 2.0 / np.sqrt(3.0)  # lattice points per spacing^2 on an equi
 _BURIED_RAYS = 8      # rays per small triangle side to find the buried ones
 _AREA_LEVEL = 1.5     # a lattice's level is at most this x the level its area warrants
 _OPEN_FLOOR = 0.0625  # a clustered side's weight: area x (this + the share of its rays that reach a spacing)^2
-_REFINE_ROUNDS = 3    # times a triangle with orphan cut pieces (`orphan_cut_triangles`) may double its level
 
 
 _FRAME_BRANCH = -0.3141592653589793   # orthonormal_frames switches branch below this n_z (see there)
@@ -406,14 +405,16 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
     refined = np.zeros(t_count, bool)
     orphan = np.zeros(t_count, bool)
     sides = 1 + double.astype(np.int64)
-    for _ in range(_REFINE_ROUNDS if cut_cells and caster is not None else 0):
+    rounds = settings.cache_refine_rounds
+    for _ in range(rounds if cut_cells and caster is not None else 0):
         assert caster is not None   # cut_cells > 0 needs one
         # a cell that cuts split into pieces none of whose vertices lies on a piece's side of every
         # cut (a vault's strip between a wall and the ceiling it pierces, its vertices outside the
         # wall and inside the roof) has no value of its own there: the lookup's fallbacks read the
         # vertices across the wall (Sponza's sealed gallery: band 0 4.5x the truth). Such triangles
         # get a lattice twice as fine, cheapest first, within cache_max_points, in up to
-        # _REFINE_ROUNDS rounds.
+        # `cache_refine_rounds` rounds (off by default: on cornellbox_vinc3r it refined the ceiling and
+        # floor and made the probes 7% too bright, a defect not yet found; Sponza's gallery needs it).
         orphan = orphan_cut_triangles(cache) & lay.owns & (lay.level < settings.cache_max_level)
         finer = np.minimum(2 * lay.level, settings.cache_max_level)
         cost = (lattice_size(finer) - lattice_size(lay.level)) * sides
@@ -433,13 +434,13 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
             orphan[:] = False
             break
     else:
-        if cut_cells:
+        if cut_cells and rounds:
             orphan = orphan_cut_triangles(cache) & lay.owns & (lay.level < settings.cache_max_level)
     if orphan.any():
         warnings.append({
             "setting": "cache_max_points", "value": settings.cache_max_points,
             "message": f"surface cache: {int(orphan.sum())} triangles keep cut cells with pieces that hold no "
-                       f"lattice point of their own (refined {_REFINE_ROUNDS} times at most, within "
+                       f"lattice point of their own (refined {rounds} times at most, within "
                        f"cache_max_points={settings.cache_max_points}); their lookups there read vertices "
                        f"across the cut: raise cache_max_points or cache_density"})
     n_lattice = int(lay.lattice_total)

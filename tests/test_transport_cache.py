@@ -219,10 +219,7 @@ def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng, monkeypatch):
     cells), capture texels show what numpy's position-aware lookup gives for the surface a ray
     through the texel centre hits. (Without the refinement of cut triangles, whose finer
     lattices leave fewer texels to the cuts' fallbacks: this checks the lookups, not the layout.)"""
-    import renderer.transport as T
     from renderer.raycast import RayCaster
-
-    monkeypatch.setattr(T, "_REFINE_ROUNDS", 0)
 
     room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
     blocks = [scenes.box_triangles([-0.3, 0.0, -0.3], [0.3, 0.6, 0.3]),
@@ -335,8 +332,6 @@ def _corridor_cache(gpu, rounds: int, monkeypatch):
     of a corridor 0.3 m wide: the floor's cells across the corridor have vertices on both sides of
     it and none inside."""
     import renderer.transport as T
-
-    monkeypatch.setattr(T, "_REFINE_ROUNDS", rounds)
     room = scenes.box_triangles([-1.5, 0, -1.5], [1.5, 3, 1.5], inward=True)
     walls = []
     for x, facing in ((-0.15, 1.0), (0.15, -1.0)):      # one-sided walls facing into the corridor
@@ -345,7 +340,7 @@ def _corridor_cache(gpu, rounds: int, monkeypatch):
         walls.append(quad if n[0] * facing > 0 else quad[:, ::-1])
     scene = scenes.make_scene([(room, WHITE)] + [(w, WHITE) for w in walls])
     caster = make_ray_caster(gpu, scene.triangles, "auto")
-    s = BakeSettings.from_preset("draft", {"cache_density": 8.0})
+    s = BakeSettings.from_preset("draft", {"cache_density": 8.0, "cache_refine_rounds": rounds})
     diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
     return T, scene, build_surface_cache(scene, scene.triangles, s, diagonal, caster, 1e-5)
 
