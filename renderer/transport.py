@@ -31,6 +31,7 @@ test counts the back face (`ties` in renderer/raycast.py).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -48,7 +49,13 @@ from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
 from .scene_types import Scene
 from .settings import BakeSettings
-from .sh import TRIANGLE_RULE_BARY, TRIANGLE_RULE_WEIGHTS, lambert_polygon_irradiance
+from .sh import (
+    TRIANGLE_RULE_BARY,
+    TRIANGLE_RULE_WEIGHTS,
+    clip_triangle_to_hemisphere,
+    lambert_polygon_irradiance,
+    polygon_vector_moment,
+)
 
 _SHRINK = 0.005 # cache points sit this fraction inside their triangle (away from edges)
 _CLUSTER_EDGE = 1.0   # triangles shorter than this many spacings share cluster points
@@ -893,16 +900,166 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
     return frac
 
 
+_NEAR_EMITTER = 2.0       # x a lattice point's step: nearer an emitter triangle, its light is its support's mean
+_FOOTPRINT_SAMPLES = 64   # stratified points on an emitter triangle for that mean (`_footprint_emitter_irradiance`)
+_MASS_TAPS = 16           # taps per cell for the points' interpolation masses there
+
+
+def lattice_footprints(cache: SurfaceCache) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per cache point (M of them): its local lattice index (M,) (-1 on cluster and level-0
+    points, which have no lattice), its side (M,) int (0 front, 1 back), its triangle's corners
+    (M, 3, 3) (local frame, unshrunk: the surface the lookups' hits lie on) and its lattice step
+    (M,), the longest edge / level (0 without a lattice). Derived from the cache's own points
+    (the corners are its corner points, un-shrunk by _SHRINK), not from the scene."""
+    m = cache.size
+    local = np.full(m, -1, np.int64)
+    corners = np.zeros((m, 3, 3))
+    step = np.zeros(m)
+    tri = cache.triangle
+    level = cache.tri_level[tri] if m else np.zeros(0, np.int64)
+    base1 = cache.tri_base[tri, 1] if m else np.zeros(0, np.int64)
+    points = np.arange(m)
+    side = ((base1 >= 0) & (points >= base1)).astype(np.int64)
+    base = np.where(side == 1, base1, cache.tri_base[tri, 0] if m else base1)
+    lattice = (level >= 1) & (base >= 0) & (points >= base) & (points - base < lattice_size(level))
+    for lv in np.unique(level[lattice]):
+        rows = np.nonzero(lattice & (level == lv))[0]
+        k = int(lv)
+        local[rows] = points[rows] - base[rows]
+        first = base[rows]
+        shrunk = np.stack([cache.position[first + int(lattice_index(k, 0, 0))],
+                           cache.position[first + int(lattice_index(k, k, 0))],
+                           cache.position[first + int(lattice_index(k, 0, k))]], axis=1)
+        centre = shrunk.mean(axis=1, keepdims=True)
+        corners[rows] = centre + (shrunk - centre) / (1.0 - _SHRINK)
+        step[rows] = np.linalg.norm(corners[rows] - np.roll(corners[rows], 1, axis=1), axis=2).max(axis=1) / k
+    return local, side, corners, step
+
+
+@lru_cache(maxsize=64)
+def _cells_around(level: int) -> np.ndarray:
+    """(V, 6) the cells (`lattice_cell_vertices` rows) that hold each vertex of a level >= 1
+    lattice, -1 padded (read-only: cached per level)."""
+    cells = lattice_cell_vertices(level)
+    out = np.full((int(lattice_size(np.array(level))), 6), -1, np.int64)
+    fill = np.zeros(len(out), np.int64)
+    for c in np.nonzero(cells[:, 0] >= 0)[0]:
+        for v in cells[c]:
+            out[v, fill[v]] = c
+            fill[v] += 1
+    out.setflags(write=False)
+    return out
+
+
+def _barycentric_uv(x: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) (N,) of points x (N, 3) on triangles (N, 3, 3) (u weighs corner 1, v corner 2)."""
+    e1, e2, d = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], x - corners[:, 0]
+    a, b, c = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    p, q = (d * e1).sum(1), (d * e2).sum(1)
+    det = np.maximum(a * c - b * b, 1e-300)
+    return (c * p - b * q) / det, (a * q - b * p) / det
+
+
+def _footprint_emitter_irradiance(cache: SurfaceCache, rows: np.ndarray, tri: np.ndarray, double_sided: bool,
+                                  footprints, seed: int, eps: float) -> np.ndarray:
+    """(R,) unshadowed irradiance per unit radiance from emitter triangle `tri` (3, 3) at lattice
+    points `rows` (R,), as the interpolation hands it out: the integral of the irradiance times
+    the point's lookup weight over its six cells, over the integral of that weight (cuts
+    included: `lookup_plain`). The integral is taken from the emitter's side (reciprocity):
+    `_FOOTPRINT_SAMPLES` stratified points y on the emitter, each cell's polygon irradiance at y
+    (the analytic Lambert term, clipped to the emitter's and the receiver's fronts), handed to
+    the cell's vertices with their lookup weights at the point the cell's light from y centres
+    on (along the polygon's vector moment). Weights sum to 1 there, so the light that reaches the
+    cells is kept whole, however thin the emitter (a lamp's 1 cm sides, which a point sample
+    on the ceiling beside them read as 100x their cells' mean)."""
+    local, side, corners, _ = footprints
+    m = cache.size
+    # the cells around each point, once each (cell id within its triangle side's lattice)
+    keys_base, keys_cell, keys_row = [], [], []
+    levels = cache.tri_level[cache.triangle[rows]]
+    for lv in np.unique(levels):
+        sel = rows[levels == lv]
+        around = _cells_around(int(lv))[local[sel]]                       # (r, 6)
+        ok = around >= 0
+        keys_base.append(np.repeat(sel - local[sel], 6)[ok.ravel()])
+        keys_cell.append(around[ok])
+        keys_row.append(np.repeat(sel, 6)[ok.ravel()])
+    base = np.concatenate(keys_base)
+    cell = np.concatenate(keys_cell)
+    rep = np.concatenate(keys_row)            # a point on the cell's lattice (its corners, side, normal)
+    _, first = np.unique(np.stack([base, cell], axis=1), axis=0, return_index=True)
+    base, cell, rep = base[first], cell[first], rep[first]
+    k = cache.tri_level[cache.triangle[rep]]
+    verts = np.empty((len(cell), 3), np.int64)
+    for lv in np.unique(k):
+        sel = k == lv
+        verts[sel] = lattice_cell_vertices(int(lv))[cell[sel]]
+    uv = np.empty((len(cell), 3, 2))
+    for lv in np.unique(k):
+        sel = k == lv
+        uv[sel] = lattice_barycentrics(int(lv))[verts[sel]]
+    bary = np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2)   # (C, 3 vertices, 3)
+    poly = np.einsum("cvk,ckj->cvj", bary, corners[rep])                                 # (C, 3, 3) the cells
+    tris, back, n_x = cache.triangle[rep], side[rep].astype(bool), cache.normal[rep]
+    area = 0.5 * np.linalg.norm(np.cross(poly[:, 1] - poly[:, 0], poly[:, 2] - poly[:, 0]), axis=1)
+
+    # the points' masses: the integral of their lookup weight over these cells
+    mass = np.zeros(m)
+    taps = triangle_samples(_MASS_TAPS, np.random.default_rng([seed, _MASS_TAPS, 17]))
+    for t in taps:
+        x = np.einsum("k,ckj->cj", t, poly)
+        u, v = _barycentric_uv(x, corners[rep])
+        idx, w = cache.lookup_plain(tris, back, u, v, x)
+        np.add.at(mass, idx, w * (area / len(taps))[:, None])
+
+    n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+    a_e = 0.5 * float(np.linalg.norm(n_e))
+    n_e = n_e / max(2.0 * a_e, 1e-300)
+    ys = triangle_samples(_FOOTPRINT_SAMPLES, np.random.default_rng([seed, _FOOTPRINT_SAMPLES, 16])) @ tri
+    num = np.zeros(m)
+    for y in ys:
+        facing = np.nonzero(((y - poly[:, 0]) * n_x).sum(axis=1) > eps)[0]   # y before the receiving side
+        for sign in ((1.0, -1.0) if double_sided else (1.0,)):
+            if not len(facing):
+                break
+            rel = poly[facing] - y
+            normal = np.broadcast_to(sign * n_e, (len(facing), 3))
+            moment = polygon_vector_moment(clip_triangle_to_hemisphere(rel, normal))
+            p = np.maximum(0.0, moment @ (sign * n_e))
+            lit = np.nonzero(p > 0)[0]
+            if not len(lit):
+                continue
+            c = facing[lit]
+            d = moment[lit] / np.maximum(np.linalg.norm(moment[lit], axis=1, keepdims=True), 1e-300)
+            down = (d * n_x[c]).sum(axis=1)                 # < 0: the direction meets the cell's plane
+            reach = ((poly[c, 0] - y) * n_x[c]).sum(axis=1) / np.where(down < -1e-12, down, -1.0)
+            x = np.where((down < -1e-12)[:, None], y + d * reach[:, None], poly[c].mean(axis=1))
+            u, v = _barycentric_uv(x, corners[rep[c]])
+            idx, w = cache.lookup_plain(tris[c], back[c], u, v, x)
+            np.add.at(num, idx, w * (p[lit] * a_e / len(ys))[:, None])
+    out = num[rows] / np.maximum(mass[rows], 1e-300)
+    return np.where(mass[rows] > 0, out, 0.0)
+
+
 def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster: RayCaster,
                               samples: int, seed: int, eps: float,
                               budget_rays: int = 8_000_000) -> tuple[np.ndarray, dict]:
-    """(M, 3) irradiance at cache points from analytic emitters, shadowed."""
+    """(M, 3) irradiance at cache points from analytic emitters, shadowed: the Lambert polygon
+    term times the visible fraction from `samples` shadow rays. Where an emitter triangle is within
+    `_NEAR_EMITTER` footprints of a lattice point, the polygon term is its average over the point's
+    footprint (`lattice_footprints`), not its value at the point: near an emitter it varies within
+    one lattice step, and a point sample stood for the whole step (issue 16: cornellbox_vinc3r's
+    ceiling lattice at level 32 or 64 put points 1.5 mm beside the lamp's 1 cm sides, where the
+    irradiance is 100x the step's mean, and the probes came out 3-7% too bright)."""
     m = cache.size
     irradiance = np.zeros((m, 3))
     pairs = 0
+    near_pairs = 0
     if not emitters.count or not m:
-        return irradiance, {"emitter_pairs": 0}
+        return irradiance, {"emitter_pairs": 0, "emitter_footprint_pairs": 0}
     origins = cache.position + cache.normal * eps
+    footprints = lattice_footprints(cache)
+    reach = _NEAR_EMITTER * footprints[3]
     chunk = max(1, budget_rays // max(samples, 1) // 4)
     # pairs (point, emitter) of every emitter are traced together, `chunk` at a time (a pair's shadow
     # rays depend on its own indices only); each point sums its emitters in index order
@@ -923,24 +1080,38 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
     for j in range(emitters.count):
         tri = emitters.triangles[j]
         n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
-        front = (cache.position - tri[0]) @ n_e > 0
+        # within reach of the triangle's bounding box (never farther than the triangle itself)
+        gap = np.linalg.norm(np.maximum(np.maximum(tri.min(axis=0) - cache.position, cache.position - tri.max(axis=0)),
+                                        0.0), axis=1)
+        near = (gap < reach) & (reach > 0)
+        near &= cache.triangle != emitters.ids[j]
+        # a point on the emitter's plane (a ceiling the lamp's top face lies on) sees none of it
+        front = (cache.position - tri[0]) @ (n_e / max(float(np.linalg.norm(n_e)), 1e-300)) > eps
         facing = front if not emitters.double_sided[j] else np.ones(m, bool)
-        facing &= cache.triangle != emitters.ids[j]
+        facing &= (cache.triangle != emitters.ids[j]) & ~near
         rows = np.nonzero(facing)[0]
-        if not len(rows):
+        near_rows = np.nonzero(near)[0]
+        if not len(rows) and not len(near_rows):
             continue
         checkpoint()
         e_geo = lambert_polygon_irradiance(tri[None] - cache.position[rows, None, :], cache.normal[rows])
+        if len(near_rows):
+            rows = np.concatenate([rows, near_rows])
+            e_geo = np.concatenate([e_geo, _footprint_emitter_irradiance(
+                cache, near_rows, tri, bool(emitters.double_sided[j]), footprints, seed, eps)])
+            order = np.argsort(rows, kind="stable")
+            rows, e_geo = rows[order], e_geo[order]
         lit = e_geo > 0
         pending.append((rows[lit], j, e_geo[lit]))
         held += int(lit.sum())
         pairs += int(lit.sum())
+        near_pairs += int(lit[np.isin(rows, near_rows)].sum()) if len(near_rows) else 0
         if held >= chunk:
             flush()
             held = 0
     if pending:
         flush()
-    return irradiance, {"emitter_pairs": int(pairs)}
+    return irradiance, {"emitter_pairs": int(pairs), "emitter_footprint_pairs": int(near_pairs)}
 
 
 def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, origin: np.ndarray,
