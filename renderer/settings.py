@@ -68,7 +68,7 @@ class BakeSettings(BaseModel):
     cache_density: Float = Field(64.0, gt=0, le=4096, description="surface-cache lattice points per scene diagonal")
     cache_max_points: Int = Field(400_000, ge=1_000, le=50_000_000, description="cap on surface-cache points (density lowered to fit, with a warning)")  # noqa: E501
     cache_max_level: Int = Field(64, ge=1, le=512, description="cap on one triangle's lattice level (steps along its longest edge)")  # noqa: E501
-    cache_refine_rounds: Int = Field(0, ge=0, le=8, description="times a triangle whose cut cells hold a piece with no lattice point of its own may double its level (0: off; it fixed Sponza's sealed gallery but made cornellbox_vinc3r's ceiling and floor 7% too bright, see docs/ARCHITECTURE.md)")  # noqa: E501
+    cache_refine_rounds: Int = Field(3, ge=0, le=8, description="times a triangle whose cut cells hold a piece with no lattice point of its own may double its level, within cache_max_points (0: off; Sponza's sealed gallery needs it, see docs/ARCHITECTURE.md)")  # noqa: E501
     gather_rays: Int = Field(64, ge=4, le=1024, description="cosine rays per cache point per gather")
     emitter_shadow_samples: Int = Field(32, ge=1, le=1024, description="shadow rays per (cache point, emitter triangle)")  # noqa: E501
     probe_emitter_samples: Int = Field(64, ge=1, le=4096, description="shadow rays per (probe, emitter triangle)")

@@ -420,8 +420,8 @@ def build_surface_cache(scene: Scene, triangles_local: np.ndarray, settings: Bak
         # wall and inside the roof) has no value of its own there: the lookup's fallbacks read the
         # vertices across the wall (Sponza's sealed gallery: band 0 4.5x the truth). Such triangles
         # get a lattice twice as fine, cheapest first, within cache_max_points, in up to
-        # `cache_refine_rounds` rounds (off by default: on cornellbox_vinc3r it refined the ceiling and
-        # floor and made the probes 7% too bright, a defect not yet found; Sponza's gallery needs it).
+        # `cache_refine_rounds` rounds (cornellbox_vinc3r's ceiling then put points 1.5 mm beside its
+        # lamp's sides: `direct_emitter_irradiance` and `_FootprintSampler` keep them to their cells' mean).
         orphan = orphan_cut_triangles(cache) & lay.owns & (lay.level < settings.cache_max_level)
         finer = np.minimum(2 * lay.level, settings.cache_max_level)
         cost = (lattice_size(finer) - lattice_size(lay.level)) * sides
@@ -1187,6 +1187,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
+    footprint = _FootprintSampler(cache, rays) if cache.cut_offset is not None else None
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
     early = np.arange(0, rays, _EARLY_STRIDE) if rays >= 4 * _EARLY_STRIDE else np.arange(rays)
@@ -1213,6 +1214,10 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
             # a cluster's rays leave from its members, by area, each in its own frame
             dirs, origin = sampler.rays(start, stop, local, phi, dirs, np.repeat(lifted, rays, axis=0), eps)
             origin = origin.reshape(n, rays, 3)
+        if footprint is not None and footprint.has[start:stop].any():
+            # a cut cell's points: their rays leave from their supports (`_FootprintSampler`)
+            flat = origin.reshape(-1, 3) if origin is not None else np.repeat(lifted, rays, axis=0)
+            origin = footprint.origins(start, stop, flat, eps).reshape(n, rays, 3)
         first = _trace_gather(caster, cache, _ray_origins(lifted, origin, slice(None), early), dirs[:, early], eps)
         buried = first["back"].mean(axis=1) > _EARLY_BURIED if len(later) else np.zeros(n, bool)
         rest = np.nonzero(~buried)[0]
@@ -1379,6 +1384,77 @@ def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, di
     idx, w = cache.lookup_plain(hits.triangle[hit], hits.back[hit], hits.u[hit], hits.v[hit], hit_pos)
     return {"hit": hit.reshape(n, r), "back": (hit & hits.back).reshape(n, r),
             "point": np.nonzero(hit)[0] // r, "idx": idx.astype(np.int32), "w": w.astype(np.float32)}
+
+
+class _FootprintSampler:
+    """Ray r of a lattice point with a cut cell around it (`lattice_cuts`: a lamp's side, a block's
+    foot) leaves from a point of its support drawn as its interpolation weight (one of the six
+    cells around it in turn, each holding the same share of that weight; within the cell its own
+    barycentric ~ Beta(2, 2), the rest split between the other two vertices), lifted by eps, on
+    its side of the cuts (else from the point itself). The gather then estimates the light the
+    interpolation hands out over the support, as cluster points' rays leave from their members:
+    a point 1.5 mm beside a lamp's 1 cm side saw it over half its hemisphere, its cells over a
+    few percent (issue 16)."""
+
+    def __init__(self, cache: SurfaceCache, rays: int) -> None:
+        self.cache = cache
+        self.footprints = lattice_footprints(cache)
+        has = np.zeros(cache.size, bool)
+        if cache.cut_offset is not None and cache.cut_plane is not None:
+            active = np.abs(cache.cut_plane[:, :, :3]).sum(axis=2).max(axis=1) > 0      # (P,) a cut cell
+            for level in np.unique(cache.tri_level):
+                if level < 1:
+                    continue
+                cells = lattice_cell_vertices(int(level))
+                for side in (0, 1):
+                    tri = np.nonzero((cache.tri_level == level) & (cache.cut_offset[:, side] >= 0))[0]
+                    if not len(tri):
+                        continue
+                    rows = cache.cut_offset[tri, side][:, None] + np.arange(len(cells))[None]
+                    g, c = np.nonzero(active[rows] & (cells[:, 0] >= 0)[None])
+                    has[(cache.tri_base[tri[g], side][:, None] + cells[c]).ravel()] = True
+        self.has = has
+        self.rays = rays
+
+    def origins(self, start: int, stop: int, origin: np.ndarray, eps: float) -> np.ndarray:
+        """origin (n * rays, 3) of the chunk's points start..stop, ray-major per point, with the
+        rays of the points this sampler owns moved onto their supports."""
+        cache = self.cache
+        local, side, corners, _ = self.footprints
+        pts = np.nonzero(self.has[start:stop])[0] + start
+        if not len(pts):
+            return origin
+        rays = self.rays
+        r = np.arange(rays)
+        out = origin.reshape(stop - start, rays, 3).copy()
+        k = cache.tri_level[cache.triangle[pts]]
+        for lv in np.unique(k):
+            p = pts[k == lv]
+            around = _cells_around(int(lv))[local[p]]                      # (n, 6)
+            count = (around >= 0).sum(axis=1)
+            ordered = np.take_along_axis(around, np.argsort(around < 0, axis=1, kind="stable"), axis=1)
+            per = -(-rays // count)                                         # rays per cell, rounded up
+            cell = ordered[np.arange(len(p))[:, None], r[None] % count[:, None]]            # (n, rays)
+            q = ((r[None] // count[:, None]) + 0.5) / per[:, None]
+            own = 0.5 - np.sin(np.arcsin(1.0 - 2.0 * q) / 3.0)               # Beta(2, 2) by inversion
+            split = (r[None] * 0.6180339887498949 + (p[:, None] * 0.7548776662466927) % 1.0) % 1.0
+            verts = lattice_cell_vertices(int(lv))[cell]                        # (n, rays, 3)
+            at = np.argmax(verts == local[p][:, None, None], axis=2)[..., None]  # (n, rays, 1) the point's slot
+            w = np.zeros(verts.shape)
+            np.put_along_axis(w, at, own[..., None], axis=2)
+            np.put_along_axis(w, (at + 1) % 3, ((1.0 - own) * split)[..., None], axis=2)
+            np.put_along_axis(w, (at + 2) % 3, ((1.0 - own) * (1.0 - split))[..., None], axis=2)
+            uv = np.einsum("nrv,nrvk->nrk", w, lattice_barycentrics(int(lv))[verts])
+            bary = np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2)
+            x = np.einsum("nrk,nkj->nrj", bary, corners[p])
+            flat_tri = np.repeat(cache.triangle[p], rays)
+            idx, wt = cache.lookup_plain(flat_tri, np.repeat(side[p].astype(bool), rays),
+                                         uv[..., 0].ravel(), uv[..., 1].ravel(), x.reshape(-1, 3))
+            ok = ((wt * (idx == np.repeat(p, rays)[:, None])).sum(axis=1) > 0).reshape(len(p), rays)
+            lifted = x + cache.normal[p][:, None, :] * eps
+            row = p - start
+            out[row] = np.where(ok[..., None], lifted, out[row])
+        return out.reshape(-1, 3)
 
 
 class _MemberSampler:

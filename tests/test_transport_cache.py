@@ -440,3 +440,54 @@ def test_cache_spacing_follows_the_probes_region_not_a_far_ground(tmp_path):
     assert new.spacing == pytest.approx(old.spacing * focus / diagonal)
     room_points = lambda c: int((np.abs(c.position[:, 1] + (bounds[0][1] + bounds[1][1]) / 2) > 0.01).sum())  # noqa: E731
     assert room_points(new) > 5 * room_points(old)   # the room (0.15 m vs 0.66 m at default); the ground capped
+
+
+def _lamp_room():
+    """A 4 x 3 x 4 m room, a 0.75 m square lamp 1 cm thick under the ceiling's centre (open at
+    the top, as cornellbox_vinc3r's): its sides' edges lie on the ceiling's lattice lines at
+    levels that are multiples of 32 (0.375 = -2 + 13/32 x 4)."""
+    room = scenes.box_triangles([-2, 0, -2], [2, 3, 2], inward=True)
+    lamp = scenes.box_triangles([-0.375, 2.99, -0.375], [0.375, 3.0, 0.375])
+    lamp = lamp[np.cross(lamp[:, 1] - lamp[:, 0], lamp[:, 2] - lamp[:, 0])[:, 1] < 1e-9]   # no top face
+    scene = scenes.make_scene([(room, WHITE), (lamp, Material("lamp", base_color=np.ones(3), emissive=np.ones(3)))])
+    ceiling = np.nonzero((scene.face_normals[:, 1] < -0.99) & (scene.triangles[:, :, 1].min(axis=1) > 2.999)
+                         & (scene.material_index == 0))[0]
+    return scene, ceiling
+
+
+def test_a_lattice_point_beside_a_thin_lamp_keeps_its_cells_mean(gpu):
+    """Issue 16: at lattice levels 32 and 64 the ceiling's points lay 1.5 mm beside the lamp's
+    1 cm sides, where the irradiance is ~100x its cells' mean; as a point sample it made the
+    ceiling's direct light 5.6x the truth at level 32 (0.14x at level 31: no point near the
+    sides), and cornellbox_vinc3r's probes 7% too bright once the refinement doubled its
+    ceiling's level. The interpolated direct light integrated over the ceiling must match the
+    exact integral (Lambert polygon terms at 200k points: nothing shadows a convex lamp's light
+    on the ceiling) at any level."""
+    from renderer.sh import lambert_polygon_irradiance
+    from renderer.transport import direct_emitter_irradiance, select_emitters
+
+    scene, ceiling = _lamp_room()
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    eps = 2e-5 * diagonal
+    caster = make_ray_caster(gpu, scene.triangles, "auto")
+    rng = np.random.default_rng(0)
+    tri = np.repeat(ceiling, 100_000)
+    r1, r2 = rng.uniform(size=(2, len(tri)))
+    u, v = np.where(r1 + r2 > 1, 1 - r1, r1), np.where(r1 + r2 > 1, 1 - r2, r2)
+    p = np.einsum("nk,nkj->nj", np.stack([1 - u - v, u, v], axis=1), scene.triangles[tri])
+    emitters = select_emitters(scene, scene.triangles, 64)
+    truth = np.zeros(len(p))
+    for t in emitters.triangles:
+        front = (p - t[0]) @ np.cross(t[1] - t[0], t[2] - t[0]) > 0
+        truth[front] += lambert_polygon_irradiance(t[None] - p[front, None], np.tile([0.0, -1.0, 0.0], (front.sum(), 1)))
+    means = {}
+    for level in (31, 32, 64):
+        s = BakeSettings.from_preset("draft", {"cache_density": 128.0, "cache_max_level": level})
+        cache = build_surface_cache(scene, scene.triangles, s, diagonal, caster, eps)
+        assert (cache.tri_level[ceiling] == level).all()
+        e, stats = direct_emitter_irradiance(cache, emitters, caster, s.emitter_shadow_samples, s.seed, eps)
+        assert stats["emitter_footprint_pairs"] > 0
+        idx, w = cache.lookup_plain(tri, np.zeros(len(tri), bool), u, v, p + [0.0, -1e-4, 0.0])
+        means[level] = float((e[idx, 0] * w).sum(axis=1).mean() / truth.mean())
+    assert all(0.9 < r < 1.1 for r in means.values()), means
+    assert max(means.values()) - min(means.values()) < 0.05, means
