@@ -903,6 +903,8 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
 _NEAR_EMITTER = 2.0       # x a lattice point's step: nearer an emitter triangle, its light is its support's mean
 _FOOTPRINT_SAMPLES = 64   # stratified points on an emitter triangle for that mean (`_footprint_emitter_irradiance`)
 _MASS_TAPS = 16           # taps per cell for the points' interpolation masses there
+_ACROSS = 0.5             # |cos| between an emitter's and a point's normals below which the emitter crosses it
+_FOOTPRINT_GATHER = True  # cut cells' points gather from their supports (`_FootprintSampler`)
 
 
 def lattice_footprints(cache: SurfaceCache) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -1083,7 +1085,14 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
         # within reach of the triangle's bounding box (never farther than the triangle itself)
         gap = np.linalg.norm(np.maximum(np.maximum(tri.min(axis=0) - cache.position, cache.position - tri.max(axis=0)),
                                         0.0), axis=1)
-        near = (gap < reach) & (reach > 0)
+        # ... and thin along the point's normal (a lamp's 1 cm side): an emitter that rises by more
+        # than `_NEAR_EMITTER` steps over the surface (a wall's next wall) varies slowly within a step
+        rise = np.ptp(tri @ cache.normal.T, axis=0) if m else np.zeros(0)
+        # and across the surface, not along it: a panel parallel to a ceiling a hair below it lights
+        # the ceiling behind itself, which no one sees (bevy_cornell_box: its cells' mean spread that
+        # light past the panel's edge, band 0 4% too bright); its point samples stay
+        across = np.abs(cache.normal @ (n_e / max(float(np.linalg.norm(n_e)), 1e-300))) < _ACROSS
+        near = (gap < reach) & (rise < reach) & across & (reach > 0)
         near &= cache.triangle != emitters.ids[j]
         # a point on the emitter's plane (a ceiling the lamp's top face lies on) sees none of it
         front = (cache.position - tri[0]) @ (n_e / max(float(np.linalg.norm(n_e)), 1e-300)) > eps
@@ -1187,7 +1196,7 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
-    footprint = _FootprintSampler(cache, rays) if cache.cut_offset is not None else None
+    footprint = _FootprintSampler(cache, rays) if cache.cut_offset is not None and _FOOTPRINT_GATHER else None
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
     early = np.arange(0, rays, _EARLY_STRIDE) if rays >= 4 * _EARLY_STRIDE else np.arange(rays)

@@ -227,7 +227,7 @@ def test_cut_lookups_on_the_gpu_match_numpy(gpu, rng, monkeypatch):
     scene = scenes.make_scene([(room, WHITE)] + [(b, WHITE) for b in blocks])
     tris = scene.triangles
     caster = RayCaster(gpu, tris)
-    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0, "cache_refine_rounds": 0})
     cache = build_surface_cache(scene, tris, s, float(np.linalg.norm(scene.bounds[1] - scene.bounds[0])),
                                 caster, 1e-5)
     assert cache.stats["cut_cells"] > 0
@@ -479,7 +479,8 @@ def test_a_lattice_point_beside_a_thin_lamp_keeps_its_cells_mean(gpu):
     truth = np.zeros(len(p))
     for t in emitters.triangles:
         front = (p - t[0]) @ np.cross(t[1] - t[0], t[2] - t[0]) > 0
-        truth[front] += lambert_polygon_irradiance(t[None] - p[front, None], np.tile([0.0, -1.0, 0.0], (front.sum(), 1)))
+        down = np.tile([0.0, -1.0, 0.0], (int(front.sum()), 1))
+        truth[front] += lambert_polygon_irradiance(t[None] - p[front, None], down)
     means = {}
     for level in (31, 32, 64):
         s = BakeSettings.from_preset("draft", {"cache_density": 128.0, "cache_max_level": level})
