@@ -68,9 +68,11 @@ class Mode:
 
 # the quick sweep starts at 1k rays so that the reference's time at 2% SH error (the small scenes reach it
 # below 4k rays) is interpolated, not the 4k point's upper bound
+# the quick run's target_error row (issue 12: the time at <= 2% SH error with the settings the ladder picks)
+TARGET_2PCT = ("default", {"target_error": 0.02})
 QUICK = Mode(True, 3, 1 << 19, 1 << 11, (1 << 10, 1 << 12, 1 << 14, 1 << 16),
-             (("draft", {}), ("default", {})),  # "high" alone takes ~30 s on the Cornell room
-             (("draft", {}), ("default", {})))  # godot_occlusion_room (63k triangles): ~1.5 + 3.5 s at 3^3 probes
+             (("draft", {}), ("default", {}), TARGET_2PCT),  # "high" alone takes ~30 s on the Cornell room
+             (("draft", {}), ("default", {}), TARGET_2PCT))  # godot_occlusion_room (63k triangles): ~1.5 + 3.5 s
 FULL = Mode(False, 4, 1 << 21, 1 << 12, (1 << 12, 1 << 14, 1 << 16, 1 << 18),
             (("draft", {}), ("default", {}), ("high", {}),
              ("default", {"cube_resolution": 16}), ("default", {"cube_resolution": 64}),
@@ -323,6 +325,10 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
             row["black_reference_probes"] = bpos[black].tolist()
             print(f"   {label}: {len(black)} valid probe(s) see no light in the reference (inside "
                   f"geometry?): {np.round(bpos[black], 3).tolist()}", flush=True)
+        ladder = bake["stats"].get("target_error")
+        if ladder:   # settings.target_error: what the ladder chose and estimated
+            row["target_error_level"] = ladder["chosen_level"]
+            row["target_error_estimate"] = ladder["estimated_error"]
         transport = bake["stats"].get("transport", {})
         for key in ("bounces", "last_relative_change", "converged"):
             if key in transport:

@@ -70,7 +70,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+quick1"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -88,7 +88,8 @@ RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3"
 # place4: a push-off failing only the neighbour test retried against the neighbours' pushed points;
 # no move in through another surface's front (issue 9); capture8: edge texels chosen per channel
 # against that channel's mean (a sky of another colour refines the same texels: sky relight exact);
-# transport6: the cut-piece refinement (transport4) off unless cache_refine_rounds asks for it
+# transport6: the cut-piece refinement (transport4) off unless cache_refine_rounds asks for it; quick1: draft
+# gathers 32 rays per cache point (64 before), target_error's ladder starts at a coarse level (issue 12)
 
 ProgressFn = Callable[[float, str], None]
 

@@ -71,11 +71,15 @@ def write_json_atomic(path: Path, data: dict) -> None:
 WRITE_SLICE_BYTES = 64 << 20   # bytes written between two cancel checks (a 200k-probe bake writes GBs)
 
 
-def write_npz(path: Path, arrays: dict[str, np.ndarray], mode: Literal["w", "a"] = "w") -> None:
+def write_npz(path: Path, arrays: dict[str, np.ndarray], mode: Literal["w", "a"] = "w",
+              compresslevel: int | None = None) -> None:
     """np.savez's layout (NAME.npy entries, stored; np.load reads it), each array's bytes written
     in slices of WRITE_SLICE_BYTES without a copy, a cancel checked before each. mode "a" adds
-    entries to an existing file."""
-    with zipfile.ZipFile(path, mode=mode, compression=zipfile.ZIP_STORED, allowZip64=True) as z:
+    entries to an existing file. compresslevel 1-9: deflated at that level (np.savez_compressed's
+    layout; level 1 deflates a 64k-triangle scene ~4x faster than savez_compressed's 6), None: stored."""
+    compression = zipfile.ZIP_STORED if compresslevel is None else zipfile.ZIP_DEFLATED
+    with zipfile.ZipFile(path, mode=mode, compression=compression, compresslevel=compresslevel,
+                         allowZip64=True) as z:
         for name, value in arrays.items():
             a = np.asarray(value, order="C")   # (ascontiguousarray would make a 0-d array 1-d)
             checkpoint()

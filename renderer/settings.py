@@ -104,7 +104,7 @@ class BakeSettings(BaseModel):
     sky_edge_rays: Int = Field(16, ge=1, le=256, description="sub-stratum rays in a stratum at a visibility edge")
     keep_transport_state: Bool = Field(True, description="write transport_state.npz: what relight reuses")
     # renderer/target_error.py: None bakes this preset as it is
-    target_error: Float | None = Field(None, ge=1e-4, le=0.5, description="SH relative error to reach: bake the accuracy levels draft, default, high until the estimate is at or below it (stats.json target_error)")  # noqa: E501
+    target_error: Float | None = Field(None, ge=1e-4, le=0.5, description="SH relative error to reach: bake the accuracy levels coarse, draft, default, high until the estimate is at or below it (stats.json target_error)")  # noqa: E501
 
     @field_validator("environment", mode="before")
     @classmethod
@@ -175,7 +175,9 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # x samples, probes x samples), so that a denser preset never gathers (rasterises, aliased) an
     # emitter triangle that a sparser one integrates exactly (tests/test_presets.py): draft's at most
     # (24/64)^2 x 8/32 of default's, high's at least (128/64)^2 x 64/32 = 8x
-    "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=64, emitter_shadow_samples=8,
+    # draft's 32 gather rays (64 until issue 12): bench.run --quick SH error within 0.06 points of 64's on six
+    # of its seven scenes (godot_occlusion_room 0.82% -> 1.00%), transport about half the time
+    "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=32, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
                   sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16, capture_edge_samples=2),

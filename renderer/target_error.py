@@ -1,7 +1,8 @@
 """`settings.target_error`: bake a ladder of accuracy levels until the estimated error is below it.
 
-The levels are the presets' accuracy settings (draft, default, high: capture resolution, cache
-density, gather rays, shadow samples, bounce tolerance, sky strata); what decides the probes
+The levels are a coarse level below draft (COARSE, about half of draft's cost: it is there to
+compare draft with) and the presets' accuracy settings (draft, default, high: capture resolution,
+cache density, gather rays, shadow samples, bounce tolerance, sky strata); what decides the probes
 themselves (classification rays, `auto` lattices, relocation) is the request's own preset at
 every level, so every level captures the same probes at the same positions. After two levels,
 the difference between their SH estimates the finer one's error:
@@ -10,7 +11,10 @@ the difference between their SH estimates the finer one's error:
 
 If each level's error is a fraction r of the previous one's and the two errors are independent,
 d^2 ~ e_coarse^2 + e_fine^2 = e_fine^2 (1 + 1 / r^2), so e_fine ~ d r / sqrt(1 + r^2). r per step
-(LEVEL_ERROR_RATIO) is measured by bench/target_error.py and bench.run against the path tracer.
+(LEVEL_ERROR_RATIO) is measured by bench/target_error.py and bench.run against the path tracer. Draft's
+error and coarse's share their sign (both are mostly the sparse cache's bias): draft's estimate is
+LEVEL_ESTIMATE_FACTOR x d, measured the same way. A target that draft reaches thus costs coarse +
+draft (about 1.5x a draft bake), not draft + default (about 6x).
 The ladder stops at the first level whose estimate is at or below the target (never before the
 second level: one level alone has nothing to be compared with), or at the last level with a
 warning naming the estimate. The chosen level's files become the bake; its concrete settings are
@@ -30,7 +34,20 @@ import numpy as np
 from .formats import write_json_atomic
 from .settings import BakeSettings
 
-LEVELS = ("draft", "default", "high")
+LEVELS = ("coarse", "draft", "default", "high")
+
+# the ladder's first level, below the draft preset (not a preset of its own: the ladder bakes it to
+# compare draft with): each of draft's error sources made worse by about the same factor (~2x: a 12-texel
+# cube, 16 lattice points per diagonal, half the gather rays, no edge rays), so that draft's share of the
+# difference is about the same whatever source dominates a scene (an 8-texel cube made the difference
+# 7x draft's error where the cube dominates, tests/test_target_error.py's panel, and 1x where the cache
+# does). About half of draft's cost (bench.run --quick scenes, 27 probes). Its shadow_ray_budget is
+# draft's x (16/24)^2 x 4/8 or less, so that it never integrates an emitter draft would gather (the
+# presets' rule, renderer/settings.py).
+COARSE = dict(cube_resolution=12, cache_density=16.0, gather_rays=16, emitter_shadow_samples=4,
+              probe_emitter_samples=8, shadow_ray_budget=100_000, bounce_tolerance=3e-3, max_bounces=100,
+              sky_probe_strata=256, sky_cache_strata=32, sky_edge_rays=4, sky_guide_rays=8,
+              capture_edge_samples=0)
 
 # what a level sets: the accuracy of the light transport and the capture, not the probes' plan
 ACCURACY_FIELDS = ("cube_resolution", "cache_density", "cache_max_level", "gather_rays", "emitter_shadow_samples",
@@ -43,17 +60,32 @@ ACCURACY_FIELDS = ("cube_resolution", "cache_density", "cache_max_level", "gathe
 # high / default on cornellbox_vinc3r 0.73); bench/target_error.py reports how the estimate tracks
 LEVEL_ERROR_RATIO = {"default": 0.46, "high": 0.73}
 
+# draft over coarse: their errors are not independent (mostly the same-signed bias of a sparse cache and a
+# small cube, which the finer level only shrinks), so d r / sqrt(1 + r^2) underestimates; e_draft / d
+# measured on bench.run --quick's scenes above their reference noise (27 probes, draft at 32 gather rays,
+# on 16ee732): cornellbox_vinc3r 0.30, godot_occlusion_room 0.37, two_rooms 0.53, bevy_pccm_room 0.62,
+# cornell_room 0.75, bevy_cornell_box 0.93; the exact panel of tests/test_target_error.py 0.57. The
+# largest with a margin (an estimate too high bakes the next level, one too low misses the target):
+LEVEL_ESTIMATE_FACTOR = {"draft": 1.1}
+
 BakeLevel = Callable[[dict, Path, float, float], dict]   # (settings, out_dir, progress from, to) -> stats
 
 
 def level_settings(preset: str, overrides: dict, level: str) -> dict:
     """The settings dict of one ladder level: the request's overrides (target_error removed) with the
     level's accuracy values under them; the request's own accuracy values win."""
-    level_values = BakeSettings.from_preset(level).as_dict()
+    level_values = _level_values(level)
     out = {k: v for k, v in overrides.items() if k != "target_error"}
     for name in ACCURACY_FIELDS:
         out.setdefault(name, level_values[name])
     return out
+
+
+def _level_values(level: str) -> dict:
+    """Every setting of one ladder level (the coarse level is draft with COARSE on top)."""
+    if level == "coarse":
+        return BakeSettings.from_preset("draft", COARSE).as_dict()
+    return BakeSettings.from_preset(level).as_dict()
 
 
 def finest_level(settings: BakeSettings) -> BakeSettings:
@@ -83,7 +115,10 @@ def sh_difference(coarse_dir: Path, fine_dir: Path) -> float:
 
 
 def estimated_error(difference: float, level: str) -> float:
-    """The finer level's SH error from its difference to the level below (module docstring)."""
+    """The finer level's SH error from its difference to the level below (module docstring; draft:
+    LEVEL_ESTIMATE_FACTOR x d)."""
+    if level in LEVEL_ESTIMATE_FACTOR:
+        return float(difference * LEVEL_ESTIMATE_FACTOR[level])
     r = LEVEL_ERROR_RATIO[level]
     return float(difference * r / np.sqrt(1.0 + r * r))
 
@@ -122,7 +157,8 @@ def bake_to_target(bake_level: BakeLevel, out_dir: Path, preset: str, overrides:
     stats["target_error"] = {"target": target, "chosen_level": level, "estimated_error": estimate,
                              "reached": reached, "levels": record,
                              "seconds": round(sum(r["seconds"] for r in record), 4),
-                             "level_error_ratio": LEVEL_ERROR_RATIO}
+                             "level_error_ratio": LEVEL_ERROR_RATIO,
+                             "level_estimate_factor": LEVEL_ESTIMATE_FACTOR}
     stats["error_estimate"] = {"sh_rel_err": estimate, "method": "difference to the previous accuracy level"}
     if not reached:
         stats.setdefault("warnings", []).append({

@@ -137,7 +137,11 @@ def test_denser_presets_never_treat_fewer_emitters_analytically():
     from renderer.bake import analytic_emitter_cap
     from renderer.settings import BakeSettings
 
-    presets = [BakeSettings.from_preset(p) for p in ("draft", "default", "high")]
+    from renderer.target_error import COARSE
+
+    # target_error's coarse level below draft (renderer/target_error.py) follows the same rule
+    presets = [BakeSettings.from_preset("draft", COARSE)] + [BakeSettings.from_preset(p)
+                                                             for p in ("draft", "default", "high")]
     for points_at_default in (500, 5_000, 25_000, 100_000, 400_000):
         for probes in (8, 512, 4096):
             caps = []

@@ -80,15 +80,15 @@ def test_a_ladder_bake_is_its_chosen_level_and_its_estimate_tracks_the_exact_err
     out = tmp_path / "ladder"
     stats = bake_scene(scene, VOLUME, out, settings={**common, "target_error": 0.5})
     record = stats["target_error"]
-    assert record["chosen_level"] == "default" and record["reached"]      # two levels: the least it bakes
-    assert [r["level"] for r in record["levels"]] == ["draft", "default"]
+    assert record["chosen_level"] == "draft" and record["reached"]        # two levels: the least it bakes
+    assert [r["level"] for r in record["levels"]] == ["coarse", "draft"]
     assert not (out / ".levels").exists()
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["settings"]["target_error"] is None                   # concrete: a relight bakes this level
-    assert manifest["target_error"]["chosen_level"] == "default"
+    assert manifest["target_error"]["chosen_level"] == "draft"
     # the chosen level is exactly the plain bake of its settings
     plain = tmp_path / "plain"
-    bake_scene(scene, VOLUME, plain, settings=level_settings("default", common, "default"))
+    bake_scene(scene, VOLUME, plain, settings=level_settings("default", common, "draft"))
     a, b = np.load(out / "probes.npz"), np.load(plain / "probes.npz")
     assert set(a.files) == set(b.files)
     for key in a.files:
@@ -102,7 +102,7 @@ def test_a_target_no_level_reaches_bakes_the_finest_and_says_so(tmp_path):
     out = tmp_path / "b"
     stats = bake_scene(panel_over_floor(), VOLUME, out, settings={**CHEAP, "target_error": 1e-4})
     record = stats["target_error"]
-    assert [r["level"] for r in record["levels"]] == ["draft", "default", "high"]
+    assert [r["level"] for r in record["levels"]] == ["coarse", "draft", "default", "high"]
     assert record["chosen_level"] == "high" and not record["reached"]
     warned = [w for w in stats["warnings"] if w.get("setting") == "target_error"]
     assert warned and warned[0]["estimated"] == record["estimated_error"]

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..formats import write_npz
 from ..scene_types import Camera, Light, Material, Scene, Texture
 from .camera import validate_camera
 
@@ -67,7 +68,7 @@ def save_preview_scene(out_dir: Path | str, scene: Scene) -> Path:
     arrays["meta_json"] = np.array(json.dumps(meta))
     path = out_dir / PREVIEW_SCENE_FILE
     tmp = out_dir / "scene.tmp.npz"
-    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # mypy: the **dict could hold allow_pickle
+    write_npz(tmp, arrays, compresslevel=1)   # deflated fast: scene.npz is written by every bake
     tmp.replace(path)
     return path
 
