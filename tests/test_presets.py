@@ -136,7 +136,6 @@ def test_denser_presets_never_treat_fewer_emitters_analytically():
     preset integrates exactly is gathered (rasterised) by a denser one."""
     from renderer.bake import analytic_emitter_cap
     from renderer.settings import BakeSettings
-
     from renderer.target_error import COARSE
 
     # target_error's coarse level below draft (renderer/target_error.py) follows the same rule
