@@ -72,7 +72,7 @@ def bench_scene(case, targets: list[float], work: Path) -> dict:
             row["estimated"] = estimated_error(row["difference_to_previous"], row["level"])
             row["estimated_over_measured"] = row["estimated"] / max(row["measured"], 1e-30)
     runs = []
-    default_seconds = levels[1]["seconds"]
+    default_seconds = next(x["seconds"] for x in levels if x["level"] == "default")
     for target in targets:
         out, stats, seconds = _bake(case, {"target_error": target}, work)
         record = stats["target_error"]
@@ -100,18 +100,23 @@ def run(scenes: set[str] | None, targets: list[float]) -> dict:
 def format_table(result: dict) -> str:
     lines = ["Each accuracy level baked on its own: measured SH error against the path tracer, and the "
              "ladder's estimate from the level below (estimate / measured: 1 is exact, < 1 underestimates).", "",
-             "| scene | reference noise | draft measured | default measured / estimated | "
-             "high measured / estimated | seconds draft / default / high |",
-             "|---|---|---|---|---|---|"]
+             "| scene | reference noise | coarse measured | draft measured / estimated | "
+             "default measured / estimated | high measured / estimated | seconds coarse / draft / default / high |",
+             "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         lv = {x["level"]: x for x in r["levels"]}
 
         def both(name, lv=lv):
-            x = lv[name]
+            x = lv.get(name)
+            if x is None:     # a result from before the coarse level (draft was the first level)
+                return "-"
+            if "estimated" not in x:
+                return f"{100 * x['measured']:.2f}% / -"
             return f"{100 * x['measured']:.2f}% / {100 * x['estimated']:.2f}% ({x['estimated_over_measured']:.2f}x)"
-        lines.append(f"| {r['scene']} | {100 * r['gt_rel_noise']:.2f}% | {100 * lv['draft']['measured']:.2f}% | "
-                     f"{both('default')} | {both('high')} | {lv['draft']['seconds']} / {lv['default']['seconds']} / "
-                     f"{lv['high']['seconds']} |")
+        coarse = f"{100 * lv['coarse']['measured']:.2f}%" if "coarse" in lv else "-"
+        seconds = " / ".join(str(lv[k]["seconds"]) if k in lv else "-" for k in ("coarse", "draft", "default", "high"))
+        lines.append(f"| {r['scene']} | {100 * r['gt_rel_noise']:.2f}% | {coarse} | {both('draft')} | "
+                     f"{both('default')} | {both('high')} | {seconds} |")
     lines += ["", "Baked with `settings.target_error` (what `bake_scene` chose and returned; time over the plain "
               "default bake's):", "", "| scene | target | chosen | estimated | measured | met | seconds (x default) |",
               "|---|---|---|---|---|---|---|"]
