@@ -54,7 +54,12 @@ def test_relight_after_changing_emission_equals_a_full_bake(tmp_path):
     assert not relight_bake(brighter, tmp_path / "a", tmp_path / "relit")["relight"]["reused_emitter_light"]
     full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
     assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
-    np.testing.assert_allclose(relit, _sh(tmp_path / "a") * 0.3, rtol=1e-3, atol=1e-5)   # linear in emission
+    # linear in emission, to the first bake's bounce tolerance (draft: 1e-3; the relight's GMRES solves
+    # tighter): per coefficient within 1e-3 relative or 1e-4 of the largest coefficient (draft's 32 gather
+    # rays left one small coefficient of 729 2e-5 off: within the Jacobi stop's reach)
+    scaled = _sh(tmp_path / "a") * 0.3
+    assert np.linalg.norm(relit - scaled) <= 1e-3 * np.linalg.norm(scaled)
+    np.testing.assert_allclose(relit, scaled, rtol=1e-3, atol=1e-4 * np.abs(scaled).max())
 
 
 def test_relight_of_an_unlit_bake_gathers_then(tmp_path):
