@@ -6,6 +6,7 @@ arguments. It owns one GpuContext for the whole bake and releases it at the end.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from collections.abc import Callable
@@ -43,7 +44,7 @@ from .memory import (
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .ray_capture import choose_capture_method, make_probe_capture
-from .raycast import make_ray_caster
+from .raycast import RayCaster, make_ray_caster
 from .relight import (
     TransportState,
     begin_transport_state,
@@ -199,13 +200,15 @@ def _bake_to_target(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, ou
     overrides = dict(settings or {})
     target = float(overrides["target_error"])
 
+    shared: dict = {}   # what depends on the geometry and the probes' plan alone: made by the first level
+
     def bake_level(level_settings: dict, folder: Path, start: float, stop: float) -> dict:
         def progress(fraction: float, stage: str) -> None:
             stages.report(start + (stop - start) * fraction, stage)
         level_stages = _Stages(progress, stages.should_cancel)
         with gpu.scope():
             return _bake_on(gpu, scene, volumes, folder, preset, level_settings, None, level_stages, asset_dir,
-                            None, max_memory_bytes)
+                            None, max_memory_bytes, shared)
 
     out_dir = Path(out_dir)
     stats = bake_to_target(bake_level, out_dir, preset, overrides, target)
@@ -236,8 +239,13 @@ def probe_focus_diagonal(vols: list, bounds: np.ndarray) -> float:
 
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
              settings: dict | None, cameras: list[dict] | None, stages: _Stages,
-             asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None) -> dict:
-    """bake_scene on the context `gpu` (its objects released by the caller's scope)."""
+             asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None,
+             shared: dict | None = None) -> dict:
+    """bake_scene on the context `gpu` (its objects released by the caller's scope). shared: the
+    target_error ladder's levels (same geometry, same plan settings): the first level stores its CPU
+    ray caster (with its tie-break copies), volumes and classified probe plans there, the later ones
+    take them instead of building them again (the GL caster's buffers live in one level's scope: not
+    kept)."""
     out_dir = Path(out_dir)
     stages.begin("plan", 0.0)
     s = BakeSettings.from_preset(preset, settings)
@@ -268,9 +276,15 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
 
     with gpu.scope():
         stats["gl_renderer"] = gpu.renderer
-        caster = make_ray_caster(gpu, tris_local, s.ray_backend)
+        kept = shared.get("geometry") if shared is not None and reuse is None else None
+        caster = kept["caster"] if kept is not None else make_ray_caster(gpu, tris_local, s.ray_backend)
+        rays_before = int(caster.rays_traced)
         stats["ray_backend"] = type(caster).__name__
-        if auto:
+        if kept is not None:
+            vols, stats["auto_volumes"] = kept["vols"], copy.deepcopy(kept["auto_volumes"])
+            if stats["auto_volumes"] is None:
+                del stats["auto_volumes"]
+        elif auto:
             specs, stats["auto_volumes"] = auto_volume_specs(tris_local, bounds, origin, caster,
                                                              s.auto_probes_per_axis, s.backface_threshold,
                                                              detail=s.auto_detail)
@@ -280,13 +294,19 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             raise SceneError("relight: the scene's geometry, materials, volumes or settings differ from the "
                              "earlier bake's (only lights, emission strengths and the sky may change): bake again")
         plans: list[ProbePlan] = reuse.apply_plans(vols) if reuse is not None else []
-        # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
-        # inside a closed double-sided box is found; bench.leak measured the relaxed variant
-        # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
-        for vol in vols if reuse is None else []:
-            plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
-        if auto and reuse is None:
-            retire_outdoor_probes(plans)
+        if kept is not None:
+            plans = copy.deepcopy(kept["plans"])
+        else:
+            # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
+            # inside a closed double-sided box is found; bench.leak measured the relaxed variant
+            # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
+            for vol in vols if reuse is None else []:
+                plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
+            if auto and reuse is None:
+                retire_outdoor_probes(plans)
+            if shared is not None and reuse is None and not isinstance(caster, RayCaster):
+                shared["geometry"] = {"caster": caster, "vols": vols, "plans": copy.deepcopy(plans),
+                                      "auto_volumes": copy.deepcopy(stats.get("auto_volumes"))}
         stages.begin("cache", 0.05)
         if reuse is not None:
             cache = reuse.cache
@@ -490,7 +510,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             if capture_hits is not None:
                 assert vol_hits is not None   # made when capture_hits is
                 capture_hits.append(vol_hits)
-        stats["rays_traced"] = int(caster.rays_traced)
+        stats["rays_traced"] = int(caster.rays_traced) - rays_before
         # primary visibility: traced / rasterised in a bake, reshaded from the kept hits in a relight
         stats["capture"] = {"method": capture_method, "reshaded_from_kept_hits": kept_hits is not None,
                             "primary_rays_traced": int(capture.texels_traced),
