@@ -17,7 +17,7 @@ import numpy as np
 from . import __version__
 from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
-from .capture_aa import EdgeRefiner
+from .capture_aa import EdgeHits, EdgeRefiner
 from .emitters import probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
@@ -57,7 +57,7 @@ from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
 from .target_error import bake_to_target
-from .texel_light import SUPERSAMPLE, TexelPunctualLight
+from .texel_light import TexelPunctualLight
 from .transport import (
     build_surface_cache,
     buried_dilation,
@@ -70,7 +70,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+relight3"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -89,6 +89,8 @@ RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3"
 # no move in through another surface's front (issue 9); capture8: edge texels chosen per channel
 # against that channel's mean (a sky of another colour refines the same texels: sky relight exact);
 # transport6: the cut-piece refinement (transport4) off unless cache_refine_rounds asks for it
+# relight3: the texel light's own 2 x 2 split at shadow edges (capture6, only with capture_edge_samples
+# < 2) removed, the edge refiner the one edge mechanism; the refiner's sub-texel hits kept for a relight
 
 ProgressFn = Callable[[float, str], None]
 
@@ -434,18 +436,25 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             and (kept_hits is not None or hit_bytes <= KEEP_HITS_MAX_BYTES)
         capture.keep_hits = keep_hits and kept_hits is None
         capture_hits: list[np.ndarray] | None = [] if keep_hits else None
+        # the edge refiner's sub-texel hits (geometry only) are kept with them, within the same byte
+        # budget (beyond it a batch's are not kept and a relight traces them); a relight reshades
+        # the kept ones and traces only the edge texels they lack (a moved shadow's border)
+        kept_edges = reuse.edge_hits if reuse is not None and reuse.edge_sub == s.capture_edge_samples \
+            and kept_hits is not None else None
+        edge_hits: list[EdgeHits] | None = [] if keep_hits and s.capture_edge_samples >= 2 else None
+        edge_budget = KEEP_HITS_MAX_BYTES - hit_bytes
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
         if lit and scene.lights:
             # with the edge refiner on, its sub-texel rays carry the punctual light's edges too: the
             # texel light's own edge split would count them twice
             capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
-                                                     s.cube_resolution, near=capture.near, far=depth_far,
-                                                     supersample=1 if s.capture_edge_samples >= 2 else SUPERSAMPLE)
+                                                     s.cube_resolution)
         if s.capture_edge_samples >= 2:   # anti-aliasing: sub-texel rays at the atlas's edges
             capture.edge_refiner = EdgeRefiner(gpu, capture.surface, caster, s.cube_resolution,
                                                s.capture_edge_samples, s.capture_edge_contrast, capture.near,
                                                depth_far, np.zeros(3))
+            capture.edge_refiner.keep_hits = edge_hits is not None
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
         results = []
@@ -463,11 +472,22 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 and reuse.probe_emitter_sh is not None else None
             vol_hits = kept_hits[vi] if kept_hits is not None else \
                 np.empty((len(rows), texels, 4), np.float32) if keep_hits else None
+            vol_edges: list[EdgeHits] = []
+            edge_offsets: list[int] = []
             for start in range(0, len(rows), s.batch_probes):
                 batch = rows[start:start + s.batch_probes]
                 local = plan.positions[batch] - origin
                 b_hits = kept_hits[vi][start:start + len(batch)].reshape(-1, 4) if kept_hits is not None else None
-                b_sh, b_dsh, b_mom = capture.capture(local, b_hits)
+                b_edges = kept_edges[vi].select(start * texels, (start + len(batch)) * texels) \
+                    if kept_edges is not None else None
+                b_sh, b_dsh, b_mom = capture.capture(local, b_hits, b_edges)
+                if edge_hits is not None:
+                    assert capture.edge_refiner is not None   # edge_hits is made only with one
+                    kept_b = capture.edge_refiner.last_hits
+                    if kept_b is not None and kept_b.records.nbytes + kept_b.keys.nbytes <= edge_budget:
+                        edge_budget -= kept_b.records.nbytes + kept_b.keys.nbytes
+                        vol_edges.append(kept_b)
+                        edge_offsets.append(start * texels)
                 if kept_hits is None and vol_hits is not None:
                     assert capture.last_hits is not None   # keep_hits was set
                     vol_hits[start:start + len(batch)] = capture.last_hits.reshape(len(batch), texels, 4)
@@ -489,6 +509,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             if capture_hits is not None:
                 assert vol_hits is not None   # made when capture_hits is
                 capture_hits.append(vol_hits)
+            if edge_hits is not None:
+                edge_hits.append(EdgeHits.concat(vol_edges, edge_offsets, s.capture_edge_samples))
         stats["rays_traced"] = int(caster.rays_traced)
         # primary visibility: traced / rasterised in a bake, reshaded from the kept hits in a relight
         stats["capture"] = {"method": capture_method, "reshaded_from_kept_hits": kept_hits is not None,
@@ -500,12 +522,15 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "edge_texels_refined": int(capture.edge_refiner.texels_refined)
                             if capture.edge_refiner is not None else 0,
                             "edge_rays_traced": int(capture.edge_refiner.rays_traced)
-                            if capture.edge_refiner is not None else 0}
+                            if capture.edge_refiner is not None else 0,
+                            # a relight: edge texels reshaded from the kept sub-texel hits, no rays
+                            "edge_texels_reused": int(capture.edge_refiner.texels_reused)
+                            if capture.edge_refiner is not None else 0,
+                            "kept_edge_hits_bytes": int(sum(h.records.nbytes + h.keys.nbytes for h in edge_hits))
+                            if edge_hits else 0}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
-            capture.texel_light.texels_lit) if capture.texel_light is not None else 0,
-            "texels_supersampled": int(capture.texel_light.texels_supersampled) if capture.texel_light is not None
-            else 0}
+            capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
 
     stages.begin("write", 0.95)
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),
@@ -591,7 +616,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
     if state_file is not None:
-        finish_transport_state(state_file, probe_emitter, capture_method, capture_hits)
+        finish_transport_state(state_file, probe_emitter, capture_method, capture_hits,
+                               s.capture_edge_samples if edge_hits is not None else 0, edge_hits)
     checkpoint()
     save_preview_scene(out_dir, scene)
     checkpoint()

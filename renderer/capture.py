@@ -23,7 +23,7 @@ from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .transport import SurfaceCache
 
 if TYPE_CHECKING:   # texel_light and capture_aa import this module
-    from .capture_aa import EdgeRefiner
+    from .capture_aa import EdgeHits, EdgeRefiner
     from .texel_light import TexelPunctualLight
 
 # bench/capture.py on llvmpipe (2 cores): rasterising costs ~2.8 us per triangle per probe (6 faces,
@@ -299,21 +299,28 @@ class ProbeCapture:
                 self.tiles_drawn += (b - a) / tris
         ctx.disable(moderngl.DEPTH_TEST)
 
-    def capture(self, positions: np.ndarray, hits: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                                      np.ndarray]:
+    def capture(self, positions: np.ndarray, hits: np.ndarray | None = None,
+                edge_hits: EdgeHits | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2) (hits: None; a
-        relight reshades kept records with ray_capture.RayCapture instead)."""
+        relight reshades kept records with ray_capture.RayCapture instead; edge_hits: the edge
+        refiner's kept sub-texel records of these probes)."""
         if hits is not None:
             raise ValueError("ProbeCapture rasterises: reshade hit records with RayCapture(reshade='raster')")
         self.render(positions)
         self.last_hits = hit_records(self.atlas, len(positions)) if self.keep_hits and len(positions) else None
-        if self.texel_light is not None:
-            self.texel_light.apply(self.atlas, positions)
-        if self.edge_refiner is not None:
-            self.edge_refiner.refine(self.atlas, positions, self.texel_light)
-        sh, dist_sh, moments = self.projector.project(len(positions), miss_distance=self.depth_far)
-        if self.texel_light is None or self.texel_light.supersample == 1:
-            return sh, dist_sh, moments
-        # the edge texels' sub-texel light (renderer/texel_light.py, when no edge refiner runs): the SH
-        # only, the atlas keeps centres
-        return sh + self.texel_light.sh_correction(len(positions)).astype(sh.dtype), dist_sh, moments
+        return light_refine_project(self, positions, edge_hits)
+
+
+def light_refine_project(capture, positions: np.ndarray,
+                         edge_hits: EdgeHits | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What both captures (`ProbeCapture`, ray_capture.RayCapture) do once their atlas holds the
+    batch's primary hits shaded from the cache: add the texel light's punctual term, refine the
+    edge texels (edge_hits: kept sub-texel records to reshade), project -> (B, 9, 3), (B, 9, 2),
+    (B, D, D, 2) for positions (B, 3)."""
+    if capture.texel_light is not None:
+        capture.texel_light.apply(capture.atlas, positions)
+    if capture.edge_refiner is not None:
+        capture.edge_refiner.refine(capture.atlas, positions, capture.texel_light, edge_hits)
+    elif edge_hits is not None:
+        raise ValueError("sub-texel hit records given to a capture without an edge refiner")
+    return capture.projector.project(len(positions), miss_distance=capture.depth_far)

@@ -17,6 +17,7 @@ projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the referen
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -122,6 +123,36 @@ def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float
     return out
 
 
+@dataclass
+class EdgeHits:
+    """Sub-texel hit records of refined texels (geometry only): keys (K,) int64 ascending flat
+    texel index [probe, face, row, column] over the probes captured together, records (K, n^2, 4)
+    float32 `EdgeRefiner.trace` records of each texel's n x n sub-texel rays."""
+
+    keys: np.ndarray
+    records: np.ndarray
+
+    def union(self, other: EdgeHits) -> EdgeHits:
+        """Both sets of texels (a key in both: this one's records)."""
+        new = ~np.isin(other.keys, self.keys)
+        keys = np.concatenate([self.keys, other.keys[new]])
+        order = np.argsort(keys, kind="stable")
+        return EdgeHits(keys[order], np.concatenate([self.records, other.records[new]])[order])
+
+    def select(self, lo: int, hi: int) -> EdgeHits:
+        """The texels with keys in [lo, hi), their keys less lo (one batch of probes)."""
+        a, b = np.searchsorted(self.keys, [lo, hi])
+        return EdgeHits(self.keys[a:b] - lo, self.records[a:b])
+
+    @staticmethod
+    def concat(parts: list[EdgeHits], offsets: list[int], sub: int) -> EdgeHits:
+        """Batches' hits (keys from 0 each) as one set, part i's keys moved by offsets[i] (ascending)."""
+        if not parts:
+            return EdgeHits(np.zeros(0, np.int64), np.zeros((0, sub * sub, 4), np.float32))
+        return EdgeHits(np.concatenate([h.keys + o for h, o in zip(parts, offsets, strict=True)]).astype(np.int64),
+                        np.concatenate([h.records for h in parts]))
+
+
 class EdgeRefiner:
     """Refines the edge texels of a capture's atlas in place (`refine`), after its texel light."""
 
@@ -145,15 +176,18 @@ class EdgeRefiner:
         self.hits = gpu.buffer(reserve=16)
         self.out = gpu.buffer(reserve=32)
         self.texels_refined = 0   # edge texels replaced by their sub-texel mean
+        self.texels_reused = 0    # ... of which reshaded from kept sub-texel hit records (no rays)
         self.rays_traced = 0      # sub-texel rays
+        self.keep_hits = False    # keep each batch's sub-texel hit records in `last_hits` (a relight's state)
+        self.last_hits: EdgeHits | None = None
 
     def _fit(self, buf, size: int) -> None:
         if buf.size < size:
             buf.orphan(size)
 
-    def shade(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-        """Trace and shade samples: probe (S,) index into positions (B, 3), dirs (S, 3) ->
-        (S, 2, 4) float32 [radiance, t (-1 a miss)], [albedo, hit code]."""
+    def trace(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Sub-texel hit records: probe (S,) index into positions (B, 3), dirs (S, 3) -> (S, 4) float32
+        [code (int32 bits): triangle, -2 - triangle for a back face, -1 a miss; t; u; v]."""
         n = len(dirs)
         hits = self.caster.trace(np.asarray(positions, np.float64)[probe], dirs, t_min=self.near,
                                  t_max=self.depth_far)
@@ -162,6 +196,15 @@ class EdgeRefiner:
         records.view(np.int32)[:, 0] = np.where(hits.hit, np.where(hits.back, -2 - hits.triangle, hits.triangle),
                                                 -1).astype(np.int32)
         records[:, 1], records[:, 2], records[:, 3] = hits.t, hits.u, hits.v
+        return records
+
+    def shade(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray,
+              records: np.ndarray | None = None) -> np.ndarray:
+        """Shade samples from their hit records (`trace`'s, traced here when None): probe (S,) index
+        into positions (B, 3), dirs (S, 3) -> (S, 2, 4) float32 [radiance, t (-1 a miss)], [albedo, hit code]."""
+        n = len(dirs)
+        if records is None:
+            records = self.trace(positions, probe, dirs)
         packed = np.zeros((n, 4), np.float32)
         packed[:, :3] = dirs
         packed[:, 3] = probe
@@ -187,26 +230,44 @@ class EdgeRefiner:
         self.gpu.memory_barrier()
         return np.frombuffer(self.out.read(size=n * 32), np.float32).reshape(n, 2, 4)
 
-    def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None) -> None:
+    def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None,
+               kept: EdgeHits | None = None) -> None:
         """Replace the edge texels of the first len(positions) probes' tiles of `atlas` by their
-        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits)."""
+        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits).
+        kept: sub-texel hit records of an earlier capture of these probes (a relight): the edge
+        texels it holds are reshaded from them, the others traced. With `keep_hits`, `last_hits`
+        is then the union of `kept` and what was traced (geometry only: a later relight's)."""
         count = len(positions)
+        m = self.sub * self.sub
+        if kept is not None and kept.records.shape[1:] != (m, 4):
+            raise ValueError(f"kept sub-texel records of shape {kept.records.shape}, expected (K, {m}, 4)")
+        self.last_hits = None
         if count == 0:
             return
         color = atlas.read_cubes(count)
         edge = edge_texels(color[..., :3], self.neighbours, self.contrast)
-        p, f, r, c = np.nonzero(edge)
-        if len(p) == 0:
-            return
-        m = self.sub * self.sub
+        keys = np.flatnonzero(edge)          # [probe, face, row, column] flat, ascending
+        records = np.empty((len(keys), m, 4), np.float32)
+        have = np.zeros(len(keys), bool)
+        if kept is not None and len(kept.keys) and len(keys):
+            at = np.minimum(np.searchsorted(kept.keys, keys), len(kept.keys) - 1)
+            have = kept.keys[at] == keys
+            records[have] = kept.records[at[have]]
+        self.texels_reused += int(have.sum())
+        p, f, r, c = np.unravel_index(keys, edge.shape)
         step = max(1, SAMPLES_PER_CHUNK // m)   # bounds the working arrays whatever the edge count
-        for lo in range(0, len(p), step):
+        for lo in range(0, len(keys), step):
             checkpoint()
             k = slice(lo, lo + step)
             sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
             dirs = sub_dirs.reshape(-1, 3)
             probe = np.repeat(p[k], m)
-            out = self.shade(positions, probe, dirs)
+            chunk = records[k]
+            new = ~have[k]
+            if new.any():   # texels no kept record covers: their sub-texel rays are traced now
+                chunk[new] = self.trace(positions, probe.reshape(-1, m)[new].ravel(),
+                                        sub_dirs[new].reshape(-1, 3)).reshape(-1, m, 4)
+            out = self.shade(positions, probe, dirs, chunk.reshape(-1, 4))
             rad = out[:, 0, :3].astype(np.float64)
             if texel_light is not None and texel_light.lights:
                 hit = out[:, 0, 3] >= 0.0
@@ -216,5 +277,9 @@ class EdgeRefiner:
                 rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
             value = np.einsum("ksc,ks->kc", rad.reshape(-1, m, 3), weights)
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
-        self.texels_refined += len(p)
-        atlas.write_cubes(color)
+        self.texels_refined += len(keys)
+        if self.keep_hits:
+            self.last_hits = EdgeHits(keys, records) if kept is None else kept.union(EdgeHits(keys[~have],
+                                                                                               records[~have]))
+        if len(keys):
+            atlas.write_cubes(color)

@@ -34,6 +34,9 @@ CLASSIFY_BYTES_PER_RAY = 48        # per probe and classify ray, kept for the in
 ATLAS_BYTES_PER_TEXEL = 256
 HIT_RECORD_BYTES = 16              # per captured texel kept for a relight (renderer/relight.py's capture_hits)
 KEEP_HITS_MAX_BYTES = 512 * MIB    # ... up to this much (renderer/bake.py; beyond it a relight captures again)
+# and, within the same budget, the edge refiner's sub-texel hits: n^2 records and a key per refined
+# texel, about this fraction of the texels (bench scenes 9-22%, Sponza's 1 m lattice 19%)
+EDGE_TEXEL_FRACTION = 0.2
 PREVIEW_BYTES = 200 * MIB          # 512 x 512 G-buffers, candidate grid, images
 
 
@@ -108,9 +111,12 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
         "probes": probes * (PER_PROBE_BYTES + per_probe_out),
         "classification (classify_rays x probes)": probes * s.classify_rays * CLASSIFY_BYTES_PER_RAY,
         "capture atlas (batch_probes x cube_resolution^2)": atlas,
-        # kept from the capture to the state's end (keep_transport_state): probes x 6 R^2 hit records
+        # kept from the capture to the state's end (keep_transport_state): probes x 6 R^2 hit records,
+        # and the refined texels' sub-texel records
         "capture hit records (probes x cube_resolution^2)":
-            min(probes * 6 * s.cube_resolution ** 2 * HIT_RECORD_BYTES, KEEP_HITS_MAX_BYTES)
+            min(int(probes * 6 * s.cube_resolution ** 2 * (HIT_RECORD_BYTES + (
+                EDGE_TEXEL_FRACTION * (s.capture_edge_samples ** 2 * HIT_RECORD_BYTES + 8)
+                if s.capture_edge_samples >= 2 else 0.0))), KEEP_HITS_MAX_BYTES)
             if s.keep_transport_state else 0,
         "write (depth_resolution^2 x probes)": write,
         "ray chunks": CHUNK_TRANSIENT_BYTES,

@@ -19,14 +19,21 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .cancel import timed_units
-from .capture import RASTER_NS_PER_TRIANGLE, CubeAtlas, CubeProjector, ProbeCapture, SurfaceCacheGpu
+from .capture import (
+    RASTER_NS_PER_TRIANGLE,
+    CubeAtlas,
+    CubeProjector,
+    ProbeCapture,
+    SurfaceCacheGpu,
+    light_refine_project,
+)
 from .gpu import GpuContext, uniform
 from .raycast import EmbreeRayCaster, RayCaster
 from .sh import cube_directions, face_matrices
 from .transport import SurfaceCache
 
 if TYPE_CHECKING:   # texel_light and capture_aa import this module
-    from .capture_aa import EdgeRefiner
+    from .capture_aa import EdgeHits, EdgeRefiner
     from .texel_light import TexelPunctualLight
 
 _LOCAL_SIZE = 64
@@ -188,20 +195,12 @@ class RayCapture:
         self.gpu.memory_barrier()
         self.last_hits = kept
 
-    def capture(self, positions: np.ndarray, hits: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                                      np.ndarray]:
-        """Trace (or reshade `hits`) and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)."""
+    def capture(self, positions: np.ndarray, hits: np.ndarray | None = None,
+                edge_hits: EdgeHits | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Trace (or reshade `hits`) and project one batch -> (B, 9, 3), (B, 9, 2), (B, D, D, 2)
+        (edge_hits: the edge refiner's kept sub-texel records of these probes)."""
         self.render(positions, hits)
-        if self.texel_light is not None:
-            self.texel_light.apply(self.atlas, positions)
-        if self.edge_refiner is not None:
-            self.edge_refiner.refine(self.atlas, positions, self.texel_light)
-        sh, dist_sh, moments = self.projector.project(len(positions), miss_distance=self.depth_far)
-        if self.texel_light is None or self.texel_light.supersample == 1:
-            return sh, dist_sh, moments
-        # the edge texels' sub-texel light (renderer/texel_light.py, when no edge refiner runs): the SH
-        # only, the atlas keeps centres
-        return sh + self.texel_light.sh_correction(len(positions)).astype(sh.dtype), dist_sh, moments
+        return light_refine_project(self, positions, edge_hits)
 
 
 def make_probe_capture(gpu: GpuContext, method: str, triangles_local: np.ndarray, cache: SurfaceCache,

@@ -28,6 +28,7 @@ from typing import Any, overload
 import numpy as np
 import scipy.sparse as sp
 
+from .capture_aa import EdgeHits
 from .formats import write_npz
 from .placement import ProbePlan
 from .scene_types import Scene, SceneError
@@ -42,8 +43,9 @@ LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analy
                        "shadow_ray_budget", "bounce_tolerance", "max_bounces", "include_punctual_direct",
                        "sh_windowing", "environment", "sky_probe_strata", "sky_cache", "sky_cache_rays",
                        "sky_cache_strata", "sky_edge_rays", "sky_guide_rays",
-                       # the capture's edge texels are re-traced in every bake and relight (the kept
-                       # hit records are the texel centres'): renderer/capture_aa.py
+                       # which texels are edges depends on their radiance: a relight picks them as a
+                       # bake does, reshades those the kept sub-texel hits hold and traces the others
+                       # (renderer/capture_aa.py); kept hits of another capture_edge_samples are unused
                        "capture_edge_samples", "capture_edge_contrast")
 
 
@@ -93,6 +95,10 @@ class TransportState:
     # so that a relight reshades them (surface cache + texel light) instead of rasterising or tracing
     capture_method: str = ""
     capture_hits: list | None = None
+    # the edge refiner's part: per volume, the refined texels' sub-texel hit records
+    # (capture_aa.EdgeHits: keys into the captured probes' texels, (K, n^2, 4) records) at n = edge_sub
+    edge_sub: int = 0
+    edge_hits: list | None = None
 
     def apply_plans(self, volumes) -> list[ProbePlan]:
         """ProbePlans for `volumes` (the parsed specs the key was made from)."""
@@ -190,10 +196,17 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
 
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_method: str = "",
-                           capture_hits: list | None = None) -> Path:
-    """Add each volume's probe emitter SH (N, 9, 3) and capture hit records (n_captured, 6 R^2, 4)
-    to the state `begin_transport_state` wrote and move it to `transport_state.npz` beside it."""
+                           capture_hits: list | None = None, edge_sub: int = 0,
+                           edge_hits: list[EdgeHits] | None = None) -> Path:
+    """Add each volume's probe emitter SH (N, 9, 3), capture hit records (n_captured, 6 R^2, 4) and
+    edge refiner's sub-texel hits (n = edge_sub) to the state `begin_transport_state` wrote and move
+    it to `transport_state.npz` beside it."""
     arrays: dict[str, np.ndarray] = {}
+    if edge_hits is not None and edge_sub >= 2 and capture_hits is not None and capture_method:
+        for i, h in enumerate(edge_hits):
+            arrays[f"plan{i}_edge_keys"] = np.asarray(h.keys, np.int64)
+            arrays[f"plan{i}_edge_hits"] = np.asarray(h.records, np.float32)
+        arrays["edge_sub"] = np.array(edge_sub, np.int64)
     if probe_emitter_sh is not None:
         arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})
     if capture_hits is not None and capture_method:
@@ -253,8 +266,16 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     if "capture_method_json" in data and all(f"plan{i}_capture_hits" in data for i in range(len(plans))):
         method = json.loads(bytes(data["capture_method_json"]).decode())
         hits = [data[f"plan{i}_capture_hits"] for i in range(len(plans))]
+    edge_sub, edges = 0, None
+    if hits is not None and "edge_sub" in data and all(f"plan{i}_edge_keys" in data for i in range(len(plans))):
+        edge_sub = int(data["edge_sub"])
+        edges = [EdgeHits(data[f"plan{i}_edge_keys"].astype(np.int64), data[f"plan{i}_edge_hits"])
+                 for i in range(len(plans))]
+        if any(e.records.shape[1:] != (edge_sub * edge_sub, 4) or len(e.keys) != len(e.records) for e in edges):
+            raise SceneError(f"{path} holds sub-texel hit records of an inconsistent shape: bake again")
     return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
-                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits)
+                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits,
+                          edge_sub, edges)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,

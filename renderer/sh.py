@@ -75,17 +75,6 @@ def cube_directions(resolution: int) -> np.ndarray:
     return np.stack(dirs)
 
 
-def cube_subtexel_directions(resolution: int, face: np.ndarray, row: np.ndarray, column: np.ndarray,
-                             offset: np.ndarray) -> np.ndarray:
-    """(N,) face, row, column of texels and (N, 2) offsets (row, column) from their centres in texels
-    (-0.5..0.5) -> (N, 3) unit directions; offset 0 gives `cube_directions`' texel centre."""
-    t = (np.asarray(row) + 0.5 + offset[:, 0]) / resolution * 2.0 - 1.0
-    s = (np.asarray(column) + 0.5 + offset[:, 1]) / resolution * 2.0 - 1.0
-    axes = np.asarray([np.stack(a) for a in _FACE_AXES], np.float64)[np.asarray(face)]   # (N, 3 [ma, s, t], 3)
-    d = axes[:, 0] + s[:, None] * axes[:, 1] + t[:, None] * axes[:, 2]
-    return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-
 def texel_solid_angles(resolution: int) -> np.ndarray:
     """(R, R) exact solid angle of each face texel (same for all faces); sums to 4 pi / 6."""
     edges = np.linspace(-1.0, 1.0, resolution + 1)

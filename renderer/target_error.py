@@ -63,7 +63,7 @@ def finest_level(settings: BakeSettings) -> BakeSettings:
         return settings
     values = settings.as_dict()
     finest = BakeSettings.from_preset(LEVELS[-1]).as_dict()
-    for name in ("cube_resolution", "cache_density", "cache_max_level", "gather_rays"):
+    for name in ("cube_resolution", "cache_density", "cache_max_level", "gather_rays", "capture_edge_samples"):
         values[name] = max(values[name], finest[name])
     return BakeSettings.model_validate(values)
 

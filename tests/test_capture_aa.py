@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from renderer.capture import ProbeCapture
-from renderer.capture_aa import EdgeRefiner, cube_neighbours, refine_numpy, sub_texels, texel_index
+from renderer.capture_aa import EdgeHits, EdgeRefiner, cube_neighbours, refine_numpy, sub_texels, texel_index
 from renderer.ray_capture import RayCapture
 from renderer.raycast import EmbreeRayCaster, RayCaster
 from renderer.sh import cube_directions, project_cube_numpy, texel_solid_angles
@@ -74,3 +74,56 @@ def test_refined_capture_equals_numpy_reference(gpu, seed):
             err_a = np.linalg.norm(sh_a - sh_f) / np.linalg.norm(sh_f)
             err_c = np.linalg.norm(sh_c - sh_f) / np.linalg.norm(sh_f)
             assert err_a < 0.8 * err_c, (kind, err_a, err_c)
+
+
+@pytest.mark.parametrize("kind", ["rays", "raster"])
+def test_kept_sub_texel_hits_are_reshaded_to_the_same_atlas(gpu, kind):
+    """A refine that keeps its sub-texel hits, then the same capture with another field given all
+    of them, half of them, or none: the same refined atlas each time (bit for bit), the kept
+    texels' rays not traced again, and the union kept for the next one."""
+    rng = np.random.default_rng(2100)
+    scene = random_scene(rng)
+    tris = scene.triangles - scene.bounds.mean(axis=0)
+    cache, field, _ = _cache_and_field(scene, tris, rng)
+    probes = rng.uniform([-1.4, -1.0, -1.1], [1.4, 1.0, 1.1], (4, 3))
+    r, sub = 8, 3
+    caster = EmbreeRayCaster(tris)
+    cap = RayCapture(gpu, tris, cache, r, len(probes), 8, 40.0, np.zeros(3), caster) if kind == "rays" else \
+        ProbeCapture(gpu, tris, cache, r, len(probes), 8, 40.0, np.zeros(3))
+    cap.edge_refiner = EdgeRefiner(gpu, cap.surface, caster, r, sub, 0.05, cap.near, 40.0, np.zeros(3))
+    cap.edge_refiner.keep_hits = True
+    cap.set_cache_radiance(field)
+    cap.capture(probes)
+    kept = cap.edge_refiner.last_hits
+    assert kept is not None and len(kept.keys) == cap.edge_refiner.texels_refined > 0
+    assert kept.records.shape == (len(kept.keys), sub * sub, 4)
+    cap.set_cache_radiance(np.roll(field, len(field) // 3, axis=0)[:, ::-1])   # other light: other edges, partly
+    cap.edge_refiner.rays_traced = 0
+    sh_ref, _, _ = cap.capture(probes)
+    want, traced_all = cap.atlas.read_cubes(len(probes)), cap.edge_refiner.rays_traced
+    edges_now = cap.edge_refiner.last_hits
+    half = EdgeHits(kept.keys[::2], kept.records[::2])
+    for given in (kept, half, EdgeHits(kept.keys[:0], kept.records[:0])):
+        cap.edge_refiner.rays_traced = cap.edge_refiner.texels_reused = 0
+        sh, _, _ = cap.capture(probes, edge_hits=given)
+        np.testing.assert_array_equal(cap.atlas.read_cubes(len(probes)), want)
+        np.testing.assert_array_equal(sh, sh_ref)
+        reused = int(np.isin(edges_now.keys, given.keys).sum())
+        assert cap.edge_refiner.texels_reused == reused
+        assert cap.edge_refiner.rays_traced == traced_all - reused * sub * sub
+        union = cap.edge_refiner.last_hits
+        assert set(union.keys.tolist()) == set(given.keys.tolist()) | set(edges_now.keys.tolist())
+        np.testing.assert_array_equal(union.records[np.searchsorted(union.keys, edges_now.keys)], edges_now.records)
+    assert 0 < int(np.isin(edges_now.keys, kept.keys).sum()) < len(edges_now.keys)   # the field moved edges
+
+
+def test_edge_hits_select_and_concat():
+    keys = np.array([3, 7, 12, 20, 31], np.int64)
+    hits = EdgeHits(keys, np.arange(5 * 4 * 4, dtype=np.float32).reshape(5, 4, 4))
+    part = hits.select(7, 21)
+    np.testing.assert_array_equal(part.keys, [0, 5, 13])
+    np.testing.assert_array_equal(part.records, hits.records[1:4])
+    whole = EdgeHits.concat([hits.select(0, 10), hits.select(10, 40)], [0, 10], 2)
+    np.testing.assert_array_equal(whole.keys, keys)
+    np.testing.assert_array_equal(whole.records, hits.records)
+    assert len(EdgeHits.concat([], [], 2).keys) == 0

@@ -12,6 +12,7 @@ import pytest
 from renderer.bake import bake_scene
 from renderer.relight import STATE_FILE, load_transport_state, relight_bake
 from renderer.scene_types import SceneError
+from renderer.settings import BakeSettings
 from tests import scenes
 
 VOLUME = [{"min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [3, 3, 3]}]
@@ -168,11 +169,24 @@ def test_relight_reshades_the_kept_capture_hits(tmp_path, method, change):
     state = load_transport_state(tmp_path / "a")
     assert state.capture_method == method and state.capture_hits is not None
     assert state.capture_hits[0].shape == (27, 6 * r * r, 4)
-    bake_scene(relit_scene, VOLUME, tmp_path / "full", preset="draft", settings=settings)
+    # the edge refiner's sub-texel hits of every refined texel are kept too
+    n = json.loads((tmp_path / "a" / "manifest.json").read_text())["settings"]["capture_edge_samples"]
+    assert state.edge_sub == n >= 2 and state.edge_hits is not None
+    edges = state.edge_hits[0]
+    assert len(edges.keys) == stats_a["capture"]["edge_texels_refined"] > 0
+    assert edges.records.shape == (len(edges.keys), n * n, 4) and np.all(np.diff(edges.keys) > 0)
+    assert stats_a["capture"]["kept_edge_hits_bytes"] == edges.records.nbytes + edges.keys.nbytes
+    full_stats = bake_scene(relit_scene, VOLUME, tmp_path / "full", preset="draft", settings=settings)
     stats = relight_bake(relit_scene, tmp_path / "a", tmp_path / "relit")
     c = stats["capture"]
     assert c["reshaded_from_kept_hits"] and c["primary_rays_traced"] == 0 and c["tiles_rasterised"] == 0
     assert c["texels_reshaded"] == 27 * 6 * r * r
+    # the relight refines the texels the full bake does, tracing only those the kept hits lack
+    assert c["edge_texels_refined"] == full_stats["capture"]["edge_texels_refined"]
+    assert c["edge_texels_reused"] > 0
+    assert c["edge_rays_traced"] == (c["edge_texels_refined"] - c["edge_texels_reused"]) * n * n
+    # a moved shadow's border, the panel's light against the point light's: a few new ones
+    assert c["edge_rays_traced"] < 0.5 * full_stats["capture"]["edge_rays_traced"]
     assert stats["transport"]["solver"] == "gmres"
     full, relit, before = _sh(tmp_path / "full"), _sh(tmp_path / "relit"), _sh(tmp_path / "a")
     assert np.linalg.norm(full - before) > 0.05 * np.linalg.norm(full)
@@ -181,6 +195,11 @@ def test_relight_reshades_the_kept_capture_hits(tmp_path, method, change):
     again = relight_bake(relit_scene, tmp_path / "relit", tmp_path / "again")
     assert again["capture"]["reshaded_from_kept_hits"] and again["capture"]["primary_rays_traced"] == 0
     np.testing.assert_array_equal(load_transport_state(tmp_path / "relit").capture_hits[0], state.capture_hits[0])
+    assert again["capture"]["edge_rays_traced"] == 0   # the relit state holds the union of both edge sets
+    grown = load_transport_state(tmp_path / "relit").edge_hits[0]
+    assert np.isin(edges.keys, grown.keys).all() and len(grown.keys) >= c["edge_texels_refined"]
+    np.testing.assert_array_equal(grown.records[np.searchsorted(grown.keys, edges.keys)], edges.records)
+    np.testing.assert_array_equal(_sh(tmp_path / "again"), relit)
 
 
 def test_relight_with_another_capture_method_captures_again(tmp_path):
@@ -195,6 +214,25 @@ def test_relight_with_another_capture_method_captures_again(tmp_path):
                                for v in json.loads((tmp_path / "a" / "manifest.json").read_text())["volumes"]],
                        tmp_path / "b", preset="draft", settings={"capture_method": "raster"}, reuse=state)
     assert not stats["capture"]["reshaded_from_kept_hits"] and stats["capture"]["tiles_rasterised"] == 27 * 6
+
+
+def test_edge_hits_past_the_budget_are_not_kept(tmp_path, monkeypatch):
+    """The primary hits fit, the sub-texel hits do not: the relight reshades the first and traces
+    every edge texel's sub-texel rays, still equal to the full bake."""
+    import renderer.bake as bake_module
+    first = scenes.cornell_room()
+    r = BakeSettings.from_preset("draft").cube_resolution
+    monkeypatch.setattr(bake_module, "KEEP_HITS_MAX_BYTES", 27 * 6 * r * r * 16 + 1000)
+    stats_a = bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings={"capture_method": "rays"})
+    assert stats_a["capture"]["kept_hits_bytes"] > 0 and stats_a["capture"]["kept_edge_hits_bytes"] == 0
+    assert len(load_transport_state(tmp_path / "a").edge_hits[0].keys) == 0
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    bake_scene(moved, VOLUME, tmp_path / "full", preset="draft", settings={"capture_method": "rays"})
+    stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit")
+    c = stats["capture"]
+    assert c["primary_rays_traced"] == 0 and c["edge_texels_reused"] == 0 and c["edge_rays_traced"] > 0
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
 
 
 def test_capture_hits_past_their_budget_are_not_kept(tmp_path, monkeypatch):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from renderer.capture import ProbeCapture
+from renderer.capture_aa import EdgeRefiner
 from renderer.ray_capture import RayCapture
 from renderer.raycast import EmbreeRayCaster, RayCaster
 from renderer.scene_types import Light, Material
@@ -63,19 +64,28 @@ def test_aux_target_holds_the_lookups_albedo_and_hit_code(gpu, rng, backend):
         assert np.concatenate(code_ok).mean() > 0.99, cap.method
 
 
-def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
+@pytest.fixture
+def floor_and_block():
+    """A factory: a 4 m floor of two triangles and a block on it (corners lo, hi), albedo 0.5, a
+    point light of intensity 2 at (0, light_height, 0) -> (scene, light, diagonal, Embree caster)."""
+    def make(lo, hi, light_height: float):
+        floor = scenes.quad_triangles(np.array([[-2, 0, -2], [-2, 0, 2], [2, 0, 2], [2, 0, -2]], float))
+        light = Light("point", color=np.ones(3), intensity=2.0, position=np.array([0.0, light_height, 0.0]))
+        scene = scenes.make_scene([(floor, Material("floor", base_color=np.full(3, 0.5))),
+                                   (scenes.box_triangles(lo, hi), Material("block", base_color=np.full(3, 0.5)))],
+                                  lights=[light])
+        diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+        return scene, light, diag, EmbreeRayCaster(scene.triangles)
+    return make
+
+
+def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu, floor_and_block):
     """A floor of two large triangles (one cache lattice cell per spacing of 1 m), a point light
     0.5 m above it and a small block casting a shadow: each lit texel's added radiance is
     albedo / pi x I cos / r^2 at its own hit point (the cache could only interpolate it over 1 m),
     zero in the block's shadow; raster and rays give the same."""
-    floor = scenes.quad_triangles(np.array([[-2, 0, -2], [-2, 0, 2], [2, 0, 2], [2, 0, -2]], float))
-    block = scenes.box_triangles([0.4, 0.0, -0.1], [0.6, 0.2, 0.1])
-    light = Light("point", color=np.ones(3), intensity=2.0, position=np.array([0.0, 0.5, 0.0]))
-    scene = scenes.make_scene([(floor, Material("floor", base_color=np.full(3, 0.5))),
-                               (block, Material("block", base_color=np.full(3, 0.5)))], lights=[light])
+    scene, light, diag, caster = floor_and_block([0.4, 0.0, -0.1], [0.6, 0.2, 0.1], 0.5)
     tris = scene.triangles
-    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
-    caster = EmbreeRayCaster(tris)
     s = BakeSettings.from_preset("draft", {"cache_density": diag / 1.0})
     cache = build_surface_cache(scene, tris, s, diag, caster, 1e-5)
     probes = np.array([[1.3, 0.5, 0.6], [-0.5, 0.8, 0.4]])
@@ -84,8 +94,7 @@ def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
     lit_all, shadowed = [], []
     for cap in _captures(gpu, tris, cache, res, probes, caster):
         cap.set_cache_radiance(np.zeros((cache.size, 3)))
-        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res,
-                                             supersample=1)   # texel centres: the formula itself
+        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res)
         cap.render(probes)
         cap.texel_light.apply(cap.atlas, probes)
         lit = cap.atlas.read_cubes(len(probes)).reshape(len(probes), -1, 4)
@@ -118,35 +127,30 @@ def test_texel_light_is_the_point_light_at_the_hit_point_with_its_shadow(gpu):
     assert same.mean() > 0.995
 
 
-def test_edge_texels_are_projected_from_their_sub_texels(gpu):
-    """The block's shadow on the floor and its lit and unlit sides seen from beside it: at R = 16
-    with the edge texels split 3 x 3 the probes' SH of the direct light come most of the way to
-    the capture at R = 48 (whose texels those sub-texels are), from 5% away; only edge texels are
-    split, and the atlas keeps its texel-centre values."""
-    floor = scenes.quad_triangles(np.array([[-2, 0, -2], [-2, 0, 2], [2, 0, 2], [2, 0, -2]], float))
-    block = scenes.box_triangles([0.3, 0.0, -0.3], [0.7, 0.3, 0.3])
-    light = Light("point", color=np.ones(3), intensity=2.0, position=np.array([0.0, 0.6, 0.0]))
-    scene = scenes.make_scene([(floor, Material("floor", base_color=np.full(3, 0.5))),
-                               (block, Material("block", base_color=np.full(3, 0.5)))], lights=[light])
+def test_punctual_shadow_edges_are_refined_by_the_edge_refiner(gpu, floor_and_block):
+    """The block's shadow on the floor and its lit and unlit sides seen from beside it, direct light
+    only: at R = 16 the edge refiner (3 x 3 sub-texel rays, each lit by the texel light: the one
+    edge mechanism) brings the probes' SH most of the way to the capture at R = 48 (whose texels
+    those sub-texels are), from several percent away; it refines only a fraction of the texels.
+    (Measured: 4.6% -> 0.50%; the texel light's own 3 x 3 split, removed, came to 1.9%.)"""
+    scene, _, diag, caster = floor_and_block([0.3, 0.0, -0.3], [0.7, 0.3, 0.3], 0.6)
     tris = scene.triangles
-    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
-    caster = EmbreeRayCaster(tris)
     cache = build_surface_cache(scene, tris, BakeSettings.from_preset("draft"), diag, caster, 1e-5)
     probes = np.array([[1.2, 0.4, 0.5], [1.5, 0.25, -0.4]])
 
-    def direct_sh(res: int, supersample: int) -> tuple[np.ndarray, np.ndarray, int]:
+    def direct_sh(res: int, sub: int) -> tuple[np.ndarray, int]:
         cap = RayCapture(gpu, tris, cache, res, len(probes), 8, 40.0, np.zeros(3), caster)
         cap.set_cache_radiance(np.zeros((cache.size, 3)))
-        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res,
-                                             near=cap.near, far=40.0, supersample=supersample)
+        cap.texel_light = TexelPunctualLight(scene.lights, np.zeros(3), caster, 1e-5, scene.face_normals, res)
+        if sub >= 2:
+            cap.edge_refiner = EdgeRefiner(gpu, cap.surface, caster, res, sub, 0.5, cap.near, 40.0, np.zeros(3))
         sh, _, _ = cap.capture(probes)
-        return np.asarray(sh, np.float64), cap.atlas.read_cubes(len(probes)), cap.texel_light.texels_supersampled
+        return np.asarray(sh, np.float64), cap.edge_refiner.texels_refined if cap.edge_refiner else 0
 
-    fine, _, _ = direct_sh(48, 1)
-    centres, atlas_centres, none = direct_sh(16, 1)
-    split, atlas_split, some = direct_sh(16, 3)
+    fine, _ = direct_sh(48, 1)
+    centres, _ = direct_sh(16, 1)
+    refined, some = direct_sh(16, 3)
     err_centres = np.linalg.norm(centres - fine) / np.linalg.norm(fine)
-    err_split = np.linalg.norm(split - fine) / np.linalg.norm(fine)
-    assert none == 0 and 0 < some < 0.1 * len(probes) * 6 * 16 * 16, some
-    assert err_centres > 0.03 and err_split < 0.4 * err_centres, (err_split, err_centres)
-    np.testing.assert_array_equal(atlas_split, atlas_centres)
+    err_refined = np.linalg.norm(refined - fine) / np.linalg.norm(fine)
+    assert 0 < some < 0.2 * len(probes) * 6 * 16 * 16, some
+    assert err_centres > 0.03 and err_refined < 0.2 * err_centres, (err_refined, err_centres)
