@@ -32,6 +32,7 @@ if TYPE_CHECKING:
 
 _LOCAL_SIZE = 64
 SAMPLES_PER_CHUNK = 1 << 18   # sub-texel samples traced and shaded at once
+TABLE_MAX_SAMPLES = 1 << 21   # every texel's sub-texel directions and weights precomputed up to this many
 _MAX_GROUPS_X = 65535
 
 
@@ -170,6 +171,10 @@ class EdgeRefiner:
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
         self.neighbours = cube_neighbours(self.resolution)
+        # (6 R^2, n^2, 3) directions and (6 R^2, n^2) weights of every texel (`sub_texels`), up to
+        # TABLE_MAX_SAMPLES (64 MiB; R = 64 at n = 8): a lookup instead of sub_texel_samples per chunk
+        self.table = sub_texels(self.resolution, self.sub) \
+            if 6 * (self.resolution * self.sub) ** 2 <= TABLE_MAX_SAMPLES else None
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
         self.probes = gpu.buffer(reserve=16)
         self.samples = gpu.buffer(reserve=16)
@@ -259,7 +264,12 @@ class EdgeRefiner:
         for lo in range(0, len(keys), step):
             checkpoint()
             k = slice(lo, lo + step)
-            sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
+            if self.table is not None:
+                texel = (f[k] * self.resolution + r[k]) * self.resolution + c[k]
+                sub_dirs = self.table[0].reshape(-1, m, 3)[texel]
+                weights = self.table[1].reshape(-1, m)[texel]
+            else:
+                sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
             dirs = sub_dirs.reshape(-1, 3)
             probe = np.repeat(p[k], m)
             chunk = records[k]

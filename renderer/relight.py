@@ -9,7 +9,9 @@ direct light, bounces, capture shading and projection. The capture's hits (each 
 triangle, side, distance and barycentrics) are geometry too: the first bake keeps them
 (`capture_hits`, probes x 6 R^2 x 16 bytes) and a relight reshades them through
 `RayCapture(reshade=method)` (the raster's texel directions for a rasterised bake), tracing
-and rasterising nothing; the punctual lights' texel shadow rays are redone. The random numbers
+and rasterising nothing; the punctual lights' texel shadow rays are redone. The edge refiner's
+sub-texel hits of the refined texels are kept too (`edge_hits`): a relight chooses its edge
+texels from its own radiance as a full bake would, reshades those kept and traces the rest. The random numbers
 of the recomputed stages do not depend on the skipped ones (one generator per stage), and the
 bounces are solved by GMRES (renderer/krylov.py) to a tenth of the tolerance, so a relight
 equals a full bake of the relit scene to ~1e-6 relative (tests: within 1e-4). Every bake writes the state to

@@ -946,36 +946,52 @@ def direct_emitter_irradiance(cache: SurfaceCache, emitters: EmitterSet, caster:
 def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, origin: np.ndarray,
                         caster: RayCaster, eps: float) -> np.ndarray:
     """(N, 3) irradiance from KHR_lights_punctual lights (glTF units, no conversion), shadowed.
-    normals None: the light arriving at a point from each light's direction (cosine = 1)."""
+    normals None: the light arriving at a point from each light's direction (cosine = 1).
+    The points a light cannot reach (behind their normal, out of its range) are dropped before
+    the falloff and the shadow rays are computed (a relight's texels: half of them or more)."""
+    points = np.asarray(points, np.float64)
     total = np.zeros((len(points), 3))
+    shade = np.zeros(len(points))
     for light in lights:
         color = np.asarray(light.color, float) * float(light.intensity)
         if light.kind == "directional":
-            to_light = np.broadcast_to(-np.asarray(light.direction, float), points.shape)
-            dist = np.full(len(points), np.inf)
-            falloff = np.ones(len(points))
+            direction = -np.asarray(light.direction, float)
+            cos = np.ones(len(points)) if normals is None else np.maximum(normals @ direction, 0.0)
+            rows = np.flatnonzero(cos > 0)
+            to_light = np.broadcast_to(direction, (len(rows), 3))
+            weight = cos[rows]
+            t_max: np.ndarray | float = 3e38
         else:
             delta = (np.asarray(light.position, float) - origin) - points
-            dist = np.linalg.norm(delta, axis=1)
-            to_light = delta / np.maximum(dist[:, None], 1e-30)
-            falloff = 1.0 / np.maximum(dist, 1e-30) ** 2
+            if normals is not None:   # cos > 0 first: the rest is computed for those rows only
+                facing = np.einsum("ij,ij->i", delta, normals)
+                rows = np.flatnonzero(facing > 0)
+                delta, facing = delta[rows], facing[rows]
+            else:
+                rows = np.arange(len(points))
+            dist = np.sqrt(np.einsum("ij,ij->i", delta, delta))
+            inv = 1.0 / np.maximum(dist, 1e-30)
+            to_light = delta * inv[:, None]
+            weight = inv * inv
+            if normals is not None:
+                weight *= facing * inv   # the cosine
             if np.isfinite(light.range) and light.range > 0:
-                falloff *= np.clip(1.0 - (dist / light.range) ** 4, 0.0, 1.0) ** 2
+                weight *= np.clip(1.0 - (dist / light.range) ** 4, 0.0, 1.0) ** 2
             if light.kind == "spot":
                 cos_outer, cos_inner = np.cos(light.outer_cone), np.cos(light.inner_cone)
                 cd = -to_light @ np.asarray(light.direction, float)
                 scale = 1.0 / max(cos_inner - cos_outer, 1e-4)
-                falloff *= np.clip((cd - cos_outer) * scale, 0.0, 1.0) ** 2
-        cos = np.ones(len(points)) if normals is None else np.maximum((to_light * normals).sum(axis=1), 0.0)
-        weight = cos * falloff
-        rows = np.nonzero(weight > 0)[0]
+                weight *= np.clip((cd - cos_outer) * scale, 0.0, 1.0) ** 2
+            keep = weight > 0
+            rows, to_light, weight, dist = rows[keep], to_light[keep], weight[keep], dist[keep]
+            t_max = dist * (1 - 1e-6) - eps
         if not len(rows):
             continue
-        offset = 0.0 if normals is None else eps
-        start = points[rows] + (normals[rows] * offset if normals is not None else 0.0)
-        t_max = np.where(np.isfinite(dist[rows]), dist[rows] * (1 - 1e-6) - eps, 3e38)
-        hits = caster.trace(start, to_light[rows], t_min=eps, t_max=t_max, any_hit=True)
-        total[rows] += (weight[rows] * ~hits.hit)[:, None] * color
+        start = points[rows] if normals is None else points[rows] + normals[rows] * eps
+        hits = caster.trace(start, to_light, t_min=eps, t_max=t_max, any_hit=True)
+        shade[:] = 0.0
+        shade[rows] = weight * ~hits.hit
+        total += shade[:, None] * color
     return total
 
 
