@@ -441,7 +441,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # the kept ones and traces only the edge texels they lack (a moved shadow's border)
         kept_edges = reuse.edge_hits if reuse is not None and reuse.edge_sub == s.capture_edge_samples \
             and kept_hits is not None else None
-        edge_hits: list[EdgeHits] | None = [] if keep_hits and s.capture_edge_samples >= 2 else None
+        edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = \
+            [] if keep_hits and s.capture_edge_samples >= 2 else None   # per volume: EdgeHits.join
         edge_budget = KEEP_HITS_MAX_BYTES - hit_bytes
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
@@ -510,7 +511,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 assert vol_hits is not None   # made when capture_hits is
                 capture_hits.append(vol_hits)
             if edge_hits is not None:
-                edge_hits.append(EdgeHits.concat(vol_edges, edge_offsets, s.capture_edge_samples))
+                edge_hits.append(EdgeHits.join(vol_edges, edge_offsets, s.capture_edge_samples))
         stats["rays_traced"] = int(caster.rays_traced)
         # primary visibility: traced / rasterised in a bake, reshaded from the kept hits in a relight
         stats["capture"] = {"method": capture_method, "reshaded_from_kept_hits": kept_hits is not None,
@@ -526,8 +527,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             # a relight: edge texels reshaded from the kept sub-texel hits, no rays
                             "edge_texels_reused": int(capture.edge_refiner.texels_reused)
                             if capture.edge_refiner is not None else 0,
-                            "kept_edge_hits_bytes": int(sum(h.records.nbytes + h.keys.nbytes for h in edge_hits))
-                            if edge_hits else 0}
+                            "kept_edge_hits_bytes": int(sum(keys.nbytes + sum(r.nbytes for r in parts)
+                                                            for keys, parts in edge_hits)) if edge_hits else 0}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}

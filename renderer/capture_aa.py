@@ -146,12 +146,14 @@ class EdgeHits:
         return EdgeHits(self.keys[a:b] - lo, self.records[a:b])
 
     @staticmethod
-    def concat(parts: list[EdgeHits], offsets: list[int], sub: int) -> EdgeHits:
-        """Batches' hits (keys from 0 each) as one set, part i's keys moved by offsets[i] (ascending)."""
+    def join(parts: list[EdgeHits], offsets: list[int], sub: int) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Batches' hits (keys from 0 each, part i's moved by offsets[i], ascending) as one set:
+        keys (K,) int64 and the records as their parts (K in all; not joined: the state writes them
+        as one array, formats.write_npz), so that a large capture's records are never copied."""
         if not parts:
-            return EdgeHits(np.zeros(0, np.int64), np.zeros((0, sub * sub, 4), np.float32))
-        return EdgeHits(np.concatenate([h.keys + o for h, o in zip(parts, offsets, strict=True)]).astype(np.int64),
-                        np.concatenate([h.records for h in parts]))
+            return np.zeros(0, np.int64), [np.zeros((0, sub * sub, 4), np.float32)]
+        return (np.concatenate([h.keys + o for h, o in zip(parts, offsets, strict=True)]).astype(np.int64),
+                [h.records for h in parts])
 
 
 class EdgeRefiner:

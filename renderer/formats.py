@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -71,20 +72,31 @@ def write_json_atomic(path: Path, data: dict) -> None:
 WRITE_SLICE_BYTES = 64 << 20   # bytes written between two cancel checks (a 200k-probe bake writes GBs)
 
 
-def write_npz(path: Path, arrays: dict[str, np.ndarray], mode: Literal["w", "a"] = "w") -> None:
+def write_npz(path: Path, arrays: Mapping[str, np.ndarray | list[np.ndarray]], mode: Literal["w", "a"] = "w") -> None:
     """np.savez's layout (NAME.npy entries, stored; np.load reads it), each array's bytes written
-    in slices of WRITE_SLICE_BYTES without a copy, a cancel checked before each. mode "a" adds
-    entries to an existing file."""
+    in slices of WRITE_SLICE_BYTES without a copy, a cancel checked before each. A list value is
+    written as one array, its parts concatenated along axis 0 (same dtype and trailing shape;
+    never joined in memory). mode "a" adds entries to an existing file."""
     with zipfile.ZipFile(path, mode=mode, compression=zipfile.ZIP_STORED, allowZip64=True) as z:
         for name, value in arrays.items():
-            a = np.asarray(value, order="C")   # (ascontiguousarray would make a 0-d array 1-d)
+            parts = [np.asarray(v, order="C") for v in value] if isinstance(value, list) else \
+                [np.asarray(value, order="C")]   # (ascontiguousarray would make a 0-d array 1-d)
+            if not parts:
+                raise ValueError(f"{name}: an empty list of parts has no dtype or shape")
+            head = parts[0]
+            if any(p.dtype != head.dtype or p.shape[1:] != head.shape[1:] or p.ndim == 0 for p in parts[1:]):
+                raise ValueError(f"{name}: parts of differing dtype or trailing shape")
+            header = np.lib.format.header_data_from_array_1_0(head)
+            if len(parts) > 1:
+                header["shape"] = (sum(len(p) for p in parts),) + head.shape[1:]
             checkpoint()
             with z.open(f"{name}.npy", "w", force_zip64=True) as f:
-                np.lib.format.write_array_header_1_0(f, np.lib.format.header_data_from_array_1_0(a))
-                raw = memoryview(a.reshape(-1).view(np.uint8).data) if a.size else memoryview(b"")
-                for start in range(0, len(raw), WRITE_SLICE_BYTES):
-                    checkpoint()
-                    f.write(raw[start:start + WRITE_SLICE_BYTES])
+                np.lib.format.write_array_header_1_0(f, header)
+                for a in parts:
+                    raw = memoryview(a.reshape(-1).view(np.uint8).data) if a.size else memoryview(b"")
+                    for start in range(0, len(raw), WRITE_SLICE_BYTES):
+                        checkpoint()
+                        f.write(raw[start:start + WRITE_SLICE_BYTES])
 
 
 def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: dict) -> None:

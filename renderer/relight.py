@@ -199,15 +199,15 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_method: str = "",
                            capture_hits: list | None = None, edge_sub: int = 0,
-                           edge_hits: list[EdgeHits] | None = None) -> Path:
+                           edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = None) -> Path:
     """Add each volume's probe emitter SH (N, 9, 3), capture hit records (n_captured, 6 R^2, 4) and
-    edge refiner's sub-texel hits (n = edge_sub) to the state `begin_transport_state` wrote and move
-    it to `transport_state.npz` beside it."""
-    arrays: dict[str, np.ndarray] = {}
+    edge refiner's sub-texel hits (n = edge_sub; keys (K,) and records as parts, `EdgeHits.join`)
+    to the state `begin_transport_state` wrote and move it to `transport_state.npz` beside it."""
+    arrays: dict[str, np.ndarray | list[np.ndarray]] = {}
     if edge_hits is not None and edge_sub >= 2 and capture_hits is not None and capture_method:
-        for i, h in enumerate(edge_hits):
-            arrays[f"plan{i}_edge_keys"] = np.asarray(h.keys, np.int64)
-            arrays[f"plan{i}_edge_hits"] = np.asarray(h.records, np.float32)
+        for i, (keys, parts) in enumerate(edge_hits):
+            arrays[f"plan{i}_edge_keys"] = np.asarray(keys, np.int64)
+            arrays[f"plan{i}_edge_hits"] = [np.asarray(r, np.float32) for r in parts]
         arrays["edge_sub"] = np.array(edge_sub, np.int64)
     if probe_emitter_sh is not None:
         arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})

@@ -123,7 +123,20 @@ def test_edge_hits_select_and_concat():
     part = hits.select(7, 21)
     np.testing.assert_array_equal(part.keys, [0, 5, 13])
     np.testing.assert_array_equal(part.records, hits.records[1:4])
-    whole = EdgeHits.concat([hits.select(0, 10), hits.select(10, 40)], [0, 10], 2)
-    np.testing.assert_array_equal(whole.keys, keys)
-    np.testing.assert_array_equal(whole.records, hits.records)
-    assert len(EdgeHits.concat([], [], 2).keys) == 0
+    whole_keys, parts = EdgeHits.join([hits.select(0, 10), hits.select(10, 40)], [0, 10], 2)
+    np.testing.assert_array_equal(whole_keys, keys)
+    np.testing.assert_array_equal(np.concatenate(parts), hits.records)
+    none_keys, none_parts = EdgeHits.join([], [], 2)
+    assert len(none_keys) == 0 and np.concatenate(none_parts).shape == (0, 4, 4)
+
+
+def test_write_npz_joins_parts_on_disk(tmp_path):
+    from renderer.formats import write_npz
+    parts = [np.arange(24, dtype=np.float32).reshape(2, 3, 4), np.zeros((0, 3, 4), np.float32),
+             np.ones((1, 3, 4), np.float32)]
+    write_npz(tmp_path / "a.npz", {"x": parts, "y": np.arange(3)})
+    with np.load(tmp_path / "a.npz") as z:
+        np.testing.assert_array_equal(z["x"], np.concatenate(parts))
+        np.testing.assert_array_equal(z["y"], np.arange(3))
+    with pytest.raises(ValueError, match="trailing shape"):
+        write_npz(tmp_path / "b.npz", {"x": [np.zeros((1, 3)), np.zeros((1, 4))]})
