@@ -4,7 +4,8 @@ Per scene: a full bake (default preset, bench.run's quick 3^3 lattice) writes it
 one point light is then moved and the moved scene is baked twice: in full, and as a relight of the
 first bake (renderer/relight.py). Reported: both times and their ratio, the relight's difference to
 the full bake (relative, over all probes' SH), the bounce solves' matvecs (full: Jacobi; relight:
-GMRES), the capture's kept hit records and the relight's primary rays (none: reshaded),
+GMRES), the capture's kept hit records and the relight's primary rays (none: reshaded), the edge
+refiner's sub-texel rays (full bake: all traced; relight: only the edge texels the kept ones lack),
 and both against the bench reference (sh_rel_err at
 --gt-rays per probe), so that speed and error come from one run. Writes bench/results/relight.json.
 """
@@ -102,12 +103,20 @@ def main(argv: list[str] | None = None) -> int:
                "relight_primary_rays": int(relit_stats.get("capture", {}).get("primary_rays_traced", -1)),
                "relight_tiles_rasterised": float(relit_stats.get("capture", {}).get("tiles_rasterised", -1)),
                "relight_reshaded_texels": int(relit_stats.get("capture", {}).get("texels_reshaded", 0)),
+               # the edge refiner's sub-texel rays: the full bake traces them all, the relight reshades the
+               # kept ones and traces the edge texels they lack (a moved shadow's border)
+               "kept_edge_hits_bytes": int(full_stats.get("capture", {}).get("kept_edge_hits_bytes", 0)),
+               "full_edge_rays": int(full_stats.get("capture", {}).get("edge_rays_traced", 0)),
+               "relight_edge_rays": int(relit_stats.get("capture", {}).get("edge_rays_traced", 0)),
+               "relight_edge_texels_reused": int(relit_stats.get("capture", {}).get("edge_texels_reused", 0)),
+               "relight_edge_texels": int(relit_stats.get("capture", {}).get("edge_texels_refined", 0)),
                "full_timings": full_stats["timings"],
                "relight_timings": relit_stats["timings"]}
         rows.append(row)
         print(f"{case.name:22s} full {full_s:6.2f} s  relight {relit_s:6.2f} s  x{row['speedup']:.1f} "
               f"(CPU x{row['cpu_speedup']:.1f})  "
               f"relight vs full {row['relight_vs_full']:.1e}  sh_rel_err {row['sh_rel_err_relight']:.4f} "
+              f"edge rays {row['full_edge_rays']} -> {row['relight_edge_rays']} "
               f"(moving the light changed the probes by {row['moved_vs_first']:.1%})", flush=True)
     result = {**git_commit(), "machine": machine_info(), "preset": args.preset, "gt_rays": args.gt_rays,
               "note": args.note,
