@@ -247,3 +247,22 @@ def test_capture_hits_past_their_budget_are_not_kept(tmp_path, monkeypatch):
     assert not stats["capture"]["reshaded_from_kept_hits"] and stats["capture"]["primary_rays_traced"] > 0
     full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
     assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+
+
+def test_relight_with_other_edge_samples_traces_its_own(tmp_path):
+    """Kept sub-texel hits of another capture_edge_samples are not used: the relight at n = 3 traces
+    every edge texel's rays, equals a full bake at n = 3 and keeps its own for the next relight."""
+    first = scenes.cornell_room()
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings={"capture_method": "rays"})
+    assert load_transport_state(tmp_path / "a").edge_sub == 2
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    bake_scene(moved, VOLUME, tmp_path / "full", preset="draft",
+               settings={"capture_method": "rays", "capture_edge_samples": 3})
+    stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit", settings={"capture_edge_samples": 3})
+    c = stats["capture"]
+    assert c["primary_rays_traced"] == 0 and c["edge_texels_reused"] == 0
+    assert c["edge_rays_traced"] == c["edge_texels_refined"] * 9 > 0
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+    state = load_transport_state(tmp_path / "relit")
+    assert state.edge_sub == 3 and state.edge_hits[0].records.shape[1:] == (9, 4)
