@@ -133,12 +133,15 @@ class EdgeHits:
     keys: np.ndarray
     records: np.ndarray
 
-    def union(self, other: EdgeHits) -> EdgeHits:
-        """Both sets of texels (a key in both: this one's records)."""
-        new = ~np.isin(other.keys, self.keys)
-        keys = np.concatenate([self.keys, other.keys[new]])
-        order = np.argsort(keys, kind="stable")
-        return EdgeHits(keys[order], np.concatenate([self.records, other.records[new]])[order])
+    def union(self, other: EdgeHits, disjoint: bool = False) -> EdgeHits:
+        """Both sets of texels (a key in both: this one's records; disjoint: the caller knows none is)."""
+        if not disjoint:
+            new = ~np.isin(other.keys, self.keys)
+            other = EdgeHits(other.keys[new], other.records[new])
+        if not len(other.keys):
+            return self
+        at = np.searchsorted(self.keys, other.keys)   # both ascending: insert other's rows there
+        return EdgeHits(np.insert(self.keys, at, other.keys), np.insert(self.records, at, other.records, axis=0))
 
     def select(self, lo: int, hi: int) -> EdgeHits:
         """The texels with keys in [lo, hi), their keys less lo (one batch of probes)."""
@@ -291,7 +294,7 @@ class EdgeRefiner:
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
         self.texels_refined += len(keys)
         if self.keep_hits:
-            self.last_hits = EdgeHits(keys, records) if kept is None else kept.union(EdgeHits(keys[~have],
-                                                                                               records[~have]))
+            self.last_hits = EdgeHits(keys, records) if kept is None else \
+                kept.union(EdgeHits(keys[~have], records[~have]), disjoint=True)
         if len(keys):
             atlas.write_cubes(color)

@@ -140,3 +140,16 @@ def test_write_npz_joins_parts_on_disk(tmp_path):
         np.testing.assert_array_equal(z["y"], np.arange(3))
     with pytest.raises(ValueError, match="trailing shape"):
         write_npz(tmp_path / "b.npz", {"x": [np.zeros((1, 3)), np.zeros((1, 4))]})
+
+
+def test_edge_hits_union():
+    a = EdgeHits(np.array([2, 5, 9], np.int64), np.arange(3 * 4 * 4, dtype=np.float32).reshape(3, 4, 4))
+    b = EdgeHits(np.array([0, 5, 7, 12], np.int64), -np.arange(1, 4 * 4 * 4 + 1, dtype=np.float32).reshape(4, 4, 4))
+    u = a.union(b)
+    np.testing.assert_array_equal(u.keys, [0, 2, 5, 7, 9, 12])
+    np.testing.assert_array_equal(u.records[[1, 2, 4]], a.records)          # a key in both: a's records
+    np.testing.assert_array_equal(u.records[[0, 3, 5]], b.records[[0, 2, 3]])
+    d = a.union(EdgeHits(b.keys[[0, 2, 3]], b.records[[0, 2, 3]]), disjoint=True)
+    np.testing.assert_array_equal(d.keys, u.keys)
+    np.testing.assert_array_equal(d.records, u.records)
+    assert a.union(EdgeHits(a.keys[:0], a.records[:0])) is a
