@@ -9,7 +9,9 @@ direct light, bounces, capture shading and projection. The capture's hits (each 
 triangle, side, distance and barycentrics) are geometry too: the first bake keeps them
 (`capture_hits`, probes x 6 R^2 x 16 bytes) and a relight reshades them through
 `RayCapture(reshade=method)` (the raster's texel directions for a rasterised bake), tracing
-and rasterising nothing; the punctual lights' texel shadow rays are redone. The random numbers
+and rasterising nothing; the punctual lights' texel shadow rays are redone. The edge refiner's
+sub-texel hits of the refined texels are kept too (`edge_hits`): a relight chooses its edge
+texels from its own radiance as a full bake would, reshades those kept and traces the rest. The random numbers
 of the recomputed stages do not depend on the skipped ones (one generator per stage), and the
 bounces are solved by GMRES (renderer/krylov.py) to a tenth of the tolerance, so a relight
 equals a full bake of the relit scene to ~1e-6 relative (tests: within 1e-4). Every bake writes the state to
@@ -28,6 +30,7 @@ from typing import Any, overload
 import numpy as np
 import scipy.sparse as sp
 
+from .capture_aa import EdgeHits
 from .formats import write_npz
 from .placement import ProbePlan
 from .scene_types import Scene, SceneError
@@ -42,8 +45,9 @@ LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analy
                        "shadow_ray_budget", "bounce_tolerance", "max_bounces", "include_punctual_direct",
                        "sh_windowing", "environment", "sky_probe_strata", "sky_cache", "sky_cache_rays",
                        "sky_cache_strata", "sky_edge_rays", "sky_guide_rays",
-                       # the capture's edge texels are re-traced in every bake and relight (the kept
-                       # hit records are the texel centres'): renderer/capture_aa.py
+                       # which texels are edges depends on their radiance: a relight picks them as a
+                       # bake does, reshades those the kept sub-texel hits hold and traces the others
+                       # (renderer/capture_aa.py); kept hits of another capture_edge_samples are unused
                        "capture_edge_samples", "capture_edge_contrast")
 
 
@@ -93,6 +97,10 @@ class TransportState:
     # so that a relight reshades them (surface cache + texel light) instead of rasterising or tracing
     capture_method: str = ""
     capture_hits: list | None = None
+    # the edge refiner's part: per volume, the refined texels' sub-texel hit records
+    # (capture_aa.EdgeHits: keys into the captured probes' texels, (K, n^2, 4) records) at n = edge_sub
+    edge_sub: int = 0
+    edge_hits: list | None = None
 
     def apply_plans(self, volumes) -> list[ProbePlan]:
         """ProbePlans for `volumes` (the parsed specs the key was made from)."""
@@ -190,10 +198,17 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
 
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_method: str = "",
-                           capture_hits: list | None = None) -> Path:
-    """Add each volume's probe emitter SH (N, 9, 3) and capture hit records (n_captured, 6 R^2, 4)
+                           capture_hits: list | None = None, edge_sub: int = 0,
+                           edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = None) -> Path:
+    """Add each volume's probe emitter SH (N, 9, 3), capture hit records (n_captured, 6 R^2, 4) and
+    edge refiner's sub-texel hits (n = edge_sub; keys (K,) and records as parts, `EdgeHits.join`)
     to the state `begin_transport_state` wrote and move it to `transport_state.npz` beside it."""
-    arrays: dict[str, np.ndarray] = {}
+    arrays: dict[str, np.ndarray | list[np.ndarray]] = {}
+    if edge_hits is not None and edge_sub >= 2 and capture_hits is not None and capture_method:
+        for i, (keys, parts) in enumerate(edge_hits):
+            arrays[f"plan{i}_edge_keys"] = np.asarray(keys, np.int64)
+            arrays[f"plan{i}_edge_hits"] = [np.asarray(r, np.float32) for r in parts]
+        arrays["edge_sub"] = np.array(edge_sub, np.int64)
     if probe_emitter_sh is not None:
         arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})
     if capture_hits is not None and capture_method:
@@ -253,8 +268,16 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     if "capture_method_json" in data and all(f"plan{i}_capture_hits" in data for i in range(len(plans))):
         method = json.loads(bytes(data["capture_method_json"]).decode())
         hits = [data[f"plan{i}_capture_hits"] for i in range(len(plans))]
+    edge_sub, edges = 0, None
+    if hits is not None and "edge_sub" in data and all(f"plan{i}_edge_keys" in data for i in range(len(plans))):
+        edge_sub = int(data["edge_sub"])
+        edges = [EdgeHits(data[f"plan{i}_edge_keys"].astype(np.int64), data[f"plan{i}_edge_hits"])
+                 for i in range(len(plans))]
+        if any(e.records.shape[1:] != (edge_sub * edge_sub, 4) or len(e.keys) != len(e.records) for e in edges):
+            raise SceneError(f"{path} holds sub-texel hit records of an inconsistent shape: bake again")
     return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
-                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits)
+                          data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits,
+                          edge_sub, edges)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,
