@@ -70,7 +70,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+recv6"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -233,6 +233,19 @@ def probe_focus_diagonal(vols: list, bounds: np.ndarray) -> float:
     return float(np.linalg.norm(np.maximum(hi - lo, 0.0)))
 
 
+def emitter_triangles(scene: Scene) -> np.ndarray:
+    """(E, 3, 3) world triangles of the emissive materials, wound the way they emit: a double-sided
+    emitter's triangles twice, the second time flipped (placement moves probes off their fronts)."""
+    emits = np.array([float(np.max(m.emissive)) > 0 for m in scene.materials], bool)
+    both = np.array([bool(m.double_sided) for m in scene.materials], bool)
+    if not len(emits):
+        return np.zeros((0, 3, 3))
+    tris = np.asarray(scene.triangles, np.float64)
+    mask = emits[scene.material_index]
+    flipped = tris[mask & both[scene.material_index]][:, ::-1]
+    return np.concatenate([tris[mask], flipped])
+
+
 def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: Path | str, preset: str,
              settings: dict | None, cameras: list[dict] | None, stages: _Stages,
              asset_dir: Path | str | None, reuse: TransportState | None, max_memory_bytes: int | None) -> dict:
@@ -282,8 +295,10 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
         # inside a closed double-sided box is found; bench.leak measured the relaxed variant
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
+        emitters = emitter_triangles(scene) if reuse is None else None
         for vol in vols if reuse is None else []:
-            plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify))
+            plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify,
+                                         emitters=emitters))
         if auto and reuse is None:
             retire_outdoor_probes(plans)
         stages.begin("cache", 0.05)

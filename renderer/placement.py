@@ -87,6 +87,7 @@ BOX_TOLERANCE = 1e-6     # x half extents: a neighbour this close outside the bo
 CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test (bounds its memory)
 UP_EXIT_PREFERENCE = 2.0  # a buried probe's up-facing exit counts this many times nearer (in cells)
 NARROW_GAP = 0.09        # x smallest cell: a slot narrower than this along an axis (under 2 push-off margins)
+EMITTER_CLEARANCE = 0.25  # x smallest cell: a captured probe nearer an emitter's front is moved out to this
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
@@ -142,7 +143,7 @@ def volume_has_geometry(volume: ProbeVolume, triangles_world: np.ndarray, reach:
 
 def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np.ndarray,
                     caster: RayCaster, settings: BakeSettings, eps: float, rng: np.random.Generator,
-                    check: Callable[[], None] | None = None) -> ProbePlan:
+                    check: Callable[[], None] | None = None, emitters: np.ndarray | None = None) -> ProbePlan:
     """Classify one volume's lattice points (world) using the caster (local frame = world - origin),
     with the settings' classify_rays, backface_threshold, relocation_max_fraction, reach_cells and
     capture_empty_probes. Back-face hits count by winding, whatever doubleSided says.
@@ -343,12 +344,85 @@ def classify_probes(volume: ProbeVolume, triangles_world: np.ndarray, origin: np
             reasons["on_surface_relocated"] += int((moved & (was != RELOCATED)).sum())
             reasons["inside_not_relocatable"] -= int((moved & (was == INVALID)).sum())
             reasons["on_surface_not_relocatable"] += int((~moved & (was != INVALID)).sum())
+    if emitters is not None and len(emitters):
+        reasons["near_emitter_moved"] = clear_emitters(volume, grid, positions, state, emitters, origin, caster,
+                                                       EMITTER_CLEARANCE * float(cell.min()), max_offset, eps)
     if NARROW_GAP > 0 and len(tris_local):
         live = np.nonzero(state <= RELOCATED)[0]
         gap = _in_narrow_gap(caster, positions[live] - origin, volume.rotation, NARROW_GAP * float(cell.min()), eps)
         state[live[gap]] = INVALID
         reasons["in_narrow_gap"] = int(gap.sum())
     return ProbePlan(volume, grid, positions, state, ratio, None, reasons)
+
+
+def clear_emitters(volume: ProbeVolume, grid: np.ndarray, positions: np.ndarray, state: np.ndarray,
+                   emitters: np.ndarray, origin: np.ndarray, caster: RayCaster, clearance: float,
+                   max_offset: float, eps: float) -> int:
+    """Move captured probes that lie in front of an emitter triangle closer than `clearance` (height
+    above its plane under `clearance`, and its foot on the plane within `clearance` of the triangle)
+    out along the triangle's normal to that height; in place on positions (N, 3) world and state (N,)
+    (-> RELOCATED). A move is made only where nothing lies on the way (one ray) and the point stays
+    within max_offset of its lattice point. Returns how many probes moved. grid : (N, 3) world;
+    emitters : (E, 3, 3) world, facing the way they emit.
+
+    Why: a probe 1 cm under a ceiling panel (pushed off the ceiling by SURFACE_CLEARANCE) has the
+    emitter fill half its sphere: its L2 irradiance away from the panel is ringing-dominated (the
+    deringing window then lifts it 3x), and to the side it sees the panel edge-on, darker than any
+    receiver a few cm lower. Its cell's receivers read that (bench.receivers, issue 9)."""
+    res = np.asarray(volume.resolution, np.int64)
+    cell = volume.cell_size
+    moved = np.zeros(len(positions), bool)
+    for tri in np.asarray(emitters, np.float64):
+        n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+        length = float(np.linalg.norm(n))
+        if length <= 0.0:
+            continue
+        n = n / length
+        # the lattice points whose cells can hold a probe within reach of this triangle
+        local = (tri - volume.center) @ volume.rotation
+        lo = np.floor((local.min(axis=0) - clearance - max_offset + volume.half_extents) / cell).astype(np.int64)
+        hi = np.ceil((local.max(axis=0) + clearance + max_offset + volume.half_extents) / cell).astype(np.int64)
+        lo, hi = np.clip(lo, 0, res - 1), np.clip(hi, 0, res - 1)
+        if (hi < lo).any():
+            continue
+        ix, iy, iz = np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi, strict=True)), indexing="ij")
+        idx = (ix + res[0] * (iy + res[1] * iz)).ravel()
+        idx = idx[state[idx] <= RELOCATED]
+        if not len(idx):
+            continue
+        p = positions[idx]
+        h = (p - tri[0]) @ n
+        foot = p - h[:, None] * n
+        near = (h >= 0.0) & (h < clearance)
+        near[near] = _distance_in_plane(foot[near], tri, n) < clearance
+        idx, p, step = idx[near], p[near], clearance - h[near]
+        if not len(idx):
+            continue
+        target = p + step[:, None] * n
+        ok = np.linalg.norm(target - grid[idx], axis=1) <= max_offset
+        hits = caster.trace(p[ok] - origin, np.broadcast_to(n, (int(ok.sum()), 3)).copy(), t_min=eps,
+                            t_max=float(step[ok].max()) + eps if ok.any() else eps)
+        free = np.ones(int(ok.sum()), bool)
+        if ok.any():
+            free = ~(np.asarray(hits.hit, bool) & (np.asarray(hits.t) <= step[ok] + eps))
+        go = np.nonzero(ok)[0][free]
+        positions[idx[go]] = target[go]
+        state[idx[go]] = RELOCATED
+        moved[idx[go]] = True
+    return int(moved.sum())
+
+
+def _distance_in_plane(points: np.ndarray, tri: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(P,) distance from points (P, 3) lying in the plane of triangle tri (3, 3) (unit normal n)
+    to the triangle: 0 inside, else to its nearest edge."""
+    inside = np.ones(len(points), bool)
+    best = np.full(len(points), np.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        e = tri[b] - tri[a]
+        inside &= (np.cross(e, points - tri[a]) @ n) >= 0.0
+        t = np.clip(((points - tri[a]) @ e) / float(e @ e), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(points - (tri[a] + t[:, None] * e), axis=1))
+    return np.where(inside, 0.0, best)
 
 
 def _in_narrow_gap(caster: RayCaster, points_local: np.ndarray, rotation: np.ndarray, limit: float,

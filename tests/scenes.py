@@ -97,6 +97,30 @@ def cornell_room(point_light: bool = True, panel_radiance: float = 10.0) -> Scen
     return make_scene(parts, lights)
 
 
+def furnished_box(width: float = 2.4, depth: float = 2.0, height: float = 2.2) -> Scene:
+    """A closed room (x 0..width, y 0..height, z 0..depth; walls facing inwards) with furniture
+    near its walls, not the Cornell layout: a block 8 cm off the -X wall, a 3 cm slab (a shelf)
+    at mid height 4 cm off the +Z wall, a low box in the open, an off-centre 0.5 m ceiling panel.
+    For receiver tests on a scene no constant was tuned on (issue 9)."""
+    white = Material("white", base_color=np.full(3, 0.7))
+    warm = Material("warm", base_color=np.array([0.7, 0.45, 0.3]))
+    blue = Material("blue", base_color=np.array([0.2, 0.3, 0.6]))
+    light = Material("light", base_color=np.full(3, 0.8), emissive=np.full(3, 12.0))
+    room = box_triangles([0, 0, 0], [width, height, depth], inward=True)
+    parts = [
+        (room[[0, 1, 4, 5, 6, 7, 8, 9]], white),
+        (room[[2, 3, 10, 11]], warm),
+        (box_triangles([0.08, 0.0, 0.3], [0.48, 0.9, 0.9]), blue),                       # block near -X
+        (box_triangles([0.9, 1.1, depth - 0.34], [1.9, 1.13, depth - 0.04]), white),      # shelf near +Z
+        (box_triangles([1.5, 0.0, 0.5], [2.0, 0.35, 1.0]), warm),                         # low box
+    ]
+    cx, cz, s = 0.65 * width, 0.4 * depth, 0.25
+    y = height - 0.001
+    parts.append((quad_triangles(np.array([[cx - s, y, cz - s], [cx + s, y, cz - s], [cx + s, y, cz + s],
+                                           [cx - s, y, cz + s]])), light))
+    return make_scene(parts)
+
+
 def back_to_back_panel(x: float = 0.31, y=(0.13, 1.41), z=(-0.83, 0.03)) -> tuple[np.ndarray, np.ndarray]:
     """A panel in the plane X = x modelled as two single-sided quads back to back (as level
     editors leave touching brushes): (2, 3, 3) facing +X and (2, 3, 3) facing -X, split along
