@@ -36,6 +36,14 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   sides (bench.receivers: house auto 5.7% -> 5.4%, its 0.5 m room volume 6.8% unchanged; a
   rule of 0.1 cell to each side took the 5 cm gap behind the sofa at 0.5 m cells, whose
   receivers need those probes: 7.9%);
+- a captured probe closer than EMITTER_CLEARANCE cells to an emitter's front (height above the
+  emitter's plane and its foot's distance from the triangle both under it) is moved out along the
+  emitter's normal to that height (`clear_emitters`; relocated), where nothing lies on the way
+  and the move stays within the relocation limit: pushed 1 cm off a ceiling beside or under a
+  panel, a probe has the emitter fill half its sphere, so its L2 irradiance away from the panel
+  is ringing (the deringing window lifted it 3x) and sideways it sees the panel edge-on
+  (furnished_box 12x9x12 11.6% -> 7.1%, now under its 8x6x8's 8.4%; Cornell 12x9x12 4.3 ->
+  4.0%; bench.receivers, issue 9);
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
 - else valid (0) or relocated (1). `ProbePlan.reasons` counts each cause.
 A volume whose box (grown by the reach) holds no geometry is skipped whole.
@@ -88,6 +96,7 @@ CLASSIFY_CHUNK_RAYS = 1 << 20  # rays traced at once by the inside / reach test 
 UP_EXIT_PREFERENCE = 2.0  # a buried probe's up-facing exit counts this many times nearer (in cells)
 NARROW_GAP = 0.09        # x smallest cell: a slot narrower than this along an axis (under 2 push-off margins)
 EMITTER_CLEARANCE = 0.25  # x smallest cell: a captured probe nearer an emitter's front is moved out to this
+EMITTER_TIE = 1e-3       # x the clearance: distances this close to it count as at it (`clear_emitters`)
 SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than another tie (`_surface_within`)
 
 
@@ -95,7 +104,8 @@ SEGMENT_TIE = 1e-3       # x segment half-length: surfaces this much nearer than
 class ProbePlan:
     """grid_positions, positions : (N, 3) world; state : (N,) uint8; backface_ratio : (N,);
     reasons : probe counts per cause (inside_relocated, on_surface_relocated,
-    inside_not_relocatable, on_surface_not_relocatable, no_geometry_within_reach)."""
+    inside_not_relocatable, on_surface_not_relocatable, no_geometry_within_reach, and where they
+    apply in_narrow_gap, near_emitter_moved)."""
 
     volume: ProbeVolume
     grid_positions: np.ndarray
@@ -393,8 +403,11 @@ def clear_emitters(volume: ProbeVolume, grid: np.ndarray, positions: np.ndarray,
         p = positions[idx]
         h = (p - tri[0]) @ n
         foot = p - h[:, None] * n
-        near = (h >= 0.0) & (h < clearance)
-        near[near] = _distance_in_plane(foot[near], tri, n) < clearance
+        # within a tie band of the clearance is out (a probe moved for the emitter's other face sits
+        # at exactly the clearance from this one's edge: rounding would decide, by the scene's scale)
+        tie = EMITTER_TIE * clearance
+        near = (h > -tie) & (h < clearance - tie)
+        near[near] = _distance_in_plane(foot[near], tri, n) < clearance - tie
         idx, p, step = idx[near], p[near], clearance - h[near]
         if not len(idx):
             continue

@@ -508,6 +508,44 @@ def test_probe_on_a_blocks_top_goes_up_not_out_of_its_side(gpu):
     np.testing.assert_allclose(plan.positions[on_top][:, [0, 2]], plan.grid_positions[on_top][:, [0, 2]])
 
 
+def test_probes_near_an_emitters_front_move_out_to_the_clearance(gpu):
+    """A lattice plane on a ceiling with a panel: the probes pushed 1 cm off it under and beside the
+    panel (their foot within EMITTER_CLEARANCE cells of it) go on down to that clearance; those
+    farther along the ceiling, and one whose way down a small shelf blocks, stay where the push-off
+    left them."""
+    from renderer.bake import emitter_triangles
+    from renderer.placement import EMITTER_CLEARANCE
+
+    white = Material("white", base_color=np.full(3, 0.7))
+    light = Material("light", base_color=np.full(3, 0.8), emissive=np.full(3, 5.0))
+    s = 0.35
+    panel = scenes.quad_triangles(np.array([[-s, 1.999, -s], [s, 1.999, -s], [s, 1.999, s], [-s, 1.999, s]]))
+    shelf = scenes.box_triangles([0.35, 1.94, 0.35], [0.45, 1.95, 0.45])   # under the point (0.4, 2, 0.4)
+    scene = scenes.make_scene([(scenes.box_triangles([-1, 0, -1], [1, 2, 1], inward=True), white),
+                               (shelf, white), (panel, light)])
+    caster = RayCaster(gpu, scene.triangles)
+    # cell 0.4 m; the ceiling plane y = 2 holds the points x, z in {-0.8, -0.4, 0, 0.4, 0.8}
+    vol = parse_volume({"min": [-0.8, 1.2, -0.8], "max": [0.8, 2.0, 0.8], "resolution": [5, 3, 5]})
+    settings = BakeSettings(classify_rays=64, backface_threshold=0.25, relocation_max_fraction=1.0, reach_cells=2.0)
+    emitters = emitter_triangles(scene)
+    assert len(emitters) == 2 and (np.cross(emitters[:, 1] - emitters[:, 0], emitters[:, 2] - emitters[:, 0])[:, 1] < 0).all()
+    plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, settings, 1e-5, np.random.default_rng(4),
+                           emitters=emitters)
+    base = classify_probes(vol, scene.triangles, np.zeros(3), caster, settings, 1e-5, np.random.default_rng(4))
+    g = plan.grid_positions
+    ceiling = np.isclose(g[:, 1], 2.0)
+    clear = EMITTER_CLEARANCE * 0.4
+    # feet within `clear` (0.1 m) of the panel: |x|, |z| <= 0.4 (0.05 m from its edges, 0.07 from its corners)
+    near = ceiling & (np.abs(g[:, 0]) < 0.5) & (np.abs(g[:, 2]) < 0.5)
+    blocked = ceiling & np.isclose(g[:, 0], 0.4) & np.isclose(g[:, 2], 0.4)
+    assert near.sum() == 9 and blocked.sum() == 1
+    assert (plan.state[ceiling] == RELOCATED).all()
+    moved = near & ~blocked
+    np.testing.assert_allclose(plan.positions[moved, 1], 1.999 - clear, atol=1e-9)
+    np.testing.assert_allclose(plan.positions[moved][:, [0, 2]], g[moved][:, [0, 2]])
+    np.testing.assert_allclose(plan.positions[~moved], base.positions[~moved])   # only the push-off
+    assert plan.reasons["near_emitter_moved"] == 8 and "near_emitter_moved" not in base.reasons
+
 def test_relocation_leaves_by_the_face_nearest_in_cells(gpu):
     """In a lattice of tall cells (0.2 m wide, 0.5 m high) a probe 0.1 m inside a block's side and
     0.12 m under its top is nearer the side in metres but nearer the top in cells: it must leave
