@@ -528,7 +528,8 @@ def test_probes_near_an_emitters_front_move_out_to_the_clearance(gpu):
     vol = parse_volume({"min": [-0.8, 1.2, -0.8], "max": [0.8, 2.0, 0.8], "resolution": [5, 3, 5]})
     settings = BakeSettings(classify_rays=64, backface_threshold=0.25, relocation_max_fraction=1.0, reach_cells=2.0)
     emitters = emitter_triangles(scene)
-    assert len(emitters) == 2 and (np.cross(emitters[:, 1] - emitters[:, 0], emitters[:, 2] - emitters[:, 0])[:, 1] < 0).all()
+    facing = np.cross(emitters[:, 1] - emitters[:, 0], emitters[:, 2] - emitters[:, 0])
+    assert len(emitters) == 2 and (facing[:, 1] < 0).all()   # wound the way the panel emits (down)
     plan = classify_probes(vol, scene.triangles, np.zeros(3), caster, settings, 1e-5, np.random.default_rng(4),
                            emitters=emitters)
     base = classify_probes(vol, scene.triangles, np.zeros(3), caster, settings, 1e-5, np.random.default_rng(4))
