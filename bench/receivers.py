@@ -1,6 +1,7 @@
 """What a player sees: irradiance sampled at surface receivers against the path tracer.
 
-`python -m bench.receivers [--quick]` bakes procedural scenes (tests/scenes.py), samples
+`python -m bench.receivers [--quick]` bakes procedural scenes (tests/scenes.py: the Cornell room,
+the furnished house, an open field, and `furnished_box`, a room no constant was tuned on), samples
 irradiance at receivers 2 mm off their surfaces (`renderer.sampling.sample_irradiance`, the
 preview's function) and compares it with Mitsuba 3's path-traced irradiance at the same points
 and normals (cosine-weighted stratified rays; bench/reference.py). Beside it, the L2 floor: the
@@ -279,12 +280,22 @@ def run(quick: bool) -> dict:
         # a large open space: a 40 x 40 m grey ground and a 1 m block under a constant sky, around the block
         field = scenes.open_field(half=20.0, ground_albedo=0.5, block=True, sky=(0.6, 0.7, 0.9))
         field_receivers = receiver_set(field, ([-1.0, 0.0, -2.0], [8.0, 1.5, 3.0]), rays, count, rng)
+        # a room nothing was tuned on (furniture near the walls, an off-centre panel); its own generator,
+        # so that the other scenes keep their receivers
+        box = scenes.furnished_box()
+        box_receivers = receiver_set(box, ([0.001, 0.0, 0.001], [2.399, 2.2, 1.999]), rays, count,
+                                     np.random.default_rng(5))
         for preset in presets:
             for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12], [16, 12, 16]):
                 vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": res}]
                 rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, cornell_receivers,
                                           preset, work))
             rows.append(receiver_case("cornell auto", cornell, "auto", cornell_receivers, preset, work))
+            for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12]):
+                vol = [{"min": [0, 0, 0], "max": [2.4, 2.2, 2.0], "resolution": res}]
+                rows.append(receiver_case(f"furnished box {res[0]}x{res[1]}x{res[2]}", box, vol, box_receivers,
+                                          preset, work))
+            rows.append(receiver_case("furnished box auto", box, "auto", box_receivers, preset, work))
             rows.append(receiver_case("house, room volume 0.5 m", house,
                                       [{"min": [0, 0, 0], "max": [6, 3, 5], "spacing": 0.5}],
                                       house_receivers, preset, work))

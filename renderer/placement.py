@@ -41,7 +41,8 @@ For every lattice point, `classify_rays` rays in a rotated Fibonacci set:
   emitter's normal to that height (`clear_emitters`; relocated), where nothing lies on the way
   and the move stays within the relocation limit: pushed 1 cm off a ceiling beside or under a
   panel, a probe has the emitter fill half its sphere, so its L2 irradiance away from the panel
-  is ringing (the deringing window lifted it 3x) and sideways it sees the panel edge-on
+  is a small difference of large terms (the deringing window lifted it 4x) and sideways it
+  sees the panel edge-on
   (furnished_box 12x9x12 11.6% -> 7.1%, now under its 8x6x8's 8.4%; Cornell 12x9x12 4.3 ->
   4.0%; bench.receivers, issue 9);
 - no hit within reach (`reach_cells` cells) -> inactive (state 2), not captured;
@@ -376,9 +377,10 @@ def clear_emitters(volume: ProbeVolume, grid: np.ndarray, positions: np.ndarray,
     emitters : (E, 3, 3) world, facing the way they emit.
 
     Why: a probe 1 cm under a ceiling panel (pushed off the ceiling by SURFACE_CLEARANCE) has the
-    emitter fill half its sphere: its L2 irradiance away from the panel is ringing-dominated (the
-    deringing window then lifts it 3x), and to the side it sees the panel edge-on, darker than any
-    receiver a few cm lower. Its cell's receivers read that (bench.receivers, issue 9)."""
+    emitter fill half its sphere: its L2 irradiance away from the panel is a small difference of
+    large terms (the deringing window then lifts it 4x), and to the side it sees the panel
+    edge-on, darker than any receiver a few cm lower. Its cell's receivers read that
+    (bench.receivers, issue 9)."""
     res = np.asarray(volume.resolution, np.int64)
     cell = volume.cell_size
     moved = np.zeros(len(positions), bool)
