@@ -295,10 +295,10 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         # "inside" is judged by winding whatever doubleSided says (DESIGN step 2), so that a probe
         # inside a closed double-sided box is found; bench.leak measured the relaxed variant
         # (double-sided back faces need 0.75) capturing 2-7 probes inside double-sided blocks.
-        emitters = emitter_triangles(scene) if reuse is None else None
+        emitter_tris = emitter_triangles(scene) if reuse is None else None
         for vol in vols if reuse is None else []:
             plans.append(classify_probes(vol, scene.triangles, origin, caster, s, eps, rng_classify,
-                                         emitters=emitters))
+                                         emitters=emitter_tris))
         if auto and reuse is None:
             retire_outdoor_probes(plans)
         stages.begin("cache", 0.05)
