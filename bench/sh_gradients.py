@@ -27,6 +27,20 @@ unlimited. `hermite` scales d by the probe's trilinear weight (a cubic-Hermite-l
 Each variant runs with both gradients: `fd_*` the shifted captures', `nb_*` least-squares
 differences of the probe's seen lattice neighbours (no extra capture; `neighbour_gradients`).
 
+Measured on wip-grad (3acba1f + this file; receivers' 512 points per scene, 2^15-ray references):
+receiver rel_rms, all (up / down / side) for the capture gradient:
+
+    case              none                     capture reach1           capture hermite
+    Cornell 4x3x4     24.05 (19.0/15.5/25.6)   23.92 (29.3/15.2/22.2)   13.78 (19.1/12.7/11.5)
+    Cornell 8x6x8      5.55 (5.9/5.8/5.3)       4.74 (4.7/4.8/4.7)       4.24 (5.2/3.7/3.9)
+    Cornell 12x9x12    4.02 (6.4/2.9/2.9)       3.38 (4.5/2.7/2.9)       4.31 (5.9/2.1/3.8)
+    furnished 4x3x4   30.07 (17.6/11.1/33.9)   26.48 (13.2/17.2/29.8)   16.14 (14.0/15.9/16.5)
+    furnished 8x6x8    8.43 (5.4/5.6/9.3)       8.25 (5.3/9.7/8.6)       6.90 (4.0/9.5/7.1)
+
+No variant is better everywhere: reach1 regresses up-facing receivers at 4x3x4 and down-facing
+ones in the furnished box, hermite regresses 12x9x12 (then worse than 8x6x8: not monotone in
+density). Closed-room outside / inside stays 0.0000% and sampled irradiance >= 0 in every variant.
+
 Prints receiver rel_rms (bench/receivers.py's metric, its receivers and cached references) per
 variant and the closed room's outside / inside ratio; writes nothing unless --out is given.
 """
