@@ -23,23 +23,33 @@ in place of each probe's Y(n) . SH_i, with the sampling pass's own weights, visi
 confidence (renderer.sampling's numpy twin, patched for the run; nothing in renderer/ changes).
 r_i is the probe's nearest hit distance (the minimum of its octahedral mean depth): a gradient
 holds over about that distance (Annen et al. 2004's mid-range assumption); reach None leaves d
-unlimited. `hermite` scales d by the probe's trilinear weight (a cubic-Hermite-like damping).
+unlimited. `hermite` scales d by the probe's trilinear weight (a cubic-Hermite-like damping);
+`clamp` r keeps each E_i within [E0_i / r, E0_i r], E0_i = max(0, Y(n) . SH_i) (0 where E0_i is).
 Each variant runs with both gradients: `fd_*` the shifted captures', `nb_*` least-squares
 differences of the probe's seen lattice neighbours (no extra capture; `neighbour_gradients`).
 
 Measured on wip-grad (3acba1f + this file; receivers' 512 points per scene, 2^15-ray references):
-receiver rel_rms, all (up / down / side) for the capture gradient:
+receiver rel_rms % (all; up / down / side) with the capture gradient, variants none | reach1 |
+hermite | hermite clamp 1.25 | hermite half clamp 1.25:
 
-    case              none                     capture reach1           capture hermite
-    Cornell 4x3x4     24.05 (19.0/15.5/25.6)   23.92 (29.3/15.2/22.2)   13.78 (19.1/12.7/11.5)
-    Cornell 8x6x8      5.55 (5.9/5.8/5.3)       4.74 (4.7/4.8/4.7)       4.24 (5.2/3.7/3.9)
-    Cornell 12x9x12    4.02 (6.4/2.9/2.9)       3.38 (4.5/2.7/2.9)       4.31 (5.9/2.1/3.8)
-    furnished 4x3x4   30.07 (17.6/11.1/33.9)   26.48 (13.2/17.2/29.8)   16.14 (14.0/15.9/16.5)
-    furnished 8x6x8    8.43 (5.4/5.6/9.3)       8.25 (5.3/9.7/8.6)       6.90 (4.0/9.5/7.1)
+    Cornell 4x3x4     24.05 | 23.92 | 13.78 | 18.85 | 19.63
+                      19.0/15.5/25.6 | 29.3/15.2/22.2 | 19.1/12.7/11.5 | 19.3/12.7/18.8 | 17.6/13.4/20.3
+    Cornell 8x6x8      5.55 |  4.74 |  4.24 |  4.38 |  4.49
+                      5.9/5.8/5.3 | 4.7/4.8/4.7 | 5.2/3.7/3.9 | 5.0/3.7/4.2 | 5.2/4.5/4.2
+    Cornell 12x9x12    4.02 |  3.38 |  4.31 |  3.63 |  3.69
+                      6.4/2.9/2.9 | 4.5/2.7/2.9 | 5.9/2.1/3.8 | 5.3/2.1/3.0 | 5.8/2.2/2.8
+    furnished 4x3x4   30.07 | 26.48 | 16.14 | 23.66 | 25.07
+                      17.6/11.1/33.9 | 13.2/17.2/29.8 | 14.0/15.9/16.5 | 14.1/8.4/26.7 | 15.7/9.2/28.2
+    furnished 8x6x8    8.43 |  8.25 |  6.90 |  7.38 |  7.41
+                      5.4/5.6/9.3 | 5.3/9.7/8.6 | 4.0/9.5/7.1 | 4.3/6.3/8.1 | 4.6/5.9/8.1
 
-No variant is better everywhere: reach1 regresses up-facing receivers at 4x3x4 and down-facing
-ones in the furnished box, hermite regresses 12x9x12 (then worse than 8x6x8: not monotone in
-density). Closed-room outside / inside stays 0.0000% and sampled irradiance >= 0 in every variant.
+Unclamped variants each regress somewhere (reach1: up-facing at 4x3x4, down-facing in the
+furnished box; hermite: 12x9x12, then worse than 8x6x8). The clamped hermite variants improve
+every case's total and nearly every orientation (hermite half clamp 1.25: only the furnished
+box's down-facing receivers, 5.6 -> 5.9). Closed-room outside / inside stays 0.0000% and
+sampled irradiance >= 0 in every variant. Gradient sources: `fd` with step 0.25 cell is about
+the capture gradient (reach1 4.80 at 8x6x8) and shrinks with the step (0.05 and 0.1: 5.17);
+`nb` (neighbours) does less (best 8x6x8: 5.12).
 
 Prints receiver rel_rms (bench/receivers.py's metric, its receivers and cached references) per
 variant and the closed room's outside / inside ratio; writes nothing unless --out is given.
@@ -74,10 +84,11 @@ CASES = {
     "b4": ("box", [0, 0, 0], [2.4, 2.2, 2.0], [4, 3, 4]),
     "b8": ("box", [0, 0, 0], [2.4, 2.2, 2.0], [8, 6, 8]),
 }
-# (name, gradient scale, reach in nearest-hit distances or None, hermite damping)
-VARIANTS = [("none", 0.0, None, False), ("full", 1.0, None, False), ("reach0.5", 1.0, 0.5, False),
-            ("reach1", 1.0, 1.0, False), ("reach2", 1.0, 2.0, False), ("hermite", 1.0, None, True),
-            ("hermite_reach1", 1.0, 1.0, True)]
+# (name, gradient scale, reach in nearest-hit distances or None, hermite damping, clamp ratio or None)
+VARIANTS = [("none", 0.0, None, False, None), ("full", 1.0, None, False, None), ("reach0.5", 1.0, 0.5, False, None),
+            ("reach1", 1.0, 1.0, False, None), ("reach2", 1.0, 2.0, False, None), ("hermite", 1.0, None, True, None),
+            ("hermite_reach1", 1.0, 1.0, True, None), ("hermite_clamp1.25", 1.0, None, True, 1.25),
+            ("hermite_half_clamp1.25", 0.5, None, True, 1.25)]
 
 
 def _receivers(kind: str) -> tuple:
@@ -262,8 +273,8 @@ def neighbour_gradients(vol: sampling.VolumeData, visible_fraction: float = 0.9)
 
 
 def gradient_volume_irradiance(vol: sampling.VolumeData, grad: np.ndarray, reach: float | None, hermite: bool,
-                               bake, volume, points, normals, view_dirs=None, depth=None, params=None,
-                               with_confidence=False):
+                               clamp: float | None, bake, volume, points, normals, view_dirs=None, depth=None,
+                               params=None, with_confidence=False):
     """renderer.sampling.sample_volume_irradiance with each probe's irradiance extrapolated by its
     gradient (module note); other volumes go to the original function."""
     if bake.volumes[volume] is not vol:
@@ -297,8 +308,11 @@ def gradient_volume_irradiance(vol: sampling.VolumeData, grad: np.ndarray, reach
             d = d * np.minimum(1.0, reach * nearest[probe] / np.maximum(np.linalg.norm(d, axis=1), 1e-12))[:, None]
         if hermite:
             d = d * tri[:, None]
-        coeffs = (vol.sh[probe] + np.einsum("nj,njkc->nkc", d, grad[probe])) * win
-        e = np.maximum(np.einsum("nk,nkc->nc", y_n, coeffs), 0.0)
+        e0 = np.maximum(np.einsum("nk,nkc->nc", y_n, vol.sh[probe] * win), 0.0)
+        e = np.maximum(np.einsum("nk,nkc->nc", y_n, (vol.sh[probe] + np.einsum("nj,njkc->nkc", d, grad[probe])) * win),
+                       0.0)
+        if clamp is not None:
+            e = np.clip(e, e0 / clamp, e0 * clamp)
         captured = vol.state[probe] <= 1
         dir_to_probe, d_capture = sampling._normalize(x - pos, n)
         grid = vol.center + (idx * vol.cell_size - vol.half_extents) @ vol.rotation.T
@@ -333,10 +347,11 @@ _ORIGINAL = sampling.sample_volume_irradiance
 
 
 @contextmanager
-def gradient_sampling(vol: sampling.VolumeData, grad: np.ndarray, reach: float | None, hermite: bool):
+def gradient_sampling(vol: sampling.VolumeData, grad: np.ndarray, reach: float | None, hermite: bool,
+                      clamp: float | None = None):
     """renderer.sampling's blend with `vol`'s probes extrapolated by `grad` (N, 3, 9, 3), for the block."""
     def patched(*args, **kwargs):
-        return gradient_volume_irradiance(vol, grad, reach, hermite, *args, **kwargs)
+        return gradient_volume_irradiance(vol, grad, reach, hermite, clamp, *args, **kwargs)
     with mock.patch.object(sampling, "sample_volume_irradiance", patched):
         yield
 
@@ -379,11 +394,11 @@ def run(cases: list[str], step: float, sources: list[str], validate: float) -> d
                       "side": np.abs(nrm[:, 1]) <= 0.7}
             shell = shell_points(lo, hi, np.random.default_rng(1)) if kind == "cornell" else None
             rows = {}
-            for (name, scale, reach, hermite), source in [(v, g) for g in grads for v in VARIANTS]:
+            for (name, scale, reach, hermite, clamp), source in [(v, g) for g in grads for v in VARIANTS]:
                 if name == "none" and source != sources[0]:
                     continue
                 name = name if name == "none" else f"{source}_{name}"
-                with gradient_sampling(vol, grads[source] * scale, reach, hermite):
+                with gradient_sampling(vol, grads[source] * scale, reach, hermite, clamp):
                     e = sampling.sample_irradiance(bake, pts, nrm, use_gpu=False)
                     row = {g: rel_rms(e[m], e_ref[m]) for g, m in groups.items()}
                     row["min_irradiance"] = float(e.min())
@@ -392,7 +407,7 @@ def run(cases: list[str], step: float, sources: list[str], validate: float) -> d
                         e_in = sampling.sample_irradiance(bake, shell[2], shell[3], use_gpu=False)
                         row["outside_over_inside"] = float(e_out.mean() / e_in.mean())
                 rows[name] = row
-                print(f"{key} step {step}: {name:20s} " + " ".join(
+                print(f"{key} step {step}: {name:30s} " + " ".join(
                     f"{g}={100 * v:.2f}%" for g, v in row.items() if g in groups)
                     + f" min={row['min_irradiance']:.3g}"
                     + (f" out/in={100 * row['outside_over_inside']:.4f}%" if shell is not None else ""), flush=True)
