@@ -318,7 +318,9 @@ def test_cube_map_bake_equals_the_explicit_hdr_image(tmp_path):
     out = {}
     for name, env in (("cube", {"from_scene": True}),
                       ("hdr", {"image": "sky.hdr", "rotation_deg": 30.0, "intensity": 1.5})):
-        bake_scene(scene, vols, tmp_path / name, preset="draft", settings={"environment": env},
+        # 64 gather rays (draft's before issue 12's 32): at 32 the two skies' sampling noise alone
+        # reaches 1.05e-3 of the largest coefficient, which this check of the image path is not about
+        bake_scene(scene, vols, tmp_path / name, preset="draft", settings={"environment": env, "gather_rays": 64},
                    asset_dir=tmp_path)
         out[name] = np.load(tmp_path / name / "probes.npz")
     a, b = out["cube"]["v0_sh"], out["hdr"]["v0_sh"]
