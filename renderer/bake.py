@@ -71,7 +71,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+bias1"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct

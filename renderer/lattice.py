@@ -4,6 +4,12 @@ A triangle with level k >= 1 holds (k + 1)(k + 2) / 2 lattice vertices (i, j), i
 barycentrics (u, v) = (i / k, j / k) (u weighs vertex 1, v vertex 2); values in between are
 interpolated linearly over the sub-triangle that holds the point. Level 0 is one value for
 the whole triangle (at its centroid). `shaders/include/surface_cache.glsl` is the GLSL twin.
+
+The surface cache places its points at the lattice barycentrics shrunk towards the centroid by
+LATTICE_SHRINK (`shrunk_uv`: ray origins off the edges); a lookup at a surface point maps it back
+with `lattice_uv` first, so that each value is read where it was computed (issue 12: reading the
+shrunk points' values at the unshrunk barycentrics stretched every triangle's light towards its
+edges, a bias of +0.35% in band 0 on two_rooms that did not shrink with the cache's spacing).
 """
 
 from __future__ import annotations
@@ -11,6 +17,24 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+
+
+LATTICE_SHRINK = 0.005   # cache points sit this fraction inside their triangle (away from edges)
+
+
+def shrunk_uv(u, v):
+    """Barycentrics (u, v) (any shape) moved towards the centroid by LATTICE_SHRINK: where the
+    cache point of lattice vertex (u, v) lies."""
+    return ((np.asarray(u) - 1.0 / 3.0) * (1.0 - LATTICE_SHRINK) + 1.0 / 3.0,
+            (np.asarray(v) - 1.0 / 3.0) * (1.0 - LATTICE_SHRINK) + 1.0 / 3.0)
+
+
+def lattice_uv(u, v):
+    """The inverse of `shrunk_uv`: the lattice coordinates (u, v) of a surface point at barycentrics
+    (u, v) (any shape), slightly outside the triangle within LATTICE_SHRINK of its edges (the
+    lookups clamp there: the nearest points' values)."""
+    return ((np.asarray(u) - 1.0 / 3.0) / (1.0 - LATTICE_SHRINK) + 1.0 / 3.0,
+            (np.asarray(v) - 1.0 / 3.0) / (1.0 - LATTICE_SHRINK) + 1.0 / 3.0)
 
 
 def lattice_size(level: np.ndarray) -> np.ndarray:

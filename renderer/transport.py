@@ -38,12 +38,15 @@ import scipy.sparse as sp
 
 from .cancel import checkpoint
 from .lattice import (
+    LATTICE_SHRINK,
     lattice_barycentrics,
     lattice_cell_vertices,
     lattice_cells,
     lattice_index,
     lattice_size,
+    lattice_uv,
     lattice_weights,
+    shrunk_uv,
 )
 from .materials import surface_albedo, surface_emission
 from .raycast import RayCaster
@@ -57,7 +60,7 @@ from .sh import (
     polygon_vector_moment,
 )
 
-_SHRINK = 0.005 # cache points sit this fraction inside their triangle (away from edges)
+_SHRINK = LATTICE_SHRINK   # cache points sit this fraction inside their triangle (renderer/lattice.py)
 _CLUSTER_EDGE = 1.0   # triangles shorter than this many spacings share cluster points
 _LAYER_GAP = 0.1      # a cluster splits where its members' offsets along its normal leave this gap (spacings)
 _BUCKET_SUB = 2       # normal buckets: each cube face split sub x sub
@@ -186,6 +189,7 @@ class SurfaceCache:
         vertices on the hit's side of it."""
         side = back.astype(np.int64)
         base = self.tri_base[tri, side]
+        u, v = lattice_uv(u, v)   # the points sit at shrunk barycentrics (renderer/lattice.py)
         local, w = lattice_weights(self.tri_level[tri], u, v)
         idx = np.where(base[:, None] >= 0, base[:, None] + local, 0)
         w = np.where(base[:, None] >= 0, w, 0.0)
@@ -1000,6 +1004,7 @@ def _footprint_emitter_irradiance(cache: SurfaceCache, rows: np.ndarray, tri: np
     for lv in np.unique(k):
         sel = k == lv
         uv[sel] = lattice_barycentrics(int(lv))[verts[sel]]
+    uv = np.stack(shrunk_uv(uv[..., 0], uv[..., 1]), axis=-1)   # the cells between the (shrunk) points
     bary = np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2)   # (C, 3 vertices, 3)
     poly = np.einsum("cvk,ckj->cvj", bary, corners[rep])                                 # (C, 3, 3) the cells
     tris, back, n_x = cache.triangle[rep], side[rep].astype(bool), cache.normal[rep]
@@ -1454,6 +1459,7 @@ class _FootprintSampler:
             np.put_along_axis(w, (at + 1) % 3, ((1.0 - own) * split)[..., None], axis=2)
             np.put_along_axis(w, (at + 2) % 3, ((1.0 - own) * (1.0 - split))[..., None], axis=2)
             uv = np.einsum("nrv,nrvk->nrk", w, lattice_barycentrics(int(lv))[verts])
+            uv = np.stack(shrunk_uv(uv[..., 0], uv[..., 1]), axis=-1)   # the support around the shrunk point
             bary = np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2)
             x = np.einsum("nrk,nkj->nrj", bary, corners[p])
             flat_tri = np.repeat(cache.triangle[p], rays)

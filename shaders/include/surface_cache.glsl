@@ -16,6 +16,10 @@ layout(std430, binding = SURFACE_CUT_INDEX_BINDING) readonly buffer SurfaceCutIn
 struct SurfaceCut { vec4 plane[6]; ivec4 mask_lo; ivec4 mask_hi; };
 layout(std430, binding = SURFACE_CUTS_BINDING) readonly buffer SurfaceCuts { SurfaceCut surface_cuts[]; };
 
+// renderer/lattice.py LATTICE_SHRINK: the cache points sit at the lattice barycentrics shrunk
+// towards the centroid by this fraction; a lookup maps the hit back first (lattice_uv)
+const float LATTICE_SHRINK = 0.005;
+
 int lattice_index(int k, int i, int j) { return j * (k + 1) - (j * (j - 1)) / 2 + i; }
 
 // Radiance leaving triangle `tri` at barycentrics (u, v) on the given side, and (albedo) the
@@ -32,8 +36,8 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
         return surface_cache[base].rgb;
     }
     float kf = float(k);
-    float s = clamp(u, 0.0, 1.0) * kf;
-    float t = clamp(v, 0.0, 1.0) * kf;
+    float s = clamp((u - 1.0 / 3.0) / (1.0 - LATTICE_SHRINK) + 1.0 / 3.0, 0.0, 1.0) * kf;
+    float t = clamp((v - 1.0 / 3.0) / (1.0 - LATTICE_SHRINK) + 1.0 / 3.0, 0.0, 1.0) * kf;
     int j = clamp(int(floor(t)), 0, k - 1);
     int i = clamp(int(floor(s)), 0, max(k - 1 - j, 0));
     float fs = s - float(i);
