@@ -174,10 +174,13 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # shadow_ray_budget scales as each preset's cost per emitter triangle does (cache points ~ density^2
     # x samples, probes x samples), so that a denser preset never gathers (rasterises, aliased) an
     # emitter triangle that a sparser one integrates exactly (tests/test_presets.py): draft's at most
-    # (24/64)^2 x 8/32 of default's, high's at least (128/64)^2 x 64/32 = 8x
+    # (28/64)^2 x 8/32 of default's, high's at least (128/64)^2 x 64/32 = 8x
     # draft's 32 gather rays (64 until issue 12): bench.run --quick SH error within 0.06 points of 64's on six
-    # of its seven scenes (godot_occlusion_room 0.82% -> 1.00%), transport about half the time
-    "draft": dict(cube_resolution=16, cache_density=24.0, gather_rays=32, emitter_shadow_samples=8,
+    # of its seven scenes (godot_occlusion_room 0.82% -> 1.00%), transport about half the time.
+    # draft's density 28 (24 until the lookups read the shrunk points where they lie, issue 12): at 24 the
+    # coarse lattice's darkening no longer cancelled against that stretch (two_rooms 0.36% -> 0.56%);
+    # 28: 0.44%, cornell_room 0.90% -> 0.82%, bevy_pccm_room 2.22% -> 1.92% (32: 0.30 / 0.80 / 1.71%)
+    "draft": dict(cube_resolution=16, cache_density=28.0, gather_rays=32, emitter_shadow_samples=8,
                   probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
                   sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16, capture_edge_samples=2),
