@@ -18,7 +18,6 @@ from functools import lru_cache
 
 import numpy as np
 
-
 LATTICE_SHRINK = 0.005   # cache points sit this fraction inside their triangle (away from edges)
 
 

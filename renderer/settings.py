@@ -179,9 +179,10 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # of its seven scenes (godot_occlusion_room 0.82% -> 1.00%), transport about half the time.
     # draft's density 28 (24 until the lookups read the shrunk points where they lie, issue 12): at 24 the
     # coarse lattice's darkening no longer cancelled against that stretch (two_rooms 0.36% -> 0.56%);
-    # 28: 0.44%, cornell_room 0.90% -> 0.82%, bevy_pccm_room 2.22% -> 1.92% (32: 0.30 / 0.80 / 1.71%)
+    # 28: 0.44%, cornell_room 0.90% -> 0.82%, bevy_pccm_room 2.22% -> 1.92% (32: 0.30 / 0.80 / 1.71%);
+    # its shadow_ray_budget 0.5 M -> 0.68 M with it ((28/24)^2: its cost per emitter)
     "draft": dict(cube_resolution=16, cache_density=28.0, gather_rays=32, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, shadow_ray_budget=500_000, bounce_tolerance=1e-3,
+                  probe_emitter_samples=16, shadow_ray_budget=680_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
                   sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16, capture_edge_samples=2),
     "default": {},

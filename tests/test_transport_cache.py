@@ -431,7 +431,7 @@ def test_cache_spacing_follows_the_probes_region_not_a_far_ground(tmp_path):
     assert flat_diagonal == pytest.approx(float(np.linalg.norm(flat_hi - lo)))
     stats = bake_scene(scene, room, tmp_path / "a", preset="draft",
                        settings={"environment": {"color": [1.0, 1.0, 1.0]}})
-    assert stats["surface_cache"]["spacing"] == pytest.approx(focus / 24.0)   # draft: cache_density 24
+    assert stats["surface_cache"]["spacing"] == pytest.approx(focus / BakeSettings.from_preset("draft").cache_density)
     assert not [w for w in stats["warnings"] if w.get("setting") == "cache_max_level"]
     s = BakeSettings.from_preset("draft")
     tris = scene.triangles - (bounds[0] + bounds[1]) / 2
