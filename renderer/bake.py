@@ -71,7 +71,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -96,6 +96,8 @@ RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1
 # (issue 12); relight3: the texel light's own 2 x 2 split at shadow edges (capture6, only with capture_edge_samples
 # < 2) removed, the edge refiner the one edge mechanism; the refiner's sub-texel hits kept for a relight
 # recv6: probes within 0.25 cell of an emitter's front moved out to 0.25 cell (clear_emitters, issue 9)
+# bias1: cache lookups read lattice points at their shrunk positions (renderer/lattice.py LATTICE_SHRINK; a
+# denser cache read brighter, issue 12), draft's cache density 24 -> 28
 
 ProgressFn = Callable[[float, str], None]
 
