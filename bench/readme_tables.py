@@ -143,13 +143,15 @@ def capture(data: dict) -> str:
 
 
 def presets(data: dict) -> str:
-    lines = ["| scene | draft | default | high | monotone | high's band-0 ratio | reference noise |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| scene | draft | default | high | monotone | within the reference's noise | high's band-0 ratio | "
+             "reference noise |", "|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         p = r["presets"]
         cells = " | ".join(f"{_pct(p[k]['sh_rel_err'], 2)} ({p[k]['seconds']:.0f} s)"
                            for k in ("draft", "default", "high"))
+        within = r.get("monotone_within_noise")
         lines.append(f"| {r['scene']} | {cells} | {'yes' if r['monotone'] else 'NO'} | "
+                     f"{'-' if within is None else 'yes' if within else 'NO'} | "
                      f"{p['high']['band0_ratio']:.4f} | {_pct(p['high']['gt_rel_noise'], 2)} |")
     return "\n".join(lines)
 
