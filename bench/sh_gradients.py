@@ -51,6 +51,10 @@ sampled irradiance >= 0 in every variant. Gradient sources: `fd` with step 0.25 
 the capture gradient (reach1 4.80 at 8x6x8) and shrinks with the step (0.05 and 0.1: 5.17);
 `nb` (neighbours) does less (best 8x6x8: 5.12).
 
+The `hermite clamp 1.25` variant with the capture gradient is what the renderer now bakes and
+samples (settings `probe_gradients`, renderer/sh_gradient.py, probes.npz v{i}_sh_gradient); this
+experiment bakes with it off and keeps its own hooks.
+
 Prints receiver rel_rms (bench/receivers.py's metric, its receivers and cached references) per
 variant and the closed room's outside / inside ratio; writes nothing unless --out is given.
 """
@@ -109,7 +113,9 @@ def _receivers(kind: str) -> tuple:
 
 def _bake(scene, lo, hi, res, work: Path) -> sampling.BakeData:
     out = Path(tempfile.mkdtemp(dir=work))
-    bake_scene(scene, [{"min": list(lo), "max": list(hi), "resolution": list(res)}], out, preset="default")
+    # the bake's own gradients off: this experiment hooks the capture and patches the sampling itself
+    bake_scene(scene, [{"min": list(lo), "max": list(hi), "resolution": list(res)}], out, preset="default",
+               settings={"probe_gradients": False})
     return sampling.load_bake(out)
 
 

@@ -19,7 +19,7 @@ from . import __version__
 from .auto_volumes import auto_volume_specs, retire_outdoor_probes
 from .cancel import cancellation, checkpoint
 from .capture_aa import EdgeHits, EdgeRefiner
-from .emitters import probe_emitter_sh, probe_punctual_sh
+from .emitters import emitter_sh_gradient, probe_emitter_sh, probe_punctual_sh
 from .environment import CONVENTION as ENVIRONMENT_CONVENTION
 from .environment import (
     cache_sky_extra_rays,
@@ -57,6 +57,7 @@ from .relight import (
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
+from .sh_gradient import GRADIENT_PARTS, sh_gradient_convention
 from .target_error import bake_to_target
 from .texel_light import TexelPunctualLight
 from .transport import (
@@ -71,7 +72,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1+grad1"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -487,6 +488,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         edge_budget = KEEP_HITS_MAX_BYTES - hit_bytes
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
+        # probe_gradients: the capture's texel gradient is read from each batch's final atlas
+        capture.gradient_normals = np.asarray(scene.face_normals, np.float64) if s.probe_gradients else None
         if lit and scene.lights:
             # with the edge refiner on, its sub-texel rays carry the punctual light's edges too: the
             # texel light's own edge split would count them twice
@@ -510,6 +513,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             dist_sh = np.zeros((n, 9, 2))
             moments = np.zeros((n, s.depth_resolution, s.depth_resolution, 2))
             e_sh = np.zeros((n, 9, 3))
+            grad = np.zeros((n, 3, 9, 3)) if s.probe_gradients else None
             reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse is not None \
                 and reuse.probe_emitter_sh is not None else None
             vol_hits = kept_hits[vi] if kept_hits is not None else \
@@ -533,8 +537,18 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 if kept_hits is None and vol_hits is not None:
                     assert capture.last_hits is not None   # keep_hits was set
                     vol_hits[start:start + len(batch)] = capture.last_hits.reshape(len(batch), texels, 4)
-                e_sh[batch] = reuse_sh[batch] if reuse_sh is not None else \
-                    probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                b_grad = None if grad is None else capture.last_gradients
+                if reuse_sh is not None:
+                    e_sh[batch] = reuse_sh[batch]
+                    if b_grad is not None:   # the kept emitter SH hold no gradient: its shadow rays again
+                        b_grad = b_grad + emitter_sh_gradient(local, emitters, caster, s.probe_emitter_samples,
+                                                              s.seed, eps)
+                else:
+                    e_sh[batch] = probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps,
+                                                   gradient=b_grad)
+                if grad is not None:
+                    assert b_grad is not None   # light_refine_project set last_gradients
+                    grad[batch] = b_grad
                 b_sh += e_sh[batch]
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)
@@ -546,7 +560,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 sh[batch], dist_sh[batch], moments[batch] = b_sh, b_dsh, b_mom
                 done += len(batch)
                 stages.report(0.30 + 0.65 * done / total_captured, "capture")
-            results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis))
+            results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis, grad))
             probe_emitter.append(e_sh)
             if capture_hits is not None:
                 assert vol_hits is not None   # made when capture_hits is
@@ -580,7 +594,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                                      "environment_sh": dering_irradiance(env.sh()[None])[0][0].astype(np.float32)}
     volume_meta = []
     windowed_probes = 0
-    for i, (plan, sh, dist_sh, moments, sky_sh, sky_vis) in enumerate(results):
+    for i, (plan, sh, dist_sh, moments, sky_sh, sky_vis, grad) in enumerate(results):
         checkpoint()
         captured = plan.captured
         res = plan.volume.resolution
@@ -605,6 +619,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         arrays[f"v{i}_positions"] = plan.positions.astype(np.float64)
         arrays[f"v{i}_sh"] = sh.astype(np.float32)
         arrays[f"v{i}_sh_window"] = window.astype(np.float32)
+        if grad is not None:   # dSH/dx (N, 3, 9, 3); dilated like the SH (a copied probe's own gradient)
+            arrays[f"v{i}_sh_gradient"] = dilate_from_captured(grad, captured, res).astype(np.float32)
         arrays[f"v{i}_state"] = plan.state.astype(np.uint8)
         arrays[f"v{i}_depth"] = octahedral_with_border(moments).astype(np.float32)
         if s.depth == "sh":
@@ -640,13 +656,16 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         "relight": {"reused_geometry": reuse is not None, "geometry_key": key, "reused_emitter_light": same_emitters,
                     "state_written": bool(s.keep_transport_state)},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
+        "probe_gradients": {"stored": bool(s.probe_gradients), "parts": list(GRADIENT_PARTS) if s.probe_gradients
+                            else []},
         "warnings": warnings,
     })
     manifest = {
         "asset": {"generator": f"probebake {RENDERER_VERSION}", "format_version": FORMAT_VERSION},
         "conventions": {**CONVENTIONS, "punctual_direct_included": s.include_punctual_direct,
                         "environment": ENVIRONMENT_CONVENTION,
-                        "sh_windowing": sh_windowing_convention(s.sh_windowing)},
+                        "sh_windowing": sh_windowing_convention(s.sh_windowing),
+                        "sh_gradient": sh_gradient_convention(s.probe_gradients)},
         "settings": s.as_dict(), "preset": preset, "volumes": volume_meta, "warnings": warnings,
         "environment": {**env.describe(), "sh": env.sh().tolist(), "sky_only_light": sky_only,
                         "sky_occlusion": sky},

@@ -20,6 +20,7 @@ import numpy as np
 from .cancel import timed_units
 from .gpu import GpuContext, uniform
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
+from .sh_gradient import atlas_gradients
 from .transport import SurfaceCache
 
 if TYPE_CHECKING:   # texel_light and capture_aa import this module
@@ -249,6 +250,9 @@ class ProbeCapture:
         self.tiles_drawn = 0.0   # (probe, face) tiles rasterised so far, a fraction for a part of one
         self.keep_hits = False   # keep each batch's hit records in `last_hits` (a relight's state)
         self.last_hits: np.ndarray | None = None
+        # probe_gradients: face normals (F, 3) to read the texel gradient with; its last batch's (B, 3, 9, 3)
+        self.gradient_normals: np.ndarray | None = None
+        self.last_gradients: np.ndarray | None = None
         self.texels_traced = 0   # no texel rays here (the ray capture's counter)
         self.texel_light: TexelPunctualLight | None = None   # applied before projection
         self.edge_refiner: EdgeRefiner | None = None          # then this (renderer/capture_aa.py)
@@ -323,4 +327,7 @@ def light_refine_project(capture, positions: np.ndarray,
         capture.edge_refiner.refine(capture.atlas, positions, capture.texel_light, edge_hits)
     elif edge_hits is not None:
         raise ValueError("sub-texel hit records given to a capture without an edge refiner")
+    # probe_gradients: the capture's translational SH gradient (B, 3, 9, 3) from the final atlas
+    normals = capture.gradient_normals
+    capture.last_gradients = atlas_gradients(capture.atlas, len(positions), normals) if normals is not None else None
     return capture.projector.project(len(positions), miss_distance=capture.depth_far)

@@ -104,6 +104,9 @@ class RayCapture:
                 face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
         self.keep_hits = False   # keep each batch's hit records in `last_hits` (a relight's state)
         self.last_hits: np.ndarray | None = None
+        # probe_gradients: face normals (F, 3) to read the texel gradient with; its last batch's (B, 3, 9, 3)
+        self.gradient_normals: np.ndarray | None = None
+        self.last_gradients: np.ndarray | None = None
         self.texels_reshaded = 0   # texels shaded from kept hit records, no ray traced
         # the rasteriser's near plane: nothing closer than this is seen
         self.near = 1e-6 * self.depth_far

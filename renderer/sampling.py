@@ -44,7 +44,10 @@ BIAS_REACH = 0.5             # PROBE_BIAS_REACH: the biases move the point at mo
 OFFSET_EPS_CELLS = 0.05      # PROBE_OFFSET_EPS_CELLS: distance floor of the relocation factor (x smallest cell)
 OFFSET_FACTOR_MAX = 4.0      # PROBE_OFFSET_FACTOR_MAX: the relocation factor's ratio lies in [1/this, this]
 TIE_FRACTION = 1e-5          # PROBE_TIE_FRACTION: box distances this close tie (the first candidate wins)
-HEADER_VEC4S = 8             # vec4s per ProbeVolume in the GLSL struct
+# probes.npz v{i}_sh_gradient: each probe's extrapolated irradiance is kept within [E0 / this, E0 x this]
+# of its own E0 = max(0, Y(n).W SH) (bench/sh_gradients.py: unclamped, 12x9x12 and 4x3x4 regress)
+GRADIENT_CLAMP = 1.25
+HEADER_VEC4S = 9             # vec4s per ProbeVolume in the GLSL struct
 _CHUNK = 1 << 18             # points per compute dispatch
 
 
@@ -86,6 +89,8 @@ class VolumeData:
     blend_distance: float = 0.0
     quaternion: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
     sh_window: np.ndarray | None = None   # (N,) deringing lambda per probe (None or 0: none)
+    # (N, 3, 9, 3) dSH/dx [probe, axis, coeff, rgb] (probes.npz v{i}_sh_gradient), or None: no extrapolation
+    sh_gradient: np.ndarray | None = None
 
     @property
     def probe_count(self) -> int:
@@ -149,6 +154,7 @@ def load_bake(bake_dir: Path | str) -> BakeData:
             depth=None if depth is None else np.asarray(depth, np.float64),
             depth_sh=None if depth_sh is None else np.asarray(depth_sh, np.float64),
             sh_window=None if get("sh_window") is None else np.asarray(get("sh_window"), np.float64),
+            sh_gradient=None if get("sh_gradient") is None else np.asarray(get("sh_gradient"), np.float64),
             priority=float(get("priority", 0.0)), blend_distance=float(get("blend_distance", 0.0)),
             quaternion=quat))
     depth_mode = str(manifest.get("settings", {}).get("depth", "octahedral"))
@@ -303,12 +309,13 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
         tri = np.prod(np.where(off == 1, alpha, 1.0 - alpha), axis=1)
         probe = idx[:, 0] + res[0] * (idx[:, 1] + res[1] * idx[:, 2])
         coeffs = vol.sh[probe]
-        if vol.sh_window is not None:
-            coeffs = coeffs * laplacian_window(vol.sh_window[probe])[:, :, None]
-        e = np.einsum("nk,nkc->nc", y_n, coeffs)
+        win = laplacian_window(vol.sh_window[probe])[:, :, None] if vol.sh_window is not None else None
+        e = np.einsum("nk,nkc->nc", y_n, coeffs if win is None else coeffs * win)
         captured = vol.state[probe] <= 1
 
         x = vol.positions[probe]
+        if vol.sh_gradient is not None:
+            e = gradient_irradiance(e, y_n, vol.sh_gradient[probe], (pos - x) * tri[:, None], win)
         dir_to_probe, d_capture = _normalize(x - pos, n)
         # relocation factor: a probe captured nearer the point than its lattice point counts more
         grid = vol.center + (idx * vol.cell_size - vol.half_extents) @ vol.rotation.T
@@ -347,6 +354,20 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     if with_confidence:
         return out, wsum, confidence
     return out, wsum
+
+
+def gradient_irradiance(e0: np.ndarray, y_n: np.ndarray, grad: np.ndarray, d: np.ndarray,
+                        window: np.ndarray | None) -> np.ndarray:
+    """A probe's irradiance extrapolated by its SH gradient (renderer/sh_gradient.py): e0 (M, 3)
+    its own Y(n).W SH, y_n (M, 9) Lambert-scaled basis, grad (M, 3, 9, 3), d (M, 3) the offset
+    x - p already damped by the trilinear weight, window (M, 9, 1) or None -> (M, 3)
+    clamp(max(0, e0 + Y(n).W (G.d)), E0 / c, E0 c), E0 = max(0, e0), c = GRADIENT_CLAMP."""
+    delta = np.einsum("mj,mjkc->mkc", d, grad)
+    if window is not None:
+        delta = delta * window
+    base = np.maximum(e0, 0.0)
+    e = np.maximum(e0 + np.einsum("mk,mkc->mc", y_n, delta), 0.0)
+    return np.clip(e, base / GRADIENT_CLAMP, base * GRADIENT_CLAMP)
 
 
 def volume_outside(vol: VolumeData, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -510,6 +531,7 @@ def volume_headers(bake: BakeData, depth: str | None = None, params: SamplingPar
         ints[h + 5] = [*vol.resolution, first]
         ints[h + 6] = [side, mode, vol.captured_count, first_texel]
         out[h + 7] = [*vol.cell_size, k["chebyshev_min"]]
+        out[h + 8] = [1.0 if vol.sh_gradient is not None else 0.0, GRADIENT_CLAMP, 0.0, 0.0]
         first += vol.probe_count
         if vol.depth is not None:
             first_texel += vol.probe_count * side * side
@@ -523,10 +545,11 @@ class ProbeVolumesGpu:
     float64 before the float32 cast, and the shader must be given points in the same frame
     (`run_sampling_shader` subtracts it): 1e5 m from the world origin float32 world coordinates
     are 8 mm apart, relative to a nearby origin they keep ~6e-8 of the distance to it.
-    `bind()` binds them to the GLSL's default bindings (10..14) or to the given ones;
+    `bind()` binds them to the GLSL's default bindings (10..16) or to the given ones;
     `release()` frees them (the GpuContext frees them anyway when it ends)."""
 
-    BINDINGS = {"volumes": 10, "positions": 11, "sh": 12, "depth": 13, "depth_sh": 14, "environment": 15}
+    BINDINGS = {"volumes": 10, "positions": 11, "sh": 12, "depth": 13, "depth_sh": 14, "environment": 15,
+                "gradient": 16}
 
     def __init__(self, gpu, bake: BakeData, depth: str | None = None, params: SamplingParams | None = None,
                  origin: np.ndarray | None = None) -> None:
@@ -539,6 +562,9 @@ class ProbeVolumesGpu:
         pos = np.zeros((max(sum(v.probe_count for v in vols), 1), 4), np.float32)
         sh = np.zeros((len(pos), 9, 4), np.float32)
         depth_sh = np.zeros((len(pos), 9, 2), np.float32)
+        # (probe, coeff, axis, rgb + pad): only when a volume carries gradients (its header says so)
+        with_gradient = any(v.sh_gradient is not None for v in vols)
+        gradient = np.zeros((len(pos) if with_gradient else 1, 9, 3, 4), np.float32)
         maps = []
         row = 0
         for v in vols:
@@ -550,6 +576,8 @@ class ProbeVolumesGpu:
                 sh[row:row + n, 0, 3] = v.sh_window
             if v.depth_sh is not None:
                 depth_sh[row:row + n] = v.depth_sh
+            if v.sh_gradient is not None:
+                gradient[row:row + n, :, :, :3] = np.asarray(v.sh_gradient).transpose(0, 2, 1, 3)
             if v.depth is not None:
                 maps.append(np.asarray(v.depth, np.float32).reshape(-1, 2))
             row += n
@@ -561,6 +589,7 @@ class ProbeVolumesGpu:
             "depth": gpu.buffer(np.ascontiguousarray(depth_maps)),
             "depth_sh": gpu.buffer(np.ascontiguousarray(depth_sh)),
             "environment": gpu.buffer(np.ascontiguousarray(environment_sh_rows(bake.environment_sh))),
+            "gradient": gpu.buffer(np.ascontiguousarray(gradient)),
         }
 
     def bind(self, bindings: dict[str, int] | None = None) -> None:

@@ -84,6 +84,7 @@ class BakeSettings(BaseModel):
     capture_empty_probes: Bool = Field(False, description="capture probes with no geometry within reach")
     depth: Literal["octahedral", "sh"] = Field("octahedral", description="octahedral moments, or the seed's SH depth (comparison)")  # noqa: E501
     depth_resolution: Int = Field(16, ge=4, le=64, description="octahedral interior texels per side (+1 border each side)")  # noqa: E501
+    probe_gradients: Bool = Field(True, description="store each probe's translational SH gradient (probes.npz v{i}_sh_gradient) so sampling extrapolates it towards the receiver (renderer/sh_gradient.py)")  # noqa: E501
     sh_windowing: Literal["adaptive", "none"] = Field("adaptive", description="per-probe Laplacian window so irradiance >= 0, or none")  # noqa: E501
     auto_probes_per_axis: Int = Field(8, ge=2, le=64, description="probes per axis of 'auto' volumes")
     batch_probes: Int = Field(128, ge=1, le=1024, description="probes captured per instanced draw")
@@ -181,8 +182,9 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # coarse lattice's darkening no longer cancelled against that stretch (two_rooms 0.36% -> 0.56%);
     # 28: 0.44%, cornell_room 0.90% -> 0.82%, bevy_pccm_room 2.22% -> 1.92% (32: 0.30 / 0.80 / 1.71%);
     # its shadow_ray_budget 0.5 M -> 0.68 M with it ((28/24)^2: its cost per emitter)
+    # probe_gradients off in draft: its probes' error is their own SH's, not the sampling's
     "draft": dict(cube_resolution=16, cache_density=28.0, gather_rays=32, emitter_shadow_samples=8,
-                  probe_emitter_samples=16, shadow_ray_budget=680_000, bounce_tolerance=1e-3,
+                  probe_gradients=False, probe_emitter_samples=16, shadow_ray_budget=680_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
                   sky_cache_strata=64, sky_edge_rays=9, sky_guide_rays=16, capture_edge_samples=2),
     "default": {},

@@ -114,7 +114,8 @@ def test_64_volumes_give_the_image_of_one(gpu, tmp_path):
 
 # ---- the lighting pass is the sampler -------------------------------------------------------------
 
-def test_lighting_pass_equals_the_numpy_sampler(gpu, tmp_path):
+@pytest.mark.parametrize("gradients", [False, True])   # probes.npz v{i}_sh_gradient: binding 16 read too
+def test_lighting_pass_equals_the_numpy_sampler(gpu, tmp_path, gradients):
     scene = scenes.cornell_room(point_light=False)
     out = _bake(scene, [{"min": [-0.9, 0.1, -0.9], "max": [0.1, 1.9, 0.9], "resolution": [3, 4, 4]},
                         {"min": [-0.2, 0.1, -0.9], "max": [0.9, 1.2, 0.9], "resolution": [3, 3, 3],
@@ -122,10 +123,11 @@ def test_lighting_pass_equals_the_numpy_sampler(gpu, tmp_path):
                         {"min": [-0.5, 0.8, -0.5], "max": [0.5, 1.9, 0.5], "resolution": [2, 2, 2],
                          "blend_distance": 0.2},
                         {"min": [0.3, 1.0, -0.9], "max": [0.9, 1.9, 0.0], "resolution": [2, 2, 2],
-                         "priority": 2}], tmp_path / "b")
+                         "priority": 2}], tmp_path / "b", probe_gradients=gradients)
     camera = {"eye": [0.0, 1.0, 0.95], "target": [0.0, 0.9, -1.0], "fov_y": 80}
     frame = _frame(gpu, out, camera, size=(48, 48))
     bake = load_bake(out)
+    assert all((v.sh_gradient is not None) == gradients for v in bake.volumes)
     albedo_px = _albedo_image(scene, frame)
     lit = frame.mask & (albedo_px.min(axis=-1) > 0.05) & (_emission_image(scene, frame) == 0)
     assert lit.mean() > 0.8

@@ -175,7 +175,7 @@ class PreviewRenderer:
     def _upload_volumes(self) -> None:
         # every pass works relative to self.origin (the scene's centre): float32 world positions are
         # 8 mm apart 1e5 m from the world origin
-        self.probe_volumes = ProbeVolumesGpu(self.gpu, self.bake, origin=self.origin)   # bindings 10..14
+        self.probe_volumes = ProbeVolumesGpu(self.gpu, self.bake, origin=self.origin)   # bindings 10..16
         self.grid = build_volume_grid(self.volumes)
         self.grid_buffer = self._buffer(self.grid.cells.reshape(-1))
         self.probe_count = sum(v.probe_count for v in self.volumes)

@@ -5,7 +5,7 @@
 // uploads a bake into the buffers below and binds them.
 //
 // Includes include/octahedral.glsl: do not include that file a second time.
-// Bindings default to 10..14; define PROBE_*_BINDING before the #include to move them.
+// Bindings default to 10..16; define PROBE_*_BINDING before the #include to move them.
 // "World" below means the uploader's frame: world minus ProbeVolumesGpu's `origin` (zero for the
 // preview; `probebake sample` uses the volumes' mean centre so that float32 positions keep their
 // precision far from the world origin). Points passed in must be in the same frame. Every bias
@@ -49,6 +49,13 @@
 //   Estimate    Ê = sum W_i E_i / W with W = sum W_i and E_i = sum_lm A_l g_l,i L_lm,i Y_lm(n)
 //               (A = pi, 2pi/3, pi/4: the probe's radiance SH convolved to irradiance on use;
 //               g_l,i = 1 / (1 + lambda_i l^2 (l+1)^2) its deringing window, stored per probe).
+//   Gradients   a volume whose header says so (gradient_info.x = 1: probes.npz v{i}_sh_gradient,
+//               renderer/sh_gradient.py) extrapolates each E_i towards the point with the probe's
+//               translational SH gradient G_i (dL_lm/dx, binding PROBE_GRADIENT_BINDING, 16):
+//               E_i' = clamp(max(0, E_i + sum_lm A_l g_l,i (G_i,lm . d_i) Y_lm(n)), E0 / c, E0 c),
+//               d_i = (p - x_i) t_i with t_i the plain trilinear weight (before the relocation
+//               factor: a hermite-like damping, 0 at the far corner), E0 = max(0, E_i),
+//               c = gradient_info.y (1.25); bench/sh_gradients.py: Cornell 8x6x8 5.55% -> 4.38%.
 //   Confidence  c = crush(max(c_cell, c_front)), each in [0, 1], over captured probes (0 if none):
 //               c_cell = clamp(W / (PROBE_CELL_CONFIDENCE_FRACTION * W0)), W0 = sum crush(backface_i) t_i
 //                 (the share of the cell's DDGI weight that visibility lets through);
@@ -123,6 +130,9 @@
 #ifndef PROBE_ENVIRONMENT_BINDING
 #define PROBE_ENVIRONMENT_BINDING 15
 #endif
+#ifndef PROBE_GRADIENT_BINDING
+#define PROBE_GRADIENT_BINDING 16
+#endif
 
 const float PROBE_WEIGHT_EPS = 1e-9;
 const float PROBE_CRUSH_THRESHOLD = 0.2;
@@ -153,6 +163,7 @@ struct ProbeVolume {
                              // (0: the bake skipped the volume, it takes no part),
                              // w index of the volume's first texel in probe_depth
     vec4 cell_params;        // xyz cell size (local), w chebyshev_min
+    vec4 gradient_info;      // x 1: the probes carry SH gradients (else 0), y their clamp ratio, zw unused
 };
 
 layout(std430, binding = PROBE_VOLUMES_BINDING) readonly buffer ProbeVolumes {
@@ -170,6 +181,8 @@ layout(std430, binding = PROBE_DEPTH_BINDING) readonly buffer ProbeDepth { vec2 
 layout(std430, binding = PROBE_DEPTH_SH_BINDING) readonly buffer ProbeDepthSH { vec2 probe_depth_sh[]; };
 // 9 x vec4: rgb radiance SH of the sky (probes.npz environment_sh, deringed; zeros: no sky)
 layout(std430, binding = PROBE_ENVIRONMENT_BINDING) readonly buffer ProbeEnvironment { vec4 probe_environment_sh[9]; };
+// (probe * 9 + coefficient) * 3 + axis: rgb dL/dx_axis (world axes); read only for volumes with gradient_info.x = 1
+layout(std430, binding = PROBE_GRADIENT_BINDING) readonly buffer ProbeGradient { vec4 probe_sh_gradient[]; };
 
 int probe_volume_count() { return probe_volume_info.x; }
 
@@ -202,6 +215,26 @@ vec3 probe_irradiance(int probe, float y_n[9]) {
 }
 
 // irradiance of the unoccluded sky for a unit normal (receivers outside every volume's reach)
+// the probe's irradiance e0 (probe_irradiance) extrapolated by its SH gradient over d (already damped)
+vec3 probe_irradiance_extrapolated(int probe, float y_n[9], vec3 e0, vec3 d, float ratio) {
+    const float A0 = 3.141592653589793;
+    const float A1 = 2.0943951023931953;
+    const float A2 = 0.7853981633974483;
+    float lambda = probe_sh[probe * 9].w;
+    float a1 = A1 / (1.0 + 4.0 * lambda);
+    float a2 = A2 / (1.0 + 36.0 * lambda);
+    vec3 de = vec3(0.0);
+    for (int k = 0; k < 9; ++k) {
+        int row = (probe * 9 + k) * 3;
+        vec3 c = d.x * probe_sh_gradient[row].rgb + d.y * probe_sh_gradient[row + 1].rgb
+                 + d.z * probe_sh_gradient[row + 2].rgb;
+        float a = k == 0 ? A0 : (k < 4 ? a1 : a2);
+        de += a * y_n[k] * c;
+    }
+    vec3 base = max(e0, vec3(0.0));
+    return clamp(max(e0 + de, vec3(0.0)), base / ratio, base * ratio);
+}
+
 vec3 probe_environment_irradiance(vec3 normal) {
     float y[9];
     probe_sh_basis(normal, y);
@@ -304,6 +337,7 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
         vec4 ps = probe_position_state[probe];
         if (ps.w > 1.5) continue;                    // inactive (2) or invalid (3)
 
+        float tri_plain = tri;                        // the gradient's damping: before the relocation factor
         vec3 to_probe = ps.xyz - world_pos;
         float len = length(to_probe);
         // relocation factor: a probe captured nearer the point than its lattice point counts more
@@ -332,7 +366,11 @@ vec3 sample_volume_irradiance(int volume, vec3 world_pos, vec3 normal, vec3 view
             w *= max(visible, v.cell_params.w);
         }
         w = probe_crush(w) * tri;
-        sum += w * probe_irradiance(probe, y_n);
+        vec3 e_i = probe_irradiance(probe, y_n);
+        if (v.gradient_info.x > 0.5) {
+            e_i = probe_irradiance_extrapolated(probe, y_n, e_i, (world_pos - ps.xyz) * tri_plain, v.gradient_info.y);
+        }
+        sum += w * e_i;
         wsum += w;
         float front = max(dot(dir_to_probe, normal), 0.0);
         float say = sqrt(sqrt(tri));
