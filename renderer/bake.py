@@ -537,18 +537,12 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 if kept_hits is None and vol_hits is not None:
                     assert capture.last_hits is not None   # keep_hits was set
                     vol_hits[start:start + len(batch)] = capture.last_hits.reshape(len(batch), texels, 4)
-                b_grad = None if grad is None else capture.last_gradients
-                if reuse_sh is not None:
-                    e_sh[batch] = reuse_sh[batch]
-                    if b_grad is not None:   # the kept emitter SH hold no gradient: its shadow rays again
-                        b_grad = b_grad + emitter_sh_gradient(local, emitters, caster, s.probe_emitter_samples,
-                                                              s.seed, eps)
-                else:
-                    e_sh[batch] = probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps,
-                                                   gradient=b_grad)
-                if grad is not None:
-                    assert b_grad is not None   # light_refine_project set last_gradients
-                    grad[batch] = b_grad
+                if grad is not None:   # the capture's texels (light_refine_project) and the analytic emitters
+                    assert capture.last_gradients is not None
+                    grad[batch] = capture.last_gradients + emitter_sh_gradient(
+                        local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                e_sh[batch] = reuse_sh[batch] if reuse_sh is not None else \
+                    probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
                 b_sh += e_sh[batch]
                 if s.include_punctual_direct:
                     b_sh += probe_punctual_sh(local, scene.lights, origin, caster, eps)

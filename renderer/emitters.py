@@ -15,17 +15,15 @@ import numpy as np
 from .cancel import checkpoint
 from .raycast import RayCaster
 from .sh import sh_basis, triangle_sh
-from .sh_gradient import triangle_sh_gradient
 from .transport import EmitterSet, emitter_visibility, punctual_irradiance
 
 PAIR_CHUNK_RAYS = 1 << 19   # (probe, emitter) pairs x shadow samples traced at once
+GRADIENT_STEP = 1e-3        # m: emitter_sh_gradient's central-difference step
 
 
 def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCaster, samples: int,
-                     seed: int, eps: float, gradient: np.ndarray | None = None) -> np.ndarray:
-    """positions : (P, 3) local frame -> (P, 9, 3) radiance SH of the analytic emitters; with
-    `gradient` (P, 3, 9, 3) their SH gradient d/dx (renderer/sh_gradient.py: the visible fraction
-    held fixed) is added into it from the same shadow rays."""
+                     seed: int, eps: float) -> np.ndarray:
+    """positions : (P, 3) local frame -> (P, 9, 3) radiance SH of the analytic emitters."""
     out = np.zeros((len(positions), 9, 3))
     for j in range(emitters.count):
         tri = emitters.triangles[j]
@@ -43,18 +41,24 @@ def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCas
             rows, vis = rows[lit], vis[lit]
             coeffs = triangle_sh(tri[None] - positions[rows, None, :])          # (n, 9)
             out[rows] += (coeffs * vis[:, None])[:, :, None] * emitters.radiance[j][None, None, :]
-            if gradient is not None:
-                g = triangle_sh_gradient(tri[None] - positions[rows, None, :])      # (n, 3, 9)
-                gradient[rows] += (g * vis[:, None, None])[..., None] * emitters.radiance[j][None, None, None, :]
     return out
 
 
 def emitter_sh_gradient(positions: np.ndarray, emitters: EmitterSet, caster: RayCaster, samples: int,
-                        seed: int, eps: float) -> np.ndarray:
-    """positions (P, 3) local frame -> (P, 3, 9, 3) the analytic emitters' SH gradient alone (a
-    relight that reuses the emitters' SH): probe_emitter_sh's shadow rays again."""
+                        seed: int, eps: float, step: float | None = None) -> np.ndarray:
+    """positions (P, 3) local frame -> (P, 3, 9, 3) d/dx of probe_emitter_sh by central differences
+    at +-step with the same seed (the same shadow-ray pattern: a penumbra's gradient is kept);
+    6 calls of probe_emitter_sh (renderer/sh_gradient.py; bench/sh_gradients.py measured it against
+    holding the visible fraction fixed: Cornell 8x6x8 receivers 4.4% against 4.6%)."""
     out = np.zeros((len(positions), 3, 9, 3))
-    probe_emitter_sh(positions, emitters, caster, samples, seed, eps, gradient=out)
+    if not emitters.count or not len(positions):
+        return out
+    step = GRADIENT_STEP if step is None else step
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = step
+        out[:, axis] = (probe_emitter_sh(positions + e, emitters, caster, samples, seed, eps)
+                        - probe_emitter_sh(positions - e, emitters, caster, samples, seed, eps)) / (2 * step)
     return out
 
 

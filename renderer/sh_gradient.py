@@ -8,9 +8,8 @@ and ratio-clamped, renderer/sampling.py and shaders/include/probe_sampling.glsl)
   n facing the probe (cos = -n.w), the seen surfaces held fixed:
   d c_k / dp = sum L dOmega [2 Y_k w - (I - w w^T) grad Y_k + Y_k (I - w w^T) n / cos] / r;
   texels that see nothing (sky) add nothing;
-- the analytic emitters (renderer/emitters.py): central differences of the exact triangle SH at
-  +-1 mm with the shadow rays' visible fraction held fixed (a penumbra's own gradient is left out;
-  renderer/emitters.py probe_emitter_sh(gradient=...), emitter_sh_gradient).
+- the analytic emitters (renderer/emitters.py emitter_sh_gradient): central differences of their
+  SH (exact triangle SH times shadow rays) at +-1 mm with the same seed.
 
 Sky (`probe_sky_sh`) and punctual lights' direct SH (`include_punctual_direct`) get no gradient.
 Measured in bench/sh_gradients.py (the same formula, read from the atlas there through a hook).
@@ -24,10 +23,9 @@ import numpy as np
 
 from .cancel import checkpoint
 from .sampling import GRADIENT_CLAMP
-from .sh import cube_directions, sh_basis, texel_solid_angles, triangle_sh
+from .sh import cube_directions, sh_basis, texel_solid_angles
 
 COS_MIN = 1e-3          # the 1/cos term's floor at grazing texels (a silhouette's side; a plane's sum stays exact)
-EMITTER_STEP = 1e-3     # m: the emitters' central-difference step
 GRADIENT_PARTS = ("capture texels (Annen 2004)", "analytic emitters")
 PROBE_CHUNK = 16        # probes per matrix product (bounded memory: chunk x 27 x 6 R^2 float64)
 
@@ -102,14 +100,3 @@ def atlas_gradients(atlas, count: int, face_normals: np.ndarray) -> np.ndarray:
     color = atlas.read_cubes(count).reshape(count, -1, 4)
     code = np.rint(atlas.read_cubes(count, atlas.aux).reshape(count, -1, 4)[..., 3]).astype(np.int64)
     return texel_gradients(color, code, face_normals)
-
-
-def triangle_sh_gradient(tri: np.ndarray, step: float = EMITTER_STEP) -> np.ndarray:
-    """tri (M, 3, 3) triangles relative to the eye -> (M, 3, 9) d(triangle_sh)/d(eye) by central
-    differences (moving the eye by +e is moving the triangle by -e)."""
-    out = np.zeros((len(tri), 3, 9))
-    for j in range(3):
-        e = np.zeros(3)
-        e[j] = step
-        out[:, j] = (triangle_sh(tri - e) - triangle_sh(tri + e)) / (2 * step)
-    return out

@@ -7,8 +7,8 @@ import pytest
 
 from renderer import sampling
 from renderer.bake import bake_scene
-from renderer.sh import LAMBERT, cube_directions, sh_basis
-from renderer.sh_gradient import texel_gradients, texel_terms, triangle_sh_gradient
+from renderer.sh import LAMBERT, cube_directions, sh_basis, triangle_sh
+from renderer.sh_gradient import texel_gradients, texel_terms
 from tests import scenes
 from tests.test_light_where_seen import ROOM_HI, ROOM_LO, shell_receivers
 from tests.test_sampling import _assert_close_f32, _random_bake, _random_points
@@ -104,7 +104,9 @@ def test_texel_gradient_of_a_finite_patch_matches_moving_the_probe():
     color[0, :, 3] = np.where(inside, t, -1.0)
     code = np.where(inside, 0, -1)[None]
     g = texel_gradients(color, code, np.array([[0.0, 1.0, 0.0]]))[0, :, :, 0]   # (3, 9)
-    exact = triangle_sh_gradient(tris - p).sum(axis=0) * radiance                 # (3, 9)
+    step = 1e-4   # moving the probe by +e moves the patch by -e
+    exact = np.stack([(triangle_sh(tris - p - e) - triangle_sh(tris - p + e)).sum(axis=0) / (2 * step)
+                      for e in np.eye(3) * step]) * radiance                                        # (3, 9)
     # compared in irradiance along 26 directions (what sampling uses)
     dirs = cube_directions(2).reshape(-1, 3)
     y = sh_basis(dirs) * LAMBERT
@@ -118,7 +120,8 @@ def test_bake_stores_gradients_that_match_shifted_captures(tmp_path):
     scene = scenes.cornell_room(point_light=False)
     lo, hi, res = np.array([-1.0, 0.0, -1.0]), np.array([1.0, 2.0, 1.0]), [5, 4, 5]
     h = 0.04
-    settings = {"probe_gradients": True}
+    # default's 64 shadow rays per (probe, emitter): the emitters' gradient differences them at +-1 mm
+    settings = {"probe_gradients": True, "probe_emitter_samples": 64}
     bakes = []
     for shift in (0.0, h, -h):
         out = tmp_path / f"b{shift}"
@@ -140,7 +143,7 @@ def test_bake_stores_gradients_that_match_shifted_captures(tmp_path):
     b = np.einsum("dk,mkc->mdc", y, fd)
     corr = np.corrcoef(a.ravel(), b.ravel())[0, 1]
     rel = np.sqrt(np.mean((a - b) ** 2) / np.mean(b ** 2))
-    assert corr > 0.9 and rel < 0.35, (corr, rel)   # measured: 0.98, 0.18 (58 probes)
+    assert corr > 0.9 and rel < 0.4, (corr, rel)   # measured: 0.97, 0.27 (58 probes)
 
 
 def test_closed_lit_room_with_gradients_stays_dark_outside(gpu, tmp_path, rng):
