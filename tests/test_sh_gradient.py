@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -191,3 +193,27 @@ def test_relight_carries_the_gradients_of_a_full_bake(tmp_path, method, change):
     g = {k: np.load(tmp_path / k / "probes.npz")["v0_sh_gradient"].astype(np.float64) for k in ("a", "full", "relit")}
     assert np.linalg.norm(g["full"] - g["a"]) > 0.05 * np.linalg.norm(g["full"])
     assert np.linalg.norm(g["relit"] - g["full"]) <= 1e-3 * np.linalg.norm(g["full"])
+
+
+def test_exports_of_a_bake_with_gradients(tmp_path):
+    """The engine exports ignore the gradients (three.js, Bevy: the SH alone, the same files as
+    without); the glTF document carries every probes.bin accessor, the gradient's too."""
+    from renderer.exports import EXPORT_FORMATS, export_bake
+    vol = [{"min": [-0.8, 0.2, -0.8], "max": [0.8, 1.8, 0.8], "resolution": [3, 3, 3]}]
+    for pg in (False, True):
+        bake_scene(scenes.cornell_room(), vol, tmp_path / f"b{pg}", preset="draft", settings={"probe_gradients": pg})
+    for fmt in EXPORT_FORMATS:
+        for pg in (False, True):
+            export_bake(tmp_path / f"b{pg}", fmt, tmp_path / f"{fmt}{pg}")
+        files = sorted(p.name for p in (tmp_path / f"{fmt}True").iterdir())
+        assert files == sorted(p.name for p in (tmp_path / f"{fmt}False").iterdir())
+        if fmt != "gltf":   # the textures are the SH's alone
+            for name in files:
+                if not name.endswith(".json"):
+                    assert (tmp_path / f"{fmt}True" / name).read_bytes() == \
+                        (tmp_path / f"{fmt}False" / name).read_bytes(), (fmt, name)
+    doc = json.loads((tmp_path / "gltfTrue" / "probes.gltf").read_text())
+    names = [a["name"] for a in doc["accessors"]]
+    assert "v0_sh_gradient" in names
+    acc = doc["accessors"][names.index("v0_sh_gradient")]
+    assert acc["type"] == "VEC3" and acc["count"] == 27 * 27
