@@ -64,13 +64,14 @@ def texel_gradients(color: np.ndarray, code: np.ndarray, face_normals: np.ndarra
     resolution = int(round(np.sqrt(t_count / 6)))
     if 6 * resolution * resolution != t_count or color.shape != (b_count, t_count, 4):
         raise ValueError(f"texel arrays {color.shape}, {code.shape} are not (B, 6 R^2, 4), (B, 6 R^2)")
-    w, y, direction_part = texel_terms(resolution)
+    # float32 products (the stored gradient is float32; sums over 6 R^2 texels keep ~1e-5 relative)
+    w, y, direction_part = (a.astype(np.float32) for a in texel_terms(resolution))
     out = np.zeros((b_count, 3, 9, 3))
-    fn_all = np.asarray(face_normals, np.float64)
+    fn_all = np.asarray(face_normals, np.float32)
     for start in range(0, b_count, PROBE_CHUNK):
         checkpoint()
         sl = slice(start, start + PROBE_CHUNK)
-        c = color[sl].astype(np.float64)
+        c = np.asarray(color[sl], np.float32)
         k = code[sl]
         radiance, r = c[..., :3], c[..., 3]
         hit = (r > 0) & (k != -1) & np.isfinite(r)
@@ -78,12 +79,12 @@ def texel_gradients(color: np.ndarray, code: np.ndarray, face_normals: np.ndarra
             continue
         fn = fn_all[np.clip(np.where(k >= 0, k, -2 - k), 0, len(fn_all) - 1)]
         side = np.einsum("btj,tj->bt", fn, w)
-        n = -np.where(side > 0, 1.0, -1.0)[..., None] * fn
-        n_dot_w = np.einsum("btj,tj->bt", n, w)
-        cos = np.maximum(-n_dot_w, COS_MIN)
+        n_dot_w = -np.abs(side)                                                  # n = -sign(side) fn faces the probe
+        n = fn * np.where(side > 0, np.float32(-1.0), np.float32(1.0))[..., None]
+        cos = np.maximum(-n_dot_w, np.float32(COS_MIN))
         tangent = n - w[None] * n_dot_w[..., None]                               # (b, T, 3)
-        scale = np.where(hit, 1.0 / np.where(hit, r, 1.0), 0.0)                  # (b, T)
-        lr = np.where(hit[..., None], radiance, 0.0) * scale[..., None]          # (b, T, 3) L / r
+        scale = np.where(hit, np.float32(1.0) / np.where(hit, r, np.float32(1.0)), np.float32(0.0))  # (b, T)
+        lr = np.where(hit[..., None], radiance, np.float32(0.0)) * scale[..., None]   # (b, T, 3) L / r
         nb = len(k)
         first = (lr.transpose(0, 2, 1).reshape(nb * 3, -1) @ direction_part).reshape(nb, 3, 3, 9)  # b c j k
         weighted = (lr / cos[..., None])[:, :, :, None] * tangent[:, :, None, :]  # (b, T, c, j)
