@@ -411,10 +411,14 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                            "tail_added": False, "converged": True,
                            "skipped": "no light: no emissive material, punctual light or environment"}
         state_file = None
-        if s.keep_transport_state:   # relight's state, written now: the gather matrix (the transport's
-            #   largest allocation) is freed before the capture; the probes' emitter SH are added at the end
-            state_file = begin_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key,
-                                                                        e_emit, emit_stats))
+        new_state = state_from_bake(key, plans, cache, transfer, miss, e_key, e_emit, emit_stats) \
+            if s.keep_transport_state else None
+        if new_state is not None and reuse is None:   # relight's state, written now: the gather matrix (the
+            #   transport's largest allocation) is freed before the capture; the probes' emitter SH are added
+            #   at the end. A relight's (its matrix is the earlier bake's, held anyway) is written at the end,
+            #   its geometry linked from the earlier bake's when the capture reused that bake's hits
+            state_file = begin_transport_state(out_dir, new_state)
+            new_state = None
         transfer = None
         if lit and not convergence.get("converged", True):
             warnings.append({
@@ -557,6 +561,10 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
 
     stages.begin("write", 0.95)
+    # a relight whose capture reshaded the earlier bake's hits: its geometry file is that bake's, linked
+    geometry_source = reuse.geometry_file() if new_state is not None and reuse is not None \
+        and kept_hits is not None else None
+    linked = geometry_source is not None
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),
                                      # deringed, so that a sharp sky's irradiance stays >= 0 in sampling
                                      "environment_sh": dering_irradiance(env.sh()[None])[0][0].astype(np.float32)}
@@ -620,7 +628,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                         "probe_strata": s.sky_probe_strata if sky else 0,
                         "cache_strata": s.sky_cache_strata if sky else 0},
         "relight": {"reused_geometry": reuse is not None, "geometry_key": key, "reused_emitter_light": same_emitters,
-                    "state_written": bool(s.keep_transport_state)},
+                    "state_written": bool(s.keep_transport_state),
+                    "geometry_linked": linked},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
         "warnings": warnings,
     })
@@ -639,9 +648,12 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     checkpoint()
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
+    if new_state is not None:   # a relight: its geometry is the earlier bake's, hits included when reused
+        state_file = begin_transport_state(out_dir, new_state, geometry_from=geometry_source)
     if state_file is not None:
         finish_transport_state(state_file, probe_emitter, capture_method, capture_hits,
-                               s.capture_edge_samples if edge_hits is not None else 0, edge_hits)
+                               s.capture_edge_samples if edge_hits is not None else 0, edge_hits,
+                               geometry_linked=linked)
     checkpoint()
     save_preview_scene(out_dir, scene)
     checkpoint()

@@ -18,6 +18,7 @@ projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the referen
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -109,6 +110,18 @@ def sub_texels(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray]:
     return d.reshape(6, resolution, resolution, sub * sub, 3), w.reshape(6, resolution, resolution, sub * sub)
 
 
+@lru_cache(maxsize=4)
+def texel_tables(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`cube_neighbours` (6 R^2, 4) and `sub_texels` flattened: directions (6 R^2, n^2, 3), weights
+    (6 R^2, n^2); made once per (R, n) in a process (a worker's bakes, a bench's bake and relight
+    share them), read-only."""
+    d, w = sub_texels(resolution, sub)
+    out = (cube_neighbours(resolution), d.reshape(-1, sub * sub, 3), w.reshape(-1, sub * sub))
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
 def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
                  neighbours: np.ndarray | None = None) -> np.ndarray:
     """The reference: coarse (B, 6, R, R, 4) atlas, fine (B, 6, n R, n R, 4) the (n R)-cube of the
@@ -175,11 +188,13 @@ class EdgeRefiner:
         self.near = float(near)
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
-        self.neighbours = cube_neighbours(self.resolution)
-        # (6 R^2, n^2, 3) directions and (6 R^2, n^2) weights of every texel (`sub_texels`), up to
+        # (6 R^2, n^2, 3) directions and (6 R^2, n^2) weights of every texel (`texel_tables`), up to
         # TABLE_MAX_SAMPLES (64 MiB; R = 64 at n = 8): a lookup instead of sub_texel_samples per chunk
-        self.table = sub_texels(self.resolution, self.sub) \
-            if 6 * (self.resolution * self.sub) ** 2 <= TABLE_MAX_SAMPLES else None
+        if 6 * (self.resolution * self.sub) ** 2 <= TABLE_MAX_SAMPLES:
+            self.neighbours, dirs, weights = texel_tables(self.resolution, self.sub)
+            self.table: tuple[np.ndarray, np.ndarray] | None = (dirs, weights)
+        else:
+            self.neighbours, self.table = cube_neighbours(self.resolution), None
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
         self.probes = gpu.buffer(reserve=16)
         self.samples = gpu.buffer(reserve=16)
@@ -271,8 +286,8 @@ class EdgeRefiner:
             k = slice(lo, lo + step)
             if self.table is not None:
                 texel = (f[k] * self.resolution + r[k]) * self.resolution + c[k]
-                sub_dirs = self.table[0].reshape(-1, m, 3)[texel]
-                weights = self.table[1].reshape(-1, m)[texel]
+                sub_dirs = self.table[0][texel]
+                weights = self.table[1][texel]
             else:
                 sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
             dirs = sub_dirs.reshape(-1, 3)

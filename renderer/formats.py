@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -102,6 +103,48 @@ def write_npz(path: Path, arrays: Mapping[str, np.ndarray | list[np.ndarray]], m
                     for start in range(0, len(raw), WRITE_SLICE_BYTES):
                         checkpoint()
                         f.write(raw[start:start + WRITE_SLICE_BYTES])
+
+
+def read_npz(path: Path | str) -> dict[str, np.ndarray]:
+    """All arrays of an npz file (np.load's result as a dict, allow_pickle off): the stored
+    entries (`write_npz`'s) read straight from their offsets, one read each and no zip CRC pass
+    (np.load's zipfile reads each twice over: ~half a relight's state load), deflated ones
+    through np.load. OSError / ValueError on a truncated or malformed file, ValueError on object
+    arrays."""
+    out: dict[str, np.ndarray] = {}
+    deflated = []
+    with open(path, "rb") as f, zipfile.ZipFile(f) as z:
+        for info in z.infolist():
+            if not info.filename.endswith(".npy"):
+                raise ValueError(f"{path}: entry {info.filename!r} is not an array")
+            name = info.filename[:-4]
+            if info.compress_type != zipfile.ZIP_STORED:
+                deflated.append(name)
+                continue
+            f.seek(info.header_offset)
+            local = f.read(30)
+            if len(local) != 30 or local[:4] != b"PK\x03\x04":
+                raise ValueError(f"{path}: bad local header of {info.filename!r}")
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            start = info.header_offset + 30 + name_len + extra_len
+            f.seek(start)
+            version = np.lib.format.read_magic(f)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read_header(f)
+            if dtype.hasobject:
+                raise ValueError(f"{path}: {name} holds Python objects (refused, as np.load without pickles)")
+            count = int(np.prod(shape, dtype=np.int64))
+            if f.tell() - start + count * dtype.itemsize != info.file_size:
+                raise ValueError(f"{path}: {name}'s size does not match its header")
+            data = np.fromfile(f, dtype=dtype, count=count)
+            if len(data) != count:
+                raise ValueError(f"{path}: {name} is truncated")
+            out[name] = data.reshape(shape[::-1]).T if fortran else data.reshape(shape)
+    if deflated:
+        with np.load(path, allow_pickle=False) as zz:
+            out.update({k: zz[k] for k in deflated})
+    return out
 
 
 def write_probe_files(out_dir: Path, arrays: dict[str, np.ndarray], manifest: dict) -> None:

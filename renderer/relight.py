@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import shutil
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, overload
@@ -31,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .capture_aa import EdgeHits
-from .formats import write_npz
+from .formats import read_npz, write_npz
 from .placement import ProbePlan
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
@@ -39,6 +42,10 @@ from .transport import ClusterMembers, SurfaceCache
 
 STATE_FILE = "transport_state.npz"
 STATE_TMP_FILE = "transport_state.tmp.npz"   # written after the bounces, renamed when the bake ends
+# the geometry-only part beside it (cache layout, gather matrix, plans, capture hits: ~all the bytes),
+# which a relight that reused all of it hard-links from the earlier bake instead of writing again
+GEOMETRY_FILE = "transport_geometry.npz"
+GEOMETRY_TMP_FILE = "transport_geometry.tmp.npz"
 STATE_VERSION = 2   # 2: cut planes stored CUT_SNAP behind the surface, ties broken by facing (issue 15)
 # settings that change only light, never geometry-derived state: they may differ in a relight
 LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analytic_emitters_max",
@@ -101,6 +108,14 @@ class TransportState:
     # (capture_aa.EdgeHits: keys into the captured probes' texels, (K, n^2, 4) records) at n = edge_sub
     edge_sub: int = 0
     edge_hits: list | None = None
+    # the folder the state was read from (`load_transport_state`): a relight that reuses all of its
+    # geometry links that folder's `transport_geometry.npz` instead of writing it again
+    source: Path | None = None
+
+    def geometry_file(self) -> Path | None:
+        """The source folder's `transport_geometry.npz`, when it has one (a split state)."""
+        path = self.source / GEOMETRY_FILE if self.source is not None else None
+        return path if path is not None and path.is_file() else None
 
     def apply_plans(self, volumes) -> list[ProbePlan]:
         """ProbePlans for `volumes` (the parsed specs the key was made from)."""
@@ -128,6 +143,7 @@ def state_from_bake(key: str, plans: list[ProbePlan], cache: SurfaceCache, trans
 
 _CACHE_ARRAYS = ("tri_base", "tri_level", "position", "normal", "triangle", "albedo", "emission", "valid",
                  "cut_offset", "cut_plane", "cut_mask")
+_LIGHT_CACHE_ARRAYS = ("emission",)   # in the state file: a relight may change them (refresh_cache_emission)
 _MEMBER_ARRAYS = ("point", "triangle", "area", "position", "normal")
 
 
@@ -153,19 +169,29 @@ def _widen(a: np.ndarray | None) -> np.ndarray | None:
 
 
 def save_transport_state(out_dir: Path | str, state: TransportState) -> Path:
-    """Write `transport_state.npz` into out_dir (no pickled objects)."""
+    """Write `transport_state.npz` and `transport_geometry.npz` into out_dir (no pickled objects)."""
     return finish_transport_state(begin_transport_state(out_dir, state), state.probe_emitter_sh)
 
 
-def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
-    """Write the state, less its probes' emitter SH, to `transport_state.tmp.npz` in out_dir and
-    return that path: the bake writes it right after the bounces, so that the gather matrix can be
-    freed before the capture (the matrix's arrays are written as they are, without a copy)."""
+def _fresh(path: Path) -> Path:
+    """path, unlinked first: a file written in place must never be another folder's hard link."""
+    path.unlink(missing_ok=True)
+    return path
+
+
+def begin_transport_state(out_dir: Path | str, state: TransportState, geometry_from: Path | None = None) -> Path:
+    """Write the state, less its probes' emitter SH, capture and sub-texel hits, to
+    `transport_geometry.tmp.npz` (geometry only: the cache's layout, the gather matrix, the
+    plans) and `transport_state.tmp.npz` (the rest: meta, emission, emitter light) in out_dir and
+    return the second's path: the bake writes them right after the bounces, so that the gather
+    matrix can be freed before the capture (its arrays are written as they are, without a copy).
+    geometry_from: an earlier bake's `transport_geometry.npz` of the same key with its capture
+    hits (a relight that reused them): hard-linked (copied where links fail) instead of written."""
     arrays: dict[str, np.ndarray] = {}
     c = state.cache
     for name in _CACHE_ARRAYS:
         value = getattr(c, name)
-        if value is not None:
+        if value is not None and name not in _LIGHT_CACHE_ARRAYS:
             arrays[f"cache_{name}"] = _narrow(np.asarray(value))
     if c.members is not None:
         for name in _MEMBER_ARRAYS:
@@ -179,30 +205,49 @@ def begin_transport_state(out_dir: Path | str, state: TransportState) -> Path:
         d = c.dilation.tocsr()
         arrays.update(dilation_data=np.asarray(d.data, np.float64), dilation_indices=d.indices.astype(np.int32),
                       dilation_indptr=d.indptr.astype(np.int64))
-    if state.emitter_irradiance is not None:
-        arrays["emitter_irradiance"] = np.asarray(state.emitter_irradiance, np.float64)
     plan_meta = []
     for i, p in enumerate(state.plans):
         for name in ("grid_positions", "positions", "state", "backface_ratio"):
             arrays[f"plan{i}_{name}"] = np.asarray(p[name])
         plan_meta.append({"skipped_reason": p["skipped_reason"], "reasons": p["reasons"]})
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    geo_tmp = _fresh(Path(out_dir) / GEOMETRY_TMP_FILE)
+    if geometry_from is not None:
+        try:
+            os.link(geometry_from, geo_tmp)
+        except OSError:   # another file system, or links refused: a copy (the kernel's, no zip pass)
+            shutil.copyfile(geometry_from, geo_tmp)
+    else:
+        arrays["meta_json"] = _meta_bytes({"version": STATE_VERSION, "key": state.key})
+        write_npz(geo_tmp, arrays)
+    light: dict[str, np.ndarray] = {f"cache_{name}": np.asarray(getattr(c, name)) for name in _LIGHT_CACHE_ARRAYS
+                                    if getattr(c, name) is not None}
+    if state.emitter_irradiance is not None:
+        light["emitter_irradiance"] = np.asarray(state.emitter_irradiance, np.float64)
     meta = {"version": STATE_VERSION, "key": state.key, "spacing": c.spacing, "size": c.size,
             "cache_stats": {k: v for k, v in c.stats.items() if k != "warnings"},
             "cache_warnings": c.stats.get("warnings", []), "plans": plan_meta,
             "emitter_key": state.emitter_key, "emitter_stats": state.emitter_stats}
-    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    Path(out_dir).mkdir(parents=True, exist_ok=True)
-    tmp = Path(out_dir) / STATE_TMP_FILE
-    write_npz(tmp, arrays)
+    light["meta_json"] = _meta_bytes(meta)
+    tmp = _fresh(Path(out_dir) / STATE_TMP_FILE)
+    write_npz(tmp, light)
     return tmp
+
+
+def _meta_bytes(meta: dict | str) -> np.ndarray:
+    return np.frombuffer(json.dumps(meta).encode(), np.uint8)
 
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_method: str = "",
                            capture_hits: list | None = None, edge_sub: int = 0,
-                           edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = None) -> Path:
-    """Add each volume's probe emitter SH (N, 9, 3), capture hit records (n_captured, 6 R^2, 4) and
-    edge refiner's sub-texel hits (n = edge_sub; keys (K,) and records as parts, `EdgeHits.join`)
-    to the state `begin_transport_state` wrote and move it to `transport_state.npz` beside it."""
+                           edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = None,
+                           geometry_linked: bool = False) -> Path:
+    """Add each volume's probe emitter SH (N, 9, 3) and the edge refiner's sub-texel hits (n =
+    edge_sub; keys (K,) and records as parts, `EdgeHits.join`) to the state and its capture hit
+    records (n_captured, 6 R^2, 4) to the geometry `begin_transport_state` wrote, and move both
+    beside it as `transport_geometry.npz` and `transport_state.npz` (the state last: a folder
+    holding it holds its geometry). geometry_linked: the geometry is an earlier bake's file with
+    these very capture hits (`begin_transport_state(geometry_from=...)`), left as it is."""
     arrays: dict[str, np.ndarray | list[np.ndarray]] = {}
     if edge_hits is not None and edge_sub >= 2 and capture_hits is not None and capture_method:
         for i, (keys, parts) in enumerate(edge_hits):
@@ -211,11 +256,13 @@ def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_met
         arrays["edge_sub"] = np.array(edge_sub, np.int64)
     if probe_emitter_sh is not None:
         arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})
-    if capture_hits is not None and capture_method:
-        arrays.update({f"plan{i}_capture_hits": np.asarray(h, np.float32) for i, h in enumerate(capture_hits)})
-        arrays["capture_method_json"] = np.frombuffer(json.dumps(capture_method).encode(), np.uint8)
+    geo_tmp = tmp.with_name(GEOMETRY_TMP_FILE)
+    if capture_hits is not None and capture_method and not geometry_linked:
+        write_npz(geo_tmp, {**{f"plan{i}_capture_hits": np.asarray(h, np.float32) for i, h in enumerate(capture_hits)},
+                            "capture_method_json": _meta_bytes(capture_method)}, mode="a")
     if arrays:
         write_npz(tmp, arrays, mode="a")
+    geo_tmp.replace(tmp.with_name(GEOMETRY_FILE))
     path = tmp.with_name(STATE_FILE)
     tmp.replace(path)
     return path
@@ -223,20 +270,28 @@ def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_met
 
 def discard_transport_state(out_dir: Path | str) -> None:
     """Remove a state `begin_transport_state` wrote and no finish followed (a canceled bake)."""
-    (Path(out_dir) / STATE_TMP_FILE).unlink(missing_ok=True)
+    for name in (STATE_TMP_FILE, GEOMETRY_TMP_FILE):
+        (Path(out_dir) / name).unlink(missing_ok=True)
 
 
 def load_transport_state(bake_dir: Path | str) -> TransportState:
-    """Read an earlier bake's `transport_state.npz`; SceneError when missing or unreadable."""
+    """Read an earlier bake's `transport_state.npz` and `transport_geometry.npz` (a state written
+    as one file, as before the split, reads too); SceneError when missing or unreadable."""
     path = Path(bake_dir) / STATE_FILE
+    geo_path = Path(bake_dir) / GEOMETRY_FILE
     if not path.is_file():
         raise SceneError(f"{bake_dir} holds no {STATE_FILE} (baked with keep_transport_state false, or by an "
                          f"older version): bake again instead of relighting")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+        data = read_npz(path)
         meta = json.loads(bytes(data.pop("meta_json")).decode())
-    except (OSError, ValueError, KeyError) as exc:
+        if geo_path.is_file():
+            geo = read_npz(geo_path)
+            geo_meta = json.loads(bytes(geo.pop("meta_json")).decode())
+            if geo_meta.get("key") != meta.get("key") or geo_meta.get("version") != meta.get("version"):
+                raise ValueError(f"{GEOMETRY_FILE} belongs to another bake than {STATE_FILE}")
+            data.update(geo)
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
         raise SceneError(f"{path} is not a readable transport state: {exc}") from None
     if meta.get("version") != STATE_VERSION:
         raise SceneError(f"{path} is transport state version {meta.get('version')}, this build reads "
@@ -277,7 +332,7 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
             raise SceneError(f"{path} holds sub-texel hit records of an inconsistent shape: bake again")
     return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
                           data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits,
-                          edge_sub, edges)
+                          edge_sub, edges, Path(bake_dir) if geo_path.is_file() else None)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,
