@@ -301,10 +301,14 @@ class EdgeRefiner:
             rad = out[:, 0, :3].astype(np.float64)
             if texel_light is not None and texel_light.lights:
                 hit = out[:, 0, 3] >= 0.0
-                points = np.asarray(positions, np.float64)[probe[hit]] \
-                    + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
-                e = texel_light.irradiance_at(points, out[hit, 1, 3])
-                rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
+                if hit.all():   # a closed room: every sample hits, nothing to gather or scatter
+                    points = np.asarray(positions, np.float64)[probe] + dirs * out[:, 0, 3:4].astype(np.float64)
+                    rad += out[:, 1, :3].astype(np.float64) / np.pi * texel_light.irradiance_at(points, out[:, 1, 3])
+                else:
+                    points = np.asarray(positions, np.float64)[probe[hit]] \
+                        + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
+                    e = texel_light.irradiance_at(points, out[hit, 1, 3])
+                    rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
             value = np.einsum("ksc,ks->kc", rad.reshape(-1, m, 3), weights)
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
         self.texels_refined += len(keys)

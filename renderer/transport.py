@@ -1128,30 +1128,33 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
     """(N, 3) irradiance from KHR_lights_punctual lights (glTF units, no conversion), shadowed.
     normals None: the light arriving at a point from each light's direction (cosine = 1).
     The points a light cannot reach (behind their normal, out of its range) are dropped before
-    the falloff and the shadow rays are computed (a relight's texels: half of them or more)."""
+    the falloff and the shadow rays are computed (a relight's texels: half of them or more);
+    when a light reaches every point nothing is gathered or scattered (the same sums: a room's
+    point light lights most sub-texel samples, whose copies were half this pass)."""
     points = np.asarray(points, np.float64)
-    total = np.zeros((len(points), 3))
-    shade = np.zeros(len(points))
+    n = len(points)
+    total = np.zeros((n, 3))
     for light in lights:
         color = np.asarray(light.color, float) * float(light.intensity)
+        rows: np.ndarray | None   # None: every point
         if light.kind == "directional":
             direction = -np.asarray(light.direction, float)
-            cos = np.ones(len(points)) if normals is None else np.maximum(normals @ direction, 0.0)
-            rows = np.flatnonzero(cos > 0)
-            to_light = np.broadcast_to(direction, (len(rows), 3))
-            weight = cos[rows]
+            cos = np.ones(n) if normals is None else np.maximum(normals @ direction, 0.0)
+            rows = _subset(cos > 0)
+            weight = cos if rows is None else cos[rows]
+            to_light = np.broadcast_to(direction, (len(weight), 3))
             t_max: np.ndarray | float = 3e38
         else:
             delta = (np.asarray(light.position, float) - origin) - points
+            rows = None
             if normals is not None:   # cos > 0 first: the rest is computed for those rows only
                 facing = np.einsum("ij,ij->i", delta, normals)
-                rows = np.flatnonzero(facing > 0)
-                delta, facing = delta[rows], facing[rows]
-            else:
-                rows = np.arange(len(points))
+                rows = _subset(facing > 0)
+                if rows is not None:
+                    delta, facing = delta[rows], facing[rows]
             dist = np.sqrt(np.einsum("ij,ij->i", delta, delta))
             inv = 1.0 / np.maximum(dist, 1e-30)
-            to_light = delta * inv[:, None]
+            to_light = np.multiply(delta, inv[:, None], out=delta)
             weight = inv * inv
             if normals is not None:
                 weight *= facing * inv   # the cosine
@@ -1162,17 +1165,29 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
                 cd = -to_light @ np.asarray(light.direction, float)
                 scale = 1.0 / max(cos_inner - cos_outer, 1e-4)
                 weight *= np.clip((cd - cos_outer) * scale, 0.0, 1.0) ** 2
-            keep = weight > 0
-            rows, to_light, weight, dist = rows[keep], to_light[keep], weight[keep], dist[keep]
+            keep = _subset(weight > 0)
+            if keep is not None:
+                rows = keep if rows is None else rows[keep]
+                to_light, weight, dist = to_light[keep], weight[keep], dist[keep]
             t_max = dist * (1 - 1e-6) - eps
-        if not len(rows):
+        if not len(weight):
             continue
-        start = points[rows] if normals is None else points[rows] + normals[rows] * eps
+        if normals is None:
+            start = points if rows is None else points[rows]
+        else:
+            start = points + normals * eps if rows is None else points[rows] + normals[rows] * eps
         hits = caster.trace(start, to_light, t_min=eps, t_max=t_max, any_hit=True)
-        shade[:] = 0.0
-        shade[rows] = weight * ~hits.hit
-        total += shade[:, None] * color
+        lit = (weight * ~hits.hit)[:, None] * color
+        if rows is None:
+            total += lit
+        else:
+            total[rows] += lit
     return total
+
+
+def _subset(mask: np.ndarray) -> np.ndarray | None:
+    """The rows where mask holds, or None when it holds everywhere (no gather needed)."""
+    return None if mask.all() else np.flatnonzero(mask)
 
 
 _EARLY_STRIDE = 4        # gather: every 4th ray of the set first; points these find buried stop there
