@@ -32,7 +32,7 @@ from .environment import (
 )
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
-from .krylov import RELIGHT_TOLERANCE_FACTOR, solve_bounces_gmres
+from .krylov import relight_tolerance, solve_bounces_gmres
 from .memory import (
     HIT_RECORD_BYTES,
     KEEP_HITS_MAX_BYTES,
@@ -71,7 +71,7 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3"
+RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+relight4"
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -94,7 +94,9 @@ RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1
 # cut cells' points gather from their supports (issue 16: vinc3r's lamp), the refinement on again (3 rounds);
 # quick1: draft gathers 32 rays per cache point (64 before), target_error's ladder starts at a coarse level
 # (issue 12); relight3: the texel light's own 2 x 2 split at shadow edges (capture6, only with capture_edge_samples
-# < 2) removed, the edge refiner the one edge mechanism; the refiner's sub-texel hits kept for a relight
+# < 2) removed, the edge refiner the one edge mechanism; the refiner's sub-texel hits kept for a relight;
+# relight4: a relight's GMRES solves to the bake's tolerance (at most 1e-4), not a tenth of it (renderer/krylov.py);
+# its state's geometry file linked from the earlier bake's (transport_geometry.npz)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -399,7 +401,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             if reuse is not None:   # a relight: GMRES, fewer matvecs at the full bake's accuracy
                 radiance, convergence = solve_bounces_gmres(source, cache.albedo, transfer,
-                                                            s.bounce_tolerance * RELIGHT_TOLERANCE_FACTOR,
+                                                            relight_tolerance(s.bounce_tolerance),
                                                             s.max_bounces)
             else:
                 radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,

@@ -7,8 +7,8 @@ over the three colour channels at once (one Krylov vector of M x 3 values; each 
 application is one `transfer_matvec`), about half the matvecs. The stopping rule keeps the
 tolerance's meaning: the largest relative change one more bounce would make, max_i |r_i| /
 max(|X_i|, floor) with r = S + albedo T X - X (exactly the next Jacobi delta), checked on the
-true residual (one extra matvec) before it stops; the relight passes a tenth of the bake's
-tolerance (`RELIGHT_TOLERANCE_FACTOR`). `x0` warm-starts from an earlier solution (measured: it
+true residual (one extra matvec) before it stops; the relight passes the bake's tolerance, at
+most `RELIGHT_TOLERANCE_MAX` (`relight_tolerance`). `x0` warm-starts from an earlier solution (measured: it
 saves 1-2 matvecs of 12-21 after a moved light, so the relight does not keep one).
 """
 
@@ -22,10 +22,19 @@ from .transport import transfer_matvec
 
 RESTART = 30   # Krylov vectors kept before a restart (M x 3 float64 each: 30 x 24 MB at a million points)
 # Jacobi's geometric tail leaves an error ~1e-2 of its tolerance (bench scenes at 1e-4: 7e-7 cornell_room,
-# 7e-8 godot_occlusion_room), GMRES stops without one at ~its tolerance: the relight solves to a tenth
-# of bounce_tolerance so as to be as accurate as the full bake it stands in for (cornell_room: 14
-# matvecs, error 2e-7, against Jacobi's 22; godot_occlusion_room 24 against 40; bevy_pccm_room 9 / 10)
-RELIGHT_TOLERANCE_FACTOR = 0.1
+# 7e-8 godot_occlusion_room), GMRES stops without one at ~its tolerance. Measured on the bench scenes
+# (bench.relight, default preset, probe SH of the relight against the full bake, per probe at most):
+# a tenth of the tolerance 14 / 9 / 23 matvecs (cornell_room / bevy_pccm_room / godot_occlusion_room),
+# 1.4e-6 / 5.9e-8 / 1.0e-6; the tolerance itself 12 / 8 / 21 matvecs, 6.9e-6 / 4.3e-7 / 9.3e-7; ten
+# times it 10 / 7 / 17, 9.6e-5 / 3.6e-6 / 2.4e-6 (the 1e-4 of issue 12's "equal" gone on cornell_room).
+# The relight solves to the bake's tolerance, at most 1e-4 (draft's 1e-3 would leave the relight
+# 1e-4-equal to its full bake no more)
+RELIGHT_TOLERANCE_MAX = 1e-4
+
+
+def relight_tolerance(bounce_tolerance: float) -> float:
+    """The relight's GMRES tolerance for a bake's `bounce_tolerance` (see RELIGHT_TOLERANCE_MAX)."""
+    return min(float(bounce_tolerance), RELIGHT_TOLERANCE_MAX)
 
 
 def _rows_dot(rows: np.ndarray, w: np.ndarray) -> np.ndarray:

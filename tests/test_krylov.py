@@ -54,3 +54,15 @@ def test_gmres_without_light_is_zero():
     source, albedo, t = _system(3)
     x, stats = solve_bounces_gmres(np.zeros_like(source), albedo, t, 1e-4, 100)
     assert stats["bounces"] == 1 and not x.any()
+
+
+def test_relight_tolerance_is_the_bakes_at_most_1e_4():
+    from renderer.krylov import RELIGHT_TOLERANCE_MAX, relight_tolerance
+    assert RELIGHT_TOLERANCE_MAX == 1e-4
+    assert relight_tolerance(1e-3) == 1e-4 and relight_tolerance(1e-4) == 1e-4 and relight_tolerance(1e-5) == 1e-5
+    # solved to it, the largest relative change one more bounce would make is below it
+    source, albedo, t = _system(4)
+    x, stats = solve_bounces_gmres(source, albedo, t, relight_tolerance(1e-3), 500)
+    r = source + albedo * transfer_matvec(t, x.astype(np.float32)) - x
+    floor = 1e-3 * np.abs(source).mean()
+    assert stats["converged"] and (np.abs(r) / np.maximum(np.abs(x), floor)).max() < 1e-4

@@ -154,3 +154,55 @@ def test_punctual_shadow_edges_are_refined_by_the_edge_refiner(gpu, floor_and_bl
     err_refined = np.linalg.norm(refined - fine) / np.linalg.norm(fine)
     assert 0 < some < 0.2 * len(probes) * 6 * 16 * 16, some
     assert err_centres > 0.03 and err_refined < 0.2 * err_centres, (err_refined, err_centres)
+
+
+def _punctual_loop(points, normals, lights, origin, caster, eps):
+    """The reference: each point and light alone, the glTF falloff, range and cone windows, one shadow ray."""
+    out = np.zeros((len(points), 3))
+    for i, p in enumerate(points):
+        for light in lights:
+            if light.kind == "directional":
+                to = -np.asarray(light.direction, float)
+                w, t_max = (1.0 if normals is None else max(float(normals[i] @ to), 0.0)), 3e38
+            else:
+                d = np.asarray(light.position, float) - origin - p
+                r = float(np.linalg.norm(d))
+                to = d / r
+                w = (1.0 if normals is None else max(float(normals[i] @ to), 0.0)) / r**2
+                if np.isfinite(light.range) and light.range > 0:
+                    w *= min(max(1.0 - (r / light.range) ** 4, 0.0), 1.0) ** 2
+                if light.kind == "spot":
+                    cd = float(-to @ np.asarray(light.direction, float))
+                    s = 1.0 / max(np.cos(light.inner_cone) - np.cos(light.outer_cone), 1e-4)
+                    w *= min(max((cd - np.cos(light.outer_cone)) * s, 0.0), 1.0) ** 2
+                t_max = r * (1 - 1e-6) - eps
+            if w <= 0:
+                continue
+            start = p if normals is None else p + normals[i] * eps
+            hit = caster.trace(start[None], to[None], t_min=eps, t_max=t_max, any_hit=True).hit[0]
+            out[i] += 0.0 if hit else w * np.asarray(light.color, float) * light.intensity
+    return out
+
+
+@pytest.mark.parametrize("facing", ["all", "some"])
+def test_punctual_irradiance_against_a_per_point_loop(floor_and_block, rng, facing):
+    """The vectorised light (no gathers when a light reaches every point, subsets otherwise)
+    against the per-point reference, with a block's shadow, a spot's cone, a range and a sun."""
+    from renderer.transport import punctual_irradiance
+    scene, light, _, caster = floor_and_block([0.4, 0.0, -0.1], [0.6, 0.2, 0.1], 0.5)
+    n = 400
+    points = np.column_stack([rng.uniform(-0.9, 1.9, n), np.zeros(n), rng.uniform(-0.9, 0.9, n)])
+    normals = np.tile([0.0, 1.0, 0.0], (n, 1))
+    if facing == "some":
+        normals[rng.uniform(size=n) < 0.4] *= -1.0
+    lights = [light,
+              Light("point", np.array([1.0, 0.9, 0.8]), 3.0, np.array([-0.5, 0.7, 0.2]), np.zeros(3), 1.2),
+              Light("spot", np.ones(3), 5.0, np.array([1.0, 1.0, 0.0]), np.array([0.0, -1.0, 0.0]), np.inf,
+                    inner_cone=0.3, outer_cone=0.6),
+              Light("directional", np.array([0.5, 0.5, 1.0]), 2.0, np.zeros(3), np.array([0.3, -1.0, 0.1]) / 1.05)]
+    for some in (lights[:1], lights):
+        for nrm in (normals, None):
+            got = punctual_irradiance(points, nrm, some, np.zeros(3), caster, 1e-5)
+            ref = _punctual_loop(points, nrm, some, np.zeros(3), caster, 1e-5)
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+            assert (got[:, 0] > 0).any() and (facing == "all" or nrm is None or (got[:, 0] == 0).any())
