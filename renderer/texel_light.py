@@ -56,8 +56,12 @@ class TexelPunctualLight:
         """positions (B, 3) local; color, aux (B, 6, R, R, 4) as read from the atlas -> hit mask
         (B, 6, R, R) and the irradiance E (H, 3) at the hit texels (mask order)."""
         hit = color[..., 3] >= 0.0
+        probes = np.asarray(positions, np.float64)[:, None, None, None, :]
+        if hit.all():   # a closed room: every texel hits, the arrays are taken whole (the same sums)
+            point = probes + self.directions[None] * color[..., 3:4].astype(np.float64)
+            return hit, self.irradiance_at(point.reshape(-1, 3), aux[..., 3].reshape(-1))
         dist = color[..., 3][hit].astype(np.float64)
-        probe = np.broadcast_to(np.asarray(positions, np.float64)[:, None, None, None, :], hit.shape + (3,))[hit]
+        probe = np.broadcast_to(probes, hit.shape + (3,))[hit]
         direction = np.broadcast_to(self.directions[None], hit.shape + (3,))[hit]
         point = probe + direction * dist[:, None]
         return hit, self.irradiance_at(point, aux[..., 3][hit])
@@ -81,8 +85,13 @@ class TexelPunctualLight:
         for lo in range(0, count, PROBES_PER_CHUNK):   # float64 working arrays for a few probes at a time
             sl = slice(lo, min(count, lo + PROBES_PER_CHUNK))
             hit, e = self.irradiance(np.asarray(positions, np.float64)[sl], color[sl], aux[sl])
-            albedo = aux[sl, ..., :3][hit].astype(np.float64)
+            whole = bool(hit.all())
+            albedo = (aux[sl, ..., :3].reshape(-1, 3) if whole else aux[sl, ..., :3][hit]).astype(np.float64)
             self.texels_lit += int((e.max(axis=1) > 0).sum()) if len(e) else 0
             rgb = color[sl, ..., :3]
-            rgb[hit] += (albedo / np.pi * e).astype(np.float32)
+            add = (albedo / np.pi * e).astype(np.float32)
+            if whole:
+                rgb += add.reshape(rgb.shape)
+            else:
+                rgb[hit] += add
         atlas.write_cubes(color)
