@@ -25,8 +25,13 @@ def _system(seed: int, m: int = 300, density: float = 0.05, reach: float = 0.8):
 def test_transfer_matvec_is_bit_identical_to_scipy(seed):
     _, _, t = _system(seed)
     x = np.random.default_rng(seed + 10).normal(size=(t.shape[0], 3)).astype(np.float32)
-    np.testing.assert_array_equal(transfer_matvec(t, x), t @ x)
+    got = transfer_matvec(t, x)
+    np.testing.assert_array_equal(got, t @ x)
     np.testing.assert_array_equal(transfer_matvec(t, x[:, 0]), t @ x[:, 0])
+    # one CSR matvec per column sums each row in the same order: bit for bit the same
+    np.testing.assert_array_equal(got, np.stack([t @ np.ascontiguousarray(x[:, c]) for c in range(3)], axis=1))
+    np.testing.assert_array_equal(transfer_matvec(t, np.asfortranarray(x)), got)   # any layout
+    np.testing.assert_allclose(got, t.toarray().astype(np.float64) @ x.astype(np.float64), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
