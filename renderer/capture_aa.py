@@ -76,9 +76,14 @@ def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.
     level = np.einsum("btc,t->bc", flat.astype(np.float64), omega) / (4.0 * np.pi)     # (B, 3)
     scale = np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)   # dark channels: never
     diff = np.zeros(flat.shape[:2], np.float32)
-    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t)
-        second = flat[:, neighbours[:, k]] + flat[:, neighbours[:, k + 1]] - 2.0 * flat
-        np.maximum(diff, (np.abs(second) * scale[:, None, :]).max(axis=2), out=diff)
+    twice = 2.0 * flat
+    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t); in place: the same float32 steps
+        second = flat[:, neighbours[:, k]]
+        second += flat[:, neighbours[:, k + 1]]
+        second -= twice
+        np.abs(second, out=second)
+        second *= scale[:, None, :]
+        np.maximum(diff, second.max(axis=2), out=diff)
     return (diff > contrast).reshape(b, 6, r, r)
 
 
