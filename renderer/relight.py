@@ -13,10 +13,13 @@ and rasterising nothing; the punctual lights' texel shadow rays are redone. The 
 sub-texel hits of the refined texels are kept too (`edge_hits`): a relight chooses its edge
 texels from its own radiance as a full bake would, reshades those kept and traces the rest. The random numbers
 of the recomputed stages do not depend on the skipped ones (one generator per stage), and the
-bounces are solved by GMRES (renderer/krylov.py) to a tenth of the tolerance, so a relight
-equals a full bake of the relit scene to ~1e-6 relative (tests: within 1e-4). Every bake writes the state to
-`transport_state.npz` (npz without pickles: safe to load from a folder a user hands us) unless
-`keep_transport_state` is false; `relight_bake` reads it from an earlier bake's folder.
+bounces are solved by GMRES (renderer/krylov.py) to the bake's tolerance (at most 1e-4), so a
+relight equals a full bake of the relit scene to ~1e-6 relative (tests: within 1e-4). Every bake
+writes the state as `transport_geometry.npz` (geometry only: cache layout, gather matrix, plans,
+capture hits; ~all the bytes) and `transport_state.npz` (the rest) (npz without pickles: safe to
+load from a folder a user hands us) unless `keep_transport_state` is false; `relight_bake` reads
+both from an earlier bake's folder, and a relight that reshaded that bake's hits hard-links its
+geometry file instead of writing it again.
 """
 
 from __future__ import annotations
