@@ -74,7 +74,12 @@ def main(argv: list[str] | None = None) -> int:
             t0, c0 = time.perf_counter(), time.process_time()
             relit_stats = relight_bake(moved, tmp / "first", tmp / "relit")
             relit_s, relit_cpu = time.perf_counter() - t0, time.process_time() - c0
-            state_bytes = (tmp / "first" / "transport_state.npz").stat().st_size
+            # the state's two files (renderer/relight.py); the relight's geometry is the first's, linked
+            state_bytes = sum((tmp / "first" / f).stat().st_size for f in ("transport_state.npz",
+                                                                            "transport_geometry.npz"))
+            relit_linked = bool(relit_stats["relight"].get("geometry_linked", False))
+            relit_state_bytes = sum((tmp / "relit" / f).stat().st_size for f in ("transport_state.npz",
+                                    "transport_geometry.npz")[:1 if relit_linked else 2])
             full, relit, first = (np.load(tmp / d / "probes.npz") for d in ("full", "relit", "first"))
             keep = np.asarray(full["v0_state"]) <= 1
             sh_full = np.asarray(full["v0_sh"], np.float64)[keep]
@@ -92,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                "sh_rel_err_full": metrics.sh_rel_err(sh_full, gt.sh),
                "sh_rel_err_relight": metrics.sh_rel_err(sh_relit, gt.sh), "gt_rel_noise": gt.rel_noise,
                "state_bytes": int(state_bytes),
+               "relight_geometry_linked": relit_linked,
+               "relight_state_bytes_written": int(relit_state_bytes),
                # the bounce solve: Jacobi (full) against the relight's GMRES, matvecs of the gather matrix
                "full_solver": full_stats["transport"].get("solver", "jacobi"),
                "full_matvecs": int(full_stats["transport"]["bounces"]),
