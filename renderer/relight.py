@@ -67,18 +67,18 @@ def geometry_key(scene: Scene, volume_specs: list[dict], settings: BakeSettings)
     whether it emits, texture coordinates, the resolved volume specs and the settings other
     than `LIGHT_ONLY_SETTINGS`. Lights, emission strengths and the environment are left out."""
     h = hashlib.sha256(f"probebake-geometry-{STATE_VERSION}".encode())
-    h.update(np.ascontiguousarray(scene.triangles, np.float64))   # the buffer: no bytes copy
+    h.update(np.ascontiguousarray(scene.triangles, np.float64).data)   # the buffer: no bytes copy
     h.update(np.ascontiguousarray(scene.material_index, np.int32).tobytes())
     for m in scene.materials:
         h.update(np.asarray(m.base_color, np.float64).tobytes())
         h.update(bytes([bool(m.double_sided), bool(float(np.max(m.emissive)) > 0)]))
         tex = m.base_color_texture
         if tex is not None:
-            h.update(np.ascontiguousarray(tex.image))
+            h.update(np.ascontiguousarray(tex.image).data)
             h.update(np.asarray(tex.uv_transform, np.float64).tobytes())
             h.update(bytes([tex.texcoord]))
     for uv in scene.uv_sets:
-        h.update(np.ascontiguousarray(uv))
+        h.update(np.ascontiguousarray(uv).data)
     geometric = {k: v for k, v in settings.as_dict().items() if k not in LIGHT_ONLY_SETTINGS and k != "target_error"}
     h.update(json.dumps({"volumes": volume_specs, "settings": geometric}, sort_keys=True, default=str).encode())
     return h.hexdigest()

@@ -155,7 +155,7 @@ class Scene:
     def content_hash(self) -> str:
         """SHA-256 over everything that changes a bake's result."""
         h = hashlib.sha256()
-        h.update(np.ascontiguousarray(self.triangles))   # buffers, as tobytes() without its copy
+        h.update(np.ascontiguousarray(self.triangles).data)   # buffers, as tobytes() without its copy
         h.update(self.material_index.tobytes())
         for m in self.materials:
             h.update(np.asarray(m.base_color, np.float64).tobytes())
@@ -163,11 +163,11 @@ class Scene:
             h.update(bytes([m.double_sided]))
             for tex in (m.base_color_texture, m.emissive_texture):
                 if tex is not None:
-                    h.update(np.ascontiguousarray(tex.image))
+                    h.update(np.ascontiguousarray(tex.image).data)
                     h.update(np.asarray(tex.uv_transform, np.float64).tobytes())
                     h.update(bytes([tex.texcoord]))
         for uv in self.uv_sets:
-            h.update(np.ascontiguousarray(uv))
+            h.update(np.ascontiguousarray(uv).data)
         for light in self.lights:
             h.update(repr((light.kind, list(light.color), light.intensity, list(light.position),
                            list(light.direction), light.range, light.inner_cone,

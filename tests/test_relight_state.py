@@ -100,3 +100,27 @@ def test_relight_of_changed_emission_keeps_the_geometry_file(tmp_path):
     again = relight_bake(dim, tmp_path / "relit", tmp_path / "again")
     assert again["relight"]["geometry_linked"]
     assert np.linalg.norm(_sh(tmp_path / "again") - full) <= 1e-4 * np.linalg.norm(full)
+
+
+def test_hashes_of_buffers_equal_hashes_of_bytes():
+    """geometry_key / content_hash hash the arrays' buffers (no tobytes copy): a scene made from a
+    strided view of its triangles hashes as one made from a copy, and differs when one vertex moves;
+    the digest is sha256 over the same bytes tobytes() gives."""
+    import hashlib
+    import dataclasses
+
+    from renderer.relight import geometry_key
+    from renderer.settings import BakeSettings
+    scene = scenes.cornell_room()
+    wide = np.zeros(scene.triangles.shape[:-1] + (6,))
+    wide[..., ::2] = scene.triangles
+    strided = dataclasses.replace(scene, triangles=wide[..., ::2])
+    s = BakeSettings.from_preset("draft")
+    assert strided.content_hash() == scene.content_hash()
+    assert geometry_key(strided, [], s) == geometry_key(scene, [], s)
+    moved = scene.triangles.copy()
+    moved[0, 0, 0] += 1e-6
+    other = dataclasses.replace(scene, triangles=moved)
+    a = np.asfortranarray(scene.triangles)
+    assert hashlib.sha256(np.ascontiguousarray(a).data).hexdigest() == hashlib.sha256(a.tobytes()).hexdigest()
+    assert other.content_hash() != scene.content_hash() and geometry_key(other, [], s) != geometry_key(scene, [], s)
