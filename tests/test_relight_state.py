@@ -106,8 +106,8 @@ def test_hashes_of_buffers_equal_hashes_of_bytes():
     """geometry_key / content_hash hash the arrays' buffers (no tobytes copy): a scene made from a
     strided view of its triangles hashes as one made from a copy, and differs when one vertex moves;
     the digest is sha256 over the same bytes tobytes() gives."""
-    import hashlib
     import dataclasses
+    import hashlib
 
     from renderer.relight import geometry_key
     from renderer.settings import BakeSettings
