@@ -339,4 +339,4 @@ def test_cancel_inside_a_long_capture_batch_stops_after_a_few_probes(tmp_path, m
                    should_cancel=lambda: probes_done() > 0)
     assert made and made[0].batch == 128
     assert 0 < probes_done() <= 8, probes_done()
-    assert not (tmp_path / "stats.json").exists() and not list(tmp_path.glob("transport_state*"))
+    assert not (tmp_path / "stats.json").exists() and not list(tmp_path.glob("transport_*"))   # state and geometry
