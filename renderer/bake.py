@@ -32,7 +32,7 @@ from .environment import (
 )
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
-from .krylov import RELIGHT_TOLERANCE_FACTOR, solve_bounces_gmres
+from .krylov import relight_tolerance, solve_bounces_gmres
 from .memory import (
     HIT_RECORD_BYTES,
     KEEP_HITS_MAX_BYTES,
@@ -72,7 +72,8 @@ from .transport import (
 )
 from .volumes import parse_volumes
 
-RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1+grad1"
+RENDERER_VERSION = (f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1"
+                    "+relight4+grad1")
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -99,6 +100,9 @@ RENDERER_VERSION = f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1
 # recv6: probes within 0.25 cell of an emitter's front moved out to 0.25 cell (clear_emitters, issue 9)
 # bias1: cache lookups read lattice points at their shrunk positions (renderer/lattice.py LATTICE_SHRINK; a
 # denser cache read brighter, issue 12), draft's cache density 24 -> 28
+# relight4: a relight's GMRES solves to the bake's tolerance (at most 1e-4), not a tenth of it (renderer/krylov.py);
+# its state's geometry file linked from the earlier bake's (transport_geometry.npz)
+# grad1: probes' translational SH gradients (probe_gradients, renderer/sh_gradient.py; issue 9)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -418,7 +422,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             source = (cache.emission * gathered + cache.albedo / np.pi * (e_emit + e_punct + e_sky))
             if reuse is not None:   # a relight: GMRES, fewer matvecs at the full bake's accuracy
                 radiance, convergence = solve_bounces_gmres(source, cache.albedo, transfer,
-                                                            s.bounce_tolerance * RELIGHT_TOLERANCE_FACTOR,
+                                                            relight_tolerance(s.bounce_tolerance),
                                                             s.max_bounces)
             else:
                 radiance, convergence = solve_bounces(source, cache.albedo, transfer, s.bounce_tolerance,
@@ -430,10 +434,14 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                            "tail_added": False, "converged": True,
                            "skipped": "no light: no emissive material, punctual light or environment"}
         state_file = None
-        if s.keep_transport_state:   # relight's state, written now: the gather matrix (the transport's
-            #   largest allocation) is freed before the capture; the probes' emitter SH are added at the end
-            state_file = begin_transport_state(out_dir, state_from_bake(key, plans, cache, transfer, miss, e_key,
-                                                                        e_emit, emit_stats))
+        new_state = state_from_bake(key, plans, cache, transfer, miss, e_key, e_emit, emit_stats) \
+            if s.keep_transport_state else None
+        if new_state is not None and reuse is None:   # relight's state, written now: the gather matrix (the
+            #   transport's largest allocation) is freed before the capture; the probes' emitter SH are added
+            #   at the end. A relight's (its matrix is the earlier bake's, held anyway) is written at the end,
+            #   its geometry linked from the earlier bake's when the capture reused that bake's hits
+            state_file = begin_transport_state(out_dir, new_state)
+            new_state = None
         transfer = None
         if lit and not convergence.get("converged", True):
             warnings.append({
@@ -583,6 +591,10 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
 
     stages.begin("write", 0.95)
+    # a relight whose capture reshaded the earlier bake's hits: its geometry file is that bake's, linked
+    geometry_source = reuse.geometry_file() if new_state is not None and reuse is not None \
+        and kept_hits is not None else None
+    linked = geometry_source is not None
     arrays: dict[str, np.ndarray] = {"volume_count": np.array(len(plans), dtype=np.int64),
                                      # deringed, so that a sharp sky's irradiance stays >= 0 in sampling
                                      "environment_sh": dering_irradiance(env.sh()[None])[0][0].astype(np.float32)}
@@ -648,7 +660,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                         "probe_strata": s.sky_probe_strata if sky else 0,
                         "cache_strata": s.sky_cache_strata if sky else 0},
         "relight": {"reused_geometry": reuse is not None, "geometry_key": key, "reused_emitter_light": same_emitters,
-                    "state_written": bool(s.keep_transport_state)},
+                    "state_written": bool(s.keep_transport_state),
+                    "geometry_linked": linked},
         "sh_windowing": {"mode": s.sh_windowing, "windowed_probes": windowed_probes},
         "probe_gradients": {"stored": bool(s.probe_gradients), "parts": list(GRADIENT_PARTS) if s.probe_gradients
                             else []},
@@ -670,9 +683,12 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     checkpoint()
     write_probe_files(out_dir, arrays, manifest)
     save_bake_environment(out_dir, env)
+    if new_state is not None:   # a relight: its geometry is the earlier bake's, hits included when reused
+        state_file = begin_transport_state(out_dir, new_state, geometry_from=geometry_source)
     if state_file is not None:
         finish_transport_state(state_file, probe_emitter, capture_method, capture_hits,
-                               s.capture_edge_samples if edge_hits is not None else 0, edge_hits)
+                               s.capture_edge_samples if edge_hits is not None else 0, edge_hits,
+                               geometry_linked=linked)
     checkpoint()
     save_preview_scene(out_dir, scene)
     checkpoint()

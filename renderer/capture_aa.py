@@ -18,6 +18,7 @@ projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the referen
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -75,9 +76,14 @@ def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.
     level = np.einsum("btc,t->bc", flat.astype(np.float64), omega) / (4.0 * np.pi)     # (B, 3)
     scale = np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)   # dark channels: never
     diff = np.zeros(flat.shape[:2], np.float32)
-    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t)
-        second = flat[:, neighbours[:, k]] + flat[:, neighbours[:, k + 1]] - 2.0 * flat
-        np.maximum(diff, (np.abs(second) * scale[:, None, :]).max(axis=2), out=diff)
+    twice = 2.0 * flat
+    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t); in place: the same float32 steps
+        second = flat[:, neighbours[:, k]]
+        second += flat[:, neighbours[:, k + 1]]
+        second -= twice
+        np.abs(second, out=second)
+        second *= scale[:, None, :]
+        np.maximum(diff, second.max(axis=2), out=diff)
     return (diff > contrast).reshape(b, 6, r, r)
 
 
@@ -107,6 +113,18 @@ def sub_texels(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray]:
     f, r, c = np.meshgrid(np.arange(6), np.arange(resolution), np.arange(resolution), indexing="ij")
     d, w = sub_texel_samples(f.ravel(), r.ravel(), c.ravel(), resolution, sub)
     return d.reshape(6, resolution, resolution, sub * sub, 3), w.reshape(6, resolution, resolution, sub * sub)
+
+
+@lru_cache(maxsize=4)
+def texel_tables(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`cube_neighbours` (6 R^2, 4) and `sub_texels` flattened: directions (6 R^2, n^2, 3), weights
+    (6 R^2, n^2); made once per (R, n) in a process (a worker's bakes, a bench's bake and relight
+    share them), read-only."""
+    d, w = sub_texels(resolution, sub)
+    out = (cube_neighbours(resolution), d.reshape(-1, sub * sub, 3), w.reshape(-1, sub * sub))
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
@@ -175,11 +193,13 @@ class EdgeRefiner:
         self.near = float(near)
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
-        self.neighbours = cube_neighbours(self.resolution)
-        # (6 R^2, n^2, 3) directions and (6 R^2, n^2) weights of every texel (`sub_texels`), up to
+        # (6 R^2, n^2, 3) directions and (6 R^2, n^2) weights of every texel (`texel_tables`), up to
         # TABLE_MAX_SAMPLES (64 MiB; R = 64 at n = 8): a lookup instead of sub_texel_samples per chunk
-        self.table = sub_texels(self.resolution, self.sub) \
-            if 6 * (self.resolution * self.sub) ** 2 <= TABLE_MAX_SAMPLES else None
+        if 6 * (self.resolution * self.sub) ** 2 <= TABLE_MAX_SAMPLES:
+            self.neighbours, dirs, weights = texel_tables(self.resolution, self.sub)
+            self.table: tuple[np.ndarray, np.ndarray] | None = (dirs, weights)
+        else:
+            self.neighbours, self.table = cube_neighbours(self.resolution), None
         self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
         self.probes = gpu.buffer(reserve=16)
         self.samples = gpu.buffer(reserve=16)
@@ -271,8 +291,8 @@ class EdgeRefiner:
             k = slice(lo, lo + step)
             if self.table is not None:
                 texel = (f[k] * self.resolution + r[k]) * self.resolution + c[k]
-                sub_dirs = self.table[0].reshape(-1, m, 3)[texel]
-                weights = self.table[1].reshape(-1, m)[texel]
+                sub_dirs = self.table[0][texel]
+                weights = self.table[1][texel]
             else:
                 sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
             dirs = sub_dirs.reshape(-1, 3)
@@ -286,10 +306,14 @@ class EdgeRefiner:
             rad = out[:, 0, :3].astype(np.float64)
             if texel_light is not None and texel_light.lights:
                 hit = out[:, 0, 3] >= 0.0
-                points = np.asarray(positions, np.float64)[probe[hit]] \
-                    + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
-                e = texel_light.irradiance_at(points, out[hit, 1, 3])
-                rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
+                if hit.all():   # a closed room: every sample hits, nothing to gather or scatter
+                    points = np.asarray(positions, np.float64)[probe] + dirs * out[:, 0, 3:4].astype(np.float64)
+                    rad += out[:, 1, :3].astype(np.float64) / np.pi * texel_light.irradiance_at(points, out[:, 1, 3])
+                else:
+                    points = np.asarray(positions, np.float64)[probe[hit]] \
+                        + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
+                    e = texel_light.irradiance_at(points, out[hit, 1, 3])
+                    rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
             value = np.einsum("ksc,ks->kc", rad.reshape(-1, m, 3), weights)
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
         self.texels_refined += len(keys)

@@ -25,8 +25,13 @@ def _system(seed: int, m: int = 300, density: float = 0.05, reach: float = 0.8):
 def test_transfer_matvec_is_bit_identical_to_scipy(seed):
     _, _, t = _system(seed)
     x = np.random.default_rng(seed + 10).normal(size=(t.shape[0], 3)).astype(np.float32)
-    np.testing.assert_array_equal(transfer_matvec(t, x), t @ x)
+    got = transfer_matvec(t, x)
+    np.testing.assert_array_equal(got, t @ x)
     np.testing.assert_array_equal(transfer_matvec(t, x[:, 0]), t @ x[:, 0])
+    # one CSR matvec per column sums each row in the same order: bit for bit the same
+    np.testing.assert_array_equal(got, np.stack([t @ np.ascontiguousarray(x[:, c]) for c in range(3)], axis=1))
+    np.testing.assert_array_equal(transfer_matvec(t, np.asfortranarray(x)), got)   # any layout
+    np.testing.assert_allclose(got, t.toarray().astype(np.float64) @ x.astype(np.float64), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -54,3 +59,15 @@ def test_gmres_without_light_is_zero():
     source, albedo, t = _system(3)
     x, stats = solve_bounces_gmres(np.zeros_like(source), albedo, t, 1e-4, 100)
     assert stats["bounces"] == 1 and not x.any()
+
+
+def test_relight_tolerance_is_the_bakes_at_most_1e_4():
+    from renderer.krylov import RELIGHT_TOLERANCE_MAX, relight_tolerance
+    assert RELIGHT_TOLERANCE_MAX == 1e-4
+    assert relight_tolerance(1e-3) == 1e-4 and relight_tolerance(1e-4) == 1e-4 and relight_tolerance(1e-5) == 1e-5
+    # solved to it, the largest relative change one more bounce would make is below it
+    source, albedo, t = _system(4)
+    x, stats = solve_bounces_gmres(source, albedo, t, relight_tolerance(1e-3), 500)
+    r = source + albedo * transfer_matvec(t, x.astype(np.float32)) - x
+    floor = 1e-3 * np.abs(source).mean()
+    assert stats["converged"] and (np.abs(r) / np.maximum(np.abs(x), floor)).max() < 1e-4
