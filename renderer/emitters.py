@@ -18,6 +18,7 @@ from .sh import sh_basis, triangle_sh
 from .transport import EmitterSet, emitter_visibility, punctual_irradiance
 
 PAIR_CHUNK_RAYS = 1 << 19   # (probe, emitter) pairs x shadow samples traced at once
+GRADIENT_STEP = 1e-3        # m: emitter_sh_gradient's central-difference step
 
 
 def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCaster, samples: int,
@@ -40,6 +41,24 @@ def probe_emitter_sh(positions: np.ndarray, emitters: EmitterSet, caster: RayCas
             rows, vis = rows[lit], vis[lit]
             coeffs = triangle_sh(tri[None] - positions[rows, None, :])          # (n, 9)
             out[rows] += (coeffs * vis[:, None])[:, :, None] * emitters.radiance[j][None, None, :]
+    return out
+
+
+def emitter_sh_gradient(positions: np.ndarray, emitters: EmitterSet, caster: RayCaster, samples: int,
+                        seed: int, eps: float, step: float | None = None) -> np.ndarray:
+    """positions (P, 3) local frame -> (P, 3, 9, 3) d/dx of probe_emitter_sh by central differences
+    at +-step with the same seed (the same shadow-ray pattern: a penumbra's gradient is kept);
+    6 calls of probe_emitter_sh (renderer/sh_gradient.py; bench/sh_gradients.py measured it against
+    holding the visible fraction fixed: Cornell 8x6x8 receivers 4.4% against 4.6%)."""
+    out = np.zeros((len(positions), 3, 9, 3))
+    if not emitters.count or not len(positions):
+        return out
+    step = GRADIENT_STEP if step is None else step
+    for axis in range(3):
+        e = np.zeros(3)
+        e[axis] = step
+        out[:, axis] = (probe_emitter_sh(positions + e, emitters, caster, samples, seed, eps)
+                        - probe_emitter_sh(positions - e, emitters, caster, samples, seed, eps)) / (2 * step)
     return out
 
 
