@@ -76,7 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "source": args.source, "preset": args.preset, "settings": overrides, "gt_depth": args.gt_depth,
         "seconds": round(seconds, 2), "load_average_1_5_15": [round(x, 2) for x in os.getloadavg()],
-        "timings": stats.get("timings"), "surface_cache": stats.get("surface_cache"),
+        "timings": stats.get("timings"), "transport": stats.get("transport"),
+        "surface_cache": stats.get("surface_cache"),
         "moved_m": float(np.linalg.norm(pos - wanted, axis=1).max()),
         "sh_rel_err": metrics.sh_rel_err(sh, gt.sh),
         "per_probe_err": metrics.per_probe_err(sh, gt.sh).round(4).tolist(),
