@@ -77,10 +77,7 @@ def test_ray_capture_writes_the_rasterised_atlas(gpu, rng, backend):
     same_dist = np.abs(cube_a[..., 3] - cube_b[..., 3]) <= 1e-4 * np.maximum(np.abs(cube_a[..., 3]), 1.0)
     assert same_rgb.mean() > 0.998, same_rgb.mean()
     assert same_dist.mean() > 0.998, same_dist.mean()
-    # the few texels that differ (centres grazing an edge: since the cache lookup clamps within 0.5%
-    # of a triangle's edge, issue 12's bias1, they read the neighbour's clamped value) move the SH of
-    # a probe near a surface: measured over 8 seeds 4e-7 on five, 1.5e-4 to 2.9e-3 on three, 5.5e-3 here
-    assert np.linalg.norm(sh_b - sh_a) / np.linalg.norm(sh_a) < 2 * SH_TOLERANCE
+    assert np.linalg.norm(sh_b - sh_a) / np.linalg.norm(sh_a) < SH_TOLERANCE
     np.testing.assert_allclose(mom_b, mom_a, rtol=1e-2, atol=1e-3)
 
 
