@@ -77,7 +77,8 @@ import renderer.ray_capture as ray_capture_module
 import renderer.sampling as sampling
 from bench.receivers import HIDDEN_FRACTION, OFFSET, receiver_set, rel_rms
 from renderer.bake import bake_scene
-from renderer.sh import LAMBERT, cube_directions, laplacian_window, sh_basis, texel_solid_angles
+from renderer.sh import LAMBERT, laplacian_window, sh_basis
+from renderer.sh_gradient import texel_terms
 from tests import scenes
 
 # name -> (scene builder, box min, box max, resolution, receiver region, receiver seed): as bench/receivers.py
@@ -145,22 +146,11 @@ def finite_difference_gradients(scene, lo, hi, res, step: float, work: Path) -> 
 COS_MIN = 1e-3   # the 1/cos term's floor at grazing texels (a silhouette's side; a plane's sum stays exact)
 
 
-def _texel_terms(resolution: int) -> tuple[np.ndarray, ...]:
-    """Per cube texel (T = 6 R^2, read_cubes' order): directions (T, 3), Y (T, 9), the direction-only
-    part 2 Y w - (I - w w^T) grad Y (T, 3, 9) and solid angles (T,)."""
-    w = cube_directions(resolution).reshape(-1, 3)
-    y = sh_basis(w)
-    eps = 1e-5   # the basis is a quadratic polynomial: central differences are exact up to rounding
-    grad = np.stack([(sh_basis(w + eps * e) - sh_basis(w - eps * e)) / (2 * eps) for e in np.eye(3)], axis=1)
-    tangential = grad - w[:, :, None] * np.einsum("tj,tjk->tk", w, grad)[:, None, :]
-    solid = np.broadcast_to(texel_solid_angles(resolution)[None], (6, resolution, resolution)).reshape(-1)
-    return w, y, 2.0 * w[:, :, None] * y[:, None, :] - tangential, solid
-
-
 def atlas_gradients(atlas, count: int, face_normals: np.ndarray) -> np.ndarray:
     """(count, 3, 9, 3) the capture gradient of the atlas's first `count` probes (module note);
     face_normals (T, 3) of the scene's triangles (the aux target's hit codes index them)."""
-    w, y, direction_part, solid = _texel_terms(atlas.resolution)
+    w, y_solid, part = texel_terms(atlas.resolution)   # the bake's own terms, dOmega included
+    direction_part = part.reshape(-1, 3, 9)
     color = atlas.read_cubes(count).reshape(count, -1, 4).astype(np.float64)
     code = np.rint(atlas.read_cubes(count, atlas.aux).reshape(count, -1, 4)[..., 3]).astype(np.int64)
     radiance, r = color[..., :3], color[..., 3]
@@ -170,9 +160,9 @@ def atlas_gradients(atlas, count: int, face_normals: np.ndarray) -> np.ndarray:
     n = -np.where(side > 0, 1.0, -1.0)[..., None] * fn
     cos = np.maximum(-np.einsum("btj,tj->bt", n, w), COS_MIN)
     tangent = n - w[None] * np.einsum("btj,tj->bt", n, w)[..., None]
-    scale = np.where(hit, solid[None] / np.where(hit, r, 1.0), 0.0)
+    scale = np.where(hit, 1.0 / np.where(hit, r, 1.0), 0.0)
     g = np.einsum("bt,btc,tjk->bjkc", scale, radiance, direction_part)
-    return g + np.einsum("bt,btc,tk,btj->bjkc", scale / cos, radiance, y, tangent)
+    return g + np.einsum("bt,btc,tk,btj->bjkc", scale / cos, radiance, y_solid, tangent)
 
 
 def capture_gradients(scene, lo, hi, res, work: Path, validate: float = 0.0):
