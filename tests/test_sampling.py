@@ -78,22 +78,31 @@ def _assert_close_f32(got, expect, typical=1e-5, worst=3e-4):
     assert err.max() <= worst, err.max()
 
 
+def assert_each_volume_matches_the_twin(gpu, vols, bake, pts, normals, views, depth) -> None:
+    """Each volume alone (mode 1): the shader's irradiance (N, 3) and weight sum (N,) against the
+    numpy twin's, finite."""
+    for v in range(len(bake.volumes)):
+        cand = np.full((len(pts), 3), -1)
+        cand[:, 0] = v
+        got = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=1)
+        e, wsum = sampling.sample_volume_irradiance(bake, v, pts, normals, views, depth)
+        assert np.isfinite(got).all()
+        # octahedral visibility runs 4 cubed Chebyshev tests per probe on float32 moments
+        worst = 1e-3 if depth == "octahedral" else 3e-4
+        _assert_close_f32(got[:, :3], e, worst=worst)
+        _assert_close_f32(got[:, 3], wsum, worst=worst)
+
+
 @pytest.mark.parametrize("depth", DEPTHS)
 def test_glsl_equals_numpy_twin_on_random_probes(gpu, rng, depth):
     bake = _random_bake(rng)
     pts, normals, views = _random_points(rng, 3000)
     vols = sampling.ProbeVolumesGpu(gpu, bake, depth)
     try:
+        assert_each_volume_matches_the_twin(gpu, vols, bake, pts, normals, views, depth)
         for v in range(len(bake.volumes)):
             cand = np.full((len(pts), 3), -1)
             cand[:, 0] = v
-            got = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=1)
-            e, wsum = sampling.sample_volume_irradiance(bake, v, pts, normals, views, depth)
-            assert np.isfinite(got).all()
-            # octahedral visibility runs 4 cubed Chebyshev tests per probe on float32 moments
-            worst = 1e-3 if depth == "octahedral" else 3e-4
-            _assert_close_f32(got[:, :3], e, worst=worst)
-            _assert_close_f32(got[:, 3], wsum, worst=worst)
             w = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=2)[:, 0]
             np.testing.assert_allclose(w, sampling.volume_weight(bake, v, pts, normals), atol=1e-5)
         # the blend, with candidates in every order and with gaps

@@ -13,7 +13,7 @@ from renderer.sh import LAMBERT, cube_directions, sh_basis, triangle_sh
 from renderer.sh_gradient import texel_gradients, texel_terms
 from tests import scenes
 from tests.test_light_where_seen import ROOM_HI, ROOM_LO, shell_receivers
-from tests.test_sampling import _assert_close_f32, _random_bake, _random_points
+from tests.test_sampling import _assert_close_f32, _random_bake, _random_points, assert_each_volume_matches_the_twin
 
 
 def _with_gradients(bake, rng, scale=0.6):
@@ -31,14 +31,7 @@ def test_glsl_equals_numpy_with_gradients(gpu, rng, depth):
     pts, normals, views = _random_points(rng, 3000)
     vols = sampling.ProbeVolumesGpu(gpu, bake, depth)
     try:
-        for v in range(len(bake.volumes)):
-            cand = np.full((len(pts), 3), -1)
-            cand[:, 0] = v
-            got = sampling.run_sampling_shader(gpu, vols, pts, normals, views, cand, mode=1)
-            e, wsum = sampling.sample_volume_irradiance(bake, v, pts, normals, views, depth)
-            worst = 1e-3 if depth == "octahedral" else 3e-4
-            _assert_close_f32(got[:, :3], e, worst=worst)
-            _assert_close_f32(got[:, 3], wsum, worst=worst)
+        assert_each_volume_matches_the_twin(gpu, vols, bake, pts, normals, views, depth)
     finally:
         vols.release()
     e_gpu = sampling.sample_irradiance(bake, pts, normals, depth=depth, gpu=gpu)
