@@ -907,6 +907,7 @@ def emitter_visibility(caster: RayCaster, points: np.ndarray, weights_normal: np
 _NEAR_EMITTER = 2.0       # x a lattice point's step: nearer an emitter triangle, its light is its support's mean
 _FOOTPRINT_SAMPLES = 64   # stratified points on an emitter triangle for that mean (`_footprint_emitter_irradiance`)
 _MASS_TAPS = 16           # taps per cell for the points' interpolation masses there
+_FOOTPRINT_BATCH = 1 << 17   # (sample, cell) pairs evaluated at once (bounded memory, few numpy calls)
 _ACROSS = 0.5             # |cos| between an emitter's and a point's normals below which the emitter crosses it
 _FOOTPRINT_GATHER = True  # cut cells' points gather from their supports (`_FootprintSampler`)
 
@@ -1013,34 +1014,40 @@ def _footprint_emitter_irradiance(cache: SurfaceCache, rows: np.ndarray, tri: np
     # the points' masses: the integral of their lookup weight over these cells
     mass = np.zeros(m)
     taps = triangle_samples(_MASS_TAPS, np.random.default_rng([seed, _MASS_TAPS, 17]))
-    for t in taps:
-        x = np.einsum("k,ckj->cj", t, poly)
-        u, v = _barycentric_uv(x, corners[rep])
-        idx, w = cache.lookup_plain(tris, back, u, v, x)
-        np.add.at(mass, idx, w * (area / len(taps))[:, None])
+    per = max(1, _FOOTPRINT_BATCH // max(len(poly), 1))       # taps x cells looked up at once
+    for t0 in range(0, len(taps), per):
+        t = taps[t0:t0 + per]
+        x = np.einsum("sk,ckj->scj", t, poly).reshape(-1, 3)                # (S C, 3) tap-major
+        c = np.tile(np.arange(len(poly)), len(t))
+        u, v = _barycentric_uv(x, corners[rep[c]])
+        idx, w = cache.lookup_plain(tris[c], back[c], u, v, x)
+        np.add.at(mass, idx, w * (area[c] / len(taps))[:, None])
 
     n_e = np.cross(tri[1] - tri[0], tri[2] - tri[0])
     a_e = 0.5 * float(np.linalg.norm(n_e))
     n_e = n_e / max(2.0 * a_e, 1e-300)
     ys = triangle_samples(_FOOTPRINT_SAMPLES, np.random.default_rng([seed, _FOOTPRINT_SAMPLES, 16])) @ tri
     num = np.zeros(m)
-    for y in ys:
-        facing = np.nonzero(((y - poly[:, 0]) * n_x).sum(axis=1) > eps)[0]   # y before the receiving side
+    for s0 in range(0, len(ys), per):          # (sample, cell) pairs in batches of ~_FOOTPRINT_BATCH
+        yb = ys[s0:s0 + per]
+        ahead = np.einsum("scj,cj->sc", yb[:, None, :] - poly[None, :, 0], n_x) > eps   # y before the receiving side
+        si, facing = np.nonzero(ahead)
         for sign in ((1.0, -1.0) if double_sided else (1.0,)):
             if not len(facing):
                 break
-            rel = poly[facing] - y
+            y = yb[si]
+            rel = poly[facing] - y[:, None, :]
             normal = np.broadcast_to(sign * n_e, (len(facing), 3))
             moment = polygon_vector_moment(clip_triangle_to_hemisphere(rel, normal))
             p = np.maximum(0.0, moment @ (sign * n_e))
             lit = np.nonzero(p > 0)[0]
             if not len(lit):
                 continue
-            c = facing[lit]
+            c, y_lit = facing[lit], y[lit]
             d = moment[lit] / np.maximum(np.linalg.norm(moment[lit], axis=1, keepdims=True), 1e-300)
             down = (d * n_x[c]).sum(axis=1)                 # < 0: the direction meets the cell's plane
-            reach = ((poly[c, 0] - y) * n_x[c]).sum(axis=1) / np.where(down < -1e-12, down, -1.0)
-            x = np.where((down < -1e-12)[:, None], y + d * reach[:, None], poly[c].mean(axis=1))
+            reach = ((poly[c, 0] - y_lit) * n_x[c]).sum(axis=1) / np.where(down < -1e-12, down, -1.0)
+            x = np.where((down < -1e-12)[:, None], y_lit + d * reach[:, None], poly[c].mean(axis=1))
             u, v = _barycentric_uv(x, corners[rep[c]])
             idx, w = cache.lookup_plain(tris[c], back[c], u, v, x)
             np.add.at(num, idx, w * (p[lit] * a_e / len(ys))[:, None])
