@@ -60,6 +60,7 @@ class Mode:
     sweep: tuple[int, ...]    # reference rays per probe
     variations: tuple[tuple[str, dict], ...]
     big_variations: tuple[tuple[str, dict], ...]  # for scenes of over BIG_TRIANGLES triangles
+    repeats: int = 3          # each timed row is the fastest of this many warm runs, both methods
 
     @property
     def label(self) -> str:
@@ -268,7 +269,10 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
         for preset, settings in (mode.big_variations if big else mode.variations):
             label = setting_label(preset, settings)
             try:
-                bakes.append((label, settings, run_bake(bake_scene, case, preset, settings)))
+                bake = run_bake(bake_scene, case, preset, settings)
+                for _ in range(mode.repeats - 1):   # the same bake again (deterministic): its fastest time
+                    bake["seconds"] = min(bake["seconds"], run_bake(bake_scene, case, preset, settings)["seconds"])
+                bakes.append((label, settings, bake))
                 print(f"   baked {label}: {bakes[-1][2]['seconds']:.2f} s", flush=True)
             except Exception as exc:  # noqa: BLE001 - one failing setting must not stop the bench
                 print(f"   bake {label} FAILED: {exc}", flush=True)
@@ -339,9 +343,15 @@ def bench_case(case: Case, mode: Mode, bake_scene, do_mitsuba: bool) -> tuple[li
         # untimed warm-up at the full batch size (JIT kernels, drjit's allocation cache)
         R.incident_radiance_sh(case.scene, pos[:1], R.BATCH_RAYS, seed=12345)
         for rays in mode.sweep:
-            t0 = time.perf_counter()
-            sh = R.incident_radiance_sh(case.scene, pos, rays, seed=rays)
-            seconds = time.perf_counter() - t0 + summary["reference_build_seconds"]
+            # the fastest of `repeats` runs with the same seed (the same kernels: the first run of a
+            # sweep point can pay JIT compiles that the warm-up's batch shape did not; issue 12 saw the
+            # 1k-ray point take longer than the 4k-ray one), plus the scene build once
+            times = []
+            for _ in range(mode.repeats):
+                t0 = time.perf_counter()
+                sh = R.incident_radiance_sh(case.scene, pos, rays, seed=rays)
+                times.append(time.perf_counter() - t0)
+            seconds = min(times) + summary["reference_build_seconds"]
             rows.append({"scene": case.name, "method": "mitsuba", "setting": f"{rays // 1024}k rays",
                          "seconds": seconds, **score(sh, gt.sh, e_true, normals), "probes": len(pos),
                          "rays_per_probe": rays, "mrays_per_s": rays * len(pos) / seconds / 1e6})
@@ -514,7 +524,10 @@ def main(argv: list[str] | None = None) -> int:
         "settings": {"probes_per_axis": mode.resolution, "gt_rays_per_probe": mode.gt_rays,
                      "irr_true_rays_per_normal": mode.irr_rays, "reference_sweep": list(mode.sweep),
                      "probebake": [setting_label(p, s) for p, s in mode.variations],
-                     "probebake_available": bake_scene is not None},
+                     "probebake_available": bake_scene is not None,
+                     "timing": f"each row's seconds: the fastest of {mode.repeats} warm runs (probebake: one "
+                               f"GL context and compiled programs kept across bakes, after an untimed warm-up "
+                               f"bake; the reference: after an untimed warm-up trace, plus its scene build)"},
         "columns": list(COLUMNS), "rows": rows, "scenes": summaries, "charts": charts,
         "reference_stats": R.trace_stats(), "table_markdown": table,
     }

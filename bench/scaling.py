@@ -36,22 +36,28 @@ def _volume(lo, hi, n):
 
 
 def run(scene_name: str, scene, lo, hi, presets, ref_rays, gt_rays: int) -> list[dict]:
+    """Rows of both methods on the same 512 positions. probebake bakes warm, as a service worker
+    does (one GpuContext across bakes: its compiled programs kept; the untimed 64-probe bake of
+    the same preset before each timed one), the reference after an untimed run of the same rays."""
+    from renderer.gpu import GpuContext
+
+    gpu = GpuContext()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         small, big = _volume(lo, hi, 4), _volume(lo, hi, 8)
-        bake_scene(scene, [small], tmp / "pos", preset="draft")
+        bake_scene(scene, [small], tmp / "pos", preset="draft", gpu=gpu)
         z = np.load(tmp / "pos" / "probes.npz")
         pos = z["v0_positions"].astype(np.float64)
         keep = z["v0_state"] <= 1
         gt = ground_truth_sh(scene, pos, rays_per_probe=gt_rays, cache_dir=RESULTS / "cache")
-        bake_scene(scene, [big], tmp / "pos8", preset="draft")
+        bake_scene(scene, [big], tmp / "pos8", preset="draft", gpu=gpu)
         pos8 = np.load(tmp / "pos8" / "probes.npz")["v0_positions"].astype(np.float64)
         for preset in presets:
-            bake_scene(scene, [small], tmp / "s", preset=preset)
+            bake_scene(scene, [small], tmp / "s", preset=preset, gpu=gpu)
             sh = np.load(tmp / "s" / "probes.npz")["v0_sh"].astype(np.float64)
             t0 = time.perf_counter()
-            stats = bake_scene(scene, [big], tmp / "b", preset=preset)
+            stats = bake_scene(scene, [big], tmp / "b", preset=preset, gpu=gpu)
             seconds = time.perf_counter() - t0
             rows.append({"scene": scene_name, "method": "probebake", "setting": preset, "probes": len(pos8),
                          "seconds": seconds, "sh_rel_err": sh_rel_err(sh[keep], gt.sh[keep]),
@@ -61,7 +67,7 @@ def run(scene_name: str, scene, lo, hi, presets, ref_rays, gt_rays: int) -> list
         for rays in ref_rays:
             sh = incident_radiance_sh(scene, pos, rays, seed=1)
             t0 = time.perf_counter()
-            incident_radiance_sh(scene, pos8, rays, seed=2)
+            incident_radiance_sh(scene, pos8, rays, seed=1)   # seed 1 again: the warm kernels
             seconds = time.perf_counter() - t0
             rows.append({"scene": scene_name, "method": "mitsuba", "setting": f"{rays // 1024}k rays",
                          "probes": len(pos8), "seconds": seconds, "sh_rel_err": sh_rel_err(sh[keep], gt.sh[keep]),
@@ -87,7 +93,7 @@ def main(argv=None) -> int:
     from tests import scenes as procedural
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rays", default="16384,65536,262144", help="reference rays per probe")
+    parser.add_argument("--rays", default="4096,16384,65536,262144", help="reference rays per probe")
     args = parser.parse_args(argv)
     ref_rays = [int(v) for v in args.rays.split(",")]
     rows = run("cornell_room", procedural.cornell_room(), (-0.8, 0.15, -0.8), (0.8, 1.85, 0.8),
@@ -99,7 +105,7 @@ def main(argv=None) -> int:
             print(f"{r['scene']:14s} {r['method']:10s} {r['setting']:12s} {r['probes']:6d} {r['seconds']:8.2f} "
                   f"{r['sh_rel_err']:10.4f} {r['irr_rel_rms']:11.4f} {r['max_probe_err']:9.4f}")
     summary = {}
-    for target in (0.01, 0.007):
+    for target in (0.02, 0.01, 0.007):   # issue 12's figure is at <= 2%
         ours, theirs = seconds_at(rows, "probebake", target), seconds_at(rows, "mitsuba", target)
         summary[str(target)] = {"probebake_s": ours, "mitsuba_s": theirs,
                                 "ratio": (ours / theirs) if ours and theirs else None}
