@@ -11,6 +11,7 @@ from renderer.ray_capture import RayCapture, choose_capture_method
 from renderer.raycast import EmbreeRayCaster, RayCaster
 from renderer.scene_types import Material
 from renderer.settings import BakeSettings
+from renderer.sh import face_matrices
 from renderer.transport import build_surface_cache
 from tests import scenes
 
@@ -56,29 +57,80 @@ def _both(gpu, tris, cache, field, probes, res, env, caster, valid=None):
     return out
 
 
-@pytest.mark.xfail(strict=True, reason="since the cache lookup reads lattice points at their shrunk positions "
-                   "(issue 12's bias1) raster and ray capture differ on this seed: per-texel values agree on 99.8% "
-                   "of texels, SH by 5.5e-3 (tolerance 5e-3; 4e-7 on 5 of 8 other seeds, up to 2.9e-3 on the rest) "
-                   "and 4 of 768 moments by ~11%; edge-grazing texels, not yet explained")
+def texel_directions(resolution: int) -> np.ndarray:
+    """(6, R, R, 3) unit direction through each cube texel's centre (the atlas's face, row, column)."""
+    c = (np.arange(resolution) + 0.5) / resolution * 2.0 - 1.0
+    t, s = np.meshgrid(c, c, indexing="ij")
+    d = np.einsum("fji,rcj->frci", face_matrices(), np.stack([s, t, np.ones_like(s)], axis=-1))
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def edge_grazing_angle(eye: np.ndarray, dirs: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(K,) the smallest angle (radians) between each ray eye + t dirs[k] (dirs (K, 3) unit) and any
+    triangle edge of tris (T, 3, 3) in front of the eye: the angle to the plane through the eye and
+    the edge, for the edges whose angular span holds the ray's projection onto that plane."""
+    a = (tris - eye).reshape(-1, 3)
+    b = (np.roll(tris, -1, axis=1) - eye).reshape(-1, 3)
+    n = np.cross(a, b)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    out = np.full(len(dirs), np.pi)
+    for k, d in enumerate(dirs):
+        off = n @ d                                            # sin of the angle to each edge's plane
+        q = d - off[:, None] * n                               # the ray projected onto that plane
+        inside = (np.einsum("ij,ij->i", np.cross(a, q), n) >= 0) & (np.einsum("ij,ij->i", np.cross(q, b), n) >= 0)
+        if inside.any():
+            out[k] = float(np.arcsin(np.minimum(np.abs(off[inside]), 1.0)).min())
+    return out
+
+
 @pytest.mark.parametrize("backend", ["embree", "gl"])
 def test_ray_capture_writes_the_rasterised_atlas(gpu, rng, backend):
     """Per texel: the same cache value (one random value per cache point) and the same radial
-    distance as the rasteriser, except where a texel centre grazes an edge."""
+    distance as the rasteriser, except where a texel centre grazes a triangle edge: there the
+    rasteriser's snapped vertices (llvmpipe: 1/256 pixel) and the exact ray test may see different
+    triangles, and with a random field one such texel moves its probe's SH by ~1% (issue 12: on
+    this seed four texels 0.35% of a texel from a box's corner edge, raster on the box's far face,
+    rays past it on the wall behind). So: every texel that differs grazes an edge (within 2% of a
+    texel's angle), and every probe without such a texel has the same SH and depth moments."""
     scene = scenes.cornell_room()
     tris = scene.triangles - np.array([0.0, 1.0, 0.0])
     cache, _, _ = _cache_and_field(scene, tris, rng)
     values = rng.uniform(0.5, 2.0, (cache.size, 3))
     caster = EmbreeRayCaster(tris) if backend == "embree" else RayCaster(gpu, tris)
     probes = rng.uniform(-0.9, 0.9, (6, 3))
-    (sh_a, mom_a, cube_a), (sh_b, mom_b, cube_b) = _both(gpu, tris, cache, values, probes, 16, np.zeros(3), caster)
+    res = 16
+    (sh_a, mom_a, cube_a), (sh_b, mom_b, cube_b) = _both(gpu, tris, cache, values, probes, res, np.zeros(3), caster)
     # values interpolate across the cache lattice: barycentrics that differ in float rounding
     # (interpolated varyings against the ray test) move them by ~1e-5
     same_rgb = np.abs(cube_a[..., :3] - cube_b[..., :3]).max(axis=-1) < 1e-3
     same_dist = np.abs(cube_a[..., 3] - cube_b[..., 3]) <= 1e-4 * np.maximum(np.abs(cube_a[..., 3]), 1.0)
-    assert same_rgb.mean() > 0.998, same_rgb.mean()
-    assert same_dist.mean() > 0.998, same_dist.mean()
-    assert np.linalg.norm(sh_b - sh_a) / np.linalg.norm(sh_a) < SH_TOLERANCE
-    np.testing.assert_allclose(mom_b, mom_a, rtol=1e-2, atol=1e-3)
+    same = same_rgb & same_dist                                              # (P, 6, R, R)
+    assert same.mean() > 0.998, same.mean()
+    dirs = texel_directions(res)
+    for p, f, r, c in np.argwhere(~same):
+        angle = edge_grazing_angle(probes[p], dirs[f, r, c][None], tris)[0]
+        assert angle < 0.02 * (2.0 / res), (p, f, r, c, angle)
+    clean = same.reshape(len(probes), -1).all(axis=1)
+    assert clean.sum() >= len(probes) - 2, clean
+    err = np.linalg.norm((sh_b - sh_a)[clean]) / np.linalg.norm(sh_a[clean])
+    assert err < 1e-4, err
+    np.testing.assert_allclose(mom_b[clean], mom_a[clean], rtol=1e-3, atol=1e-5)
+
+
+def test_the_grazing_angle_of_a_ray_along_an_edge_is_zero_and_grows_off_it():
+    """edge_grazing_angle on one triangle: a ray through an edge's midpoint is at 0, one tilted
+    by 0.01 rad off the edge's plane at ~0.01, one at the triangle's centroid at its distance to
+    the nearest edge's plane."""
+    tri = np.array([[[1.0, -1.0, -1.0], [1.0, 1.0, -1.0], [1.0, 0.0, 1.0]]])
+    eye = np.zeros(3)
+    d0 = np.array([1.0, 0.0, -1.0]) / np.sqrt(2.0)                 # through the midpoint of the z = -1 edge
+    d1 = np.array([np.cos(-np.pi / 4 + 0.01), 0.0, np.sin(-np.pi / 4 + 0.01)])   # 0.01 rad inwards
+    d2 = np.array([1.0, 0.0, 0.0])                                     # 1 m in front, 0.45 m from the sides
+    angles = edge_grazing_angle(eye, np.stack([d0, d1, d2]), tri)
+    assert angles[0] < 1e-9
+    np.testing.assert_allclose(angles[1], 0.01, rtol=1e-6)
+    side = np.cross(tri[0, 1] - eye, tri[0, 2] - eye)                  # the nearest edge's plane: (1,1,-1)-(1,0,1)
+    np.testing.assert_allclose(angles[2], np.arcsin(abs(side @ d2) / np.linalg.norm(side)), rtol=1e-9)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
