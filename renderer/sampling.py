@@ -51,6 +51,22 @@ HEADER_VEC4S = 9             # vec4s per ProbeVolume in the GLSL struct
 _CHUNK = 1 << 18             # points per compute dispatch
 
 
+@dataclass(frozen=True)
+class GradientStep:
+    """How a probe's irradiance E_i is extrapolated by its SH gradient G_i (probes.npz
+    v{i}_sh_gradient): E_i = max(0, Y(n).W (SH_i + G_i.d_i)), with the offset
+    d_i = (x - p_i) x min(1, reach r_i / |x - p_i|) (reach None: unlimited; r_i the probe's nearest
+    hit, the minimum of its octahedral mean depth, `nearest_hit`), times the probe's trilinear weight
+    when `hermite`; then kept within [E0_i / clamp, E0_i clamp], E0_i = max(0, Y(n).W SH_i) (clamp
+    None: no such bound). The defaults are the renderer's and the only step the GLSL implements
+    (ProbeVolumesGpu refuses others); bench/sh_gradients.py samples its other variants through the
+    numpy twin with them."""
+
+    hermite: bool = True
+    clamp: float | None = GRADIENT_CLAMP
+    reach: float | None = None
+
+
 @dataclass
 class SamplingParams:
     """Per-volume constants of the sampling function. Biases are fractions of the volume's
@@ -63,6 +79,7 @@ class SamplingParams:
     view_bias: float = 0.2            # x min cell: towards the viewer (`sample` uses the normal)
     variance_floor: float = 1e-3      # (x min cell)^2
     chebyshev_min: float = 0.01       # lower clamp of the cubed Chebyshev weight (DDGI: 0.05, see below)
+    gradient: GradientStep = field(default_factory=GradientStep)   # numpy twin only where not the default
 
 
 @dataclass
@@ -297,6 +314,8 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     bias_length = np.linalg.norm(bias, axis=1)
     y_n = sh_basis(n) * LAMBERT
     cell_min = float(vol.cell_size.min())
+    step = params.gradient
+    nearest = nearest_hit(vol) if vol.sh_gradient is not None and step.reach is not None else None
 
     total = np.zeros((len(pos), 3))
     wsum = np.zeros(len(pos))
@@ -315,7 +334,9 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
 
         x = vol.positions[probe]
         if vol.sh_gradient is not None:
-            e = gradient_irradiance(e, y_n, vol.sh_gradient[probe], (pos - x) * tri[:, None], win)
+            e = gradient_irradiance(e, y_n, vol.sh_gradient[probe],
+                                    gradient_offset(pos - x, tri, step, None if nearest is None else nearest[probe]),
+                                    win, step.clamp)
         dir_to_probe, d_capture = _normalize(x - pos, n)
         # relocation factor: a probe captured nearer the point than its lattice point counts more
         grid = vol.center + (idx * vol.cell_size - vol.half_extents) @ vol.rotation.T
@@ -356,18 +377,38 @@ def sample_volume_irradiance(bake: BakeData, volume: int, points: np.ndarray, no
     return out, wsum
 
 
+def nearest_hit(vol: VolumeData) -> np.ndarray:
+    """(N,) each probe's nearest hit distance: the minimum of its octahedral mean depth (inside the
+    maps' one-texel border); GradientStep's reach is counted in it."""
+    if vol.depth is None:
+        raise ValueError("a gradient reach needs the volume's octahedral depth maps")
+    return vol.depth[:, 1:-1, 1:-1, 0].reshape(len(vol.depth), -1).min(axis=1)
+
+
+def gradient_offset(d: np.ndarray, tri: np.ndarray, step: GradientStep, nearest: np.ndarray | None) -> np.ndarray:
+    """d (M, 3) the offsets x - p of the points from their probes, tri (M,) the probes' trilinear
+    weights, nearest (M,) their nearest hit distances (needed only with a reach) -> (M, 3) the
+    offset d_i that GradientStep `step` extrapolates over (default: d x tri)."""
+    if step.reach is not None:
+        assert nearest is not None
+        d = d * np.minimum(1.0, step.reach * nearest / np.maximum(np.linalg.norm(d, axis=1), 1e-12))[:, None]
+    return d * tri[:, None] if step.hermite else d
+
+
 def gradient_irradiance(e0: np.ndarray, y_n: np.ndarray, grad: np.ndarray, d: np.ndarray,
-                        window: np.ndarray | None) -> np.ndarray:
+                        window: np.ndarray | None, clamp: float | None = GRADIENT_CLAMP) -> np.ndarray:
     """A probe's irradiance extrapolated by its SH gradient (renderer/sh_gradient.py): e0 (M, 3)
     its own Y(n).W SH, y_n (M, 9) Lambert-scaled basis, grad (M, 3, 9, 3), d (M, 3) the offset
-    x - p already damped by the trilinear weight, window (M, 9, 1) or None -> (M, 3)
-    clamp(max(0, e0 + Y(n).W (G.d)), E0 / c, E0 c), E0 = max(0, e0), c = GRADIENT_CLAMP."""
+    x - p already damped (`gradient_offset`), window (M, 9, 1) or None -> (M, 3)
+    clamp(max(0, e0 + Y(n).W (G.d)), E0 / c, E0 c), E0 = max(0, e0), c = clamp (None: no clamp)."""
     delta = np.einsum("mj,mjkc->mkc", d, grad)
     if window is not None:
         delta = delta * window
     base = np.maximum(e0, 0.0)
     e = np.maximum(e0 + np.einsum("mk,mkc->mc", y_n, delta), 0.0)
-    return np.clip(e, base / GRADIENT_CLAMP, base * GRADIENT_CLAMP)
+    if clamp is None:
+        return e
+    return np.clip(e, base / clamp, base * clamp)
 
 
 def volume_outside(vol: VolumeData, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -558,6 +599,7 @@ class ProbeVolumesGpu:
         self.origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64).reshape(3)
         self.depth = _resolve_depth(bake, depth)
         self.params = params or SamplingParams()
+        _check_gpu_gradient(self.params)
         vols = bake.volumes
         pos = np.zeros((max(sum(v.probe_count for v in vols), 1), 4), np.float32)
         sh = np.zeros((len(pos), 9, 4), np.float32)
@@ -600,6 +642,12 @@ class ProbeVolumesGpu:
     def release(self) -> None:
         self.gpu.free(*self.buffers.values())
         self.buffers = {}
+
+
+def _check_gpu_gradient(params: SamplingParams | None) -> None:
+    if params is not None and params.gradient != GradientStep():
+        raise ValueError("the GLSL extrapolates with the renderer's gradient step only (GradientStep's defaults); "
+                         "sample other steps with use_gpu=False")
 
 
 def environment_sh_rows(env_sh: np.ndarray) -> np.ndarray:
@@ -654,8 +702,9 @@ def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, norma
                       params: SamplingParams | None = None, gpu=None) -> np.ndarray:
     """Irradiance E (N, 3) float64 at world points (N, 3) with normals (N, 3) (normalised here),
     through the three-volume blend and the probe sampling function (CONTRACT.md `probebake
-    sample`). Raises ValueError for mismatched shapes, non-finite input, zero normals or an
-    unknown / missing depth kind.
+    sample`). Raises ValueError for mismatched shapes, non-finite input, zero normals, an
+    unknown / missing depth kind or, with use_gpu, a gradient step (params.gradient) other than
+    the renderer's.
 
     use_gpu runs shaders/sample_irradiance.comp (on `gpu`, or a GpuContext made and released
     here); without a GL context it falls back to the numpy twin. depth: see the module note."""
@@ -677,6 +726,7 @@ def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, norma
     if len(pos) == 0 or not bake.volumes:
         return np.zeros((len(pos), 3))
     if use_gpu:
+        _check_gpu_gradient(params)
         if gpu is not None:
             return _sample_on(gpu, bake, pos, n, view_dirs, depth, params)
         from .gpu import GpuContext
