@@ -44,6 +44,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 CACHE = RESULTS / "cache"
 OFFSET = 0.002
 HIDDEN_FRACTION = 0.02   # receivers under furniture (reference below 2% of the mean) are left out and counted
+RUN_SEED = 7             # run()'s generator: the Cornell room's receivers are its first draw
+BOX_SEED = 5             # the furnished box's own generator
+CORNELL_ROOM = ([-0.999, 0.0, -0.999], [0.999, 2.0, 0.999])   # receiver regions: inside the rooms' walls
+BOX_ROOM = ([0.001, 0.0, 0.001], [2.399, 2.2, 1.999])
 
 
 def surface_receivers(scene, count: int, region: tuple, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -172,12 +176,37 @@ def receiver_set(scene, region, rays: int, count: int, rng) -> tuple:
     return (pts, nrm, *reference_at(scene, pts, nrm, rays))
 
 
-def receiver_case(name, scene, volumes, receivers: tuple, preset, work, settings=None) -> dict:
-    pts, nrm, e_ref, e_l2 = receivers
+def budget(quick: bool) -> tuple[int, int]:
+    """(reference rays per receiver, receivers per scene) of a run."""
+    return (1 << 13, 96) if quick else (1 << 15, 512)
+
+
+def cornell_receivers(rays: int, count: int, rng=None) -> tuple:
+    """The Cornell room without its point light and its receiver_set: run()'s, the first draw of
+    its generator (rng None: a fresh one of RUN_SEED, the same draw)."""
+    scene = scenes.cornell_room(point_light=False)
+    rng = np.random.default_rng(RUN_SEED) if rng is None else rng
+    return scene, receiver_set(scene, CORNELL_ROOM, rays, count, rng)
+
+
+def box_receivers(rays: int, count: int) -> tuple:
+    """scenes.furnished_box and its receiver_set (its own generator: the other scenes keep theirs)."""
+    scene = scenes.furnished_box()
+    return scene, receiver_set(scene, BOX_ROOM, rays, count, np.random.default_rng(BOX_SEED))
+
+
+def visible_receivers(receivers: tuple) -> tuple[tuple, np.ndarray]:
+    """A receiver_set without the receivers whose reference is under HIDDEN_FRACTION of the mean
+    (under furniture), and the (P,) mask of those left out."""
+    e_ref = receivers[2]
     # rays never hit a point or spot light: the reference leaves punctual direct light out, as
     # the probes do (DESIGN.md conventions), and keeps its bounced light
     hidden = e_ref.mean(axis=1) <= HIDDEN_FRACTION * e_ref.mean()
-    pts, nrm, e_ref, e_l2 = pts[~hidden], nrm[~hidden], e_ref[~hidden], e_l2[~hidden]
+    return tuple(a[~hidden] for a in receivers), hidden
+
+
+def receiver_case(name, scene, volumes, receivers: tuple, preset, work, settings=None) -> dict:
+    (pts, nrm, e_ref, e_l2), hidden = visible_receivers(receivers)
     out, stats, seconds = timed_bake(scene, volumes, work, preset, settings)
     bake = load_bake(out)
     e = sample_irradiance(bake, pts, nrm)
@@ -188,8 +217,9 @@ def receiver_case(name, scene, volumes, receivers: tuple, preset, work, settings
     return row
 
 
-def shell_ratio(name, scene, volumes, lo, hi, preset, work, rng) -> dict:
-    """Mean irradiance on a closed box's outer faces over its inner faces (exact 0)."""
+def shell_points(lo, hi, rng) -> tuple[np.ndarray, ...]:
+    """(outer points, their normals, inner points, their normals), each (360, 3): 60 points per
+    face of the closed box (lo, hi), OFFSET off it on either side."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     pts_o, nrm_o, pts_i, nrm_i = [], [], [], []
     for axis in range(3):
@@ -202,11 +232,23 @@ def shell_ratio(name, scene, volumes, lo, hi, preset, work, rng) -> dict:
             nrm_o.append(n)
             pts_i.append(p - OFFSET * n)
             nrm_i.append(-n)
+    return tuple(np.concatenate(a) for a in (pts_o, nrm_o, pts_i, nrm_i))
+
+
+def outside_over_inside(bake, shell: tuple, **sample) -> float:
+    """Mean irradiance at shell_points' outer points over their inner points (exact 0 for a closed
+    room); `sample`: sample_irradiance's keywords."""
+    e_out = sample_irradiance(bake, shell[0], shell[1], **sample)
+    e_in = sample_irradiance(bake, shell[2], shell[3], **sample)
+    return float(e_out.mean() / e_in.mean())
+
+
+def shell_ratio(name, scene, volumes, lo, hi, preset, work, rng) -> dict:
+    """Mean irradiance on a closed box's outer faces over its inner faces (exact 0)."""
+    shell = shell_points(lo, hi, rng)
     out, stats, seconds = timed_bake(scene, volumes, work, preset)
-    e_out = sample_irradiance(out, np.concatenate(pts_o), np.concatenate(nrm_o))
-    e_in = sample_irradiance(out, np.concatenate(pts_i), np.concatenate(nrm_i))
     return {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
-            "outside_over_inside": float(e_out.mean() / e_in.mean()), "bake_seconds": round(seconds, 2)}
+            "outside_over_inside": outside_over_inside(out, shell), "bake_seconds": round(seconds, 2)}
 
 
 def sun_case(preset, work, rng) -> dict:
@@ -230,8 +272,7 @@ def visibility_sweep(rays: int, count: int, work: Path, rng) -> list[dict]:
     from renderer.sampling import SamplingParams
 
     scene = scenes.cornell_room()
-    room = ([-0.999, 0.0, -0.999], [0.999, 2.0, 0.999])
-    pts, nrm = surface_receivers(scene, count, room, rng)
+    pts, nrm = surface_receivers(scene, count, CORNELL_ROOM, rng)
     e_ref, e_l2 = reference_at(scene, pts, nrm, rays)
     keep = e_ref.mean(axis=1) > HIDDEN_FRACTION * e_ref.mean()
     pts, nrm, e_ref = pts[keep], nrm[keep], e_ref[keep]
@@ -264,38 +305,33 @@ def visibility_sweep(rays: int, count: int, work: Path, rng) -> list[dict]:
 
 
 def run(quick: bool) -> dict:
-    rng = np.random.default_rng(7)
-    rays = 1 << 13 if quick else 1 << 15
-    count = 96 if quick else 512
+    rng = np.random.default_rng(RUN_SEED)
+    rays, count = budget(quick)
     presets = ("default",) if quick else ("draft", "default")
-    cornell = scenes.cornell_room(point_light=False)
-    room = ([-0.999, 0.0, -0.999], [0.999, 2.0, 0.999])
     house = scenes.furnished_house()
     house_room = ([0.0, 0.0, 0.0], [6.0, 3.0, 5.0])
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        cornell_receivers = receiver_set(cornell, room, rays, count, rng)
+        cornell, cornell_set = cornell_receivers(rays, count, rng)   # the generator's first draw
         house_receivers = receiver_set(house, house_room, rays, count, rng)
         # a large open space: a 40 x 40 m grey ground and a 1 m block under a constant sky, around the block
         field = scenes.open_field(half=20.0, ground_albedo=0.5, block=True, sky=(0.6, 0.7, 0.9))
         field_receivers = receiver_set(field, ([-1.0, 0.0, -2.0], [8.0, 1.5, 3.0]), rays, count, rng)
         # a room nothing was tuned on (furniture near the walls, an off-centre panel); its own generator,
         # so that the other scenes keep their receivers
-        box = scenes.furnished_box()
-        box_receivers = receiver_set(box, ([0.001, 0.0, 0.001], [2.399, 2.2, 1.999]), rays, count,
-                                     np.random.default_rng(5))
+        box, box_set = box_receivers(rays, count)
         for preset in presets:
             for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12], [16, 12, 16]):
                 vol = [{"min": [-1, 0, -1], "max": [1, 2, 1], "resolution": res}]
-                rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, cornell_receivers,
+                rows.append(receiver_case(f"cornell {res[0]}x{res[1]}x{res[2]}", cornell, vol, cornell_set,
                                           preset, work))
-            rows.append(receiver_case("cornell auto", cornell, "auto", cornell_receivers, preset, work))
+            rows.append(receiver_case("cornell auto", cornell, "auto", cornell_set, preset, work))
             for res in ([4, 3, 4], [8, 6, 8], [12, 9, 12]):
                 vol = [{"min": [0, 0, 0], "max": [2.4, 2.2, 2.0], "resolution": res}]
-                rows.append(receiver_case(f"furnished box {res[0]}x{res[1]}x{res[2]}", box, vol, box_receivers,
+                rows.append(receiver_case(f"furnished box {res[0]}x{res[1]}x{res[2]}", box, vol, box_set,
                                           preset, work))
-            rows.append(receiver_case("furnished box auto", box, "auto", box_receivers, preset, work))
+            rows.append(receiver_case("furnished box auto", box, "auto", box_set, preset, work))
             rows.append(receiver_case("house, room volume 0.5 m", house,
                                       [{"min": [0, 0, 0], "max": [6, 3, 5], "spacing": 0.5}],
                                       house_receivers, preset, work))
