@@ -12,7 +12,7 @@ and ratio-clamped, renderer/sampling.py and shaders/include/probe_sampling.glsl)
   SH (exact triangle SH times shadow rays) at +-1 mm with the same seed.
 
 Sky (`probe_sky_sh`) and punctual lights' direct SH (`include_punctual_direct`) get no gradient.
-Measured in bench/sh_gradients.py (the same formula, read from the atlas there through a hook).
+Measured in bench/sh_gradients.py (it bakes with these gradients and samples with renderer.sampling).
 """
 
 from __future__ import annotations
