@@ -48,6 +48,17 @@ def quick(data: dict) -> str:
             continue
         lines.append(f"| {r['scene']} | {r['method']} | {r['setting']} | {r['seconds']:.2f} | "
                      f"{_pct(r['sh_rel_err'], 2)} | {_pct(r['irr_rel_rms'], 2)} | {_pct(r['max_probe_err'])} |")
+    summaries = data.get("scenes", {})
+    if summaries:   # issue 12's figure: the time each method needs for sh_rel_err <= 2% (and 1%), and their ratio
+        lines += ["", "| scene | probebake s at <= 2% (setting) | Mitsuba s at <= 2% | ratio at 2% | ratio at 1% |",
+                  "|---|---|---|---|---|"]
+        for name, v in summaries.items():
+            if "time_ratio_at_2pct" not in v:
+                continue
+            one = v.get("time_ratio_at_1pct")
+            lines.append(f"| {name} | {v['probebake_seconds_at_2pct']:.2f} ({v['probebake_setting_at_2pct']}) | "
+                         f"{v['mitsuba_seconds_at_2pct']:.3f} | **{v['time_ratio_at_2pct']:.2f}** | "
+                         f"{'-' if one is None else f'{one:.2f}'} |")
     return "\n".join(lines)
 
 
