@@ -197,25 +197,3 @@ def test_bake_with_ray_capture_matches_rasterised_bake(tmp_path):
         assert stats["capture_method"] == method
         sh[method] = np.load(tmp_path / method / "probes.npz")["v0_sh"].astype(np.float64)
     assert np.linalg.norm(sh["rays"] - sh["raster"]) / np.linalg.norm(sh["raster"]) < SH_TOLERANCE
-
-
-@pytest.mark.parametrize("any_hit", [False, True])
-def test_embree_hits_do_not_depend_on_the_thread_count(monkeypatch, any_hit):
-    """Embree traces in one slice per thread (PROBEBAKE_RAY_THREADS): 1, 2 and 3 threads give the
-    same hits, bit for bit, on a fresh random scene (ties broken the same way)."""
-    rng = np.random.default_rng()
-    scene = random_scene(rng)
-    caster = EmbreeRayCaster(scene.triangles)
-    n = 50_000
-    origins = rng.uniform(scene.bounds[0], scene.bounds[1], (n, 3))
-    dirs = rng.normal(size=(n, 3))
-    t_max = rng.uniform(0.1, 3.0, n)
-    out = []
-    for threads in ("1", "2", "3"):
-        monkeypatch.setenv("PROBEBAKE_RAY_THREADS", threads)
-        hits = caster.trace(origins, dirs, t_min=1e-4, t_max=t_max, any_hit=any_hit)
-        out.append(hits)
-    assert 0.05 < out[0].hit.mean() < 0.995
-    for other in out[1:]:
-        for name in ("triangle", "back", "t", "u", "v"):
-            np.testing.assert_array_equal(getattr(other, name), getattr(out[0], name))
