@@ -10,9 +10,7 @@ picks Embree there and the GL path on a real GPU (bench/ measures both).
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
@@ -38,48 +36,6 @@ TIES = ("front", "back")
 EMBREE_NS_PER_RAY = 1500.0
 GL_NS_PER_RAY = 3000.0
 _LOCAL_SIZE = 64
-# embreex's queries release the GIL: a unit of Embree rays is cut into one slice per CPU, traced on
-# that many threads (each slice writes its own rows: the result does not depend on the count);
-# below this many rays per slice the threads cost more than they save
-_MIN_RAYS_PER_THREAD = 8192
-
-
-def embree_threads() -> int:
-    """Threads an Embree trace uses: PROBEBAKE_RAY_THREADS, else the CPUs this process may run on."""
-    given = os.environ.get("PROBEBAKE_RAY_THREADS", "")
-    if given.strip():
-        return max(1, int(given))
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:   # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
-@lru_cache(maxsize=4)
-def _pool(threads: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix="probebake-embree")
-
-
-def _embree_run(scene, start: np.ndarray, dirs: np.ndarray, span: np.ndarray, any_hit: bool) -> list[dict | np.ndarray]:
-    """scene.run over the rays (N, 3) float32 in one slice per thread (`embree_threads`): per slice
-    embreex's result (occlusion (n,) or the closest-hit dict), in order."""
-    n = len(start)
-    threads = min(embree_threads(), max(1, n // _MIN_RAYS_PER_THREAD))
-    cuts = np.linspace(0, n, threads + 1).astype(np.int64)
-
-    def one(k: int):
-        a, b = int(cuts[k]), int(cuts[k + 1])
-        if any_hit:
-            return scene.run(start[a:b], dirs[a:b], dists=span[a:b].copy(), query="OCCLUDED")
-        return scene.run(start[a:b], dirs[a:b], dists=span[a:b].copy(), output=1)
-
-    if threads == 1:
-        return [one(0)]
-    return list(_pool(threads).map(one, range(threads)))
-
-
-def _joined(parts: list, key: str | None = None) -> np.ndarray:
-    return np.concatenate([np.asarray(p if key is None else p[key]) for p in parts])
 
 
 @dataclass
@@ -226,15 +182,16 @@ class EmbreeRayCaster:
         if self.mesh is None or n == 0:
             return RayHits(triangle, np.zeros(n, bool), t, u, v)
         for lo, hi in timed_units(n, EMBREE_NS_PER_RAY * 1e-9, most=_CHUNK * 4):   # each ray alone: any cut
-            parts = _embree_run(self.scene, start[lo:hi], dirs32[lo:hi], span[lo:hi], any_hit)
             if any_hit:
-                triangle[lo:hi] = np.where(_joined(parts) >= 0, 0, -1)
+                occluded = self.scene.run(start[lo:hi], dirs32[lo:hi], dists=span[lo:hi].copy(), query="OCCLUDED")
+                triangle[lo:hi] = np.where(np.asarray(occluded) >= 0, 0, -1)
                 continue
-            prim = _joined(parts, "primID").astype(np.int64)
-            hit = (_joined(parts, "geomID") >= 0) & (prim >= 0)
+            res = self.scene.run(start[lo:hi], dirs32[lo:hi], dists=span[lo:hi].copy(), output=1)
+            prim = np.asarray(res["primID"], np.int64)
+            hit = (np.asarray(res["geomID"]) >= 0) & (prim >= 0)
             triangle[lo:hi] = np.where(hit, prim, -1)
-            t[lo:hi] = np.where(hit, _joined(parts, "tfar") + t_min[lo:hi], t[lo:hi])
-            u[lo:hi], v[lo:hi] = _joined(parts, "u"), _joined(parts, "v")
+            t[lo:hi] = np.where(hit, res["tfar"] + t_min[lo:hi], t[lo:hi])
+            u[lo:hi], v[lo:hi] = res["u"], res["v"]
         hit = triangle >= 0
         back = np.zeros(n, bool)
         if not any_hit:
@@ -252,10 +209,9 @@ class EmbreeRayCaster:
         span = np.maximum(t[rows].astype(np.float64) - t_min[rows], 0.0).astype(np.float32)
         for lo, hi in timed_units(len(rows), EMBREE_NS_PER_RAY * 1e-9, most=_CHUNK * 4):
             r = rows[lo:hi]
-            parts = _embree_run(scene, start[r], dirs32[r], span[lo:hi], False)
-            res = {key: _joined(parts, key) for key in ("primID", "geomID", "tfar", "u", "v")}
-            prim = res["primID"].astype(np.int64)
-            found = (res["geomID"] >= 0) & (prim >= 0)
+            res = scene.run(start[r], dirs32[r], dists=span[lo:hi].copy(), output=1)
+            prim = np.asarray(res["primID"], np.int64)
+            found = (np.asarray(res["geomID"]) >= 0) & (prim >= 0)
             cos = np.zeros(len(r))
             cos[found] = np.einsum("ij,ij->i", directions[r[found]], self.unit_normals[prim[found]])
             wins = found & ((cos > 0) if prefer_back else (cos < 0))
