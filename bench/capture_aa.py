@@ -2,12 +2,16 @@
 sub-texel rays, against raising cube_resolution, A/B in one run.
 
     python -m bench.capture_aa [--only window,cornell_room,two_rooms,bevy_cornell_box] [--edge 2,4]
+                               [--spread 0,0.125,0.5] [--out PATH]
 
 Cases: the window room of bench/sky.py (48 probes, default preset) under its constant sky and its
 HDR image sky, against 2^20-ray reference SH; bench/run.py's quick scenes (3^3 probes, 2^19-ray
 reference) at draft and default. Per bake: wall and CPU seconds (this process, all threads: the
 machine is shared, so both are noisy), the capture stage's seconds, edge texels refined and their
-rays. Writes bench/results/capture_aa.json and prints a table.
+rays, and (`--spread`: capture_edge_spread values, the adaptive refinement's) `sh_diff_full`: the
+SH difference from the same preset's bake with the full n x n pattern in every edge texel
+(capture_edge_spread 0), relative to its norm. Writes bench/results/capture_aa.json (or --out) and
+prints a table.
 """
 
 from __future__ import annotations
@@ -33,14 +37,32 @@ def _cpu() -> float:
 
 
 CONTRASTS: list[float] = []   # --contrast: capture_edge_contrast values (else the preset's)
+SPREADS: list[float] = []     # --spread: capture_edge_spread values (rows beside the preset's own)
 
 
 def _variants(preset: str, edges: list[int], finer: tuple[int, ...]) -> list[tuple[str, dict]]:
     out: list[tuple[str, dict]] = [(preset, {"capture_edge_samples": 0}), (preset, {})]   # off, the preset's
     out += [(preset, {"capture_edge_samples": e, **({"capture_edge_contrast": c} if c else {})})
             for e in edges for c in (CONTRASTS or [0.0])]
+    out += [(preset, {"capture_edge_spread": v}) for v in SPREADS]
     out += [(preset, {"capture_edge_samples": 0, "cube_resolution": r}) for r in finer]
     return out
+
+
+def _diff_full(rows: list[dict]) -> None:
+    """Each row's `sh_diff_full`: ||sh - sh_full|| / ||sh_full|| against the row of the same case,
+    preset and capture method with capture_edge_spread 0 (the full n x n pattern), where there is one."""
+    import numpy as np
+    full = {(r["case"], r["preset"], r["settings"].get("capture_method")): r for r in rows
+            if r["settings"].get("capture_edge_spread") == 0 and set(r["settings"]) <= {"capture_edge_spread",
+                                                                                        "capture_method"}}
+    for r in rows:
+        ref = full.get((r["case"], r["preset"], r["settings"].get("capture_method")))
+        if ref is not None:
+            a, b = np.asarray(r.pop("_sh")), np.asarray(ref["_sh"])
+            r["sh_diff_full"] = float(np.linalg.norm(a - b) / np.linalg.norm(b))
+    for r in rows:
+        r.pop("_sh", None)
 
 
 def _row(case: str, preset: str, settings: dict, sh, gt, seconds: float, cpu: float, stats: dict) -> dict:
@@ -49,10 +71,12 @@ def _row(case: str, preset: str, settings: dict, sh, gt, seconds: float, cpu: fl
            "seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3),
            "capture_seconds": round(float(stats.get("timings", {}).get("capture", 0.0)), 3),
            "capture_method": cap.get("method"), "edge_texels": cap.get("edge_texels_refined", 0),
-           "edge_rays": cap.get("edge_rays_traced", 0), "primary_rays": cap.get("primary_rays_traced", 0)}
+           "edge_rays": cap.get("edge_rays_traced", 0), "primary_rays": cap.get("primary_rays_traced", 0),
+           "edge_texels_full_pattern": cap.get("edge_texels_full_pattern"),
+           "_sh": [float(x) for x in sh.ravel()]}   # for `_diff_full`, dropped before writing
     print(f"  {case:28s} {preset:8s} {json.dumps(settings):48s} err {row['sh_rel_err']:.4%}  "
           f"{seconds:6.2f} s  cpu {cpu:6.2f} s  capture {row['capture_seconds']:.2f} s  "
-          f"edge texels {row['edge_texels']}", flush=True)
+          f"edge texels {row['edge_texels']} rays {row['edge_rays']}", flush=True)
     return row
 
 
@@ -72,8 +96,10 @@ def window_cases(work: Path, edges: list[int]) -> list[dict]:
         scene = scenes.window_room(ground=True)
         scene.environment_map = env
         gt = None
-        variants = _variants("default", edges, (48, 64) if FINER else ()) + [
-            ("default", {"capture_method": "rays", "capture_edge_samples": 0}), ("default", {"capture_method": "rays"})]
+        rays = [("default", {"capture_method": "rays", "capture_edge_samples": 0}),
+                ("default", {"capture_method": "rays"})]
+        rays += [("default", {"capture_method": "rays", "capture_edge_spread": 0.0})] if SPREADS else []
+        variants = _variants("default", edges, (48, 64) if FINER else ()) + rays
         for preset, extra in variants:
             c0 = _cpu()
             out, stats, seconds = timed_bake(scene, [sky.ROOM_VOLUME], work, preset,
@@ -129,9 +155,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="window,cornell_room,two_rooms,bevy_cornell_box")
     parser.add_argument("--edge", default="", help="more capture_edge_samples values (rows: 0, the preset's, these)")
     parser.add_argument("--contrast", default="", help="capture_edge_contrast values (default: the preset's)")
+    parser.add_argument("--spread", default="", help="capture_edge_spread values (0: the full pattern, the "
+                        "rows' sh_diff_full reference)")
     parser.add_argument("--no-finer", action="store_true", help="leave out the finer cube_resolution rows")
+    parser.add_argument("--out", default=None, help="default bench/results/capture_aa.json")
     args = parser.parse_args(argv)
     CONTRASTS[:] = [float(c) for c in args.contrast.split(",") if c]
+    SPREADS[:] = [float(v) for v in args.spread.split(",") if v]
     if args.no_finer:
         FINER.clear()
     names = [n for n in args.only.split(",") if n]
@@ -143,8 +173,10 @@ def main(argv: list[str] | None = None) -> int:
         others = [n for n in names if n != "window"]
         if others:
             rows += run_cases(others, edges)
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "capture_aa.json").write_text(json.dumps({"script": "bench/capture_aa.py", **provenance(),
+    _diff_full(rows)
+    out = Path(args.out) if args.out else RESULTS / "capture_aa.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"script": "bench/capture_aa.py", **provenance(),
                                                          "rows": rows}, indent=1, default=float))
     return 0
 

@@ -73,7 +73,7 @@ from .transport import (
 from .volumes import parse_volumes
 
 RENDERER_VERSION = (f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1"
-                    "+relight4+grad1")
+                    "+relight4+grad1+aa2")
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -103,6 +103,8 @@ RENDERER_VERSION = (f"{__version__}+transport6+capture8+sky2+place4+auto3+refine
 # relight4: a relight's GMRES solves to the bake's tolerance (at most 1e-4), not a tenth of it (renderer/krylov.py);
 # its state's geometry file linked from the earlier bake's (transport_geometry.npz)
 # grad1: probes' translational SH gradients (probe_gradients, renderer/sh_gradient.py; issue 9)
+# aa2: adaptive edge refinement: an edge texel's 4 corner sub-texels first, the rest of its n x n
+# pattern only where they and its centre disagree (capture_edge_spread, renderer/capture_aa.py; issue 12)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -506,7 +508,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         if s.capture_edge_samples >= 2:   # anti-aliasing: sub-texel rays at the atlas's edges
             capture.edge_refiner = EdgeRefiner(gpu, capture.surface, caster, s.cube_resolution,
                                                s.capture_edge_samples, s.capture_edge_contrast, capture.near,
-                                               depth_far, np.zeros(3))
+                                               depth_far, np.zeros(3), spread=s.capture_edge_spread)
             capture.edge_refiner.keep_hits = edge_hits is not None
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
@@ -580,6 +582,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "edge_texels_refined": int(capture.edge_refiner.texels_refined)
                             if capture.edge_refiner is not None else 0,
                             "edge_rays_traced": int(capture.edge_refiner.rays_traced)
+                            if capture.edge_refiner is not None else 0,
+                            # ... of which took the full n x n pattern (adaptive: their corners disagreed)
+                            "edge_texels_full_pattern": int(capture.edge_refiner.texels_full)
                             if capture.edge_refiner is not None else 0,
                             # a relight: edge texels reshaded from the kept sub-texel hits, no rays
                             "edge_texels_reused": int(capture.edge_refiner.texels_reused)

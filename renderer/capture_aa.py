@@ -13,6 +13,21 @@ capture made the atlas), shaded by shaders/capture_rays.comp (SAMPLE_LIST: the s
 `surface_radiance` lookup) and lit by the texel light's punctual term, so that an edge texel
 holds what the (n R)-cube's texels would project as. Distances (alpha) stay the centre's; the
 projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the reference.
+
+Adaptive refinement (issue 12, `spread` = capture_edge_spread): most edge texels hold no edge of
+their own (a step between two texels marks both; a smooth texel beside a silhouette is one), so
+for n >= 3 each edge texel first traces the 4 corner sub-texels of its n x n pattern (`corner_index`:
+sub-rows and sub-columns 0 and n - 1, spanning (n - 1) / n of the texel, symmetric about its
+centre, so that a linear variation's mean is exact). Where those 4 and the texel's centre sample
+agree (their spread, max - min, is at most `spread` x the probe's mean radiance in every channel:
+`edge_texels`' per-channel criterion, `channel_scale`), the texel is the solid-angle weighted mean
+of the 4, each standing for its quarter of the texel (`quadrant_weights`); elsewhere the other
+n^2 - 4 sub-texels are traced and the texel is the full pattern's mean, the corners reused: its
+value is the non-adaptive one exactly. Corners, not a 2 x 2 pattern of its own (quarter centres),
+because the corners are sub-texels of the full pattern (a texel that goes on costs n^2 rays, not
+n^2 + 4) and they span more of the texel (an edge near its border is seen). spread = 0, or n = 2
+(the corners are the pattern), is the non-adaptive refinement. Kept sub-texel records (a relight's)
+mark the sub-texels not traced (`UNTRACED`: t NaN); a relight traces those it then needs.
 """
 
 from __future__ import annotations
@@ -35,6 +50,7 @@ _LOCAL_SIZE = 64
 SAMPLES_PER_CHUNK = 1 << 18   # sub-texel samples traced and shaded at once
 TABLE_MAX_SAMPLES = 1 << 21   # every texel's sub-texel directions and weights precomputed up to this many
 _MAX_GROUPS_X = 65535
+UNTRACED_T = np.float32(np.nan)   # a kept sub-texel record's t when its ray was not traced (code -1)
 
 
 def texel_index(directions: np.ndarray, resolution: int) -> np.ndarray:
@@ -64,6 +80,15 @@ def cube_neighbours(resolution: int) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
+def channel_scale(rgb: np.ndarray) -> np.ndarray:
+    """rgb (B, 6, R, R, 3) captured radiance -> (B, 3) float32 1 / the probe's solid-angle mean
+    radiance per channel (0 for a dark channel: nothing there is ever an edge)."""
+    b, _, r = rgb.shape[:3]
+    omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
+    level = np.einsum("btc,t->bc", rgb.reshape(b, -1, 3).astype(np.float64), omega) / (4.0 * np.pi)   # (B, 3)
+    return np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)
+
+
 def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.ndarray:
     """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose second difference
     along s or t (L(+) + L(-) - 2 L: a step between neighbours, not a smooth gradient) exceeds
@@ -72,9 +97,7 @@ def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.
     selects the same texels: relighting from stored sky occlusion stays exact."""
     b, _, r = rgb.shape[:3]
     flat = rgb.reshape(b, -1, 3)
-    omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
-    level = np.einsum("btc,t->bc", flat.astype(np.float64), omega) / (4.0 * np.pi)     # (B, 3)
-    scale = np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)   # dark channels: never
+    scale = channel_scale(rgb)
     diff = np.zeros(flat.shape[:2], np.float32)
     twice = 2.0 * flat
     for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t); in place: the same float32 steps
@@ -108,6 +131,34 @@ def sub_texel_samples(face: np.ndarray, row: np.ndarray, col: np.ndarray, resolu
     return d, omega / omega.sum(axis=1, keepdims=True)
 
 
+def corner_index(sub: int) -> np.ndarray:
+    """(4,) indices into a texel's n x n sub-texels (sub-row major, as `sub_texel_samples`) of its
+    corners [(0, 0), (0, n-1), (n-1, 0), (n-1, n-1)]: the adaptive refinement's first pattern."""
+    last = sub - 1
+    return np.array([0, last, last * sub, last * sub + last], np.int64)
+
+
+def quadrant_weights(row: np.ndarray, col: np.ndarray, resolution: int) -> np.ndarray:
+    """Texels (K,) [row, column] of an R-cube face (every face's layout is the same) -> (K, 4) exact
+    solid angles of their quarters (split at the texel's centre, in `corner_index` order: (low t,
+    low s), (low t, high s), (high t, low s), (high t, high s)) over the texel's: the weight of the
+    corner sub-texel that stands for each."""
+    h = 2.0 / resolution
+    s0 = np.asarray(col, np.float64) * h - 1.0
+    t0 = np.asarray(row, np.float64) * h - 1.0
+
+    def area(x: np.ndarray, y: np.ndarray) -> np.ndarray:   # texel_solid_angles' corner formula
+        return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
+
+    out = []
+    for dt, ds in ((0.0, 0.0), (0.0, 0.5), (0.5, 0.0), (0.5, 0.5)):
+        a0, b0 = s0 + ds * h, t0 + dt * h
+        a1, b1 = a0 + 0.5 * h, b0 + 0.5 * h
+        out.append(area(a1, b1) - area(a0, b1) - area(a1, b0) + area(a0, b0))
+    w = np.stack(out, axis=-1)
+    return w / w.sum(axis=-1, keepdims=True)
+
+
 def sub_texels(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray]:
     """Every texel's `sub_texel_samples`: directions (6, R, R, n^2, 3), weights (6, R, R, n^2)."""
     f, r, c = np.meshgrid(np.arange(6), np.arange(resolution), np.arange(resolution), indexing="ij")
@@ -128,15 +179,27 @@ def texel_tables(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
-                 neighbours: np.ndarray | None = None) -> np.ndarray:
+                 neighbours: np.ndarray | None = None, spread: float = 0.0) -> np.ndarray:
     """The reference: coarse (B, 6, R, R, 4) atlas, fine (B, 6, n R, n R, 4) the (n R)-cube of the
-    same probes -> the refined coarse atlas (edge texels' rgb = their fine texels' solid-angle mean)."""
+    same probes -> the refined coarse atlas (edge texels' rgb = their fine texels' solid-angle mean;
+    spread > 0 and n >= 3: where the 4 corner fine texels and the coarse centre agree within
+    spread x the probe's channel mean, their `quadrant_weights` mean instead)."""
     b, _, r = coarse.shape[:3]
     nb = cube_neighbours(r) if neighbours is None else neighbours
     edge = edge_texels(coarse[..., :3], nb, contrast)
     omega = texel_solid_angles(r * sub).reshape(r, sub, r, sub)
     blocks = fine[..., :3].astype(np.float64).reshape(b, 6, r, sub, r, sub, 3)
     mean = np.einsum("pfisjtc,isjt->pfijc", blocks, omega) / omega.sum(axis=(1, 3))[None, None, :, :, None]
+    if spread > 0 and sub >= 3:
+        last = sub - 1
+        corners = np.stack([blocks[:, :, :, a, :, c] for a, c in ((0, 0), (0, last), (last, 0), (last, last))],
+                           axis=-2)                                                    # (B, 6, R, R, 4, 3)
+        row, col = np.meshgrid(np.arange(r), np.arange(r), indexing="ij")
+        wq = quadrant_weights(row.ravel(), col.ravel(), r).reshape(r, r, 4)
+        seen = np.concatenate([corners, coarse[..., None, :3].astype(np.float64)], axis=-2)
+        width = (seen.max(axis=-2) - seen.min(axis=-2)) * channel_scale(coarse[..., :3])[:, None, None, None, :]
+        mean = np.where((width.max(axis=-1) > spread)[..., None], mean,
+                        np.einsum("pfijqc,ijq->pfijc", corners, wq))
     out = coarse.copy()
     out[..., :3][edge] = mean[edge].astype(np.float32)
     return out
@@ -146,10 +209,15 @@ def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float
 class EdgeHits:
     """Sub-texel hit records of refined texels (geometry only): keys (K,) int64 ascending flat
     texel index [probe, face, row, column] over the probes captured together, records (K, n^2, 4)
-    float32 `EdgeRefiner.trace` records of each texel's n x n sub-texel rays."""
+    float32 `EdgeRefiner.trace` records of each texel's n x n sub-texel rays; a sub-texel the
+    adaptive refinement did not trace has t = NaN (`UNTRACED_T`, `traced`)."""
 
     keys: np.ndarray
     records: np.ndarray
+
+    def traced(self) -> np.ndarray:
+        """(K, n^2) bool: the sub-texels whose rays were traced."""
+        return ~np.isnan(self.records[..., 1])
 
     def union(self, other: EdgeHits, disjoint: bool = False) -> EdgeHits:
         """Both sets of texels (a key in both: this one's records; disjoint: the caller knows none is)."""
@@ -181,9 +249,12 @@ class EdgeRefiner:
     """Refines the edge texels of a capture's atlas in place (`refine`), after its texel light."""
 
     def __init__(self, gpu: GpuContext, surface: SurfaceCacheGpu, caster, resolution: int, sub: int,
-                 contrast: float, near: float, depth_far: float, environment: np.ndarray) -> None:
+                 contrast: float, near: float, depth_far: float, environment: np.ndarray,
+                 spread: float = 0.0) -> None:
         if sub < 2:
             raise ValueError(f"edge refinement needs >= 2 sub-texels per side, got {sub}")
+        if not spread >= 0:
+            raise ValueError(f"the corner samples' spread threshold must be >= 0, got {spread}")
         self.gpu = gpu
         self.surface = surface
         self.caster = caster
@@ -193,6 +264,13 @@ class EdgeRefiner:
         self.near = float(near)
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
+        # adaptive (module note): the 4 corner sub-texels first, the others where they disagree by
+        # more than spread x the probe's mean; at n = 2 the corners are the whole pattern
+        self.spread = float(spread)
+        self.adaptive = self.sub >= 3 and self.spread > 0
+        self.corners = corner_index(self.sub)
+        rows, cols = np.divmod(np.arange(self.resolution ** 2), self.resolution)
+        self.quadrants = quadrant_weights(rows, cols, self.resolution)   # (R^2, 4) [row, column]
         # (6 R^2, n^2, 3) directions and (6 R^2, n^2) weights of every texel (`texel_tables`), up to
         # TABLE_MAX_SAMPLES (64 MiB; R = 64 at n = 8): a lookup instead of sub_texel_samples per chunk
         if 6 * (self.resolution * self.sub) ** 2 <= TABLE_MAX_SAMPLES:
@@ -206,7 +284,9 @@ class EdgeRefiner:
         self.hits = gpu.buffer(reserve=16)
         self.out = gpu.buffer(reserve=32)
         self.texels_refined = 0   # edge texels replaced by their sub-texel mean
-        self.texels_reused = 0    # ... of which reshaded from kept sub-texel hit records (no rays)
+        self.texels_reused = 0    # ... of which found in kept sub-texel hit records (reshaded; rays only
+        #                           for the sub-texels they lack that the adaptive test then needs)
+        self.texels_full = 0      # ... of which took the full n x n pattern's mean (all, unless adaptive)
         self.rays_traced = 0      # sub-texel rays
         self.keep_hits = False    # keep each batch's sub-texel hit records in `last_hits` (a relight's state)
         self.last_hits: EdgeHits | None = None
@@ -260,13 +340,39 @@ class EdgeRefiner:
         self.gpu.memory_barrier()
         return np.frombuffer(self.out.read(size=n * 32), np.float32).reshape(n, 2, 4)
 
+    def _radiance(self, positions: np.ndarray, probe: np.ndarray, sub_dirs: np.ndarray, records: np.ndarray,
+                  want: np.ndarray, texel_light: TexelPunctualLight | None) -> np.ndarray:
+        """Radiance of the wanted sub-texels of K texels: probe (K,) index into positions (B, 3),
+        sub_dirs (K, n^2, 3), records (K, n^2, 4) (the untraced among the wanted traced here, in
+        place), want (K, n^2) bool -> (W, 3) float64, in the mask's row-major order (texel_light:
+        its punctual term added where a sample hits)."""
+        probes = np.broadcast_to(probe[:, None], want.shape)
+        untraced = want & np.isnan(records[..., 1])
+        if untraced.any():
+            records[untraced] = self.trace(positions, probes[untraced], sub_dirs[untraced])
+        dirs, probe_w = sub_dirs[want], probes[want]
+        out = self.shade(positions, probe_w, dirs, records[want])
+        rad = out[:, 0, :3].astype(np.float64)
+        if texel_light is not None and texel_light.lights:
+            hit = out[:, 0, 3] >= 0.0
+            if hit.all():   # a closed room: every sample hits, nothing to gather or scatter
+                points = np.asarray(positions, np.float64)[probe_w] + dirs * out[:, 0, 3:4].astype(np.float64)
+                rad += out[:, 1, :3].astype(np.float64) / np.pi * texel_light.irradiance_at(points, out[:, 1, 3])
+            else:
+                points = np.asarray(positions, np.float64)[probe_w[hit]] \
+                    + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
+                e = texel_light.irradiance_at(points, out[hit, 1, 3])
+                rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
+        return rad
+
     def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None,
                kept: EdgeHits | None = None) -> None:
         """Replace the edge texels of the first len(positions) probes' tiles of `atlas` by their
-        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits).
-        kept: sub-texel hit records of an earlier capture of these probes (a relight): the edge
-        texels it holds are reshaded from them, the others traced. With `keep_hits`, `last_hits`
-        is then the union of `kept` and what was traced (geometry only: a later relight's)."""
+        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits;
+        adaptive: the corners' mean where they agree, module note). kept: sub-texel hit records of
+        an earlier capture of these probes (a relight): the sub-texels it holds are reshaded from
+        them, the others traced where needed. With `keep_hits`, `last_hits` is then the union of
+        `kept` and this refine's records (these texels' own, geometry only: a later relight's)."""
         count = len(positions)
         m = self.sub * self.sub
         if kept is not None and kept.records.shape[1:] != (m, 4):
@@ -276,8 +382,11 @@ class EdgeRefiner:
             return
         color = atlas.read_cubes(count)
         edge = edge_texels(color[..., :3], self.neighbours, self.contrast)
+        scale = channel_scale(color[..., :3])   # (B, 3): the adaptive test's, against the same means
         keys = np.flatnonzero(edge)          # [probe, face, row, column] flat, ascending
-        records = np.empty((len(keys), m, 4), np.float32)
+        records = np.zeros((len(keys), m, 4), np.float32)
+        records.view(np.int32)[..., 0] = -1
+        records[..., 1] = UNTRACED_T
         have = np.zeros(len(keys), bool)
         if kept is not None and len(kept.keys) and len(keys):
             at = np.minimum(np.searchsorted(kept.keys, keys), len(kept.keys) - 1)
@@ -285,6 +394,8 @@ class EdgeRefiner:
             records[have] = kept.records[at[have]]
         self.texels_reused += int(have.sum())
         p, f, r, c = np.unravel_index(keys, edge.shape)
+        corner = np.zeros(m, bool)
+        corner[self.corners] = True
         step = max(1, SAMPLES_PER_CHUNK // m)   # bounds the working arrays whatever the edge count
         for lo in range(0, len(keys), step):
             checkpoint()
@@ -295,30 +406,33 @@ class EdgeRefiner:
                 weights = self.table[1][texel]
             else:
                 sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
-            dirs = sub_dirs.reshape(-1, 3)
-            probe = np.repeat(p[k], m)
-            chunk = records[k]
-            new = ~have[k]
-            if new.any():   # texels no kept record covers: their sub-texel rays are traced now
-                chunk[new] = self.trace(positions, probe.reshape(-1, m)[new].ravel(),
-                                        sub_dirs[new].reshape(-1, 3)).reshape(-1, m, 4)
-            out = self.shade(positions, probe, dirs, chunk.reshape(-1, 4))
-            rad = out[:, 0, :3].astype(np.float64)
-            if texel_light is not None and texel_light.lights:
-                hit = out[:, 0, 3] >= 0.0
-                if hit.all():   # a closed room: every sample hits, nothing to gather or scatter
-                    points = np.asarray(positions, np.float64)[probe] + dirs * out[:, 0, 3:4].astype(np.float64)
-                    rad += out[:, 1, :3].astype(np.float64) / np.pi * texel_light.irradiance_at(points, out[:, 1, 3])
-                else:
-                    points = np.asarray(positions, np.float64)[probe[hit]] \
-                        + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
-                    e = texel_light.irradiance_at(points, out[hit, 1, 3])
-                    rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
-            value = np.einsum("ksc,ks->kc", rad.reshape(-1, m, 3), weights)
+            chunk = records[k]   # a view: what is traced here lands in `records`
+            n_k = len(chunk)
+            if not self.adaptive:
+                rad = self._radiance(positions, p[k], sub_dirs, chunk, np.ones((n_k, m), bool), texel_light)
+                value = np.einsum("ksc,ks->kc", rad.reshape(n_k, m, 3), weights)
+                self.texels_full += n_k
+            else:   # the corners; the rest of the pattern where they (and the centre) disagree
+                first = self._radiance(positions, p[k], sub_dirs, chunk, np.broadcast_to(corner, (n_k, m)),
+                                       texel_light).reshape(n_k, 4, 3)
+                centre = color[p[k], f[k], r[k], c[k], :3].astype(np.float64)
+                seen = np.concatenate([first, centre[:, None]], axis=1)
+                width = (seen.max(axis=1) - seen.min(axis=1)) * scale[p[k]]
+                full = width.max(axis=1) > self.spread
+                value = np.einsum("kqc,kq->kc", first, self.quadrants[r[k] * self.resolution + c[k]])
+                if full.any():
+                    want = np.zeros((n_k, m), bool)
+                    want[full] = ~corner
+                    rest = self._radiance(positions, p[k], sub_dirs, chunk, want, texel_light)
+                    whole = np.empty((int(full.sum()), m, 3))
+                    whole[:, corner] = first[full]
+                    whole[:, ~corner] = rest.reshape(len(whole), m - 4, 3)
+                    value[full] = np.einsum("ksc,ks->kc", whole, weights[full])
+                self.texels_full += int(full.sum())
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
         self.texels_refined += len(keys)
-        if self.keep_hits:
-            self.last_hits = EdgeHits(keys, records) if kept is None else \
-                kept.union(EdgeHits(keys[~have], records[~have]), disjoint=True)
+        if self.keep_hits:   # these texels' records (the kept ones' with what was traced now), then kept's others
+            mine = EdgeHits(keys, records)
+            self.last_hits = mine if kept is None else mine.union(kept)
         if len(keys):
             atlas.write_cubes(color)

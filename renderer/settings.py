@@ -93,6 +93,7 @@ class BakeSettings(BaseModel):
     auto_detail: Bool = Field(True, description="'auto': finer lattices around objects inside enclosures")
     capture_edge_samples: Int = Field(4, ge=0, le=8, description="sub-texels per side traced in the cube texels at a radiance edge, their mean replacing the centre sample (anti-aliasing; 0 or 1: off)")  # noqa: E501
     capture_edge_contrast: Float = Field(0.5, gt=0, le=100, description="a texel is at an edge when its radiance second difference along s or t exceeds this x the probe's mean radiance")  # noqa: E501
+    capture_edge_spread: Float = Field(0.25, ge=0, le=100, description="adaptive anti-aliasing (capture_edge_samples >= 3): an edge texel traces its 4 corner sub-texels first and the rest of its pattern only where they and its centre differ by more than this x the probe's mean radiance, in any channel; elsewhere it is the corners' solid-angle mean (0: always the full pattern)")  # noqa: E501
     capture_method: Literal["auto", "raster", "rays"] = Field("auto", description="cube capture: raster, rays (texel rays through the ray backend), auto (by device and scene size)")  # noqa: E501
     # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}

@@ -254,6 +254,30 @@ def test_capture_hits_past_their_budget_are_not_kept(tmp_path, monkeypatch):
     assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
 
 
+def test_relight_reuses_the_adaptive_refiners_partial_hits(tmp_path):
+    """capture_edge_samples 4 (adaptive: texels whose corners agree keep 4 of their 16 sub-texel
+    records): a relight with a moved light reshades what was kept, traces only the sub-texels its
+    light needs and the records lack, picks the same full-pattern texels as a full bake and equals
+    it within 1e-4."""
+    settings = {"capture_method": "rays", "capture_edge_samples": 4}
+    first = scenes.cornell_room()
+    stats_a = bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings=settings)
+    edges = load_transport_state(tmp_path / "a").edge_hits[0]
+    traced = edges.traced()
+    assert traced.all(axis=1).sum() == stats_a["capture"]["edge_texels_full_pattern"] < len(edges.keys)
+    assert stats_a["capture"]["edge_rays_traced"] == int(traced.sum())
+    moved = _moved_light(first, [-0.5, 1.5, 0.4])
+    full_stats = bake_scene(moved, VOLUME, tmp_path / "full", preset="draft", settings=settings)
+    stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit")
+    c, f = stats["capture"], full_stats["capture"]
+    assert c["primary_rays_traced"] == 0 and c["edge_texels_reused"] > 0
+    assert c["edge_texels_refined"] == f["edge_texels_refined"]
+    assert c["edge_texels_full_pattern"] == f["edge_texels_full_pattern"]
+    assert 0 < c["edge_rays_traced"] < 0.5 * f["edge_rays_traced"]
+    full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
+    assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
+
+
 def test_relight_with_other_edge_samples_traces_its_own(tmp_path):
     """Kept sub-texel hits of another capture_edge_samples are not used: the relight at n = 3 traces
     every edge texel's rays, equals a full bake at n = 3 and keeps its own for the next relight."""
@@ -266,7 +290,9 @@ def test_relight_with_other_edge_samples_traces_its_own(tmp_path):
     stats = relight_bake(moved, tmp_path / "a", tmp_path / "relit", settings={"capture_edge_samples": 3})
     c = stats["capture"]
     assert c["primary_rays_traced"] == 0 and c["edge_texels_reused"] == 0
-    assert c["edge_rays_traced"] == c["edge_texels_refined"] * 9 > 0
+    # adaptive at n = 3: every edge texel's 4 corners, the other 5 where they disagree
+    assert c["edge_rays_traced"] == c["edge_texels_refined"] * 4 + c["edge_texels_full_pattern"] * 5 > 0
+    assert 0 < c["edge_texels_full_pattern"] < c["edge_texels_refined"]
     full, relit = _sh(tmp_path / "full"), _sh(tmp_path / "relit")
     assert np.linalg.norm(relit - full) <= 1e-4 * np.linalg.norm(full)
     state = load_transport_state(tmp_path / "relit")
