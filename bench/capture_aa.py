@@ -59,7 +59,7 @@ def _diff_full(rows: list[dict]) -> None:
     for r in rows:
         ref = full.get((r["case"], r["preset"], r["settings"].get("capture_method")))
         if ref is not None:
-            a, b = np.asarray(r.pop("_sh")), np.asarray(ref["_sh"])
+            a, b = np.asarray(r["_sh"]), np.asarray(ref["_sh"])
             r["sh_diff_full"] = float(np.linalg.norm(a - b) / np.linalg.norm(b))
     for r in rows:
         r.pop("_sh", None)
@@ -140,12 +140,14 @@ def _setting_label(preset: str, settings: dict) -> str:
 
 def format_table(data: dict) -> str:
     """The README's table (bench/readme_tables.py): one row per bake, in the order run."""
-    lines = ["| case | setting | sh_rel_err | bake s | CPU s | capture s | edge texels | edge rays / primary rays |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | setting | sh_rel_err | SH vs full pattern | bake s | CPU s | capture s | edge texels | "
+             "edge rays / primary rays |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in data["rows"]:
         share = f"{r['edge_rays'] / r['primary_rays']:.2f}" if r.get("primary_rays") else "-"
+        full = f"{r['sh_diff_full']:.3%}" if "sh_diff_full" in r else "-"
         lines.append(f"| {r['case']} | {_setting_label(r['preset'], r['settings'])} | {r['sh_rel_err']:.2%} | "
-                     f"{r['seconds']:.2f} | {r['cpu_seconds']:.2f} | {r['capture_seconds']:.2f} | "
+                     f"{full} | {r['seconds']:.2f} | {r['cpu_seconds']:.2f} | {r['capture_seconds']:.2f} | "
                      f"{r['edge_texels']:,} | {share} |")
     return "\n".join(lines) + "\n"
 
@@ -174,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
         if others:
             rows += run_cases(others, edges)
     _diff_full(rows)
+    for r in rows:
+        if "sh_diff_full" in r:
+            print(f"  {r['case']:28s} {r['preset']:8s} {json.dumps(r['settings']):48s} "
+                  f"vs full pattern {r['sh_diff_full']:.4%}  edge rays {r['edge_rays']}")
     out = Path(args.out) if args.out else RESULTS / "capture_aa.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"script": "bench/capture_aa.py", **provenance(),

@@ -184,6 +184,9 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # 28: 0.44%, cornell_room 0.90% -> 0.82%, bevy_pccm_room 2.22% -> 1.92% (32: 0.30 / 0.80 / 1.71%);
     # its shadow_ray_budget 0.5 M -> 0.68 M with it ((28/24)^2: its cost per emitter)
     # probe_gradients off in draft: its probes' error is their own SH's, not the sampling's
+    # capture_edge_spread (the adaptive edge refinement, issue 12): default's 0.25 left bench.capture_aa's
+    # SH error as the full pattern's (within 0.0003 points on its cases) with 18-46% fewer edge rays;
+    # high, for accuracy, 0.125; draft's 2 x 2 pattern is its corners (no adaptive step)
     "draft": dict(cube_resolution=16, cache_density=28.0, gather_rays=32, emitter_shadow_samples=8,
                   probe_gradients=False, probe_emitter_samples=16, shadow_ray_budget=680_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
@@ -197,7 +200,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                  emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
-                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64),
+                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64, capture_edge_spread=0.125),
 }
 
 
