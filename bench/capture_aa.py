@@ -2,15 +2,15 @@
 sub-texel rays, against raising cube_resolution, A/B in one run.
 
     python -m bench.capture_aa [--only window,cornell_room,two_rooms,bevy_cornell_box] [--edge 2,4]
-                               [--spread 0,0.125,0.5] [--out PATH]
+                               [--inner 0,0.25,1] [--out PATH]
 
 Cases: the window room of bench/sky.py (48 probes, default preset) under its constant sky and its
 HDR image sky, against 2^20-ray reference SH; bench/run.py's quick scenes (3^3 probes, 2^19-ray
 reference) at draft and default. Per bake: wall and CPU seconds (this process, all threads: the
 machine is shared, so both are noisy), the capture stage's seconds, edge texels refined and their
-rays, and (`--spread`: capture_edge_spread values, the adaptive refinement's) `sh_diff_full`: the
-SH difference from the same preset's bake with the full n x n pattern in every edge texel
-(capture_edge_spread 0), relative to its norm. Writes bench/results/capture_aa.json (or --out) and
+rays, and (`--inner`: capture_edge_inner_contrast values, the adaptive refinement's) `sh_diff_full`:
+the SH difference from the same preset's bake with the full n x n pattern in every edge texel
+(capture_edge_inner_contrast 0), relative to its norm. Writes bench/results/capture_aa.json (or --out) and
 prints a table.
 """
 
@@ -37,25 +37,25 @@ def _cpu() -> float:
 
 
 CONTRASTS: list[float] = []   # --contrast: capture_edge_contrast values (else the preset's)
-SPREADS: list[float] = []     # --spread: capture_edge_spread values (rows beside the preset's own)
+INNER: list[float] = []       # --inner: capture_edge_inner_contrast values (rows beside the preset's own)
 
 
 def _variants(preset: str, edges: list[int], finer: tuple[int, ...]) -> list[tuple[str, dict]]:
     out: list[tuple[str, dict]] = [(preset, {"capture_edge_samples": 0}), (preset, {})]   # off, the preset's
     out += [(preset, {"capture_edge_samples": e, **({"capture_edge_contrast": c} if c else {})})
             for e in edges for c in (CONTRASTS or [0.0])]
-    out += [(preset, {"capture_edge_spread": v}) for v in SPREADS]
+    out += [(preset, {"capture_edge_inner_contrast": v}) for v in INNER]
     out += [(preset, {"capture_edge_samples": 0, "cube_resolution": r}) for r in finer]
     return out
 
 
 def _diff_full(rows: list[dict]) -> None:
     """Each row's `sh_diff_full`: ||sh - sh_full|| / ||sh_full|| against the row of the same case,
-    preset and capture method with capture_edge_spread 0 (the full n x n pattern), where there is one."""
+    preset and capture method with capture_edge_inner_contrast 0 (the full n x n pattern), where there is one."""
     import numpy as np
     full = {(r["case"], r["preset"], r["settings"].get("capture_method")): r for r in rows
-            if r["settings"].get("capture_edge_spread") == 0 and set(r["settings"]) <= {"capture_edge_spread",
-                                                                                        "capture_method"}}
+            if r["settings"].get("capture_edge_inner_contrast") == 0
+            and set(r["settings"]) <= {"capture_edge_inner_contrast", "capture_method"}}
     for r in rows:
         ref = full.get((r["case"], r["preset"], r["settings"].get("capture_method")))
         if ref is not None:
@@ -98,7 +98,7 @@ def window_cases(work: Path, edges: list[int]) -> list[dict]:
         gt = None
         rays = [("default", {"capture_method": "rays", "capture_edge_samples": 0}),
                 ("default", {"capture_method": "rays"})]
-        rays += [("default", {"capture_method": "rays", "capture_edge_spread": 0.0})] if SPREADS else []
+        rays += [("default", {"capture_method": "rays", "capture_edge_inner_contrast": 0.0})] if INNER else []
         variants = _variants("default", edges, (48, 64) if FINER else ()) + rays
         for preset, extra in variants:
             c0 = _cpu()
@@ -157,13 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="window,cornell_room,two_rooms,bevy_cornell_box")
     parser.add_argument("--edge", default="", help="more capture_edge_samples values (rows: 0, the preset's, these)")
     parser.add_argument("--contrast", default="", help="capture_edge_contrast values (default: the preset's)")
-    parser.add_argument("--spread", default="", help="capture_edge_spread values (0: the full pattern, the "
-                        "rows' sh_diff_full reference)")
+    parser.add_argument("--inner", default="", help="capture_edge_inner_contrast values (0: the full pattern, "
+                        "the rows' sh_diff_full reference)")
     parser.add_argument("--no-finer", action="store_true", help="leave out the finer cube_resolution rows")
     parser.add_argument("--out", default=None, help="default bench/results/capture_aa.json")
     args = parser.parse_args(argv)
     CONTRASTS[:] = [float(c) for c in args.contrast.split(",") if c]
-    SPREADS[:] = [float(v) for v in args.spread.split(",") if v]
+    INNER[:] = [float(v) for v in args.inner.split(",") if v]
     if args.no_finer:
         FINER.clear()
     names = [n for n in args.only.split(",") if n]

@@ -104,7 +104,7 @@ RENDERER_VERSION = (f"{__version__}+transport6+capture8+sky2+place4+auto3+refine
 # its state's geometry file linked from the earlier bake's (transport_geometry.npz)
 # grad1: probes' translational SH gradients (probe_gradients, renderer/sh_gradient.py; issue 9)
 # aa2: adaptive edge refinement: an edge texel's 4 corner sub-texels first, the rest of its n x n
-# pattern only where they and its centre disagree (capture_edge_spread, renderer/capture_aa.py; issue 12)
+# pattern only where they and its centre show a step (capture_edge_inner_contrast, renderer/capture_aa.py; issue 12)
 
 ProgressFn = Callable[[float, str], None]
 
@@ -508,7 +508,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         if s.capture_edge_samples >= 2:   # anti-aliasing: sub-texel rays at the atlas's edges
             capture.edge_refiner = EdgeRefiner(gpu, capture.surface, caster, s.cube_resolution,
                                                s.capture_edge_samples, s.capture_edge_contrast, capture.near,
-                                               depth_far, np.zeros(3), spread=s.capture_edge_spread)
+                                               depth_far, np.zeros(3),
+                                               inner_contrast=s.capture_edge_inner_contrast)
             capture.edge_refiner.keep_hits = edge_hits is not None
         total_captured = max(1, sum(int(p.captured.sum()) for p in plans))
         done = 0
@@ -583,7 +584,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             if capture.edge_refiner is not None else 0,
                             "edge_rays_traced": int(capture.edge_refiner.rays_traced)
                             if capture.edge_refiner is not None else 0,
-                            # ... of which took the full n x n pattern (adaptive: their corners disagreed)
+                            # ... of which took the full n x n pattern (adaptive: a step inside them)
                             "edge_texels_full_pattern": int(capture.edge_refiner.texels_full)
                             if capture.edge_refiner is not None else 0,
                             # a relight: edge texels reshaded from the kept sub-texel hits, no rays

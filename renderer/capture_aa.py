@@ -14,20 +14,24 @@ capture made the atlas), shaded by shaders/capture_rays.comp (SAMPLE_LIST: the s
 holds what the (n R)-cube's texels would project as. Distances (alpha) stay the centre's; the
 projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the reference.
 
-Adaptive refinement (issue 12, `spread` = capture_edge_spread): most edge texels hold no edge of
-their own (a step between two texels marks both; a smooth texel beside a silhouette is one), so
-for n >= 3 each edge texel first traces the 4 corner sub-texels of its n x n pattern (`corner_index`:
-sub-rows and sub-columns 0 and n - 1, spanning (n - 1) / n of the texel, symmetric about its
-centre, so that a linear variation's mean is exact). Where those 4 and the texel's centre sample
-agree (their spread, max - min, is at most `spread` x the probe's mean radiance in every channel:
-`edge_texels`' per-channel criterion, `channel_scale`), the texel is the solid-angle weighted mean
-of the 4, each standing for its quarter of the texel (`quadrant_weights`); elsewhere the other
-n^2 - 4 sub-texels are traced and the texel is the full pattern's mean, the corners reused: its
-value is the non-adaptive one exactly. Corners, not a 2 x 2 pattern of its own (quarter centres),
-because the corners are sub-texels of the full pattern (a texel that goes on costs n^2 rays, not
-n^2 + 4) and they span more of the texel (an edge near its border is seen). spread = 0, or n = 2
-(the corners are the pattern), is the non-adaptive refinement. Kept sub-texel records (a relight's)
-mark the sub-texels not traced (`UNTRACED`: t NaN); a relight traces those it then needs.
+Adaptive refinement (issue 12, `inner_contrast` = capture_edge_inner_contrast): a step between
+two texels marks both, and the one beside it (a smooth texel next to a silhouette) holds no edge of
+its own, so for n >= 3 each edge texel first traces the 4 corner sub-texels of its n x n pattern
+(`corner_index`: sub-rows and sub-columns 0 and n - 1, symmetric about the texel's centre). It goes
+on to the other n^2 - 4 only where `edge_texels`' test, at sub-texel scale, finds a step inside
+it: the second difference through its centre sample along either diagonal, |L00 + L11 - 2 L| or
+|L01 + L10 - 2 L|, exceeds inner_contrast x the probe's mean radiance in any channel
+(`channel_scale`; `goes_on`). A linear gradient has none, and there the corners' mean, each corner
+weighted by the exact solid angle of its quarter of the texel (`quadrant_weights`), is the texel's
+mean to within the solid angle's variation across it: the texel takes that value. Elsewhere it is
+the full pattern's mean, the corners reused: exactly the non-adaptive value. Corners, not a 2 x 2
+pattern of its own (quarter centres), because they are sub-texels of the full pattern (a texel
+that goes on costs n^2 rays, not n^2 + 4) and they span more of the texel (an edge near its border
+is seen). The spread of the samples (max - min) was the first test tried: it sends the smooth
+gradients of lit curved surfaces on too (bench.capture_aa, Sponza: more rays for a larger SH
+difference from the full pattern). inner_contrast = 0, or n = 2 (the corners are the pattern),
+is the non-adaptive refinement. Kept sub-texel records (a relight's) mark the sub-texels not traced
+(`UNTRACED_T`: t NaN); a relight traces those its own light then needs.
 """
 
 from __future__ import annotations
@@ -89,25 +93,36 @@ def channel_scale(rgb: np.ndarray) -> np.ndarray:
     return np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)
 
 
-def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.ndarray:
+def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float,
+                scale: np.ndarray | None = None) -> np.ndarray:
     """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose second difference
     along s or t (L(+) + L(-) - 2 L: a step between neighbours, not a smooth gradient) exceeds
     contrast x the probe's solid-angle mean radiance, in any channel against that channel's mean.
     Per channel, so that scaling a channel (a sky of another colour lighting the same scene)
-    selects the same texels: relighting from stored sky occlusion stays exact."""
+    selects the same texels: relighting from stored sky occlusion stays exact. neighbours: the
+    (6 R^2, 4) `cube_neighbours` (read for the faces' border texels; inside a face the neighbours
+    are the adjacent texels, taken by slicing a face padded with its neighbours' border: the same
+    float32 steps as gathering every texel's, tests/test_capture_aa.py). scale: the (B, 3)
+    `channel_scale(rgb)`, when the caller has it."""
     b, _, r = rgb.shape[:3]
     flat = rgb.reshape(b, -1, 3)
-    scale = channel_scale(rgb)
-    diff = np.zeros(flat.shape[:2], np.float32)
-    twice = 2.0 * flat
-    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t); in place: the same float32 steps
-        second = flat[:, neighbours[:, k]]
-        second += flat[:, neighbours[:, k + 1]]
+    scale = channel_scale(rgb) if scale is None else scale
+    idx = np.arange(6 * r * r).reshape(6, r, r)
+    pad = np.empty((b, 6, r + 2, r + 2, 3), rgb.dtype)   # its corners are never read
+    pad[:, :, 1:-1, 1:-1] = rgb
+    pad[:, :, 1:-1, -1] = flat[:, neighbours[idx[:, :, -1], 0]]   # +s past the last column
+    pad[:, :, 1:-1, 0] = flat[:, neighbours[idx[:, :, 0], 1]]     # -s
+    pad[:, :, -1, 1:-1] = flat[:, neighbours[idx[:, -1, :], 2]]   # +t past the last row
+    pad[:, :, 0, 1:-1] = flat[:, neighbours[idx[:, 0, :], 3]]     # -t
+    twice = 2.0 * rgb
+    diff = np.zeros(rgb.shape[:4], np.float32)
+    for plus, minus in ((pad[:, :, 1:-1, 2:], pad[:, :, 1:-1, :-2]), (pad[:, :, 2:, 1:-1], pad[:, :, :-2, 1:-1])):
+        second = plus + minus
         second -= twice
         np.abs(second, out=second)
-        second *= scale[:, None, :]
-        np.maximum(diff, second.max(axis=2), out=diff)
-    return (diff > contrast).reshape(b, 6, r, r)
+        second *= scale[:, None, None, None, :]
+        np.maximum(diff, np.maximum(np.maximum(second[..., 0], second[..., 1]), second[..., 2]), out=diff)
+    return diff > contrast
 
 
 def sub_texel_samples(face: np.ndarray, row: np.ndarray, col: np.ndarray, resolution: int,
@@ -178,28 +193,38 @@ def texel_tables(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray, np.
     return out
 
 
+def goes_on(corners: np.ndarray, centre: np.ndarray, scale: np.ndarray, inner_contrast: float) -> np.ndarray:
+    """The adaptive test: corners (K, 4, 3) radiance of K texels' corner sub-texels (`corner_index`
+    order), centre (K, 3) their centre samples, scale (K, 3) their probes' `channel_scale` -> (K,)
+    bool: the second difference along either diagonal exceeds inner_contrast in some channel."""
+    second = np.maximum(np.abs(corners[:, 0] + corners[:, 3] - 2.0 * centre),
+                        np.abs(corners[:, 1] + corners[:, 2] - 2.0 * centre))
+    return (second * scale).max(axis=1) > inner_contrast
+
+
 def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
-                 neighbours: np.ndarray | None = None, spread: float = 0.0) -> np.ndarray:
+                 neighbours: np.ndarray | None = None, inner_contrast: float = 0.0) -> np.ndarray:
     """The reference: coarse (B, 6, R, R, 4) atlas, fine (B, 6, n R, n R, 4) the (n R)-cube of the
     same probes -> the refined coarse atlas (edge texels' rgb = their fine texels' solid-angle mean;
-    spread > 0 and n >= 3: where the 4 corner fine texels and the coarse centre agree within
-    spread x the probe's channel mean, their `quadrant_weights` mean instead)."""
+    inner_contrast > 0 and n >= 3: where the 4 corner fine texels and the coarse centre show no step
+    (diagonal second differences at most inner_contrast x the probe's channel mean), the corners'
+    `quadrant_weights` mean instead)."""
     b, _, r = coarse.shape[:3]
     nb = cube_neighbours(r) if neighbours is None else neighbours
     edge = edge_texels(coarse[..., :3], nb, contrast)
     omega = texel_solid_angles(r * sub).reshape(r, sub, r, sub)
     blocks = fine[..., :3].astype(np.float64).reshape(b, 6, r, sub, r, sub, 3)
     mean = np.einsum("pfisjtc,isjt->pfijc", blocks, omega) / omega.sum(axis=(1, 3))[None, None, :, :, None]
-    if spread > 0 and sub >= 3:
+    if inner_contrast > 0 and sub >= 3:
         last = sub - 1
-        corners = np.stack([blocks[:, :, :, a, :, c] for a, c in ((0, 0), (0, last), (last, 0), (last, last))],
-                           axis=-2)                                                    # (B, 6, R, R, 4, 3)
+        c00, c01, c10, c11 = (blocks[:, :, :, a, :, c] for a, c in ((0, 0), (0, last), (last, 0), (last, last)))
+        centre = coarse[..., :3].astype(np.float64)
+        level = channel_scale(coarse[..., :3])[:, None, None, None, :]          # 1 / mean, (B, 1, 1, 1, 3)
+        step = np.maximum(np.abs(c00 + c11 - 2.0 * centre), np.abs(c01 + c10 - 2.0 * centre)) * level
         row, col = np.meshgrid(np.arange(r), np.arange(r), indexing="ij")
         wq = quadrant_weights(row.ravel(), col.ravel(), r).reshape(r, r, 4)
-        seen = np.concatenate([corners, coarse[..., None, :3].astype(np.float64)], axis=-2)
-        width = (seen.max(axis=-2) - seen.min(axis=-2)) * channel_scale(coarse[..., :3])[:, None, None, None, :]
-        mean = np.where((width.max(axis=-1) > spread)[..., None], mean,
-                        np.einsum("pfijqc,ijq->pfijc", corners, wq))
+        corner_mean = np.einsum("qpfijc,ijq->pfijc", np.stack([c00, c01, c10, c11]), wq)
+        mean = np.where((step.max(axis=-1) > inner_contrast)[..., None], mean, corner_mean)
     out = coarse.copy()
     out[..., :3][edge] = mean[edge].astype(np.float32)
     return out
@@ -250,11 +275,11 @@ class EdgeRefiner:
 
     def __init__(self, gpu: GpuContext, surface: SurfaceCacheGpu, caster, resolution: int, sub: int,
                  contrast: float, near: float, depth_far: float, environment: np.ndarray,
-                 spread: float = 0.0) -> None:
+                 inner_contrast: float = 0.0) -> None:
         if sub < 2:
             raise ValueError(f"edge refinement needs >= 2 sub-texels per side, got {sub}")
-        if not spread >= 0:
-            raise ValueError(f"the corner samples' spread threshold must be >= 0, got {spread}")
+        if not inner_contrast >= 0:
+            raise ValueError(f"the adaptive refinement's inner contrast must be >= 0, got {inner_contrast}")
         self.gpu = gpu
         self.surface = surface
         self.caster = caster
@@ -264,10 +289,10 @@ class EdgeRefiner:
         self.near = float(near)
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
-        # adaptive (module note): the 4 corner sub-texels first, the others where they disagree by
-        # more than spread x the probe's mean; at n = 2 the corners are the whole pattern
-        self.spread = float(spread)
-        self.adaptive = self.sub >= 3 and self.spread > 0
+        # adaptive (module note): the 4 corner sub-texels first, the others where they and the centre
+        # show a step over inner_contrast x the probe's mean; at n = 2 the corners are the whole pattern
+        self.inner_contrast = float(inner_contrast)
+        self.adaptive = self.sub >= 3 and self.inner_contrast > 0
         self.corners = corner_index(self.sub)
         rows, cols = np.divmod(np.arange(self.resolution ** 2), self.resolution)
         self.quadrants = quadrant_weights(rows, cols, self.resolution)   # (R^2, 4) [row, column]
@@ -381,8 +406,8 @@ class EdgeRefiner:
         if count == 0:
             return
         color = atlas.read_cubes(count)
-        edge = edge_texels(color[..., :3], self.neighbours, self.contrast)
-        scale = channel_scale(color[..., :3])   # (B, 3): the adaptive test's, against the same means
+        scale = channel_scale(color[..., :3])   # (B, 3): the edge test's and the adaptive one's
+        edge = edge_texels(color[..., :3], self.neighbours, self.contrast, scale)
         keys = np.flatnonzero(edge)          # [probe, face, row, column] flat, ascending
         records = np.zeros((len(keys), m, 4), np.float32)
         records.view(np.int32)[..., 0] = -1
@@ -412,13 +437,11 @@ class EdgeRefiner:
                 rad = self._radiance(positions, p[k], sub_dirs, chunk, np.ones((n_k, m), bool), texel_light)
                 value = np.einsum("ksc,ks->kc", rad.reshape(n_k, m, 3), weights)
                 self.texels_full += n_k
-            else:   # the corners; the rest of the pattern where they (and the centre) disagree
+            else:   # the corners; the rest of the pattern where they and the centre show a step
                 first = self._radiance(positions, p[k], sub_dirs, chunk, np.broadcast_to(corner, (n_k, m)),
                                        texel_light).reshape(n_k, 4, 3)
                 centre = color[p[k], f[k], r[k], c[k], :3].astype(np.float64)
-                seen = np.concatenate([first, centre[:, None]], axis=1)
-                width = (seen.max(axis=1) - seen.min(axis=1)) * scale[p[k]]
-                full = width.max(axis=1) > self.spread
+                full = goes_on(first, centre, scale[p[k]], self.inner_contrast)
                 value = np.einsum("kqc,kq->kc", first, self.quadrants[r[k] * self.resolution + c[k]])
                 if full.any():
                     want = np.zeros((n_k, m), bool)

@@ -59,7 +59,7 @@ LIGHT_ONLY_SETTINGS = ("emitter_shadow_samples", "probe_emitter_samples", "analy
                        # bake does, reshades those the kept sub-texel hits hold and traces the others
                        # (renderer/capture_aa.py); kept hits of another capture_edge_samples are unused;
                        # which go on past their corners too (the sub-texels a kept record lacks: traced)
-                       "capture_edge_samples", "capture_edge_contrast", "capture_edge_spread",
+                       "capture_edge_samples", "capture_edge_contrast", "capture_edge_inner_contrast",
                        # the gradients are read from the capture's atlas and the emitters' SH, never kept
                        "probe_gradients")
 

@@ -53,7 +53,7 @@ COARSE = dict(cube_resolution=12, cache_density=16.0, gather_rays=16, emitter_sh
 ACCURACY_FIELDS = ("cube_resolution", "cache_density", "cache_max_level", "gather_rays", "emitter_shadow_samples",
                    "probe_emitter_samples", "shadow_ray_budget", "bounce_tolerance", "max_bounces",
                    "sky_probe_strata", "sky_cache_strata", "sky_edge_rays", "sky_guide_rays",
-                   "capture_edge_samples", "capture_edge_contrast", "capture_edge_spread")
+                   "capture_edge_samples", "capture_edge_contrast", "capture_edge_inner_contrast")
 
 # e_level / e_previous level, measured (bench/results/quick.json, 6a74385: default / draft SH error over
 # the six scenes above their reference noise is 0.38-0.56, median 0.46; bench/results/presets.json:

@@ -14,6 +14,7 @@ from renderer.capture_aa import (
     channel_scale,
     corner_index,
     cube_neighbours,
+    edge_texels,
     quadrant_weights,
     refine_numpy,
     sub_texels,
@@ -47,6 +48,25 @@ def test_neighbours_and_sub_texels():
     np.testing.assert_allclose(w, np.broadcast_to(omega / omega.sum(axis=-1, keepdims=True), w.shape), rtol=1e-9)
 
 
+def test_edge_texels_equal_the_gathered_second_differences():
+    """edge_texels (faces padded with their neighbours' borders, sliced) against every texel's 4
+    neighbours gathered through cube_neighbours: the same float32 second differences, so the same
+    texels at any contrast (here at the differences' quartiles, where half the texels sit near it)."""
+    rng = np.random.default_rng(7)
+    r = 8
+    nb = cube_neighbours(r)
+    rgb = (rng.random((3, 6, r, r, 3)) ** 4 * rng.uniform(0.5, 2.0, 3)).astype(np.float32)
+    rgb[1, ..., 2] = 0.0   # a dark channel: never an edge
+    flat = rgb.reshape(3, -1, 3)
+    scale = channel_scale(rgb)
+    second = [flat[:, nb[:, k]] + flat[:, nb[:, k + 1]] - 2.0 * flat for k in (0, 2)]
+    diff = np.max([np.abs(d) * scale[:, None, :] for d in second], axis=(0, 3)).reshape(3, 6, r, r)
+    for contrast in np.quantile(diff, [0.25, 0.5, 0.75]):
+        np.testing.assert_array_equal(edge_texels(rgb, nb, float(contrast)), diff > contrast)
+        np.testing.assert_array_equal(edge_texels(rgb, nb, float(contrast), scale), diff > contrast)
+    assert scale[1, 2] == 0 and edge_texels(rgb, nb, 0.0).any()
+
+
 def test_corners_and_quadrant_weights():
     """The adaptive pattern's 4 sub-texels are the n x n pattern's corners, and each one's weight is
     the exact solid angle of its quarter of the texel: at even n, the sum of the (n R)-cube's texels
@@ -77,12 +97,13 @@ def _edge_scene(seed: int, count: int):
 
 @pytest.mark.parametrize("kind", ["rays", "raster"])
 def test_adaptive_refine_against_reference_and_full_pattern(gpu, kind):
-    """Adaptive refinement (n = 4, spread 0.25) on an edge-rich random scene: 4 corner rays per edge
-    texel and 12 more where they and the centre disagree; the atlas equals refine_numpy(..., spread)
-    texel for texel; the texels that went on equal the full-pattern refinement (spread 0) bit for bit,
-    the others mostly lie within the spread of it, and the SH keep most of the refinement's gain."""
+    """Adaptive refinement (n = 4, inner contrast 0.25) on an edge-rich random scene: 4 corner rays
+    per edge texel and 12 more where they and the centre show a step; the atlas equals
+    refine_numpy(..., inner_contrast) texel for texel; the texels that went on equal the full-pattern
+    refinement (inner contrast 0) bit for bit, the others mostly lie within the threshold of it, and
+    the SH keep most of the refinement's gain."""
     tris, cache, field, probes = _edge_scene(2200, 5)
-    r, sub, contrast, spread = 8, 4, 0.05, 0.25
+    r, sub, contrast, inner = 8, 4, 0.05, 0.25
     caster = EmbreeRayCaster(tris)
     coarse = RayCapture(gpu, tris, cache, r, len(probes), 8, 40.0, np.zeros(3), caster) if kind == "rays" else \
         ProbeCapture(gpu, tris, cache, r, len(probes), 8, 40.0, np.zeros(3))
@@ -94,13 +115,13 @@ def test_adaptive_refine_against_reference_and_full_pattern(gpu, kind):
     sh_f, _, _ = fine.capture(probes)
     atlas_f = fine.atlas.read_cubes(len(probes))
     out = {}
-    for v in (0.0, spread):
+    for v in (0.0, inner):
         ref = coarse.edge_refiner = EdgeRefiner(gpu, coarse.surface, caster, r, sub, contrast, coarse.near, 40.0,
-                                                np.zeros(3), spread=v)
+                                                np.zeros(3), inner_contrast=v)
         ref.keep_hits = True
         sh, _, _ = coarse.capture(probes)
         out[v] = (sh, coarse.atlas.read_cubes(len(probes)), ref)
-    (sh_0, got_0, ref_0), (sh_a, got, ref) = out[0.0], out[spread]
+    (sh_0, got_0, ref_0), (sh_a, got, ref) = out[0.0], out[inner]
     hits = ref.last_hits
     assert hits is not None and np.array_equal(hits.keys, ref_0.last_hits.keys)
     k = len(hits.keys)
@@ -112,21 +133,21 @@ def test_adaptive_refine_against_reference_and_full_pattern(gpu, kind):
     assert ref.rays_traced == 4 * k + (sub * sub - 4) * int(full.sum()) < 0.9 * ref_0.rays_traced
     assert ref_0.rays_traced == sub * sub * k and ref_0.texels_full == k and ref_0.last_hits.traced().all()
     # the refiner against its numpy reference
-    want = refine_numpy(atlas_c, atlas_f, sub, contrast, spread=spread)
+    want = refine_numpy(atlas_c, atlas_f, sub, contrast, inner_contrast=inner)
     close = np.abs(got[..., :3] - want[..., :3]).max(axis=-1) <= 1e-4 * (1.0 + np.abs(want[..., :3]).max())
     assert close.mean() > 0.995, close.mean()
     np.testing.assert_array_equal(got[..., 3], atlas_c[..., 3])   # distances stay the centre's
-    # against the full pattern: the same where the corners disagreed, within the spread where they agreed
+    # against the full pattern: the same where there was a step, mostly within the threshold elsewhere
     texel = np.unravel_index(hits.keys, got.shape[:4])
     a, b = got[texel][..., :3], got_0[texel][..., :3]
     np.testing.assert_array_equal(a[full], b[full])
     others = ~_mask(got, hits.keys)
     np.testing.assert_array_equal(got[others], got_0[others])   # texels that are no edge: untouched
     off = (np.abs(a - b) * channel_scale(atlas_c[..., :3])[texel[0]]).max(axis=-1)[~full]
-    assert off.max() > 0 and np.mean(off <= spread) > 0.95, (np.mean(off <= spread), off.max())
-    # most of the full pattern's gain kept (here, at this low contrast: 0.25% -> 0.33% against 1.7% unrefined)
+    assert off.max() > 0 and np.mean(off <= inner) > 0.95, (np.mean(off <= inner), off.max())
+    # most of the full pattern's gain kept (rays, at this low contrast: 0.25% -> 0.41% against 1.67% unrefined)
     err_a, err_0, err_c = (np.linalg.norm(x - sh_f) / np.linalg.norm(sh_f) for x in (sh_a, sh_0, sh_c))
-    assert err_a < 1.5 * err_0 and err_a < 0.25 * err_c, (err_a, err_0, err_c)
+    assert err_a < 2.0 * err_0 and err_a < 0.3 * err_c, (err_a, err_0, err_c)
 
 
 def _mask(atlas: np.ndarray, keys: np.ndarray) -> np.ndarray:
@@ -175,12 +196,12 @@ def test_refined_capture_equals_numpy_reference(gpu, seed):
             assert err_a < 0.8 * err_c, (kind, err_a, err_c)
 
 
-@pytest.mark.parametrize("spread", [0.0, 0.25])
+@pytest.mark.parametrize("inner", [0.0, 0.25])
 @pytest.mark.parametrize("kind", ["rays", "raster"])
-def test_kept_sub_texel_hits_are_reshaded_to_the_same_atlas(gpu, kind, spread):
+def test_kept_sub_texel_hits_are_reshaded_to_the_same_atlas(gpu, kind, inner):
     """A refine that keeps its sub-texel hits, then the same capture with another field given all
     of them, half of them, or none: the same refined atlas each time (bit for bit), the kept
-    sub-texels' rays not traced again, and the union kept for the next one. Adaptive (spread > 0):
+    sub-texels' rays not traced again, and the union kept for the next one. Adaptive (inner > 0):
     a kept texel that traced only its corners traces the rest of its pattern where the new light
     needs it, and the union holds it whole."""
     rng = np.random.default_rng(2100)
@@ -193,14 +214,14 @@ def test_kept_sub_texel_hits_are_reshaded_to_the_same_atlas(gpu, kind, spread):
     cap = RayCapture(gpu, tris, cache, r, len(probes), 8, 40.0, np.zeros(3), caster) if kind == "rays" else \
         ProbeCapture(gpu, tris, cache, r, len(probes), 8, 40.0, np.zeros(3))
     cap.edge_refiner = EdgeRefiner(gpu, cap.surface, caster, r, sub, 0.05, cap.near, 40.0, np.zeros(3),
-                                   spread=spread)
+                                   inner_contrast=inner)
     cap.edge_refiner.keep_hits = True
     cap.set_cache_radiance(field)
     cap.capture(probes)
     kept = cap.edge_refiner.last_hits
     assert kept is not None and len(kept.keys) == cap.edge_refiner.texels_refined > 0
     assert kept.records.shape == (len(kept.keys), sub * sub, 4)
-    assert kept.traced().all() == (spread == 0)
+    assert kept.traced().all() == (inner == 0)
     cap.set_cache_radiance(np.roll(field, len(field) // 3, axis=0)[:, ::-1])   # other light: other edges, partly
     cap.edge_refiner.rays_traced = 0
     sh_ref, _, _ = cap.capture(probes)
@@ -219,7 +240,7 @@ def test_kept_sub_texel_hits_are_reshaded_to_the_same_atlas(gpu, kind, spread):
         had = np.zeros_like(edges_now.traced())
         had[found] = given.traced()[np.searchsorted(given.keys, edges_now.keys[found])]
         assert cap.edge_refiner.rays_traced == int((edges_now.traced() & ~had).sum())
-        if spread > 0 and given is kept:   # corners kept, the rest traced now: the upgrade is exercised
+        if inner > 0 and given is kept:   # corners kept, the rest traced now: the upgrade is exercised
             assert 0 < int((edges_now.traced() & ~had)[found].sum())
         union = cap.edge_refiner.last_hits
         assert set(union.keys.tolist()) == set(given.keys.tolist()) | set(edges_now.keys.tolist())
