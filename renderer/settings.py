@@ -93,7 +93,7 @@ class BakeSettings(BaseModel):
     auto_detail: Bool = Field(True, description="'auto': finer lattices around objects inside enclosures")
     capture_edge_samples: Int = Field(4, ge=0, le=8, description="sub-texels per side traced in the cube texels at a radiance edge, their mean replacing the centre sample (anti-aliasing; 0 or 1: off)")  # noqa: E501
     capture_edge_contrast: Float = Field(0.5, gt=0, le=100, description="a texel is at an edge when its radiance second difference along s or t exceeds this x the probe's mean radiance")  # noqa: E501
-    capture_edge_inner_contrast: Float = Field(0.5, ge=0, le=100, description="adaptive anti-aliasing (capture_edge_samples >= 3): an edge texel traces its 4 corner sub-texels first and the rest of its pattern only where their second difference through its centre along either diagonal exceeds this x the probe's mean radiance in any channel (a step inside the texel); elsewhere it is the corners' solid-angle mean (0: always the full pattern)")  # noqa: E501
+    capture_edge_inner_contrast: Float = Field(0.25, ge=0, le=100, description="adaptive anti-aliasing (capture_edge_samples >= 3): an edge texel traces its 4 corner sub-texels first and the rest of its pattern only where their second difference through its centre along either diagonal exceeds this x the probe's mean radiance in any channel (a step inside the texel); elsewhere it is the corners' solid-angle mean (0: always the full pattern)")  # noqa: E501
     capture_method: Literal["auto", "raster", "rays"] = Field("auto", description="cube capture: raster, rays (texel rays through the ray backend), auto (by device and scene size)")  # noqa: E501
     # the sky (renderer/environment.py): None (the scene's own, else black), {"color": [r, g, b]},
     # {"image": NAME, "intensity", "rotation_deg"} or {"from_scene": true}
@@ -184,10 +184,10 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
     # 28: 0.44%, cornell_room 0.90% -> 0.82%, bevy_pccm_room 2.22% -> 1.92% (32: 0.30 / 0.80 / 1.71%);
     # its shadow_ray_budget 0.5 M -> 0.68 M with it ((28/24)^2: its cost per emitter)
     # probe_gradients off in draft: its probes' error is their own SH's, not the sampling's
-    # capture_edge_inner_contrast (the adaptive edge refinement, issue 12): default's 0.5 (capture_edge_contrast's
-    # value: the same test inside the texel) moved bench.capture_aa's SH by <= 0.027% from the full pattern's
-    # (its reference noise: 0.08-0.22%) with 20-50% fewer edge rays; Sponza 1 m: 30% fewer. high 0.25 (<= 0.011%);
-    # draft's 2 x 2 pattern is its corners (no adaptive step)
+    # capture_edge_inner_contrast (the adaptive edge refinement, issue 12): default's 0.25 moved bench.capture_aa's
+    # SH by <= 0.045% from the full pattern's (bevy_pccm_room; <= 5% of what the refinement itself moves them
+    # on 7 of its 8 cases, their reference noise 0.08-0.36%) with 20-47% fewer edge rays (Sponza 1 m: 20%);
+    # 0.5: <= 0.10% and 30% fewer on Sponza. high 0.125; draft's 2 x 2 pattern is its corners (no adaptive step)
     "draft": dict(cube_resolution=16, cache_density=28.0, gather_rays=32, emitter_shadow_samples=8,
                   probe_gradients=False, probe_emitter_samples=16, shadow_ray_budget=680_000, bounce_tolerance=1e-3,
                   max_bounces=100, classify_rays=32, auto_probes_per_axis=4, sky_probe_strata=512,
@@ -201,7 +201,7 @@ _PRESET_VALUES: dict[str, dict[str, Any]] = {
                  emitter_shadow_samples=64,
                  probe_emitter_samples=128, shadow_ray_budget=128_000_000, bounce_tolerance=1e-5,
                  max_bounces=400, classify_rays=128, auto_probes_per_axis=12, sky_probe_strata=8192,
-                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64, capture_edge_inner_contrast=0.25),
+                 sky_cache_strata=512, sky_edge_rays=64, sky_guide_rays=64, capture_edge_inner_contrast=0.125),
 }
 
 
