@@ -27,9 +27,11 @@ mean to within the solid angle's variation across it: the texel takes that value
 the full pattern's mean, the corners reused: exactly the non-adaptive value. Corners, not a 2 x 2
 pattern of its own (quarter centres), because they are sub-texels of the full pattern (a texel
 that goes on costs n^2 rays, not n^2 + 4) and they span more of the texel (an edge near its border
-is seen). The spread of the samples (max - min) was the first test tried: it sends the smooth
-gradients of lit curved surfaces on too (bench.capture_aa, Sponza: more rays for a larger SH
-difference from the full pattern). inner_contrast = 0, or n = 2 (the corners are the pattern),
+is seen). The samples' spread (max - min against the same threshold) was tried first: it also
+sends on the texels of a smooth gradient, which the corners integrate, and traced more rays for
+about the same SH difference from the full pattern (bench.capture_aa, default preset at 0.25:
+cornell_room 134 k rays, 0.011%, against 116 k, 0.010%; bevy_cornell_box 243 k against 206 k;
+Sponza 1 m 44.6 M against 43.2 M). inner_contrast = 0, or n = 2 (the corners are the pattern),
 is the non-adaptive refinement. Kept sub-texel records (a relight's) mark the sub-texels not traced
 (`UNTRACED_T`: t NaN); a relight traces those its own light then needs.
 """
