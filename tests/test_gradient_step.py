@@ -10,7 +10,6 @@ import pytest
 
 from renderer import sampling
 from renderer.sampling import GradientStep, SamplingParams
-from renderer.sh import LAMBERT, sh_basis
 from tests.test_sampling import _random_bake, _random_points
 from tests.test_sh_gradient import _with_gradients
 
@@ -34,21 +33,6 @@ def test_reach_caps_the_offset_at_reach_nearest_hits(rng):
         damped = sampling.gradient_offset(d, tri, GradientStep(reach=reach), nearest)
         np.testing.assert_allclose(damped, got * tri[:, None], rtol=1e-12)
     assert (np.linalg.norm(d, axis=1) > 0.5 * nearest).any()   # the cap acts on some
-
-
-def test_unclamped_step_is_the_plain_extrapolation(rng):
-    m = 2000
-    e0 = rng.normal(1.0, 1.0, (m, 3))
-    y_n = sh_basis(rng.normal(size=(m, 3))) * LAMBERT
-    grad = rng.normal(scale=5.0, size=(m, 3, 9, 3))
-    d = rng.normal(scale=0.3, size=(m, 3))
-    plain = np.maximum(e0 + np.stack([sum(y_n[:, k] * (d * grad[:, :, k, c]).sum(axis=1) for k in range(9))
-                                      for c in range(3)], axis=1), 0.0)
-    np.testing.assert_allclose(sampling.gradient_irradiance(e0, y_n, grad, d, None, clamp=None), plain,
-                               rtol=1e-10, atol=1e-10)
-    clamped = sampling.gradient_irradiance(e0, y_n, grad, d, None)
-    assert np.array_equal(clamped, sampling.gradient_irradiance(e0, y_n, grad, d, None, sampling.GRADIENT_CLAMP))
-    assert not np.allclose(clamped, plain)   # the clamp acts at these gradients
 
 
 def test_nearest_hit_is_the_smallest_interior_mean_depth(rng):

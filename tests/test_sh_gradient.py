@@ -55,6 +55,13 @@ def test_extrapolation_is_clamped_and_non_negative(rng):
     assert (e <= base * sampling.GRADIENT_CLAMP + 1e-12).all() and (e >= base / sampling.GRADIENT_CLAMP - 1e-12).all()
     # at the probe (d = 0) the probe's own irradiance, clamped at 0
     np.testing.assert_allclose(sampling.gradient_irradiance(e0, y_n, grad, 0 * d, None), base)
+    # without the clamp (GradientStep(clamp=None), bench/sh_gradients.py): the plain extrapolation
+    plain = np.maximum(e0 + np.stack([sum(y_n[:, k] * (d * grad[:, :, k, c]).sum(axis=1) for k in range(9))
+                                      for c in range(3)], axis=1), 0.0)
+    np.testing.assert_allclose(sampling.gradient_irradiance(e0, y_n, grad, d, None, clamp=None), plain,
+                               rtol=1e-10, atol=1e-10)
+    assert np.array_equal(e, sampling.gradient_irradiance(e0, y_n, grad, d, None, sampling.GRADIENT_CLAMP))
+    assert not np.allclose(e, plain)   # the clamp acts at these gradients
 
 
 def _plane_capture(resolution: int, height: float, radiance, lit_face=True):
