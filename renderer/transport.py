@@ -37,6 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .cancel import checkpoint
+from .environment import _hash_unit
 from .lattice import (
     LATTICE_SHRINK,
     lattice_barycentrics,
@@ -909,7 +910,8 @@ _FOOTPRINT_SAMPLES = 64   # stratified points on an emitter triangle for that me
 _MASS_TAPS = 16           # taps per cell for the points' interpolation masses there
 _FOOTPRINT_BATCH = 1 << 17   # (sample, cell) pairs evaluated at once (bounded memory, few numpy calls)
 _ACROSS = 0.5             # |cos| between an emitter's and a point's normals below which the emitter crosses it
-_FOOTPRINT_GATHER = True  # cut cells' points gather from their supports (`_FootprintSampler`)
+_FOOTPRINT_GATHER = True  # lattice points gather from their supports (`_FootprintSampler`)
+_FOOTPRINT_EVERY = True   # ... every lattice point's (False: only those of cut cells, before issue 12)
 
 
 def lattice_footprints(cache: SurfaceCache) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -1239,7 +1241,8 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
     m = cache.size
     local = cosine_directions(rays).astype(np.float32)
     sampler = _MemberSampler(cache, rays) if cache.members is not None and len(cache.members.point) else None
-    footprint = _FootprintSampler(cache, rays) if cache.cut_offset is not None and _FOOTPRINT_GATHER else None
+    footprint = _FootprintSampler(cache, rays, _FOOTPRINT_EVERY) if _FOOTPRINT_GATHER else None
+    salt = int(rng.integers(1 << 62))   # the origins' pairings with the directions (`ray_pairings`)
     tangent, bitangent = orthonormal_frames(cache.normal)
     frames = np.stack([tangent, bitangent, cache.normal], axis=1).astype(np.float32)   # (M, 3, 3) rows t, b, n
     early = np.arange(0, rays, _EARLY_STRIDE) if rays >= 4 * _EARLY_STRIDE else np.arange(rays)
@@ -1264,12 +1267,12 @@ def gather_matrix(cache: SurfaceCache, caster: RayCaster, rays: int, rng: np.ran
         origin = None                              # (n, rays, 3) per ray, only where cluster members differ
         if sampler is not None and sampler.has[start:stop].any():
             # a cluster's rays leave from its members, by area, each in its own frame
-            dirs, origin = sampler.rays(start, stop, local, phi, dirs, np.repeat(lifted, rays, axis=0), eps)
+            dirs, origin = sampler.rays(start, stop, local, phi, dirs, np.repeat(lifted, rays, axis=0), eps, salt)
             origin = origin.reshape(n, rays, 3)
         if footprint is not None and footprint.has[start:stop].any():
-            # a cut cell's points: their rays leave from their supports (`_FootprintSampler`)
+            # lattice points: their rays leave from their supports (`_FootprintSampler`)
             flat = origin.reshape(-1, 3) if origin is not None else np.repeat(lifted, rays, axis=0)
-            origin = footprint.origins(start, stop, flat, eps).reshape(n, rays, 3)
+            origin = footprint.origins(start, stop, flat, eps, salt).reshape(n, rays, 3)
         first = _trace_gather(caster, cache, _ray_origins(lifted, origin, slice(None), early), dirs[:, early], eps)
         buried = first["back"].mean(axis=1) > _EARLY_BURIED if len(later) else np.zeros(n, bool)
         rest = np.nonzero(~buried)[0]
@@ -1439,16 +1442,21 @@ def _trace_gather(caster: RayCaster, cache: SurfaceCache, origin: np.ndarray, di
 
 
 class _FootprintSampler:
-    """Ray r of a lattice point with a cut cell around it (`lattice_cuts`: a lamp's side, a block's
-    foot) leaves from a point of its support drawn as its interpolation weight (one of the six
-    cells around it in turn, each holding the same share of that weight; within the cell its own
-    barycentric ~ Beta(2, 2), the rest split between the other two vertices), lifted by eps, on
-    its side of the cuts (else from the point itself). The gather then estimates the light the
-    interpolation hands out over the support, as cluster points' rays leave from their members:
-    a point 1.5 mm beside a lamp's 1 cm side saw it over half its hemisphere, its cells over a
-    few percent (issue 16)."""
+    """Ray r of a lattice point leaves from a point of its support drawn as its interpolation
+    weight (one of the six cells around it in turn, each holding the same share of that weight;
+    within the cell its own barycentric ~ Beta(2, 2), the rest split between the other two
+    vertices), lifted by eps; around a cut cell (`lattice_cuts`: a lamp's side, a block's foot)
+    only on the point's side of the cuts (else from the point itself). The gather then estimates
+    the light the interpolation hands out over the support (the weight-averaged irradiance, so
+    that the interpolated light keeps its integral over the triangle), as cluster points' rays
+    leave from their members. A point sample stood for its whole cells wherever the light
+    changes within a few percent of a cell next to the point: a point 1.5 mm beside a lamp's
+    1 cm side saw it over half its hemisphere, its cells over a few percent (issue 16); a point
+    on a wall's top edge, 2.5 mm under a lit 2 cm chamfer, read 1.4x the wall's light below it,
+    and Sponza's brightest probe, 5 cm from that wall, its second bounce 10% too bright
+    (issue 12). `every` False: only the points of cut cells (the earlier rule)."""
 
-    def __init__(self, cache: SurfaceCache, rays: int) -> None:
+    def __init__(self, cache: SurfaceCache, rays: int, every: bool = True) -> None:
         self.cache = cache
         self.footprints = lattice_footprints(cache)
         has = np.zeros(cache.size, bool)
@@ -1465,12 +1473,14 @@ class _FootprintSampler:
                     rows = cache.cut_offset[tri, side][:, None] + np.arange(len(cells))[None]
                     g, c = np.nonzero(active[rows] & (cells[:, 0] >= 0)[None])
                     has[(cache.tri_base[tri[g], side][:, None] + cells[c]).ravel()] = True
-        self.has = has
+        self.cut = has                                       # points whose support a cut splits
+        self.has = has | (self.footprints[0] >= 0) if every else has
         self.rays = rays
 
-    def origins(self, start: int, stop: int, origin: np.ndarray, eps: float) -> np.ndarray:
+    def origins(self, start: int, stop: int, origin: np.ndarray, eps: float, salt: int) -> np.ndarray:
         """origin (n * rays, 3) of the chunk's points start..stop, ray-major per point, with the
-        rays of the points this sampler owns moved onto their supports."""
+        rays of the points this sampler owns moved onto their supports, in an order of their own
+        (`ray_pairings` with `salt`: which support point a direction leaves from)."""
         cache = self.cache
         local, side, corners, _ = self.footprints
         pts = np.nonzero(self.has[start:stop])[0] + start
@@ -1497,24 +1507,51 @@ class _FootprintSampler:
             np.put_along_axis(w, (at + 1) % 3, ((1.0 - own) * split)[..., None], axis=2)
             np.put_along_axis(w, (at + 2) % 3, ((1.0 - own) * (1.0 - split))[..., None], axis=2)
             uv = np.einsum("nrv,nrvk->nrk", w, lattice_barycentrics(int(lv))[verts])
-            uv = np.stack(shrunk_uv(uv[..., 0], uv[..., 1]), axis=-1)   # the support around the shrunk point
-            bary = np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2)
+            # the support as the lookups read it: over the whole triangle (they clamp the margin
+            # LATTICE_SHRINK keeps clear of the edges to the edge points' values), each origin then
+            # moved into the shrunk triangle (rays from the edges could start past a wall there).
+            # With the shrunk cells alone, the margin's light was left out of the edge points' mean:
+            # a 3 mm margin beside a 1 cm strip lost 30% of what the strip gives the floor.
+            bary = np.maximum(np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2),
+                              _SHRINK / 3.0)
+            bary /= bary.sum(axis=2, keepdims=True)
+            uv = bary[..., 1:]
             x = np.einsum("nrk,nkj->nrj", bary, corners[p])
-            flat_tri = np.repeat(cache.triangle[p], rays)
-            idx, wt = cache.lookup_plain(flat_tri, np.repeat(side[p].astype(bool), rays),
-                                         uv[..., 0].ravel(), uv[..., 1].ravel(), x.reshape(-1, 3))
-            ok = ((wt * (idx == np.repeat(p, rays)[:, None])).sum(axis=1) > 0).reshape(len(p), rays)
+            # only a cut can take a support point's weight off the point (its own barycentric is
+            # > 0 in its own cell): the lookups that check so are made for the cut points alone
+            ok = np.ones((len(p), rays), bool)
+            cut = np.nonzero(self.cut[p])[0]
+            if len(cut):
+                pc = p[cut]
+                idx, wt = cache.lookup_plain(np.repeat(cache.triangle[pc], rays),
+                                             np.repeat(side[pc].astype(bool), rays),
+                                             uv[cut, :, 0].ravel(), uv[cut, :, 1].ravel(), x[cut].reshape(-1, 3))
+                ok[cut] = ((wt * (idx == np.repeat(pc, rays)[:, None])).sum(axis=1) > 0).reshape(len(pc), rays)
             lifted = x + cache.normal[p][:, None, :] * eps
             row = p - start
-            out[row] = np.where(ok[..., None], lifted, out[row])
+            moved = np.where(ok[..., None], lifted, out[row])
+            out[row] = np.take_along_axis(moved, ray_pairings(p, rays, salt)[..., None], axis=1)
         return out.reshape(-1, 3)
 
 
+def ray_pairings(points: np.ndarray, rays: int, salt: int) -> np.ndarray:
+    """(n, rays) int64: per cache point (points (n,) indices) a random permutation of its
+    stratified ray origins, so that which origin direction r (of the shared cosine set, ordered
+    from the normal to the horizon) leaves from is independent of r. In the fixed order the k-th
+    origin went with the k-th direction: a footprint's grazing rays all left from next to the
+    point, its steep ones from its cells' far corners, and a point under a lit chamfer read its
+    support's mean 10% too bright (issue 12). From a hash of (salt, point, ray), not a stream:
+    a point's pairing does not depend on which other points the cache holds."""
+    keys = np.asarray(points, np.int64)[:, None] * np.int64(rays) + np.arange(rays, dtype=np.int64)[None, :]
+    return np.argsort(_hash_unit(keys, salt), axis=1)
+
+
 class _MemberSampler:
-    """Ray r of cluster point c leaves from the member at area quantile (r + 1/2) / rays of c's
-    members (stratified by area), lifted by eps along that member's normal, its direction the
-    shared local set in that member's frame (spun by the point's phi): the gather then averages
-    what the whole cluster sees, not what one member in a crevice sees."""
+    """Ray r of cluster point c leaves from one of c's members, drawn at area quantiles
+    (j + 1/2) / rays (stratified by area) in an order of the point's own (`ray_pairings`),
+    lifted by eps along that member's normal, its direction the shared local set in that
+    member's frame (spun by the point's phi): the gather then averages what the whole cluster
+    sees, not what one member in a crevice sees."""
 
     def __init__(self, cache: SurfaceCache, rays: int) -> None:
         mem = cache.members
@@ -1533,12 +1570,13 @@ class _MemberSampler:
         self.before, self.total, self.first, self.last, self.cum = before, total, first, last, cum
         self.quantile = (np.arange(rays) + 0.5) / rays
 
-    def rays(self, start, stop, local, phi, dirs, origin, eps):
+    def rays(self, start, stop, local, phi, dirs, origin, eps, salt: int):
         rows = np.nonzero(self.has[start:stop])[0]
         if not len(rows):
             return dirs, origin
         pts = rows + start
-        target = self.before[pts, None] + self.quantile[None, :] * self.total[pts, None]     # (n, R)
+        quantile = self.quantile[ray_pairings(pts, len(self.quantile), salt)]                # (n, R)
+        target = self.before[pts, None] + quantile * self.total[pts, None]
         k = np.searchsorted(self.cum, target.ravel(), side="left")
         k = np.clip(k, np.repeat(self.first[pts], len(self.quantile)), np.repeat(self.last[pts] - 1,
                                                                                  len(self.quantile)))

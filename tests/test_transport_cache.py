@@ -492,3 +492,50 @@ def test_a_lattice_point_beside_a_thin_lamp_keeps_its_cells_mean(gpu):
         means[level] = float((e[idx, 0] * w).sum(axis=1).mean() / truth.mean())
     assert all(0.9 < r < 1.1 for r in means.values()), means
     assert max(means.values()) - min(means.values()) < 0.05, means
+
+
+def _strip_by_floor(height: float = 0.03):
+    """A 2 m square floor (two triangles, facing up) and a 2 m long strip `height` tall standing
+    1 mm past the floor's z = 0 edge, facing it: issue 12's Sponza wall under a lit 2 cm chamfer,
+    made small. Returns the scene and the strip's triangle indices."""
+    floor = scenes.quad_triangles(np.array([[0, 0, 0], [0, 0, 2], [2, 0, 2], [2, 0, 0]], float))
+    z = -1e-3
+    strip = scenes.quad_triangles(np.array([[0, 0, z], [2, 0, z], [2, height, z], [0, height, z]], float))
+    scene = scenes.make_scene([(floor, WHITE), (strip, WHITE)])
+    return scene, np.flatnonzero(scene.material_index == 1)
+
+
+@pytest.mark.parametrize("height", [0.03, 0.1])
+def test_gathered_light_keeps_its_integral_beside_a_thin_lit_strip(gpu, height):
+    """Issue 12: a lattice point on a triangle's edge, a few mm from a thin bright strip, sees the
+    strip over half its hemisphere while its cells see it over a few percent; as a point sample
+    its gathered light stood for its cells (Sponza's brightest probe, 5 cm from such a wall: its
+    second bounce 10% too bright; here 2.1x at 3 cm, 1.14x at 10 cm); footprint rays paired in
+    order with the cosine set (the grazing ones from next to the point) still erred by 5-10% (here
+    0.90x at 3 cm), and a support of the shrunk cells alone left out the edges' margin. The
+    gathered light of a strip of radiance 1, interpolated over the floor, must keep the exact
+    integral (Lambert polygon terms at 40k floor points; nothing else is lit or in the way)."""
+    from renderer.sh import lambert_polygon_irradiance
+
+    scene, strip = _strip_by_floor(height)
+    s = BakeSettings.from_preset("draft", {"cache_density": 16.0})
+    diagonal = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    eps = 2e-5 * diagonal
+    caster = make_ray_caster(gpu, scene.triangles, "embree")
+    cache = build_surface_cache(scene, scene.triangles, s, diagonal, caster, eps)
+    floor = np.flatnonzero(scene.material_index == 0)
+    assert (cache.tri_level[floor] >= 8).all()
+    transfer, _, _ = gather_matrix(cache, caster, 256, np.random.default_rng(7), eps)
+    gathered = np.asarray(transfer @ np.isin(cache.triangle, strip).astype(np.float32)[:, None], np.float64)[:, 0]
+    rng = np.random.default_rng(11)
+    n = 40_000
+    tri = rng.choice(floor, n)
+    r1, r2 = rng.uniform(size=(2, n))
+    u, v = np.where(r1 + r2 > 1, 1 - r1, r1), np.where(r1 + r2 > 1, 1 - r2, r2)
+    p = np.einsum("nk,nkj->nj", np.stack([1 - u - v, u, v], axis=1), scene.triangles[tri])
+    idx, w = cache.lookup(tri, np.zeros(n, bool), u, v, p)
+    ours = (gathered[idx] * w).sum(axis=1)
+    up = np.tile([0.0, 1.0, 0.0], (n, 1))
+    truth = sum(lambert_polygon_irradiance(scene.triangles[t][None] - p[:, None], up) for t in strip) / np.pi
+    ratio = float(ours.mean() / truth.mean())
+    assert 0.92 < ratio < 1.08, ratio
