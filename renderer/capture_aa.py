@@ -6,7 +6,9 @@ wrong radiance in every texel it crosses; along an edge aligned with the cube's 
 add up, and at R = 32 they were most of the window room's and cornell_room's SH error. Raising
 R everywhere costs R^2 rays, texel lights and projections; `EdgeRefiner` refines only the texels
 whose second difference along a face axis (a step between neighbours, across face edges too;
-a smooth gradient has none) exceeds `contrast` x the probe's mean radiance: each is replaced
+a smooth gradient has none) exceeds `contrast` x the probe's mean radiance, and then, pass
+after pass, the neighbours into which a refined texel's border sub-texels show something their
+centre sample missed (`crossings`: a sliver between texel centres): each is replaced
 by the solid-angle weighted mean of n x n sub-texel samples at the centres of the (n R)-cube's
 texels inside it, traced by the bake's ray caster (Embree or the compute-shader BVH, whichever
 capture made the atlas), shaded by shaders/capture_rays.comp (SAMPLE_LIST: the same
@@ -64,17 +66,25 @@ def cube_neighbours(resolution: int) -> np.ndarray:
     return np.stack(out, axis=1)
 
 
+def inverse_level(rgb: np.ndarray) -> np.ndarray:
+    """rgb (B, 6, R, R, 3) -> (B, 3) float32: 1 / each probe's solid-angle mean radiance per
+    channel (0 for a black channel: nothing there is ever an edge)."""
+    b, _, r = rgb.shape[:3]
+    omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
+    level = np.einsum("btc,t->bc", rgb.reshape(b, -1, 3).astype(np.float64), omega) / (4.0 * np.pi)
+    return np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)
+
+
 def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.ndarray:
     """rgb (B, 6, R, R, 3) captured radiance -> (B, 6, R, R) bool: texels whose second difference
     along s or t (L(+) + L(-) - 2 L: a step between neighbours, not a smooth gradient) exceeds
     contrast x the probe's solid-angle mean radiance, in any channel against that channel's mean.
     Per channel, so that scaling a channel (a sky of another colour lighting the same scene)
-    selects the same texels: relighting from stored sky occlusion stays exact."""
+    selects the same texels: relighting from stored sky occlusion stays exact. These are where
+    the refinement starts; `crossings` carries it on along what the sub-texels find."""
     b, _, r = rgb.shape[:3]
     flat = rgb.reshape(b, -1, 3)
-    omega = np.broadcast_to(texel_solid_angles(r), (6, r, r)).reshape(-1)
-    level = np.einsum("btc,t->bc", flat.astype(np.float64), omega) / (4.0 * np.pi)     # (B, 3)
-    scale = np.where(level > 0, 1.0 / np.maximum(level, 1e-300), 0.0).astype(np.float32)   # dark channels: never
+    scale = inverse_level(rgb)
     diff = np.zeros(flat.shape[:2], np.float32)
     twice = 2.0 * flat
     for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t); in place: the same float32 steps
@@ -85,6 +95,45 @@ def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.
         second *= scale[:, None, :]
         np.maximum(diff, second.max(axis=2), out=diff)
     return (diff > contrast).reshape(b, 6, r, r)
+
+
+@lru_cache(maxsize=16)
+def border_samples(sub: int) -> np.ndarray:
+    """(4, n) indices into a texel's n x n sub-texels (row-major: sub-row along t, sub-column
+    along s) of those on its border towards neighbour k of `cube_neighbours` (+s, -s, +t, -t)."""
+    i = np.arange(sub)
+    out = np.stack([i * sub + sub - 1, i * sub, (sub - 1) * sub + i, i])
+    out.setflags(write=False)
+    return out
+
+
+def crossings(keys: np.ndarray, samples: np.ndarray, coarse: np.ndarray, scale: np.ndarray,
+              neighbours: np.ndarray, sub: int, contrast: float) -> np.ndarray:
+    """Where the refinement goes next: keys (K,) flat [probe, face, row, column] texels just
+    refined, samples (K, n^2, 3) their sub-texel radiance, coarse (B, 6 R^2, 3) the centre samples,
+    scale (B, 3) `inverse_level` -> flat keys (ascending, unique) of the neighbours whose centre
+    sample differs from a sub-texel on the shared border by more than contrast x the mean (any
+    channel): what the refined texel shows at that border runs on into the neighbour, and its
+    centre missed it.
+
+    A bright feature thinner than a texel (a strip of lit floor seen at grazing angle past a step)
+    steps in the texels whose centres hit it and in none of those between them whose centres miss
+    it. Refining the first alone replaced their too-bright centre samples by their means and kept
+    the others' dark ones: the light the strip's centre samples stood for was lost (Sponza's
+    probe 23 cm above the floor: its direct light 16% too dark with the refinement, 2% too bright
+    without it, issue 12). Followed along its sub-texels, the strip is refined where it runs."""
+    if not len(keys):
+        return np.zeros(0, np.int64)
+    per_probe = neighbours.shape[0]
+    probe, texel = np.divmod(np.asarray(keys, np.int64), per_probe)
+    border = border_samples(sub)
+    found = []
+    for k in range(4):
+        j = neighbours[texel, k]
+        at = samples[:, border[k], :].astype(np.float32)                        # (K, n, 3)
+        step = np.abs(at - coarse[probe, j][:, None, :]) * scale[probe][:, None, :]
+        found.append(probe[step.max(axis=(1, 2)) > contrast] * per_probe + j[step.max(axis=(1, 2)) > contrast])
+    return np.unique(np.concatenate(found))
 
 
 def sub_texel_samples(face: np.ndarray, row: np.ndarray, col: np.ndarray, resolution: int,
@@ -128,17 +177,29 @@ def texel_tables(resolution: int, sub: int) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float,
-                 neighbours: np.ndarray | None = None) -> np.ndarray:
+                 neighbours: np.ndarray | None = None, passes: int | None = None) -> np.ndarray:
     """The reference: coarse (B, 6, R, R, 4) atlas, fine (B, 6, n R, n R, 4) the (n R)-cube of the
-    same probes -> the refined coarse atlas (edge texels' rgb = their fine texels' solid-angle mean)."""
+    same probes -> the refined coarse atlas (edge texels' rgb = their fine texels' solid-angle
+    mean; the edge texels `edge_texels` finds, then those `crossings` leads to, pass after pass,
+    at most `passes` (default `EdgeRefiner.passes`: R) in all)."""
     b, _, r = coarse.shape[:3]
     nb = cube_neighbours(r) if neighbours is None else neighbours
-    edge = edge_texels(coarse[..., :3], nb, contrast)
+    edge = edge_texels(coarse[..., :3], nb, contrast).reshape(-1)
     omega = texel_solid_angles(r * sub).reshape(r, sub, r, sub)
     blocks = fine[..., :3].astype(np.float64).reshape(b, 6, r, sub, r, sub, 3)
     mean = np.einsum("pfisjtc,isjt->pfijc", blocks, omega) / omega.sum(axis=(1, 3))[None, None, :, :, None]
+    samples = blocks.transpose(0, 1, 2, 4, 3, 5, 6).reshape(b * 6 * r * r, sub * sub, 3)   # [texel][sub-row, sub-col]
+    flat = coarse[..., :3].reshape(b, -1, 3)
+    scale = inverse_level(coarse[..., :3])
+    keys = np.flatnonzero(edge)
+    for _ in range(r if passes is None else passes):
+        if not len(keys):
+            break
+        new = crossings(keys, samples[keys], flat, scale, nb, sub, contrast)
+        keys = new[~edge[new]]
+        edge[keys] = True
     out = coarse.copy()
-    out[..., :3][edge] = mean[edge].astype(np.float32)
+    out[..., :3][edge.reshape(b, 6, r, r)] = mean[edge.reshape(b, 6, r, r)].astype(np.float32)
     return out
 
 
@@ -210,6 +271,8 @@ class EdgeRefiner:
         self.rays_traced = 0      # sub-texel rays
         self.keep_hits = False    # keep each batch's sub-texel hit records in `last_hits` (a relight's state)
         self.last_hits: EdgeHits | None = None
+        # passes of `crossings` at most: a feature followed one texel further each pass, across a face
+        self.passes = self.resolution
 
     def _fit(self, buf, size: int) -> None:
         if buf.size < size:
@@ -260,23 +323,13 @@ class EdgeRefiner:
         self.gpu.memory_barrier()
         return np.frombuffer(self.out.read(size=n * 32), np.float32).reshape(n, 2, 4)
 
-    def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None,
-               kept: EdgeHits | None = None) -> None:
-        """Replace the edge texels of the first len(positions) probes' tiles of `atlas` by their
-        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits).
-        kept: sub-texel hit records of an earlier capture of these probes (a relight): the edge
-        texels it holds are reshaded from them, the others traced. With `keep_hits`, `last_hits`
-        is then the union of `kept` and what was traced (geometry only: a later relight's)."""
-        count = len(positions)
+    def _refine_keys(self, color: np.ndarray, positions: np.ndarray, keys: np.ndarray, centre: np.ndarray,
+                     scale: np.ndarray, texel_light: TexelPunctualLight | None,
+                     kept: EdgeHits | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One pass of `refine`: texels `keys` (K,) of color (B, 6, R, R, 4) replaced (in place) by
+        their sub-texel mean. Returns their hit records (K, n^2, 4), which of them came from `kept`
+        (K,) and the texels `crossings` leads to next (flat keys, ascending)."""
         m = self.sub * self.sub
-        if kept is not None and kept.records.shape[1:] != (m, 4):
-            raise ValueError(f"kept sub-texel records of shape {kept.records.shape}, expected (K, {m}, 4)")
-        self.last_hits = None
-        if count == 0:
-            return
-        color = atlas.read_cubes(count)
-        edge = edge_texels(color[..., :3], self.neighbours, self.contrast)
-        keys = np.flatnonzero(edge)          # [probe, face, row, column] flat, ascending
         records = np.empty((len(keys), m, 4), np.float32)
         have = np.zeros(len(keys), bool)
         if kept is not None and len(kept.keys) and len(keys):
@@ -284,7 +337,8 @@ class EdgeRefiner:
             have = kept.keys[at] == keys
             records[have] = kept.records[at[have]]
         self.texels_reused += int(have.sum())
-        p, f, r, c = np.unravel_index(keys, edge.shape)
+        p, f, r, c = np.unravel_index(keys, color.shape[:4])
+        onward = []
         step = max(1, SAMPLES_PER_CHUNK // m)   # bounds the working arrays whatever the edge count
         for lo in range(0, len(keys), step):
             checkpoint()
@@ -314,11 +368,51 @@ class EdgeRefiner:
                         + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
                     e = texel_light.irradiance_at(points, out[hit, 1, 3])
                     rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
-            value = np.einsum("ksc,ks->kc", rad.reshape(-1, m, 3), weights)
+            samples = rad.reshape(-1, m, 3)
+            value = np.einsum("ksc,ks->kc", samples, weights)
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
-        self.texels_refined += len(keys)
+            onward.append(crossings(keys[k], samples, centre, scale, self.neighbours, self.sub, self.contrast))
+        return records, have, np.unique(np.concatenate(onward)) if onward else np.zeros(0, np.int64)
+
+    def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None,
+               kept: EdgeHits | None = None) -> None:
+        """Replace the edge texels of the first len(positions) probes' tiles of `atlas` by their
+        sub-texel mean (texel_light: its punctual term added to every sub-sample that hits), then
+        the texels `crossings` leads to from those, pass after pass (at most `passes`).
+        kept: sub-texel hit records of an earlier capture of these probes (a relight): the edge
+        texels it holds are reshaded from them, the others traced. With `keep_hits`, `last_hits`
+        is then the union of `kept` and what was traced (geometry only: a later relight's)."""
+        count = len(positions)
+        m = self.sub * self.sub
+        if kept is not None and kept.records.shape[1:] != (m, 4):
+            raise ValueError(f"kept sub-texel records of shape {kept.records.shape}, expected (K, {m}, 4)")
+        self.last_hits = None
+        if count == 0:
+            return
+        color = atlas.read_cubes(count)
+        centre = color[..., :3].reshape(count, -1, 3).copy()          # the centre samples (`crossings`)
+        scale = inverse_level(color[..., :3])
+        done = edge_texels(color[..., :3], self.neighbours, self.contrast).reshape(-1)
+        keys = np.flatnonzero(done)          # [probe, face, row, column] flat, ascending
+        passes_keys: list[np.ndarray] = []
+        passes_records: list[np.ndarray] = []
+        passes_new: list[np.ndarray] = []
+        for _ in range(self.passes):
+            if not len(keys):
+                break
+            records, have, onward = self._refine_keys(color, positions, keys, centre, scale, texel_light, kept)
+            passes_keys.append(keys)
+            passes_records.append(records)
+            passes_new.append(~have)
+            keys = onward[~done[onward]]
+            done[keys] = True
+        refined = np.concatenate(passes_keys) if passes_keys else np.zeros(0, np.int64)
+        self.texels_refined += len(refined)
         if self.keep_hits:
-            self.last_hits = EdgeHits(keys, records) if kept is None else \
-                kept.union(EdgeHits(keys[~have], records[~have]), disjoint=True)
-        if len(keys):
+            order = np.argsort(refined, kind="stable")
+            records = np.concatenate(passes_records)[order] if passes_records else np.zeros((0, m, 4), np.float32)
+            refined, fresh = refined[order], (np.concatenate(passes_new)[order] if passes_new else np.zeros(0, bool))
+            self.last_hits = EdgeHits(refined, records) if kept is None else \
+                kept.union(EdgeHits(refined[fresh], records[fresh]), disjoint=True)
+        if len(refined):
             atlas.write_cubes(color)

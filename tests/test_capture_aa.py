@@ -153,3 +153,54 @@ def test_edge_hits_union():
     np.testing.assert_array_equal(d.keys, u.keys)
     np.testing.assert_array_equal(d.records, u.records)
     assert a.union(EdgeHits(a.keys[:0], a.records[:0])) is a
+
+
+def _strip_before_wall(strip_height: float):
+    """A dark wall 1 m before the origin (z = -1, facing +z) and, 5 cm in front of it, a 2 m long
+    strip `strip_height` tall, rising 0.12 m along its length (it crosses the cube face's texel
+    rows slowly). Returns the scene's triangles and their materials (1: the strip)."""
+    from tests import scenes
+
+    wall = scenes.quad_triangles(np.array([[-2, -2, -1], [2, -2, -1], [2, 2, -1], [-2, 2, -1]], float))
+    y0, rise, z = 0.15, 0.12, -0.95
+    strip = scenes.quad_triangles(np.array([[-1, y0, z], [1, y0 + rise, z], [1, y0 + rise + strip_height, z],
+                                            [-1, y0 + strip_height, z]], float))
+    return np.concatenate([wall, strip]), np.repeat([0, 1], [len(wall), len(strip)])
+
+
+@pytest.mark.parametrize("strip_height", [0.035, 0.06])
+def test_a_strip_thinner_than_a_texel_keeps_its_light(gpu, strip_height):
+    """Issue 12: a bright strip a fraction of a texel tall (a sliver of lit floor seen at grazing
+    angle past a step) steps in the texels whose centres hit it and in none of those between them;
+    refining only the texels that step (and their neighbours, whose second difference they make)
+    replaced the too-bright centre samples by their means and kept the dark ones between, so most
+    of the strip's light was lost (Sponza's probe 23 cm above the floor: its direct light 16% too
+    dark). With the refinement carried on along what the sub-texels show crossing into the next
+    texel, the strip's light in the R = 16 capture matches the (4 R)-capture's."""
+    from renderer.scene_types import Material
+    from renderer.settings import BakeSettings
+    from renderer.transport import build_surface_cache
+    from tests import scenes
+
+    tris, which = _strip_before_wall(strip_height)
+    grey = Material("grey", base_color=np.full(3, 0.5))
+    scene = scenes.make_scene([(tris[which == 0], grey), (tris[which == 1], grey)])
+    diag = float(np.linalg.norm(scene.bounds[1] - scene.bounds[0]))
+    cache = build_surface_cache(scene, scene.triangles, BakeSettings.from_preset("draft", {"cache_density": 64.0}),
+                                diagonal=diag)
+    on_strip = scene.material_index[cache.triangle] == 1
+    caster = EmbreeRayCaster(scene.triangles)
+    probes = np.zeros((1, 3))
+    r, sub = 16, 4
+    strip_light = {}
+    for name, res, refine in (("refined", r, True), ("fine", r * sub, False)):
+        sh = []
+        for strip_value in (10.0, 0.05):
+            cap = RayCapture(gpu, scene.triangles, cache, res, 1, 8, 40.0, np.zeros(3), caster)
+            if refine:
+                cap.edge_refiner = EdgeRefiner(gpu, cap.surface, caster, res, sub, 0.5, cap.near, 40.0, np.zeros(3))
+            cap.set_cache_radiance(np.where(on_strip, strip_value, 0.05)[:, None] * np.ones(3))
+            sh.append(cap.capture(probes)[0][0, 0, 0])
+        strip_light[name] = sh[0] - sh[1]
+    ratio = strip_light["refined"] / strip_light["fine"]
+    assert 0.9 < ratio < 1.1, (ratio, strip_light)

@@ -103,7 +103,11 @@ def test_cli_relight(tmp_path, capsys):
     assert main(["relight", str(tmp_path / "a"), "--scene", str(tmp_path / "dim.glb"),
                  "--out", str(tmp_path / "b")]) == 0
     assert "relit" in capsys.readouterr().out
-    np.testing.assert_allclose(_sh(tmp_path / "b"), _sh(tmp_path / "a") / 4.0, rtol=1e-3, atol=1e-6)
+    # rtol: the solvers' tolerance; atol: which texels the edge refiner refines is a threshold decision
+    # on the solved light, and one texel can flip between the bake's Jacobi and the relight's GMRES
+    # solution (issue 12's refiner follows edges on: one texel of one probe, 5e-4 of its largest value)
+    want = _sh(tmp_path / "a") / 4.0
+    np.testing.assert_allclose(_sh(tmp_path / "b"), want, rtol=1e-3, atol=1e-3 * np.abs(want).max())
     assert main(["relight", str(tmp_path / "a"), "--scene", str(tmp_path / "other.glb"),
                  "--out", str(tmp_path / "c")]) == 2
     last = capsys.readouterr().err.strip().splitlines()[-1]   # after the progress lines
@@ -146,7 +150,8 @@ def test_http_relight_reuses_the_earlier_bake(tmp_path):
         assert relit["stats"]["relight"]["reused_geometry"]
         a = np.load(tmp_path / "data" / "bakes" / first["id"] / "probes.npz")["v0_sh"]
         b = np.load(tmp_path / "data" / "bakes" / r.json()["id"] / "probes.npz")["v0_sh"]
-        np.testing.assert_allclose(b, a / 4.0, rtol=1e-3, atol=1e-6)
+        # atol: an edge-refiner texel can flip between the two solutions (test_cli_relight)
+        np.testing.assert_allclose(b, a / 4.0, rtol=1e-3, atol=1e-3 * np.abs(a / 4.0).max())
         # the same relit request again is a cache hit; other geometry fails with a message
         assert client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": dim}).status_code == 200
         r = client.post(f"/v1/bakes/{first['id']}/relight", json={"scene_id": other})
