@@ -73,7 +73,7 @@ from .transport import (
 from .volumes import parse_volumes
 
 RENDERER_VERSION = (f"{__version__}+transport6+capture8+sky2+place4+auto3+refine1+quick1+relight3+recv6+bias1"
-                    "+relight4+grad1")
+                    "+relight4+grad1+spx1")
 # capture2: ray-traced capture, preset budgets;
 # transport2 + capture3: ties between coincident faces broken by facing, cut planes CUT_SNAP behind the
 # surface, rasterised texel distances to the plane (issue 15); transport3 + capture4: punctual direct
@@ -103,6 +103,9 @@ RENDERER_VERSION = (f"{__version__}+transport6+capture8+sky2+place4+auto3+refine
 # relight4: a relight's GMRES solves to the bake's tolerance (at most 1e-4), not a tenth of it (renderer/krylov.py);
 # its state's geometry file linked from the earlier bake's (transport_geometry.npz)
 # grad1: probes' translational SH gradients (probe_gradients, renderer/sh_gradient.py; issue 9)
+# spx1: every lattice point gathers from its support (the lookups' whole weight, edges' margin included),
+# its support points paired at random with the cosine set; the edge refiner follows what its sub-texels
+# show crossing into a neighbour, pass after pass (Sponza 1 m: SH error 3.3% -> 1.5%, issue 12)
 
 ProgressFn = Callable[[float, str], None]
 
