@@ -81,20 +81,29 @@ def edge_texels(rgb: np.ndarray, neighbours: np.ndarray, contrast: float) -> np.
     contrast x the probe's solid-angle mean radiance, in any channel against that channel's mean.
     Per channel, so that scaling a channel (a sky of another colour lighting the same scene)
     selects the same texels: relighting from stored sky occlusion stays exact. These are where
-    the refinement starts; `crossings` carries it on along what the sub-texels find."""
+    the refinement starts; `crossings` carries it on along what the sub-texels find. neighbours:
+    the (6 R^2, 4) `cube_neighbours`, read for the faces' border texels; inside a face the
+    neighbours are the adjacent texels, taken by slicing each face padded with its neighbours'
+    borders (the same float32 steps as gathering every texel's four: tests/test_capture_aa.py)."""
     b, _, r = rgb.shape[:3]
     flat = rgb.reshape(b, -1, 3)
     scale = inverse_level(rgb)
-    diff = np.zeros(flat.shape[:2], np.float32)
-    twice = 2.0 * flat
-    for k in range(0, neighbours.shape[1], 2):   # (+s, -s), (+t, -t); in place: the same float32 steps
-        second = flat[:, neighbours[:, k]]
-        second += flat[:, neighbours[:, k + 1]]
+    idx = np.arange(6 * r * r).reshape(6, r, r)
+    pad = np.empty((b, 6, r + 2, r + 2, 3), rgb.dtype)   # its corners are never read
+    pad[:, :, 1:-1, 1:-1] = rgb
+    pad[:, :, 1:-1, -1] = flat[:, neighbours[idx[:, :, -1], 0]]   # +s past the last column
+    pad[:, :, 1:-1, 0] = flat[:, neighbours[idx[:, :, 0], 1]]     # -s
+    pad[:, :, -1, 1:-1] = flat[:, neighbours[idx[:, -1, :], 2]]   # +t past the last row
+    pad[:, :, 0, 1:-1] = flat[:, neighbours[idx[:, 0, :], 3]]     # -t
+    twice = 2.0 * rgb
+    diff = np.zeros(rgb.shape[:4], np.float32)
+    for plus, minus in ((pad[:, :, 1:-1, 2:], pad[:, :, 1:-1, :-2]), (pad[:, :, 2:, 1:-1], pad[:, :, :-2, 1:-1])):
+        second = plus + minus
         second -= twice
         np.abs(second, out=second)
-        second *= scale[:, None, :]
-        np.maximum(diff, second.max(axis=2), out=diff)
-    return (diff > contrast).reshape(b, 6, r, r)
+        second *= scale[:, None, None, None, :]
+        np.maximum(diff, np.maximum(np.maximum(second[..., 0], second[..., 1]), second[..., 2]), out=diff)
+    return diff > contrast
 
 
 @lru_cache(maxsize=16)

@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 
 from renderer.capture import ProbeCapture
-from renderer.capture_aa import EdgeHits, EdgeRefiner, cube_neighbours, refine_numpy, sub_texels, texel_index
+from renderer.capture_aa import (
+    EdgeHits,
+    EdgeRefiner,
+    cube_neighbours,
+    edge_texels,
+    inverse_level,
+    refine_numpy,
+    sub_texels,
+    texel_index,
+)
 from renderer.ray_capture import RayCapture
 from renderer.raycast import EmbreeRayCaster, RayCaster
 from renderer.sh import cube_directions, project_cube_numpy, texel_solid_angles
@@ -35,6 +44,24 @@ def test_neighbours_and_sub_texels():
     np.testing.assert_allclose(sub_dirs, fine, atol=1e-12)
     omega = texel_solid_angles(3 * r).reshape(r, 3, r, 3).transpose(0, 2, 1, 3).reshape(r, r, 9)
     np.testing.assert_allclose(w, np.broadcast_to(omega / omega.sum(axis=-1, keepdims=True), w.shape), rtol=1e-9)
+
+
+def test_edge_texels_equal_the_gathered_second_differences():
+    """edge_texels (faces padded with their neighbours' borders, sliced) against every texel's 4
+    neighbours gathered through cube_neighbours: the same float32 second differences, so the same
+    texels at any contrast (here at the differences' quartiles, where many texels sit near it)."""
+    rng = np.random.default_rng(7)
+    r = 8
+    nb = cube_neighbours(r)
+    rgb = (rng.random((3, 6, r, r, 3)) ** 4 * rng.uniform(0.5, 2.0, 3)).astype(np.float32)
+    rgb[1, ..., 2] = 0.0   # a dark channel: never an edge
+    flat = rgb.reshape(3, -1, 3)
+    scale = inverse_level(rgb)
+    second = [flat[:, nb[:, k]] + flat[:, nb[:, k + 1]] - 2.0 * flat for k in (0, 2)]
+    diff = np.max([np.abs(d) * scale[:, None, :] for d in second], axis=(0, 3)).reshape(3, 6, r, r)
+    for contrast in np.quantile(diff, [0.25, 0.5, 0.75]):
+        np.testing.assert_array_equal(edge_texels(rgb, nb, float(contrast)), diff > contrast)
+    assert scale[1, 2] == 0 and edge_texels(rgb, nb, 0.0).any()
 
 
 @pytest.mark.parametrize("seed", [0, 1])
