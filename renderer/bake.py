@@ -33,6 +33,7 @@ from .environment import (
 from .formats import CONVENTIONS, FORMAT_VERSION, sh_windowing_convention, write_json_atomic, write_probe_files
 from .gpu import GpuContext
 from .krylov import relight_tolerance, solve_bounces_gmres
+from .lookups import LOOKUP_BYTES, LOOKUP_WIDTH
 from .memory import (
     HIT_RECORD_BYTES,
     KEEP_HITS_MAX_BYTES,
@@ -54,6 +55,7 @@ from .relight import (
     geometry_key,
     state_from_bake,
 )
+from .reshade import CpuReshadeCapture
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
 from .sh import dering_irradiance
@@ -475,28 +477,45 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         kept_hits = reuse.capture_hits if reuse is not None and reuse.capture_method == capture_method else None
         if kept_hits is not None and [len(h) for h in kept_hits] != [int(p.captured.sum()) for p in plans]:
             kept_hits = None
+        # ... with their distances kept too, in numpy (renderer/reshade.py): no GL draw, upload or read-back;
+        # from their kept cache lookups (renderer/lookups.py) when the earlier bake kept those
+        kept_depth = reuse.capture_depth if reuse is not None and kept_hits is not None else None
+        kept_lookups = reuse.capture_lookups if reuse is not None and kept_depth is not None else None
         # texels that see no geometry stay black: the sky a probe sees is added by probe_sky_sh.
         # The atlas holds the largest batch the loop below draws, not batch_probes when fewer probes
         # are captured (27 probes in a 128-probe atlas cleared, read back and projected 4.7x the texels)
         atlas_batch = max(1, min(s.batch_probes, max(int(p.captured.sum()) for p in plans)))
-        capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, atlas_batch,
-                                     s.depth_resolution, depth_far, np.zeros(3), caster,
-                                     reshade=kept_hits is not None)
+        capture: Any
+        if kept_depth is not None:
+            capture = CpuReshadeCapture(cache, s.cube_resolution, atlas_batch, depth_far, np.zeros(3))
+        else:
+            capture = make_probe_capture(gpu, capture_method, tris_local, cache, s.cube_resolution, atlas_batch,
+                                         s.depth_resolution, depth_far, np.zeros(3), caster,
+                                         reshade=kept_hits is not None)
+        cpu_reshade = isinstance(capture, CpuReshadeCapture)
         # the GPU's in-shader trace leaves no hit records on the CPU: its relight traces again
         texels = 6 * s.cube_resolution ** 2
-        hit_bytes = sum(int(p.captured.sum()) for p in plans) * texels * HIT_RECORD_BYTES
+        n_captured = sum(int(p.captured.sum()) for p in plans)
+        hit_bytes = n_captured * texels * HIT_RECORD_BYTES
         keep_hits = bool(s.keep_transport_state) and not getattr(capture, "trace_in_shader", False) \
             and (kept_hits is not None or hit_bytes <= KEEP_HITS_MAX_BYTES)
         capture.keep_hits = keep_hits and kept_hits is None
         capture_hits: list[np.ndarray] | None = [] if keep_hits else None
+        # the hits' cache lookups too, when they fit beside them (else a relight looks them up itself)
+        lookup_bytes = n_captured * texels * LOOKUP_BYTES
+        capture_lookups: list[np.ndarray] | None = [] if keep_hits and (
+            kept_lookups is not None if kept_hits is not None else hit_bytes + lookup_bytes <= KEEP_HITS_MAX_BYTES) \
+            else None
+        # the captured probes' distance SH and moments, kept with the hits (a relight's CPU reshade)
+        capture_depth: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep_hits else None
         # the edge refiner's sub-texel hits (geometry only) are kept with them, within the same byte
         # budget (beyond it a batch's are not kept and a relight traces them); a relight reshades
         # the kept ones and traces only the edge texels they lack (a moved shadow's border)
         kept_edges = reuse.edge_hits if reuse is not None and reuse.edge_sub == s.capture_edge_samples \
             and kept_hits is not None else None
-        edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = \
+        edge_hits: list[tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]] | None = \
             [] if keep_hits and s.capture_edge_samples >= 2 else None   # per volume: EdgeHits.join
-        edge_budget = KEEP_HITS_MAX_BYTES - hit_bytes
+        edge_budget = KEEP_HITS_MAX_BYTES - hit_bytes - (lookup_bytes if capture_lookups is not None else 0)
         probe_strata = sky_strata(env, s.sky_probe_strata) if sky else None
         capture.set_cache_radiance(texel, cache.valid)
         # probe_gradients: the capture's texel gradient is read from each batch's final atlas
@@ -507,7 +526,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             capture.texel_light = TexelPunctualLight(scene.lights, origin, caster, eps, scene.face_normals,
                                                      s.cube_resolution)
         if s.capture_edge_samples >= 2:   # anti-aliasing: sub-texel rays at the atlas's edges
-            capture.edge_refiner = EdgeRefiner(gpu, capture.surface, caster, s.cube_resolution,
+            capture.edge_refiner = EdgeRefiner(None if cpu_reshade else gpu, capture.surface, caster, s.cube_resolution,
                                                s.capture_edge_samples, s.capture_edge_contrast, capture.near,
                                                depth_far, np.zeros(3))
             capture.edge_refiner.keep_hits = edge_hits is not None
@@ -515,6 +534,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         done = 0
         results = []
         probe_emitter = []   # per volume (N, 9, 3): the analytic emitters' part of each probe's SH
+        probe_emitter_grad: list[np.ndarray] | None = [] if s.probe_gradients else None   # ... of the gradient
         for vi, plan in enumerate(plans):
             rows = np.nonzero(plan.captured)[0]
             n = len(plan.grid_positions)
@@ -527,8 +547,16 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             grad = np.zeros((n, 3, 9, 3)) if s.probe_gradients else None
             reuse_sh = reuse.probe_emitter_sh[vi] if same_emitters and reuse is not None \
                 and reuse.probe_emitter_sh is not None else None
+            e_grad = np.zeros((n, 3, 9, 3)) if grad is not None else None
+            reuse_grad = reuse.probe_emitter_grad[vi] if same_emitters and reuse is not None \
+                and reuse.probe_emitter_grad is not None and len(reuse.probe_emitter_grad[vi]) == n else None
+            vol_dist_sh = np.empty((len(rows), 9, 2), np.float32) if capture_depth is not None else None
+            vol_moments = np.empty((len(rows), s.depth_resolution, s.depth_resolution, 2), np.float32) \
+                if capture_depth is not None else None
             vol_hits = kept_hits[vi] if kept_hits is not None else \
                 np.empty((len(rows), texels, 4), np.float32) if keep_hits else None
+            vol_lookups = kept_lookups[vi] if kept_lookups is not None else \
+                np.empty((len(rows), texels, LOOKUP_WIDTH), np.float32) if capture_lookups is not None else None
             vol_edges: list[EdgeHits] = []
             edge_offsets: list[int] = []
             for start in range(0, len(rows), s.batch_probes):
@@ -537,21 +565,41 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 b_hits = kept_hits[vi][start:start + len(batch)].reshape(-1, 4) if kept_hits is not None else None
                 b_edges = kept_edges[vi].select(start * texels, (start + len(batch)) * texels) \
                     if kept_edges is not None else None
-                b_sh, b_dsh, b_mom = capture.capture(local, b_hits, b_edges)
+                stop = start + len(batch)
+                if cpu_reshade:
+                    assert kept_depth is not None and b_hits is not None   # cpu_reshade needs both
+                    b_lookups = kept_lookups[vi][start:stop].reshape(-1, LOOKUP_WIDTH) \
+                        if kept_lookups is not None else None
+                    b_sh, b_dsh, b_mom = capture.capture(local, b_hits, b_edges,
+                                                         (kept_depth[vi][0][start:stop], kept_depth[vi][1][start:stop]),
+                                                         b_lookups)
+                else:
+                    b_sh, b_dsh, b_mom = capture.capture(local, b_hits, b_edges)
+                if vol_dist_sh is not None and vol_moments is not None:
+                    vol_dist_sh[start:stop], vol_moments[start:stop] = b_dsh, b_mom
                 if edge_hits is not None:
                     assert capture.edge_refiner is not None   # edge_hits is made only with one
                     kept_b = capture.edge_refiner.last_hits
-                    if kept_b is not None and kept_b.records.nbytes + kept_b.keys.nbytes <= edge_budget:
-                        edge_budget -= kept_b.records.nbytes + kept_b.keys.nbytes
+                    size = kept_b.records.nbytes + kept_b.keys.nbytes if kept_b is not None else 0
+                    if kept_b is not None and kept_b.lookups is not None and size + kept_b.lookups.nbytes > edge_budget:
+                        kept_b = EdgeHits(kept_b.keys, kept_b.records)   # the records fit, not their lookups
+                    if kept_b is not None and size <= edge_budget:
+                        edge_budget -= size + (kept_b.lookups.nbytes if kept_b.lookups is not None else 0)
                         vol_edges.append(kept_b)
                         edge_offsets.append(start * texels)
                 if kept_hits is None and vol_hits is not None:
                     assert capture.last_hits is not None   # keep_hits was set
                     vol_hits[start:start + len(batch)] = capture.last_hits.reshape(len(batch), texels, 4)
+                if kept_lookups is None and vol_lookups is not None:
+                    if capture.last_lookups is None:   # a capture that made none: none kept
+                        capture_lookups = vol_lookups = None
+                    else:
+                        vol_lookups[start:stop] = capture.last_lookups.reshape(len(batch), texels, LOOKUP_WIDTH)
                 if grad is not None:   # the capture's texels (light_refine_project) and the analytic emitters
-                    assert capture.last_gradients is not None
-                    grad[batch] = capture.last_gradients + emitter_sh_gradient(
+                    assert capture.last_gradients is not None and e_grad is not None   # made with grad
+                    e_grad[batch] = reuse_grad[batch] if reuse_grad is not None else emitter_sh_gradient(
                         local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
+                    grad[batch] = capture.last_gradients + e_grad[batch]
                 e_sh[batch] = reuse_sh[batch] if reuse_sh is not None else \
                     probe_emitter_sh(local, emitters, caster, s.probe_emitter_samples, s.seed, eps)
                 b_sh += e_sh[batch]
@@ -567,18 +615,31 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                 stages.report(0.30 + 0.65 * done / total_captured, "capture")
             results.append((plan, sh, dist_sh, moments, sky_sh, sky_vis, grad))
             probe_emitter.append(e_sh)
+            if probe_emitter_grad is not None and e_grad is not None:
+                probe_emitter_grad.append(e_grad)
+            if capture_depth is not None:
+                assert vol_dist_sh is not None and vol_moments is not None   # made with capture_depth
+                capture_depth.append((vol_dist_sh, vol_moments))
             if capture_hits is not None:
                 assert vol_hits is not None   # made when capture_hits is
                 capture_hits.append(vol_hits)
+            if capture_lookups is not None and vol_lookups is not None:
+                capture_lookups.append(vol_lookups)
             if edge_hits is not None:
                 edge_hits.append(EdgeHits.join(vol_edges, edge_offsets, s.capture_edge_samples))
         stats["rays_traced"] = int(caster.rays_traced) - rays_before
+        kept_lookup_bytes = sum(int(h.nbytes) for h in capture_lookups or []) + sum(
+            int(r.nbytes) for _, _, lk in edge_hits or [] for r in lk or [])
         # primary visibility: traced / rasterised in a bake, reshaded from the kept hits in a relight
         stats["capture"] = {"method": capture_method, "reshaded_from_kept_hits": kept_hits is not None,
+                            # where kept hits were reshaded: in numpy (renderer/reshade.py) or on GL
+                            "reshaded_on": ("numpy" if cpu_reshade else "gl") if kept_hits is not None else None,
                             "primary_rays_traced": int(capture.texels_traced),
                             "tiles_rasterised": float(getattr(capture, "tiles_drawn", 0.0)),
                             "texels_reshaded": int(getattr(capture, "texels_reshaded", 0)),
                             "kept_hits_bytes": int(sum(h.nbytes for h in capture_hits)) if capture_hits else 0,
+                            # their cache lookups (renderer/lookups.py), primary and sub-texel
+                            "kept_lookups_bytes": kept_lookup_bytes,
                             "kept_hits_limit_bytes": KEEP_HITS_MAX_BYTES,
                             "edge_texels_refined": int(capture.edge_refiner.texels_refined)
                             if capture.edge_refiner is not None else 0,
@@ -588,7 +649,7 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
                             "edge_texels_reused": int(capture.edge_refiner.texels_reused)
                             if capture.edge_refiner is not None else 0,
                             "kept_edge_hits_bytes": int(sum(keys.nbytes + sum(r.nbytes for r in parts)
-                                                            for keys, parts in edge_hits)) if edge_hits else 0}
+                                                            for keys, parts, _ in edge_hits)) if edge_hits else 0}
         # punctual lights' direct light: added per capture texel, not interpolated from the cache
         stats["texel_direct_light"] = {"lights": len(scene.lights), "texels_lit": int(
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
@@ -691,7 +752,8 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
     if state_file is not None:
         finish_transport_state(state_file, probe_emitter, capture_method, capture_hits,
                                s.capture_edge_samples if edge_hits is not None else 0, edge_hits,
-                               geometry_linked=linked)
+                               geometry_linked=linked, capture_depth=capture_depth,
+                               probe_emitter_grad=probe_emitter_grad, capture_lookups=capture_lookups)
     checkpoint()
     save_preview_scene(out_dir, scene)
     checkpoint()

@@ -19,6 +19,7 @@ import numpy as np
 
 from .cancel import timed_units
 from .gpu import GpuContext, uniform
+from .lookups import LOOKUP_WIDTH, MAX_LOOKUP_POINTS
 from .sh import cube_directions, face_matrices, sh_basis, texel_solid_angles
 from .sh_gradient import atlas_gradients
 from .transport import SurfaceCache
@@ -66,9 +67,10 @@ def projection_weights(resolution: int) -> np.ndarray:
 class CubeAtlas:
     """The atlas texture (RGBA32F: radiance, radial distance), its second target `aux` (RGBA32F:
     albedo, the hit's code: triangle, -2 - triangle for a back face, as a float) and their
-    framebuffer, for `batch` probes at face size R."""
+    framebuffer, for `batch` probes at face size R. lookups: two more targets (RGBA32F) the
+    rasteriser writes each texel's cache lookup to (capture.frag; `hit_lookups`)."""
 
-    def __init__(self, gpu: GpuContext, batch: int, resolution: int) -> None:
+    def __init__(self, gpu: GpuContext, batch: int, resolution: int, lookups: bool = False) -> None:
         self.gpu = gpu
         self.batch = batch
         self.resolution = resolution
@@ -82,8 +84,17 @@ class CubeAtlas:
         # without rasterising (`hit_records`); the ray capture keeps its own hit records
         self.bary = gpu.texture(size, 4, dtype="f4")
         self.bary.filter = (moderngl.NEAREST, moderngl.NEAREST)
+        targets = [self.color, self.aux, self.bary]
+        self.lookup_index: moderngl.Texture | None = None    # the three cache points (rgb, as floats)
+        self.lookup_weight: moderngl.Texture | None = None   # their weights (rgb)
+        if lookups:
+            self.lookup_index = gpu.texture(size, 4, dtype="f4")
+            self.lookup_weight = gpu.texture(size, 4, dtype="f4")
+            for tex in (self.lookup_index, self.lookup_weight):
+                tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
+                targets.append(tex)
         self.depth = gpu.depth_texture(size)
-        self.fbo = gpu.framebuffer([self.color, self.aux, self.bary], self.depth)
+        self.fbo = gpu.framebuffer(targets, self.depth)
         self.size = size
 
     def write_cubes(self, cubes: np.ndarray) -> None:
@@ -125,6 +136,19 @@ def hit_records(atlas: CubeAtlas, count: int) -> np.ndarray:
     records[..., 1] = np.where(hit, color[..., 3], -1.0)
     records[..., 2:] = bary[..., :2]
     return records.reshape(-1, 4)
+
+
+def hit_lookups(atlas: CubeAtlas, count: int, hits: np.ndarray) -> np.ndarray:
+    """The rasterised atlas's cache lookups as (count * 6 R^2, LOOKUP_WIDTH) records in
+    `hit_records`' order (hits: those records; a miss's lookup is zeros), renderer/lookups.py."""
+    assert atlas.lookup_index is not None and atlas.lookup_weight is not None   # an atlas made with lookups
+    index = atlas.read_cubes(count, atlas.lookup_index).reshape(-1, 4)
+    weight = atlas.read_cubes(count, atlas.lookup_weight).reshape(-1, 4)
+    hit = np.ascontiguousarray(hits).view(np.int32)[:, 0] != -1
+    out = np.zeros((len(index), LOOKUP_WIDTH), np.float32)
+    out.view(np.int32)[hit, :3] = np.rint(index[hit, :3]).astype(np.int32)
+    out[hit, 3:] = weight[hit, :3]
+    return out
 
 
 class CubeProjector:
@@ -226,7 +250,10 @@ class ProbeCapture:
         self.batch = batch
         self.depth_far = float(depth_far)
         self.environment = np.asarray(environment, float)
-        self.atlas = CubeAtlas(gpu, batch, resolution)
+        # the texels' cache lookups are rasterised too, read back with the hits when the points'
+        # indices are exact as floats (lookups.MAX_LOOKUP_POINTS)
+        self.lookups = cache.size < MAX_LOOKUP_POINTS
+        self.atlas = CubeAtlas(gpu, batch, resolution, lookups=self.lookups)
         self.projector = CubeProjector(gpu, self.atlas, depth_size)
         tris = np.asarray(triangles_local, np.float32)
         self.vertex_count = len(tris) * 3
@@ -250,6 +277,7 @@ class ProbeCapture:
         self.tiles_drawn = 0.0   # (probe, face) tiles rasterised so far, a fraction for a part of one
         self.keep_hits = False   # keep each batch's hit records in `last_hits` (a relight's state)
         self.last_hits: np.ndarray | None = None
+        self.last_lookups: np.ndarray | None = None   # ... and their cache lookups (`hit_lookups`)
         # probe_gradients: face normals (F, 3) to read the texel gradient with; its last batch's (B, 3, 9, 3)
         self.gradient_normals: np.ndarray | None = None
         self.last_gradients: np.ndarray | None = None
@@ -312,6 +340,8 @@ class ProbeCapture:
             raise ValueError("ProbeCapture rasterises: reshade hit records with RayCapture(reshade='raster')")
         self.render(positions)
         self.last_hits = hit_records(self.atlas, len(positions)) if self.keep_hits and len(positions) else None
+        self.last_lookups = hit_lookups(self.atlas, len(positions), self.last_hits) \
+            if self.last_hits is not None and self.lookups else None
         return light_refine_project(self, positions, edge_hits)
 
 

@@ -28,6 +28,8 @@ import numpy as np
 from .cancel import checkpoint
 from .capture import CubeAtlas, SurfaceCacheGpu
 from .gpu import GpuContext
+from .lookups import LOOKUP_WIDTH, gpu_lookups
+from .reshade import CpuCacheShader
 from .sh import face_matrices, texel_solid_angles
 
 if TYPE_CHECKING:
@@ -216,42 +218,60 @@ def refine_numpy(coarse: np.ndarray, fine: np.ndarray, sub: int, contrast: float
 class EdgeHits:
     """Sub-texel hit records of refined texels (geometry only): keys (K,) int64 ascending flat
     texel index [probe, face, row, column] over the probes captured together, records (K, n^2, 4)
-    float32 `EdgeRefiner.trace` records of each texel's n x n sub-texel rays."""
+    float32 `EdgeRefiner.trace` records of each texel's n x n sub-texel rays and, when kept, their
+    cache lookups (K, n^2, lookups.LOOKUP_WIDTH) (what a relight reshades from in numpy)."""
 
     keys: np.ndarray
     records: np.ndarray
+    lookups: np.ndarray | None = None
+
+    def _rows(self, rows) -> EdgeHits:
+        return EdgeHits(self.keys[rows], self.records[rows], None if self.lookups is None else self.lookups[rows])
 
     def union(self, other: EdgeHits, disjoint: bool = False) -> EdgeHits:
-        """Both sets of texels (a key in both: this one's records; disjoint: the caller knows none is)."""
+        """Both sets of texels (a key in both: this one's records; disjoint: the caller knows none is);
+        lookups only when both hold them."""
         if not disjoint:
-            new = ~np.isin(other.keys, self.keys)
-            other = EdgeHits(other.keys[new], other.records[new])
+            other = other._rows(~np.isin(other.keys, self.keys))
         if not len(other.keys):
             return self
+        if not len(self.keys):
+            return other
         at = np.searchsorted(self.keys, other.keys)   # both ascending: insert other's rows there
-        return EdgeHits(np.insert(self.keys, at, other.keys), np.insert(self.records, at, other.records, axis=0))
+        lookups = np.insert(self.lookups, at, other.lookups, axis=0) \
+            if self.lookups is not None and other.lookups is not None else None
+        return EdgeHits(np.insert(self.keys, at, other.keys), np.insert(self.records, at, other.records, axis=0),
+                        lookups)
 
     def select(self, lo: int, hi: int) -> EdgeHits:
         """The texels with keys in [lo, hi), their keys less lo (one batch of probes)."""
         a, b = np.searchsorted(self.keys, [lo, hi])
-        return EdgeHits(self.keys[a:b] - lo, self.records[a:b])
+        part = self._rows(slice(a, b))
+        part.keys = part.keys - lo
+        return part
 
     @staticmethod
-    def join(parts: list[EdgeHits], offsets: list[int], sub: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    def join(parts: list[EdgeHits], offsets: list[int],
+             sub: int) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
         """Batches' hits (keys from 0 each, part i's moved by offsets[i], ascending) as one set:
-        keys (K,) int64 and the records as their parts (K in all; not joined: the state writes them
-        as one array, formats.write_npz), so that a large capture's records are never copied."""
+        keys (K,) int64, the records as their parts and the lookups' parts (None unless every part
+        holds them) (K in all; not joined: the state writes them as one array, formats.write_npz),
+        so that a large capture's records are never copied."""
         if not parts:
-            return np.zeros(0, np.int64), [np.zeros((0, sub * sub, 4), np.float32)]
+            return np.zeros(0, np.int64), [np.zeros((0, sub * sub, 4), np.float32)], \
+                [np.zeros((0, sub * sub, LOOKUP_WIDTH), np.float32)]
+        lookups = [h.lookups for h in parts if h.lookups is not None]
         return (np.concatenate([h.keys + o for h, o in zip(parts, offsets, strict=True)]).astype(np.int64),
-                [h.records for h in parts])
+                [h.records for h in parts], lookups if len(lookups) == len(parts) else None)
 
 
 class EdgeRefiner:
     """Refines the edge texels of a capture's atlas in place (`refine`), after its texel light."""
 
-    def __init__(self, gpu: GpuContext, surface: SurfaceCacheGpu, caster, resolution: int, sub: int,
-                 contrast: float, near: float, depth_far: float, environment: np.ndarray) -> None:
+    def __init__(self, gpu: GpuContext | None, surface: SurfaceCacheGpu | CpuCacheShader, caster, resolution: int,
+                 sub: int, contrast: float, near: float, depth_far: float, environment: np.ndarray) -> None:
+        """gpu None: `surface` is a reshade.CpuCacheShader and the samples are shaded in numpy
+        (a relight's CPU capture, renderer/reshade.py); else capture_rays.comp shades them."""
         if sub < 2:
             raise ValueError(f"edge refinement needs >= 2 sub-texels per side, got {sub}")
         self.gpu = gpu
@@ -270,11 +290,18 @@ class EdgeRefiner:
             self.table: tuple[np.ndarray, np.ndarray] | None = (dirs, weights)
         else:
             self.neighbours, self.table = cube_neighbours(self.resolution), None
-        self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
-        self.probes = gpu.buffer(reserve=16)
-        self.samples = gpu.buffer(reserve=16)
-        self.hits = gpu.buffer(reserve=16)
-        self.out = gpu.buffer(reserve=32)
+        self.cpu: CpuCacheShader | None = None
+        if gpu is None:
+            if not isinstance(surface, CpuCacheShader):
+                raise TypeError("an edge refiner without a GL context shades with a reshade.CpuCacheShader")
+            self.cpu = surface
+        else:
+            self.program = gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1)
+            self.lookups_out = gpu.buffer(reserve=32)
+            self.probes = gpu.buffer(reserve=16)
+            self.samples = gpu.buffer(reserve=16)
+            self.hits = gpu.buffer(reserve=16)
+            self.out = gpu.buffer(reserve=32)
         self.texels_refined = 0   # edge texels replaced by their sub-texel mean
         self.texels_reused = 0    # ... of which reshaded from kept sub-texel hit records (no rays)
         self.rays_traced = 0      # sub-texel rays
@@ -301,12 +328,25 @@ class EdgeRefiner:
         return records
 
     def shade(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray,
-              records: np.ndarray | None = None) -> np.ndarray:
+              records: np.ndarray | None = None, lookups: np.ndarray | None = None,
+              known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
         """Shade samples from their hit records (`trace`'s, traced here when None): probe (S,) index
-        into positions (B, 3), dirs (S, 3) -> (S, 2, 4) float32 [radiance, t (-1 a miss)], [albedo, hit code]."""
+        into positions (B, 3), dirs (S, 3) -> (S, 2, 4) float32 [radiance, t (-1 a miss)], [albedo,
+        hit code], and the samples' cache lookups (S, LOOKUP_WIDTH) (the GL shader's only with
+        `keep_hits`, else None). lookups (S, LOOKUP_WIDTH): kept ones, valid where known (S,) holds
+        (the numpy shading looks up the others)."""
         n = len(dirs)
         if records is None:
             records = self.trace(positions, probe, dirs)
+        if self.cpu is not None:
+            if lookups is not None and known is not None and not known.all():
+                lookups = lookups.copy()
+                new = ~known
+                lookups[new] = self.cpu.lookup(np.asarray(positions, np.float64)[probe[new]], dirs[new], records[new])
+            elif known is None or not known.all():
+                lookups = None
+            return self.cpu.shade_samples(positions, probe, dirs, records, lookups)
+        assert self.gpu is not None and isinstance(self.surface, SurfaceCacheGpu)   # a GL refiner's
         packed = np.zeros((n, 4), np.float32)
         packed[:, :3] = dirs
         packed[:, 3] = probe
@@ -316,7 +356,12 @@ class EdgeRefiner:
             self._fit(buf, arr.nbytes)
             buf.write(np.ascontiguousarray(arr))
         self._fit(self.out, n * 32)
-        prog = self.program
+        want = bool(self.keep_hits)   # the lookups are kept with the records (a relight's numpy reshade)
+        prog = self.gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=1,
+                                LOOKUP_OUT=1) if want else self.program
+        if want:
+            self._fit(self.lookups_out, n * 32)
+            self.lookups_out.bind_to_storage_buffer(11)
         self.surface.bind()
         self.probes.bind_to_storage_buffer(4)
         self.samples.bind_to_storage_buffer(7)
@@ -330,21 +375,30 @@ class EdgeRefiner:
         gx = min(groups, _MAX_GROUPS_X)
         prog.run(group_x=gx, group_y=(groups + gx - 1) // gx)
         self.gpu.memory_barrier()
-        return np.frombuffer(self.out.read(size=n * 32), np.float32).reshape(n, 2, 4)
+        out = np.frombuffer(self.out.read(size=n * 32), np.float32).reshape(n, 2, 4)
+        return out, gpu_lookups(self.lookups_out.read(size=n * 32), n) if want else None
 
     def _refine_keys(self, color: np.ndarray, positions: np.ndarray, keys: np.ndarray, centre: np.ndarray,
                      scale: np.ndarray, texel_light: TexelPunctualLight | None,
-                     kept: EdgeHits | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     kept: EdgeHits | None) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
         """One pass of `refine`: texels `keys` (K,) of color (B, 6, R, R, 4) replaced (in place) by
-        their sub-texel mean. Returns their hit records (K, n^2, 4), which of them came from `kept`
-        (K,) and the texels `crossings` leads to next (flat keys, ascending)."""
+        their sub-texel mean. Returns their hit records (K, n^2, 4), their samples' cache lookups
+        (K, n^2, LOOKUP_WIDTH) (None unless a CPU refiner's or `keep_hits`), which of them came from
+        `kept` (K,) and the texels `crossings` leads to next (flat keys, ascending)."""
         m = self.sub * self.sub
         records = np.empty((len(keys), m, 4), np.float32)
         have = np.zeros(len(keys), bool)
+        # the samples' cache lookups: kept ones (a relight), else the shading's (kept with the records)
+        lookups = np.zeros((len(keys), m, LOOKUP_WIDTH), np.float32) if self.cpu is not None or self.keep_hits \
+            else None
+        known = np.zeros(len(keys), bool)   # texels whose lookups are the kept ones
         if kept is not None and len(kept.keys) and len(keys):
             at = np.minimum(np.searchsorted(kept.keys, keys), len(kept.keys) - 1)
             have = kept.keys[at] == keys
             records[have] = kept.records[at[have]]
+            if kept.lookups is not None and lookups is not None:
+                lookups[have] = kept.lookups[at[have]]
+                known = have
         self.texels_reused += int(have.sum())
         p, f, r, c = np.unravel_index(keys, color.shape[:4])
         onward = []
@@ -365,7 +419,11 @@ class EdgeRefiner:
             if new.any():   # texels no kept record covers: their sub-texel rays are traced now
                 chunk[new] = self.trace(positions, probe.reshape(-1, m)[new].ravel(),
                                         sub_dirs[new].reshape(-1, 3)).reshape(-1, m, 4)
-            out = self.shade(positions, probe, dirs, chunk.reshape(-1, 4))
+            out, chunk_lookups = self.shade(positions, probe, dirs, chunk.reshape(-1, 4),
+                                            None if lookups is None else lookups[k].reshape(-1, LOOKUP_WIDTH),
+                                            np.repeat(known[k], m))
+            if lookups is not None and chunk_lookups is not None:
+                lookups[k] = chunk_lookups.reshape(-1, m, LOOKUP_WIDTH)
             rad = out[:, 0, :3].astype(np.float64)
             if texel_light is not None and texel_light.lights:
                 hit = out[:, 0, 3] >= 0.0
@@ -381,7 +439,7 @@ class EdgeRefiner:
             value = np.einsum("ksc,ks->kc", samples, weights)
             color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
             onward.append(crossings(keys[k], samples, centre, scale, self.neighbours, self.sub, self.contrast))
-        return records, have, np.unique(np.concatenate(onward)) if onward else np.zeros(0, np.int64)
+        return records, lookups, have, np.unique(np.concatenate(onward)) if onward else np.zeros(0, np.int64)
 
     def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None,
                kept: EdgeHits | None = None) -> None:
@@ -405,13 +463,16 @@ class EdgeRefiner:
         keys = np.flatnonzero(done)          # [probe, face, row, column] flat, ascending
         passes_keys: list[np.ndarray] = []
         passes_records: list[np.ndarray] = []
+        passes_lookups: list[np.ndarray | None] = []
         passes_new: list[np.ndarray] = []
         for _ in range(self.passes):
             if not len(keys):
                 break
-            records, have, onward = self._refine_keys(color, positions, keys, centre, scale, texel_light, kept)
+            records, lookups, have, onward = self._refine_keys(color, positions, keys, centre, scale, texel_light,
+                                                               kept)
             passes_keys.append(keys)
             passes_records.append(records)
+            passes_lookups.append(lookups)
             passes_new.append(~have)
             keys = onward[~done[onward]]
             done[keys] = True
@@ -420,8 +481,11 @@ class EdgeRefiner:
         if self.keep_hits:
             order = np.argsort(refined, kind="stable")
             records = np.concatenate(passes_records)[order] if passes_records else np.zeros((0, m, 4), np.float32)
+            held = [x for x in passes_lookups if x is not None]   # keep_hits: every pass's (`_refine_keys`)
+            lookups = (np.concatenate(held)[order] if held else np.zeros((0, m, LOOKUP_WIDTH), np.float32)) \
+                if len(held) == len(passes_lookups) else None
             refined, fresh = refined[order], (np.concatenate(passes_new)[order] if passes_new else np.zeros(0, bool))
-            self.last_hits = EdgeHits(refined, records) if kept is None else \
-                kept.union(EdgeHits(refined[fresh], records[fresh]), disjoint=True)
+            found = EdgeHits(refined, records, lookups)
+            self.last_hits = found if kept is None else kept.union(found._rows(fresh), disjoint=True)
         if len(refined):
             atlas.write_cubes(color)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .lookups import LOOKUP_BYTES
 from .settings import BakeSettings
 from .target_error import finest_level
 
@@ -111,11 +112,11 @@ def estimate_bake_memory(triangles: int, probes: int, settings: BakeSettings, ca
         "probes": probes * (PER_PROBE_BYTES + per_probe_out),
         "classification (classify_rays x probes)": probes * s.classify_rays * CLASSIFY_BYTES_PER_RAY,
         "capture atlas (batch_probes x cube_resolution^2)": atlas,
-        # kept from the capture to the state's end (keep_transport_state): probes x 6 R^2 hit records,
-        # and the refined texels' sub-texel records
+        # kept from the capture to the state's end (keep_transport_state): probes x 6 R^2 hit records
+        # with their cache lookups, and the refined texels' sub-texel records with theirs
         "capture hit records (probes x cube_resolution^2)":
-            min(int(probes * 6 * s.cube_resolution ** 2 * (HIT_RECORD_BYTES + (
-                EDGE_TEXEL_FRACTION * (s.capture_edge_samples ** 2 * HIT_RECORD_BYTES + 8)
+            min(int(probes * 6 * s.cube_resolution ** 2 * (HIT_RECORD_BYTES + LOOKUP_BYTES + (
+                EDGE_TEXEL_FRACTION * (s.capture_edge_samples ** 2 * (HIT_RECORD_BYTES + LOOKUP_BYTES) + 8)
                 if s.capture_edge_samples >= 2 else 0.0))), KEEP_HITS_MAX_BYTES)
             if s.keep_transport_state else 0,
         "write (depth_resolution^2 x probes)": write,

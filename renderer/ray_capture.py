@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import moderngl
 import numpy as np
 
 from .cancel import timed_units
@@ -28,6 +29,7 @@ from .capture import (
     light_refine_project,
 )
 from .gpu import GpuContext, uniform
+from .lookups import gpu_lookups
 from .raycast import EmbreeRayCaster, RayCaster
 from .sh import cube_directions, face_matrices
 from .transport import SurfaceCache
@@ -104,6 +106,9 @@ class RayCapture:
                 face_matrices().transpose(0, 2, 1).astype(np.float32)).tobytes())
         self.keep_hits = False   # keep each batch's hit records in `last_hits` (a relight's state)
         self.last_hits: np.ndarray | None = None
+        # ... and their cache lookups (B * 6 R^2, lookups.LOOKUP_WIDTH) (a relight's numpy reshade)
+        self.last_lookups: np.ndarray | None = None
+        self.lookups_out: moderngl.Buffer | None = None   # their GL buffer, made on first use
         # probe_gradients: face normals (F, 3) to read the texel gradient with; its last batch's (B, 3, 9, 3)
         self.gradient_normals: np.ndarray | None = None
         self.last_gradients: np.ndarray | None = None
@@ -140,6 +145,7 @@ class RayCapture:
         hits : (B * 6 R^2, 4) kept hit records (`trace_texels`' or capture.hit_records') to reshade."""
         count = len(positions)
         self.last_hits = None
+        self.last_lookups = None
         if count == 0:
             return
         if (hits is None) != (self.reshade is None):
@@ -151,6 +157,14 @@ class RayCapture:
         data[:count, :3] = positions
         self.probes.write(data.tobytes())
         prog = self.program
+        # with the hits kept (traced on the CPU here): their lookups, what a numpy reshade reads later
+        lookups = kept is not None and not self.trace_in_shader
+        if lookups:
+            if self.lookups_out is None:
+                self.lookups_out = self.gpu.buffer(reserve=self.batch * len(self.directions) * 32)
+            prog = self.gpu.compute("capture_rays.comp", TRACE_IN_SHADER=0, RASTER_DIRECTIONS=0, SAMPLE_LIST=0,
+                                    LOOKUP_OUT=1)
+            self.lookups_out.bind_to_storage_buffer(11)
         caster = self.caster
         if isinstance(caster, RayCaster):   # = self.trace_in_shader
             caster.nodes.bind_to_storage_buffer(8)
@@ -197,6 +211,10 @@ class RayCapture:
                 self.texels_traced += b - a
         self.gpu.memory_barrier()
         self.last_hits = kept
+        if lookups:
+            assert self.lookups_out is not None   # = lookups
+            n = count * len(self.directions)
+            self.last_lookups = gpu_lookups(self.lookups_out.read(size=n * 32), n)
 
     def capture(self, positions: np.ndarray, hits: np.ndarray | None = None,
                 edge_hits: EdgeHits | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -38,6 +38,7 @@ import scipy.sparse as sp
 
 from .capture_aa import EdgeHits
 from .formats import read_npz, write_npz
+from .lookups import LOOKUP_WIDTH
 from .placement import ProbePlan
 from .scene_types import Scene, SceneError
 from .settings import BakeSettings
@@ -116,6 +117,16 @@ class TransportState:
     # the folder the state was read from (`load_transport_state`): a relight that reuses all of its
     # geometry links that folder's `transport_geometry.npz` instead of writing it again
     source: Path | None = None
+    # per volume, the captured probes' radial distance SH (n_captured, 9, 2) and octahedral moments
+    # (n_captured, D, D, 2) float32, kept with the hits (geometry only): a relight that reshades the
+    # hits in numpy (renderer/reshade.py) projects radiance only
+    capture_depth: list | None = None
+    # per volume, the captured texels' cache lookups (n_captured, 6 R^2, lookups.LOOKUP_WIDTH) float32
+    # (geometry only; kept beside the hits when both fit the budget): the numpy reshade's sparse weights
+    capture_lookups: list | None = None
+    # per volume, the analytic emitters' part of the probes' SH gradient (N, 3, 9, 3), valid with
+    # `emitter_key` as `probe_emitter_sh` is (None: the bake stored no gradients)
+    probe_emitter_grad: list | None = None
 
     def geometry_file(self) -> Path | None:
         """The source folder's `transport_geometry.npz`, when it has one (a split state)."""
@@ -229,6 +240,7 @@ def begin_transport_state(out_dir: Path | str, state: TransportState, geometry_f
                                     if getattr(c, name) is not None}
     if state.emitter_irradiance is not None:
         light["emitter_irradiance"] = np.asarray(state.emitter_irradiance, np.float64)
+
     meta = {"version": STATE_VERSION, "key": state.key, "spacing": c.spacing, "size": c.size,
             "cache_stats": {k: v for k, v in c.stats.items() if k != "warnings"},
             "cache_warnings": c.stats.get("warnings", []), "plans": plan_meta,
@@ -245,26 +257,43 @@ def _meta_bytes(meta: dict | str) -> np.ndarray:
 
 def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_method: str = "",
                            capture_hits: list | None = None, edge_sub: int = 0,
-                           edge_hits: list[tuple[np.ndarray, list[np.ndarray]]] | None = None,
-                           geometry_linked: bool = False) -> Path:
-    """Add each volume's probe emitter SH (N, 9, 3) and the edge refiner's sub-texel hits (n =
-    edge_sub; keys (K,) and records as parts, `EdgeHits.join`) to the state and its capture hit
-    records (n_captured, 6 R^2, 4) to the geometry `begin_transport_state` wrote, and move both
+                           edge_hits: list[tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]] | None = None,
+                           geometry_linked: bool = False, capture_depth: list | None = None,
+                           probe_emitter_grad: list | None = None, capture_lookups: list | None = None) -> Path:
+    """Add each volume's probe emitter SH (N, 9, 3) and gradient (N, 3, 9, 3) and the edge
+    refiner's sub-texel hits (n = edge_sub; keys (K,) and records as parts, `EdgeHits.join`) to the
+    state (with their cache lookups when every volume's are there) and its capture hit records
+    (n_captured, 6 R^2, 4) with their distance SH and moments (`TransportState.capture_depth`) and
+    cache lookups (`capture_lookups`) to the geometry `begin_transport_state` wrote, and move both
     beside it as `transport_geometry.npz` and `transport_state.npz` (the state last: a folder
     holding it holds its geometry). geometry_linked: the geometry is an earlier bake's file with
     these very capture hits (`begin_transport_state(geometry_from=...)`), left as it is."""
     arrays: dict[str, np.ndarray | list[np.ndarray]] = {}
     if edge_hits is not None and edge_sub >= 2 and capture_hits is not None and capture_method:
-        for i, (keys, parts) in enumerate(edge_hits):
+        with_lookups = all(lookups is not None for _, _, lookups in edge_hits)
+        for i, (keys, parts, lookups) in enumerate(edge_hits):
             arrays[f"plan{i}_edge_keys"] = np.asarray(keys, np.int64)
             arrays[f"plan{i}_edge_hits"] = [np.asarray(r, np.float32) for r in parts]
+            if with_lookups and lookups is not None:
+                arrays[f"plan{i}_edge_lookups"] = [np.asarray(lk, np.float32) for lk in lookups]
         arrays["edge_sub"] = np.array(edge_sub, np.int64)
     if probe_emitter_sh is not None:
         arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})
+    if probe_emitter_grad is not None:
+        arrays.update({f"plan{i}_emitter_grad": np.asarray(g, np.float64) for i, g in enumerate(probe_emitter_grad)})
     geo_tmp = tmp.with_name(GEOMETRY_TMP_FILE)
     if capture_hits is not None and capture_method and not geometry_linked:
-        write_npz(geo_tmp, {**{f"plan{i}_capture_hits": np.asarray(h, np.float32) for i, h in enumerate(capture_hits)},
-                            "capture_method_json": _meta_bytes(capture_method)}, mode="a")
+        geometry: dict[str, np.ndarray | list[np.ndarray]] = {
+            **{f"plan{i}_capture_hits": np.asarray(h, np.float32) for i, h in enumerate(capture_hits)},
+            "capture_method_json": _meta_bytes(capture_method)}
+        if capture_lookups is not None:
+            geometry.update({f"plan{i}_capture_lookups": np.asarray(lk, np.float32)
+                             for i, lk in enumerate(capture_lookups)})
+        if capture_depth is not None:
+            for i, (dist_sh, moments) in enumerate(capture_depth):
+                geometry[f"plan{i}_capture_dist_sh"] = np.asarray(dist_sh, np.float32)
+                geometry[f"plan{i}_capture_moments"] = np.asarray(moments, np.float32)
+        write_npz(geo_tmp, geometry, mode="a")
     if arrays:
         write_npz(tmp, arrays, mode="a")
     geo_tmp.replace(tmp.with_name(GEOMETRY_FILE))
@@ -331,13 +360,32 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     edge_sub, edges = 0, None
     if hits is not None and "edge_sub" in data and all(f"plan{i}_edge_keys" in data for i in range(len(plans))):
         edge_sub = int(data["edge_sub"])
-        edges = [EdgeHits(data[f"plan{i}_edge_keys"].astype(np.int64), data[f"plan{i}_edge_hits"])
-                 for i in range(len(plans))]
+        edges = [EdgeHits(data[f"plan{i}_edge_keys"].astype(np.int64), data[f"plan{i}_edge_hits"],
+                          data.get(f"plan{i}_edge_lookups")) for i in range(len(plans))]
         if any(e.records.shape[1:] != (edge_sub * edge_sub, 4) or len(e.keys) != len(e.records) for e in edges):
             raise SceneError(f"{path} holds sub-texel hit records of an inconsistent shape: bake again")
+        if any(e.lookups is not None and e.lookups.shape != e.records.shape[:2] + (LOOKUP_WIDTH,) for e in edges):
+            raise SceneError(f"{path} holds sub-texel cache lookups of an inconsistent shape: bake again")
+    depth = None
+    if hits is not None and all(f"plan{i}_capture_dist_sh" in data and f"plan{i}_capture_moments" in data
+                                for i in range(len(plans))):
+        depth = [(data[f"plan{i}_capture_dist_sh"], data[f"plan{i}_capture_moments"]) for i in range(len(plans))]
+        if any(len(d) != len(h) or len(m) != len(h) for (d, m), h in zip(depth, hits, strict=True)):
+            raise SceneError(f"{path} holds capture distances of another probe count than its hits: bake again")
+    lookups = None
+    if depth is not None and hits is not None and all(f"plan{i}_capture_lookups" in data for i in range(len(plans))):
+        lookups = [data[f"plan{i}_capture_lookups"] for i in range(len(plans))]
+        if any(lk.shape != h.shape[:2] + (LOOKUP_WIDTH,) for lk, h in zip(lookups, hits, strict=True)):
+            raise SceneError(f"{path} holds capture cache lookups of an inconsistent shape: bake again")
+        if any(lk.size and int(np.ascontiguousarray(lk[..., :3]).view(np.int32).max()) >= cache.size
+               for lk in lookups):
+            raise SceneError(f"{path} holds capture cache lookups past its cache: bake again")
+    emitter_grad = [data[f"plan{i}_emitter_grad"] for i in range(len(plans))] \
+        if plans and all(f"plan{i}_emitter_grad" in data for i in range(len(plans))) else None
     return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
                           data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits,
-                          edge_sub, edges, Path(bake_dir) if geo_path.is_file() else None)
+                          edge_sub, edges, Path(bake_dir) if geo_path.is_file() else None,
+                          capture_depth=depth, probe_emitter_grad=emitter_grad, capture_lookups=lookups)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,

@@ -69,10 +69,10 @@ class TexelPunctualLight:
     def irradiance_at(self, points: np.ndarray, codes: np.ndarray) -> np.ndarray:
         """points (H, 3) local hit points, codes (H,) their hit codes (as floats, >= 0 or <= -2)
         -> (H, 3) irradiance E there (renderer/capture_aa.py lights its sub-texel samples so)."""
-        code = np.rint(codes).astype(np.int64)
+        code = np.rint(codes).astype(np.int32)   # exact below MAX_TRIANGLES
         back = code <= -2
-        tri = np.where(back, -2 - code, code)
-        normal = self.face_normals[tri] * np.where(back, -1.0, 1.0)[:, None]
+        normal = np.take(self.face_normals, np.where(back, -2 - code, code), axis=0)
+        np.negative(normal, out=normal, where=back[:, None])   # a back face's normal, flipped
         return punctual_irradiance(points, normal, self.lights, self.origin, self.caster, self.eps)
 
     def apply(self, atlas: CubeAtlas, positions: np.ndarray) -> None:

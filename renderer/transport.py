@@ -1147,7 +1147,7 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
     point light lights most sub-texel samples, whose copies were half this pass)."""
     points = np.asarray(points, np.float64)
     n = len(points)
-    total = np.zeros((n, 3))
+    total: np.ndarray | None = None   # made by the first light that reaches every point, else zeros
     for light in lights:
         color = np.asarray(light.color, float) * float(light.intensity)
         rows: np.ndarray | None   # None: every point
@@ -1192,11 +1192,15 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
             start = points + normals * eps if rows is None else points[rows] + normals[rows] * eps
         hits = caster.trace(start, to_light, t_min=eps, t_max=t_max, any_hit=True)
         lit = (weight * ~hits.hit)[:, None] * color
-        if rows is None:
+        if rows is None and total is None:
+            total = lit
+        elif rows is None:
             total += lit
         else:
+            if total is None:
+                total = np.zeros((n, 3))
             total[rows] += lit
-    return total
+    return np.zeros((n, 3)) if total is None else total
 
 
 def _subset(mask: np.ndarray) -> np.ndarray | None:

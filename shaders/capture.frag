@@ -36,6 +36,10 @@ layout(location = 0) out vec4 out_radiance_distance;
 layout(location = 1) out vec4 out_albedo_code;
 // the barycentrics (rg): with the distance and the code, what a relight reshades from
 layout(location = 2) out vec4 out_bary;
+// the cache lookup (`surface_weights`): its three points (xyz, as floats: exact below 2^24
+// points) and their weights, kept for a relight that reshades in numpy (renderer/reshade.py)
+layout(location = 3) out vec4 out_lookup_index;
+layout(location = 4) out vec4 out_lookup_weight;
 
 void main() {
     int tri = v_triangle;
@@ -57,8 +61,13 @@ void main() {
     vec3 position = probe + dist * dir;
     vec3 albedo;
     vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, position, albedo);
+    ivec3 idx;
+    vec3 w;
+    surface_weights(tri, back, v_bary.x, v_bary.y, position, idx, w);
     out_radiance_distance = vec4(radiance, dist);
     out_albedo_code = vec4(albedo, float(back ? -2 - tri : tri));
     out_bary = vec4(v_bary, 0.0, 0.0);
+    out_lookup_index = vec4(vec3(idx), 0.0);
+    out_lookup_weight = vec4(w, 0.0);
     gl_FragDepth = clamp(dist / depth_far + (back ? BACK_FACE_DEPTH_BIAS : 0.0), 0.0, 1.0);
 }

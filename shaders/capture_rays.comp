@@ -7,6 +7,12 @@
 // laid out [probe, face, row, column]. SAMPLE_LIST=1 (renderer/capture_aa.py, the sub-texel rays of
 // edge texels): invocation i shades sample i of a list (its direction and probe in `texel_directions`,
 // its hit traced elsewhere) into `sample_out` (radiance, t; albedo, code) instead of the atlas.
+// LOOKUP_OUT=1: each texel's (or sample's) cache lookup, its three points and weights
+// (`surface_weights`; zeros for a miss or a black side), goes to `lookups` too: what a relight
+// reshades from in numpy (renderer/reshade.py).
+#ifndef LOOKUP_OUT
+#define LOOKUP_OUT 0
+#endif
 #define SURFACE_TRIS_BINDING 0
 #define SURFACE_CACHE_BINDING 1
 #define SURFACE_ALBEDO_BINDING 3
@@ -26,6 +32,10 @@ layout(local_size_x = 64) in;
 
 layout(std430, binding = 4) readonly buffer Probes { vec4 probe_positions[]; };
 layout(std430, binding = 7) readonly buffer Directions { vec4 texel_directions[]; };   // (6, R, R)
+#if LOOKUP_OUT
+struct TexelLookup { ivec4 index; vec4 weight; };   // xyz: cache points, weights; w unused
+layout(std430, binding = 11) writeonly buffer Lookups { TexelLookup lookups[]; };
+#endif
 #if SAMPLE_LIST
 // per sample: radiance (rgb), t (a; -1 a miss), then albedo (rgb), hit code (a)
 layout(std430, binding = 10) writeonly buffer SampleOut { vec4 sample_out[]; };
@@ -55,6 +65,23 @@ vec4 miss_texel(vec3 direction) {
     return vec4(environment, -1.0);
 }
 
+// The shading of a hit, its lookup written to lookups[slot] with LOOKUP_OUT.
+vec3 shade_hit(int slot, int tri, bool back, float u, float v, vec3 position, out vec3 albedo) {
+#if LOOKUP_OUT
+    ivec3 idx;
+    vec3 w;
+    surface_weights(tri, back, u, v, position, idx, w);
+    lookups[slot] = TexelLookup(ivec4(idx, 0), vec4(w, 0.0));
+#endif
+    return surface_radiance(tri, back, u, v, position, albedo);
+}
+
+void no_hit(int slot) {
+#if LOOKUP_OUT
+    lookups[slot] = TexelLookup(ivec4(0), vec4(0.0));
+#endif
+}
+
 #if SAMPLE_LIST
 void main() {
     int i = texel_base + int((gl_WorkGroupID.y * gl_NumWorkGroups.x + gl_WorkGroupID.x) * 64u
@@ -69,10 +96,11 @@ void main() {
     if (tri < 0 || !(h.t < depth_far)) {
         sample_out[2 * i] = miss_texel(dir);
         sample_out[2 * i + 1] = vec4(0.0, 0.0, 0.0, -1.0);
+        no_hit(i);
         return;
     }
     vec3 albedo;
-    vec3 radiance = surface_radiance(tri, back, h.u, h.v, origin + h.t * dir, albedo);
+    vec3 radiance = shade_hit(i, tri, back, h.u, h.v, origin + h.t * dir, albedo);
     sample_out[2 * i] = vec4(radiance, h.t);
     sample_out[2 * i + 1] = vec4(albedo, float(back ? -2 - tri : tri));
 }
@@ -111,11 +139,12 @@ void main() {
 #endif
     if (tri < 0 || !(t < depth_far)) {
         imageStore(atlas_image, where, miss_texel(dir));
+        no_hit(texel);
         return;
     }
     vec3 position = origin + t * dir;
     vec3 albedo;
-    imageStore(atlas_image, where, vec4(surface_radiance(tri, back, u, v, position, albedo), t));
+    imageStore(atlas_image, where, vec4(shade_hit(texel, tri, back, u, v, position, albedo), t));
     imageStore(aux_image, where, vec4(albedo, float(back ? -2 - tri : tri)));
 }
 #endif

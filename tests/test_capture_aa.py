@@ -150,11 +150,23 @@ def test_edge_hits_select_and_concat():
     part = hits.select(7, 21)
     np.testing.assert_array_equal(part.keys, [0, 5, 13])
     np.testing.assert_array_equal(part.records, hits.records[1:4])
-    whole_keys, parts = EdgeHits.join([hits.select(0, 10), hits.select(10, 40)], [0, 10], 2)
+    whole_keys, parts, lookups = EdgeHits.join([hits.select(0, 10), hits.select(10, 40)], [0, 10], 2)
     np.testing.assert_array_equal(whole_keys, keys)
     np.testing.assert_array_equal(np.concatenate(parts), hits.records)
-    none_keys, none_parts = EdgeHits.join([], [], 2)
+    assert lookups is None   # the parts hold no cache lookups
+    # with lookups (renderer/lookups.py) they travel with their records
+    looked = EdgeHits(keys, hits.records, np.arange(5 * 4 * 6, dtype=np.float32).reshape(5, 4, 6))
+    np.testing.assert_array_equal(looked.select(7, 21).lookups, looked.lookups[1:4])
+    _, _, lookups = EdgeHits.join([looked.select(0, 10), looked.select(10, 40)], [0, 10], 2)
+    np.testing.assert_array_equal(np.concatenate(lookups), looked.lookups)
+    _, _, mixed = EdgeHits.join([looked.select(0, 10), hits.select(10, 40)], [0, 10], 2)
+    assert mixed is None   # lookups only when every part holds them
+    grown = EdgeHits(keys[:2], hits.records[:2], looked.lookups[:2]).union(looked)
+    np.testing.assert_array_equal(grown.lookups, looked.lookups)
+    assert EdgeHits(keys[:2], hits.records[:2]).union(looked).lookups is None
+    none_keys, none_parts, none_lookups = EdgeHits.join([], [], 2)
     assert len(none_keys) == 0 and np.concatenate(none_parts).shape == (0, 4, 4)
+    assert none_lookups is not None and np.concatenate(none_lookups).shape == (0, 4, 6)
 
 
 def test_write_npz_joins_parts_on_disk(tmp_path):

@@ -22,18 +22,22 @@ const float LATTICE_SHRINK = 0.005;
 
 int lattice_index(int k, int i, int j) { return j * (k + 1) - (j * (j - 1)) / 2 + i; }
 
-// Radiance leaving triangle `tri` at barycentrics (u, v) on the given side, and (albedo) the
-// albedo there with the same weights; `position` (local frame) picks the side of a wall that
-// cuts the lattice cell.
-vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out vec3 albedo) {
-    albedo = vec3(0.0);
+// The lookup of triangle `tri` at barycentrics (u, v) on the given side: the three cache points
+// `idx` (absolute) and their weights `w` (buried points left out, a cut cell's far side too);
+// false for a black side (no points, or none on the hit's side of a cut: w = 0). `position`
+// (local frame) picks the side of a wall that cuts the lattice cell. A relight reshades from
+// these (renderer/reshade.py: the same weights on the CPU).
+bool surface_weights(int tri, bool back, float u, float v, vec3 position, out ivec3 idx, out vec3 w) {
+    idx = ivec3(0);
+    w = vec3(0.0);
     ivec4 info = surface_tris[tri];
     int base = back ? info.y : info.x;
-    if (base < 0) return vec3(0.0);
+    if (base < 0) return false;
     int k = info.z;
     if (k == 0) {
-        albedo = surface_albedo[base].rgb;
-        return surface_cache[base].rgb;
+        idx = ivec3(base);
+        w = vec3(1.0, 0.0, 0.0);
+        return true;
     }
     float kf = float(k);
     float s = clamp((u - 1.0 / 3.0) / (1.0 - LATTICE_SHRINK) + 1.0 / 3.0, 0.0, 1.0) * kf;
@@ -42,8 +46,6 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
     int i = clamp(int(floor(s)), 0, max(k - 1 - j, 0));
     float fs = s - float(i);
     float ft = t - float(j);
-    ivec3 idx;
-    vec3 w;
     bool upper = fs + ft > 1.0 && i + j <= k - 2;
     if (upper) {
         idx = ivec3(lattice_index(k, i + 1, j + 1), lattice_index(k, i, j + 1), lattice_index(k, i + 1, j));
@@ -78,19 +80,27 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
         float kept_total = kept.x + kept.y + kept.z;
         // still none (a sliver of a cell in a room's corner): black
         if (kept_total <= 0.0) {
-            albedo = vec3(0.0);
-            return vec3(0.0);
+            idx = ivec3(0);
+            w = vec3(0.0);
+            return false;
         }
         w = kept / kept_total;
     }
-    vec4 a = surface_cache[base + idx.x];
-    vec4 b = surface_cache[base + idx.y];
-    vec4 c = surface_cache[base + idx.z];
+    idx += ivec3(base);
     // alpha 0 marks a buried (invalid) point: leave it out and renormalise, unless all are
-    vec3 wv = w * vec3(a.a, b.a, c.a);
+    vec3 wv = w * vec3(surface_cache[idx.x].a, surface_cache[idx.y].a, surface_cache[idx.z].a);
     float total = wv.x + wv.y + wv.z;
     if (total > 0.0) w = wv / total;
-    albedo = w.x * surface_albedo[base + idx.x].rgb + w.y * surface_albedo[base + idx.y].rgb
-           + w.z * surface_albedo[base + idx.z].rgb;
-    return w.x * a.rgb + w.y * b.rgb + w.z * c.rgb;
+    return true;
+}
+
+// Radiance leaving triangle `tri` at barycentrics (u, v) on the given side, and (albedo) the
+// albedo there with the same weights (`surface_weights`).
+vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out vec3 albedo) {
+    ivec3 idx;
+    vec3 w;
+    albedo = vec3(0.0);
+    if (!surface_weights(tri, back, u, v, position, idx, w)) return vec3(0.0);
+    albedo = w.x * surface_albedo[idx.x].rgb + w.y * surface_albedo[idx.y].rgb + w.z * surface_albedo[idx.z].rgb;
+    return w.x * surface_cache[idx.x].rgb + w.y * surface_cache[idx.y].rgb + w.z * surface_cache[idx.z].rgb;
 }
