@@ -42,6 +42,7 @@ from .memory import (
     estimate_bake_memory,
     peak_rss_bytes,
 )
+from .parallel import Background
 from .placement import STATE_NAMES, ProbePlan, classify_probes, dilate_from_captured
 from .preview import render_bake_previews, save_preview_scene, validate_camera
 from .ray_capture import choose_capture_method, make_probe_capture
@@ -130,6 +131,7 @@ class _Stages:
         self.should_cancel = should_cancel
         self._stage: str | None = None
         self._start = time.perf_counter()
+        self.background: Background | None = None   # work beside the stages, joined when the bake ends
 
     def begin(self, stage: str, fraction: float) -> None:
         self.end()
@@ -205,6 +207,8 @@ def bake_scene(scene: Scene, volumes: list[dict] | str, out_dir: Path | str, pre
             with GpuContext() as own:
                 return bake(own, *args)
         except BaseException:
+            if stages.background is not None:   # ends before the folder is cleaned up
+                stages.background.join()
             discard_transport_state(out_dir)   # a relight state begun after the bounces
             raise
 
@@ -223,9 +227,14 @@ def _bake_to_target(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, ou
         def progress(fraction: float, stage: str) -> None:
             stages.report(start + (stop - start) * fraction, stage)
         level_stages = _Stages(progress, stages.should_cancel)
-        with gpu.scope():
-            return _bake_on(gpu, scene, volumes, folder, preset, level_settings, None, level_stages, asset_dir,
-                            None, max_memory_bytes, shared)
+        try:
+            with gpu.scope():
+                return _bake_on(gpu, scene, volumes, folder, preset, level_settings, None, level_stages, asset_dir,
+                                None, max_memory_bytes, shared)
+        except BaseException:
+            if level_stages.background is not None:   # the level's scene.npz write ends first
+                level_stages.background.join()
+            raise
 
     out_dir = Path(out_dir)
     stats = bake_to_target(bake_level, out_dir, preset, overrides, target)
@@ -655,6 +664,9 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
             capture.texel_light.texels_lit) if capture.texel_light is not None else 0}
 
     stages.begin("write", 0.95)
+    # scene.npz depends on the scene alone: deflated in a thread (zlib releases the GIL) beside the
+    # writes below; bake_scene joins it whichever way the bake ends
+    stages.background = Background(save_preview_scene, out_dir, scene)
     # a relight whose capture reshaded the earlier bake's hits: its geometry file is that bake's, linked
     geometry_source = reuse.geometry_file() if new_state is not None and reuse is not None \
         and kept_hits is not None else None
@@ -753,9 +765,10 @@ def _bake_on(gpu: GpuContext, scene: Scene, volumes: list[dict] | str, out_dir: 
         finish_transport_state(state_file, probe_emitter, capture_method, capture_hits,
                                s.capture_edge_samples if edge_hits is not None else 0, edge_hits,
                                geometry_linked=linked, capture_depth=capture_depth,
-                               probe_emitter_grad=probe_emitter_grad, capture_lookups=capture_lookups)
+                               probe_emitter_grad=probe_emitter_grad, capture_lookups=capture_lookups,
+                               edge_base=reuse.edge_base if reuse is not None and kept_edges is not None else None)
     checkpoint()
-    save_preview_scene(out_dir, scene)
+    stages.background.result()   # scene.npz written (its error raised)
     checkpoint()
     if cameras:
         stages.begin("preview", 0.97)

@@ -29,6 +29,7 @@ from .cancel import checkpoint
 from .capture import CubeAtlas, SurfaceCacheGpu
 from .gpu import GpuContext
 from .lookups import LOOKUP_WIDTH, gpu_lookups
+from .parallel import map_rows
 from .reshade import CpuCacheShader
 from .sh import face_matrices, texel_solid_angles
 
@@ -39,6 +40,7 @@ _LOCAL_SIZE = 64
 SAMPLES_PER_CHUNK = 1 << 18   # sub-texel samples traced and shaded at once
 TABLE_MAX_SAMPLES = 1 << 21   # every texel's sub-texel directions and weights precomputed up to this many
 _MAX_GROUPS_X = 65535
+TRACE_MIN_ROWS = 1 << 14      # sub-texel rays per thread, at least (renderer/parallel.py)
 
 
 def texel_index(directions: np.ndarray, resolution: int) -> np.ndarray:
@@ -318,13 +320,20 @@ class EdgeRefiner:
         """Sub-texel hit records: probe (S,) index into positions (B, 3), dirs (S, 3) -> (S, 4) float32
         [code (int32 bits): triangle, -2 - triangle for a back face, -1 a miss; t; u; v]."""
         n = len(dirs)
-        hits = self.caster.trace(np.asarray(positions, np.float64)[probe], dirs, t_min=self.near,
-                                 t_max=self.depth_far)
-        self.rays_traced += n
+        origins = np.asarray(positions, np.float64)[probe]
         records = np.zeros((n, 4), np.float32)
-        records.view(np.int32)[:, 0] = np.where(hits.hit, np.where(hits.back, -2 - hits.triangle, hits.triangle),
-                                                -1).astype(np.int32)
-        records[:, 1], records[:, 2], records[:, 3] = hits.t, hits.u, hits.v
+
+        def part(r: slice) -> None:   # each ray alone: ranges of them in parallel with Embree (the same records)
+            hits = self.caster.trace(origins[r], dirs[r], t_min=self.near, t_max=self.depth_far)
+            records.view(np.int32)[r, 0] = np.where(hits.hit, np.where(hits.back, -2 - hits.triangle, hits.triangle),
+                                                    -1).astype(np.int32)
+            records[r, 1], records[r, 2], records[r, 3] = hits.t, hits.u, hits.v
+
+        if getattr(self.caster, "thread_safe", False):
+            map_rows(part, n, TRACE_MIN_ROWS)
+        else:
+            part(slice(0, n))
+        self.rays_traced += n
         return records
 
     def shade(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray,

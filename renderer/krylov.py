@@ -6,9 +6,13 @@ same gather matrix and a new source, and solves (I - diag(albedo) T) X = S by re
 over the three colour channels at once (one Krylov vector of M x 3 values; each operator
 application is one `transfer_matvec`), about half the matvecs. The stopping rule keeps the
 tolerance's meaning: the largest relative change one more bounce would make, max_i |r_i| /
-max(|X_i|, floor) with r = S + albedo T X - X (exactly the next Jacobi delta), checked on the
-true residual (one extra matvec) before it stops; the relight passes the bake's tolerance, at
-most `RELIGHT_TOLERANCE_MAX` (`relight_tolerance`). `x0` warm-starts from an earlier solution (measured: it
+max(|X_i|, floor) with r = S + albedo T X - X (exactly the next Jacobi delta), found from the
+Arnoldi relation (r = V (beta e1 - H y), exact but for the float32 products' rounding, ~1e-7 of
+X) and checked on the true residual (one extra matvec) before it stops only when that found it
+within SETTLED of the tolerance; the relight passes the bake's tolerance, at most
+`RELIGHT_TOLERANCE_MAX` (`relight_tolerance`). Arnoldi runs on albedo T, whose Krylov space is
+that of I - albedo T (H = [I; 0] - its H), with a second Gram-Schmidt pass only where the first
+cancelled most of the new vector (DGKS). `x0` warm-starts from an earlier solution (measured: it
 saves 1-2 matvecs of 12-21 after a moved light, so the relight does not keep one).
 """
 
@@ -30,6 +34,8 @@ RESTART = 30   # Krylov vectors kept before a restart (M x 3 float64 each: 30 x 
 # The relight solves to the bake's tolerance, at most 1e-4 (draft's 1e-3 would leave the relight
 # 1e-4-equal to its full bake no more)
 RELIGHT_TOLERANCE_MAX = 1e-4
+REORTHOGONALISE = 0.5 ** 0.5   # Gram-Schmidt runs a second pass when it left less than this of |w|
+SETTLED = 0.5                  # an Arnoldi residual under this x the tolerance stops without the explicit check
 
 
 def relight_tolerance(bounce_tolerance: float) -> float:
@@ -66,10 +72,13 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
     floor = 1e-3 * max(float(np.abs(b).mean()), 1e-300) if b.size else 1.0
     matvecs = 0
 
-    def apply(v: np.ndarray) -> np.ndarray:   # (I - albedo T) v, v (M, 3)
+    def bounce(v: np.ndarray) -> np.ndarray:   # albedo T v, v (M, 3)
         nonlocal matvecs
         matvecs += 1
-        return v - albedo * transfer_matvec(transfer, v.astype(vector_dtype))
+        return albedo * transfer_matvec(transfer, v.astype(vector_dtype))
+
+    def apply(v: np.ndarray) -> np.ndarray:   # (I - albedo T) v
+        return v - bounce(v)
 
     def change(x: np.ndarray, r: np.ndarray) -> float:
         return float((np.abs(r) / np.maximum(np.abs(x), floor)).max()) if r.size else 0.0
@@ -77,6 +86,7 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
     x = b.copy() if x0 is None else np.asarray(x0, np.float64).copy()
     n = b.size
     rel, restarts = 0.0, 0
+    settled = False   # the last cycle's Arnoldi residual was well under the tolerance
     while True:
         checkpoint()
         r = b - apply(x)
@@ -99,12 +109,21 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
         k_used = 0
         for k in range(m):
             checkpoint()
-            w = apply(basis[k].reshape(shape)).ravel()
-            for _ in range(2):            # classical Gram-Schmidt, twice (BLAS, as stable as modified)
+            # Arnoldi on albedo T (the Krylov space of I - albedo T is its: H = [I; 0] - its H), so that
+            # w is not mostly v_k; classical Gram-Schmidt, again when the first pass cancelled most
+            # of w (the DGKS test: as stable as twice always, at one pass's cost when it did not)
+            w = bounce(basis[k].reshape(shape)).ravel()
+            before = float(_norm(w))
+            for _ in range(2):
                 c = _rows_dot(basis[:k + 1], w)
                 w -= _combine(c, basis[:k + 1])
-                h[:k + 1, k] += c
-            h[k + 1, k] = float(_norm(w))
+                h[:k + 1, k] -= c
+                after = float(_norm(w))
+                if after > REORTHOGONALISE * before:
+                    break
+                before = after
+            h[k, k] += 1.0
+            h[k + 1, k] = -after
             col = h[:k + 2, k].copy()
             for j in range(k):
                 col[j], col[j + 1] = cs[j] * col[j] + sn[j] * col[j + 1], -sn[j] * col[j] + cs[j] * col[j + 1]
@@ -115,9 +134,9 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
             g[k + 1] = -sn[k] * g[k]
             g[k] = cs[k] * g[k]
             k_used = k + 1
-            breakdown = h[k + 1, k] <= 1e-14 * beta
+            breakdown = after <= 1e-14 * beta
             if not breakdown:
-                basis[k + 1] = w / h[k + 1, k]
+                basis[k + 1] = w / after
             if abs(g[k + 1]) < check_below or breakdown:   # r = V (beta e1 - H y), the Arnoldi relation
                 y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
                 coef = -h[:k_used + 1, :k_used] @ y
@@ -125,12 +144,15 @@ def solve_bounces_gmres(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr
                 found = change((x.ravel() + _combine(y, basis[:k_used])).reshape(shape),
                                _combine(coef[:k_used + 1], basis[:k_used + 1]).reshape(shape)) if not breakdown else 0.0
                 if found < tolerance:
+                    settled, rel = found < SETTLED * tolerance, found
                     break
                 check_below = abs(g[k + 1]) * tolerance / found
             if matvecs >= max_matvecs:
                 break
         y = np.linalg.solve(np.triu(rot[:k_used, :k_used]), g[:k_used])
         x = x + _combine(y, basis[:k_used]).reshape(shape)
+        if settled:
+            break
     stats = {"bounces": matvecs, "solver": "gmres", "last_relative_change": rel, "convergence_ratio": 0.0,
              "tail_added": False, "converged": bool(rel < tolerance or not b.size), "restarts": restarts,
              "warm_start": x0 is not None}

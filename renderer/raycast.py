@@ -10,6 +10,7 @@ picks Embree there and the GL path on a real GPU (bench/ measures both).
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,6 +71,8 @@ def _check_ties(ties: str) -> None:
 class RayCaster:
     """Holds the scene's BVH on the GPU of a GpuContext."""
 
+    thread_safe = False   # one GL context: traced from the thread that made it only (renderer/parallel.py)
+
     def __init__(self, gpu: GpuContext, triangles: np.ndarray) -> None:
         self.gpu = gpu
         bvh = build_bvh(triangles)
@@ -125,6 +128,8 @@ class EmbreeRayCaster:
     or against ("back") its normal, where faces of the winning facing come nearer; what it
     finds there of that facing replaces the hit (each copy is built on first use)."""
 
+    thread_safe = True   # a committed scene's queries may run from several threads (renderer/parallel.py)
+
     def __init__(self, triangles: np.ndarray) -> None:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
@@ -139,10 +144,15 @@ class EmbreeRayCaster:
         self.tie = tie_distance(tris)
         self._triangles = tris
         self._moved: dict[float, tuple] = {}
+        self._lock = threading.Lock()   # the tie-break copies are built, and the count kept, by one thread at a time
         self.rays_traced = 0
 
     def _moved_scene(self, sign: float):
         """The Embree scene of the triangles moved sign x tie along their unit normals."""
+        with self._lock:
+            return self._moved_scene_locked(sign)
+
+    def _moved_scene_locked(self, sign: float):
         if sign not in self._moved:
             from embreex import rtcore_scene
             from embreex.mesh_construction import TriangleMesh
@@ -178,7 +188,8 @@ class EmbreeRayCaster:
         triangle = np.full(n, -1, np.int64)
         u = np.zeros(n, np.float32)
         v = np.zeros(n, np.float32)
-        self.rays_traced += n
+        with self._lock:
+            self.rays_traced += n
         if self.mesh is None or n == 0:
             return RayHits(triangle, np.zeros(n, bool), t, u, v)
         for lo, hi in timed_units(n, EMBREE_NS_PER_RAY * 1e-9, most=_CHUNK * 4):   # each ray alone: any cut

@@ -127,6 +127,9 @@ class TransportState:
     # per volume, the analytic emitters' part of the probes' SH gradient (N, 3, 9, 3), valid with
     # `emitter_key` as `probe_emitter_sh` is (None: the bake stored no gradients)
     probe_emitter_grad: list | None = None
+    # per volume, the keys of `edge_hits` that the geometry file holds (the first bake's refined
+    # texels); a relight that links that file writes only the others, to its state file
+    edge_base: list | None = None
 
     def geometry_file(self) -> Path | None:
         """The source folder's `transport_geometry.npz`, when it has one (a split state)."""
@@ -259,7 +262,8 @@ def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_met
                            capture_hits: list | None = None, edge_sub: int = 0,
                            edge_hits: list[tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]] | None = None,
                            geometry_linked: bool = False, capture_depth: list | None = None,
-                           probe_emitter_grad: list | None = None, capture_lookups: list | None = None) -> Path:
+                           probe_emitter_grad: list | None = None, capture_lookups: list | None = None,
+                           edge_base: list | None = None) -> Path:
     """Add each volume's probe emitter SH (N, 9, 3) and gradient (N, 3, 9, 3) and the edge
     refiner's sub-texel hits (n = edge_sub; keys (K,) and records as parts, `EdgeHits.join`) to the
     state (with their cache lookups when every volume's are there) and its capture hit records
@@ -267,16 +271,25 @@ def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_met
     cache lookups (`capture_lookups`) to the geometry `begin_transport_state` wrote, and move both
     beside it as `transport_geometry.npz` and `transport_state.npz` (the state last: a folder
     holding it holds its geometry). geometry_linked: the geometry is an earlier bake's file with
-    these very capture hits (`begin_transport_state(geometry_from=...)`), left as it is."""
+    these very capture hits (`begin_transport_state(geometry_from=...)`), left as it is. The
+    sub-texel hits go to the geometry written here, or, when it is linked, those not in that
+    file's (edge_base: per volume its keys) to the state ("edge_more")."""
     arrays: dict[str, np.ndarray | list[np.ndarray]] = {}
+    edges: dict[str, np.ndarray | list[np.ndarray]] = {}
     if edge_hits is not None and edge_sub >= 2 and capture_hits is not None and capture_method:
+        prefix = "edge_more" if geometry_linked else "edge"
+        if geometry_linked:   # what the linked file lacks
+            edge_hits = [_without_keys(e, base) for e, base in
+                         zip(edge_hits, edge_base or [np.zeros(0, np.int64)] * len(edge_hits), strict=True)]
         with_lookups = all(lookups is not None for _, _, lookups in edge_hits)
         for i, (keys, parts, lookups) in enumerate(edge_hits):
-            arrays[f"plan{i}_edge_keys"] = np.asarray(keys, np.int64)
-            arrays[f"plan{i}_edge_hits"] = [np.asarray(r, np.float32) for r in parts]
+            edges[f"plan{i}_{prefix}_keys"] = np.asarray(keys, np.int64)
+            edges[f"plan{i}_{prefix}_hits"] = [np.asarray(r, np.float32) for r in parts]
             if with_lookups and lookups is not None:
-                arrays[f"plan{i}_edge_lookups"] = [np.asarray(lk, np.float32) for lk in lookups]
-        arrays["edge_sub"] = np.array(edge_sub, np.int64)
+                edges[f"plan{i}_{prefix}_lookups"] = [np.asarray(lk, np.float32) for lk in lookups]
+        edges[f"{prefix}_sub"] = np.array(edge_sub, np.int64)
+        if geometry_linked:
+            arrays.update(edges)
     if probe_emitter_sh is not None:
         arrays.update({f"plan{i}_emitter_sh": np.asarray(e_sh, np.float64) for i, e_sh in enumerate(probe_emitter_sh)})
     if probe_emitter_grad is not None:
@@ -293,6 +306,7 @@ def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_met
             for i, (dist_sh, moments) in enumerate(capture_depth):
                 geometry[f"plan{i}_capture_dist_sh"] = np.asarray(dist_sh, np.float32)
                 geometry[f"plan{i}_capture_moments"] = np.asarray(moments, np.float32)
+        geometry.update(edges)
         write_npz(geo_tmp, geometry, mode="a")
     if arrays:
         write_npz(tmp, arrays, mode="a")
@@ -300,6 +314,23 @@ def finish_transport_state(tmp: Path, probe_emitter_sh: list | None, capture_met
     path = tmp.with_name(STATE_FILE)
     tmp.replace(path)
     return path
+
+
+def _without_keys(edges: tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None],
+                  drop: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray] | None]:
+    """`EdgeHits.join`'s (keys, record parts, lookup parts) less the texels whose keys are in drop."""
+    keys, parts, lookups = edges
+    gone = np.isin(keys, drop)
+    if not gone.any():
+        return edges
+    keep_parts, keep_lookups, start = [], [], 0
+    for i, part in enumerate(parts):
+        keep = ~gone[start:start + len(part)]
+        keep_parts.append(part[keep])
+        if lookups is not None:
+            keep_lookups.append(lookups[i][keep])
+        start += len(part)
+    return keys[~gone], keep_parts, keep_lookups if lookups is not None else None
 
 
 def discard_transport_state(out_dir: Path | str) -> None:
@@ -316,6 +347,7 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     if not path.is_file():
         raise SceneError(f"{bake_dir} holds no {STATE_FILE} (baked with keep_transport_state false, or by an "
                          f"older version): bake again instead of relighting")
+    geo: dict[str, np.ndarray] = {}
     try:
         data = read_npz(path)
         meta = json.loads(bytes(data.pop("meta_json")).decode())
@@ -357,15 +389,28 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     if "capture_method_json" in data and all(f"plan{i}_capture_hits" in data for i in range(len(plans))):
         method = json.loads(bytes(data["capture_method_json"]).decode())
         hits = [data[f"plan{i}_capture_hits"] for i in range(len(plans))]
-    edge_sub, edges = 0, None
-    if hits is not None and "edge_sub" in data and all(f"plan{i}_edge_keys" in data for i in range(len(plans))):
-        edge_sub = int(data["edge_sub"])
-        edges = [EdgeHits(data[f"plan{i}_edge_keys"].astype(np.int64), data[f"plan{i}_edge_hits"],
-                          data.get(f"plan{i}_edge_lookups")) for i in range(len(plans))]
-        if any(e.records.shape[1:] != (edge_sub * edge_sub, 4) or len(e.keys) != len(e.records) for e in edges):
+    def edge_set(prefix: str) -> tuple[int, list[EdgeHits] | None]:
+        if hits is None or f"{prefix}_sub" not in data or \
+                not all(f"plan{i}_{prefix}_keys" in data for i in range(len(plans))):
+            return 0, None
+        sub = int(data[f"{prefix}_sub"])
+        sets = [EdgeHits(data[f"plan{i}_{prefix}_keys"].astype(np.int64), data[f"plan{i}_{prefix}_hits"],
+                         data.get(f"plan{i}_{prefix}_lookups")) for i in range(len(plans))]
+        if any(e.records.shape[1:] != (sub * sub, 4) or len(e.keys) != len(e.records) for e in sets):
             raise SceneError(f"{path} holds sub-texel hit records of an inconsistent shape: bake again")
-        if any(e.lookups is not None and e.lookups.shape != e.records.shape[:2] + (LOOKUP_WIDTH,) for e in edges):
+        if any(e.lookups is not None and e.lookups.shape != e.records.shape[:2] + (LOOKUP_WIDTH,) for e in sets):
             raise SceneError(f"{path} holds sub-texel cache lookups of an inconsistent shape: bake again")
+        return sub, sets
+
+    # the geometry file's sub-texel hits (an older state's are in its state file: no base then),
+    # and those relights added in the state file ("edge_more": they replace the base at another n)
+    edge_sub, edges = edge_set("edge")
+    more_sub, more = edge_set("edge_more")
+    base_keys = [e.keys if "edge_sub" in geo else np.zeros(0, np.int64) for e in edges] if edges is not None else None
+    if more is not None and (edges is None or more_sub != edge_sub):
+        edge_sub, edges, base_keys = more_sub, more, [np.zeros(0, np.int64)] * len(more)
+    elif more is not None and edges is not None:
+        edges = [e.union(m, disjoint=True) for e, m in zip(edges, more, strict=True)]
     depth = None
     if hits is not None and all(f"plan{i}_capture_dist_sh" in data and f"plan{i}_capture_moments" in data
                                 for i in range(len(plans))):
@@ -385,7 +430,8 @@ def load_transport_state(bake_dir: Path | str) -> TransportState:
     return TransportState(meta["key"], plans, cache, transfer, miss, meta.get("emitter_key", ""),
                           data.get("emitter_irradiance"), meta.get("emitter_stats"), emitter_sh, method, hits,
                           edge_sub, edges, Path(bake_dir) if geo_path.is_file() else None,
-                          capture_depth=depth, probe_emitter_grad=emitter_grad, capture_lookups=lookups)
+                          capture_depth=depth, probe_emitter_grad=emitter_grad, capture_lookups=lookups,
+                          edge_base=base_keys)
 
 
 def relight_bake(scene: Scene, earlier_dir: Path | str, out_dir: Path | str, cameras: list[dict] | None = None,

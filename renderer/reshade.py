@@ -25,6 +25,7 @@ import numpy as np
 
 from .capture import light_refine_project, projection_weights
 from .lookups import LOOKUP_WIDTH, lookup_matrix, pack_lookups
+from .parallel import map_rows
 from .sh import cube_directions
 from .transport import SurfaceCache, renormalise_valid
 
@@ -33,6 +34,7 @@ if TYPE_CHECKING:
     from .texel_light import TexelPunctualLight
 
 CHUNK_TEXELS = 1 << 17   # texels looked up at once (bounds the float64 working arrays)
+LOOKUP_MIN_ROWS = 1 << 13   # hits per thread of a lookup, at least (renderer/parallel.py)
 class CpuAtlas:
     """A batch's cube maps as arrays: colour (batch, 6, R, R, 4) float32 [radiance, radial
     distance (-1: a miss)] and aux (the same shape) [albedo, hit code as a float], with
@@ -86,17 +88,26 @@ class CpuCacheShader:
         t = records[:, 1]
         rows = np.flatnonzero((code != -1) & (t < np.float32(self.depth_far)))
         self.samples_looked_up += n
-        for lo in range(0, len(rows), CHUNK_TEXELS):
-            r = rows[lo:lo + CHUNK_TEXELS]
-            c = code[r]
-            back = c <= -2
-            # the hit's position as the shader forms it, from its float32 probe and direction
-            position = np.asarray(origins[r], np.float32).astype(np.float64) \
-                + np.asarray(directions[r], np.float32).astype(np.float64) * t[r, None].astype(np.float64)
-            idx, w = self.cache.lookup_plain(np.where(back, -2 - c, c), back, records[r, 2].astype(np.float64),
-                                             records[r, 3].astype(np.float64), position)
-            out[r] = pack_lookups(idx, renormalise_valid(idx, w, self.valid))
+
+        def part(span: slice) -> None:   # each hit alone: ranges of them in parallel (renderer/parallel.py)
+            for lo in range(span.start, span.stop, CHUNK_TEXELS):
+                self._lookup_rows(rows[lo:min(lo + CHUNK_TEXELS, span.stop)], code, t, origins, directions,
+                                  records, out)
+
+        map_rows(part, len(rows), LOOKUP_MIN_ROWS)
         return out
+
+    def _lookup_rows(self, r: np.ndarray, code: np.ndarray, t: np.ndarray, origins: np.ndarray,
+                     directions: np.ndarray, records: np.ndarray, out: np.ndarray) -> None:
+        """`lookup` of the hits r (K,) into out (N, LOOKUP_WIDTH)."""
+        c = code[r]
+        back = c <= -2
+        # the hit's position as the shader forms it, from its float32 probe and direction
+        position = np.asarray(origins[r], np.float32).astype(np.float64) \
+            + np.asarray(directions[r], np.float32).astype(np.float64) * t[r, None].astype(np.float64)
+        idx, w = self.cache.lookup_plain(np.where(back, -2 - c, c), back, records[r, 2].astype(np.float64),
+                                         records[r, 3].astype(np.float64), position)
+        out[r] = pack_lookups(idx, renormalise_valid(idx, w, self.valid))
 
     def shade(self, origins: np.ndarray | None, directions: np.ndarray | None, records: np.ndarray,
               lookups: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -109,21 +120,26 @@ class CpuCacheShader:
                 raise ValueError("a lookup needs the samples' origins and directions")
             lookups = self.lookup(origins, directions, records)
         n = len(records)
-        code = np.ascontiguousarray(records).view(np.int32)[:, 0]
-        t = records[:, 1]
-        hit = (code != -1) & (t < np.float32(self.depth_far))
-        shaded = lookup_matrix(lookups, len(self.table)) @ self.table   # (N, 6) float32 radiance, albedo
         out = np.empty((n, 2, 4), np.float32)
-        color, aux = out[:, 0], out[:, 1]
-        color[:, :3] = shaded[:, :3]
-        color[:, 3] = t
-        aux[:, :3] = shaded[:, 3:]
-        aux[:, 3] = code
-        if not hit.all():   # misses: the environment, no distance, no albedo, no code (a miss's lookup is 0)
-            miss = ~hit
-            color[miss, :3] = self.environment
-            color[miss, 3] = -1.0
-            aux[miss] = (0.0, 0.0, 0.0, -1.0)
+        chosen = lookups
+
+        def part(r: slice) -> None:   # each sample alone: ranges of them in parallel (renderer/parallel.py)
+            code = np.ascontiguousarray(records[r]).view(np.int32)[:, 0]
+            t = records[r, 1]
+            hit = (code != -1) & (t < np.float32(self.depth_far))
+            shaded = lookup_matrix(chosen[r], len(self.table)) @ self.table   # (n, 6) float32 radiance, albedo
+            color, aux = out[r, 0], out[r, 1]
+            color[:, :3] = shaded[:, :3]
+            color[:, 3] = t
+            aux[:, :3] = shaded[:, 3:]
+            aux[:, 3] = code
+            if not hit.all():   # misses: the environment, no distance, no albedo, no code (a miss's lookup is 0)
+                miss = ~hit
+                color[miss, :3] = self.environment
+                color[miss, 3] = -1.0
+                aux[miss] = (0.0, 0.0, 0.0, -1.0)
+
+        map_rows(part, n, LOOKUP_MIN_ROWS)
         self.samples_shaded += n
         return out, lookups
 

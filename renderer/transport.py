@@ -50,6 +50,7 @@ from .lattice import (
     shrunk_uv,
 )
 from .materials import surface_albedo, surface_emission
+from .parallel import map_rows
 from .raycast import RayCaster
 from .scene_types import Scene
 from .settings import BakeSettings
@@ -1144,8 +1145,23 @@ def punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, 
     The points a light cannot reach (behind their normal, out of its range) are dropped before
     the falloff and the shadow rays are computed (a relight's texels: half of them or more);
     when a light reaches every point nothing is gathered or scattered (the same sums: a room's
-    point light lights most sub-texel samples, whose copies were half this pass)."""
+    point light lights most sub-texel samples, whose copies were half this pass). Each point's
+    value is its own: with a caster safe from several threads (Embree) ranges of points run in
+    parallel (renderer/parallel.py), bit for bit the serial result."""
     points = np.asarray(points, np.float64)
+    if getattr(caster, "thread_safe", False) and len(points) >= 2 * PUNCTUAL_MIN_ROWS:
+        parts = map_rows(lambda r: _punctual_irradiance(points[r], None if normals is None else normals[r], lights,
+                                                        origin, caster, eps), len(points), PUNCTUAL_MIN_ROWS)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+    return _punctual_irradiance(points, normals, lights, origin, caster, eps)
+
+
+PUNCTUAL_MIN_ROWS = 1 << 13   # points per thread of punctual_irradiance, at least
+
+
+def _punctual_irradiance(points: np.ndarray, normals: np.ndarray | None, lights, origin: np.ndarray,
+                         caster: RayCaster, eps: float) -> np.ndarray:
+    """`punctual_irradiance` of points (N, 3) float64 in one thread."""
     n = len(points)
     total: np.ndarray | None = None   # made by the first light that reaches every point, else zeros
     for light in lights:
@@ -1598,15 +1614,33 @@ class _MemberSampler:
         return dirs, o.reshape(-1, 3)
 
 
+MATVEC_MIN_ROWS = 1 << 11   # gather-matrix rows per thread of transfer_matvec, at least (~100 nonzeros each)
+
+
 def transfer_matvec(transfer: sp.csr_matrix, x: np.ndarray) -> np.ndarray:
     """transfer (M, M) CSR @ x (M, C): scipy's multi-vector product, one pass over the matrix for
     all C columns (x C-contiguous). Measured on the bench scenes' gather matrices (3-4 M nonzeros,
     float32, C = 3, 2 shared cores): 1.2-1.5x faster than one CSR matvec per column (GMRES solve
     cornell_room 0.34 -> 0.23 s, bevy_pccm_room 0.18 -> 0.12 s), with bit-identical sums (the same
-    per-row order)."""
+    per-row order). Row ranges run in parallel (renderer/parallel.py: scipy's product releases
+    the GIL), each a CSR view of the matrix's rows: the same sums."""
     if x.ndim == 1:
         return transfer @ x
-    return transfer @ np.ascontiguousarray(x)
+    x = np.ascontiguousarray(x)
+    rows = transfer.shape[0]
+    if rows < 2 * MATVEC_MIN_ROWS or getattr(transfer, "format", None) != "csr":
+        return transfer @ x
+    out = np.empty((rows, x.shape[1]), np.result_type(transfer.dtype, x.dtype))
+    indptr = transfer.indptr
+
+    def part(r: slice) -> None:
+        a, b = int(indptr[r.start]), int(indptr[r.stop])
+        block = sp.csr_matrix((transfer.data[a:b], transfer.indices[a:b], indptr[r.start:r.stop + 1] - a),
+                              shape=(r.stop - r.start, transfer.shape[1]), copy=False)
+        out[r] = block @ x
+
+    map_rows(part, rows, MATVEC_MIN_ROWS)
+    return out
 
 
 def solve_bounces(source: np.ndarray, albedo: np.ndarray, transfer: sp.csr_matrix, tolerance: float,

@@ -124,3 +124,28 @@ def test_hashes_of_buffers_equal_hashes_of_bytes():
     a = np.asfortranarray(scene.triangles)
     assert hashlib.sha256(np.ascontiguousarray(a).data).hexdigest() == hashlib.sha256(a.tobytes()).hexdigest()
     assert other.content_hash() != scene.content_hash() and geometry_key(other, [], s) != geometry_key(scene, [], s)
+
+
+def test_relight_state_holds_only_the_sub_texel_hits_it_added(tmp_path):
+    """The first bake's sub-texel hits (and their cache lookups) live in its geometry file; a relight
+    that links that file writes to its own state only the edge texels it traced ("edge_more"), and
+    reading that state gives the union again, its base the linked file's."""
+    first = scenes.cornell_room()
+    bake_scene(first, VOLUME, tmp_path / "a", preset="draft", settings={"capture_method": "rays"})
+    geo = read_npz(tmp_path / "a" / GEOMETRY_FILE)
+    assert "plan0_edge_keys" in geo and "plan0_edge_lookups" in geo and "plan0_capture_lookups" in geo
+    assert "plan0_edge_keys" not in read_npz(tmp_path / "a" / STATE_FILE)
+    a = load_transport_state(tmp_path / "a")
+    np.testing.assert_array_equal(a.edge_base[0], a.edge_hits[0].keys)
+    stats = relight_bake(_moved_light(first, [-0.5, 1.5, 0.4]), tmp_path / "a", tmp_path / "relit")
+    assert stats["relight"]["geometry_linked"] and stats["capture"]["edge_rays_traced"] > 0
+    state = read_npz(tmp_path / "relit" / STATE_FILE)
+    more = state["plan0_edge_more_keys"]
+    assert 0 < len(more) and not np.isin(more, geo["plan0_edge_keys"]).any()
+    assert state["plan0_edge_more_lookups"].shape == state["plan0_edge_more_hits"].shape[:2] + (6,)
+    r = load_transport_state(tmp_path / "relit")
+    np.testing.assert_array_equal(r.edge_hits[0].keys, np.union1d(a.edge_hits[0].keys, more))
+    np.testing.assert_array_equal(r.edge_base[0], a.edge_hits[0].keys)
+    at = np.searchsorted(r.edge_hits[0].keys, a.edge_hits[0].keys)
+    np.testing.assert_array_equal(r.edge_hits[0].records[at], a.edge_hits[0].records)
+    np.testing.assert_array_equal(r.edge_hits[0].lookups[at], a.edge_hits[0].lookups)
