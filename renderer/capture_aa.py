@@ -19,6 +19,7 @@ projection (shaders/project_sh.comp) is unchanged. `refine_numpy` is the referen
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -29,7 +30,7 @@ from .cancel import checkpoint
 from .capture import CubeAtlas, SurfaceCacheGpu
 from .gpu import GpuContext
 from .lookups import LOOKUP_WIDTH, gpu_lookups
-from .parallel import map_rows
+from .parallel import cpu_threads, map_rows
 from .reshade import CpuCacheShader
 from .sh import face_matrices, texel_solid_angles
 
@@ -307,6 +308,7 @@ class EdgeRefiner:
         self.texels_refined = 0   # edge texels replaced by their sub-texel mean
         self.texels_reused = 0    # ... of which reshaded from kept sub-texel hit records (no rays)
         self.rays_traced = 0      # sub-texel rays
+        self._count_lock = threading.Lock()
         self.keep_hits = False    # keep each batch's sub-texel hit records in `last_hits` (a relight's state)
         self.last_hits: EdgeHits | None = None
         # passes of `crossings` at most: a feature followed one texel further each pass, across a face
@@ -333,7 +335,8 @@ class EdgeRefiner:
             map_rows(part, n, TRACE_MIN_ROWS)
         else:
             part(slice(0, n))
-        self.rays_traced += n
+        with self._count_lock:   # refine's chunks may trace from several threads
+            self.rays_traced += n
         return records
 
     def shade(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray,
@@ -410,44 +413,27 @@ class EdgeRefiner:
                 known = have
         self.texels_reused += int(have.sum())
         p, f, r, c = np.unravel_index(keys, color.shape[:4])
-        onward = []
         step = max(1, SAMPLES_PER_CHUNK // m)   # bounds the working arrays whatever the edge count
-        for lo in range(0, len(keys), step):
-            checkpoint()
-            k = slice(lo, lo + step)
-            if self.table is not None:
-                texel = (f[k] * self.resolution + r[k]) * self.resolution + c[k]
-                sub_dirs = self.table[0][texel]
-                weights = self.table[1][texel]
-            else:
-                sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
-            dirs = sub_dirs.reshape(-1, 3)
-            probe = np.repeat(p[k], m)
-            chunk = records[k]
-            new = ~have[k]
-            if new.any():   # texels no kept record covers: their sub-texel rays are traced now
-                chunk[new] = self.trace(positions, probe.reshape(-1, m)[new].ravel(),
-                                        sub_dirs[new].reshape(-1, 3)).reshape(-1, m, 4)
-            out, chunk_lookups = self.shade(positions, probe, dirs, chunk.reshape(-1, 4),
-                                            None if lookups is None else lookups[k].reshape(-1, LOOKUP_WIDTH),
-                                            np.repeat(known[k], m))
-            if lookups is not None and chunk_lookups is not None:
-                lookups[k] = chunk_lookups.reshape(-1, m, LOOKUP_WIDTH)
-            rad = out[:, 0, :3].astype(np.float64)
-            if texel_light is not None and texel_light.lights:
-                hit = out[:, 0, 3] >= 0.0
-                if hit.all():   # a closed room: every sample hits, nothing to gather or scatter
-                    points = np.asarray(positions, np.float64)[probe] + dirs * out[:, 0, 3:4].astype(np.float64)
-                    rad += out[:, 1, :3].astype(np.float64) / np.pi * texel_light.irradiance_at(points, out[:, 1, 3])
-                else:
-                    points = np.asarray(positions, np.float64)[probe[hit]] \
-                        + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
-                    e = texel_light.irradiance_at(points, out[hit, 1, 3])
-                    rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
-            samples = rad.reshape(-1, m, 3)
-            value = np.einsum("ksc,ks->kc", samples, weights)
-            color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
-            onward.append(crossings(keys[k], samples, centre, scale, self.neighbours, self.sub, self.contrast))
+        # numpy shading and a caster safe from several threads: chunks of texels in parallel (each
+        # texel's samples alone: the same values), at least one a thread
+        threads = cpu_threads() if self.cpu is not None and getattr(self.caster, "thread_safe", False) else 1
+        if threads > 1:
+            step = max(1, min(step, -(-len(keys) // threads)))
+
+        def chunks(part: slice) -> list[np.ndarray]:
+            found = []
+            for i in range(part.start, part.stop):
+                checkpoint()
+                found.append(self._refine_chunk(slice(i * step, min((i + 1) * step, len(keys))), positions, keys,
+                                                centre, scale, texel_light, m, p, f, r, c, records, lookups, have,
+                                                known, color))
+            return found
+
+        n_chunks = -(-len(keys) // step)
+        if threads > 1:
+            onward = [x for part in map_rows(chunks, n_chunks, 1) for x in part]   # in chunk order
+        else:
+            onward = chunks(slice(0, n_chunks))
         return records, lookups, have, np.unique(np.concatenate(onward)) if onward else np.zeros(0, np.int64)
 
     def refine(self, atlas: CubeAtlas, positions: np.ndarray, texel_light: TexelPunctualLight | None = None,
@@ -498,3 +484,44 @@ class EdgeRefiner:
             self.last_hits = found if kept is None else kept.union(found._rows(fresh), disjoint=True)
         if len(refined):
             atlas.write_cubes(color)
+
+    def _refine_chunk(self, k: slice, positions: np.ndarray, keys: np.ndarray, centre: np.ndarray,
+                      scale: np.ndarray, texel_light: TexelPunctualLight | None, m: int,
+                      p: np.ndarray, f: np.ndarray, r: np.ndarray, c: np.ndarray, records: np.ndarray,
+                      lookups: np.ndarray | None, have: np.ndarray, known: np.ndarray,
+                      color: np.ndarray) -> np.ndarray:
+        """`_refine_keys` of the texels keys[k] (their rows of records, lookups and color written);
+        returns where `crossings` leads from them."""
+        if self.table is not None:
+            texel = (f[k] * self.resolution + r[k]) * self.resolution + c[k]
+            sub_dirs = self.table[0][texel]
+            weights = self.table[1][texel]
+        else:
+            sub_dirs, weights = sub_texel_samples(f[k], r[k], c[k], self.resolution, self.sub)
+        dirs = sub_dirs.reshape(-1, 3)
+        probe = np.repeat(p[k], m)
+        chunk = records[k]
+        new = ~have[k]
+        if new.any():   # texels no kept record covers: their sub-texel rays are traced now
+            chunk[new] = self.trace(positions, probe.reshape(-1, m)[new].ravel(),
+                                    sub_dirs[new].reshape(-1, 3)).reshape(-1, m, 4)
+        out, chunk_lookups = self.shade(positions, probe, dirs, chunk.reshape(-1, 4),
+                                        None if lookups is None else lookups[k].reshape(-1, LOOKUP_WIDTH),
+                                        np.repeat(known[k], m))
+        if lookups is not None and chunk_lookups is not None:
+            lookups[k] = chunk_lookups.reshape(-1, m, LOOKUP_WIDTH)
+        rad = out[:, 0, :3].astype(np.float64)
+        if texel_light is not None and texel_light.lights:
+            hit = out[:, 0, 3] >= 0.0
+            if hit.all():   # a closed room: every sample hits, nothing to gather or scatter
+                points = np.asarray(positions, np.float64)[probe] + dirs * out[:, 0, 3:4].astype(np.float64)
+                rad += out[:, 1, :3].astype(np.float64) / np.pi * texel_light.irradiance_at(points, out[:, 1, 3])
+            else:
+                points = np.asarray(positions, np.float64)[probe[hit]] \
+                    + dirs[hit] * out[hit, 0, 3:4].astype(np.float64)
+                e = texel_light.irradiance_at(points, out[hit, 1, 3])
+                rad[hit] += out[hit, 1, :3].astype(np.float64) / np.pi * e
+        samples = rad.reshape(-1, m, 3)
+        value = np.einsum("ksc,ks->kc", samples, weights)
+        color[p[k], f[k], r[k], c[k], :3] = value.astype(np.float32)
+        return crossings(keys[k], samples, centre, scale, self.neighbours, self.sub, self.contrast)

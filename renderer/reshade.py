@@ -70,8 +70,6 @@ class CpuCacheShader:
         self.table = np.zeros((cache.size, 6), np.float32)
         self.table[:, 3:] = np.asarray(cache.albedo, np.float32)
         self.valid: np.ndarray | None = None
-        self.samples_shaded = 0
-        self.samples_looked_up = 0   # of which without a kept lookup (looked up here)
 
     def set_radiance(self, texel_radiance: np.ndarray, valid: np.ndarray | None = None) -> None:
         """(M, 3) radiance shown for each cache point (rounded to float32 as the GPU's buffer);
@@ -87,7 +85,6 @@ class CpuCacheShader:
         code = np.ascontiguousarray(records).view(np.int32)[:, 0].astype(np.int64)
         t = records[:, 1]
         rows = np.flatnonzero((code != -1) & (t < np.float32(self.depth_far)))
-        self.samples_looked_up += n
 
         def part(span: slice) -> None:   # each hit alone: ranges of them in parallel (renderer/parallel.py)
             for lo in range(span.start, span.stop, CHUNK_TEXELS):
@@ -140,7 +137,6 @@ class CpuCacheShader:
                 aux[miss] = (0.0, 0.0, 0.0, -1.0)
 
         map_rows(part, n, LOOKUP_MIN_ROWS)
-        self.samples_shaded += n
         return out, lookups
 
     def shade_samples(self, positions: np.ndarray, probe: np.ndarray, dirs: np.ndarray, records: np.ndarray,

@@ -22,6 +22,7 @@ from functools import lru_cache
 import numpy as np
 
 from .cancel import checkpoint
+from .parallel import map_rows
 from .sampling import GRADIENT_CLAMP
 from .sh import cube_directions, sh_basis, texel_solid_angles
 
@@ -68,29 +69,40 @@ def texel_gradients(color: np.ndarray, code: np.ndarray, face_normals: np.ndarra
     w, y, direction_part = (a.astype(np.float32) for a in texel_terms(resolution))
     out = np.zeros((b_count, 3, 9, 3))
     fn_all = np.asarray(face_normals, np.float32)
-    for start in range(0, b_count, PROBE_CHUNK):
-        checkpoint()
-        sl = slice(start, start + PROBE_CHUNK)
-        c = np.asarray(color[sl], np.float32)
-        k = code[sl]
-        radiance, r = c[..., :3], c[..., 3]
-        hit = (r > 0) & (k != -1) & np.isfinite(r)
-        if not hit.any():
-            continue
-        fn = fn_all[np.clip(np.where(k >= 0, k, -2 - k), 0, len(fn_all) - 1)]
-        side = np.einsum("btj,tj->bt", fn, w)
-        n_dot_w = -np.abs(side)                                                  # n = -sign(side) fn faces the probe
-        n = fn * np.where(side > 0, np.float32(-1.0), np.float32(1.0))[..., None]
-        cos = np.maximum(-n_dot_w, np.float32(COS_MIN))
-        tangent = n - w[None] * n_dot_w[..., None]                               # (b, T, 3)
-        scale = np.where(hit, np.float32(1.0) / np.where(hit, r, np.float32(1.0)), np.float32(0.0))  # (b, T)
-        lr = np.where(hit[..., None], radiance, np.float32(0.0)) * scale[..., None]   # (b, T, 3) L / r
-        nb = len(k)
-        first = (lr.transpose(0, 2, 1).reshape(nb * 3, -1) @ direction_part).reshape(nb, 3, 3, 9)  # b c j k
-        weighted = (lr / cos[..., None])[:, :, :, None] * tangent[:, :, None, :]  # (b, T, c, j)
-        second = (weighted.reshape(nb, t_count, 9).transpose(0, 2, 1) @ y).reshape(nb, 3, 3, 9)   # b c j k
-        out[sl] = (first + second).transpose(0, 2, 3, 1)
+
+    def chunks(part: slice) -> None:   # chunks of probes alone: ranges of them in parallel (renderer/parallel.py)
+        for i in range(part.start, part.stop):
+            checkpoint()
+            _chunk_gradient(slice(i * PROBE_CHUNK, min((i + 1) * PROBE_CHUNK, b_count)), color, code, fn_all, w, y,
+                            direction_part, out)
+
+    map_rows(chunks, -(-b_count // PROBE_CHUNK), 1)   # the same chunks whatever the split: the same products
     return out
+
+
+def _chunk_gradient(sl: slice, color: np.ndarray, code: np.ndarray, fn_all: np.ndarray, w: np.ndarray,
+                    y: np.ndarray, direction_part: np.ndarray, out: np.ndarray) -> None:
+    """`texel_gradients` of the probes sl into out[sl]."""
+    t_count = code.shape[1]
+    c = np.asarray(color[sl], np.float32)
+    k = code[sl]
+    radiance, r = c[..., :3], c[..., 3]
+    hit = (r > 0) & (k != -1) & np.isfinite(r)
+    if not hit.any():
+        return
+    fn = fn_all[np.clip(np.where(k >= 0, k, -2 - k), 0, len(fn_all) - 1)]
+    side = np.einsum("btj,tj->bt", fn, w)
+    n_dot_w = -np.abs(side)                                                  # n = -sign(side) fn faces the probe
+    n = fn * np.where(side > 0, np.float32(-1.0), np.float32(1.0))[..., None]
+    cos = np.maximum(-n_dot_w, np.float32(COS_MIN))
+    tangent = n - w[None] * n_dot_w[..., None]                               # (b, T, 3)
+    scale = np.where(hit, np.float32(1.0) / np.where(hit, r, np.float32(1.0)), np.float32(0.0))  # (b, T)
+    lr = np.where(hit[..., None], radiance, np.float32(0.0)) * scale[..., None]   # (b, T, 3) L / r
+    nb = len(k)
+    first = (lr.transpose(0, 2, 1).reshape(nb * 3, -1) @ direction_part).reshape(nb, 3, 3, 9)  # b c j k
+    weighted = (lr / cos[..., None])[:, :, :, None] * tangent[:, :, None, :]  # (b, T, c, j)
+    second = (weighted.reshape(nb, t_count, 9).transpose(0, 2, 1) @ y).reshape(nb, 3, 3, 9)   # b c j k
+    out[sl] = (first + second).transpose(0, 2, 3, 1)
 
 
 def atlas_gradients(atlas, count: int, face_normals: np.ndarray) -> np.ndarray:
