@@ -59,11 +59,11 @@ void main() {
     // edge-on (the division is ill-conditioned there): the interpolated distance stays
     if (abs(facing) > 1e-3 * length(n) && abs(exact - dist) < 1e-2 * dist) dist = exact;
     vec3 position = probe + dist * dir;
-    vec3 albedo;
-    vec3 radiance = surface_radiance(tri, back, v_bary.x, v_bary.y, position, albedo);
     ivec3 idx;
     vec3 w;
-    surface_weights(tri, back, v_bary.x, v_bary.y, position, idx, w);
+    vec3 albedo = vec3(0.0);
+    vec3 radiance = vec3(0.0);   // surface_radiance, its lookup kept
+    if (surface_weights(tri, back, v_bary.x, v_bary.y, position, idx, w)) radiance = surface_apply(idx, w, albedo);
     out_radiance_distance = vec4(radiance, dist);
     out_albedo_code = vec4(albedo, float(back ? -2 - tri : tri));
     out_bary = vec4(v_bary, 0.0, 0.0);

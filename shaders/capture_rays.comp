@@ -70,10 +70,13 @@ vec3 shade_hit(int slot, int tri, bool back, float u, float v, vec3 position, ou
 #if LOOKUP_OUT
     ivec3 idx;
     vec3 w;
-    surface_weights(tri, back, u, v, position, idx, w);
+    albedo = vec3(0.0);
+    bool lit = surface_weights(tri, back, u, v, position, idx, w);
     lookups[slot] = TexelLookup(ivec4(idx, 0), vec4(w, 0.0));
-#endif
+    return lit ? surface_apply(idx, w, albedo) : vec3(0.0);   // surface_radiance, its lookup kept
+#else
     return surface_radiance(tri, back, u, v, position, albedo);
+#endif
 }
 
 void no_hit(int slot) {

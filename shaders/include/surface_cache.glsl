@@ -94,6 +94,12 @@ bool surface_weights(int tri, bool back, float u, float v, vec3 position, out iv
     return true;
 }
 
+// A lookup's radiance, and (albedo) its albedo with the same weights.
+vec3 surface_apply(ivec3 idx, vec3 w, out vec3 albedo) {
+    albedo = w.x * surface_albedo[idx.x].rgb + w.y * surface_albedo[idx.y].rgb + w.z * surface_albedo[idx.z].rgb;
+    return w.x * surface_cache[idx.x].rgb + w.y * surface_cache[idx.y].rgb + w.z * surface_cache[idx.z].rgb;
+}
+
 // Radiance leaving triangle `tri` at barycentrics (u, v) on the given side, and (albedo) the
 // albedo there with the same weights (`surface_weights`).
 vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out vec3 albedo) {
@@ -101,6 +107,5 @@ vec3 surface_radiance(int tri, bool back, float u, float v, vec3 position, out v
     vec3 w;
     albedo = vec3(0.0);
     if (!surface_weights(tri, back, u, v, position, idx, w)) return vec3(0.0);
-    albedo = w.x * surface_albedo[idx.x].rgb + w.y * surface_albedo[idx.y].rgb + w.z * surface_albedo[idx.z].rgb;
-    return w.x * surface_cache[idx.x].rgb + w.y * surface_cache[idx.y].rgb + w.z * surface_cache[idx.z].rgb;
+    return surface_apply(idx, w, albedo);
 }
