@@ -4,7 +4,8 @@ Per scene: a full bake (default preset, bench.run's quick 3^3 lattice) writes it
 one point light is then moved and the moved scene is baked twice: in full, and as a relight of the
 first bake (renderer/relight.py). Reported: both times and their ratio, the relight's difference to
 the full bake (relative, over all probes' SH), the bounce solves' matvecs (full: Jacobi; relight:
-GMRES), the capture's kept hit records and the relight's primary rays (none: reshaded), the edge
+GMRES), the capture's kept hit records and cache lookups and the relight's primary rays (none:
+reshaded, in numpy from the kept lookups), the edge
 refiner's sub-texel rays (full bake: all traced; relight: only the edge texels the kept ones lack),
 and both against the bench reference (sh_rel_err at
 --gt-rays per probe), so that speed and error come from one run. Writes bench/results/relight.json.
@@ -110,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
                "relight_primary_rays": int(relit_stats.get("capture", {}).get("primary_rays_traced", -1)),
                "relight_tiles_rasterised": float(relit_stats.get("capture", {}).get("tiles_rasterised", -1)),
                "relight_reshaded_texels": int(relit_stats.get("capture", {}).get("texels_reshaded", 0)),
+               # where: in numpy from the kept cache lookups (renderer/reshade.py), or on GL
+               "relight_reshaded_on": relit_stats.get("capture", {}).get("reshaded_on"),
+               "kept_lookups_bytes": int(full_stats.get("capture", {}).get("kept_lookups_bytes", 0)),
                # the edge refiner's sub-texel rays: the full bake traces them all, the relight reshades the
                # kept ones and traces the edge texels they lack (a moved shadow's border)
                "kept_edge_hits_bytes": int(full_stats.get("capture", {}).get("kept_edge_hits_bytes", 0)),

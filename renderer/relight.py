@@ -7,19 +7,25 @@ lights, the emission strengths or the sky. `TransportState` holds them with a `g
 over exactly those inputs; `bake_scene(..., reuse=state)` takes them as they are and recomputes
 direct light, bounces, capture shading and projection. The capture's hits (each texel's
 triangle, side, distance and barycentrics) are geometry too: the first bake keeps them
-(`capture_hits`, probes x 6 R^2 x 16 bytes) and a relight reshades them through
-`RayCapture(reshade=method)` (the raster's texel directions for a rasterised bake), tracing
-and rasterising nothing; the punctual lights' texel shadow rays are redone. The edge refiner's
-sub-texel hits of the refined texels are kept too (`edge_hits`): a relight chooses its edge
-texels from its own radiance as a full bake would, reshades those kept and traces the rest. The random numbers
+(`capture_hits`, probes x 6 R^2 x 16 bytes) with each texel's cache lookup (`capture_lookups`,
+24 bytes: three cache points and their weights, written by the capture's own shaders,
+renderer/lookups.py) and the captured probes' distance SH and moments (`capture_depth`), and a
+relight reshades them in numpy (renderer/reshade.py: one sparse product of the lookups with the
+cache's radiance, no GL draw, upload or read-back; `RayCapture(reshade=method)` on GL for a state
+without the lookups' distances), tracing and rasterising nothing; the punctual lights' texel
+shadow rays are redone. The edge refiner's sub-texel hits of the refined texels are kept too
+(`edge_hits`, with their lookups): a relight chooses its edge texels from its own radiance as a
+full bake would, reshades those kept and traces the rest; the first bake's live in the geometry
+file, those a relight added in its own state file ("edge_more"). The random numbers
 of the recomputed stages do not depend on the skipped ones (one generator per stage), and the
 bounces are solved by GMRES (renderer/krylov.py) to the bake's tolerance (at most 1e-4), so a
 relight equals a full bake of the relit scene to ~1e-6 relative (tests: within 1e-4). Every bake
 writes the state as `transport_geometry.npz` (geometry only: cache layout, gather matrix, plans,
-capture hits; ~all the bytes) and `transport_state.npz` (the rest) (npz without pickles: safe to
-load from a folder a user hands us) unless `keep_transport_state` is false; `relight_bake` reads
-both from an earlier bake's folder, and a relight that reshaded that bake's hits hard-links its
-geometry file instead of writing it again.
+capture hits, lookups and distances, the first sub-texel hits; ~all the bytes) and
+`transport_state.npz` (the rest) (npz without pickles: safe to load from a folder a user hands
+us) unless `keep_transport_state` is false; `relight_bake` reads both from an earlier bake's
+folder, and a relight that reshaded that bake's hits hard-links its geometry file instead of
+writing it again.
 """
 
 from __future__ import annotations

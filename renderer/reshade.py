@@ -5,10 +5,12 @@ Design note: a relight reshades the capture hits an earlier bake kept (renderer/
 llvmpipe, three atlas read-backs, the edge refiner's sub-texel samples uploaded, shaded and read
 back again and a projection dispatch: 55-67% of the relight on the bench scenes went to moving
 texels between numpy and a software GPU. Every texel's radiance is linear in the cache's radiance
-(the lookup's three weights, `SurfaceCache.lookup`, the numpy twin of include/surface_cache.glsl),
-so `CpuReshadeCapture` computes the same atlas in numpy: rgb = the lookup of the texel's hit (the
-GPU's float32 inputs: radiance, albedo, probe position, direction), alpha = the radial distance
-(-1: a miss), aux = (albedo, hit code); `CpuAtlas` holds it with CubeAtlas's read/write interface,
+(the lookup's three points and weights), and the first bake's capture shaders wrote each texel's
+lookup beside its hit (renderer/lookups.py), so `CpuReshadeCapture` computes the same atlas in
+numpy: rgb = one sparse product of the kept lookups with the cache's float32 [radiance, albedo]
+(hits without a kept lookup are looked up here: `SurfaceCache.lookup`, the numpy twin of
+include/surface_cache.glsl, from the GPU's float32 inputs), alpha = the radial distance (-1: a
+miss), aux = (albedo, hit code); `CpuAtlas` holds it with CubeAtlas's read/write interface,
 so the texel light (renderer/texel_light.py), the edge refiner (renderer/capture_aa.py, whose
 sub-texel samples `CpuCacheShader.shade_samples` shades as SAMPLE_LIST does) and the gradients
 (renderer/sh_gradient.py) run on it unchanged, and its projection is one float64 product with
@@ -35,6 +37,8 @@ if TYPE_CHECKING:
 
 CHUNK_TEXELS = 1 << 17   # texels looked up at once (bounds the float64 working arrays)
 LOOKUP_MIN_ROWS = 1 << 13   # hits per thread of a lookup, at least (renderer/parallel.py)
+
+
 class CpuAtlas:
     """A batch's cube maps as arrays: colour (batch, 6, R, R, 4) float32 [radiance, radial
     distance (-1: a miss)] and aux (the same shape) [albedo, hit code as a float], with
