@@ -725,8 +725,7 @@ def sample_irradiance(bake_dir: Path | str | BakeData, points: np.ndarray, norma
     _resolve_depth(bake, depth)
     if len(pos) == 0 or not bake.volumes:
         return np.zeros((len(pos), 3))
-    if use_gpu:
-        _check_gpu_gradient(params)
+    if use_gpu:   # ProbeVolumesGpu refuses a gradient step the GLSL lacks; the numpy twin takes any
         if gpu is not None:
             return _sample_on(gpu, bake, pos, n, view_dirs, depth, params)
         from .gpu import GpuContext
