@@ -162,7 +162,7 @@ def timed_bake(scene, volumes, work: Path, preset: str = "default", settings: di
     return out, stats, time.perf_counter() - t
 
 
-def _in_lattice(bake, points) -> np.ndarray:
+def in_lattice(bake, points) -> np.ndarray:
     inside = np.zeros(len(points), bool)
     for v in bake.volumes:
         inside |= (np.abs(v.to_local(points)) <= v.half_extents + 1e-9).all(axis=1)
@@ -213,7 +213,7 @@ def receiver_case(name, scene, volumes, receivers: tuple, preset, work, settings
     row = {"case": name, "preset": preset, "volumes": volumes if isinstance(volumes, str) else "user",
            "bake_seconds": round(seconds, 2), "probes": stats.get("probes"),
            "captured": int(sum(v.captured_count for v in bake.volumes)), "hidden_receivers": int(hidden.sum()),
-           "min_irradiance": float(e.min()), "errors": errors(e, e_ref, e_l2, nrm, _in_lattice(bake, pts))}
+           "min_irradiance": float(e.min()), "errors": errors(e, e_ref, e_l2, nrm, in_lattice(bake, pts))}
     return row
 
 

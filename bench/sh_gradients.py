@@ -79,11 +79,11 @@ from pathlib import Path
 import numpy as np
 
 from bench.receivers import (
-    _in_lattice,
     box_receivers,
     budget,
     cornell_receivers,
     errors,
+    in_lattice,
     outside_over_inside,
     shell_points,
     timed_bake,
@@ -216,7 +216,7 @@ def run(cases: list[str], step: float, sources: list[str], quick: bool = False) 
                 if "capture" in sources:
                     out["validation"][key] = check = gradient_agreement(vol, grads["capture"], grads["fd"])
                     print(f"{key}: capture gradient against fd at step {step}: {check}")
-            inside = _in_lattice(bake, pts)
+            inside = in_lattice(bake, pts)
             shell = shell_points(lo, hi, np.random.default_rng(1)) if kind == "cornell" else None
             runs = [("none", with_gradient(bake, None), SamplingParams())]
             for source in sources:

@@ -46,7 +46,7 @@ import numpy as np
 
 from bench.metrics import irr_rel_rms, max_probe_err, sh_rel_err
 from bench.provenance import provenance, quick_bench_main
-from bench.receivers import HIDDEN_FRACTION, _in_lattice, covered, reference_at, rel_rms, surface_receivers, timed_bake
+from bench.receivers import HIDDEN_FRACTION, covered, in_lattice, reference_at, rel_rms, surface_receivers, timed_bake
 from renderer.environment import Environment, _rotate_y, read_environment_image, relight_constant_sky, write_hdr
 from renderer.sampling import load_bake, sample_irradiance
 from tests import scenes
@@ -144,7 +144,7 @@ def window_room(name: str, env_settings: dict, env: Environment, work: Path, pre
     pts, nrm, e_ref, e_l2, hidden = receivers
     bake = load_bake(out)
     e = sample_irradiance(bake, pts, nrm)
-    inside = _in_lattice(bake, pts)
+    inside = in_lattice(bake, pts)
     row.update({"receivers": int(len(pts)), "hidden_receivers": hidden,
                 "receivers_inside_lattice_box": int(inside.sum()),
                 "receiver_rel_rms": rel_rms(e, e_ref), "receiver_bias": float(np.mean(e - e_ref) / np.mean(e_ref)),
