@@ -961,6 +961,41 @@ def _cells_around(level: int) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=64)
+def _support_tables(level: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A level >= 1 lattice's supports (`_FootprintSampler`), per vertex v (V of them) and each
+    of its cells in turn (the valid ones of `_cells_around` first): count (V,) cells, role
+    (V, 6, 3) int8 of each cell slot (0 the vertex itself, 1 the next slot, 2 the other) and
+    bary (V, 6, 3, 2) the (u, v) of the cell's corners (read-only: cached per level)."""
+    around = _cells_around(level)
+    count = (around >= 0).sum(axis=1)
+    ordered = np.take_along_axis(around, np.argsort(around < 0, axis=1, kind="stable"), axis=1)
+    verts = lattice_cell_vertices(level)[ordered]                            # (V, 6, 3); -1 rows unread
+    at = np.argmax(verts == np.arange(len(around))[:, None, None], axis=2)   # (V, 6) the vertex's slot
+    role = ((np.arange(3)[None, None, :] - at[..., None]) % 3).astype(np.int8)
+    bary = lattice_barycentrics(level)[verts]
+    for a in (count, role, bary):
+        a.setflags(write=False)
+    return count, role, bary
+
+
+@lru_cache(maxsize=16)
+def _support_ray_tables(rays: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell count c (rows 1..6 of 7) and support sample r < rays: slot (7, rays) the cell it
+    falls in (r mod c) and own (7, rays) the point's own barycentric there, Beta(2, 2) by
+    inversion at the stratum ((r // c) + 1/2) / ceil(rays / c) (read-only: cached)."""
+    r = np.arange(rays)
+    slot = np.zeros((7, rays), np.int64)
+    own = np.zeros((7, rays))
+    for c in range(1, 7):
+        slot[c] = r % c
+        q = ((r // c) + 0.5) / -(-rays // c)
+        own[c] = 0.5 - np.sin(np.arcsin(1.0 - 2.0 * q) / 3.0)
+    slot.setflags(write=False)
+    own.setflags(write=False)
+    return slot, own
+
+
 def _barycentric_uv(x: np.ndarray, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(u, v) (N,) of points x (N, 3) on triangles (N, 3, 3) (u weighs corner 1, v corner 2)."""
     e1, e2, d = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], x - corners[:, 0]
@@ -1500,57 +1535,61 @@ class _FootprintSampler:
     def origins(self, start: int, stop: int, origin: np.ndarray, eps: float, salt: int) -> np.ndarray:
         """origin (n * rays, 3) of the chunk's points start..stop, ray-major per point, with the
         rays of the points this sampler owns moved onto their supports, in an order of their own
-        (`ray_pairings` with `salt`: which support point a direction leaves from)."""
+        (`ray_pairings` with `salt`: which support point a direction leaves from). The per-ray
+        choices (cell, own barycentric, the split of the rest) are drawn at the paired index
+        directly, from per-level and per-count tables (`_support_tables`, `_support_ray_tables`)."""
         cache = self.cache
         local, side, corners, _ = self.footprints
         pts = np.nonzero(self.has[start:stop])[0] + start
         if not len(pts):
             return origin
         rays = self.rays
-        r = np.arange(rays)
+        slot_table, own_table = _support_ray_tables(rays)
         out = origin.reshape(stop - start, rays, 3).copy()
         k = cache.tri_level[cache.triangle[pts]]
         for lv in np.unique(k):
             p = pts[k == lv]
-            around = _cells_around(int(lv))[local[p]]                      # (n, 6)
-            count = (around >= 0).sum(axis=1)
-            ordered = np.take_along_axis(around, np.argsort(around < 0, axis=1, kind="stable"), axis=1)
-            per = -(-rays // count)                                         # rays per cell, rounded up
-            cell = ordered[np.arange(len(p))[:, None], r[None] % count[:, None]]            # (n, rays)
-            q = ((r[None] // count[:, None]) + 0.5) / per[:, None]
-            own = 0.5 - np.sin(np.arcsin(1.0 - 2.0 * q) / 3.0)               # Beta(2, 2) by inversion
-            split = (r[None] * 0.6180339887498949 + (p[:, None] * 0.7548776662466927) % 1.0) % 1.0
-            verts = lattice_cell_vertices(int(lv))[cell]                        # (n, rays, 3)
-            at = np.argmax(verts == local[p][:, None, None], axis=2)[..., None]  # (n, rays, 1) the point's slot
-            w = np.zeros(verts.shape)
-            np.put_along_axis(w, at, own[..., None], axis=2)
-            np.put_along_axis(w, (at + 1) % 3, ((1.0 - own) * split)[..., None], axis=2)
-            np.put_along_axis(w, (at + 2) % 3, ((1.0 - own) * (1.0 - split))[..., None], axis=2)
-            uv = np.einsum("nrv,nrvk->nrk", w, lattice_barycentrics(int(lv))[verts])
+            count_table, role_table, bary_table = _support_tables(int(lv))
+            v = local[p]
+            count = count_table[v][:, None]
+            perm = ray_pairings(p, rays, salt)                  # (n, rays): ray r leaves from support sample perm[r]
+            cell = slot_table[count, perm]                      # (n, rays) which of the point's cells
+            own = own_table[count, perm]                        # its own barycentric there, ~ Beta(2, 2)
+            split = (perm * 0.6180339887498949 + (p[:, None] * 0.7548776662466927) % 1.0) % 1.0
+            rest = 1.0 - own
+            weights = np.stack([own, rest * split, rest * (1.0 - split)], axis=2)     # own, next, other vertex
+            w = np.take_along_axis(weights, role_table[v[:, None], cell].astype(np.intp), axis=2)  # per cell slot
+            corner_uv = bary_table[v[:, None], cell]                                  # (n, rays, 3, 2)
+            uv = w[..., 0, None] * corner_uv[..., 0, :] + w[..., 1, None] * corner_uv[..., 1, :] \
+                + w[..., 2, None] * corner_uv[..., 2, :]
             # the support as the lookups read it: over the whole triangle (they clamp the margin
             # LATTICE_SHRINK keeps clear of the edges to the edge points' values), each origin then
             # moved into the shrunk triangle (rays from the edges could start past a wall there).
             # With the shrunk cells alone, the margin's light was left out of the edge points' mean:
             # a 3 mm margin beside a 1 cm strip lost 30% of what the strip gives the floor.
-            bary = np.maximum(np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=2),
-                              _SHRINK / 3.0)
-            bary /= bary.sum(axis=2, keepdims=True)
-            uv = bary[..., 1:]
-            x = np.einsum("nrk,nkj->nrj", bary, corners[p])
+            lo = _SHRINK / 3.0
+            b1, b2 = np.maximum(uv[..., 0], lo), np.maximum(uv[..., 1], lo)
+            b0 = np.maximum(1.0 - uv[..., 0] - uv[..., 1], lo)
+            total = b0 + b1 + b2
+            b0, b1, b2 = b0 / total, b1 / total, b2 / total
+            c = corners[p]
+            x = b0[..., None] * c[:, None, 0] + b1[..., None] * c[:, None, 1] + b2[..., None] * c[:, None, 2]
             # only a cut can take a support point's weight off the point (its own barycentric is
-            # > 0 in its own cell): the lookups that check so are made for the cut points alone
-            ok = np.ones((len(p), rays), bool)
+            # > 0 in its own cell): the lookups that check so are made for the cut points alone,
+            # and their rays that would leave from the other side keep the point's own origin
             cut = np.nonzero(self.cut[p])[0]
+            ok = None
             if len(cut):
                 pc = p[cut]
                 idx, wt = cache.lookup_plain(np.repeat(cache.triangle[pc], rays),
                                              np.repeat(side[pc].astype(bool), rays),
-                                             uv[cut, :, 0].ravel(), uv[cut, :, 1].ravel(), x[cut].reshape(-1, 3))
-                ok[cut] = ((wt * (idx == np.repeat(pc, rays)[:, None])).sum(axis=1) > 0).reshape(len(pc), rays)
-            lifted = x + cache.normal[p][:, None, :] * eps
+                                             b1[cut].ravel(), b2[cut].ravel(), x[cut].reshape(-1, 3))
+                ok = ((wt * (idx == np.repeat(pc, rays)[:, None])).sum(axis=1) > 0).reshape(len(pc), rays)
+            x += cache.normal[p][:, None, :] * eps
             row = p - start
-            moved = np.where(ok[..., None], lifted, out[row])
-            out[row] = np.take_along_axis(moved, ray_pairings(p, rays, salt)[..., None], axis=1)
+            if ok is not None:
+                x[cut] = np.where(ok[..., None], x[cut], np.take_along_axis(out[row[cut]], perm[cut, :, None], axis=1))
+            out[row] = x
         return out.reshape(-1, 3)
 
 
