@@ -25,7 +25,9 @@ def _pct(x: float, digits: int = 1) -> str:
     return f"{100 * x:.{digits}f}%"
 
 
-COMMANDS = {"quick": "bench.run --quick", "large_scene_1m": "bench.large_scene --spacing 1"}
+COMMANDS = {"quick": "bench.run --quick", "large_scene_1m": "bench.large_scene --spacing 1",
+            "transport_cost_origins": "bench.transport_cost --before CHECKOUT_AT_293a5a1 "
+                                      "--out bench/results/transport_cost_origins.json"}
 
 
 def _command(name: str) -> str:
@@ -217,7 +219,7 @@ def _own_table(name: str):
 TABLES = {"capture": capture, "presets": presets, "quick": quick, "scaling": scaling, "leak": leak,
           "preview_error": preview_error, "large_scene": large_scene, "large_scene_1m": large_scene,
           "preview_volumes": preview_volumes,
-          "rays": rays, "transport_cost": transport_cost, "relight": relight}
+          "rays": rays, "transport_cost": transport_cost, "transport_cost_origins": transport_cost, "relight": relight}
 TABLES.update({name: _own_table(name) for name in ("receivers", "auto_budget", "stability", "farm", "sky",
                                                    "memory_estimate", "load", "viewer_exports",
                                                    "target_error", "hardening", "capture_aa")})
